@@ -1,0 +1,287 @@
+"""numba kernels: element residuals and consistent tangents, scattered into CSR.
+
+Notation (spatial form, Bonet & Wood): for each Gauss point, ``F`` the
+deformation gradient, ``J = det F``, ``b = F F^T``, ``g_a = F^{-T} dN_a/dX``
+the spatial shape-function gradient. Strain energy per unit reference volume
+
+    W = C1 (J^{-2/3} I1 - 3) + kappa/2 (theta - 1)^2
+
+with ``theta = J`` (standard displacement element) or ``theta = v_e / V_e``
+(Q1/P0 mean dilatation: one dilatation and pressure per element, which
+removes volumetric locking of trilinear hexahedra). Cauchy stress
+
+    sigma = 2 C1 J^{-5/3} (b - I1/3 I) + p I,   p = kappa (theta - 1).
+
+The spatial elasticity tensor of the isochoric part is
+``s [I1/9 I(x)I + I1/3 II - 1/3 (b(x)I + I(x)b)]`` with ``s = 4 C1 J^{-5/3}``
+and ``II`` the symmetric fourth-order identity; the pressure adds
+``p (I(x)I - 2 II)``; in the standard element also ``J kappa I(x)I``, while
+mean dilatation adds the rank-one term ``kappa/V_e G (x) G``, ``G_a = dv_e/dx_a``.
+The element stiffness block is then
+
+    K_ab = A g_a(x)g_b + B/2 [(g_a.g_b) I + g_b(x)g_a]
+           - C [(b g_a)(x)g_b + g_a(x)(b g_b)] + (g_a.sigma g_b) I
+
+integrated over the current volume (``J w0``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+
+@njit(cache=True)
+def _inv3(F, Finv):
+    """Inverse of a 3x3 matrix into ``Finv``; returns the determinant."""
+    a, b, c = F[0, 0], F[0, 1], F[0, 2]
+    d, e, f = F[1, 0], F[1, 1], F[1, 2]
+    g, h, i = F[2, 0], F[2, 1], F[2, 2]
+    A = e * i - f * h
+    B = -(d * i - f * g)
+    C = d * h - e * g
+    det = a * A + b * B + c * C
+    if det == 0.0:
+        return 0.0
+    r = 1.0 / det
+    Finv[0, 0] = A * r
+    Finv[0, 1] = -(b * i - c * h) * r
+    Finv[0, 2] = (b * f - c * e) * r
+    Finv[1, 0] = B * r
+    Finv[1, 1] = (a * i - c * g) * r
+    Finv[1, 2] = -(a * f - c * d) * r
+    Finv[2, 0] = C * r
+    Finv[2, 1] = -(a * h - b * g) * r
+    Finv[2, 2] = (a * e - b * d) * r
+    return det
+
+
+@njit(cache=True, parallel=True)
+def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, mean_dilatation,
+                         order, color_ptr, blk, node_rowptr,
+                         want_tangent, rint, kdata, energy, inverted):
+    """Internal forces, tangent and strain energy of all elements.
+
+    Parameters
+    ----------
+    x : (n_nodes, 3) current coordinates, m.
+    conn : (n_el, nn) connectivity.
+    dNdX : (n_el, ng, nn, 3) reference shape-function gradients, 1/m.
+    w0 : (n_el, ng) reference quadrature weights times det(dX/dxi), m^3.
+    c1, kappa : (n_el, ng) material constants per Gauss point, Pa.
+    mean_dilatation : bool, one pressure per element (Q1/P0) if True.
+    order, color_ptr : elements grouped by colour; elements of one colour
+        share no node, so they are assembled in parallel without races.
+    blk : (n_el, nn, nn) index of the node pair (a, b) in the node-graph CSR.
+    node_rowptr : (n_nodes + 1,) row pointer of the node-graph CSR.
+    want_tangent : bool.
+    rint : (3 n_nodes,) out, internal force vector (zeroed by the caller), N.
+    kdata : (9 nnz_nodes,) out, CSR values of the tangent (zeroed), N/m.
+    energy : (n_el,) out, strain energy per element, J.
+    inverted : (n_el,) out, 1 where det F <= 0 at a Gauss point.
+    """
+    ng = dNdX.shape[1]
+    nn = dNdX.shape[2]
+    n_colors = color_ptr.shape[0] - 1
+    for col in range(n_colors):
+        for q in prange(color_ptr[col], color_ptr[col + 1]):
+            e = order[q]
+            F = np.empty((3, 3))
+            Finv = np.empty((3, 3))
+            g = np.empty((ng, nn, 3))
+            Js = np.empty(ng)
+            bs = np.empty((ng, 3, 3))
+            # --- kinematics at all Gauss points (needed first for theta)
+            vol = 0.0
+            vol0 = 0.0
+            kap_e = 0.0
+            bad = False
+            for gp in range(ng):
+                for i in range(3):
+                    for j in range(3):
+                        s = 0.0
+                        for a in range(nn):
+                            s += x[conn[e, a], i] * dNdX[e, gp, a, j]
+                        F[i, j] = s
+                J = _inv3(F, Finv)
+                if not (J > 0.0):
+                    bad = True
+                    J = 1.0
+                Js[gp] = J
+                for a in range(nn):
+                    for i in range(3):
+                        s = 0.0
+                        for j in range(3):
+                            s += Finv[j, i] * dNdX[e, gp, a, j]
+                        g[gp, a, i] = s
+                for i in range(3):
+                    for j in range(3):
+                        bs[gp, i, j] = F[i, 0] * F[j, 0] + F[i, 1] * F[j, 1] + F[i, 2] * F[j, 2]
+                vol += J * w0[e, gp]
+                vol0 += w0[e, gp]
+                kap_e += kappa[e, gp] * w0[e, gp]
+            if bad:
+                inverted[e] = 1
+                energy[e] = np.inf
+                continue
+            kap_e /= vol0
+            theta = vol / vol0
+            p_el = kap_e * (theta - 1.0)
+            Ke = np.zeros((3 * nn, 3 * nn))
+            Gv = np.zeros((nn, 3))
+            en = 0.0
+            fe = np.zeros((nn, 3))
+            for gp in range(ng):
+                J = Js[gp]
+                b = bs[gp]
+                I1 = b[0, 0] + b[1, 1] + b[2, 2]
+                Jm23 = J ** (-2.0 / 3.0)
+                Jm53 = Jm23 / J
+                en += c1[e, gp] * (Jm23 * I1 - 3.0) * w0[e, gp]
+                if mean_dilatation:
+                    p = p_el
+                else:
+                    p = kappa[e, gp] * (J - 1.0)
+                    en += 0.5 * kappa[e, gp] * (J - 1.0) ** 2 * w0[e, gp]
+                mu = 2.0 * c1[e, gp] * Jm53
+                sig = np.empty((3, 3))
+                for i in range(3):
+                    for j in range(3):
+                        sig[i, j] = mu * b[i, j]
+                    sig[i, i] += -mu * I1 / 3.0 + p
+                dv = J * w0[e, gp]
+                for a in range(nn):
+                    for i in range(3):
+                        fe[a, i] += (sig[i, 0] * g[gp, a, 0] + sig[i, 1] * g[gp, a, 1]
+                                     + sig[i, 2] * g[gp, a, 2]) * dv
+                        Gv[a, i] += g[gp, a, i] * dv
+                if not want_tangent:
+                    continue
+                s4 = 2.0 * mu
+                cA = s4 * I1 / 9.0 + p
+                if not mean_dilatation:
+                    cA += J * kappa[e, gp]
+                cB = 0.5 * (s4 * I1 / 3.0 - 2.0 * p)
+                cC = s4 / 3.0
+                bg = np.empty((nn, 3))
+                sg = np.empty((nn, 3))
+                for a in range(nn):
+                    for i in range(3):
+                        bg[a, i] = b[i, 0] * g[gp, a, 0] + b[i, 1] * g[gp, a, 1] + b[i, 2] * g[gp, a, 2]
+                        sg[a, i] = sig[i, 0] * g[gp, a, 0] + sig[i, 1] * g[gp, a, 1] + sig[i, 2] * g[gp, a, 2]
+                for a in range(nn):
+                    ga0, ga1, ga2 = g[gp, a, 0], g[gp, a, 1], g[gp, a, 2]
+                    for bb in range(a, nn):
+                        gb0, gb1, gb2 = g[gp, bb, 0], g[gp, bb, 1], g[gp, bb, 2]
+                        dot = ga0 * gb0 + ga1 * gb1 + ga2 * gb2
+                        geo = ga0 * sg[bb, 0] + ga1 * sg[bb, 1] + ga2 * sg[bb, 2]
+                        diag = (cB * dot + geo) * dv
+                        for i in range(3):
+                            gai = g[gp, a, i]
+                            bgai = bg[a, i]
+                            gbi = g[gp, bb, i]
+                            for k in range(3):
+                                val = (cA * gai * g[gp, bb, k] + cB * gbi * g[gp, a, k]
+                                       - cC * (bgai * g[gp, bb, k] + gai * bg[bb, k])) * dv
+                                Ke[3 * a + i, 3 * bb + k] += val
+                            Ke[3 * a + i, 3 * bb + i] += diag
+            if mean_dilatation:
+                en += 0.5 * kap_e * (theta - 1.0) ** 2 * vol0
+            energy[e] = en
+            for a in range(nn):
+                r = conn[e, a]
+                for i in range(3):
+                    rint[3 * r + i] += fe[a, i]
+            if not want_tangent:
+                continue
+            if mean_dilatation:
+                kv = kap_e / vol0
+                for a in range(nn):
+                    for bb in range(a, nn):
+                        for i in range(3):
+                            for k in range(3):
+                                Ke[3 * a + i, 3 * bb + k] += kv * Gv[a, i] * Gv[bb, k]
+            # mirror the upper block triangle
+            for a in range(nn):
+                for bb in range(a + 1, nn):
+                    for i in range(3):
+                        for k in range(3):
+                            Ke[3 * bb + k, 3 * a + i] = Ke[3 * a + i, 3 * bb + k]
+            for a in range(nn):
+                r = conn[e, a]
+                start = node_rowptr[r]
+                deg = node_rowptr[r + 1] - start
+                for bb in range(nn):
+                    base = 9 * start + 3 * (blk[e, a, bb] - start)
+                    for i in range(3):
+                        row = base + 3 * i * deg
+                        for k in range(3):
+                            kdata[row + k] += Ke[3 * a + i, 3 * bb + k]
+
+
+@njit(cache=True)
+def color_elements(conn, n_nodes):
+    """Greedy colouring: elements of one colour share no node (<= 63 colours)."""
+    n_el, nn = conn.shape
+    masks = np.zeros(n_nodes, dtype=np.int64)
+    colors = np.empty(n_el, dtype=np.int64)
+    for e in range(n_el):
+        used = np.int64(0)
+        for a in range(nn):
+            used |= masks[conn[e, a]]
+        c = 0
+        while (used >> c) & 1:
+            c += 1
+        if c > 62:
+            return colors, -1
+        colors[e] = c
+        bit = np.int64(1) << c
+        for a in range(nn):
+            masks[conn[e, a]] |= bit
+    return colors, 0
+
+
+@njit(cache=True)
+def block_indices(conn, rowptr, cols):
+    """Index of each element node pair (a, b) in the node-graph CSR."""
+    n_el, nn = conn.shape
+    out = np.empty((n_el, nn, nn), dtype=np.int32)
+    for e in range(n_el):
+        for a in range(nn):
+            r = conn[e, a]
+            lo = rowptr[r]
+            hi = rowptr[r + 1]
+            for b in range(nn):
+                c = conn[e, b]
+                # binary search in the sorted row
+                l, h = lo, hi
+                while l < h:
+                    m = (l + h) // 2
+                    if cols[m] < c:
+                        l = m + 1
+                    else:
+                        h = m
+                out[e, a, b] = l
+    return out
+
+
+@njit(cache=True)
+def dof_csr_from_node_csr(rowptr, cols):
+    """Expand a node-graph CSR to the 3-dof-per-node CSR (same sparsity per 3x3 block)."""
+    n = rowptr.shape[0] - 1
+    nnz = rowptr[n]
+    indptr = np.empty(3 * n + 1, dtype=np.int64)
+    indices = np.empty(9 * nnz, dtype=np.int32)
+    indptr[0] = 0
+    for r in range(n):
+        start = rowptr[r]
+        deg = rowptr[r + 1] - start
+        for i in range(3):
+            row = 3 * r + i
+            base = 9 * start + 3 * i * deg
+            indptr[row + 1] = base + 3 * deg
+            for j in range(deg):
+                c = cols[start + j]
+                for k in range(3):
+                    indices[base + 3 * j + k] = 3 * c + k
+    return indptr, indices

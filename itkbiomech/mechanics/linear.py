@@ -1,0 +1,198 @@
+"""Sparse direct solvers for the Newton systems.
+
+The linear solve dominates FE time. Measured on this project's 2-core
+machine (``itkbiomech bench mechanics``), MKL PARDISO through pypardiso is
+the fastest installable choice; SuperLU with a METIS nested-dissection
+ordering is the fallback when MKL is unavailable, and scipy's default
+SuperLU (COLAMD) is kept only as the benchmark baseline.
+
+All solvers take the *full* CSR matrix. The symmetric PARDISO mode factors
+only the upper triangle, whose positions are computed once per sparsity
+pattern; the symbolic analysis is also done once per pattern.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ..errors import SingularSystemError
+
+log = logging.getLogger(__name__)
+
+
+class LinearSolver:
+    """Factor-then-solve interface: ``factorize(A)``, then ``solve(b)``."""
+
+    name = "abstract"
+
+    def factorize(self, A: sp.csr_matrix) -> None:
+        raise NotImplementedError
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def info(self) -> dict:
+        """Diagnostics of the last factorisation (solver specific)."""
+        return {}
+
+
+class PardisoSolver(LinearSolver):
+    """MKL PARDISO (pypardiso) for real symmetric indefinite (default) or unsymmetric matrices.
+
+    Parameters
+    ----------
+    symmetric : bool
+        Use the symmetric indefinite mode (mtype -2, upper triangle only).
+        Set False for unsymmetric tangents (frictional contact).
+    """
+
+    def __init__(self, symmetric: bool = True):
+        import pypardiso  # noqa: F401  (fails early if MKL is missing)
+        from pypardiso.pardiso_wrapper import PyPardisoSolver
+
+        self.symmetric = bool(symmetric)
+        self.name = "pardiso" + ("-sym" if symmetric else "")
+        self._ps = PyPardisoSolver(mtype=-2 if symmetric else 11)
+        self._pattern = None
+        self._upper = None
+        self._A = None
+
+    def _same_pattern(self, A):
+        p = self._pattern
+        return (p is not None and p[0] is A.indptr and p[1] is A.indices) or (
+            p is not None and p[2] == A.shape and p[3].shape == A.indptr.shape
+            and np.array_equal(p[3], A.indptr) and np.array_equal(p[4], A.indices))
+
+    def factorize(self, A):
+        A = sp.csr_matrix(A)
+        A.sort_indices()
+        if not self._same_pattern(A):
+            if self._pattern is not None:
+                self._ps.free_memory(everything=True)
+            if self.symmetric:
+                rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+                self._upper = np.flatnonzero(A.indices >= rows)
+                U = sp.csr_matrix((A.data[self._upper], A.indices[self._upper],
+                                   np.concatenate([[0], np.cumsum(np.bincount(
+                                       rows[self._upper], minlength=A.shape[0]))])),
+                                  shape=A.shape)
+            else:
+                U = A
+            self._pattern = (A.indptr, A.indices, A.shape, A.indptr.copy(), A.indices.copy())
+            self._A = U
+            self._ps.set_phase(11)
+            self._ps._call_pardiso(U, np.zeros(A.shape[0]))
+        if self.symmetric:
+            self._A.data[:] = A.data[self._upper]
+        else:
+            self._A = A
+        self._ps.set_phase(22)
+        try:
+            self._ps._call_pardiso(self._A, np.zeros(A.shape[0]))
+        except Exception as exc:  # PyPardisoError carries MKL's code
+            raise SingularSystemError(f"PARDISO factorisation failed: {exc}") from exc
+
+    def solve(self, b):
+        self._ps.set_phase(33)
+        x = self._ps._call_pardiso(self._A, np.asfortranarray(b, dtype=np.float64))
+        return x
+
+    def info(self):
+        ip = self._ps.iparm
+        # iparm(14): perturbed pivots, iparm(22/23): positive/negative eigenvalues (symmetric)
+        return {"perturbed_pivots": int(ip[13]), "positive_eigenvalues": int(ip[21]),
+                "negative_eigenvalues": int(ip[22])}
+
+
+def metis_node_ordering(A: sp.csr_matrix, block: int = 3) -> np.ndarray:
+    """Nested-dissection permutation of the DOFs from METIS on the node graph."""
+    import pymetis
+
+    n = A.shape[0] // block
+    # node graph: collapse 3x3 blocks (the pattern is block-regular)
+    rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr)) // block
+    cols = A.indices // block
+    G = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
+    G.setdiag(0)
+    G.eliminate_zeros()
+    G.sort_indices()
+    _, _, perm_nodes = _metis_nd(G.indptr, G.indices, pymetis)
+    perm_nodes = np.asarray(perm_nodes)
+    return (block * perm_nodes[:, None] + np.arange(block)[None, :]).ravel()
+
+
+def _metis_nd(xadj, adjncy, pymetis):
+    perm, iperm = pymetis.nested_dissection(xadj=xadj.astype(np.int32), adjncy=adjncy.astype(np.int32))
+    # pymetis returns (perm, iperm); perm[i] = old index at new position i
+    return None, None, np.asarray(perm)
+
+
+class SuperLUSolver(LinearSolver):
+    """scipy's SuperLU, optionally with a METIS nested-dissection ordering.
+
+    Parameters
+    ----------
+    ordering : {"metis", "colamd", "mmd_at_plus_a"}
+        ``"colamd"`` is scipy's default (the benchmark baseline).
+    """
+
+    def __init__(self, ordering: str = "metis"):
+        if ordering not in ("metis", "colamd", "mmd_at_plus_a"):
+            raise ValueError(f"SuperLU ordering {ordering!r} is not known; expected metis, colamd or mmd_at_plus_a")
+        self.ordering = ordering
+        self.name = f"superlu-{ordering}"
+        self._lu = None
+        self._perm = None
+        self._pattern_key = None
+
+    def factorize(self, A):
+        A = sp.csc_matrix(A)
+        if self.ordering == "metis":
+            key = (A.shape, A.nnz)
+            if self._perm is None or self._pattern_key != key:
+                self._perm = metis_node_ordering(sp.csr_matrix(A))
+                self._pattern_key = key
+            p = self._perm
+            Ap = A[p][:, p]
+            self._lu = spla.splu(Ap.tocsc(), permc_spec="NATURAL",
+                                 diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        else:
+            self._lu = spla.splu(A, permc_spec=self.ordering.upper())
+
+    def solve(self, b):
+        if self.ordering == "metis":
+            p = self._perm
+            y = self._lu.solve(np.asarray(b)[p])
+            x = np.empty_like(y)
+            x[p] = y
+            return x
+        return self._lu.solve(np.asarray(b))
+
+
+def make_linear_solver(name: str = "auto", *, symmetric: bool = True) -> LinearSolver:
+    """Create a linear solver by name.
+
+    Parameters
+    ----------
+    name : {"auto", "pardiso", "superlu-metis", "superlu"}
+        ``"auto"`` takes PARDISO when MKL loads, otherwise SuperLU with METIS.
+    symmetric : bool
+        Whether the tangent is symmetric (frictionless problems).
+    """
+    if name in ("auto", "pardiso"):
+        try:
+            return PardisoSolver(symmetric=symmetric)
+        except Exception as exc:  # MKL missing or failing to load
+            if name == "pardiso":
+                raise
+            log.warning("PARDISO unavailable (%s); falling back to SuperLU with METIS ordering", exc)
+            name = "superlu-metis"
+    if name == "superlu-metis":
+        return SuperLUSolver("metis")
+    if name == "superlu":
+        return SuperLUSolver("colamd")
+    raise ValueError(f"linear solver {name!r} is not known; expected auto, pardiso, superlu-metis or superlu")

@@ -1,0 +1,86 @@
+"""Hyperelastic materials (SI units: Pa, kg/m^3).
+
+All materials share the decoupled neo-Hookean strain energy
+
+.. math:: W = C_1 (J^{-2/3} I_1 - 3) + \\frac{\\kappa}{2} (J - 1)^2,
+
+whose isochoric part is the incompressible neo-Hookean ``W = C1 (I1 - 3)``
+of the thesis (``mu = 2 C1``) and whose volumetric part is the penalty that
+makes it nearly incompressible. This is also exactly NiftySim's
+neo-Hookean (``mu/2 (I1bar - 3) + kappa/2 (J - 1)^2``), so the same element
+code serves like-for-like comparisons.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from ..errors import MaterialError
+
+
+def _check_positive(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value) or value <= 0.0:
+        raise MaterialError(f"{name} must be a finite positive number, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class NeoHookean:
+    """Nearly incompressible neo-Hookean solid.
+
+    Parameters
+    ----------
+    c1 : float
+        Neo-Hookean constant C1 in Pa (shear modulus mu = 2 C1).
+    kappa : float, optional
+        Bulk modulus in Pa. Default ``kappa_ratio * c1``.
+    density : float
+        Reference mass density in kg/m^3 (used by gravity loads).
+    kappa_ratio : float
+        kappa / C1 when ``kappa`` is not given (default 1e3, i.e. Poisson's
+        ratio 0.4997; the issue asks for kappa/C1 >= 1e3).
+    """
+
+    c1: float
+    kappa: float | None = None
+    density: float = 1000.0
+    kappa_ratio: float = 1.0e3
+
+    def __post_init__(self):
+        c1 = _check_positive("NeoHookean.c1 (Pa)", self.c1)
+        ratio = _check_positive("NeoHookean.kappa_ratio", self.kappa_ratio)
+        kappa = ratio * c1 if self.kappa is None else _check_positive("NeoHookean.kappa (Pa)", self.kappa)
+        object.__setattr__(self, "c1", c1)
+        object.__setattr__(self, "kappa", kappa)
+        object.__setattr__(self, "density", _check_positive("NeoHookean.density (kg/m^3)", self.density))
+
+    @property
+    def mu(self) -> float:
+        """Small-strain shear modulus in Pa."""
+        return 2.0 * self.c1
+
+    @property
+    def poisson_ratio(self) -> float:
+        """Small-strain Poisson's ratio implied by (mu, kappa)."""
+        return (3 * self.kappa - 2 * self.mu) / (2 * (3 * self.kappa + self.mu))
+
+    @classmethod
+    def from_niftysim(cls, mu: float, kappa: float, density: float = 1000.0) -> "NeoHookean":
+        """NiftySim's neo-Hookean: shear modulus ``mu`` and bulk modulus ``kappa`` in Pa."""
+        mu = _check_positive("NiftySim mu (Pa)", mu)
+        return cls(c1=mu / 2.0, kappa=kappa, density=density)
+
+    @classmethod
+    def from_shear_poisson(cls, mu: float, nu: float, density: float = 1000.0) -> "NeoHookean":
+        """From the shear modulus ``mu`` (Pa) and Poisson's ratio ``nu`` (< 0.5)."""
+        mu = _check_positive("shear modulus mu (Pa)", mu)
+        if not (-1.0 < nu < 0.5):
+            raise MaterialError(f"Poisson's ratio must be in (-1, 0.5), got {nu!r}")
+        kappa = 2.0 * mu * (1.0 + nu) / (3.0 * (1.0 - 2.0 * nu))
+        return cls(c1=mu / 2.0, kappa=kappa, density=density)
+
+    def with_c1(self, c1: float) -> "NeoHookean":
+        """Same material with a new C1, keeping kappa / C1."""
+        return NeoHookean(c1=c1, kappa=self.kappa / self.c1 * c1, density=self.density)

@@ -1,0 +1,257 @@
+"""A mechanics problem: mesh, materials, constraints and loads (SI units).
+
+The vocabulary follows FEBio's input sections: a mesh with named node sets and
+surfaces, materials per tissue label, boundary conditions (fixed and prescribed
+displacements per component), loads (gravity, nodal forces, surface
+tractions), all ramped linearly with the load factor of the load steps.
+Problems are immutable; ``with_*`` methods return new problems.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from ..errors import InputError, MaterialError
+from ..mesh.core import Mesh
+from .materials import NeoHookean
+
+_COMPONENTS = {"x": 0, "y": 1, "z": 2}
+
+
+def _parse_components(components) -> tuple:
+    if isinstance(components, str):
+        try:
+            out = tuple(_COMPONENTS[c] for c in components)
+        except KeyError:
+            raise InputError(f"components {components!r} must be made of 'x', 'y', 'z'") from None
+    else:
+        out = tuple(int(c) for c in components)
+    if not out or any(c not in (0, 1, 2) for c in out) or len(set(out)) != len(out):
+        raise InputError(f"components must be distinct axes among x, y, z (0, 1, 2), got {components!r}")
+    return out
+
+
+@dataclass(frozen=True)
+class Displacement:
+    """Prescribed displacement of some components of some nodes.
+
+    Parameters
+    ----------
+    nodes : int array or str
+        Node indices, or the name of a node set of the mesh.
+    components : str or sequence of int
+        Which components (``"xyz"``, ``"z"``, ``(0, 2)``).
+    values : float or array, shape (n_nodes, n_components)
+        Displacement in m at load factor 1 (0 for a fixed support). Ramped
+        linearly with the load factor.
+    """
+
+    nodes: object
+    components: object = "xyz"
+    values: object = 0.0
+
+
+def fixed(nodes, components="xyz") -> Displacement:
+    """Zero displacement of ``components`` at ``nodes`` (a support)."""
+    return Displacement(nodes, components, 0.0)
+
+
+def prescribed(nodes, displacement, components="xyz") -> Displacement:
+    """Displacement (m, at load factor 1) imposed on ``nodes``."""
+    return Displacement(nodes, components, displacement)
+
+
+@dataclass(frozen=True)
+class Gravity:
+    """Dead body force of gravity.
+
+    Parameters
+    ----------
+    acceleration : (3,) array
+        Gravitational acceleration in m/s^2 in the mesh's frame (for
+        example ``(0, 0, -9.81)``), full value at load factor 1.
+    """
+
+    acceleration: tuple
+
+
+@dataclass(frozen=True)
+class NodalForce:
+    """Dead nodal forces (N at load factor 1) on ``nodes`` (indices or a set name)."""
+
+    nodes: object
+    force: object
+
+
+@dataclass(frozen=True)
+class SurfaceTraction:
+    """Dead traction (Pa, force per reference area, at load factor 1) on faces.
+
+    ``faces`` is face connectivity or a surface name of the mesh.
+    """
+
+    faces: object
+    traction: tuple
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A quasi-static large-deformation elasticity problem.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Reference (stress-free) configuration, m.
+    materials : NeoHookean or mapping of label -> NeoHookean
+        One material for all, or one per tissue label. Gauss points mix
+        the tissue values by their tissue fractions (the thesis' rule).
+    constraints : sequence of Displacement
+    loads : sequence of Gravity, NodalForce, SurfaceTraction
+    formulation : {"mean_dilatation", "standard"}
+        ``"mean_dilatation"`` (Q1/P0 three-field, locking-free hexahedra;
+        default) or ``"standard"`` displacement elements (locks for nearly
+        incompressible hexahedra and linear tetrahedra; kept to show it and
+        for like-for-like comparisons with explicit codes such as NiftySim).
+    """
+
+    mesh: Mesh
+    materials: object
+    constraints: Sequence[Displacement] = ()
+    loads: Sequence[object] = ()
+    formulation: str = "mean_dilatation"
+
+    def __post_init__(self):
+        if self.formulation not in ("mean_dilatation", "standard"):
+            raise InputError(
+                f"formulation {self.formulation!r} is not known; expected 'mean_dilatation' or 'standard'")
+        object.__setattr__(self, "constraints", tuple(self.constraints))
+        object.__setattr__(self, "loads", tuple(self.loads))
+        for c in self.constraints:
+            if not isinstance(c, Displacement):
+                raise InputError(f"constraints must be Displacement objects (fixed/prescribed), got {c!r}")
+        for ld in self.loads:
+            if not isinstance(ld, (Gravity, NodalForce, SurfaceTraction)):
+                raise InputError(f"loads must be Gravity, NodalForce or SurfaceTraction, got {ld!r}")
+        self.material_map()  # validate early
+
+    # ------------------------------------------------------------ builders
+    def with_constraints(self, *constraints) -> "Problem":
+        return dataclasses.replace(self, constraints=self.constraints + tuple(constraints))
+
+    def with_loads(self, *loads) -> "Problem":
+        return dataclasses.replace(self, loads=self.loads + tuple(loads))
+
+    def with_mesh(self, mesh: Mesh) -> "Problem":
+        """Same problem on a mesh with the same topology (e.g. another reference shape)."""
+        return dataclasses.replace(self, mesh=mesh)
+
+    def with_materials(self, materials) -> "Problem":
+        return dataclasses.replace(self, materials=materials)
+
+    # ------------------------------------------------------------ resolved
+    def material_map(self) -> dict:
+        mats = self.materials
+        labels = self.mesh.tissue_labels
+        if isinstance(mats, NeoHookean):
+            return {lab: mats for lab in labels}
+        if not isinstance(mats, Mapping):
+            raise MaterialError(f"materials must be a NeoHookean or a mapping label -> NeoHookean, got {mats!r}")
+        missing = [lab for lab in labels if lab not in mats]
+        if missing:
+            raise MaterialError(
+                f"no material for tissue labels {missing}; materials are given for {sorted(mats)}")
+        for lab, m in mats.items():
+            if not isinstance(m, NeoHookean):
+                raise MaterialError(f"material for label {lab} must be a NeoHookean, got {m!r}")
+        return {lab: mats[lab] for lab in labels}
+
+    def gauss_point_properties(self):
+        """C1 (Pa), kappa (Pa), density (kg/m^3) per Gauss point, each (n_el, n_gauss)."""
+        mm = self.material_map()
+        fr = self.mesh.tissue_fractions()
+        c1 = np.array([mm[l].c1 for l in self.mesh.tissue_labels])
+        ka = np.array([mm[l].kappa for l in self.mesh.tissue_labels])
+        rho = np.array([mm[l].density for l in self.mesh.tissue_labels])
+        return fr @ c1, fr @ ka, fr @ rho
+
+    def node_indices(self, nodes) -> np.ndarray:
+        if isinstance(nodes, str):
+            return self.mesh.node_set(nodes)
+        idx = np.asarray(nodes, dtype=np.int64).ravel()
+        if idx.size and (idx.min() < 0 or idx.max() >= self.mesh.n_nodes):
+            raise InputError(f"node indices must be within 0..{self.mesh.n_nodes - 1}")
+        return idx
+
+    def dirichlet(self):
+        """Constrained DOF indices and their values (m) at load factor 1.
+
+        Later constraints on the same DOF override earlier ones.
+        """
+        vals = {}
+        for c in self.constraints:
+            nodes = self.node_indices(c.nodes)
+            comps = _parse_components(c.components)
+            v = np.broadcast_to(np.asarray(c.values, dtype=float), (len(nodes), len(comps))) \
+                if np.ndim(c.values) < 2 else np.asarray(c.values, dtype=float)
+            if v.shape != (len(nodes), len(comps)):
+                raise InputError(
+                    f"prescribed displacement values must have shape ({len(nodes)}, {len(comps)}), got {v.shape}")
+            if not np.all(np.isfinite(v)):
+                raise InputError("prescribed displacement values contain NaN or infinity")
+            for j, comp in enumerate(comps):
+                for n, val in zip(3 * nodes + comp, v[:, j]):
+                    vals[int(n)] = float(val)
+        dofs = np.array(sorted(vals), dtype=np.int64)
+        return dofs, np.array([vals[d] for d in dofs], dtype=float)
+
+    def external_force(self, assembler, density) -> np.ndarray:
+        """Dead external force vector (N) at load factor 1."""
+        f = np.zeros(3 * self.mesh.n_nodes)
+        for ld in self.loads:
+            if isinstance(ld, Gravity):
+                g = np.asarray(ld.acceleration, dtype=float)
+                if g.shape != (3,) or not np.all(np.isfinite(g)):
+                    raise InputError(f"Gravity acceleration must be 3 finite numbers in m/s^2, got {ld.acceleration!r}")
+                f += assembler.body_force_vector(density, g)
+            elif isinstance(ld, NodalForce):
+                nodes = self.node_indices(ld.nodes)
+                F = np.broadcast_to(np.asarray(ld.force, dtype=float), (len(nodes), 3))
+                if not np.all(np.isfinite(F)):
+                    raise InputError("NodalForce.force contains NaN or infinity")
+                np.add.at(f.reshape(-1, 3), nodes, F)
+            elif isinstance(ld, SurfaceTraction):
+                faces = self.mesh.surface(ld.faces) if isinstance(ld.faces, str) else np.asarray(ld.faces)
+                t = np.asarray(ld.traction, dtype=float)
+                if t.shape != (3,) or not np.all(np.isfinite(t)):
+                    raise InputError(f"SurfaceTraction.traction must be 3 finite numbers in Pa, got {ld.traction!r}")
+                f += surface_traction_vector(self.mesh.nodes, faces, t)
+        return f
+
+
+def surface_traction_vector(nodes: np.ndarray, faces: np.ndarray, traction: np.ndarray) -> np.ndarray:
+    """Consistent nodal forces (N) of a uniform dead traction (Pa) on quad or triangle faces."""
+    f = np.zeros((len(nodes), 3))
+    faces = np.asarray(faces, dtype=np.int64)
+    if faces.shape[1] == 4:
+        g = 1 / np.sqrt(3)
+        pts = [(-g, -g), (g, -g), (g, g), (-g, g)]
+        for (s, t) in pts:
+            N = 0.25 * np.array([(1 - s) * (1 - t), (1 + s) * (1 - t), (1 + s) * (1 + t), (1 - s) * (1 + t)])
+            dNs = 0.25 * np.array([-(1 - t), (1 - t), (1 + t), -(1 + t)])
+            dNt = 0.25 * np.array([-(1 - s), -(1 + s), (1 + s), (1 - s)])
+            xf = nodes[faces]                                   # (F, 4, 3)
+            a = np.einsum("n,fni->fi", dNs, xf)
+            b = np.einsum("n,fni->fi", dNt, xf)
+            dA = np.linalg.norm(np.cross(a, b), axis=1)
+            np.add.at(f, faces.ravel(), (dA[:, None] * N[None, :]).ravel()[:, None] * traction[None, :])
+    elif faces.shape[1] == 3:
+        xf = nodes[faces]
+        A = 0.5 * np.linalg.norm(np.cross(xf[:, 1] - xf[:, 0], xf[:, 2] - xf[:, 0]), axis=1)
+        np.add.at(f, faces.ravel(), np.repeat(A / 3.0, 3)[:, None] * traction[None, :])
+    else:
+        raise InputError(f"faces must have 3 or 4 nodes, got {faces.shape[1]}")
+    return f.ravel()

@@ -1,0 +1,377 @@
+"""Newton's method with load stepping, cut-back and line search."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import InputError, SingularSystemError, SolverError
+from .assembly import Assembler
+from .linear import LinearSolver, make_linear_solver
+from .problem import Problem
+
+log = logging.getLogger("itkbiomech.mechanics")
+
+
+@dataclass(frozen=True)
+class NewtonSettings:
+    """Tolerances and limits of the nonlinear solve.
+
+    Parameters
+    ----------
+    rtol : float
+        Converged when the free-DOF residual norm is below ``rtol`` times the
+        force scale (the larger of the applied load and the reactions).
+    max_iterations : int
+        Newton iterations per load step before the step is cut back.
+    max_cutbacks : int
+        Consecutive halvings of a failing load increment before giving up.
+    line_search : bool
+        Backtrack out of inverted elements and damp steps that overshoot
+        (residual projected on the search direction).
+    min_increment : float
+        Smallest load-factor increment tried.
+    """
+
+    rtol: float = 1e-8
+    max_iterations: int = 25
+    max_cutbacks: int = 10
+    line_search: bool = True
+    min_increment: float = 1e-6
+    divergence_factor: float = 1e6
+
+
+@dataclass
+class StepRecord:
+    """Convergence record of one attempted load step."""
+
+    step: int
+    load_factor: float
+    converged: bool
+    iterations: int = 0
+    residual_norms: list = field(default_factory=list)
+    relative_residuals: list = field(default_factory=list)
+    line_search_factors: list = field(default_factory=list)
+    assembly_s: float = 0.0
+    solve_s: float = 0.0
+    reason: str = ""
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True)
+class Solution:
+    """A converged (or last converged) state.
+
+    Attributes
+    ----------
+    problem : Problem
+    positions : ndarray (n_nodes, 3)
+        Deformed nodal coordinates, m.
+    load_factor : float
+        1.0 for a complete solve.
+    internal_forces : ndarray (n_nodes, 3)
+        Internal nodal forces, N.
+    reaction_forces : ndarray (n_nodes, 3)
+        Support reactions (internal minus external force) at constrained
+        DOFs, zero elsewhere, N.
+    strain_energy : float
+        J.
+    steps : tuple of StepRecord
+        Every attempted load step, failed ones included.
+    """
+
+    problem: Problem
+    positions: np.ndarray
+    load_factor: float
+    internal_forces: np.ndarray
+    reaction_forces: np.ndarray
+    strain_energy: float
+    steps: tuple
+    linear_solver: str = ""
+
+    @property
+    def reference_positions(self) -> np.ndarray:
+        return self.problem.mesh.nodes
+
+    @property
+    def displacement(self) -> np.ndarray:
+        """Nodal displacement, m, shape (n_nodes, 3)."""
+        return self.positions - self.problem.mesh.nodes
+
+    @property
+    def converged(self) -> bool:
+        return self.load_factor >= 1.0 - 1e-12
+
+    @property
+    def newton_iterations(self) -> list:
+        return [s.iterations for s in self.steps if s.converged]
+
+    def deformed_mesh(self):
+        """The mesh in its deformed configuration (same topology and sets)."""
+        return self.problem.mesh.with_nodes(self.positions)
+
+
+_MODE_NAMES = ["translation x", "translation y", "translation z",
+               "rotation about x", "rotation about y", "rotation about z"]
+
+
+def check_rigid_body_constraint(nodes: np.ndarray, constrained_dofs: np.ndarray) -> None:
+    """Raise :class:`SingularSystemError` if the supports leave a rigid-body mode free."""
+    c = nodes.mean(axis=0)
+    X = nodes - c
+    scale = max(np.abs(X).max(), 1e-300)
+    n = len(nodes)
+    modes = np.zeros((3 * n, 6))
+    for i in range(3):
+        modes[i::3, i] = 1.0
+    e = np.eye(3)
+    for k in range(3):
+        modes[:, 3 + k] = (np.cross(e[k], X) / scale).ravel()
+    M = modes[constrained_dofs]
+    if M.shape[0] == 0:
+        raise SingularSystemError(
+            "the problem has no displacement constraints: all six rigid-body motions are free "
+            "(fix or prescribe some nodes)")
+    _, s, vt = np.linalg.svd(M, full_matrices=True)
+    s = np.concatenate([s, np.zeros(6 - len(s))]) if len(s) < 6 else s
+    free = np.flatnonzero(s < 1e-10 * max(s.max(), 1.0))
+    if free.size:
+        names = []
+        for idx in free:
+            v = vt[idx]
+            names.append(" + ".join(f"{v[j]:.2g} {_MODE_NAMES[j]}" for j in np.flatnonzero(np.abs(v) > 1e-6)))
+        raise SingularSystemError(
+            "the constraints leave rigid-body motion free (the tangent is singular): "
+            + "; ".join(names) + ". Add supports that stop it.")
+
+
+class _Reducer:
+    """Extract the free-free block of a CSR matrix by a precomputed gather."""
+
+    def __init__(self, K: sp.csr_matrix, free: np.ndarray):
+        n = K.shape[0]
+        self.free_idx = np.flatnonzero(free)
+        newnum = -np.ones(n, dtype=np.int64)
+        newnum[self.free_idx] = np.arange(self.free_idx.size)
+        rows = np.repeat(np.arange(n), np.diff(K.indptr))
+        keep = free[rows] & free[K.indices]
+        self.gather = np.flatnonzero(keep)
+        counts = np.bincount(rows[self.gather], minlength=n)[self.free_idx]
+        self.indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.indices = newnum[K.indices[self.gather]].astype(np.int32)
+        self.shape = (self.free_idx.size, self.free_idx.size)
+
+    def __call__(self, K):
+        A = sp.csr_matrix((K.data[self.gather], self.indices, self.indptr), shape=self.shape)
+        A.has_sorted_indices = True
+        return A
+
+
+def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | None = None,
+          linear_solver: str | LinearSolver = "auto", initial_positions: np.ndarray | None = None,
+          progress: bool = False, check_supports: bool = True) -> Solution:
+    """Solve a quasi-static problem by Newton's method with load stepping.
+
+    Loads and prescribed displacements ramp linearly with the load factor
+    from 0 to 1 over ``n_steps`` equal increments; an increment that does not
+    converge (divergence, NaN, inverted elements, iteration limit) is halved
+    and retried, and increments grow again after easy steps.
+
+    Parameters
+    ----------
+    problem : Problem
+    n_steps : int
+        Initial number of equal load increments.
+    settings : NewtonSettings, optional
+    linear_solver : str or LinearSolver
+        ``"auto"`` (PARDISO, else SuperLU with METIS), or a solver instance.
+    initial_positions : ndarray (n_nodes, 3), optional
+        Starting configuration (m) at load factor 0; default the reference.
+    progress : bool
+        Show a tqdm progress bar of the load factor.
+    check_supports : bool
+        Check that the supports stop all rigid-body motion.
+
+    Returns
+    -------
+    Solution
+
+    Raises
+    ------
+    SolverError
+        After all cut-backs; ``error.last_converged`` holds the last
+        converged :class:`Solution` and ``error.failed_step`` the step index.
+    SingularSystemError
+        Unconstrained rigid-body motion.
+    """
+    settings = settings or NewtonSettings()
+    if int(n_steps) < 1:
+        raise InputError(f"n_steps must be >= 1, got {n_steps}")
+    mesh = problem.mesh
+    c1, kappa, rho = problem.gauss_point_properties()
+    asm = Assembler(mesh, c1, kappa, mean_dilatation=problem.formulation == "mean_dilatation")
+    fext = problem.external_force(asm, rho)
+    cdofs, cvals = problem.dirichlet()
+    if check_supports:
+        check_rigid_body_constraint(mesh.nodes, cdofs)
+    free = np.ones(asm.n_dof, dtype=bool)
+    free[cdofs] = False
+    ls = make_linear_solver(linear_solver) if isinstance(linear_solver, str) else linear_solver
+
+    X = mesh.nodes.ravel().copy()
+    x = X.copy() if initial_positions is None else np.asarray(initial_positions, dtype=float).ravel().copy()
+    if x.shape != X.shape or not np.all(np.isfinite(x)):
+        raise InputError(f"initial_positions must be a finite array of shape {mesh.nodes.shape}")
+    u_c0 = x[cdofs] - X[cdofs]
+    reducer = None
+    records = []
+    lam = 0.0
+    dlam = 1.0 / int(n_steps)
+    r_conv, _, W_conv, bad = asm.assemble(x, tangent=False)
+    if bad.size:
+        raise SolverError(f"initial configuration has {bad.size} inverted elements, e.g. {bad[:10].tolist()}")
+
+    def make_solution(xs, lam_s, r_s, W_s):
+        react = np.zeros(asm.n_dof)
+        react[cdofs] = (r_s - lam_s * fext)[cdofs]
+        return Solution(problem, xs.reshape(-1, 3).copy(), lam_s, r_s.reshape(-1, 3).copy(),
+                        react.reshape(-1, 3), W_s, tuple(records), ls.name)
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=1.0, desc="load", unit="", bar_format="{l_bar}{bar}| {n:.3f}/1 [{elapsed}]")
+    cutbacks = 0
+    step = 0
+    try:
+        while lam < 1.0 - 1e-12:
+            lam_new = min(1.0, lam + dlam)
+            rec = StepRecord(step=step, load_factor=lam_new, converged=False)
+            records.append(rec)
+            out = _newton_step(asm, ls, x, lam, lam_new, fext, cdofs, cvals, u_c0, X, free,
+                               settings, rec, reducer)
+            if out is not None:
+                x, r_conv, W_conv, reducer = out
+                rec.converged = True
+                lam = lam_new
+                step += 1
+                if bar is not None:
+                    bar.update(lam - bar.n)
+                cutbacks = 0
+                if rec.iterations <= 4 and dlam < 1.0:
+                    dlam = min(1.0, dlam * 1.5)
+            else:
+                cutbacks += 1
+                log.info("step %d at load %.4g failed (%s); cutting back", step, lam_new, rec.reason)
+                dlam *= 0.5
+                if cutbacks > settings.max_cutbacks or dlam < settings.min_increment:
+                    last = make_solution(x, lam, r_conv, W_conv)
+                    raise SolverError(
+                        f"Newton failed at load step {step} (load factor {lam_new:.4g}, last converged "
+                        f"{lam:.4g}) after {cutbacks} cut-backs: {rec.reason}. The last converged state "
+                        f"is kept in error.last_converged.", last_converged=last, failed_step=step)
+    finally:
+        if bar is not None:
+            bar.close()
+    return make_solution(x, lam, r_conv, W_conv)
+
+
+def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, reducer):
+    """One load increment; returns (x, r, W, reducer) or None on failure."""
+    x = x0.copy()
+    fl = lam * fext
+    # Predictor: move the prescribed DOFs and correct the free ones with the
+    # tangent at the converged state (consistent with the Dirichlet increment).
+    t0 = time.perf_counter()
+    r, K, W, bad = asm.assemble(x)
+    rec.assembly_s += time.perf_counter() - t0
+    if bad.size:
+        rec.reason = "inverted elements at the start of the step"
+        return None
+    du_c = np.zeros_like(x)
+    du_c[cdofs] = (u_c0 + lam * cvals) - (x[cdofs] - X[cdofs])
+    R = r - fl + K @ du_c
+    if reducer is None:
+        reducer = _Reducer(K, free)
+    scale0 = max(np.linalg.norm(fl[free]), np.linalg.norm((r - fl)[~free]), np.linalg.norm(R[free]))
+    first = True
+    for it in range(st.max_iterations + 1):
+        Rf = R[free]
+        rn = float(np.linalg.norm(Rf))
+        if not np.isfinite(rn):
+            rec.reason = "non-finite residual"
+            return None
+        scale = max(np.linalg.norm(fl[free]), np.linalg.norm((r - fl)[~free]), 1e-300)
+        rel = rn / scale
+        if not first:
+            rec.residual_norms.append(rn)
+            rec.relative_residuals.append(rel)
+            log.info("  step %d load %.4g it %d |R| %.3e rel %.3e", rec.step, lam, it, rn, rel)
+            if rel <= st.rtol:
+                rec.iterations = it
+                return x, r, W, reducer
+            if rn > st.divergence_factor * max(scale0, 1e-300):
+                rec.reason = f"diverging residual ({rel:.2e} relative)"
+                return None
+        if it == st.max_iterations:
+            rec.reason = f"no convergence in {st.max_iterations} iterations (relative residual {rel:.2e})"
+            return None
+        t0 = time.perf_counter()
+        A = reducer(K)
+        try:
+            ls.factorize(A)
+            duf = ls.solve(-Rf)
+        except SingularSystemError as exc:
+            rec.reason = f"singular tangent ({exc})"
+            return None
+        rec.solve_s += time.perf_counter() - t0
+        if not np.all(np.isfinite(duf)):
+            rec.reason = "linear solve gave non-finite values (singular tangent)"
+            return None
+        du = du_c.copy() if first else np.zeros_like(x)
+        du[free] = duf
+        # line search
+        s = 1.0
+        r0 = float(du[free] @ Rf)
+        for _ in range(12):
+            xt = x + s * du
+            t0 = time.perf_counter()
+            rt, Kt, Wt, bad = asm.assemble(xt)
+            rec.assembly_s += time.perf_counter() - t0
+            if bad.size == 0 or not st.line_search:
+                break
+            s *= 0.5
+        if bad.size:
+            rec.reason = f"{bad.size} inverted elements (e.g. {bad[:5].tolist()}) even after backtracking"
+            return None
+        if st.line_search and not first:
+            # damp overshoots: residual projected on the direction should drop
+            r1 = float(du[free] @ (rt - fl)[free])
+            tries = 0
+            while abs(r1) > 0.9 * abs(r0) and tries < 4 and r0 < 0 and r1 > 0:
+                s_new = s * r0 / (r0 - r1)
+                s = min(max(s_new, 0.1 * s), 0.9 * s)
+                xt = x + s * du
+                t0 = time.perf_counter()
+                rt, Kt, Wt, bad = asm.assemble(xt)
+                rec.assembly_s += time.perf_counter() - t0
+                if bad.size:
+                    rec.reason = "inverted elements during line search"
+                    return None
+                r1 = float(du[free] @ (rt - fl)[free])
+                tries += 1
+        rec.line_search_factors.append(s)
+        if first and s < 1.0:
+            rec.reason = "prescribed-displacement increment inverts elements"
+            return None
+        x, r, K, W = xt, rt, Kt, Wt
+        R = r - fl
+        first = False
+    rec.reason = "iteration limit"
+    return None

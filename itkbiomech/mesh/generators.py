@@ -1,0 +1,190 @@
+"""Structured hexahedral meshes for benchmarks, verification and examples."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import MeshError
+from .core import Mesh
+
+
+def _grid_connectivity(nx: int, ny: int, nz: int) -> np.ndarray:
+    """Hexahedra of an (nx, ny, nz)-cell structured grid, nodes indexed i + (nx+1)(j + (ny+1)k)."""
+    i, j, k = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij")
+    i, j, k = (a.transpose(2, 1, 0).ravel() for a in (i, j, k))   # x fastest
+    sx, sy = 1, nx + 1
+    sz = (nx + 1) * (ny + 1)
+    n0 = i * sx + j * sy + k * sz
+    return np.stack([n0, n0 + sx, n0 + sx + sy, n0 + sy,
+                     n0 + sz, n0 + sz + sx, n0 + sz + sx + sy, n0 + sz + sy], axis=1)
+
+
+def box_mesh(shape, size, origin=(0.0, 0.0, 0.0)) -> Mesh:
+    """A box of ``nx x ny x nz`` trilinear hexahedra.
+
+    Parameters
+    ----------
+    shape : (int, int, int)
+        Number of elements along x, y, z.
+    size : (float, float, float)
+        Edge lengths in m.
+    origin : (float, float, float)
+        Minimum corner in m.
+
+    Returns
+    -------
+    Mesh
+        With node sets ``xmin, xmax, ymin, ymax, zmin, zmax`` and the
+        matching outward surfaces.
+    """
+    nx, ny, nz = (int(s) for s in shape)
+    if min(nx, ny, nz) < 1:
+        raise MeshError(f"box_mesh shape must be positive, got {shape}")
+    size = np.asarray(size, dtype=float)
+    if size.shape != (3,) or np.any(size <= 0):
+        raise MeshError(f"box_mesh size must be three positive lengths in m, got {size}")
+    ax = [np.linspace(0, size[d], n + 1) + origin[d] for d, n in enumerate((nx, ny, nz))]
+    z, y, x = np.meshgrid(ax[2], ax[1], ax[0], indexing="ij")
+    nodes = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    mesh = Mesh(nodes, _grid_connectivity(nx, ny, nz), "hexahedron")
+    return _with_box_sets(mesh)
+
+
+def _with_box_sets(mesh: Mesh) -> Mesh:
+    lo, hi = mesh.nodes.min(axis=0), mesh.nodes.max(axis=0)
+    sets, surfs = {}, {}
+    for d, axis in enumerate("xyz"):
+        for side, val in (("min", lo[d]), ("max", hi[d])):
+            normal = np.eye(3)[d]
+            point = normal * val
+            name = f"{axis}{side}"
+            sets[name] = mesh.select_nodes_on_plane(point, normal)
+            surfs[name] = mesh.select_faces_on_plane(point, normal)
+    return mesh.replace(node_sets=sets, surfaces=surfs)
+
+
+def quad_slab_mesh(corners, shape, thickness: float) -> Mesh:
+    """A one-element-thick slab over a bilinearly mapped quadrilateral.
+
+    Used for plane-strain problems such as Cook's membrane.
+
+    Parameters
+    ----------
+    corners : array (4, 2)
+        Quadrilateral corners in m, counter-clockwise.
+    shape : (int, int)
+        Elements along the first (corner 0 -> 1) and second (0 -> 3) directions.
+    thickness : float
+        Slab thickness along z in m (one element).
+    """
+    c = np.asarray(corners, dtype=float)
+    nu, nv = (int(s) for s in shape)
+    u, v = np.meshgrid(np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1), indexing="xy")
+    xy = ((1 - u) * (1 - v))[..., None] * c[0] + (u * (1 - v))[..., None] * c[1] \
+        + (u * v)[..., None] * c[2] + ((1 - u) * v)[..., None] * c[3]
+    xy = xy.reshape(-1, 2)
+    nodes = np.concatenate([np.column_stack([xy, np.zeros(len(xy))]),
+                            np.column_stack([xy, np.full(len(xy), thickness)])])
+    mesh = Mesh(nodes, _grid_connectivity(nu, nv, 1), "hexahedron")
+    mesh.check_elements(what="quad_slab_mesh")
+    return mesh
+
+
+def sphere_octant_shell_mesh(inner_radius: float, outer_radius: float,
+                             n_tangential: int, n_radial: int, *, grading: float = 1.0) -> Mesh:
+    """One eighth (x, y, z >= 0) of a thick spherical shell in hexahedra.
+
+    The octant of the sphere is the radial projection of the three faces of
+    the unit cube that meet at (1, 1, 1); each face gives an
+    ``n_tangential x n_tangential`` patch, extruded radially in ``n_radial``
+    layers (geometric ``grading`` of the layer thickness).
+
+    Returns
+    -------
+    Mesh
+        Node sets ``inner``, ``outer``, ``x0``, ``y0``, ``z0`` (symmetry planes).
+    """
+    n, m = int(n_tangential), int(n_radial)
+    if n < 1 or m < 1 or not (0 < inner_radius < outer_radius):
+        raise MeshError("sphere_octant_shell_mesh needs 0 < inner < outer radius and n >= 1")
+    # Equiangular spacing on each cube face gives more even element sizes.
+    s = np.tan(np.linspace(0.0, np.pi / 4, n + 1)) / np.tan(np.pi / 4)
+    t = grading ** np.arange(m)
+    r = inner_radius + (outer_radius - inner_radius) * np.concatenate([[0], np.cumsum(t) / t.sum()])
+    coords, conn = [], []
+    key_to_index = {}
+
+    def node(p):
+        k = tuple(np.round(p, 12))
+        if k not in key_to_index:
+            key_to_index[k] = len(coords)
+            coords.append(p)
+        return key_to_index[k]
+
+    for face in range(3):
+        def cube_point(a, b, face=face):
+            p = np.empty(3)
+            p[face] = 1.0
+            p[(face + 1) % 3] = s[a]
+            p[(face + 2) % 3] = s[b]
+            return p / np.linalg.norm(p)
+        for a in range(n):
+            for b in range(n):
+                quad = [cube_point(a, b), cube_point(a + 1, b), cube_point(a + 1, b + 1), cube_point(a, b + 1)]
+                for k in range(m):
+                    ids = [node(q * r[k]) for q in quad] + [node(q * r[k + 1]) for q in quad]
+                    conn.append(ids)
+    nodes = np.array(coords)
+    conn = np.array(conn)
+    mesh = Mesh(nodes, conn, "hexahedron")
+    detj = mesh.gauss_jacobians()
+    flip = detj.mean(axis=1) < 0
+    conn[flip] = conn[flip][:, [0, 3, 2, 1, 4, 7, 6, 5]]
+    mesh = Mesh(nodes, conn, "hexahedron")
+    mesh.check_elements(what="sphere_octant_shell_mesh")
+    rad = np.linalg.norm(nodes, axis=1)
+    tol = 1e-9 * outer_radius
+    sets = {
+        "inner": np.flatnonzero(np.abs(rad - inner_radius) < tol),
+        "outer": np.flatnonzero(np.abs(rad - outer_radius) < tol),
+        "x0": np.flatnonzero(np.abs(nodes[:, 0]) < tol),
+        "y0": np.flatnonzero(np.abs(nodes[:, 1]) < tol),
+        "z0": np.flatnonzero(np.abs(nodes[:, 2]) < tol),
+    }
+    return mesh.replace(node_sets=sets)
+
+
+def hemisphere_mesh(radius: float, n: int) -> Mesh:
+    """A solid hemisphere (z <= 0, flat base at z = 0) of hexahedra.
+
+    Built from a cube grid mapped to the ball ("spherified cube") and cut at
+    its equator, so elements stay well shaped. Node set ``base`` is the flat
+    face at z = 0.
+
+    Parameters
+    ----------
+    radius : float
+        Radius in m.
+    n : int
+        Elements across the diameter (even).
+    """
+    n = int(n) + int(n) % 2
+    g = np.linspace(-1.0, 1.0, n + 1)
+    gz = np.linspace(-1.0, 0.0, n // 2 + 1)
+    z, y, x = np.meshgrid(gz, g, g, indexing="ij")
+    p = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    # Map the cube [-1,1]^3 to the unit ball, blending towards the centre so
+    # the interior stays a near-regular grid.
+    inf = np.abs(p).max(axis=1, keepdims=True)
+    l2 = np.linalg.norm(p, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ball = np.where(l2 > 0, p * inf / l2, 0.0)
+    w = inf ** 2
+    q = (1 - w) * p * 0.9 + w * ball
+    nodes = q * radius
+    conn = _grid_connectivity(n, n, n // 2)
+    mesh = Mesh(nodes, conn, "hexahedron")
+    mesh.check_elements(what="hemisphere_mesh")
+    base = mesh.select_nodes_on_plane([0, 0, 0], [0, 0, 1])
+    return mesh.replace(node_sets={"base": base},
+                        surfaces={"base": mesh.select_faces_on_plane([0, 0, 0], [0, 0, 1])})
