@@ -228,14 +228,42 @@ class Problem:
                 t = np.asarray(ld.traction, dtype=float)
                 if t.shape != (3,) or not np.all(np.isfinite(t)):
                     raise InputError(f"SurfaceTraction.traction must be 3 finite numbers in Pa, got {ld.traction!r}")
-                f += surface_traction_vector(self.mesh.nodes, faces, t)
+                f += surface_traction_vector(self.mesh.nodes, faces, t,
+                                             mid_nodes=_edge_mid_nodes(self.mesh))
         return f
 
 
-def surface_traction_vector(nodes: np.ndarray, faces: np.ndarray, traction: np.ndarray) -> np.ndarray:
-    """Consistent nodal forces (N) of a uniform dead traction (Pa) on quad or triangle faces."""
+def _edge_mid_nodes(mesh: Mesh):
+    """Map (sorted corner pair) -> mid-edge node for quadratic tetrahedra, else None."""
+    if mesh.cell != "tetra10":
+        return None
+    edges = np.array([(0, 1), (1, 2), (0, 2), (0, 3), (1, 3), (2, 3)])
+    ends = np.sort(mesh.elements[:, edges].reshape(-1, 2), axis=1)
+    mids = mesh.elements[:, 4:].ravel()
+    return {(int(a), int(b)): int(m) for (a, b), m in zip(ends, mids)}
+
+
+def surface_traction_vector(nodes: np.ndarray, faces: np.ndarray, traction: np.ndarray,
+                            mid_nodes: dict | None = None) -> np.ndarray:
+    """Consistent nodal forces (N) of a uniform dead traction (Pa) on quad or triangle faces.
+
+    With ``mid_nodes`` (corner pair -> mid-edge node, for quadratic
+    tetrahedra) the triangles are six-node faces, whose consistent load puts
+    a third of the face force on each mid-edge node and none on the corners.
+    """
     f = np.zeros((len(nodes), 3))
     faces = np.asarray(faces, dtype=np.int64)
+    if mid_nodes is not None and faces.shape[1] == 3:
+        xf = nodes[faces]
+        A = 0.5 * np.linalg.norm(np.cross(xf[:, 1] - xf[:, 0], xf[:, 2] - xf[:, 0]), axis=1)
+        for tri, a in zip(faces, A):
+            for i, j in ((0, 1), (1, 2), (0, 2)):
+                key = (min(tri[i], tri[j]), max(tri[i], tri[j]))
+                try:
+                    f[mid_nodes[key]] += traction * a / 3.0
+                except KeyError:
+                    raise InputError(f"face {tri.tolist()} is not a face of the quadratic mesh") from None
+        return f.ravel()
     if faces.shape[1] == 4:
         g = 1 / np.sqrt(3)
         pts = [(-g, -g), (g, -g), (g, g), (-g, g)]

@@ -168,7 +168,15 @@ class Mesh:
         return allf[counts[inv.ravel()] == 1]
 
     def boundary_nodes(self) -> np.ndarray:
-        return np.unique(self.boundary_faces())
+        """All nodes on the boundary, mid-edge nodes of quadratic elements included."""
+        ct = self.cell_type
+        if ct.face_mid_nodes is None:
+            return np.unique(self.boundary_faces())
+        faces = np.concatenate([ct.faces, ct.face_mid_nodes], axis=1)
+        allf = self.elements[:, faces].reshape(-1, faces.shape[1])
+        key = np.sort(allf[:, :ct.faces.shape[1]], axis=1)
+        _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        return np.unique(allf[counts[inv.ravel()] == 1])
 
     def label_interface_faces(self, label_a: int, label_b: int) -> np.ndarray:
         """Faces shared by an element of ``label_a`` and one of ``label_b``,

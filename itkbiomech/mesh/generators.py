@@ -188,3 +188,46 @@ def hemisphere_mesh(radius: float, n: int) -> Mesh:
     base = mesh.select_nodes_on_plane([0, 0, 0], [0, 0, 1])
     return mesh.replace(node_sets={"base": base},
                         surfaces={"base": mesh.select_faces_on_plane([0, 0, 0], [0, 0, 1])})
+
+
+# Kuhn (Freudenthal) split of a hexahedron into six tetrahedra sharing the
+# 0-6 diagonal; conforming between neighbours of a structured grid.
+_KUHN = np.array([[0, 1, 2, 6], [0, 2, 3, 6], [0, 3, 7, 6], [0, 7, 4, 6], [0, 4, 5, 6], [0, 5, 1, 6]])
+
+
+def tetrahedralize(mesh: Mesh) -> Mesh:
+    """Split each hexahedron of a structured hex mesh into six linear tetrahedra.
+
+    Node sets are kept; element labels are inherited; surfaces are dropped.
+    """
+    if mesh.cell != "hexahedron":
+        raise MeshError(f"tetrahedralize needs a hexahedral mesh, got {mesh.cell!r}")
+    conn = mesh.elements[:, _KUHN].reshape(-1, 4)
+    x = mesh.nodes
+    vol = np.einsum("ij,ij->i", np.cross(x[conn[:, 1]] - x[conn[:, 0]], x[conn[:, 2]] - x[conn[:, 0]]),
+                    x[conn[:, 3]] - x[conn[:, 0]])
+    flip = vol < 0
+    conn[flip] = conn[flip][:, [0, 2, 1, 3]]
+    return Mesh(x, conn, "tetra", element_labels=np.repeat(mesh.element_labels, 6),
+                node_sets=mesh.node_sets)
+
+
+def quadratic_tetrahedra(mesh: Mesh) -> Mesh:
+    """Add straight mid-edge nodes to a linear tetrahedral mesh (tetra -> tetra10)."""
+    if mesh.cell != "tetra":
+        raise MeshError(f"quadratic_tetrahedra needs a linear tetrahedral mesh, got {mesh.cell!r}")
+    edges = np.array([(0, 1), (1, 2), (0, 2), (0, 3), (1, 3), (2, 3)])
+    e = mesh.elements[:, edges]                                   # (E, 6, 2)
+    key = np.sort(e.reshape(-1, 2), axis=1)
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    mid = 0.5 * (mesh.nodes[uniq[:, 0]] + mesh.nodes[uniq[:, 1]])
+    nodes = np.concatenate([mesh.nodes, mid])
+    conn = np.concatenate([mesh.elements, mesh.n_nodes + inv.reshape(-1, 6)], axis=1)
+    # a mid-edge node joins a node set when both ends of its edge are in it
+    sets = {}
+    for name, ids in mesh.node_sets.items():
+        member = np.zeros(mesh.n_nodes, dtype=bool)
+        member[ids] = True
+        mids = mesh.n_nodes + np.flatnonzero(member[uniq[:, 0]] & member[uniq[:, 1]])
+        sets[name] = np.concatenate([ids, mids])
+    return Mesh(nodes, conn, "tetra10", element_labels=mesh.element_labels, node_sets=sets)

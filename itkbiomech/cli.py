@@ -1,0 +1,99 @@
+"""Command line: ``itkbiomech {demo,verify,bench} ...`` (also ``python -m itkbiomech``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+
+def _progress(msg):
+    print(msg, file=sys.stderr, flush=True)
+
+
+SUITES = ("mechanics",)
+
+
+def _run_verify(suite: str, as_json: bool, cases=None) -> int:
+    from .verification import format_table
+    if suite == "mechanics":
+        from .verification.mechanics import run_mechanics_verification
+        results = run_mechanics_verification(cases, progress=None if as_json else _progress)
+    else:  # pragma: no cover - argparse restricts the choices
+        raise SystemExit(f"unknown suite {suite!r}")
+    if as_json:
+        print(json.dumps([r.as_dict() for r in results], indent=2))
+    else:
+        print(format_table(results))
+    return 0 if all(r.passed for r in results) else 1
+
+
+def cmd_verify(args) -> int:
+    return _run_verify(args.suite, args.json, args.case or None)
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_mechanics_benchmark
+    kwargs = {}
+    if args.quick:
+        kwargs.update(dofs_targets=(5_000, 25_000), repeats=2)
+    if args.no_baseline:
+        kwargs["baseline"] = False
+    out = run_mechanics_benchmark(progress=_progress, **kwargs)
+    text = json.dumps(out, indent=2)
+    if args.out:
+        with open(args.out, "w") as fh:
+            fh.write(text + "\n")
+    if args.json:
+        print(text)
+    else:
+        from .bench import format_mechanics_benchmark
+        print(format_mechanics_benchmark(out))
+    return 0
+
+
+def cmd_demo(args) -> int:
+    print("itkbiomech demo: the study runner is not built yet, so the demo runs the mechanics "
+          "verification suite (analytic and published benchmarks of the finite-element engine).",
+          flush=True)
+    return _run_verify("mechanics", args.json)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="itkbiomech", description=__doc__)
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="log progress (-v) or every Newton iteration (-vv)")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("demo", help="run the main job on the embedded digital phantom "
+                                    "(for now: the mechanics verification)")
+    d.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    d.set_defaults(func=cmd_demo)
+
+    v = sub.add_parser("verify", help="verification against analytic and published results")
+    v.add_argument("suite", choices=SUITES)
+    v.add_argument("--json", action="store_true", help="print a JSON list of cases")
+    v.add_argument("--case", action="append", help="run only this case (repeatable)")
+    v.set_defaults(func=cmd_verify)
+
+    b = sub.add_parser("bench", help="speed benchmarks (JSON with a baseline in the same run)")
+    b.add_argument("suite", choices=SUITES)
+    b.add_argument("--json", action="store_true", help="print only JSON")
+    b.add_argument("--quick", action="store_true", help="small sizes only")
+    b.add_argument("--no-baseline", action="store_true", help="skip the slow scipy SuperLU baseline")
+    b.add_argument("--out", help="also write the JSON to this file")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    level = {0: logging.WARNING, 1: logging.INFO}.get(args.verbose, logging.DEBUG)
+    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s", stream=sys.stderr)
+    logging.getLogger("itkbiomech").setLevel(logging.INFO if args.verbose >= 2 else level)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,54 @@
+"""Result record and table formatting shared by the verification suites."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+
+@dataclass
+class CaseResult:
+    """One verification case.
+
+    ``reference`` is a published or closed-form value, never the code's own
+    earlier output; ``rel_error = |computed - reference| / |reference|``
+    (for a zero reference, ``computed`` is itself the error measure and
+    ``rel_error = computed``).
+    """
+
+    name: str
+    reference: float
+    computed: float
+    rel_error: float
+    dofs: int
+    passed: bool
+    unit: str = ""
+    tolerance: float = 0.0
+    description: str = ""
+    seconds: float = 0.0
+
+    @classmethod
+    def compare(cls, name, reference, computed, *, tolerance, dofs, unit="", description="", seconds=0.0):
+        if reference == 0:
+            rel = abs(computed)
+        else:
+            rel = abs(computed - reference) / abs(reference)
+        ok = bool(math.isfinite(rel) and rel <= tolerance)
+        return cls(name, float(reference), float(computed), float(rel), int(dofs), ok,
+                   unit, float(tolerance), description, float(seconds))
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def format_table(results) -> str:
+    """Human-readable table of :class:`CaseResult` rows."""
+    head = f"{'case':<22} {'reference':>12} {'computed':>12} {'unit':<6} {'rel.err':>9} {'tol':>7} {'dofs':>7}  result"
+    lines = [head, "-" * len(head)]
+    for r in results:
+        lines.append(
+            f"{r.name:<22} {r.reference:>12.6g} {r.computed:>12.6g} {r.unit:<6} {r.rel_error:>9.2e} "
+            f"{r.tolerance:>7.0e} {r.dofs:>7d}  {'PASS' if r.passed else 'FAIL'}")
+    n_ok = sum(r.passed for r in results)
+    lines.append(f"{n_ok} passed, {len(results) - n_ok} failed")
+    return "\n".join(lines)
