@@ -201,12 +201,46 @@ def _mild_deformation(X: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------- sections
-def benchmark_assembly(n_elements: int = 100_000, *, repeats: int = 3, progress=print) -> dict:
-    """Time residual+tangent and residual-only assembly on a ~``n_elements`` box."""
+def jit_warmup(progress=print) -> dict:
+    """First assembly call of the process, on a tiny mesh: numba JIT compilation or cache load."""
     from .mechanics import kernels
     from .mechanics.assembly import Assembler
     from .mesh.generators import box_mesh
 
+    disp = kernels.assemble_neo_hookean
+    compiled_before = bool(getattr(disp, "signatures", []))
+    mesh = box_mesh((2, 2, 2), (0.01, 0.01, 0.01))
+    ne, ng = mesh.n_elements, mesh.cell_type.n_gauss
+    t0 = time.perf_counter()
+    asm = Assembler(mesh, np.full((ne, ng), C1), np.full((ne, ng), 1e3 * C1))
+    asm.assemble(_mild_deformation(mesh.nodes).ravel(), tangent=True)
+    asm.assemble(_mild_deformation(mesh.nodes).ravel(), tangent=False)
+    dt = time.perf_counter() - t0
+    try:
+        hits = int(sum(disp.stats.cache_hits.values()))
+        misses = int(sum(disp.stats.cache_misses.values()))
+    except Exception:
+        hits = misses = None
+    how = ("already compiled" if compiled_before else
+           "loaded from numba's on-disk cache" if hits else "JIT-compiled")
+    progress(f"numba kernels: first calls {dt:.2f} s ({how})")
+    return {"first_call_s": dt, "already_compiled": compiled_before,
+            "numba_cache_hits": hits, "numba_cache_misses": misses, "how": how}
+
+
+def benchmark_assembly(n_elements: int = 100_000, *, repeats: int = 3, progress=print,
+                       jit: dict | None = None) -> dict:
+    """Time residual+tangent and residual-only assembly on a ~``n_elements`` box.
+
+    ``first_call_s`` is the first assembly on this mesh (first touch of its
+    arrays); ``jit`` (from :func:`jit_warmup`) holds the process's very first
+    call, which includes numba compilation or cache loading.
+    """
+    from .mechanics.assembly import Assembler
+    from .mesh.generators import box_mesh
+
+    if jit is None:
+        jit = jit_warmup(progress)
     n = max(1, round(n_elements ** (1 / 3)))
     # near-cube n x m x m with m chosen to get closest to the target
     cands = [(a, b, b) for a in range(max(1, n - 2), n + 3) for b in range(max(1, n - 2), n + 3)]
@@ -218,8 +252,6 @@ def benchmark_assembly(n_elements: int = 100_000, *, repeats: int = 3, progress=
              f"{3 * mesh.n_nodes} DOFs")
     c1 = np.full((ne, ng), C1)
     kappa = np.full((ne, ng), 1e3 * C1)
-    disp = kernels.assemble_neo_hookean
-    compiled_before = bool(getattr(disp, "signatures", []))
     t0 = time.perf_counter()
     asm = Assembler(mesh, c1, kappa)
     setup_s = time.perf_counter() - t0
@@ -229,11 +261,7 @@ def benchmark_assembly(n_elements: int = 100_000, *, repeats: int = 3, progress=
     first_s = time.perf_counter() - t0
     if bad.size:
         raise RuntimeError(f"assembly benchmark state inverts {bad.size} elements")
-    try:
-        hits = int(sum(disp.stats.cache_hits.values()))
-    except Exception:
-        hits = None
-    progress(f"  first call (JIT compile or cache load): {first_s:.3f} s")
+    progress(f"  Assembler setup {setup_s:.2f} s, first call {first_s:.3f} s")
     nnz = int(K.nnz)
     del r, K
     t_tan, t_res = [], []
@@ -251,8 +279,8 @@ def benchmark_assembly(n_elements: int = 100_000, *, repeats: int = 3, progress=
         "tangent_nnz": nnz,
         "setup_s": setup_s,
         "first_call_s": first_s,
-        "first_call_compiled": (not compiled_before) and hits == 0 if hits is not None else None,
-        "first_call_cache_hits": hits,
+        "process_first_call_s": jit["first_call_s"],
+        "process_first_call_how": jit["how"],
         "residual_and_tangent_s": _median(t_tan),
         "residual_only_s": _median(t_res),
         "residual_and_tangent_times_s": t_tan,
@@ -398,10 +426,11 @@ NOTES = (
     "SuperLU with METIS nested dissection, run once including the ordering; "
     "pardiso_unsymmetric_solve_s: PARDISO mtype 11, median like solve_s. A solver counts only "
     "when its relative residual |Ax-b|/|b| < 1e-8 (null otherwise, with the error recorded). "
-    "newton_iterations: Newton iterations per load step. peak_memory_mb: ru_maxrss of the process "
-    "after the case (monotone over the run, so it includes earlier cases). assembly_100k: medians "
-    "of `repeats` calls after a first call (first_call_s), which includes numba JIT compilation or "
-    "loading of numba's on-disk cache."
+    "newton_iterations: Newton iterations per converged load step. peak_memory_mb: ru_maxrss of the "
+    "process after the case (monotone over the run, so it covers earlier cases too). assembly_100k "
+    "(run last): medians of `repeats` calls after a first call on that mesh (first_call_s); the "
+    "process's very first assembly, which includes numba JIT compilation or loading numba's on-disk "
+    "cache, is timed on a tiny mesh before the cases (process_first_call_s, numba_first_call)."
 )
 
 
@@ -445,13 +474,19 @@ def run_mechanics_benchmark(dofs_targets=(25_000, 60_000, 115_000), *, baseline:
         "assembly_100k": None,
         "notes": NOTES,
     }
-    # Assembly first, so that its first call is the first of the process (JIT/cache load).
-    if assembly_elements:
-        result["assembly_100k"] = benchmark_assembly(assembly_elements, repeats=repeats, progress=progress)
+    # The process's first assembly (numba JIT or cache load) on a tiny mesh, so that it
+    # neither pollutes the case timings nor raises the peak memory of the small cases;
+    # the large assembly benchmark runs last for the same reason.
+    jit = jit_warmup(progress)
+    result["numba_first_call"] = jit
     for target in dofs_targets:
         case = benchmark_case(int(target), baseline=baseline, repeats=repeats, progress=progress)
         result["cases"].append(case)
         result["linear_solver"] = result["linear_solver"] or case["linear_solver"]
+    if assembly_elements:
+        result["assembly_100k"] = benchmark_assembly(assembly_elements, repeats=repeats,
+                                                     progress=progress, jit=jit)
+        result["assembly_100k"]["peak_memory_mb"] = _peak_memory_mb()
     result["total_s"] = time.perf_counter() - t_start
     return result
 
@@ -484,5 +519,6 @@ def format_table(result: dict) -> str:
     if a:
         lines += ["", f"assembly on {a['elements']} elements ({a['dofs']} DOFs): residual+tangent "
                   f"{a['residual_and_tangent_s']:.3f} s, residual only {a['residual_only_s']:.3f} s "
-                  f"(medians), first call {a['first_call_s']:.2f} s"]
+                  f"(medians), first call on that mesh {a['first_call_s']:.2f} s; process's first "
+                  f"assembly {a['process_first_call_s']:.2f} s ({a['process_first_call_how']})"]
     return "\n".join(lines)

@@ -74,6 +74,10 @@ class Mesh:
         if labels.shape != (len(elements),):
             raise MeshError(f"Mesh.element_labels must have shape ({len(elements)},), got {labels.shape}")
         tissue = tuple(int(t) for t in (self.tissue_labels or np.unique(labels)))
+        stray = sorted(set(np.unique(labels).tolist()) - set(tissue))
+        if stray:
+            raise MeshError(
+                f"Mesh.element_labels has labels {stray} that are not in tissue_labels {list(tissue)}")
         fr = self.gauss_fractions
         if fr is not None:
             fr = np.asarray(fr, dtype=np.float64)

@@ -1,0 +1,70 @@
+"""Element kernels against finite differences of themselves at a random state:
+the residual is the gradient of the strain energy and the tangent the
+Jacobian of the residual (consistent linearisation: quadratic Newton)."""
+
+import numpy as np
+import pytest
+
+from itkbiomech.mechanics.assembly import Assembler
+from itkbiomech.mesh.generators import box_mesh, quadratic_tetrahedra, tetrahedralize
+
+
+def _meshes():
+    hexm = box_mesh((2, 1, 1), (1.0, 0.7, 0.6))
+    return {"hexahedron": hexm, "tetra": tetrahedralize(hexm),
+            "tetra10": quadratic_tetrahedra(tetrahedralize(hexm))}
+
+
+@pytest.mark.parametrize("cell", ["hexahedron", "tetra", "tetra10"])
+@pytest.mark.parametrize("mean_dilatation", [True, False])
+def test_tangent_and_residual_are_consistent(cell, mean_dilatation):
+    mesh = _meshes()[cell]
+    ng = mesh.cell_type.n_gauss
+    rng = np.random.default_rng(1)
+    c1 = rng.uniform(0.5, 2.0, (mesh.n_elements, ng))        # heterogeneous per Gauss point
+    kappa = rng.uniform(20.0, 60.0, (mesh.n_elements, ng))
+    asm = Assembler(mesh, c1, kappa, mean_dilatation=mean_dilatation)
+    F = np.array([[1.3, 0.2, 0.0], [-0.1, 0.8, 0.15], [0.05, 0.0, 1.1]])
+    x = (mesh.nodes @ F.T + 0.02 * rng.standard_normal(mesh.nodes.shape)).ravel()
+    r, K, W, bad = asm.assemble(x)
+    assert bad.size == 0
+    h = 1e-6
+    Kfd = np.empty((asm.n_dof, asm.n_dof))
+    grad = np.empty(asm.n_dof)
+    for j in range(asm.n_dof):
+        xp, xm = x.copy(), x.copy()
+        xp[j] += h
+        xm[j] -= h
+        rp, _, Wp, _ = asm.assemble(xp, tangent=False)
+        rm, _, Wm, _ = asm.assemble(xm, tangent=False)
+        Kfd[:, j] = (rp - rm) / (2 * h)
+        grad[j] = (Wp - Wm) / (2 * h)
+    Kd = K.toarray()
+    assert np.abs(grad - r).max() < 1e-7 * np.abs(r).max()
+    assert np.abs(Kd - Kfd).max() < 1e-6 * np.abs(Kfd).max()
+    assert np.abs(Kd - Kd.T).max() < 1e-12 * np.abs(Kd).max()
+
+
+def test_reference_state_is_stress_free():
+    mesh = box_mesh((2, 2, 2), (1.0, 1.0, 1.0))
+    asm = Assembler(mesh, np.ones((8, 8)), np.full((8, 8), 1e3))
+    r, K, W, bad = asm.assemble(mesh.nodes)
+    assert np.abs(r).max() < 1e-12 and W == pytest.approx(0.0, abs=1e-12)
+
+
+def test_inverted_state_is_flagged_not_nan():
+    mesh = box_mesh((1, 1, 1), (1.0, 1.0, 1.0))
+    asm = Assembler(mesh, np.ones((1, 8)), np.full((1, 8), 1e3))
+    x = mesh.nodes.copy()
+    x[:, 2] *= -1.0                                          # mirror: det F < 0
+    r, K, W, bad = asm.assemble(x)
+    assert bad.tolist() == [0] and K is None and W == np.inf
+
+
+def test_rigid_rotation_gives_no_stress():
+    mesh = box_mesh((2, 2, 1), (1.0, 1.0, 0.5))
+    asm = Assembler(mesh, np.ones((4, 8)), np.full((4, 8), 1e3))
+    t = 0.7
+    R = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]])
+    r, _, W, _ = asm.assemble(mesh.nodes @ R.T + 0.3)
+    assert np.abs(r).max() < 1e-10 and abs(W) < 1e-10

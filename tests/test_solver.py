@@ -1,0 +1,148 @@
+"""Newton solver: heterogeneity, element families, quadratic convergence,
+cut-back, and the errors on bad input."""
+
+import numpy as np
+import pytest
+from scipy import optimize
+
+from itkbiomech import (Gravity, InputError, MaterialError, Mesh, MeshError, NeoHookean,
+                        NewtonSettings, Problem, SingularSystemError, SolverError,
+                        SurfaceTraction, fixed, prescribed, solve)
+from itkbiomech.mesh.generators import box_mesh, hemisphere_mesh, quadratic_tetrahedra, tetrahedralize
+
+
+def _stretch_for_nominal_stress(P, c1):
+    """Incompressible uniaxial: P = 2 C1 (l - l^-2)."""
+    return optimize.brentq(lambda l: 2 * c1 * (l - l ** -2) - P, 1.0, 10.0)
+
+
+def test_two_tissues_in_series_follow_their_own_c1():
+    """A bar of two labels (C1 = 1 and 4 kPa) under the same dead end traction:
+    away from the interface, each half stretches as the incompressible closed
+    form for its own C1."""
+    mesh = box_mesh((1, 1, 32), (0.005, 0.005, 0.08))
+    zc = mesh.nodes[mesh.elements].mean(axis=1)[:, 2]
+    labels = np.where(zc < 0.04, 1, 2)
+    mesh = mesh.replace(element_labels=labels, tissue_labels=(1, 2))
+    P = 3000.0                                           # Pa, nominal
+    mats = {1: NeoHookean(c1=1000.0, kappa_ratio=1e4), 2: NeoHookean(c1=4000.0, kappa_ratio=1e4)}
+    prob = Problem(mesh, mats, [fixed("xmin", "x"), fixed("ymin", "y"), fixed("zmin", "z")],
+                   [SurfaceTraction("zmax", (0.0, 0.0, P))])
+    sol = solve(prob, n_steps=4)
+    z = sol.positions[:, 2]
+
+    def level(zref):
+        return z[np.isclose(mesh.nodes[:, 2], zref)].mean()
+
+    l_soft = (level(0.03) - level(0.01)) / 0.02
+    l_stiff = (level(0.07) - level(0.05)) / 0.02
+    assert l_soft == pytest.approx(_stretch_for_nominal_stress(P, 1000.0), rel=2e-3)
+    assert l_stiff == pytest.approx(_stretch_for_nominal_stress(P, 4000.0), rel=2e-3)
+
+
+def test_gauss_point_fractions_mix_material_constants():
+    mesh = box_mesh((1, 1, 1), (1.0, 1.0, 1.0))
+    fr = np.zeros((1, 8, 2))
+    fr[0, :, 0] = np.linspace(0, 1, 8)
+    fr[0, :, 1] = 1 - fr[0, :, 0]
+    mesh = mesh.replace(tissue_labels=(1, 2), gauss_fractions=fr, element_labels=[1])
+    prob = Problem(mesh, {1: NeoHookean(c1=100.0, density=900.0), 2: NeoHookean(c1=300.0, density=1100.0)},
+                   [fixed("zmin")])
+    c1, kappa, rho = prob.gauss_point_properties()
+    assert np.allclose(c1[0], 100 * fr[0, :, 0] + 300 * fr[0, :, 1])
+    assert np.allclose(rho[0], 900 * fr[0, :, 0] + 1100 * fr[0, :, 1])
+
+
+@pytest.mark.parametrize("family", ["tetra", "tetra10"])
+def test_tetrahedral_families_uniaxial(family):
+    """Homogeneous uniaxial stretch is reproduced exactly by both tetrahedral families."""
+    hexm = box_mesh((2, 2, 2), (1.0, 1.0, 1.0))
+    mesh = tetrahedralize(hexm) if family == "tetra" else quadratic_tetrahedra(tetrahedralize(hexm))
+    prob = Problem(mesh, NeoHookean(c1=1000.0, kappa_ratio=1e5),
+                   [fixed("xmin", "x"), fixed("ymin", "y"), fixed("zmin", "z"), prescribed("zmax", 1.0, "z")])
+    sol = solve(prob, n_steps=4)
+    P = sol.reaction_forces[mesh.node_set("zmax"), 2].sum()
+    assert P / 1000.0 == pytest.approx(3.5, rel=1e-4)
+
+
+def test_newton_converges_quadratically():
+    mesh = hemisphere_mesh(0.05, 6)
+    prob = Problem(mesh, NeoHookean(c1=500.0), [fixed("base")], [Gravity((0.0, 0.0, -9.81))])
+    sol = solve(prob, n_steps=2, settings=NewtonSettings(rtol=1e-11))
+    rel = sol.steps[-1].relative_residuals
+    # in the asymptotic range (e_k < 1e-4, above round-off) e_{k+1} <= 10 e_k^2
+    pairs = [(a, b) for a, b in zip(rel[:-1], rel[1:]) if 1e-9 < a < 1e-4]
+    assert pairs and all(b <= 10 * a * a for a, b in pairs), rel
+    assert len(rel) <= 6
+
+
+def test_cut_back_recovers_from_a_too_large_step():
+    """Soft tissue (C1 = 50 Pa) under gravity in one step inverts elements or
+    diverges; the solver halves the increment and still reaches load 1."""
+    mesh = hemisphere_mesh(0.05, 6)
+    prob = Problem(mesh, NeoHookean(c1=50.0), [fixed("base")], [Gravity((0.0, 0.0, -9.81))])
+    sol = solve(prob, n_steps=1, settings=NewtonSettings(max_iterations=8))
+    assert sol.converged
+    assert any(not s.converged for s in sol.steps)
+    sag = -sol.displacement[:, 2].max(), -sol.displacement[:, 2].min()
+    assert sag[1] > 0.01                                 # more than 10 mm of sag: a large deformation
+
+
+def test_failure_keeps_last_converged_state():
+    """Crushing a block to 10 % of its height is not reachable with a few steps
+    and few cut-backs: SolverError names the step and keeps the last converged state."""
+    mesh = box_mesh((2, 2, 2), (1.0, 1.0, 1.0))
+    prob = Problem(mesh, NeoHookean(c1=1.0e3), [fixed("zmin"), prescribed("zmax", -1.2, "z")])
+    with pytest.raises(SolverError) as info:
+        solve(prob, n_steps=4, settings=NewtonSettings(max_cutbacks=2, max_iterations=10))
+    err = info.value
+    assert "load step" in str(err) and err.failed_step is not None
+    last = err.last_converged
+    assert last is not None and 0.0 < last.load_factor < 1.0
+    assert np.all(np.isfinite(last.positions))
+    top = mesh.node_set("zmax")
+    assert last.displacement[top, 2] == pytest.approx(-1.2 * last.load_factor)
+
+
+def test_unconstrained_rigid_body_motion_is_reported():
+    mesh = box_mesh((1, 1, 1), (1.0, 1.0, 1.0))
+    with pytest.raises(SingularSystemError, match="no displacement constraints"):
+        solve(Problem(mesh, NeoHookean(c1=1e3), [], [Gravity((0, 0, -9.81))]))
+    with pytest.raises(SingularSystemError, match="translation x"):
+        solve(Problem(mesh, NeoHookean(c1=1e3), [fixed("zmin", "z")], [Gravity((0, 0, -9.81))]))
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(c1=0.0), "c1"), (dict(c1=-5.0), "c1"), (dict(c1=float("nan")), "c1"),
+    (dict(c1=1.0, density=0.0), "density"), (dict(c1=1.0, kappa=-1.0), "kappa"),
+])
+def test_bad_material_parameters(kwargs, match):
+    with pytest.raises(MaterialError, match=match):
+        NeoHookean(**kwargs)
+
+
+def test_bad_loads_and_constraints():
+    mesh = box_mesh((1, 1, 1), (1.0, 1.0, 1.0))
+    with pytest.raises(InputError, match="Gravity"):
+        solve(Problem(mesh, NeoHookean(c1=1e3), [fixed("zmin")], [Gravity((0, np.nan, -9.81))]))
+    with pytest.raises(InputError, match="NaN"):
+        Problem(mesh, NeoHookean(c1=1e3), [prescribed("zmax", np.nan, "z")]).dirichlet()
+    with pytest.raises(MeshError, match="node set 'nope'"):
+        Problem(mesh, NeoHookean(c1=1e3), [fixed("nope")]).dirichlet()
+    with pytest.raises(MaterialError, match="no material for tissue labels"):
+        Problem(mesh.replace(element_labels=[7], tissue_labels=(7,)), {1: NeoHookean(c1=1e3)})
+    with pytest.raises(MeshError, match="not in tissue_labels"):
+        mesh.replace(element_labels=[7])
+
+
+def test_bad_meshes():
+    with pytest.raises(MeshError, match="non-finite"):
+        Mesh(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, np.nan]]), [[0, 1, 2, 3]], "tetra")
+    with pytest.raises(MeshError, match="empty"):
+        Mesh(np.zeros((0, 3)), np.zeros((0, 4), dtype=int), "tetra")
+    inverted = Mesh(np.array([[0, 0, 0], [0, 1, 0], [1, 0, 0], [0, 0, 1.0]]), [[0, 1, 2, 3]], "tetra")
+    with pytest.raises(MeshError, match="inverted or degenerate"):
+        solve(Problem(inverted, NeoHookean(c1=1e3), [fixed([0, 1, 2])]))
+    flat = Mesh(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.0]]), [[0, 1, 2, 3]], "tetra")
+    with pytest.raises(MeshError, match="inverted or degenerate"):
+        solve(Problem(flat, NeoHookean(c1=1e3), [fixed([0, 1, 2])]))
