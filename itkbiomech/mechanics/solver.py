@@ -78,8 +78,8 @@ class Solution:
     internal_forces : ndarray (n_nodes, 3)
         Internal nodal forces, N.
     reaction_forces : ndarray (n_nodes, 3)
-        Support reactions (internal minus external force) at constrained
-        DOFs, zero elsewhere, N.
+        Force the supports exert on the body (internal minus external
+        force) at constrained DOFs, zero elsewhere, N.
     strain_energy : float
         J.
     steps : tuple of StepRecord

@@ -1,0 +1,59 @@
+"""Examples run as tests (so they never rot) and the CLI's JSON contract."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import meshio
+import numpy as np
+import pytest
+
+from itkbiomech import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load_example(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_gravity_sag_example(tmp_path):
+    mod = _load_example("gravity_sag")
+    sol, paths = mod.run(tmp_path, n=6, c1=150.0, progress=False)
+    assert sol.converged
+    m = meshio.read(paths["vtu"])
+    # the file is in mm and carries the displacement for ParaView's Warp By Vector
+    assert np.allclose(m.points / 1e3, sol.problem.mesh.nodes, atol=1e-9)
+    assert np.allclose(m.point_data["displacement"] / 1e3, sol.displacement, atol=1e-9)
+    # the base stays on the chest wall; the rest sags down (gravity -z)
+    base = sol.problem.mesh.node_set("base")
+    assert np.abs(sol.displacement[base]).max() == 0.0
+    assert sol.displacement[:, 2].min() < -5e-3
+    assert paths["png"].stat().st_size > 10_000
+    # equilibrium: the chest wall holds the weight rho g V up (+z)
+    weight = 1000.0 * 9.81 * sol.problem.mesh.element_volumes().sum()
+    assert sol.reaction_forces[base, 2].sum() == pytest.approx(weight, rel=1e-6)
+
+
+def test_verify_mechanics_json(capsys):
+    rc = cli.main(["verify", "mechanics", "--json", "--case", "simple_shear_0.5", "--case", "patch_test"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    assert [c["name"] for c in out] == ["simple_shear_0.5", "patch_test"]
+    for c in out:
+        assert set(c) >= {"name", "reference", "computed", "rel_error", "dofs", "passed"}
+        assert c["passed"] is True
+
+
+def test_verify_human_table(capsys):
+    rc = cli.main(["verify", "mechanics", "--case", "uniaxial_stretch_2"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "uniaxial_stretch_2" in out and "PASS" in out
+
+
+def test_unknown_case_is_an_error():
+    with pytest.raises(ValueError, match="unknown mechanics verification cases"):
+        cli.main(["verify", "mechanics", "--case", "nope"])
