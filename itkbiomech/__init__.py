@@ -8,13 +8,14 @@ ITK images (mm) at the boundary.
 from .errors import (InputError, ItkBiomechError, MaterialError, MeshError,
                      SingularSystemError, SolverError)
 from .mechanics import (Displacement, Gravity, NeoHookean, NewtonSettings, NodalForce,
-                        Problem, Solution, SurfaceTraction, fixed, prescribed, solve)
+                        Problem, Solution, SurfaceTraction, TransverselyIsotropic, fixed,
+                        prescribed, solve)
 from .mesh.core import Mesh
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Mesh", "NeoHookean", "Problem", "Displacement", "fixed", "prescribed", "Gravity",
+    "Mesh", "NeoHookean", "TransverselyIsotropic", "Problem", "Displacement", "fixed", "prescribed", "Gravity",
     "NodalForce", "SurfaceTraction", "NewtonSettings", "Solution", "solve",
     "ItkBiomechError", "InputError", "MeshError", "MaterialError", "SolverError",
     "SingularSystemError",

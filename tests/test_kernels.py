@@ -17,13 +17,20 @@ def _meshes():
 
 @pytest.mark.parametrize("cell", ["hexahedron", "tetra", "tetra10"])
 @pytest.mark.parametrize("mean_dilatation", [True, False])
-def test_tangent_and_residual_are_consistent(cell, mean_dilatation):
+@pytest.mark.parametrize("fibres", [False, True])
+def test_tangent_and_residual_are_consistent(cell, mean_dilatation, fibres):
     mesh = _meshes()[cell]
     ng = mesh.cell_type.n_gauss
     rng = np.random.default_rng(1)
-    c1 = rng.uniform(0.5, 2.0, (mesh.n_elements, ng))        # heterogeneous per Gauss point
-    kappa = rng.uniform(20.0, 60.0, (mesh.n_elements, ng))
-    asm = Assembler(mesh, c1, kappa, mean_dilatation=mean_dilatation)
+    shape = (mesh.n_elements, ng)
+    c1 = rng.uniform(0.5, 2.0, shape)                        # heterogeneous per Gauss point
+    kappa = rng.uniform(20.0, 60.0, shape)
+    c2 = fibre = None
+    if fibres:                                               # transversely isotropic points
+        c2 = rng.uniform(0.5, 3.0, shape)
+        fibre = rng.standard_normal(shape + (3,))
+        fibre /= np.linalg.norm(fibre, axis=2, keepdims=True)
+    asm = Assembler(mesh, c1, kappa, mean_dilatation=mean_dilatation, c2=c2, fibre=fibre)
     F = np.array([[1.3, 0.2, 0.0], [-0.1, 0.8, 0.15], [0.05, 0.0, 1.1]])
     x = (mesh.nodes @ F.T + 0.02 * rng.standard_normal(mesh.nodes.shape)).ravel()
     r, K, W, bad = asm.assemble(x)

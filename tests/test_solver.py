@@ -146,3 +146,37 @@ def test_bad_meshes():
     flat = Mesh(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.0]]), [[0, 1, 2, 3]], "tetra")
     with pytest.raises(MeshError, match="inverted or degenerate"):
         solve(Problem(flat, NeoHookean(c1=1e3), [fixed([0, 1, 2])]))
+
+
+def _uniaxial_nominal_stress(mesh, mat, stretch, axis):
+    names = "xyz"
+    cons = [fixed("xmin", "x"), fixed("ymin", "y"), fixed("zmin", "z"),
+            prescribed(f"{names[axis]}max", stretch - 1.0, names[axis])]
+    sol = solve(Problem(mesh, mat, cons), n_steps=4)
+    return sol.reaction_forces[mesh.node_set(f"{names[axis]}max"), axis].sum(), sol
+
+
+def test_transversely_isotropic_along_and_across_fibres():
+    """Incompressible closed forms: along the fibre P = 2 C1 (l - l^-2) + 2 c2 l (l^2 - 1);
+    across it the lateral stretches differ, found by minimising the 1-D energy
+    W(l, m) = C1 (l^2 + m^2 + 1/(l m)^2 - 3) + c2/2 (m^2 - 1)^2 over the fibre stretch m."""
+    from itkbiomech import TransverselyIsotropic
+    c1, c2, l = 1000.0, 3000.0, 1.4
+    mesh = box_mesh((2, 2, 2), (1.0, 1.0, 1.0))
+    mat = TransverselyIsotropic(c1=c1, c2=c2, fibre=(0, 0, 1), kappa_ratio=1e5)
+    P_along, _ = _uniaxial_nominal_stress(mesh, mat, l, axis=2)
+    assert P_along == pytest.approx(2 * c1 * (l - l ** -2) + 2 * c2 * l * (l * l - 1), rel=5e-4)
+
+    def W(l, m):
+        return c1 * (l * l + m * m + 1 / (l * m) ** 2 - 3) + 0.5 * c2 * (m * m - 1) ** 2
+
+    m_opt = optimize.minimize_scalar(lambda m: W(l, m), bounds=(0.3, 1.5), method="bounded",
+                                     options={"xatol": 1e-12}).x
+    h = 1e-6
+    P_exact = (W(l + h, m_opt) - W(l - h, m_opt)) / (2 * h)   # dW/dl at the optimal m (envelope)
+    P_across, sol = _uniaxial_nominal_stress(mesh, mat, l, axis=0)
+    assert P_across == pytest.approx(P_exact, rel=5e-4)
+    # the fibre (z) resists lateral contraction more than y does
+    top_z = sol.positions[mesh.node_set("zmax"), 2].mean()
+    assert top_z == pytest.approx(m_opt, rel=1e-3)
+    assert P_along > 2 * P_across

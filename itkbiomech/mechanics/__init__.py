@@ -1,11 +1,11 @@
 """Large-deformation finite elasticity (numpy/numba, SI units; never imports ITK)."""
 
-from .materials import NeoHookean
+from .materials import NeoHookean, TransverselyIsotropic
 from .problem import (Displacement, Gravity, NodalForce, Problem, SurfaceTraction,
                       fixed, prescribed)
 from .solver import NewtonSettings, Solution, StepRecord, solve
 from .linear import make_linear_solver
 
-__all__ = ["NeoHookean", "Problem", "Displacement", "fixed", "prescribed", "Gravity",
+__all__ = ["NeoHookean", "TransverselyIsotropic", "Problem", "Displacement", "fixed", "prescribed", "Gravity",
            "NodalForce", "SurfaceTraction", "NewtonSettings", "Solution", "StepRecord",
            "solve", "make_linear_solver"]

@@ -22,9 +22,14 @@ class Assembler:
     mean_dilatation : bool
         One dilatation and pressure per element (Q1/P0), the locking-free
         choice for hexahedra; False gives the standard displacement element.
+    c2 : ndarray, shape (n_elements, n_gauss), optional
+        Fibre stiffness (Pa) of the transversely isotropic term; default 0.
+    fibre : ndarray, shape (n_elements, n_gauss, 3), optional
+        Unit fibre direction per Gauss point (reference configuration).
     """
 
-    def __init__(self, mesh: Mesh, c1: np.ndarray, kappa: np.ndarray, *, mean_dilatation: bool = True):
+    def __init__(self, mesh: Mesh, c1: np.ndarray, kappa: np.ndarray, *, mean_dilatation: bool = True,
+                 c2: np.ndarray | None = None, fibre: np.ndarray | None = None):
         self.mesh = mesh
         ct = mesh.cell_type
         self.mean_dilatation = bool(mean_dilatation)
@@ -49,6 +54,13 @@ class Assembler:
         shape = (mesh.n_elements, ct.n_gauss)
         if self.c1.shape != shape or self.kappa.shape != shape:
             raise ValueError(f"c1 and kappa must have shape {shape}")
+        self.c2 = np.zeros(shape) if c2 is None else np.ascontiguousarray(c2, dtype=np.float64)
+        if fibre is None:
+            fibre = np.zeros(shape + (3,))
+            fibre[..., 0] = 1.0
+        self.fibre = np.ascontiguousarray(fibre, dtype=np.float64)
+        if self.c2.shape != shape or self.fibre.shape != shape + (3,):
+            raise ValueError(f"c2 must have shape {shape} and fibre {shape + (3,)}")
         colors, status = kernels.color_elements(conn, mesh.n_nodes)
         if status != 0:
             raise MeshError("element colouring needs more than 63 colours; the mesh "
@@ -114,7 +126,7 @@ class Assembler:
         energy = np.zeros(self.mesh.n_elements)
         inverted = np.zeros(self.mesh.n_elements, dtype=np.int8)
         kernels.assemble_neo_hookean(
-            x, self.mesh.elements, self.dNdX, self.w0, self.c1, self.kappa,
+            x, self.mesh.elements, self.dNdX, self.w0, self.c1, self.kappa, self.c2, self.fibre,
             self.mean_dilatation, self.order, self.color_ptr, self.blk, self.node_rowptr,
             tangent, rint, kdata, energy, inverted)
         bad = np.flatnonzero(inverted)

@@ -4,9 +4,10 @@ Notation (spatial form, Bonet & Wood): for each Gauss point, ``F`` the
 deformation gradient, ``J = det F``, ``b = F F^T``, ``g_a = F^{-T} dN_a/dX``
 the spatial shape-function gradient. Strain energy per unit reference volume
 
-    W = C1 (J^{-2/3} I1 - 3) + kappa/2 (theta - 1)^2
+    W = C1 (J^{-2/3} I1 - 3) + kappa/2 (theta - 1)^2 [+ c2/2 (I4bar - 1)^2]
 
-with ``theta = J`` (standard displacement element) or ``theta = v_e / V_e``
+(the bracket: optional transversely isotropic term, ``I4bar = J^{-2/3} a0.C a0``
+for the reference fibre direction ``a0``), with ``theta = J`` (standard displacement element) or ``theta = v_e / V_e``
 (Q1/P0 mean dilatation: one dilatation and pressure per element, which
 removes volumetric locking of trilinear hexahedra). Cauchy stress
 
@@ -57,7 +58,7 @@ def _inv3(F, Finv):
 
 
 @njit(cache=True, parallel=True)
-def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, mean_dilatation,
+def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatation,
                          order, color_ptr, blk, node_rowptr,
                          want_tangent, rint, kdata, energy, inverted):
     """Internal forces, tangent and strain energy of all elements.
@@ -69,6 +70,9 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, mean_dilatation,
     dNdX : (n_el, ng, nn, 3) reference shape-function gradients, 1/m.
     w0 : (n_el, ng) reference quadrature weights times det(dX/dxi), m^3.
     c1, kappa : (n_el, ng) material constants per Gauss point, Pa.
+    c2 : (n_el, ng) fibre stiffness of the transversely isotropic term
+        c2/2 (I4bar - 1)^2, Pa (0 for isotropic points).
+    fibre : (n_el, ng, 3) unit fibre direction in the reference configuration.
     mean_dilatation : bool, one pressure per element (Q1/P0) if True.
     order, color_ptr : elements grouped by colour; elements of one colour
         share no node, so they are assembled in parallel without races.
@@ -91,6 +95,7 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, mean_dilatation,
             g = np.empty((ng, nn, 3))
             Js = np.empty(ng)
             bs = np.empty((ng, 3, 3))
+            Fs = np.empty((ng, 3, 3))
             # --- kinematics at all Gauss points (needed first for theta)
             vol = 0.0
             vol0 = 0.0
@@ -104,6 +109,7 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, mean_dilatation,
                             s += x[conn[e, a], i] * dNdX[e, gp, a, j]
                         F[i, j] = s
                 J = _inv3(F, Finv)
+                Fs[gp] = F
                 if not (J > 0.0):
                     bad = True
                     J = 1.0
@@ -149,6 +155,25 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, mean_dilatation,
                     for j in range(3):
                         sig[i, j] = mu * b[i, j]
                     sig[i, i] += -mu * I1 / 3.0 + p
+                # transversely isotropic term c2/2 (I4bar - 1)^2, abar = J^-1/3 F a0
+                cf = c2[e, gp]
+                abar = np.zeros(3)
+                I4b = 1.0
+                dpsi = 0.0
+                if cf > 0.0:
+                    Fg = Fs[gp]
+                    Jm13 = J ** (-1.0 / 3.0)
+                    for i in range(3):
+                        abar[i] = Jm13 * (Fg[i, 0] * fibre[e, gp, 0] + Fg[i, 1] * fibre[e, gp, 1]
+                                          + Fg[i, 2] * fibre[e, gp, 2])
+                    I4b = abar[0] * abar[0] + abar[1] * abar[1] + abar[2] * abar[2]
+                    dpsi = cf * (I4b - 1.0)
+                    en += 0.5 * cf * (I4b - 1.0) ** 2 * w0[e, gp]
+                    t = 2.0 * dpsi / J
+                    for i in range(3):
+                        for j in range(3):
+                            sig[i, j] += t * abar[i] * abar[j]
+                        sig[i, i] -= t * I4b / 3.0
                 dv = J * w0[e, gp]
                 for a in range(nn):
                     for i in range(3):
@@ -163,11 +188,23 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, mean_dilatation,
                     cA += J * kappa[e, gp]
                 cB = 0.5 * (s4 * I1 / 3.0 - 2.0 * p)
                 cC = s4 / 3.0
-                bg = np.empty((nn, 3))
+                # Fibre tangent (Cauchy): 4 c2/J devA(x)devA + (4/3) psi' I4bar/J P
+                # - (4/3) psi'/J (devA(x)I + I(x)devA), A = abar(x)abar. The P part goes
+                # into cA, cB; the devA(x)I part shares the b-term structure.
+                alpha = 4.0 * cf / J
+                gam = 4.0 / 3.0 * dpsi / J
+                cA += -4.0 / 9.0 * dpsi * I4b / J
+                cB += 2.0 / 3.0 * dpsi * I4b / J
+                bg = np.empty((nn, 3))          # cC b g_a + gam devA g_a
+                dg = np.zeros((nn, 3))          # devA g_a
                 sg = np.empty((nn, 3))
                 for a in range(nn):
+                    ag = abar[0] * g[gp, a, 0] + abar[1] * g[gp, a, 1] + abar[2] * g[gp, a, 2]
                     for i in range(3):
-                        bg[a, i] = b[i, 0] * g[gp, a, 0] + b[i, 1] * g[gp, a, 1] + b[i, 2] * g[gp, a, 2]
+                        if cf > 0.0:
+                            dg[a, i] = ag * abar[i] - I4b / 3.0 * g[gp, a, i]
+                        bg[a, i] = cC * (b[i, 0] * g[gp, a, 0] + b[i, 1] * g[gp, a, 1]
+                                         + b[i, 2] * g[gp, a, 2]) + gam * dg[a, i]
                         sg[a, i] = sig[i, 0] * g[gp, a, 0] + sig[i, 1] * g[gp, a, 1] + sig[i, 2] * g[gp, a, 2]
                 for a in range(nn):
                     ga0, ga1, ga2 = g[gp, a, 0], g[gp, a, 1], g[gp, a, 2]
@@ -180,9 +217,11 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, mean_dilatation,
                             gai = g[gp, a, i]
                             bgai = bg[a, i]
                             gbi = g[gp, bb, i]
+                            dgai = alpha * dg[a, i]
                             for k in range(3):
                                 val = (cA * gai * g[gp, bb, k] + cB * gbi * g[gp, a, k]
-                                       - cC * (bgai * g[gp, bb, k] + gai * bg[bb, k])) * dv
+                                       - (bgai * g[gp, bb, k] + gai * bg[bb, k])
+                                       + dgai * dg[bb, k]) * dv
                                 Ke[3 * a + i, 3 * bb + k] += val
                             Ke[3 * a + i, 3 * bb + i] += diag
             if mean_dilatation:

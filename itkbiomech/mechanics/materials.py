@@ -84,3 +84,48 @@ class NeoHookean:
     def with_c1(self, c1: float) -> "NeoHookean":
         """Same material with a new C1, keeping kappa / C1."""
         return NeoHookean(c1=c1, kappa=self.kappa / self.c1 * c1, density=self.density)
+
+
+@dataclass(frozen=True)
+class TransverselyIsotropic(NeoHookean):
+    """Neo-Hookean matrix reinforced along one direction (stiffer fibre direction).
+
+    .. math:: W = C_1 (\\bar I_1 - 3) + \\frac{c_2}{2} (\\bar I_4 - 1)^2
+              + \\frac{\\kappa}{2} (J - 1)^2,
+              \\quad \\bar I_4 = J^{-2/3}\\, a_0 \\cdot C a_0
+
+    The fibre term acts in tension and compression (a transversely isotropic
+    solid, not tension-only fibres). Small-strain moduli: shear mu = 2 C1
+    across the fibres; for incompressible uniaxial stretch along the fibres
+    the nominal stress is 2 C1 (l - l^-2) + 2 c2 l (l^2 - 1).
+
+    Parameters
+    ----------
+    c1 : float
+        Matrix constant in Pa.
+    c2 : float
+        Fibre constant in Pa (>= 0; 0 gives the isotropic material).
+    fibre : (3,) array
+        Fibre direction in the mesh frame (normalised here).
+    kappa, density, kappa_ratio
+        As :class:`NeoHookean`.
+    """
+
+    c2: float = 0.0
+    fibre: tuple = (0.0, 0.0, 1.0)
+
+    def __post_init__(self):
+        super().__post_init__()
+        c2 = float(self.c2)
+        if not math.isfinite(c2) or c2 < 0.0:
+            raise MaterialError(f"TransverselyIsotropic.c2 (Pa) must be finite and >= 0, got {self.c2!r}")
+        a = tuple(float(v) for v in self.fibre)
+        n = math.sqrt(sum(v * v for v in a)) if len(a) == 3 else 0.0
+        if not n > 0.0 or not math.isfinite(n):
+            raise MaterialError(f"TransverselyIsotropic.fibre must be a non-zero 3-vector, got {self.fibre!r}")
+        object.__setattr__(self, "c2", c2)
+        object.__setattr__(self, "fibre", tuple(v / n for v in a))
+
+    def with_c1(self, c1: float) -> "TransverselyIsotropic":
+        return TransverselyIsotropic(c1=c1, kappa=self.kappa / self.c1 * c1, density=self.density,
+                                     c2=self.c2, fibre=self.fibre)

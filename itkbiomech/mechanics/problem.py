@@ -178,6 +178,23 @@ class Problem:
         rho = np.array([mm[l].density for l in self.mesh.tissue_labels])
         return fr @ c1, fr @ ka, fr @ rho
 
+    def gauss_point_fibres(self):
+        """Fibre stiffness c2 (Pa) and unit fibre direction per Gauss point, or (None, None).
+
+        c2 mixes by tissue fraction; the direction is the c2-weighted mean of
+        the tissues' directions.
+        """
+        mm = self.material_map()
+        c2 = np.array([getattr(mm[l], "c2", 0.0) for l in self.mesh.tissue_labels])
+        if not np.any(c2 > 0):
+            return None, None
+        a = np.array([getattr(mm[l], "fibre", (1.0, 0.0, 0.0)) for l in self.mesh.tissue_labels])
+        fr = self.mesh.tissue_fractions()
+        fib = np.einsum("egl,l,li->egi", fr, c2, a)
+        n = np.linalg.norm(fib, axis=2, keepdims=True)
+        fib = np.where(n > 0, fib / np.where(n > 0, n, 1.0), np.array([1.0, 0.0, 0.0]))
+        return fr @ c2, fib
+
     def node_indices(self, nodes) -> np.ndarray:
         if isinstance(nodes, str):
             return self.mesh.node_set(nodes)

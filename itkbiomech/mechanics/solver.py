@@ -215,7 +215,9 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
         raise InputError(f"n_steps must be >= 1, got {n_steps}")
     mesh = problem.mesh
     c1, kappa, rho = problem.gauss_point_properties()
-    asm = Assembler(mesh, c1, kappa, mean_dilatation=problem.formulation == "mean_dilatation")
+    c2, fibre = problem.gauss_point_fibres()
+    asm = Assembler(mesh, c1, kappa, mean_dilatation=problem.formulation == "mean_dilatation",
+                    c2=c2, fibre=fibre)
     fext = problem.external_force(asm, rho)
     cdofs, cvals = problem.dirichlet()
     if check_supports:

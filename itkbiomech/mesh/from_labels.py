@@ -96,6 +96,8 @@ def _check_labels(labels) -> np.ndarray:
             f"got shape {arr.shape}")
     if arr.size == 0:
         raise InputError(f"labels is empty (shape {arr.shape})")
+    if arr.dtype == np.uint64 and arr.max() > np.iinfo(np.int64).max:
+        raise InputError("labels has values above 2**63 - 1; labels must fit in int64")
     return arr
 
 
@@ -103,7 +105,10 @@ def _foreground_labels(arr: np.ndarray, background: int) -> np.ndarray:
     """Sorted distinct labels other than ``background``."""
     lo, hi = int(arr.min()), int(arr.max())
     if hi - lo < (1 << 22):
-        counts = np.bincount((arr.ravel() - lo).astype(np.intp, copy=False), minlength=hi - lo + 1)
+        # Narrow types widen first; 64-bit ones cannot overflow as hi - lo is small.
+        flat = arr.ravel() if arr.dtype.itemsize == 8 else arr.ravel().astype(np.int64)
+        shifted = (flat - flat.dtype.type(lo)).astype(np.intp, copy=False)
+        counts = np.bincount(shifted, minlength=hi - lo + 1)
         present = np.flatnonzero(counts) + lo
     else:
         present = np.unique(arr)
