@@ -84,6 +84,22 @@ class Assembler:
         self.indices = indices
         self.n_dof = 3 * mesh.n_nodes
         self.nnz = int(indptr[-1])
+        self._diag = None
+
+    def diagonal_block_positions(self) -> np.ndarray:
+        """CSR data positions of each node's 3x3 diagonal block, shape (n_nodes, 3, 3)."""
+        if self._diag is None:
+            n = self.mesh.n_nodes
+            start = self.node_rowptr[:-1]
+            deg = np.diff(self.node_rowptr)
+            j = np.empty(n, dtype=np.int64)
+            for a in range(n):   # one search per node, once per mesh
+                j[a] = np.searchsorted(self.node_cols[start[a]:start[a] + deg[a]], a)
+            base = 9 * start + 3 * j
+            i = np.arange(3)
+            self._diag = (base[:, None, None] + 3 * i[None, :, None] * deg[:, None, None]
+                          + i[None, None, :])
+        return self._diag
 
     # ----------------------------------------------------------------- loads
     def body_force_vector(self, density: np.ndarray, acceleration) -> np.ndarray:

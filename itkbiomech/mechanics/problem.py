@@ -111,6 +111,8 @@ class Problem:
         the tissue values by their tissue fractions (the thesis' rule).
     constraints : sequence of Displacement
     loads : sequence of Gravity, NodalForce, SurfaceTraction
+    contacts : sequence of Contact
+        Penalty contact pairs with rigid plates (see :mod:`.contact`).
     formulation : {"mean_dilatation", "standard"}
         ``"mean_dilatation"`` (Q1/P0 three-field, locking-free hexahedra;
         default) or ``"standard"`` displacement elements (locks for nearly
@@ -123,6 +125,7 @@ class Problem:
     constraints: Sequence[Displacement] = ()
     loads: Sequence[object] = ()
     formulation: str = "mean_dilatation"
+    contacts: Sequence[object] = ()
 
     def __post_init__(self):
         if self.formulation not in ("mean_dilatation", "standard"):
@@ -130,6 +133,11 @@ class Problem:
                 f"formulation {self.formulation!r} is not known; expected 'mean_dilatation' or 'standard'")
         object.__setattr__(self, "constraints", tuple(self.constraints))
         object.__setattr__(self, "loads", tuple(self.loads))
+        object.__setattr__(self, "contacts", tuple(self.contacts))
+        from .contact import Contact
+        for c in self.contacts:
+            if not isinstance(c, Contact):
+                raise InputError(f"contacts must be Contact objects, got {c!r}")
         for c in self.constraints:
             if not isinstance(c, Displacement):
                 raise InputError(f"constraints must be Displacement objects (fixed/prescribed), got {c!r}")
@@ -144,6 +152,10 @@ class Problem:
 
     def with_loads(self, *loads) -> "Problem":
         return dataclasses.replace(self, loads=self.loads + tuple(loads))
+
+    def with_contact(self, *contacts) -> "Problem":
+        """A new problem with contact pairs added."""
+        return dataclasses.replace(self, contacts=self.contacts + tuple(contacts))
 
     def with_mesh(self, mesh: Mesh) -> "Problem":
         """Same problem on a mesh with the same topology (e.g. another reference shape)."""

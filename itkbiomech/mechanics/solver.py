@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -11,6 +12,7 @@ import scipy.sparse as sp
 
 from ..errors import InputError, SingularSystemError, SolverError
 from .assembly import Assembler
+from .contact import ContactState, Frictional
 from .linear import LinearSolver, make_linear_solver
 from .problem import Problem
 
@@ -43,6 +45,7 @@ class NewtonSettings:
     line_search: bool = True
     min_increment: float = 1e-6
     divergence_factor: float = 1e6
+    max_augmentations: int = 20
 
 
 @dataclass
@@ -58,6 +61,7 @@ class StepRecord:
     line_search_factors: list = field(default_factory=list)
     assembly_s: float = 0.0
     solve_s: float = 0.0
+    augmentations: int = 0
     reason: str = ""
 
     def as_dict(self) -> dict:
@@ -76,7 +80,7 @@ class Solution:
     load_factor : float
         1.0 for a complete solve.
     internal_forces : ndarray (n_nodes, 3)
-        Internal nodal forces, N.
+        Internal (elastic) nodal forces, N.
     reaction_forces : ndarray (n_nodes, 3)
         Force the supports exert on the body (internal minus external
         force) at constrained DOFs, zero elsewhere, N.
@@ -84,6 +88,11 @@ class Solution:
         J.
     steps : tuple of StepRecord
         Every attempted load step, failed ones included.
+    contact : dict
+        Per contact pair: slave ``nodes``, ``gap`` (m), ``pressure`` (Pa),
+        ``slip`` (m) and ``status`` (0 open, 1 stick/closed, 2 slip).
+    contact_forces : ndarray (n_nodes, 3) or None
+        Forces of the rigid bodies on the body's nodes, N.
     """
 
     problem: Problem
@@ -94,6 +103,8 @@ class Solution:
     strain_energy: float
     steps: tuple
     linear_solver: str = ""
+    contact: dict = field(default_factory=dict)
+    contact_forces: np.ndarray | None = None
 
     @property
     def reference_positions(self) -> np.ndarray:
@@ -220,30 +231,45 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
                     c2=c2, fibre=fibre)
     fext = problem.external_force(asm, rho)
     cdofs, cvals = problem.dirichlet()
+    supported = True
     if check_supports:
-        check_rigid_body_constraint(mesh.nodes, cdofs)
+        try:
+            check_rigid_body_constraint(mesh.nodes, cdofs)
+        except SingularSystemError:
+            if not problem.contacts:
+                raise
+            supported = False          # contact has to hold the body
     free = np.ones(asm.n_dof, dtype=bool)
     free[cdofs] = False
-    ls = make_linear_solver(linear_solver) if isinstance(linear_solver, str) else linear_solver
+    unsymmetric = any(isinstance(c.law, Frictional) for c in problem.contacts)
+    ls = (make_linear_solver(linear_solver, symmetric=not unsymmetric)
+          if isinstance(linear_solver, str) else linear_solver)
 
     X = mesh.nodes.ravel().copy()
     x = X.copy() if initial_positions is None else np.asarray(initial_positions, dtype=float).ravel().copy()
     if x.shape != X.shape or not np.all(np.isfinite(x)):
         raise InputError(f"initial_positions must be a finite array of shape {mesh.nodes.shape}")
     u_c0 = x[cdofs] - X[cdofs]
+    system = _System(asm, [ContactState(c, mesh, x) for c in problem.contacts],
+                     regularize=not supported)
+    system.check_initial_penetration(x)
     reducer = None
     records = []
     lam = 0.0
     dlam = 1.0 / int(n_steps)
-    r_conv, _, W_conv, bad = asm.assemble(x, tangent=False)
+    r_conv, _, W_conv, bad = system.evaluate(x, 0.0, tangent=False)
     if bad.size:
         raise SolverError(f"initial configuration has {bad.size} inverted elements, e.g. {bad[:10].tolist()}")
 
     def make_solution(xs, lam_s, r_s, W_s):
+        # r_s = f_int - f_contact; the supports carry what is left of f_ext
         react = np.zeros(asm.n_dof)
         react[cdofs] = (r_s - lam_s * fext)[cdofs]
-        return Solution(problem, xs.reshape(-1, 3).copy(), lam_s, r_s.reshape(-1, 3).copy(),
-                        react.reshape(-1, 3), W_s, tuple(records), ls.name)
+        fc = system.contact_forces(xs, lam_s)
+        return Solution(problem, xs.reshape(-1, 3).copy(), lam_s, (r_s + fc).reshape(-1, 3),
+                        react.reshape(-1, 3), W_s, tuple(records), ls.name,
+                        {st.contact.name: st.result_fields() for st in system.contacts},
+                        fc.reshape(-1, 3))
 
     bar = None
     if progress:
@@ -256,10 +282,18 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
             lam_new = min(1.0, lam + dlam)
             rec = StepRecord(step=step, load_factor=lam_new, converged=False)
             records.append(rec)
-            out = _newton_step(asm, ls, x, lam, lam_new, fext, cdofs, cvals, u_c0, X, free,
+            out = _newton_step(system, ls, x, lam, lam_new, fext, cdofs, cvals, u_c0, X, free,
                                settings, rec, reducer)
+            for _aug in range(settings.max_augmentations):
+                if out is None or not system.needs_augmentation():
+                    break
+                system.augment()
+                rec.augmentations += 1
+                out = _newton_step(system, ls, out[0], lam_new, lam_new, fext, cdofs, cvals, u_c0, X,
+                                   free, settings, rec, out[3])
             if out is not None:
                 x, r_conv, W_conv, reducer = out
+                system.commit()
                 rec.converged = True
                 lam = lam_new
                 step += 1
@@ -281,17 +315,92 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     finally:
         if bar is not None:
             bar.close()
+    for st in system.contacts:
+        if not st.ever_active:
+            warnings.warn(f"contact {st.contact.name!r} never touched the body: its plate or "
+                          f"surface stays clear of the slave surface over the whole load", stacklevel=2)
     return make_solution(x, lam, r_conv, W_conv)
 
 
+class _System:
+    """Elasticity plus contact: residual r = f_int - f_contact and its tangent."""
+
+    def __init__(self, asm, contacts, *, regularize=False):
+        self.asm = asm
+        self.contacts = contacts
+        self.regularize = regularize
+        for st in contacts:
+            st.ever_active = False
+
+    def check_initial_penetration(self, x):
+        scale = self.asm.mesh.bounding_box_diagonal()
+        for st in self.contacts:
+            if st.tied:
+                continue
+            st.evaluate(x, 0.0, tangent=False)
+            pen = st.penetration()
+            if pen > 1e-3 * scale:
+                raise InputError(
+                    f"contact {st.contact.name!r}: the body penetrates the rigid plate by {pen * 1e3:.3g} mm "
+                    f"at the start (load factor 0); move the plate or the body apart")
+
+    def evaluate(self, x, lam, *, tangent=True):
+        r, K, W, bad = self.asm.assemble(x, tangent=tangent)
+        self.contact_norm = 0.0
+        if bad.size:
+            return r, K, W, bad
+        if self.contacts:
+            ftot = np.zeros_like(r)
+            if tangent:
+                diag = self.asm.diagonal_block_positions()
+            for st in self.contacts:
+                fc, blocks = st.evaluate(x, lam, tangent=tangent)
+                r = r - fc
+                ftot += fc
+                if tangent:
+                    np.add.at(K.data, diag[st.nodes].ravel(), blocks.ravel())
+            self.contact_norm = float(np.linalg.norm(ftot))
+            if tangent and self.regularize:
+                # tangent-only regularisation: steers Newton while contact is
+                # not yet closed, but leaves the converged equilibrium exact
+                d = K.diagonal()
+                eps = 1e-8 * np.abs(d).mean()
+                dpos = diag[:, np.arange(3), np.arange(3)].ravel()
+                K.data[dpos] += eps
+        return r, K, W, bad
+
+    def contact_forces(self, x, lam):
+        """Total contact force on the body (n_dof,), N, at ``x`` and load factor ``lam``."""
+        f = np.zeros(self.asm.n_dof)
+        for st in self.contacts:
+            f += st.evaluate(x, lam, tangent=False)[0]
+        return f
+
+    def needs_augmentation(self):
+        return any(st.contact.augmented_tolerance is not None
+                   and st.penetration() > st.contact.augmented_tolerance for st in self.contacts)
+
+    def augment(self):
+        for st in self.contacts:
+            if st.contact.augmented_tolerance is not None:
+                st.augment()
+
+    def commit(self):
+        for st in self.contacts:
+            st.commit()
+            if st.last is not None and np.any(st.last["active"]):
+                st.ever_active = True
+
+
 def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, reducer):
+    # ``asm`` is the _System (elasticity + contact) evaluated at load factor ``lam``
     """One load increment; returns (x, r, W, reducer) or None on failure."""
     x = x0.copy()
     fl = lam * fext
     # Predictor: move the prescribed DOFs and correct the free ones with the
     # tangent at the converged state (consistent with the Dirichlet increment).
     t0 = time.perf_counter()
-    r, K, W, bad = asm.assemble(x)
+    r, K, W, bad = asm.evaluate(x, lam)
     rec.assembly_s += time.perf_counter() - t0
     if bad.size:
         rec.reason = "inverted elements at the start of the step"
@@ -301,7 +410,8 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
     R = r - fl + K @ du_c
     if reducer is None:
         reducer = _Reducer(K, free)
-    scale0 = max(np.linalg.norm(fl[free]), np.linalg.norm((r - fl)[~free]), np.linalg.norm(R[free]))
+    scale0 = max(np.linalg.norm(fl[free]), np.linalg.norm((r - fl)[~free]), np.linalg.norm(R[free]),
+                 asm.contact_norm)
     first = True
     for it in range(st.max_iterations + 1):
         Rf = R[free]
@@ -309,7 +419,8 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
         if not np.isfinite(rn):
             rec.reason = "non-finite residual"
             return None
-        scale = max(np.linalg.norm(fl[free]), np.linalg.norm((r - fl)[~free]), 1e-300)
+        # force scale: applied loads, support reactions and contact forces
+        scale = max(np.linalg.norm(fl[free]), np.linalg.norm((r - fl)[~free]), asm.contact_norm, 1e-300)
         rel = rn / scale
         if not first:
             rec.residual_norms.append(rn)
@@ -344,7 +455,7 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
         for _ in range(12):
             xt = x + s * du
             t0 = time.perf_counter()
-            rt, Kt, Wt, bad = asm.assemble(xt)
+            rt, Kt, Wt, bad = asm.evaluate(xt, lam)
             rec.assembly_s += time.perf_counter() - t0
             if bad.size == 0 or not st.line_search:
                 break
@@ -361,7 +472,7 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
                 s = min(max(s_new, 0.1 * s), 0.9 * s)
                 xt = x + s * du
                 t0 = time.perf_counter()
-                rt, Kt, Wt, bad = asm.assemble(xt)
+                rt, Kt, Wt, bad = asm.evaluate(xt, lam)
                 rec.assembly_s += time.perf_counter() - t0
                 if bad.size:
                     rec.reason = "inverted elements during line search"

@@ -154,40 +154,68 @@ def sphere_octant_shell_mesh(inner_radius: float, outer_radius: float,
     return mesh.replace(node_sets=sets)
 
 
-def hemisphere_mesh(radius: float, n: int) -> Mesh:
-    """A solid hemisphere (z <= 0, flat base at z = 0) of hexahedra.
+def hemisphere_mesh(radius: float, n: int, *, dome: str = "down", quadrant: bool = False) -> Mesh:
+    """A solid hemisphere with its flat base at z = 0, in hexahedra.
 
     Built from a cube grid mapped to the ball ("spherified cube") and cut at
     its equator, so elements stay well shaped. Node set ``base`` is the flat
-    face at z = 0.
+    face at z = 0; node sets ``x0``/``y0`` hold the nodes on the planes x = 0
+    and y = 0 (symmetry planes of a quadrant).
 
     Parameters
     ----------
     radius : float
         Radius in m.
     n : int
-        Elements across the diameter (even).
+        Elements across the diameter (made even).
+    dome : {"down", "up"}
+        Whether the body lies below (z <= 0, a pendant breast) or above the base.
+    quadrant : bool
+        Keep only the quarter x >= 0, y >= 0 (for symmetric problems).
     """
     n = int(n) + int(n) % 2
     g = np.linspace(-1.0, 1.0, n + 1)
     gz = np.linspace(-1.0, 0.0, n // 2 + 1)
     z, y, x = np.meshgrid(gz, g, g, indexing="ij")
     p = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
-    # Map the cube [-1,1]^3 to the unit ball, blending towards the centre so
-    # the interior stays a near-regular grid.
-    inf = np.abs(p).max(axis=1, keepdims=True)
-    l2 = np.linalg.norm(p, axis=1, keepdims=True)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ball = np.where(l2 > 0, p * inf / l2, 0.0)
-    w = inf ** 2
-    q = (1 - w) * p * 0.9 + w * ball
+    # Map the cube [-1,1]^3 to the unit ball shell by shell: the cube surface of
+    # inf-norm r goes to the sphere of radius r by the smooth "spherified
+    # cube" map s_x sqrt(1 - s_y^2/2 - s_z^2/2 + s_y^2 s_z^2/3), so elements keep
+    # about the same size from the centre to the surface.
+    r = np.abs(p).max(axis=1, keepdims=True)
+    sq = np.divide(p, r, out=np.zeros_like(p), where=r > 0) ** 2
+    fac = np.sqrt(1.0 - (sq[:, [1, 2, 0]] + sq[:, [2, 0, 1]]) / 2.0 + sq[:, [1, 2, 0]] * sq[:, [2, 0, 1]] / 3.0)
+    q = p * fac
     nodes = q * radius
     conn = _grid_connectivity(n, n, n // 2)
+    if quadrant:
+        cen = nodes[conn].mean(axis=1)
+        conn = conn[(cen[:, 0] > 0) & (cen[:, 1] > 0)]
+        used, conn = np.unique(conn, return_inverse=True)
+        conn = conn.reshape(-1, 8)
+        nodes = nodes[used]
+        nodes[np.abs(nodes[:, 0]) < 1e-12 * radius, 0] = 0.0
+        nodes[np.abs(nodes[:, 1]) < 1e-12 * radius, 1] = 0.0
+    if dome == "up":
+        nodes = nodes * np.array([1.0, 1.0, -1.0])
+        conn = conn[:, [4, 5, 6, 7, 0, 1, 2, 3]]     # mirrored: keep positive Jacobians
+    elif dome != "down":
+        raise MeshError(f"dome must be 'down' or 'up', got {dome!r}")
     mesh = Mesh(nodes, conn, "hexahedron")
     mesh.check_elements(what="hemisphere_mesh")
     base = mesh.select_nodes_on_plane([0, 0, 0], [0, 0, 1])
-    return mesh.replace(node_sets={"base": base},
-                        surfaces={"base": mesh.select_faces_on_plane([0, 0, 0], [0, 0, 1])})
+    sets = {"base": base,
+            "x0": mesh.select_nodes_on_plane([0, 0, 0], [1, 0, 0]),
+            "y0": mesh.select_nodes_on_plane([0, 0, 0], [0, 1, 0])}
+    bnd = mesh.boundary_faces()
+    cent = mesh.nodes[bnd].mean(axis=1)
+    on_sym = np.zeros(len(bnd), dtype=bool)
+    for d in range(3):
+        on_sym |= np.all(np.abs(mesh.nodes[bnd][:, :, d]) < 1e-9 * radius, axis=1)
+    dome_faces = bnd[~on_sym]
+    return mesh.replace(node_sets=sets,
+                        surfaces={"base": mesh.select_faces_on_plane([0, 0, 0], [0, 0, 1]),
+                                  "dome": dome_faces})
 
 
 # Kuhn (Freudenthal) split of a hexahedron into six tetrahedra sharing the

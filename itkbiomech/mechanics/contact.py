@@ -1,0 +1,351 @@
+"""Penalty contact of the deformable body with rigid bodies (thesis 2.5; SI units).
+
+Slave side: nodes of a boundary surface of the mesh, each with a tributary
+area (a share of its faces' reference area), so that penalty tractions (Pa)
+become nodal forces. Master side: a rigid plane or finite rectangular plate
+with prescribed motion (translation, rotation about a pivot axis), ramped
+with the load factor.
+
+Contact laws (``CN``, ``CT`` in Pa/m; penetration ``d = -gN >= 0``):
+
+* :class:`Frictionless`: ``tN = CN d`` when penetrating, no tangential traction;
+* :class:`Frictional`: Coulomb with a penalty stick state: trial
+  ``tT = -CT gT`` from the stick anchor; slip when ``|tT| > mu tN``, return
+  mapping onto the cone, history per slave node (updated at converged steps),
+  unsymmetric tangent while slipping;
+* :class:`Tied`: bilateral normal ``tN = -CN gN`` and tangential spring
+  ``tT = -CT gT`` from the initial contact point (recoverable sliding):
+  ``CT -> infinity`` reproduces a fixed boundary, ``CT -> 0`` frictionless sliding.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError, MaterialError
+
+
+def _unit(v, name):
+    v = np.asarray(v, dtype=float)
+    n = np.linalg.norm(v)
+    if v.shape != (3,) or not np.isfinite(n) or n == 0:
+        raise InputError(f"{name} must be a finite non-zero 3-vector, got {v!r}")
+    return v / n
+
+
+def _rotation(axis, angle):
+    """Rotation matrix about a unit ``axis`` by ``angle`` (rad), Rodrigues."""
+    k = np.asarray(axis, dtype=float)
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * Kx + (1 - math.cos(angle)) * Kx @ Kx
+
+
+@dataclass(frozen=True)
+class RigidPlate:
+    """A rigid plane, or a finite rectangular plate, with prescribed motion.
+
+    Parameters
+    ----------
+    point : (3,) array
+        A point of the contact face at load factor 0, m (the plate centre
+        for a finite plate).
+    normal : (3,) array
+        Unit normal of the contact face, pointing from the plate into the
+        body's side.
+    translation : (3,) array
+        Rigid translation at load factor 1, m (applied after the rotation).
+    pivot, axis : (3,) arrays, optional
+        Rotation axis (through ``pivot``, direction ``axis``) for
+        ``rotation`` (rad at load factor 1), e.g. the thesis' top plate
+        pivoting 280 mm from the front.
+    rotation : float
+        Rotation angle in rad at load factor 1 (right-hand rule about ``axis``).
+    half_size : (float, float), optional
+        Half extents along ``in_plane_axis`` and ``normal x in_plane_axis``
+        (m) for a finite plate; None for an infinite plane.
+    in_plane_axis : (3,) array, optional
+        First in-plane axis of the plate (default: any perpendicular).
+    """
+
+    point: tuple
+    normal: tuple
+    translation: tuple = (0.0, 0.0, 0.0)
+    pivot: tuple | None = None
+    axis: tuple | None = None
+    rotation: float = 0.0
+    half_size: tuple | None = None
+    in_plane_axis: tuple | None = None
+
+    def __post_init__(self):
+        p = np.asarray(self.point, dtype=float)
+        t = np.asarray(self.translation, dtype=float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise InputError(f"RigidPlate.point must be 3 finite numbers (m), got {self.point!r}")
+        if t.shape != (3,) or not np.all(np.isfinite(t)):
+            raise InputError(f"RigidPlate.translation must be 3 finite numbers (m), got {self.translation!r}")
+        n = _unit(self.normal, "RigidPlate.normal")
+        if self.in_plane_axis is None:
+            trial = np.eye(3)[np.argmin(np.abs(n))]
+            u = np.cross(n, trial)
+        else:
+            u = np.asarray(self.in_plane_axis, dtype=float)
+            u = u - (u @ n) * n
+        u = _unit(u, "RigidPlate.in_plane_axis (perpendicular to the normal)")
+        if self.rotation != 0.0:
+            if self.pivot is None or self.axis is None:
+                raise InputError("RigidPlate.rotation needs a pivot and an axis")
+            _unit(self.axis, "RigidPlate.axis")
+        if self.half_size is not None:
+            hs = tuple(float(h) for h in self.half_size)
+            if len(hs) != 2 or min(hs) <= 0:
+                raise InputError(f"RigidPlate.half_size must be two positive lengths (m), got {self.half_size!r}")
+            object.__setattr__(self, "half_size", hs)
+        object.__setattr__(self, "point", tuple(p))
+        object.__setattr__(self, "translation", tuple(t))
+        object.__setattr__(self, "normal", tuple(n))
+        object.__setattr__(self, "in_plane_axis", tuple(u))
+
+    def pose(self, lam: float):
+        """Plate frame at load factor ``lam``: (point, normal, u, v, R) with R the rotation."""
+        p = np.asarray(self.point)
+        R = np.eye(3)
+        if self.rotation != 0.0:
+            R = _rotation(_unit(self.axis, "axis"), lam * self.rotation)
+            c = np.asarray(self.pivot, dtype=float)
+            p = c + R @ (p - c)
+        p = p + lam * np.asarray(self.translation)
+        n = R @ np.asarray(self.normal)
+        u = R @ np.asarray(self.in_plane_axis)
+        v = np.cross(n, u)
+        return p, n, u, v, R
+
+
+@dataclass(frozen=True)
+class Frictionless:
+    """Frictionless penalty contact, normal penalty ``cn`` in Pa/m."""
+
+    cn: float
+
+    def __post_init__(self):
+        _positive("Frictionless.cn (Pa/m)", self.cn)
+
+
+@dataclass(frozen=True)
+class Frictional:
+    """Coulomb friction with penalty stick: ``cn``, ``ct`` in Pa/m, friction coefficient ``mu``."""
+
+    cn: float
+    ct: float
+    mu: float
+
+    def __post_init__(self):
+        _positive("Frictional.cn (Pa/m)", self.cn)
+        _positive("Frictional.ct (Pa/m)", self.ct)
+        if not (math.isfinite(self.mu) and self.mu >= 0):
+            raise MaterialError(f"Frictional.mu must be a finite number >= 0, got {self.mu!r}")
+
+
+@dataclass(frozen=True)
+class Tied:
+    """Tied contact: bilateral normal ``cn`` and tangential spring ``ct`` (Pa/m)."""
+
+    cn: float
+    ct: float
+
+    def __post_init__(self):
+        _positive("Tied.cn (Pa/m)", self.cn)
+        if not (math.isfinite(self.ct) and self.ct >= 0):
+            raise MaterialError(f"Tied.ct (Pa/m) must be finite and >= 0, got {self.ct!r}")
+
+
+def _positive(name, v):
+    if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v) and v > 0):
+        raise MaterialError(f"{name} must be a finite positive number, got {v!r}")
+
+
+@dataclass(frozen=True)
+class Contact:
+    """A contact pair: a slave surface of the mesh against a rigid master.
+
+    Parameters
+    ----------
+    master : RigidPlate
+    law : Frictionless, Frictional or Tied
+    slave : str or int array, optional
+        Surface name, or face connectivity; default all boundary faces.
+    augmented_tolerance : float, optional
+        With a value (m), augmented-Lagrangian updates repeat each load step
+        until the largest penetration is below it.
+    name : str
+        Label used in logs and result fields.
+    """
+
+    master: RigidPlate
+    law: object
+    slave: object = None
+    augmented_tolerance: float | None = None
+    name: str = "contact"
+
+    def __post_init__(self):
+        if not isinstance(self.master, RigidPlate):
+            raise InputError(f"Contact.master must be a RigidPlate, got {self.master!r}")
+        if not isinstance(self.law, (Frictionless, Frictional, Tied)):
+            raise InputError(f"Contact.law must be Frictionless, Frictional or Tied, got {self.law!r}")
+        if self.augmented_tolerance is not None and not self.augmented_tolerance > 0:
+            raise InputError("Contact.augmented_tolerance must be positive (m)")
+
+
+def tributary_areas(nodes: np.ndarray, faces: np.ndarray, n_nodes: int) -> np.ndarray:
+    """Each node's share of the area (m^2) of the faces around it (area / corners)."""
+    x = nodes[faces]
+    if faces.shape[1] == 4:
+        a = 0.5 * np.linalg.norm(np.cross(x[:, 2] - x[:, 0], x[:, 3] - x[:, 1]), axis=1)
+    elif faces.shape[1] == 3:
+        a = 0.5 * np.linalg.norm(np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]), axis=1)
+    else:
+        raise InputError(f"slave faces must have 3 or 4 nodes, got {faces.shape[1]}")
+    out = np.zeros(n_nodes)
+    np.add.at(out, faces.ravel(), np.repeat(a / faces.shape[1], faces.shape[1]))
+    return out
+
+
+class ContactState:
+    """Slave nodes, areas and history of one contact pair during a solve."""
+
+    def __init__(self, contact: Contact, mesh, x0: np.ndarray):
+        self.contact = contact
+        if contact.slave is None:
+            faces = mesh.boundary_faces()
+        elif isinstance(contact.slave, str):
+            faces = mesh.surface(contact.slave)
+        else:
+            faces = np.asarray(contact.slave, dtype=np.int64)
+        if faces.size == 0:
+            raise InputError(f"contact {contact.name!r}: the slave surface has no faces")
+        area = tributary_areas(mesh.nodes, faces, mesh.n_nodes)
+        self.nodes = np.flatnonzero(area > 0)
+        self.area = area[self.nodes]
+        law = contact.law
+        self.cn = law.cn
+        self.ct = getattr(law, "ct", 0.0)
+        self.mu = getattr(law, "mu", None)
+        self.tied = isinstance(law, Tied)
+        self.frictional = isinstance(law, Frictional)
+        self.multiplier = np.zeros(len(self.nodes))        # augmented-Lagrangian normal force, N
+        # stick anchors in plate coordinates (s, t), from the last converged state
+        s, _, _ = self._local(x0.reshape(-1, 3)[self.nodes], 0.0)
+        self.anchor = s.copy()
+        self.active = np.zeros(len(self.nodes), dtype=bool)
+        self.slipping = np.zeros(len(self.nodes), dtype=bool)
+        self.last = None
+
+    def _local(self, xs, lam):
+        p, n, u, v, _ = self.contact.master.pose(lam)
+        d = xs - p
+        s = np.column_stack([d @ u, d @ v])
+        g = d @ n
+        return s, g, (p, n, u, v)
+
+    def _inside(self, s):
+        hs = self.contact.master.half_size
+        if hs is None:
+            return np.ones(len(s), dtype=bool)
+        return (np.abs(s[:, 0]) <= hs[0]) & (np.abs(s[:, 1]) <= hs[1])
+
+    def evaluate(self, x, lam, *, tangent=True):
+        """Contact forces on the body (n_dof,) and 3x3 tangent blocks dR/dx per slave node."""
+        xs = x.reshape(-1, 3)[self.nodes]
+        s, g, (p, n, u, v) = self._local(xs, lam)
+        A = self.area
+        inside = self._inside(s)
+        if self.tied:
+            fn = -(self.cn * A * g) + self.multiplier           # bilateral
+            active = inside
+        else:
+            trial = self.multiplier - self.cn * A * g
+            # touching (g = 0) counts as closed, so a body resting on a plate
+            # is supported from the first iteration
+            active = inside & (trial >= 0.0)
+            fn = np.where(active, trial, 0.0)
+        f = fn[:, None] * n[None, :]
+        blocks = np.zeros((len(self.nodes), 3, 3)) if tangent else None
+        nn = np.outer(n, n)
+        PT = np.eye(3) - nn
+        if tangent:
+            blocks[active] += (self.cn * A[active])[:, None, None] * nn
+        slipping = np.zeros(len(self.nodes), dtype=bool)
+        if self.tied or self.frictional:
+            U = np.column_stack([u, v])                            # (3, 2)
+            gT = (s - self.anchor) @ U.T                           # tangential slip, world (m)
+            fT = -(self.ct * A)[:, None] * gT
+            stick_k = self.ct * A
+            if self.frictional:
+                lim = self.mu * fn
+                mag = np.linalg.norm(fT, axis=1)
+                slipping = active & (mag > lim) & (mag > 0)
+                gnorm = np.linalg.norm(gT, axis=1)
+                t_hat = np.where(gnorm[:, None] > 0, gT / np.where(gnorm > 0, gnorm, 1.0)[:, None], 0.0)
+                fT = np.where(slipping[:, None], -lim[:, None] * t_hat, fT)
+                fT[~active] = 0.0
+                if tangent:
+                    st = active & ~slipping
+                    blocks[st] += stick_k[st, None, None] * PT
+                    for i in np.flatnonzero(slipping):
+                        th = t_hat[i]
+                        # f_T = -mu fn t_hat; fn = CN A d + multiplier, dd/dx = -n
+                        dth = (PT - np.outer(th, th)) / gnorm[i]
+                        blocks[i] += self.mu * (fn[i] * dth - self.cn * A[i] * np.outer(th, n))
+            else:
+                fT[~active] = 0.0
+                if tangent:
+                    blocks[active] += stick_k[active, None, None] * PT
+            f = f + fT
+        out = np.zeros_like(x).reshape(-1, 3)
+        out[self.nodes] = f
+        self.last = dict(gap=g, normal_force=fn, active=active, slipping=slipping, s=s)
+        return out.ravel(), blocks
+
+    def penetration(self):
+        """Largest penetration (m) at the last evaluation among active nodes."""
+        if self.last is None:
+            return 0.0
+        g = self.last["gap"][self.last["active"]]
+        return float(max(0.0, -g.min())) if g.size else 0.0
+
+    def augment(self):
+        """Augmented-Lagrangian multiplier update from the last evaluation."""
+        self.multiplier = np.where(self.last["active"] | self.tied, self.last["normal_force"], 0.0)
+
+    def commit(self):
+        """Accept the converged state: move anchors of slipping and free nodes."""
+        last = self.last
+        if last is None or self.tied:
+            return
+        s = last["s"]
+        if self.frictional:
+            sl = last["slipping"]
+            if np.any(sl):
+                d = s[sl] - self.anchor[sl]
+                dn = np.linalg.norm(d, axis=1, keepdims=True)
+                # new anchor so that the trial force equals the slip limit
+                lim = self.mu * last["normal_force"][sl]
+                back = lim / (self.ct * self.area[sl])
+                self.anchor[sl] = s[sl] - d / np.where(dn > 0, dn, 1.0) * back[:, None]
+        free = ~last["active"]
+        self.anchor[free] = s[free]
+        self.active = last["active"].copy()
+        self.slipping = last["slipping"].copy()
+
+    def result_fields(self):
+        """Per-node contact state for result files: gap (m), pressure (Pa), slip (m), status."""
+        last = self.last
+        if last is None:
+            return {}
+        n_sl = len(self.nodes)
+        status = np.where(last["active"], np.where(last["slipping"], 2, 1), 0)
+        slip = np.linalg.norm(last["s"] - self.anchor, axis=1) if (self.frictional or self.tied) else np.zeros(n_sl)
+        return {"nodes": self.nodes, "gap": last["gap"], "pressure": last["normal_force"] / self.area,
+                "slip": slip, "status": status}
