@@ -10,6 +10,7 @@ from .errors import (InputError, ItkBiomechError, MaterialError, MeshError,
 from .mechanics import (Displacement, Gravity, NeoHookean, NewtonSettings, NodalForce,
                         Problem, Solution, SurfaceTraction, TransverselyIsotropic, fixed,
                         prescribed, solve)
+from .mechanics.contact import Contact, Frictional, Frictionless, RigidPlate, Tied
 from .mesh.core import Mesh
 
 __version__ = "0.1.0"
@@ -18,5 +19,5 @@ __all__ = [
     "Mesh", "NeoHookean", "TransverselyIsotropic", "Problem", "Displacement", "fixed", "prescribed", "Gravity",
     "NodalForce", "SurfaceTraction", "NewtonSettings", "Solution", "solve",
     "ItkBiomechError", "InputError", "MeshError", "MaterialError", "SolverError",
-    "SingularSystemError",
+    "SingularSystemError", "Contact", "RigidPlate", "Frictionless", "Frictional", "Tied",
 ]

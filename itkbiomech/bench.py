@@ -154,7 +154,7 @@ def _free_pardiso(solver) -> None:
 def _time_solver(make, A, b, repeats: int, progress, label: str, once: bool = False) -> dict:
     """First factor+solve (with symbolic analysis) and median of the following ones."""
     out = {"name": None, "first_s": None, "median_s": None, "times_s": [],
-           "relative_residual": None, "ok": False, "error": None}
+           "relative_residual": None, "ok": False, "error": None, "info": {}}
     solver = None
     try:
         solver = make()
@@ -175,6 +175,8 @@ def _time_solver(make, A, b, repeats: int, progress, label: str, once: bool = Fa
             out["median_s"] = out["first_s"]
         rr = _rel_residual(A, np.asarray(x).ravel(), b)
         out["relative_residual"] = rr
+        info = getattr(solver, "info", None)
+        out["info"] = info() if callable(info) else {}
         out["ok"] = bool(np.isfinite(rr) and rr < RESIDUAL_TOL)
         progress(f"    {label}: {out['median_s']:.3f} s (first {out['first_s']:.3f} s), "
                  f"relative residual {rr:.2e}{'' if out['ok'] else '  FAILED'}")
@@ -385,6 +387,7 @@ def benchmark_case(target_dofs: int, *, baseline: bool = True, repeats: int = 3,
         "solve_times_s": chosen["times_s"],
         "solve_relative_residual": chosen["relative_residual"],
         "linear_solver": chosen["name"],
+        "solver_info": chosen["info"],
         "newton_iterations": iters,
         "newton_converged": bool(sol.converged),
         "newton_failed_steps": sum(not s.converged for s in steps),

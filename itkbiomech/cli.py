@@ -12,7 +12,8 @@ def _progress(msg):
     print(msg, file=sys.stderr, flush=True)
 
 
-SUITES = ("mechanics",)
+SUITES = ("mechanics", "contact")
+BENCH_SUITES = ("mechanics",)
 
 
 def _run_verify(suite: str, as_json: bool, cases=None) -> int:
@@ -20,6 +21,9 @@ def _run_verify(suite: str, as_json: bool, cases=None) -> int:
     if suite == "mechanics":
         from .verification.mechanics import run_mechanics_verification
         results = run_mechanics_verification(cases, progress=None if as_json else _progress)
+    elif suite == "contact":
+        from .verification.contact import run_contact_verification
+        results = run_contact_verification(cases, progress=None if as_json else _progress)
     else:  # pragma: no cover - argparse restricts the choices
         raise SystemExit(f"unknown suite {suite!r}")
     if as_json:
@@ -78,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.set_defaults(func=cmd_verify)
 
     b = sub.add_parser("bench", help="speed benchmarks (JSON with a baseline in the same run)")
-    b.add_argument("suite", choices=SUITES)
+    b.add_argument("suite", choices=BENCH_SUITES)
     b.add_argument("--json", action="store_true", help="print only JSON")
     b.add_argument("--quick", action="store_true", help="small sizes only")
     b.add_argument("--no-baseline", action="store_true", help="skip the slow scipy SuperLU baseline")

@@ -57,3 +57,9 @@ def test_verify_human_table(capsys):
 def test_unknown_case_is_an_error():
     with pytest.raises(ValueError, match="unknown mechanics verification cases"):
         cli.main(["verify", "mechanics", "--case", "nope"])
+
+
+def test_verify_contact_json(capsys):
+    rc = cli.main(["verify", "contact", "--json", "--case", "tied_limits"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out[0]["name"] == "tied_limits" and out[0]["passed"] is True

@@ -5,7 +5,8 @@ from .problem import (Displacement, Gravity, NodalForce, Problem, SurfaceTractio
                       fixed, prescribed)
 from .solver import NewtonSettings, Solution, StepRecord, solve
 from .linear import make_linear_solver
+from .contact import Contact, Frictional, Frictionless, RigidPlate, Tied
 
 __all__ = ["NeoHookean", "TransverselyIsotropic", "Problem", "Displacement", "fixed", "prescribed", "Gravity",
            "NodalForce", "SurfaceTraction", "NewtonSettings", "Solution", "StepRecord",
-           "solve", "make_linear_solver"]
+           "solve", "make_linear_solver", "Contact", "RigidPlate", "Frictionless", "Frictional", "Tied"]

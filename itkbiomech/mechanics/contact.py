@@ -125,12 +125,23 @@ class RigidPlate:
 
 @dataclass(frozen=True)
 class Frictionless:
-    """Frictionless penalty contact, normal penalty ``cn`` in Pa/m."""
+    """Frictionless penalty contact, normal penalty ``cn`` in Pa/m.
+
+    ``onset`` (m, default 0): with a value, the normal traction is the smooth
+    ``cn onset log(1 + exp(d / onset))``, equal to ``cn d`` beyond a few
+    ``onset`` of penetration and vanishing a few ``onset`` away from the plate.
+    Force and stiffness are then continuous, which stops Newton cycling
+    between open and closed at nodes where the exact contact pressure is zero
+    (the edge of a contact zone, a tipping block's heel). 0 gives the sharp
+    penalty law ``cn d``.
+    """
 
     cn: float
+    onset: float = 0.0
 
     def __post_init__(self):
         _positive("Frictionless.cn (Pa/m)", self.cn)
+        _non_negative("Frictionless.onset (m)", self.onset)
 
 
 @dataclass(frozen=True)
@@ -140,8 +151,10 @@ class Frictional:
     cn: float
     ct: float
     mu: float
+    onset: float = 0.0
 
     def __post_init__(self):
+        _non_negative("Frictional.onset (m)", self.onset)
         _positive("Frictional.cn (Pa/m)", self.cn)
         _positive("Frictional.ct (Pa/m)", self.ct)
         if not (math.isfinite(self.mu) and self.mu >= 0):
@@ -159,6 +172,11 @@ class Tied:
         _positive("Tied.cn (Pa/m)", self.cn)
         if not (math.isfinite(self.ct) and self.ct >= 0):
             raise MaterialError(f"Tied.ct (Pa/m) must be finite and >= 0, got {self.ct!r}")
+
+
+def _non_negative(name, v):
+    if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v) and v >= 0):
+        raise MaterialError(f"{name} must be a finite number >= 0, got {v!r}")
 
 
 def _positive(name, v):
@@ -232,6 +250,7 @@ class ContactState:
         self.cn = law.cn
         self.ct = getattr(law, "ct", 0.0)
         self.mu = getattr(law, "mu", None)
+        self.onset = getattr(law, "onset", 0.0)
         self.tied = isinstance(law, Tied)
         self.frictional = isinstance(law, Frictional)
         self.multiplier = np.zeros(len(self.nodes))        # augmented-Lagrangian normal force, N
@@ -241,6 +260,7 @@ class ContactState:
         self.active = np.zeros(len(self.nodes), dtype=bool)
         self.slipping = np.zeros(len(self.nodes), dtype=bool)
         self.last = None
+        self.frozen = None        # (active, slipping) held fixed during Newton iterations
 
     def _local(self, xs, lam):
         p, n, u, v, _ = self.contact.master.pose(lam)
@@ -265,17 +285,31 @@ class ContactState:
             fn = -(self.cn * A * g) + self.multiplier           # bilateral
             active = inside
         else:
-            trial = self.multiplier - self.cn * A * g
-            # touching (g = 0) counts as closed, so a body resting on a plate
-            # is supported from the first iteration
-            active = inside & (trial >= 0.0)
-            fn = np.where(active, trial, 0.0)
+            # The augmented-Lagrangian multiplier (N) shifts the penetration
+            # (Uzawa form), so that a node can still separate after an update.
+            d = -g + self.multiplier / (self.cn * A)
+            d0 = self.onset
+            if d0 > 0:
+                # smooth law: t = cn d0 softplus(d / d0); no open/closed switch at all
+                t = self.cn * d0 * np.logaddexp(0.0, d / d0)
+                kn = self.cn * A * 0.5 * (1.0 + np.tanh(0.5 * d / d0))
+                active = inside & (t > 1e-9 * self.cn * d0)
+            else:
+                t = self.cn * d
+                kn = self.cn * A
+                # touching (g = 0) counts as closed, so a body resting on a plate
+                # is supported from the first iteration
+                active = inside & (t >= 0.0)
+                if self.frozen is not None:
+                    active = self.frozen[0]
+            fn = np.where(active, A * t, 0.0)
         f = fn[:, None] * n[None, :]
         blocks = np.zeros((len(self.nodes), 3, 3)) if tangent else None
         nn = np.outer(n, n)
         PT = np.eye(3) - nn
         if tangent:
-            blocks[active] += (self.cn * A[active])[:, None, None] * nn
+            kn_a = np.broadcast_to(self.cn * A if self.tied else kn, A.shape)[active]
+            blocks[active] += kn_a[:, None, None] * nn
         slipping = np.zeros(len(self.nodes), dtype=bool)
         if self.tied or self.frictional:
             U = np.column_stack([u, v])                            # (3, 2)
@@ -286,6 +320,8 @@ class ContactState:
                 lim = self.mu * fn
                 mag = np.linalg.norm(fT, axis=1)
                 slipping = active & (mag > lim) & (mag > 0)
+                if self.frozen is not None:
+                    slipping = active & self.frozen[1] & (mag > 0)
                 gnorm = np.linalg.norm(gT, axis=1)
                 t_hat = np.where(gnorm[:, None] > 0, gT / np.where(gnorm > 0, gnorm, 1.0)[:, None], 0.0)
                 fT = np.where(slipping[:, None], -lim[:, None] * t_hat, fT)
@@ -297,7 +333,7 @@ class ContactState:
                         th = t_hat[i]
                         # f_T = -mu fn t_hat; fn = CN A d + multiplier, dd/dx = -n
                         dth = (PT - np.outer(th, th)) / gnorm[i]
-                        blocks[i] += self.mu * (fn[i] * dth - self.cn * A[i] * np.outer(th, n))
+                        blocks[i] += self.mu * (fn[i] * dth - np.broadcast_to(kn, A.shape)[i] * np.outer(th, n))
             else:
                 fT[~active] = 0.0
                 if tangent:
@@ -307,6 +343,29 @@ class ContactState:
         out[self.nodes] = f
         self.last = dict(gap=g, normal_force=fn, active=active, slipping=slipping, s=s)
         return out.ravel(), blocks
+
+    def freeze(self):
+        """Hold the open/closed and stick/slip sets of the last evaluation fixed.
+
+        Newton on a penalty contact can cycle between two active sets; with
+        the sets frozen it converges, and :meth:`status_consistent` then
+        checks that the frozen sets are the true ones at the solution.
+        """
+        if self.last is not None:
+            self.frozen = (self.last["active"].copy(), self.last["slipping"].copy())
+
+    def unfreeze(self):
+        self.frozen = None
+
+    def status_consistent(self, x, lam):
+        """Unfreeze and report whether the true sets at ``x`` equal the frozen ones."""
+        if self.frozen is None:
+            return True
+        held = self.frozen
+        self.frozen = None
+        self.evaluate(x, lam, tangent=False)
+        return (np.array_equal(held[0], self.last["active"])
+                and np.array_equal(held[1], self.last["slipping"]))
 
     def penetration(self):
         """Largest penetration (m) at the last evaluation among active nodes."""

@@ -224,11 +224,13 @@ class Problem:
         for c in self.constraints:
             nodes = self.node_indices(c.nodes)
             comps = _parse_components(c.components)
-            v = np.broadcast_to(np.asarray(c.values, dtype=float), (len(nodes), len(comps))) \
-                if np.ndim(c.values) < 2 else np.asarray(c.values, dtype=float)
-            if v.shape != (len(nodes), len(comps)):
+            v = np.asarray(c.values, dtype=float)
+            try:     # a scalar, one row for all nodes, or one row per node
+                v = np.broadcast_to(v, (len(nodes), len(comps)))
+            except ValueError:
                 raise InputError(
-                    f"prescribed displacement values must have shape ({len(nodes)}, {len(comps)}), got {v.shape}")
+                    f"prescribed displacement values must broadcast to ({len(nodes)}, {len(comps)}) "
+                    f"(nodes x components), got shape {v.shape}") from None
             if not np.all(np.isfinite(v)):
                 raise InputError("prescribed displacement values contain NaN or infinity")
             for j, comp in enumerate(comps):

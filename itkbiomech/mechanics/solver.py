@@ -46,6 +46,7 @@ class NewtonSettings:
     min_increment: float = 1e-6
     divergence_factor: float = 1e6
     max_augmentations: int = 20
+    freeze_contact_after: int = 6
 
 
 @dataclass
@@ -62,6 +63,7 @@ class StepRecord:
     assembly_s: float = 0.0
     solve_s: float = 0.0
     augmentations: int = 0
+    contact_refreezes: int = 0
     reason: str = ""
 
     def as_dict(self) -> dict:
@@ -376,6 +378,17 @@ class _System:
             f += st.evaluate(x, lam, tangent=False)[0]
         return f
 
+    def freeze(self):
+        for st in self.contacts:
+            st.freeze()
+
+    def frozen(self):
+        return any(st.frozen is not None for st in self.contacts)
+
+    def status_consistent(self, x, lam):
+        ok = [st.status_consistent(x, lam) for st in self.contacts]
+        return all(ok)
+
     def needs_augmentation(self):
         return any(st.contact.augmented_tolerance is not None
                    and st.penetration() > st.contact.augmented_tolerance for st in self.contacts)
@@ -397,6 +410,8 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
     """One load increment; returns (x, r, W, reducer) or None on failure."""
     x = x0.copy()
     fl = lam * fext
+    for cs in asm.contacts:
+        cs.unfreeze()
     # Predictor: move the prescribed DOFs and correct the free ones with the
     # tangent at the converged state (consistent with the Dirichlet increment).
     t0 = time.perf_counter()
@@ -427,8 +442,25 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
             rec.relative_residuals.append(rel)
             log.info("  step %d load %.4g it %d |R| %.3e rel %.3e", rec.step, lam, it, rn, rel)
             if rel <= st.rtol:
+                if asm.frozen() and not asm.status_consistent(x, lam):
+                    # The frozen contact sets differ from the true ones here. Nodes
+                    # sitting on the open/closed or stick/slip boundary flip at no
+                    # cost in force, so judge by the true residual.
+                    r, K, W, bad = asm.evaluate(x, lam)
+                    R = r - fl
+                    scale = max(np.linalg.norm(fl[free]), np.linalg.norm((r - fl)[~free]),
+                                asm.contact_norm, 1e-300)
+                    if np.linalg.norm(R[free]) > st.rtol * scale:
+                        rec.contact_refreezes += 1
+                        continue
                 rec.iterations = it
                 return x, r, W, reducer
+            if asm.contacts and it >= st.freeze_contact_after and not asm.frozen() \
+                    and rec.contact_refreezes < 5:
+                asm.freeze()
+                r, K, W, bad = asm.evaluate(x, lam)
+                R = r - fl
+                continue
             if rn > st.divergence_factor * max(scale0, 1e-300):
                 rec.reason = f"diverging residual ({rel:.2e} relative)"
                 return None

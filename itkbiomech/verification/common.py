@@ -43,11 +43,11 @@ class CaseResult:
 
 def format_table(results) -> str:
     """Human-readable table of :class:`CaseResult` rows."""
-    head = f"{'case':<22} {'reference':>12} {'computed':>12} {'unit':<6} {'rel.err':>9} {'tol':>7} {'dofs':>7}  result"
+    head = f"{'case':<34} {'reference':>12} {'computed':>12} {'unit':<6} {'rel.err':>9} {'tol':>7} {'dofs':>7}  result"
     lines = [head, "-" * len(head)]
     for r in results:
         lines.append(
-            f"{r.name:<22} {r.reference:>12.6g} {r.computed:>12.6g} {r.unit:<6} {r.rel_error:>9.2e} "
+            f"{r.name:<34} {r.reference:>12.6g} {r.computed:>12.6g} {r.unit:<6} {r.rel_error:>9.2e} "
             f"{r.tolerance:>7.0e} {r.dofs:>7d}  {'PASS' if r.passed else 'FAIL'}")
     n_ok = sum(r.passed for r in results)
     lines.append(f"{n_ok} passed, {len(results) - n_ok} failed")

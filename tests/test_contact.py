@@ -1,0 +1,116 @@
+"""Contact: tangent consistency, the verification cases, and bad input."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from itkbiomech import Gravity, InputError, MaterialError, NeoHookean, Problem, SolverError, fixed, solve
+from itkbiomech.mechanics.contact import (Contact, ContactState, Frictional, Frictionless,
+                                          RigidPlate, Tied)
+from itkbiomech.mesh.generators import box_mesh
+from itkbiomech.verification import contact as vc
+
+
+@pytest.mark.parametrize("law", [Frictionless(10.0), Frictionless(10.0, onset=0.01),
+                                 Frictional(10.0, 7.0, 0.3), Frictional(10.0, 7.0, 5.0),
+                                 Tied(10.0, 7.0)])
+def test_contact_tangent_matches_finite_differences(law):
+    """The 3x3 blocks are -d(contact force)/dx, stick, slip and tied alike, on a
+    moving (translated and rotated) plate."""
+    mesh = box_mesh((2, 2, 1), (1.0, 1.0, 0.5))
+    plate = RigidPlate((0, 0, 0.01), (0, 0, 1), translation=(0.05, 0.02, 0.03),
+                       pivot=(0, 0, 0), axis=(0, 1, 0), rotation=0.1)
+    st = ContactState(Contact(plate, law, slave="zmin"), mesh, mesh.nodes.ravel())
+    x = mesh.nodes.ravel() + 0.03 * np.random.default_rng(0).standard_normal(mesh.nodes.size)
+    f, blocks = st.evaluate(x, 0.7)
+    assert st.last["active"].any()
+    h = 1e-7
+    for k, node in enumerate(st.nodes):
+        for j in range(3):
+            xp, xm = x.copy(), x.copy()
+            xp[3 * node + j] += h
+            xm[3 * node + j] -= h
+            col = -(st.evaluate(xp, 0.7)[0] - st.evaluate(xm, 0.7)[0]).reshape(-1, 3) / (2 * h)
+            assert np.allclose(col[node], blocks[k][:, j], atol=1e-7)
+            assert np.abs(np.delete(col, node, axis=0)).max() < 1e-7
+
+
+def test_frictionless_plates_uniaxial_compression():
+    """A block squeezed between frictionless plates is in homogeneous uniaxial
+    compression: the plate force equals 2 C1 (l - l^-2) A with l = 0.7
+    (both plates augmented to a negligible penetration)."""
+    L, lam = 0.02, 0.7
+    mesh = box_mesh((3, 3, 3), (L, L, L))
+    law = Frictionless(1e8)
+    bottom = Contact(RigidPlate((0, 0, 0), (0, 0, 1)), law, slave="zmin", name="bottom",
+                     augmented_tolerance=1e-8)
+    top = Contact(RigidPlate((0, 0, L), (0, 0, -1), translation=(0, 0, -(1 - lam) * L)), law,
+                  slave="zmax", name="top", augmented_tolerance=1e-8)
+    prob = Problem(mesh, NeoHookean(c1=1e3, kappa_ratio=1e4), [fixed("xmin", "x"), fixed("ymin", "y")],
+                   contacts=[bottom, top])
+    sol = solve(prob, n_steps=4)
+    F = sol.contact_forces[mesh.node_set("zmax"), 2].sum()
+    assert F == pytest.approx(2e3 * (lam - lam ** -2) * L * L, rel=2e-3)
+    res = sol.contact["top"]
+    assert np.all(res["status"] == 1) and res["pressure"].min() > 0
+
+
+def test_hertz_sphere_coarse():
+    r = vc.hertz_sphere(0.02, n=24)
+    assert r.rel_error < 0.05, r
+
+
+def test_incline_slip_brackets_friction_angle():
+    assert vc.block_sticks(42.5)
+    assert not vc.block_sticks(44.5)
+
+
+def test_tied_limits():
+    r = vc.tied_limits()
+    assert r.passed and r.computed < 0.01
+
+
+@pytest.mark.parametrize("law", [Frictionless(cn=1e7, onset=1e-5),
+                                 Frictional(cn=1e7, ct=1e6, mu=0.95, onset=1e-5)])
+def test_plate_compression_50(law):
+    frac, sol = vc.plate_compression(law, n=8)
+    assert sol.converged and frac < 0.01
+    top = sol.contact["top"]
+    # squeezed to half its height: the top contact patch is wide
+    assert (top["status"] > 0).sum() > 10
+
+
+def test_bad_contact_input():
+    with pytest.raises(MaterialError, match="mu"):
+        Frictional(cn=1e6, ct=1e5, mu=-0.1)
+    with pytest.raises(MaterialError, match="cn"):
+        Frictionless(cn=0.0)
+    with pytest.raises(InputError, match="normal"):
+        RigidPlate((0, 0, 0), (0, 0, 0))
+    mesh = box_mesh((2, 2, 2), (0.02, 0.02, 0.02))
+    # the plate cuts 5 mm into the body at the start
+    deep = Contact(RigidPlate((0, 0, 0.005), (0, 0, 1)), Frictionless(1e7), slave="zmin")
+    with pytest.raises(InputError, match="penetrates the rigid plate"):
+        solve(Problem(mesh, NeoHookean(c1=1e3), [fixed("zmax")], [Gravity((0, 0, -9.81))], contacts=[deep]))
+
+
+def test_plate_that_never_touches_warns():
+    mesh = box_mesh((2, 2, 2), (0.02, 0.02, 0.02))
+    far = Contact(RigidPlate((0, 0, -0.05), (0, 0, 1)), Frictionless(1e7), slave="zmin", name="far")
+    prob = Problem(mesh, NeoHookean(c1=1e3), [fixed("zmax")], [Gravity((0, 0, -9.81))], contacts=[far])
+    with pytest.warns(UserWarning, match="never touched"):
+        sol = solve(prob, n_steps=2)
+    assert sol.converged
+
+
+def test_lost_support_is_a_solver_error_with_state_kept():
+    """Gravity pulls the block away from the only plate: nothing holds it."""
+    mesh = box_mesh((2, 2, 2), (0.02, 0.02, 0.02))
+    c = Contact(RigidPlate((0, 0, 0), (0, 0, 1)), Frictionless(1e7), slave="zmin")
+    prob = Problem(mesh, NeoHookean(c1=1e3), [], [Gravity((0, 0, 9.81))], contacts=[c])
+    with pytest.raises(SolverError) as info:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            solve(prob, n_steps=2)
+    assert info.value.last_converged is not None
