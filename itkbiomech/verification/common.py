@@ -38,7 +38,12 @@ class CaseResult:
                    unit, float(tolerance), description, float(seconds))
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        d["passed"] = bool(d["passed"])
+        for k in ("reference", "computed", "rel_error", "tolerance", "seconds"):
+            d[k] = float(d[k])
+        d["dofs"] = int(d["dofs"])
+        return d
 
 
 def format_table(results) -> str:

@@ -121,7 +121,7 @@ def tied_limits() -> CaseResult:
     sep = np.abs(u_fixed - u_slide).max() / np.abs(u_fixed).max()
     res = CaseResult.compare("tied_limits", 0.0, max(e1, e2), tolerance=0.01, dofs=3 * 64,
                              description=tied_limits.__doc__.split("\n")[0])
-    res.passed = res.passed and sep > 0.05
+    res.passed = bool(res.passed and sep > 0.05)
     return res
 
 
