@@ -525,3 +525,7 @@ def format_table(result: dict) -> str:
                   f"(medians), first call on that mesh {a['first_call_s']:.2f} s; process's first "
                   f"assembly {a['process_first_call_s']:.2f} s ({a['process_first_call_how']})"]
     return "\n".join(lines)
+
+
+#: Name used by the CLI (``itkbiomech bench mechanics``).
+format_mechanics_benchmark = format_table

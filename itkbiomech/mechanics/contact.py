@@ -13,8 +13,9 @@ Contact laws (``CN``, ``CT`` in Pa/m; penetration ``d = -gN >= 0``):
   ``tT = -CT gT`` from the stick anchor; slip when ``|tT| > mu tN``, return
   mapping onto the cone, history per slave node (updated at converged steps),
   unsymmetric tangent while slipping;
-* :class:`Tied`: bilateral normal ``tN = -CN gN`` and tangential spring
-  ``tT = -CT gT`` from the initial contact point (recoverable sliding):
+* :class:`Tied`: bilateral normal ``tN = -CN (gN - gN0)`` and tangential
+  spring ``tT = -CT gT`` from the starting point on the plate (recoverable
+  sliding; the starting configuration carries no contact force):
   ``CT -> infinity`` reproduces a fixed boundary, ``CT -> 0`` frictionless sliding.
 """
 
@@ -255,8 +256,11 @@ class ContactState:
         self.frictional = isinstance(law, Frictional)
         self.multiplier = np.zeros(len(self.nodes))        # augmented-Lagrangian normal force, N
         # stick anchors in plate coordinates (s, t), from the last converged state
-        s, _, _ = self._local(x0.reshape(-1, 3)[self.nodes], 0.0)
+        s, g0, _ = self._local(x0.reshape(-1, 3)[self.nodes], 0.0)
         self.anchor = s.copy()
+        # tied nodes are attached where they start: normal springs act on the
+        # gap change, so the starting configuration is free of contact force
+        self.gap0 = g0.copy() if self.tied else np.zeros(len(self.nodes))
         self.active = np.zeros(len(self.nodes), dtype=bool)
         self.slipping = np.zeros(len(self.nodes), dtype=bool)
         self.last = None
@@ -282,7 +286,7 @@ class ContactState:
         A = self.area
         inside = self._inside(s)
         if self.tied:
-            fn = -(self.cn * A * g) + self.multiplier           # bilateral
+            fn = -(self.cn * A * (g - self.gap0)) + self.multiplier    # bilateral
             active = inside
         else:
             # The augmented-Lagrangian multiplier (N) shifts the penetration

@@ -188,7 +188,8 @@ class _Reducer:
 
 def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | None = None,
           linear_solver: str | LinearSolver = "auto", initial_positions: np.ndarray | None = None,
-          progress: bool = False, check_supports: bool = True) -> Solution:
+          progress: bool = False, check_supports: bool = True,
+          check_initial_contact: bool = True) -> Solution:
     """Solve a quasi-static problem by Newton's method with load stepping.
 
     Loads and prescribed displacements ramp linearly with the load factor
@@ -210,6 +211,10 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
         Show a tqdm progress bar of the load factor.
     check_supports : bool
         Check that the supports stop all rigid-body motion.
+    check_initial_contact : bool
+        Refuse a start in which the body penetrates a plate (more than 1e-3
+        of the mesh size); the unloaded-state iteration turns it off, as its
+        first iterate is the loaded shape, pressed into its plate.
 
     Returns
     -------
@@ -254,7 +259,8 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     u_c0 = x[cdofs] - X[cdofs]
     system = _System(asm, [ContactState(c, mesh, x) for c in problem.contacts],
                      regularize=not supported)
-    system.check_initial_penetration(x)
+    if check_initial_contact:
+        system.check_initial_penetration(x)
     reducer = None
     records = []
     lam = 0.0

@@ -1,0 +1,205 @@
+"""The stress-free (unloaded) reference state of an imaged, loaded shape.
+
+An image shows tissue under load (gravity, plates, the chest wall). The
+forward model needs the shape the tissue would have without those loads.
+Given the loaded mesh and the loads, find reference coordinates ``X`` whose
+forward solve reproduces the loaded coordinates ``x_img``:
+
+    X_{k+1} = X_k - w_k (x(X_k) - x_img)
+
+(the backward-displacement fixed point), with Aitken's dynamic relaxation of
+``w_k``. Any forward boundary condition is allowed, contact included (the
+thesis could only fix the contact nodes; THESIS_NOTES "Open problems" 2).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import InputError, SolverError
+from .problem import Problem
+from .solver import NewtonSettings, Solution, solve
+
+log = logging.getLogger("itkbiomech.mechanics.inverse")
+
+
+@dataclass(frozen=True)
+class UnloadedState:
+    """Result of :func:`unloaded_reference`.
+
+    Attributes
+    ----------
+    problem : Problem
+        The loading problem on the unloaded mesh (forward-solving it gives
+        the imaged shape back).
+    forward : Solution
+        The forward solve of ``problem`` at the returned reference.
+    history : list of dict
+        Per iteration: ``iteration``, ``max_error`` and ``rms_error`` (m, the
+        distance between the forward result and the imaged shape),
+        ``relaxation``, ``seconds``, ``newton_iterations``.
+    converged : bool
+    """
+
+    problem: Problem
+    forward: Solution
+    history: list = field(default_factory=list)
+    converged: bool = True
+
+    @property
+    def mesh(self):
+        """The unloaded (stress-free) mesh."""
+        return self.problem.mesh
+
+    @property
+    def max_error(self) -> float:
+        return self.history[-1]["max_error"] if self.history else float("nan")
+
+
+def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iterations: int = 40,
+                       relaxation: float = 1.0, n_steps: int = 4,
+                       settings: NewtonSettings | None = None, progress: bool = False) -> UnloadedState:
+    """Compute the unloaded reference state of an imaged, loaded shape.
+
+    Parameters
+    ----------
+    loaded : Problem
+        The problem as imaged: its mesh is the loaded shape (m) and its
+        constraints, loads and contacts are those acting during imaging.
+    tolerance : float
+        Largest allowed distance (m) between the forward result and the
+        imaged shape at any node (default 0.01 mm).
+    max_iterations : int
+        Fixed-point iterations (each one a forward solve).
+    relaxation : float
+        Initial relaxation factor; Aitken's rule adapts it.
+    n_steps : int
+        Load steps of each forward solve.
+
+    Returns
+    -------
+    UnloadedState
+
+    Raises
+    ------
+    SolverError
+        When the iteration does not reach ``tolerance``; ``last_converged``
+        holds the best :class:`UnloadedState` found.
+    """
+    if not (tolerance > 0 and max_iterations >= 1 and 0 < relaxation <= 2):
+        raise InputError("unloaded_reference needs tolerance > 0, max_iterations >= 1 and 0 < relaxation <= 2")
+    x_img = loaded.mesh.nodes.copy()
+    X = x_img.copy()
+    w = float(relaxation)
+    r_prev = None
+    history = []
+    best = None
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=max_iterations, desc="unloaded state")
+    try:
+        for k in range(max_iterations):
+            t0 = time.perf_counter()
+            prob = loaded.with_mesh(loaded.mesh.with_nodes(X))
+            try:
+                sol = solve(prob, n_steps=n_steps, settings=settings, check_initial_contact=False)
+            except SolverError as exc:
+                if best is None:
+                    raise SolverError(f"unloaded_reference: the forward solve failed at iteration {k}: {exc}",
+                                      last_converged=None, failed_step=k) from exc
+                # the last update overshot: halve it from the best state
+                w *= 0.5
+                X = best.problem.mesh.nodes - w * best_r
+                history.append({"iteration": k, "max_error": float("nan"), "rms_error": float("nan"),
+                                "relaxation": w, "seconds": time.perf_counter() - t0,
+                                "newton_iterations": 0, "note": "forward solve failed; step halved"})
+                r_prev = None
+                continue
+            r = sol.positions - x_img
+            err = np.linalg.norm(r, axis=1)
+            rec = {"iteration": k, "max_error": float(err.max()), "rms_error": float(np.sqrt(np.mean(err ** 2))),
+                   "relaxation": w, "seconds": time.perf_counter() - t0,
+                   "newton_iterations": int(sum(sol.newton_iterations))}
+            history.append(rec)
+            log.info("unloaded state it %d: max error %.3e m, rms %.3e m, w %.3f", k, rec["max_error"],
+                     rec["rms_error"], w)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(max_mm=f"{rec['max_error'] * 1e3:.4f}")
+            if best is None or rec["max_error"] < best.max_error:
+                best = UnloadedState(prob, sol, list(history), False)
+                best_r = r
+            if rec["max_error"] <= tolerance:
+                return UnloadedState(prob, sol, history, True)
+            # Aitken's dynamic relaxation on the fixed point X = X - r(X)
+            if r_prev is not None:
+                dr = (r - r_prev).ravel()
+                denom = float(dr @ dr)
+                if denom > 0:
+                    w = -w * float(r_prev.ravel() @ dr) / denom
+                    w = float(np.clip(w, 0.05, 2.0))
+            r_prev = r
+            X = _settle_on_supports(loaded, X - w * r)
+    finally:
+        if bar is not None:
+            bar.close()
+    raise SolverError(
+        f"unloaded_reference did not reach {tolerance * 1e3:.3g} mm in {max_iterations} iterations "
+        f"(best max error {best.max_error * 1e3:.3g} mm); the best state is kept in error.last_converged",
+        last_converged=best, failed_step=max_iterations)
+
+
+def _settle_on_supports(problem: Problem, X: np.ndarray) -> np.ndarray:
+    """Place the reference so that it just touches its supporting plates.
+
+    A body held against a plate by its load (resting on it, pressed by
+    gravity) reaches the same loaded shape from a reference that floats
+    above the plate (it falls onto it) or starts pressed into it (the
+    penalty pushes it out): the inverse problem leaves that translation
+    undetermined. The natural unloaded state touches its support, so the
+    reference is moved along the plate normal until its nearest slave node
+    touches, wherever no Dirichlet constraint fixes that direction.
+    """
+    from .contact import ContactState, Tied
+
+    cdofs, _ = problem.dirichlet()
+    comp = np.zeros((len(X), 3), dtype=bool)
+    comp.reshape(-1)[cdofs] = True
+    constrained_axes = comp.any(axis=0)
+    for c in problem.contacts:
+        if isinstance(c.law, Tied):
+            continue
+        _, n, _, _, _ = c.master.pose(0.0)
+        if np.any(np.abs(n[constrained_axes]) > 1e-12):
+            continue                  # a support already fixes the normal translation
+        st = ContactState(c, problem.mesh.with_nodes(X), X.ravel())
+        xs = X[st.nodes]
+        _, g, _ = st._local(xs, 0.0)
+        inside = st._inside(st._local(xs, 0.0)[0])
+        if inside.any():
+            X = X - g[inside].min() * n[None, :]
+    return X
+
+
+def reload(unloaded: UnloadedState, constraints=None, loads=None, contacts=None, *, n_steps: int = 10,
+           settings: NewtonSettings | None = None, progress: bool = False) -> Solution:
+    """Forward-solve new loads from an unloaded state (prone -> unloaded -> supine,
+    loaded -> unloaded -> compressed).
+
+    Parameters default to the unloaded problem's own; pass the new set-up's
+    constraints, loads (e.g. gravity in another direction) and contacts
+    (e.g. compression plates).
+    """
+    p = unloaded.problem
+    import dataclasses
+    new = dataclasses.replace(
+        p,
+        constraints=p.constraints if constraints is None else tuple(constraints),
+        loads=p.loads if loads is None else tuple(loads),
+        contacts=p.contacts if contacts is None else tuple(contacts))
+    return solve(new, n_steps=n_steps, settings=settings, progress=progress)
