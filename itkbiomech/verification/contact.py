@@ -15,6 +15,7 @@ import numpy as np
 from ..errors import SolverError
 from ..mechanics import Gravity, NeoHookean, NewtonSettings, Problem, fixed, prescribed, solve
 from ..mechanics.contact import Contact, Frictional, Frictionless, RigidPlate, Tied
+from ..mechanics.inverse import unloaded_reference
 from ..mesh.generators import box_mesh, hemisphere_mesh
 from .common import CaseResult
 from .mechanics import _timed
@@ -164,12 +165,63 @@ def plate_compression_50_frictional() -> CaseResult:
                               description="50 % plate compression, mu = 0.95 (penetration / travel)")
 
 
+def inverse_recovery_mm(problem) -> float:
+    """Forward-load ``problem`` (its mesh is the true reference), then compute the
+    unloaded state from the loaded shape; return the largest nodal distance
+    (mm) between the recovered and the true reference."""
+    fwd = solve(problem, n_steps=4)
+    loaded = problem.with_mesh(problem.mesh.with_nodes(fwd.positions))
+    state = unloaded_reference(loaded, tolerance=1e-6)
+    return float(np.linalg.norm(state.mesh.nodes - problem.mesh.nodes, axis=1).max() * 1e3)
+
+
+def _gravity_sag_problem(c1=300.0, n=8):
+    mesh = hemisphere_mesh(0.05, n, dome="down")
+    return Problem(mesh, NeoHookean(c1=c1), [fixed("base")], [Gravity((0.0, 0.0, -9.81))])
+
+
+def _resting_on_plate_problem(c1=300.0, n=8):
+    mesh = hemisphere_mesh(0.05, n, dome="up", quadrant=True)
+    c = Contact(RigidPlate((0, 0, 0), (0, 0, 1)), Frictionless(cn=1e7, onset=1e-6), slave="base")
+    return Problem(mesh, NeoHookean(c1=c1), [fixed("x0", "x"), fixed("y0", "y")],
+                   [Gravity((0.0, 0.0, -9.81))], contacts=[c])
+
+
+def _tied_chest_wall_problem(c1=300.0, n=8, ct=2e4):
+    mesh = hemisphere_mesh(0.05, n, dome="down")
+    c = Contact(RigidPlate((0, 0, 0), (0, 0, -1)), Tied(cn=1e6, ct=ct), slave="base")
+    return Problem(mesh, NeoHookean(c1=c1), [], [Gravity((0.0, 0.0, -9.81))], contacts=[c])
+
+
+@_timed
+def inverse_roundtrip() -> CaseResult:
+    """Unloaded state from a gravity-loaded shape recovers the known reference within 0.1 mm.
+
+    Two set-ups: a hemisphere hanging from a fixed base, and one resting on a
+    frictionless plate by contact alone (no node fixed on the contact face).
+    The reported value is the larger recovery error, in mm.
+    """
+    err = max(inverse_recovery_mm(_gravity_sag_problem()), inverse_recovery_mm(_resting_on_plate_problem()))
+    return CaseResult.compare("inverse_roundtrip", 0.0, err, tolerance=0.1, dofs=3 * 405, unit="mm",
+                              description=inverse_roundtrip.__doc__.split("\n")[0])
+
+
+@_timed
+def tied_inverse() -> CaseResult:
+    """Unloaded state with a tied chest wall (CT = 20 kPa/m, sliding) recovers the reference within 0.1 mm."""
+    err = inverse_recovery_mm(_tied_chest_wall_problem())
+    return CaseResult.compare("tied_inverse", 0.0, err, tolerance=0.1, dofs=3 * 405, unit="mm",
+                              description=tied_inverse.__doc__.split("\n")[0])
+
+
 CASES = {
     "hertz_sphere": lambda: hertz_sphere(),
     "incline_slip": lambda: incline_slip(),
     "tied_limits": lambda: tied_limits(),
     "plate_compression_50_frictionless": lambda: plate_compression_50_frictionless(),
     "plate_compression_50_frictional": lambda: plate_compression_50_frictional(),
+    "inverse_roundtrip": lambda: inverse_roundtrip(),
+    "tied_inverse": lambda: tied_inverse(),
 }
 
 
