@@ -180,3 +180,24 @@ def test_transversely_isotropic_along_and_across_fibres():
     top_z = sol.positions[mesh.node_set("zmax"), 2].mean()
     assert top_z == pytest.approx(m_opt, rel=1e-3)
     assert P_along > 2 * P_across
+
+
+def test_staged_loading_with_ramps():
+    """Load curves: gravity over (0, 0.5), then a stretch over (0.5, 1). Hyperelasticity
+    without contact is path independent, so the end state equals the one-stage solve."""
+    from itkbiomech.mechanics.problem import ramp_factor
+    assert [ramp_factor((0.2, 0.6), t) for t in (0.0, 0.2, 0.4, 0.6, 1.0)] == pytest.approx([0, 0, 0.5, 1, 1])
+    mesh = box_mesh((2, 2, 4), (0.02, 0.02, 0.04))
+    mat = NeoHookean(c1=500.0)
+    from itkbiomech import Displacement
+    staged = Problem(mesh, mat, [fixed("zmin"), Displacement("zmax", "z", 0.01, ramp=(0.5, 1.0))],
+                     [Gravity((0.0, -9.81, 0.0), ramp=(0.0, 0.5))])
+    simple = Problem(mesh, mat, [fixed("zmin"), prescribed("zmax", 0.01, "z")], [Gravity((0.0, -9.81, 0.0))])
+    a = solve(staged, n_steps=6)
+    b = solve(simple, n_steps=3)
+    assert np.abs(a.positions - b.positions).max() < 1e-9
+    # the staged history really is staged: at load factor 0.4 the top has not moved yet
+    dofs, hist = staged.dirichlet_history()
+    top_z = 3 * mesh.node_set("zmax") + 2
+    assert np.all(hist.at(0.4)[np.isin(dofs, top_z)] == 0.0)
+    assert np.allclose(hist.at(0.75)[np.isin(dofs, top_z)], 0.005)

@@ -69,6 +69,9 @@ class RigidPlate:
         (m) for a finite plate; None for an infinite plane.
     in_plane_axis : (3,) array, optional
         First in-plane axis of the plate (default: any perpendicular).
+    ramp : (float, float)
+        Load-factor interval over which the motion happens (staged loading;
+        see :func:`~itkbiomech.mechanics.problem.ramp_factor`).
     """
 
     point: tuple
@@ -79,6 +82,7 @@ class RigidPlate:
     rotation: float = 0.0
     half_size: tuple | None = None
     in_plane_axis: tuple | None = None
+    ramp: tuple = (0.0, 1.0)
 
     def __post_init__(self):
         p = np.asarray(self.point, dtype=float)
@@ -111,6 +115,8 @@ class RigidPlate:
 
     def pose(self, lam: float):
         """Plate frame at load factor ``lam``: (point, normal, u, v, R) with R the rotation."""
+        from .problem import ramp_factor
+        lam = ramp_factor(self.ramp, lam)
         p = np.asarray(self.point)
         R = np.eye(3)
         if self.rotation != 0.0:

@@ -53,6 +53,48 @@ class Displacement:
     nodes: object
     components: object = "xyz"
     values: object = 0.0
+    ramp: tuple = (0.0, 1.0)
+
+
+def ramp_factor(ramp, lam: float) -> float:
+    """Load-curve value at global load factor ``lam`` for ``ramp = (start, end)``.
+
+    0 before ``start``, 1 after ``end``, linear in between: staged loading
+    (gravity over (0, 0.3), then the plates over (0.3, 1)) is a set of ramps
+    on one load-factor axis, like FEBio's load curves.
+    """
+    a, b = float(ramp[0]), float(ramp[1])
+    if b <= a:
+        return 1.0 if lam >= b else 0.0
+    return min(1.0, max(0.0, (lam - a) / (b - a)))
+
+
+def _check_ramp(ramp, what):
+    try:
+        a, b = (float(v) for v in ramp)
+    except (TypeError, ValueError):
+        raise InputError(f"{what}.ramp must be (start, end) load factors, got {ramp!r}") from None
+    if not (0.0 <= a <= b <= 1.0):
+        raise InputError(f"{what}.ramp must satisfy 0 <= start <= end <= 1, got {ramp!r}")
+
+
+class LoadHistory:
+    """Vectors scaled by their ramps: ``at(lam) = sum_i ramp_i(lam) v_i``."""
+
+    def __init__(self, n: int):
+        self.parts = []
+        self.n = n
+
+    def add(self, vector, ramp=(0.0, 1.0)):
+        self.parts.append((np.asarray(vector, dtype=float), tuple(ramp)))
+
+    def at(self, lam: float) -> np.ndarray:
+        out = np.zeros(self.n)
+        for v, r in self.parts:
+            f = ramp_factor(r, lam)
+            if f:
+                out = out + f * v
+        return out
 
 
 def fixed(nodes, components="xyz") -> Displacement:
@@ -77,6 +119,7 @@ class Gravity:
     """
 
     acceleration: tuple
+    ramp: tuple = (0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -85,6 +128,7 @@ class NodalForce:
 
     nodes: object
     force: object
+    ramp: tuple = (0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -96,6 +140,7 @@ class SurfaceTraction:
 
     faces: object
     traction: tuple
+    ramp: tuple = (0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -220,8 +265,15 @@ class Problem:
 
         Later constraints on the same DOF override earlier ones.
         """
+        dofs, hist = self.dirichlet_history()
+        return dofs, hist.at(1.0)
+
+    def dirichlet_history(self):
+        """Constrained DOF indices and a :class:`LoadHistory` of their values (m)."""
         vals = {}
+        ramps = {}
         for c in self.constraints:
+            _check_ramp(c.ramp, "Displacement")
             nodes = self.node_indices(c.nodes)
             comps = _parse_components(c.components)
             v = np.asarray(c.values, dtype=float)
@@ -236,13 +288,24 @@ class Problem:
             for j, comp in enumerate(comps):
                 for n, val in zip(3 * nodes + comp, v[:, j]):
                     vals[int(n)] = float(val)
+                    ramps[int(n)] = tuple(c.ramp)
         dofs = np.array(sorted(vals), dtype=np.int64)
-        return dofs, np.array([vals[d] for d in dofs], dtype=float)
+        hist = LoadHistory(len(dofs))
+        for r in sorted(set(ramps.values())):
+            v = np.array([vals[d] if ramps[d] == r else 0.0 for d in dofs])
+            hist.add(v, r)
+        return dofs, hist
 
     def external_force(self, assembler, density) -> np.ndarray:
         """Dead external force vector (N) at load factor 1."""
-        f = np.zeros(3 * self.mesh.n_nodes)
+        return self.external_force_history(assembler, density).at(1.0)
+
+    def external_force_history(self, assembler, density) -> "LoadHistory":
+        """Dead external forces (N) with their ramps over the load factor."""
+        hist = LoadHistory(3 * self.mesh.n_nodes)
         for ld in self.loads:
+            _check_ramp(ld.ramp, type(ld).__name__)
+            f = np.zeros(3 * self.mesh.n_nodes)
             if isinstance(ld, Gravity):
                 g = np.asarray(ld.acceleration, dtype=float)
                 if g.shape != (3,) or not np.all(np.isfinite(g)):
@@ -261,7 +324,8 @@ class Problem:
                     raise InputError(f"SurfaceTraction.traction must be 3 finite numbers in Pa, got {ld.traction!r}")
                 f += surface_traction_vector(self.mesh.nodes, faces, t,
                                              mid_nodes=_edge_mid_nodes(self.mesh))
-        return f
+            hist.add(f, ld.ramp)
+        return hist
 
 
 def _edge_mid_nodes(mesh: Mesh):

@@ -37,6 +37,14 @@ class NewtonSettings:
         (residual projected on the search direction).
     min_increment : float
         Smallest load-factor increment tried.
+    freeze_contact_after : int
+        Iterations after which the contact open/closed and stick/slip sets
+        are held fixed (checked against the true sets at convergence).
+    support_regularization : float
+        When only contact holds the body, this fraction of the mean tangent
+        diagonal is added to the tangent (never to the residual, so the
+        converged equilibrium is unchanged) to steer Newton through
+        directions that the contact has not yet closed.
     """
 
     rtol: float = 1e-8
@@ -47,6 +55,7 @@ class NewtonSettings:
     divergence_factor: float = 1e6
     max_augmentations: int = 20
     freeze_contact_after: int = 6
+    support_regularization: float = 1e-8
 
 
 @dataclass
@@ -236,8 +245,8 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     c2, fibre = problem.gauss_point_fibres()
     asm = Assembler(mesh, c1, kappa, mean_dilatation=problem.formulation == "mean_dilatation",
                     c2=c2, fibre=fibre)
-    fext = problem.external_force(asm, rho)
-    cdofs, cvals = problem.dirichlet()
+    fext = problem.external_force_history(asm, rho)
+    cdofs, cvals = problem.dirichlet_history()
     supported = True
     if check_supports:
         try:
@@ -258,7 +267,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
         raise InputError(f"initial_positions must be a finite array of shape {mesh.nodes.shape}")
     u_c0 = x[cdofs] - X[cdofs]
     system = _System(asm, [ContactState(c, mesh, x) for c in problem.contacts],
-                     regularize=not supported)
+                     regularize=0.0 if supported else settings.support_regularization)
     if check_initial_contact:
         system.check_initial_penetration(x)
     reducer = None
@@ -272,7 +281,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     def make_solution(xs, lam_s, r_s, W_s):
         # r_s = f_int - f_contact; the supports carry what is left of f_ext
         react = np.zeros(asm.n_dof)
-        react[cdofs] = (r_s - lam_s * fext)[cdofs]
+        react[cdofs] = (r_s - fext.at(lam_s))[cdofs]
         fc = system.contact_forces(xs, lam_s)
         return Solution(problem, xs.reshape(-1, 3).copy(), lam_s, (r_s + fc).reshape(-1, 3),
                         react.reshape(-1, 3), W_s, tuple(records), ls.name,
@@ -372,7 +381,7 @@ class _System:
                 # tangent-only regularisation: steers Newton while contact is
                 # not yet closed, but leaves the converged equilibrium exact
                 d = K.diagonal()
-                eps = 1e-8 * np.abs(d).mean()
+                eps = self.regularize * np.abs(d).mean()
                 dpos = diag[:, np.arange(3), np.arange(3)].ravel()
                 K.data[dpos] += eps
         return r, K, W, bad
@@ -415,7 +424,7 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
     # ``asm`` is the _System (elasticity + contact) evaluated at load factor ``lam``
     """One load increment; returns (x, r, W, reducer) or None on failure."""
     x = x0.copy()
-    fl = lam * fext
+    fl = fext.at(lam)
     for cs in asm.contacts:
         cs.unfreeze()
     # Predictor: move the prescribed DOFs and correct the free ones with the
@@ -427,7 +436,7 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
         rec.reason = "inverted elements at the start of the step"
         return None
     du_c = np.zeros_like(x)
-    du_c[cdofs] = (u_c0 + lam * cvals) - (x[cdofs] - X[cdofs])
+    du_c[cdofs] = (u_c0 + cvals.at(lam)) - (x[cdofs] - X[cdofs])
     R = r - fl + K @ du_c
     if reducer is None:
         reducer = _Reducer(K, free)
@@ -443,6 +452,14 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
         # force scale: applied loads, support reactions and contact forces
         scale = max(np.linalg.norm(fl[free]), np.linalg.norm((r - fl)[~free]), asm.contact_norm, 1e-300)
         rel = rn / scale
+        if asm.regularize and rec.residual_norms:
+            # Levenberg-Marquardt-like: relax the support regularisation while
+            # Newton makes progress, stiffen it when the residual grows
+            prev = rec.residual_norms[-1]
+            if rn < 0.5 * prev:
+                asm.regularize = max(asm.regularize * 0.1, 1e-12)
+            elif rn > prev:
+                asm.regularize = min(asm.regularize * 10.0, 1e-2)
         if not first:
             rec.residual_norms.append(rn)
             rec.relative_residuals.append(rel)

@@ -1,0 +1,1 @@
+"""Cross-solver validation on real data (read from ../shared/data at run time)."""
