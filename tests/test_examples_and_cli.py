@@ -63,3 +63,26 @@ def test_verify_contact_json(capsys):
     rc = cli.main(["verify", "contact", "--json", "--case", "tied_limits"])
     out = json.loads(capsys.readouterr().out)
     assert rc == 0 and out[0]["name"] == "tied_limits" and out[0]["passed"] is True
+
+
+def test_phantom_compression_example(tmp_path):
+    """Unloaded state with contact, then gravity and a rotating plate to 46 %:
+    the unloaded state reproduces the imaged shape, the plate really compresses
+    the phantom, and friction holds the base better than oil."""
+    mod = _load_example("phantom_compression")
+    res = mod.run(tmp_path, n=6, render=False, progress=False)
+    st = res["unloaded"]
+    assert st.converged and st.max_error < 5e-5
+    assert st.mesh.nodes[:, 2].max() > mod.SEMI_AXES[2]      # taller without gravity
+    for name in ("frictional", "frictionless"):
+        sol = res[name]
+        assert sol.converged
+        top = sol.contact["top"]
+        assert (top["status"] > 0).sum() >= 10 and top["pressure"].max() > 0
+        # the apex is pushed down by at least 40 % of the unloaded height
+        apex = np.argmax(st.mesh.nodes[:, 2])
+        assert -sol.displacement[apex, 2] > 0.4 * st.mesh.nodes[apex, 2]
+        assert (tmp_path / f"phantom_{name}.vtu").exists()
+    base = st.mesh.node_set("base")
+    slide = {k: np.linalg.norm(res[k].displacement[base, :2], axis=1).max() for k in ("frictional", "frictionless")}
+    assert slide["frictional"] < slide["frictionless"]

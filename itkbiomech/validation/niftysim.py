@@ -34,7 +34,7 @@ def default_data_dir() -> Path:
     return base / "breast_ct_compression"
 
 
-def niftysim_problem(model, *, element: str = "tet4", cn: float = 2.0e6,
+def niftysim_problem(model, *, element: str = "tet4", cn: float = 2.0e7,
                      penetration_tolerance: float = 1e-4) -> Problem:
     """The NiftySim model as an itkbiomech :class:`Problem`.
 
