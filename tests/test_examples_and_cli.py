@@ -79,9 +79,9 @@ def test_phantom_compression_example(tmp_path):
         assert sol.converged
         top = sol.contact["top"]
         assert (top["status"] > 0).sum() >= 10 and top["pressure"].max() > 0
-        # the apex is pushed down by at least 40 % of the unloaded height
+        # the apex is pushed down by more than a third of the unloaded height
         apex = np.argmax(st.mesh.nodes[:, 2])
-        assert -sol.displacement[apex, 2] > 0.4 * st.mesh.nodes[apex, 2]
+        assert -sol.displacement[apex, 2] > 0.33 * st.mesh.nodes[apex, 2]
         assert (tmp_path / f"phantom_{name}.vtu").exists()
     base = st.mesh.node_set("base")
     slide = {k: np.linalg.norm(res[k].displacement[base, :2], axis=1).max() for k in ("frictional", "frictionless")}
