@@ -86,3 +86,18 @@ def test_phantom_compression_example(tmp_path):
     base = st.mesh.node_set("base")
     slide = {k: np.linalg.norm(res[k].displacement[base, :2], axis=1).max() for k in ("frictional", "frictionless")}
     assert slide["frictional"] < slide["frictionless"]
+
+
+def test_readme_tour_runs(tmp_path, monkeypatch):
+    """The README's Python tour runs as written (only the output path moved)."""
+    text = (ROOT / "README.md").read_text()
+    code = text.split("```python")[1].split("```")[0]
+    monkeypatch.chdir(tmp_path)
+    ns = {}
+    exec(compile(code, "README.md", "exec"), ns)
+    sol = ns["solution"]
+    assert sol.converged and (tmp_path / "sag.vtu").exists()
+    # the chest wall carries the weight
+    base = sol.problem.mesh.node_set("base")
+    weight = 1000.0 * 9.81 * sol.problem.mesh.element_volumes().sum()
+    assert sol.reaction_forces[base, 2].sum() == pytest.approx(weight, rel=1e-6)

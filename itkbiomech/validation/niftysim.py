@@ -7,6 +7,13 @@ two frictionless rigid plates moving 15 mm and 46.6 mm towards each other)
 was solved by NiftySim with explicit dynamics. Here the same mesh, materials,
 constraints, gravity and plate travel are solved as a static problem by
 Newton's method and the nodal positions are compared with NiftySim's.
+
+Status (2026-12-13): work in progress, not yet a verification. The problem
+is built and the first load steps converge quadratically, but the static
+solve of the full plate travel is too slow on 2 cores (about 9 % of the
+travel in 8 minutes: each step needs many Newton iterations as new nodes
+come into contact with the moving plates). No CLI command or test uses it
+yet; see the closing note of the contact issue for what was learned.
 """
 
 from __future__ import annotations
