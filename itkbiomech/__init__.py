@@ -11,6 +11,7 @@ from .mechanics import (Displacement, Gravity, NeoHookean, NewtonSettings, Nodal
                         Problem, Solution, SurfaceTraction, TransverselyIsotropic, fixed,
                         prescribed, solve)
 from .mechanics.contact import Contact, Frictional, Frictionless, RigidPlate, Tied
+from .mechanics.surface import RigidSurface
 from .mesh.core import Mesh
 
 __version__ = "0.1.0"
@@ -19,5 +20,5 @@ __all__ = [
     "Mesh", "NeoHookean", "TransverselyIsotropic", "Problem", "Displacement", "fixed", "prescribed", "Gravity",
     "NodalForce", "SurfaceTraction", "NewtonSettings", "Solution", "solve",
     "ItkBiomechError", "InputError", "MeshError", "MaterialError", "SolverError",
-    "SingularSystemError", "Contact", "RigidPlate", "Frictionless", "Frictional", "Tied",
+    "SingularSystemError", "Contact", "RigidPlate", "Frictionless", "Frictional", "Tied", "RigidSurface",
 ]

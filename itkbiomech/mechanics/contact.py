@@ -129,6 +129,31 @@ class RigidPlate:
         v = np.cross(n, u)
         return p, n, u, v, R
 
+    def project(self, xs, lam):
+        """Closest points (k, 3), normals (k, 3), signed gaps (k,) in m, and whether
+        each point lies over the plate (always, for an infinite plane)."""
+        p, n, u, v, _ = self.pose(lam)
+        d = xs - p
+        g = d @ n
+        cp = xs - g[:, None] * n[None, :]
+        if self.half_size is None:
+            inside = np.ones(len(xs), dtype=bool)
+        else:
+            inside = (np.abs(d @ u) <= self.half_size[0]) & (np.abs(d @ v) <= self.half_size[1])
+        return cp, np.broadcast_to(n, xs.shape).copy(), g, inside
+
+    def to_world(self, points_ref, lam):
+        """Points attached to the plate: from its load-factor-0 frame to ``lam``."""
+        p0 = np.asarray(self.point)
+        p, _, _, _, R = self.pose(lam)
+        return p + (np.asarray(points_ref) - p0) @ R.T
+
+    def to_reference(self, points, lam):
+        """Inverse of :meth:`to_world`."""
+        p0 = np.asarray(self.point)
+        p, _, _, _, R = self.pose(lam)
+        return p0 + (np.asarray(points) - p) @ R
+
 
 @dataclass(frozen=True)
 class Frictionless:
@@ -197,7 +222,7 @@ class Contact:
 
     Parameters
     ----------
-    master : RigidPlate
+    master : RigidPlate or RigidSurface
     law : Frictionless, Frictional or Tied
     slave : str or int array, optional
         Surface name, or face connectivity; default all boundary faces.
@@ -215,8 +240,9 @@ class Contact:
     name: str = "contact"
 
     def __post_init__(self):
-        if not isinstance(self.master, RigidPlate):
-            raise InputError(f"Contact.master must be a RigidPlate, got {self.master!r}")
+        from .surface import RigidSurface
+        if not isinstance(self.master, (RigidPlate, RigidSurface)):
+            raise InputError(f"Contact.master must be a RigidPlate or RigidSurface, got {self.master!r}")
         if not isinstance(self.law, (Frictionless, Frictional, Tied)):
             raise InputError(f"Contact.law must be Frictionless, Frictional or Tied, got {self.law!r}")
         if self.augmented_tolerance is not None and not self.augmented_tolerance > 0:
@@ -261,9 +287,10 @@ class ContactState:
         self.tied = isinstance(law, Tied)
         self.frictional = isinstance(law, Frictional)
         self.multiplier = np.zeros(len(self.nodes))        # augmented-Lagrangian normal force, N
-        # stick anchors in plate coordinates (s, t), from the last converged state
-        s, g0, _ = self._local(x0.reshape(-1, 3)[self.nodes], 0.0)
-        self.anchor = s.copy()
+        # stick anchors: points on the master, in its load-factor-0 frame, from
+        # the last converged state
+        cp, _, g0, _ = self._local(x0.reshape(-1, 3)[self.nodes], 0.0)
+        self.anchor = cp.copy()
         # tied nodes are attached where they start: normal springs act on the
         # gap change, so the starting configuration is free of contact force
         self.gap0 = g0.copy() if self.tied else np.zeros(len(self.nodes))
@@ -273,27 +300,18 @@ class ContactState:
         self.frozen = None        # (active, slipping) held fixed during Newton iterations
 
     def _local(self, xs, lam):
-        p, n, u, v, _ = self.contact.master.pose(lam)
-        d = xs - p
-        s = np.column_stack([d @ u, d @ v])
-        g = d @ n
-        return s, g, (p, n, u, v)
-
-    def _inside(self, s):
-        hs = self.contact.master.half_size
-        if hs is None:
-            return np.ones(len(s), dtype=bool)
-        return (np.abs(s[:, 0]) <= hs[0]) & (np.abs(s[:, 1]) <= hs[1])
+        """Closest points on the master, unit normals (n, 3), gaps (m) and an inside mask."""
+        return self.contact.master.project(xs, lam)
 
     def evaluate(self, x, lam, *, tangent=True):
         """Contact forces on the body (n_dof,) and 3x3 tangent blocks dR/dx per slave node."""
         xs = x.reshape(-1, 3)[self.nodes]
-        s, g, (p, n, u, v) = self._local(xs, lam)
+        cp, n, g, inside = self._local(xs, lam)
         A = self.area
-        inside = self._inside(s)
         if self.tied:
             fn = -(self.cn * A * (g - self.gap0)) + self.multiplier    # bilateral
             active = inside
+            kn = self.cn * A
         else:
             # The augmented-Lagrangian multiplier (N) shifts the penetration
             # (Uzawa form), so that a node can still separate after an update.
@@ -313,17 +331,19 @@ class ContactState:
                 if self.frozen is not None:
                     active = self.frozen[0]
             fn = np.where(active, A * t, 0.0)
-        f = fn[:, None] * n[None, :]
+        kn = np.broadcast_to(kn, A.shape)
+        f = fn[:, None] * n
+        nn = n[:, :, None] * n[:, None, :]                        # (k, 3, 3)
+        PT = np.eye(3)[None] - nn
         blocks = np.zeros((len(self.nodes), 3, 3)) if tangent else None
-        nn = np.outer(n, n)
-        PT = np.eye(3) - nn
         if tangent:
-            kn_a = np.broadcast_to(self.cn * A if self.tied else kn, A.shape)[active]
-            blocks[active] += kn_a[:, None, None] * nn
+            blocks[active] += kn[active, None, None] * nn[active]
         slipping = np.zeros(len(self.nodes), dtype=bool)
         if self.tied or self.frictional:
-            U = np.column_stack([u, v])                            # (3, 2)
-            gT = (s - self.anchor) @ U.T                           # tangential slip, world (m)
+            # slip: tangential part of the distance to the stick anchor, which
+            # rides on the (moving) master
+            a_world = self.contact.master.to_world(self.anchor, lam)
+            gT = np.einsum("kij,kj->ki", PT, xs - a_world)
             fT = -(self.ct * A)[:, None] * gT
             stick_k = self.ct * A
             if self.frictional:
@@ -338,20 +358,21 @@ class ContactState:
                 fT[~active] = 0.0
                 if tangent:
                     st = active & ~slipping
-                    blocks[st] += stick_k[st, None, None] * PT
+                    blocks[st] += stick_k[st, None, None] * PT[st]
                     for i in np.flatnonzero(slipping):
                         th = t_hat[i]
-                        # f_T = -mu fn t_hat; fn = CN A d + multiplier, dd/dx = -n
-                        dth = (PT - np.outer(th, th)) / gnorm[i]
-                        blocks[i] += self.mu * (fn[i] * dth - np.broadcast_to(kn, A.shape)[i] * np.outer(th, n))
+                        # f_T = -mu fn t_hat; d(fn)/dx = -kn n, d(t_hat)/dx = (P_T - t t)/|g_T|
+                        dth = (PT[i] - np.outer(th, th)) / gnorm[i]
+                        blocks[i] += self.mu * (fn[i] * dth - kn[i] * np.outer(th, n[i]))
             else:
                 fT[~active] = 0.0
                 if tangent:
-                    blocks[active] += stick_k[active, None, None] * PT
+                    blocks[active] += stick_k[active, None, None] * PT[active]
             f = f + fT
         out = np.zeros_like(x).reshape(-1, 3)
         out[self.nodes] = f
-        self.last = dict(gap=g, normal_force=fn, active=active, slipping=slipping, s=s)
+        self.last = dict(gap=g, normal_force=fn, active=active, slipping=slipping, xs=xs.copy(),
+                         closest=cp, normal=n, lam=lam)
         return out.ravel(), blocks
 
     def freeze(self):
@@ -393,18 +414,23 @@ class ContactState:
         last = self.last
         if last is None or self.tied:
             return
-        s = last["s"]
+        master, lam = self.contact.master, last["lam"]
+        cp_ref = master.to_reference(last["closest"], lam)
         if self.frictional:
             sl = last["slipping"]
             if np.any(sl):
-                d = s[sl] - self.anchor[sl]
+                # new anchor behind the node along the slip, so that the trial
+                # force from it equals the slip limit
+                a_world = master.to_world(self.anchor[sl], lam)
+                n = last["normal"][sl]
+                d = last["xs"][sl] - a_world
+                d = d - np.sum(d * n, axis=1, keepdims=True) * n
                 dn = np.linalg.norm(d, axis=1, keepdims=True)
-                # new anchor so that the trial force equals the slip limit
-                lim = self.mu * last["normal_force"][sl]
-                back = lim / (self.ct * self.area[sl])
-                self.anchor[sl] = s[sl] - d / np.where(dn > 0, dn, 1.0) * back[:, None]
+                back = self.mu * last["normal_force"][sl] / (self.ct * self.area[sl])
+                new = last["closest"][sl] - d / np.where(dn > 0, dn, 1.0) * back[:, None]
+                self.anchor[sl] = master.to_reference(new, lam)
         free = ~last["active"]
-        self.anchor[free] = s[free]
+        self.anchor[free] = cp_ref[free]
         self.active = last["active"].copy()
         self.slipping = last["slipping"].copy()
 
@@ -415,6 +441,12 @@ class ContactState:
             return {}
         n_sl = len(self.nodes)
         status = np.where(last["active"], np.where(last["slipping"], 2, 1), 0)
-        slip = np.linalg.norm(last["s"] - self.anchor, axis=1) if (self.frictional or self.tied) else np.zeros(n_sl)
+        if self.frictional or self.tied:
+            a_world = self.contact.master.to_world(self.anchor, last["lam"])
+            d = last["xs"] - a_world
+            d = d - np.sum(d * last["normal"], axis=1, keepdims=True) * last["normal"]
+            slip = np.linalg.norm(d, axis=1)
+        else:
+            slip = np.zeros(n_sl)
         return {"nodes": self.nodes, "gap": last["gap"], "pressure": last["normal_force"] / self.area,
                 "slip": slip, "status": status}

@@ -178,9 +178,7 @@ def _settle_on_supports(problem: Problem, X: np.ndarray) -> np.ndarray:
         if np.any(np.abs(n[constrained_axes]) > 1e-12):
             continue                  # a support already fixes the normal translation
         st = ContactState(c, problem.mesh.with_nodes(X), X.ravel())
-        xs = X[st.nodes]
-        _, g, _ = st._local(xs, 0.0)
-        inside = st._inside(st._local(xs, 0.0)[0])
+        _, _, g, inside = st._local(X[st.nodes], 0.0)
         if inside.any():
             X = X - g[inside].min() * n[None, :]
     return X

@@ -359,7 +359,8 @@ class _System:
             if pen > 1e-3 * scale:
                 raise InputError(
                     f"contact {st.contact.name!r}: the body penetrates the rigid plate by {pen * 1e3:.3g} mm "
-                    f"at the start (load factor 0); move the plate or the body apart")
+                    f"at the start (load factor 0); move the plate or the body apart (or, for a "
+                    f"RigidSurface, check that its normals face the body: flip=True)")
 
     def evaluate(self, x, lam, *, tangent=True):
         r, K, W, bad = self.asm.assemble(x, tangent=tangent)
