@@ -529,3 +529,78 @@ def format_table(result: dict) -> str:
 
 #: Name used by the CLI (``itkbiomech bench mechanics``).
 format_mechanics_benchmark = format_table
+
+
+# ----------------------------------------------------------------------------- contact
+def _plate_as_surface(z, normal_z, half, translation):
+    """A square plate as two triangles (a RigidSurface), for the search-overhead comparison."""
+    from .mechanics.surface import RigidSurface
+    v = np.array([[-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]])
+    t = np.array([[0, 1, 2], [0, 2, 3]]) if normal_z > 0 else np.array([[0, 2, 1], [0, 3, 2]])
+    return RigidSurface(v, t, translation=translation)
+
+
+def benchmark_plate_compression(n: int, *, master: str = "plate", progress=print) -> dict:
+    """50 % compression of a quarter hemisphere (R = 50 mm) between frictionless plates."""
+    from .mechanics import NeoHookean, NewtonSettings, Problem, fixed, solve
+    from .mechanics.contact import Contact, Frictionless, RigidPlate
+    from .mesh.generators import hemisphere_mesh
+
+    R = 0.05
+    travel = 0.5 * R
+    mesh = hemisphere_mesh(R, n, dome="up", quadrant=True)
+    law = Frictionless(cn=1e7, onset=1e-5)
+    if master == "plate":
+        top_m = RigidPlate((0, 0, R), (0, 0, -1), translation=(0, 0, -travel))
+        bot_m = RigidPlate((0, 0, 0), (0, 0, 1))
+    else:
+        top_m = _plate_as_surface(R, -1, 2 * R, (0, 0, -travel))
+        bot_m = _plate_as_surface(0.0, 1, 2 * R, (0, 0, 0))
+    tol = 0.002 * travel
+    prob = Problem(mesh, NeoHookean(c1=1e3), [fixed("x0", "x"), fixed("y0", "y")],
+                   contacts=[Contact(top_m, law, slave="dome", name="top", augmented_tolerance=tol),
+                             Contact(bot_m, law, slave="base", name="bottom", augmented_tolerance=tol)])
+    progress(f"contact: 50% plate compression, {3 * mesh.n_nodes} DOF, master = {master} ...")
+    t0 = time.perf_counter()
+    sol = solve(prob, n_steps=10, settings=NewtonSettings(max_iterations=30))
+    wall = time.perf_counter() - t0
+    steps = [s for s in sol.steps if s.converged]
+    return {
+        "case": "hemisphere_plate_compression_50", "master": master, "dofs": 3 * mesh.n_nodes,
+        "elements": mesh.n_elements, "wall_s": wall, "load_steps": len(steps),
+        "failed_steps": int(sum(not s.converged for s in sol.steps)),
+        "newton_iterations": int(sum(s.iterations for s in sol.steps)),
+        "augmentations": int(sum(s.augmentations for s in sol.steps)),
+        "assembly_s": float(sum(s.assembly_s for s in sol.steps)),
+        "linear_solve_s": float(sum(s.solve_s for s in sol.steps)),
+        "contact_search_s": float(sol.contact_seconds),
+        "slave_nodes": int(sum(len(c["nodes"]) for c in sol.contact.values())),
+        "max_penetration_over_travel": float(max(max(0.0, -c["gap"].min()) for c in sol.contact.values()) / travel),
+        "peak_memory_mb": _peak_memory_mb(),
+    }
+
+
+def run_contact_benchmark(n: int = 52, *, progress=print) -> dict:
+    """Contact speed: the same compression with analytic plates and with the
+    plates as triangulated surfaces (closest-point search), side by side."""
+    plate = benchmark_plate_compression(n, master="plate", progress=progress)
+    surf = benchmark_plate_compression(n, master="surface", progress=progress)
+    return {"machine": machine_info(), "cases": [plate, surf],
+            "ratio_surface_over_plate_wall": surf["wall_s"] / plate["wall_s"],
+            "ratio_surface_over_plate_contact_s": surf["contact_search_s"] / max(plate["contact_search_s"], 1e-12),
+            "notes": ("Quarter hemisphere R = 50 mm (hexahedra, Q1/P0), C1 = 1 kPa, squeezed to 50 % of its "
+                      "height between frictionless plates (CN = 10 MPa/m, augmented to 0.2 % of the travel); "
+                      "contact_search_s is the wall time inside contact evaluation (search + forces + "
+                      "tangent blocks). The NiftySim case is not part of this benchmark yet.")}
+
+
+def format_contact_benchmark(result: dict) -> str:
+    lines = [f"{'master':<8} {'dofs':>7} {'wall s':>8} {'steps':>5} {'newton':>6} {'assembly s':>10} "
+             f"{'solve s':>8} {'contact s':>9} {'pen/travel':>10}"]
+    for c in result["cases"]:
+        lines.append(f"{c['master']:<8} {c['dofs']:>7} {c['wall_s']:>8.1f} {c['load_steps']:>5} "
+                     f"{c['newton_iterations']:>6} {c['assembly_s']:>10.1f} {c['linear_solve_s']:>8.1f} "
+                     f"{c['contact_search_s']:>9.2f} {c['max_penetration_over_travel']:>10.2e}")
+    lines.append(f"surface / plate: wall x{result['ratio_surface_over_plate_wall']:.2f}, "
+                 f"contact time x{result['ratio_surface_over_plate_contact_s']:.1f}")
+    return "\n".join(lines)

@@ -13,7 +13,7 @@ def _progress(msg):
 
 
 SUITES = ("mechanics", "contact")
-BENCH_SUITES = ("mechanics",)
+BENCH_SUITES = ("mechanics", "contact")
 
 
 def _run_verify(suite: str, as_json: bool, cases=None) -> int:
@@ -38,6 +38,15 @@ def cmd_verify(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.suite == "contact":
+        from .bench import format_contact_benchmark, run_contact_benchmark
+        out = run_contact_benchmark(n=16 if args.quick else 52, progress=_progress)
+        text = json.dumps(out, indent=2)
+        if args.out:
+            with open(args.out, "w") as fh:
+                fh.write(text + "\n")
+        print(text if args.json else format_contact_benchmark(out))
+        return 0
     from .bench import run_mechanics_benchmark
     kwargs = {}
     if args.quick:

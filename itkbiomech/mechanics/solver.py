@@ -104,6 +104,8 @@ class Solution:
         ``slip`` (m) and ``status`` (0 open, 1 stick/closed, 2 slip).
     contact_forces : ndarray (n_nodes, 3) or None
         Forces of the rigid bodies on the body's nodes, N.
+    contact_seconds : float
+        Wall time spent in contact search and contact forces, s.
     """
 
     problem: Problem
@@ -116,6 +118,7 @@ class Solution:
     linear_solver: str = ""
     contact: dict = field(default_factory=dict)
     contact_forces: np.ndarray | None = None
+    contact_seconds: float = 0.0
 
     @property
     def reference_positions(self) -> np.ndarray:
@@ -286,7 +289,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
         return Solution(problem, xs.reshape(-1, 3).copy(), lam_s, (r_s + fc).reshape(-1, 3),
                         react.reshape(-1, 3), W_s, tuple(records), ls.name,
                         {st.contact.name: st.result_fields() for st in system.contacts},
-                        fc.reshape(-1, 3))
+                        fc.reshape(-1, 3), system.contact_s)
 
     bar = None
     if progress:
@@ -346,6 +349,7 @@ class _System:
         self.asm = asm
         self.contacts = contacts
         self.regularize = regularize
+        self.contact_s = 0.0          # wall time in contact search and forces, s
         for st in contacts:
             st.ever_active = False
 
@@ -371,6 +375,7 @@ class _System:
             ftot = np.zeros_like(r)
             if tangent:
                 diag = self.asm.diagonal_block_positions()
+            t0 = time.perf_counter()
             for st in self.contacts:
                 fc, blocks = st.evaluate(x, lam, tangent=tangent)
                 r = r - fc
@@ -378,6 +383,7 @@ class _System:
                 if tangent:
                     np.add.at(K.data, diag[st.nodes].ravel(), blocks.ravel())
             self.contact_norm = float(np.linalg.norm(ftot))
+            self.contact_s += time.perf_counter() - t0
             if tangent and self.regularize:
                 # tangent-only regularisation: steers Newton while contact is
                 # not yet closed, but leaves the converged equilibrium exact
