@@ -8,6 +8,19 @@ import logging
 import sys
 
 
+def _json(obj) -> str:
+    """Strict JSON: NaN and infinity (a case that produced no number) become null."""
+    def clean(v):
+        if isinstance(v, float) and not (v == v and abs(v) != float("inf")):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return v
+    return json.dumps(clean(obj), indent=2, allow_nan=False)
+
+
 def _progress(msg):
     print(msg, file=sys.stderr, flush=True)
 
@@ -27,7 +40,7 @@ def _run_verify(suite: str, as_json: bool, cases=None) -> int:
     else:  # pragma: no cover - argparse restricts the choices
         raise SystemExit(f"unknown suite {suite!r}")
     if as_json:
-        print(json.dumps([r.as_dict() for r in results], indent=2))
+        print(_json([r.as_dict() for r in results]))
     else:
         print(format_table(results))
     return 0 if all(r.passed for r in results) else 1
@@ -41,7 +54,7 @@ def cmd_bench(args) -> int:
     if args.suite == "contact":
         from .bench import format_contact_benchmark, run_contact_benchmark
         out = run_contact_benchmark(n=16 if args.quick else 52, progress=_progress)
-        text = json.dumps(out, indent=2)
+        text = _json(out)
         if args.out:
             with open(args.out, "w") as fh:
                 fh.write(text + "\n")
@@ -54,7 +67,7 @@ def cmd_bench(args) -> int:
     if args.no_baseline:
         kwargs["baseline"] = False
     out = run_mechanics_benchmark(progress=_progress, **kwargs)
-    text = json.dumps(out, indent=2)
+    text = _json(out)
     if args.out:
         with open(args.out, "w") as fh:
             fh.write(text + "\n")
@@ -76,7 +89,7 @@ def cmd_demo(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="itkbiomech", description=__doc__)
     p.add_argument("-v", "--verbose", action="count", default=0,
-                   help="log progress (-v) or every Newton iteration (-vv)")
+                   help="log each load step (-v) or every Newton iteration with its residual (-vv)")
     sub = p.add_subparsers(dest="command", required=True)
 
     d = sub.add_parser("demo", help="run the main job on the embedded digital phantom "
@@ -104,7 +117,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     level = {0: logging.WARNING, 1: logging.INFO}.get(args.verbose, logging.DEBUG)
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s", stream=sys.stderr)
-    logging.getLogger("itkbiomech").setLevel(logging.INFO if args.verbose >= 2 else level)
+    logging.getLogger("itkbiomech").setLevel(level)
     return int(args.func(args) or 0)
 
 

@@ -109,8 +109,26 @@ def test_lost_support_is_a_solver_error_with_state_kept():
     mesh = box_mesh((2, 2, 2), (0.02, 0.02, 0.02))
     c = Contact(RigidPlate((0, 0, 0), (0, 0, 1)), Frictionless(1e7), slave="zmin")
     prob = Problem(mesh, NeoHookean(c1=1e3), [], [Gravity((0, 0, 9.81))], contacts=[c])
-    with pytest.raises(SolverError) as info:
+    with pytest.raises(SolverError, match="load step 0") as info:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             solve(prob, n_steps=2)
-    assert info.value.last_converged is not None
+    last = info.value.last_converged
+    assert info.value.failed_step == 0 and last.load_factor == 0.0
+    assert np.array_equal(last.positions, mesh.nodes)          # the start, intact
+
+
+def test_partial_slip_fields_report_accumulated_slip():
+    """Near the friction angle some nodes slip: they carry status 2 and a
+    positive accumulated slip; open nodes carry no pressure."""
+    import math
+    from itkbiomech.mesh.generators import box_mesh as bm
+    th = math.radians(43.0)
+    mesh = bm((3, 3, 3), (0.02, 0.02, 0.01))
+    law = Frictional(cn=1e7, ct=1e6, mu=0.95, onset=1e-6)
+    prob = Problem(mesh, NeoHookean(c1=1e3), [], [Gravity((9.81 * math.sin(th), 0.0, -9.81 * math.cos(th)))],
+                   contacts=[Contact(RigidPlate((0, 0, 0), (0, 0, 1)), law, slave="zmin")])
+    res = solve(prob, n_steps=2).contact["contact"]
+    slipping = res["status"] == 2
+    assert slipping.any() and np.all(res["slip"][slipping] > 0)
+    assert np.all(res["pressure"][res["status"] == 0] < 1.0)

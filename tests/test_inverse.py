@@ -40,5 +40,7 @@ def test_non_convergence_keeps_best_state():
     with pytest.raises(SolverError, match="did not reach") as info:
         unloaded_reference(imaged, tolerance=1e-12, max_iterations=2)
     best = info.value.last_converged
-    assert best is not None and len(best.history) >= 1
-    assert best.max_error < np.abs(fwd.displacement).max()     # better than no correction
+    assert best is not None and len(best.history) == 2
+    # the kept state is the better one, and the iteration made real progress
+    assert best.max_error == min(h["max_error"] for h in best.history)
+    assert best.max_error < 0.2 * best.history[0]["max_error"]

@@ -201,3 +201,14 @@ def test_staged_loading_with_ramps():
     top_z = 3 * mesh.node_set("zmax") + 2
     assert np.all(hist.at(0.4)[np.isin(dofs, top_z)] == 0.0)
     assert np.allclose(hist.at(0.75)[np.isin(dofs, top_z)], 0.005)
+
+
+def test_step_with_no_load_yet_converges():
+    """Before a ramp starts nothing acts: such steps converge at once instead of
+    chasing a relative residual of round-off."""
+    from itkbiomech import Displacement
+    mesh = box_mesh((2, 2, 2), (0.02, 0.02, 0.02))
+    prob = Problem(mesh, NeoHookean(c1=1e3), [fixed("zmin"), Displacement("zmax", "z", 0.004, ramp=(0.5, 1.0))])
+    sol = solve(prob, n_steps=4)
+    assert sol.converged and all(s.converged for s in sol.steps)
+    assert sol.displacement[mesh.node_set("zmax"), 2] == pytest.approx(0.004)

@@ -103,6 +103,8 @@ class RigidPlate:
             if self.pivot is None or self.axis is None:
                 raise InputError("RigidPlate.rotation needs a pivot and an axis")
             _unit(self.axis, "RigidPlate.axis")
+        from .problem import _check_ramp
+        _check_ramp(self.ramp, "RigidPlate")
         if self.half_size is not None:
             hs = tuple(float(h) for h in self.half_size)
             if len(hs) != 2 or min(hs) <= 0:
@@ -294,8 +296,8 @@ class ContactState:
         # tied nodes are attached where they start: normal springs act on the
         # gap change, so the starting configuration is free of contact force
         self.gap0 = g0.copy() if self.tied else np.zeros(len(self.nodes))
-        self.active = np.zeros(len(self.nodes), dtype=bool)
-        self.slipping = np.zeros(len(self.nodes), dtype=bool)
+        self.slip_total = np.zeros(len(self.nodes))      # accumulated slip (m), frictional
+        self.fields = {}
         self.last = None
         self.frozen = None        # (active, slipping) held fixed during Newton iterations
 
@@ -395,14 +397,16 @@ class ContactState:
         held = self.frozen
         self.frozen = None
         self.evaluate(x, lam, tangent=False)
-        return (np.array_equal(held[0], self.last["active"])
-                and np.array_equal(held[1], self.last["slipping"]))
+        # the smooth normal law never freezes open/closed: compare stick/slip only
+        same_active = self.onset > 0 or np.array_equal(held[0], self.last["active"])
+        return same_active and np.array_equal(held[1], self.last["slipping"])
 
     def penetration(self):
-        """Largest penetration (m) at the last evaluation among active nodes."""
+        """Largest penetration (m) at the last evaluation among active nodes
+        (for tied contact: the largest approach beyond the starting gap)."""
         if self.last is None:
             return 0.0
-        g = self.last["gap"][self.last["active"]]
+        g = (self.last["gap"] - self.gap0)[self.last["active"]]
         return float(max(0.0, -g.min())) if g.size else 0.0
 
     def augment(self):
@@ -410,9 +414,13 @@ class ContactState:
         self.multiplier = np.where(self.last["active"] | self.tied, self.last["normal_force"], 0.0)
 
     def commit(self):
-        """Accept the converged state: move anchors of slipping and free nodes."""
+        """Accept the converged state: record the result fields, then move the
+        anchors of slipping and free nodes."""
         last = self.last
-        if last is None or self.tied:
+        if last is None:
+            return
+        self.fields = self._fields()
+        if self.tied:
             return
         master, lam = self.contact.master, last["lam"]
         cp_ref = master.to_reference(last["closest"], lam)
@@ -428,24 +436,32 @@ class ContactState:
                 dn = np.linalg.norm(d, axis=1, keepdims=True)
                 back = self.mu * last["normal_force"][sl] / (self.ct * self.area[sl])
                 new = last["closest"][sl] - d / np.where(dn > 0, dn, 1.0) * back[:, None]
-                self.anchor[sl] = master.to_reference(new, lam)
+                new_ref = master.to_reference(new, lam)
+                self.slip_total[sl] += np.linalg.norm(new_ref - self.anchor[sl], axis=1)
+                self.anchor[sl] = new_ref
         free = ~last["active"]
         self.anchor[free] = cp_ref[free]
-        self.active = last["active"].copy()
-        self.slipping = last["slipping"].copy()
 
     def result_fields(self):
-        """Per-node contact state for result files: gap (m), pressure (Pa), slip (m), status."""
+        """Per-node contact state of the last converged step: ``nodes``, ``gap`` (m),
+        ``pressure`` (Pa), ``slip`` (m: accumulated slip for friction, the
+        tangential spring stretch for tied contact, 0 frictionless) and
+        ``status`` (0 open, 1 closed/stick, 2 slip)."""
+        return self.fields
+
+    def _fields(self):
         last = self.last
         if last is None:
             return {}
         n_sl = len(self.nodes)
         status = np.where(last["active"], np.where(last["slipping"], 2, 1), 0)
-        if self.frictional or self.tied:
+        if self.tied:
             a_world = self.contact.master.to_world(self.anchor, last["lam"])
             d = last["xs"] - a_world
             d = d - np.sum(d * last["normal"], axis=1, keepdims=True) * last["normal"]
             slip = np.linalg.norm(d, axis=1)
+        elif self.frictional:
+            slip = self.slip_total.copy()
         else:
             slip = np.zeros(n_sl)
         return {"nodes": self.nodes, "gap": last["gap"], "pressure": last["normal_force"] / self.area,

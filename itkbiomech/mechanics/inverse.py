@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InputError, SolverError
+from ..errors import InputError, MeshError, SolverError
 from .problem import Problem
 from .solver import NewtonSettings, Solution, solve
 
@@ -108,13 +108,13 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
             prob = loaded.with_mesh(loaded.mesh.with_nodes(X))
             try:
                 sol = solve(prob, n_steps=n_steps, settings=settings, check_initial_contact=False)
-            except SolverError as exc:
+            except (SolverError, MeshError) as exc:   # a too-long update can invert elements
                 if best is None:
                     raise SolverError(f"unloaded_reference: the forward solve failed at iteration {k}: {exc}",
                                       last_converged=None, failed_step=k) from exc
                 # the last update overshot: halve it from the best state
                 w *= 0.5
-                X = best.problem.mesh.nodes - w * best_r
+                X = _settle_on_supports(loaded, best.problem.mesh.nodes - w * best_r)
                 history.append({"iteration": k, "max_error": float("nan"), "rms_error": float("nan"),
                                 "relaxation": w, "seconds": time.perf_counter() - t0,
                                 "newton_iterations": 0, "note": "forward solve failed; step halved"})
@@ -165,15 +165,15 @@ def _settle_on_supports(problem: Problem, X: np.ndarray) -> np.ndarray:
     reference is moved along the plate normal until its nearest slave node
     touches, wherever no Dirichlet constraint fixes that direction.
     """
-    from .contact import ContactState, Tied
+    from .contact import ContactState, RigidPlate, Tied
 
     cdofs, _ = problem.dirichlet()
     comp = np.zeros((len(X), 3), dtype=bool)
     comp.reshape(-1)[cdofs] = True
     constrained_axes = comp.any(axis=0)
     for c in problem.contacts:
-        if isinstance(c.law, Tied):
-            continue
+        if isinstance(c.law, Tied) or not isinstance(c.master, RigidPlate):
+            continue                  # tied: unique already; a curved surface has no single normal
         _, n, _, _, _ = c.master.pose(0.0)
         if np.any(np.abs(n[constrained_axes]) > 1e-12):
             continue                  # a support already fixes the normal translation

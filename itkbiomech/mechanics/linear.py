@@ -120,15 +120,15 @@ def metis_node_ordering(A: sp.csr_matrix, block: int = 3) -> np.ndarray:
     G.setdiag(0)
     G.eliminate_zeros()
     G.sort_indices()
-    _, _, perm_nodes = _metis_nd(G.indptr, G.indices, pymetis)
+    perm_nodes = _metis_nd(G.indptr, G.indices, pymetis)
     perm_nodes = np.asarray(perm_nodes)
     return (block * perm_nodes[:, None] + np.arange(block)[None, :]).ravel()
 
 
 def _metis_nd(xadj, adjncy, pymetis):
-    perm, iperm = pymetis.nested_dissection(xadj=xadj.astype(np.int32), adjncy=adjncy.astype(np.int32))
     # pymetis returns (perm, iperm); perm[i] = old index at new position i
-    return None, None, np.asarray(perm)
+    perm, _ = pymetis.nested_dissection(xadj=xadj.astype(np.int32), adjncy=adjncy.astype(np.int32))
+    return np.asarray(perm)
 
 
 class SuperLUSolver(LinearSolver):
@@ -140,10 +140,11 @@ class SuperLUSolver(LinearSolver):
         ``"colamd"`` is scipy's default (the benchmark baseline).
     """
 
-    def __init__(self, ordering: str = "metis"):
+    def __init__(self, ordering: str = "metis", *, symmetric: bool = True):
         if ordering not in ("metis", "colamd", "mmd_at_plus_a"):
             raise ValueError(f"SuperLU ordering {ordering!r} is not known; expected metis, colamd or mmd_at_plus_a")
         self.ordering = ordering
+        self.symmetric = bool(symmetric)
         self.name = f"superlu-{ordering}"
         self._lu = None
         self._perm = None
@@ -158,10 +159,18 @@ class SuperLUSolver(LinearSolver):
                 self._pattern_key = key
             p = self._perm
             Ap = A[p][:, p]
-            self._lu = spla.splu(Ap.tocsc(), permc_spec="NATURAL",
-                                 diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+            # symmetric tangents: keep the METIS order (no pivoting away from
+            # the diagonal); unsymmetric (frictional) ones pivot as usual
+            opts = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True}) if self.symmetric else {}
+            try:
+                self._lu = spla.splu(Ap.tocsc(), permc_spec="NATURAL", **opts)
+            except RuntimeError as exc:
+                raise SingularSystemError(f"SuperLU factorisation failed: {exc}") from exc
         else:
-            self._lu = spla.splu(A, permc_spec=self.ordering.upper())
+            try:
+                self._lu = spla.splu(A, permc_spec=self.ordering.upper())
+            except RuntimeError as exc:
+                raise SingularSystemError(f"SuperLU factorisation failed: {exc}") from exc
 
     def solve(self, b):
         if self.ordering == "metis":
@@ -192,7 +201,7 @@ def make_linear_solver(name: str = "auto", *, symmetric: bool = True) -> LinearS
             log.warning("PARDISO unavailable (%s); falling back to SuperLU with METIS ordering", exc)
             name = "superlu-metis"
     if name == "superlu-metis":
-        return SuperLUSolver("metis")
+        return SuperLUSolver("metis", symmetric=symmetric)
     if name == "superlu":
-        return SuperLUSolver("colamd")
+        return SuperLUSolver("colamd", symmetric=symmetric)
     raise ValueError(f"linear solver {name!r} is not known; expected auto, pardiso, superlu-metis or superlu")

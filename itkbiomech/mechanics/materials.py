@@ -8,7 +8,10 @@ whose isochoric part is the incompressible neo-Hookean ``W = C1 (I1 - 3)``
 of the thesis (``mu = 2 C1``) and whose volumetric part is the penalty that
 makes it nearly incompressible. This is also exactly NiftySim's
 neo-Hookean (``mu/2 (I1bar - 3) + kappa/2 (J - 1)^2``), so the same element
-code serves like-for-like comparisons.
+code serves like-for-like comparisons. In the (default) mean-dilatation
+element the volumetric term is evaluated once per element with the
+element's volume ratio theta in place of J; :class:`TransverselyIsotropic`
+adds a fibre term.
 """
 
 from __future__ import annotations
@@ -39,8 +42,8 @@ class NeoHookean:
     density : float
         Reference mass density in kg/m^3 (used by gravity loads).
     kappa_ratio : float
-        kappa / C1 when ``kappa`` is not given (default 1e3, i.e. Poisson's
-        ratio 0.4997; the issue asks for kappa/C1 >= 1e3).
+        kappa / C1 when ``kappa`` is not given (default 1e3, i.e. a
+        small-strain Poisson's ratio of 0.4990).
     """
 
     c1: float

@@ -238,8 +238,8 @@ class Problem:
     def gauss_point_fibres(self):
         """Fibre stiffness c2 (Pa) and unit fibre direction per Gauss point, or (None, None).
 
-        c2 mixes by tissue fraction; the direction is the c2-weighted mean of
-        the tissues' directions.
+        c2 mixes by tissue fraction; the direction is the principal direction
+        of the c2-weighted mean structure tensor a (x) a (fibres have no sign).
         """
         mm = self.material_map()
         c2 = np.array([getattr(mm[l], "c2", 0.0) for l in self.mesh.tissue_labels])
@@ -247,10 +247,11 @@ class Problem:
             return None, None
         a = np.array([getattr(mm[l], "fibre", (1.0, 0.0, 0.0)) for l in self.mesh.tissue_labels])
         fr = self.mesh.tissue_fractions()
-        fib = np.einsum("egl,l,li->egi", fr, c2, a)
-        n = np.linalg.norm(fib, axis=2, keepdims=True)
-        fib = np.where(n > 0, fib / np.where(n > 0, n, 1.0), np.array([1.0, 0.0, 0.0]))
-        return fr @ c2, fib
+        # a fibre direction has no sign: mix the structure tensors a (x) a and
+        # take the principal direction
+        A = np.einsum("egl,l,li,lj->egij", fr, c2, a, a)
+        _, vecs = np.linalg.eigh(A)
+        return fr @ c2, np.ascontiguousarray(vecs[..., :, -1])
 
     def node_indices(self, nodes) -> np.ndarray:
         if isinstance(nodes, str):

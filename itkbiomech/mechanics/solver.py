@@ -271,6 +271,10 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     u_c0 = x[cdofs] - X[cdofs]
     system = _System(asm, [ContactState(c, mesh, x) for c in problem.contacts],
                      regularize=0.0 if supported else settings.support_regularization)
+    # Residual forces below this are round-off (the bulk stress times an area
+    # at machine precision): a step with no load yet (a later ramp) is then
+    # converged instead of chasing a relative residual of noise.
+    system.force_floor = 1e-13 * float(kappa.max()) * mesh.bounding_box_diagonal() ** 2
     if check_initial_contact:
         system.check_initial_penetration(x)
     reducer = None
@@ -302,6 +306,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
             lam_new = min(1.0, lam + dlam)
             rec = StepRecord(step=step, load_factor=lam_new, converged=False)
             records.append(rec)
+            saved = system.save()
             out = _newton_step(system, ls, x, lam, lam_new, fext, cdofs, cvals, u_c0, X, free,
                                settings, rec, reducer)
             for _aug in range(settings.max_augmentations):
@@ -311,10 +316,18 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
                 rec.augmentations += 1
                 out = _newton_step(system, ls, out[0], lam_new, lam_new, fext, cdofs, cvals, u_c0, X,
                                    free, settings, rec, out[3])
+            else:
+                if out is not None and system.needs_augmentation():
+                    rec.reason = (f"penetration still above the augmented-Lagrangian tolerance after "
+                                  f"{settings.max_augmentations} updates")
+                    warnings.warn(f"load step {step}: {rec.reason}", stacklevel=2)
             if out is not None:
                 x, r_conv, W_conv, reducer = out
                 system.commit()
                 rec.converged = True
+                log.info("step %d: load %.4g converged in %d iterations (relative residuals %s)",
+                         step, lam_new, rec.iterations,
+                         " ".join(f"{v:.1e}" for v in rec.relative_residuals[-rec.iterations:]))
                 lam = lam_new
                 step += 1
                 if bar is not None:
@@ -323,6 +336,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
                 if rec.iterations <= 4 and dlam < 1.0:
                     dlam = min(1.0, dlam * 1.5)
             else:
+                system.restore(saved)        # multipliers and frozen sets of the failed try
                 cutbacks += 1
                 log.info("step %d at load %.4g failed (%s); cutting back", step, lam_new, rec.reason)
                 dlam *= 0.5
@@ -345,10 +359,12 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
 class _System:
     """Elasticity plus contact: residual r = f_int - f_contact and its tangent."""
 
-    def __init__(self, asm, contacts, *, regularize=False):
+    def __init__(self, asm, contacts, *, regularize=0.0):
         self.asm = asm
         self.contacts = contacts
         self.regularize = regularize
+        self.regularize0 = regularize
+        self.force_floor = 0.0
         self.contact_s = 0.0          # wall time in contact search and forces, s
         for st in contacts:
             st.ever_active = False
@@ -393,6 +409,15 @@ class _System:
                 K.data[dpos] += eps
         return r, K, W, bad
 
+    def save(self):
+        """Contact state to restore when a load step fails."""
+        return [st.multiplier.copy() for st in self.contacts]
+
+    def restore(self, saved):
+        for st, mult in zip(self.contacts, saved):
+            st.multiplier = mult
+            st.unfreeze()
+
     def contact_forces(self, x, lam):
         """Total contact force on the body (n_dof,), N, at ``x`` and load factor ``lam``."""
         f = np.zeros(self.asm.n_dof)
@@ -427,6 +452,12 @@ class _System:
                 st.ever_active = True
 
 
+def _force_scale(system, fl, r, free):
+    """Force scale of the relative residual (N): applied loads, support
+    reactions and contact forces."""
+    return max(np.linalg.norm(fl[free]), np.linalg.norm((r - fl)[~free]), system.contact_norm, 1e-300)
+
+
 def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, reducer):
     # ``asm`` is the _System (elasticity + contact) evaluated at load factor ``lam``
     """One load increment; returns (x, r, W, reducer) or None on failure."""
@@ -434,6 +465,7 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
     fl = fext.at(lam)
     for cs in asm.contacts:
         cs.unfreeze()
+    asm.regularize = asm.regularize0
     # Predictor: move the prescribed DOFs and correct the free ones with the
     # tangent at the converged state (consistent with the Dirichlet increment).
     t0 = time.perf_counter()
@@ -447,8 +479,7 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
     R = r - fl + K @ du_c
     if reducer is None:
         reducer = _Reducer(K, free)
-    scale0 = max(np.linalg.norm(fl[free]), np.linalg.norm((r - fl)[~free]), np.linalg.norm(R[free]),
-                 asm.contact_norm)
+    scale0 = max(_force_scale(asm, fl, r, free), np.linalg.norm(R[free]))
     first = True
     for it in range(st.max_iterations + 1):
         Rf = R[free]
@@ -456,8 +487,7 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
         if not np.isfinite(rn):
             rec.reason = "non-finite residual"
             return None
-        # force scale: applied loads, support reactions and contact forces
-        scale = max(np.linalg.norm(fl[free]), np.linalg.norm((r - fl)[~free]), asm.contact_norm, 1e-300)
+        scale = _force_scale(asm, fl, r, free)
         rel = rn / scale
         if asm.regularize and rec.residual_norms:
             # Levenberg-Marquardt-like: relax the support regularisation while
@@ -470,17 +500,16 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
         if not first:
             rec.residual_norms.append(rn)
             rec.relative_residuals.append(rel)
-            log.info("  step %d load %.4g it %d |R| %.3e rel %.3e", rec.step, lam, it, rn, rel)
-            if rel <= st.rtol:
+            log.debug("  step %d load %.4g it %d |R| %.3e rel %.3e", rec.step, lam, it, rn, rel)
+            if rel <= st.rtol or rn <= asm.force_floor:
                 if asm.frozen() and not asm.status_consistent(x, lam):
                     # The frozen contact sets differ from the true ones here. Nodes
                     # sitting on the open/closed or stick/slip boundary flip at no
                     # cost in force, so judge by the true residual.
                     r, K, W, bad = asm.evaluate(x, lam)
                     R = r - fl
-                    scale = max(np.linalg.norm(fl[free]), np.linalg.norm((r - fl)[~free]),
-                                asm.contact_norm, 1e-300)
-                    if np.linalg.norm(R[free]) > st.rtol * scale:
+                    scale = _force_scale(asm, fl, r, free)
+                    if np.linalg.norm(R[free]) > max(st.rtol * scale, asm.force_floor):
                         rec.contact_refreezes += 1
                         continue
                 rec.iterations = it

@@ -55,6 +55,9 @@ def block_sticks(theta_deg: float, *, mu: float = 0.95, c1: float = 1.0e3, size:
     The tilt is applied by turning gravity in the plate's frame. No node is
     fixed: the plate holds the block by contact and friction alone, so above
     the friction angle Newton finds no equilibrium (:class:`SolverError`).
+    Caveat: any solver failure counts as sliding; the bisection's bracket
+    (sticks at 30 deg, slides at 60 deg) and the onset within 0.01 deg of
+    atan(mu) show that it is the friction limit that decides here.
     """
     th = math.radians(theta_deg)
     g = 9.81 * np.array([math.sin(th), 0.0, -math.cos(th)])
@@ -201,16 +204,19 @@ def inverse_roundtrip() -> CaseResult:
     frictionless plate by contact alone (no node fixed on the contact face).
     The reported value is the larger recovery error, in mm.
     """
-    err = max(inverse_recovery_mm(_gravity_sag_problem()), inverse_recovery_mm(_resting_on_plate_problem()))
-    return CaseResult.compare("inverse_roundtrip", 0.0, err, tolerance=0.1, dofs=3 * 405, unit="mm",
+    a, b = _gravity_sag_problem(), _resting_on_plate_problem()
+    err = max(inverse_recovery_mm(a), inverse_recovery_mm(b))
+    return CaseResult.compare("inverse_roundtrip", 0.0, err, tolerance=0.1,
+                              dofs=3 * max(a.mesh.n_nodes, b.mesh.n_nodes), unit="mm",
                               description=inverse_roundtrip.__doc__.split("\n")[0])
 
 
 @_timed
 def tied_inverse() -> CaseResult:
     """Unloaded state with a tied chest wall (CT = 20 kPa/m, sliding) recovers the reference within 0.1 mm."""
-    err = inverse_recovery_mm(_tied_chest_wall_problem())
-    return CaseResult.compare("tied_inverse", 0.0, err, tolerance=0.1, dofs=3 * 405, unit="mm",
+    prob = _tied_chest_wall_problem()
+    err = inverse_recovery_mm(prob)
+    return CaseResult.compare("tied_inverse", 0.0, err, tolerance=0.1, dofs=3 * prob.mesh.n_nodes, unit="mm",
                               description=tied_inverse.__doc__.split("\n")[0])
 
 
