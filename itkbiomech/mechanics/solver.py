@@ -538,6 +538,12 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
         if not np.all(np.isfinite(duf)):
             rec.reason = "linear solve gave non-finite values (singular tangent)"
             return None
+        # PARDISO perturbs tiny pivots instead of failing: a singular tangent
+        # then shows as a linear solve that does not solve
+        lin_res = np.linalg.norm(A @ duf + Rf)
+        if lin_res > 1e-6 * max(rn, 1e-300):
+            rec.reason = f"singular tangent (linear solve residual {lin_res / max(rn, 1e-300):.1e})"
+            return None
         du = du_c.copy() if first else np.zeros_like(x)
         du[free] = duf
         # line search

@@ -57,3 +57,17 @@ def format_table(results) -> str:
     n_ok = sum(r.passed for r in results)
     lines.append(f"{n_ok} passed, {len(results) - n_ok} failed")
     return "\n".join(lines)
+
+
+def run_cases(cases: dict, names=None, *, suite: str, progress=None):
+    """Run the named cases of a suite (all by default) and return their CaseResults."""
+    names = list(cases) if names is None else list(names)
+    unknown = [n for n in names if n not in cases]
+    if unknown:
+        raise ValueError(f"unknown {suite} verification cases {unknown}; known: {list(cases)}")
+    out = []
+    for name in names:
+        if progress:
+            progress(f"running {name} ...")
+        out.append(cases[name]())
+    return out

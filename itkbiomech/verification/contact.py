@@ -17,7 +17,7 @@ from ..mechanics import Gravity, NeoHookean, NewtonSettings, Problem, fixed, pre
 from ..mechanics.contact import Contact, Frictional, Frictionless, RigidPlate, Tied
 from ..mechanics.inverse import unloaded_reference
 from ..mesh.generators import box_mesh, hemisphere_mesh
-from .common import CaseResult
+from .common import CaseResult, run_cases
 from .mechanics import _timed
 
 
@@ -233,13 +233,4 @@ CASES = {
 
 def run_contact_verification(names=None, progress=None):
     """Run the contact verification cases (all by default) and return CaseResults."""
-    names = list(CASES) if names is None else list(names)
-    unknown = [n for n in names if n not in CASES]
-    if unknown:
-        raise ValueError(f"unknown contact verification cases {unknown}; known: {list(CASES)}")
-    out = []
-    for name in names:
-        if progress:
-            progress(f"running {name} ...")
-        out.append(CASES[name]())
-    return out
+    return run_cases(CASES, names, suite="contact", progress=progress)

@@ -15,7 +15,7 @@ from scipy import integrate, optimize
 
 from ..mechanics import (Gravity, NeoHookean, Problem, SurfaceTraction, fixed, prescribed, solve)
 from ..mesh.generators import box_mesh, quad_slab_mesh, sphere_octant_shell_mesh
-from .common import CaseResult
+from .common import CaseResult, run_cases
 
 #: kappa / C1 used where the reference is the *incompressible* closed form,
 #: so that the comparison measures the discretisation, not the penalty.
@@ -250,13 +250,4 @@ CASES = {
 
 def run_mechanics_verification(names=None, progress=None):
     """Run the mechanics verification cases (all by default) and return CaseResults."""
-    names = list(CASES) if names is None else list(names)
-    unknown = [n for n in names if n not in CASES]
-    if unknown:
-        raise ValueError(f"unknown mechanics verification cases {unknown}; known: {list(CASES)}")
-    out = []
-    for name in names:
-        if progress:
-            progress(f"running {name} ...")
-        out.append(CASES[name]())
-    return out
+    return run_cases(CASES, names, suite="mechanics", progress=progress)
