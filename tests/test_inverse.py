@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from itkbiomech import Gravity, SolverError, solve
-from itkbiomech.mechanics.inverse import reload, unloaded_reference
+from itkbiomech.mechanics.inverse import prone_to_supine, unloaded_reference
 from itkbiomech.verification import contact as vc
 
 
@@ -24,8 +24,7 @@ def test_prone_unloaded_supine_chain_matches_direct_solve():
     truth = vc._gravity_sag_problem(c1=300.0, n=6)
     prone = solve(truth, n_steps=4)
     imaged = truth.with_mesh(truth.mesh.with_nodes(prone.positions))
-    state = unloaded_reference(imaged, tolerance=1e-7)
-    supine_chain = reload(state, loads=[Gravity((0.0, 0.0, 9.81))], n_steps=4)
+    state, supine_chain = prone_to_supine(imaged, (0.0, 0.0, 9.81), tolerance=1e-7, n_steps=4)
     supine_direct = solve(dataclasses.replace(truth, loads=(Gravity((0.0, 0.0, 9.81)),)), n_steps=4)
     diff = np.abs(supine_chain.positions - supine_direct.positions).max()
     moved = np.abs(supine_direct.positions - prone.positions).max()
@@ -44,3 +43,24 @@ def test_non_convergence_keeps_best_state():
     # the kept state is the better one, and the iteration made real progress
     assert best.max_error == min(h["max_error"] for h in best.history)
     assert best.max_error < 0.2 * best.history[0]["max_error"]
+
+
+def test_unload_and_compress_matches_compression_from_the_true_reference():
+    """Imaged on its plate -> unloaded -> gravity then a top plate: equals the
+    same staged compression solved from the true reference (within 0.1 mm)."""
+    from itkbiomech import Contact, Frictionless, RigidPlate
+    from itkbiomech.mechanics.inverse import unload_and_compress
+    truth = vc._resting_on_plate_problem(c1=300.0, n=6)
+    imaged_pos = solve(truth, n_steps=4).positions
+    imaged = truth.with_mesh(truth.mesh.with_nodes(imaged_pos))
+    R = 0.05
+    top = Contact(RigidPlate((0, 0, R), (0, 0, -1), translation=(0, 0, -0.3 * R)),
+                  Frictionless(cn=1e7, onset=1e-6), slave="dome", name="top")
+    state, chain = unload_and_compress(imaged, [top], tolerance=1e-6, n_steps=6)
+    direct = solve(dataclasses.replace(
+        truth, loads=(Gravity((0.0, 0.0, -9.81), ramp=(0.0, 0.3)),),
+        contacts=truth.contacts + (dataclasses.replace(top, master=dataclasses.replace(top.master, ramp=(0.3, 1.0))),)),
+        n_steps=6)
+    assert chain.converged and direct.converged
+    assert np.abs(chain.positions - direct.positions).max() < 1e-4
+    assert -chain.displacement[:, 2].min() > 0.2 * R        # really compressed

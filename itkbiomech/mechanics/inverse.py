@@ -201,3 +201,48 @@ def reload(unloaded: UnloadedState, constraints=None, loads=None, contacts=None,
         loads=p.loads if loads is None else tuple(loads),
         contacts=p.contacts if contacts is None else tuple(contacts))
     return solve(new, n_steps=n_steps, settings=settings, progress=progress)
+
+
+def prone_to_supine(prone: Problem, supine_gravity, *, constraints=None, contacts=None,
+                    tolerance: float = 1e-5, n_steps: int = 10, progress: bool = False):
+    """Prone (imaged, loaded) -> unloaded -> supine in one call.
+
+    Parameters
+    ----------
+    prone : Problem
+        The imaged prone shape and the loads acting on it (gravity, chest wall).
+    supine_gravity : (3,) array
+        Gravitational acceleration of the supine set-up, m/s^2, in the same frame.
+    constraints, contacts : optional
+        Supine supports; default the prone ones.
+
+    Returns
+    -------
+    (UnloadedState, Solution)
+    """
+    from .problem import Gravity
+    state = unloaded_reference(prone, tolerance=tolerance, progress=progress)
+    other = [ld for ld in prone.loads if not isinstance(ld, Gravity)]
+    sol = reload(state, constraints=constraints, loads=other + [Gravity(tuple(supine_gravity))],
+                 contacts=contacts, n_steps=n_steps, progress=progress)
+    return state, sol
+
+
+def unload_and_compress(imaged: Problem, plates, *, gravity_ramp=(0.0, 0.3), plate_ramp=(0.3, 1.0),
+                        tolerance: float = 1e-5, n_steps: int = 10, progress: bool = False):
+    """Loaded (imaged) -> unloaded -> gravity, then plate compression, in one call.
+
+    ``plates`` are :class:`~itkbiomech.mechanics.contact.Contact` pairs whose
+    masters move over ``plate_ramp``; gravity of the imaged problem is
+    re-applied over ``gravity_ramp`` and the imaged problem's own contacts
+    (the plate it rested on) are kept. Returns (UnloadedState, Solution).
+    """
+    import dataclasses as _dc
+
+    from .problem import Gravity
+    state = unloaded_reference(imaged, tolerance=tolerance, progress=progress)
+    loads = [(_dc.replace(ld, ramp=gravity_ramp) if isinstance(ld, Gravity) else ld) for ld in imaged.loads]
+    moved = [_dc.replace(c, master=_dc.replace(c.master, ramp=plate_ramp)) for c in plates]
+    sol = reload(state, loads=loads, contacts=list(imaged.contacts) + moved, n_steps=n_steps,
+                 progress=progress)
+    return state, sol
