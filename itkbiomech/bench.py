@@ -549,17 +549,18 @@ def benchmark_plate_compression(n: int, *, master: str = "plate", progress=print
     R = 0.05
     travel = 0.5 * R
     mesh = hemisphere_mesh(R, n, dome="up", quadrant=True)
-    law = Frictionless(cn=1e7, onset=1e-5)
+    # CN = 100 MPa/m keeps the penetration below 1 % of the travel without
+    # augmented-Lagrangian passes (2.7x faster than CN = 10 MPa/m augmented)
+    law = Frictionless(cn=1e8, onset=1e-5)
     if master == "plate":
         top_m = RigidPlate((0, 0, R), (0, 0, -1), translation=(0, 0, -travel))
         bot_m = RigidPlate((0, 0, 0), (0, 0, 1))
     else:
         top_m = _plate_as_surface(R, -1, 2 * R, (0, 0, -travel))
         bot_m = _plate_as_surface(0.0, 1, 2 * R, (0, 0, 0))
-    tol = 0.002 * travel
     prob = Problem(mesh, NeoHookean(c1=1e3), [fixed("x0", "x"), fixed("y0", "y")],
-                   contacts=[Contact(top_m, law, slave="dome", name="top", augmented_tolerance=tol),
-                             Contact(bot_m, law, slave="base", name="bottom", augmented_tolerance=tol)])
+                   contacts=[Contact(top_m, law, slave="dome", name="top"),
+                             Contact(bot_m, law, slave="base", name="bottom")])
     progress(f"contact: 50% plate compression, {3 * mesh.n_nodes} DOF, master = {master} ...")
     t0 = time.perf_counter()
     sol = solve(prob, n_steps=10, settings=NewtonSettings(max_iterations=30))
@@ -589,7 +590,7 @@ def run_contact_benchmark(n: int = 52, *, progress=print) -> dict:
             "ratio_surface_over_plate_wall": surf["wall_s"] / plate["wall_s"],
             "ratio_surface_over_plate_contact_s": surf["contact_search_s"] / max(plate["contact_search_s"], 1e-12),
             "notes": ("Quarter hemisphere R = 50 mm (hexahedra, Q1/P0), C1 = 1 kPa, squeezed to 50 % of its "
-                      "height between frictionless plates (CN = 10 MPa/m, augmented to 0.2 % of the travel); "
+                      "height between frictionless plates (CN = 100 MPa/m, smooth onset 0.01 mm, no augmentation); "
                       "contact_search_s is the wall time inside contact evaluation (search + forces + "
                       "tangent blocks). The NiftySim case is not part of this benchmark yet.")}
 
