@@ -581,7 +581,7 @@ def benchmark_plate_compression(n: int, *, master: str = "plate", progress=print
     }
 
 
-def run_contact_benchmark(n: int = 52, *, progress=print) -> dict:
+def run_contact_benchmark(n: int = 32, *, progress=print) -> dict:
     """Contact speed: the same compression with analytic plates and with the
     plates as triangulated surfaces (closest-point search), side by side."""
     plate = benchmark_plate_compression(n, master="plate", progress=progress)

@@ -53,7 +53,7 @@ def cmd_verify(args) -> int:
 def cmd_bench(args) -> int:
     if args.suite == "contact":
         from .bench import format_contact_benchmark, run_contact_benchmark
-        out = run_contact_benchmark(n=16 if args.quick else 52, progress=_progress)
+        out = run_contact_benchmark(n=16 if args.quick else 32, progress=_progress)
         text = _json(out)
         if args.out:
             with open(args.out, "w") as fh:

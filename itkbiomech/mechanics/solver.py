@@ -512,7 +512,7 @@ def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, 
                     if np.linalg.norm(R[free]) > max(st.rtol * scale, asm.force_floor):
                         rec.contact_refreezes += 1
                         continue
-                rec.iterations = it
+                rec.iterations += it          # summed over augmented-Lagrangian passes
                 return x, r, W, reducer
             if asm.contacts and it >= st.freeze_contact_after and not asm.frozen() \
                     and rec.contact_refreezes < 5:
