@@ -11,6 +11,8 @@ from itkbiomech.mechanics.contact import (Contact, ContactState, Frictional, Fri
 from itkbiomech.mesh.generators import box_mesh
 from itkbiomech.verification import contact as vc
 
+from contact_checks import assert_contact_tangent
+
 
 @pytest.mark.parametrize("law", [Frictionless(10.0), Frictionless(10.0, onset=0.01),
                                  Frictional(10.0, 7.0, 0.3), Frictional(10.0, 7.0, 5.0),
@@ -23,17 +25,7 @@ def test_contact_tangent_matches_finite_differences(law):
                        pivot=(0, 0, 0), axis=(0, 1, 0), rotation=0.1)
     st = ContactState(Contact(plate, law, slave="zmin"), mesh, mesh.nodes.ravel())
     x = mesh.nodes.ravel() + 0.03 * np.random.default_rng(0).standard_normal(mesh.nodes.size)
-    f, blocks = st.evaluate(x, 0.7)
-    assert st.last["active"].any()
-    h = 1e-7
-    for k, node in enumerate(st.nodes):
-        for j in range(3):
-            xp, xm = x.copy(), x.copy()
-            xp[3 * node + j] += h
-            xm[3 * node + j] -= h
-            col = -(st.evaluate(xp, 0.7)[0] - st.evaluate(xm, 0.7)[0]).reshape(-1, 3) / (2 * h)
-            assert np.allclose(col[node], blocks[k][:, j], atol=1e-7)
-            assert np.abs(np.delete(col, node, axis=0)).max() < 1e-7
+    assert_contact_tangent(st, x, 0.7, h=1e-7, atol=1e-7)
 
 
 def test_frictionless_plates_uniaxial_compression():

@@ -10,6 +10,8 @@ from itkbiomech.mechanics.contact import ContactState
 from itkbiomech.mechanics.surface import RigidSurface
 from itkbiomech.mesh.generators import box_mesh
 
+from contact_checks import assert_contact_tangent
+
 
 def _sphere_surface(radius=0.05, n=12):
     """Triangulated sphere (latitude-longitude), outward normals."""
@@ -89,17 +91,8 @@ def test_surface_tangent_matches_finite_differences():
     for law in (Frictionless(10.0), Tied(10.0, 7.0)):
         st = ContactState(Contact(surf, law, slave="zmin"), mesh, mesh.nodes.ravel())
         x = mesh.nodes.ravel() + 0.002 * np.random.default_rng(0).standard_normal(mesh.nodes.size)
-        f, blocks = st.evaluate(x, 0.5)
-        assert st.last["active"].any()
-        h = 1e-8
-        for k, node in enumerate(st.nodes):
-            for j in range(3):
-                xp, xm = x.copy(), x.copy()
-                xp[3 * node + j] += h
-                xm[3 * node + j] -= h
-                col = -(st.evaluate(xp, 0.5)[0] - st.evaluate(xm, 0.5)[0]).reshape(-1, 3) / (2 * h)
-                # within a facet the normal is constant: the tangent is exact
-                assert np.allclose(col[node], blocks[k][:, j], atol=1e-6)
+        # within a facet the normal is constant: the tangent is exact
+        assert_contact_tangent(st, x, 0.5, h=1e-8, atol=1e-6)
 
 
 def test_flipped_surface_is_reported_as_penetration():
