@@ -124,3 +124,23 @@ def test_partial_slip_fields_report_accumulated_slip():
     slipping = res["status"] == 2
     assert slipping.any() and np.all(res["slip"][slipping] > 0)
     assert np.all(res["pressure"][res["status"] == 0] < 1.0)
+
+
+def test_contact_state_is_written_to_the_result_file(tmp_path):
+    import meshio
+    from itkbiomech.results import write_solution
+    L = 0.02
+    mesh = box_mesh((2, 2, 2), (L, L, L))
+    c = Contact(RigidPlate((0, 0, L), (0, 0, -1), translation=(0, 0, -0.2 * L)), Frictionless(1e8),
+                slave="zmax", name="top")
+    sol = solve(Problem(mesh, NeoHookean(c1=1e3), [fixed("zmin")], contacts=[c]), n_steps=2)
+    write_solution(tmp_path / "r.vtu", sol)
+    m = meshio.read(tmp_path / "r.vtu")
+    top = sol.contact["top"]
+    assert np.allclose(m.point_data["top_pressure_Pa"][top["nodes"]], top["pressure"])
+    assert np.allclose(m.point_data["top_gap"][top["nodes"]], top["gap"] * 1e3)          # mm
+    assert np.all(m.point_data["top_status"][top["nodes"]] == 1)
+    assert np.all(m.point_data["top_status"][mesh.node_set("zmin")] == -1)
+    assert np.allclose(m.point_data["displacement"], sol.displacement * 1e3)
+    # the plate force balances the base reaction
+    assert m.point_data["contact_force_N"][:, 2].sum() == pytest.approx(-m.point_data["reaction_force_N"][:, 2].sum())
