@@ -19,6 +19,7 @@ import numpy as np
 
 from itkbiomech import Gravity, NeoHookean, Problem, fixed, solve
 from itkbiomech.mesh import hemisphere_mesh, write_mesh
+from itkbiomech.results import to_pyvista
 
 
 def run(out_dir, *, radius_mm=60.0, n=12, c1=150.0, density=1000.0, render=True, progress=True):
@@ -46,10 +47,8 @@ def render_sag(mesh, sol, png_path):
     import pyvista as pv
 
     pv.OFF_SCREEN = True
-    cells = np.hstack([np.full((mesh.n_elements, 1), 8), mesh.elements]).ravel()
-    types = np.full(mesh.n_elements, pv.CellType.HEXAHEDRON, dtype=np.uint8)
-    ref = pv.UnstructuredGrid(cells, types, mesh.nodes * 1e3)
-    dfm = pv.UnstructuredGrid(cells, types, sol.positions * 1e3)
+    ref = to_pyvista(mesh)
+    dfm = to_pyvista(mesh, sol.positions)
     dfm.point_data["displacement (mm)"] = np.linalg.norm(sol.displacement, axis=1) * 1e3
     pl = pv.Plotter(off_screen=True, window_size=(1000, 700))
     pl.add_mesh(ref, style="wireframe", color="grey", opacity=0.35, label="reference")

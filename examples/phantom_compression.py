@@ -26,6 +26,7 @@ from itkbiomech import (Contact, Frictional, Frictionless, Gravity, NeoHookean, 
                         RigidPlate, fixed, solve)
 from itkbiomech.mechanics.inverse import reload, unloaded_reference
 from itkbiomech.mesh import hemisphere_mesh, write_mesh
+from itkbiomech.results import to_pyvista
 
 SEMI_AXES = (0.06, 0.05, 0.09)      # m: 12 cm long, 10 cm wide, 9 cm high
 PIVOT_DISTANCE = 0.28               # m from the front of the phantom
@@ -101,11 +102,9 @@ def render_pressure(mesh, results, png):
     import pyvista as pv
 
     pv.OFF_SCREEN = True
-    cells = np.hstack([np.full((mesh.n_elements, 1), 8), mesh.elements]).ravel()
-    types = np.full(mesh.n_elements, pv.CellType.HEXAHEDRON, dtype=np.uint8)
     pl = pv.Plotter(off_screen=True, shape=(1, 2), window_size=(1400, 600))
     for k, name in enumerate(("frictional", "frictionless")):
-        grid = pv.UnstructuredGrid(cells, types, results[name].positions * 1e3)
+        grid = to_pyvista(mesh, results[name].positions)
         grid.point_data["contact pressure (Pa)"] = results[f"{name}_pressure"]
         pl.subplot(0, k)
         pl.add_mesh(grid, scalars="contact pressure (Pa)", cmap="magma", show_edges=True)

@@ -47,3 +47,18 @@ def write_solution(path, solution, *, length_unit: str = "mm", point_data=None, 
     fields.update(point_data or {})
     write_mesh(path, solution.problem.mesh, displacement=solution.displacement, point_data=fields,
                cell_data=cell_data, length_unit=length_unit)
+
+
+_VTK_CELL = {"hexahedron": 12, "tetra": 10, "tetra10": 24}
+
+
+def to_pyvista(mesh, positions=None, *, length_unit: str = "mm"):
+    """A ``pyvista.UnstructuredGrid`` of ``mesh`` at ``positions`` (m; default the
+    reference nodes), with coordinates in ``length_unit``."""
+    import pyvista as pv
+
+    x = mesh.nodes if positions is None else np.asarray(positions, dtype=float)
+    k = mesh.elements.shape[1]
+    cells = np.hstack([np.full((mesh.n_elements, 1), k), mesh.elements]).ravel()
+    types = np.full(mesh.n_elements, _VTK_CELL[mesh.cell], dtype=np.uint8)
+    return pv.UnstructuredGrid(cells, types, x / length_scale(length_unit))

@@ -120,15 +120,10 @@ def metis_node_ordering(A: sp.csr_matrix, block: int = 3) -> np.ndarray:
     G.setdiag(0)
     G.eliminate_zeros()
     G.sort_indices()
-    perm_nodes = _metis_nd(G.indptr, G.indices, pymetis)
+    # pymetis returns (perm, iperm); perm[i] = old node at new position i
+    perm_nodes, _ = pymetis.nested_dissection(xadj=G.indptr.astype(np.int32), adjncy=G.indices.astype(np.int32))
     perm_nodes = np.asarray(perm_nodes)
     return (block * perm_nodes[:, None] + np.arange(block)[None, :]).ravel()
-
-
-def _metis_nd(xadj, adjncy, pymetis):
-    # pymetis returns (perm, iperm); perm[i] = old index at new position i
-    perm, _ = pymetis.nested_dissection(xadj=xadj.astype(np.int32), adjncy=adjncy.astype(np.int32))
-    return np.asarray(perm)
 
 
 class SuperLUSolver(LinearSolver):

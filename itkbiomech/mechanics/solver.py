@@ -307,14 +307,14 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
             rec = StepRecord(step=step, load_factor=lam_new, converged=False)
             records.append(rec)
             saved = system.save()
-            out = _newton_step(system, ls, x, lam, lam_new, fext, cdofs, cvals, u_c0, X, free,
+            out = _newton_step(system, ls, x, lam_new, fext, cdofs, cvals, u_c0, X, free,
                                settings, rec, reducer)
             for _aug in range(settings.max_augmentations):
                 if out is None or not system.needs_augmentation():
                     break
                 system.augment()
                 rec.augmentations += 1
-                out = _newton_step(system, ls, out[0], lam_new, lam_new, fext, cdofs, cvals, u_c0, X,
+                out = _newton_step(system, ls, out[0], lam_new, fext, cdofs, cvals, u_c0, X,
                                    free, settings, rec, out[3])
             else:
                 if out is not None and system.needs_augmentation():
@@ -458,7 +458,7 @@ def _force_scale(system, fl, r, free):
     return max(np.linalg.norm(fl[free]), np.linalg.norm((r - fl)[~free]), system.contact_norm, 1e-300)
 
 
-def _newton_step(asm, ls, x0, lam0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, reducer):
+def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, reducer):
     # ``asm`` is the _System (elasticity + contact) evaluated at load factor ``lam``
     """One load increment; returns (x, r, W, reducer) or None on failure."""
     x = x0.copy()
