@@ -43,3 +43,17 @@ class SolverError(ItkBiomechError, RuntimeError):
 
 class SingularSystemError(SolverError):
     """The tangent is singular, typically from unconstrained rigid-body motion."""
+
+
+class RegistrationError(ItkBiomechError, RuntimeError):
+    """elastix (or another registration stage) failed.
+
+    Attributes
+    ----------
+    log : str
+        The registration log up to the failure.
+    """
+
+    def __init__(self, message, *, log: str = ""):
+        super().__init__(message)
+        self.log = log
