@@ -25,8 +25,8 @@ def _progress(msg):
     print(msg, file=sys.stderr, flush=True)
 
 
-SUITES = ("mechanics", "contact")
-BENCH_SUITES = ("mechanics", "contact")
+SUITES = ("mechanics", "contact", "transforms")
+BENCH_SUITES = ("mechanics", "contact", "transforms")
 
 
 def _run_verify(suite: str, as_json: bool, cases=None) -> int:
@@ -37,6 +37,9 @@ def _run_verify(suite: str, as_json: bool, cases=None) -> int:
     elif suite == "contact":
         from .verification.contact import run_contact_verification
         results = run_contact_verification(cases, progress=None if as_json else _progress)
+    elif suite == "transforms":
+        from .verification.transforms import run_transforms_verification
+        results = run_transforms_verification(cases, progress=None if as_json else _progress)
     else:  # pragma: no cover - argparse restricts the choices
         raise SystemExit(f"unknown suite {suite!r}")
     if as_json:
@@ -51,6 +54,15 @@ def cmd_verify(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.suite == "transforms":
+        from .bench_transforms import format_transforms_benchmark, run_transforms_benchmark
+        out = run_transforms_benchmark(quick=args.quick, progress=_progress)
+        text = _json(out)
+        if args.out:
+            with open(args.out, "w") as fh:
+                fh.write(text + "\n")
+        print(text if args.json else format_transforms_benchmark(out))
+        return 0
     if args.suite == "contact":
         from .bench import format_contact_benchmark, run_contact_benchmark
         out = run_contact_benchmark(n=16 if args.quick else 32, progress=_progress)

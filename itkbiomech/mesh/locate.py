@@ -112,6 +112,7 @@ def _invert(kind, xe, p, xi, N, dN, tol):
     place. Newton stops on a step below 1e-12 (natural units) or when xi
     leaves a generous box around the cell (the point is outside).
     """
+    converged = False
     for _ in range(_MAX_NEWTON):
         _shape(kind, xi, N, dN)
         r0 = p[0]
@@ -154,12 +155,12 @@ def _invert(kind, xe, p, xi, N, dN, tol):
         xi[2] += d2
         if abs(xi[0]) > _XI_DIVERGED or abs(xi[1]) > _XI_DIVERGED or abs(xi[2]) > _XI_DIVERGED:
             return False
-        if abs(d0) + abs(d1) + abs(d2) < 1e-12:
+        if abs(d0) + abs(d1) + abs(d2) < 1e-12 or kind == 1:
+            # (The affine map of the linear tetrahedron is inverted in one step.)
+            converged = True
             break
-        if kind == 1:
-            # Affine map: one step is exact.
-            break
-    return _inside(kind, xi, tol)
+    # An unconverged iterate that happens to sit in the cell is no answer.
+    return converged and _inside(kind, xi, tol)
 
 
 @njit(cache=True, inline="always")
@@ -168,6 +169,82 @@ def _centre(kind, xi):
     xi[0] = c
     xi[1] = c
     xi[2] = c
+
+
+@njit(cache=True)
+def _straight_tet_barycentric_min(xe, p):
+    """Smallest barycentric coordinate of p in the straight tet of corners 0-3."""
+    a0 = xe[1, 0] - xe[0, 0]
+    a1 = xe[1, 1] - xe[0, 1]
+    a2 = xe[1, 2] - xe[0, 2]
+    b0 = xe[2, 0] - xe[0, 0]
+    b1 = xe[2, 1] - xe[0, 1]
+    b2 = xe[2, 2] - xe[0, 2]
+    c0 = xe[3, 0] - xe[0, 0]
+    c1 = xe[3, 1] - xe[0, 1]
+    c2 = xe[3, 2] - xe[0, 2]
+    r0 = p[0] - xe[0, 0]
+    r1 = p[1] - xe[0, 1]
+    r2 = p[2] - xe[0, 2]
+    det = a0 * (b1 * c2 - b2 * c1) - b0 * (a1 * c2 - a2 * c1) + c0 * (a1 * b2 - a2 * b1)
+    if det == 0.0:
+        return -1.0
+    l1 = (r0 * (b1 * c2 - b2 * c1) - b0 * (r1 * c2 - r2 * c1) + c0 * (r1 * b2 - r2 * b1)) / det
+    l2 = (a0 * (r1 * c2 - r2 * c1) - r0 * (a1 * c2 - a2 * c1) + c0 * (a1 * r2 - a2 * r1)) / det
+    l3 = (a0 * (b1 * r2 - b2 * r1) - b0 * (a1 * r2 - a2 * r1) + r0 * (a1 * b2 - a2 * b1)) / det
+    return min(1.0 - l1 - l2 - l3, min(l1, min(l2, l3)))
+
+
+@njit(cache=True)
+def _invert_robust(kind, xe, p, xi, N, dN, tol, warm):
+    """Newton inversion with fall-back starting points; True if p is inside.
+
+    A warm start (the neighbouring grid point's xi) is tried first, then the
+    cell centre. A strongly curved quadratic tetrahedron can send Newton
+    from the centre to a root outside the cell although p is inside, so for
+    tetra10 near its straight-sided tet four more starts (towards each
+    corner) follow.
+    """
+    if warm:
+        if _invert(kind, xe, p, xi, N, dN, tol):
+            return True
+    _centre(kind, xi)
+    if _invert(kind, xe, p, xi, N, dN, tol):
+        return True
+    if kind == 2 and _straight_tet_barycentric_min(xe, p) > -0.25:
+        for a in range(4):
+            xi[0] = 0.1
+            xi[1] = 0.1
+            xi[2] = 0.1
+            if a > 0:
+                xi[a - 1] = 0.7
+            if _invert(kind, xe, p, xi, N, dN, tol):
+                return True
+    return False
+
+
+@njit(cache=True, inline="always")
+def _element_box(kind, xe, c):
+    """Bounds of the element along axis c.
+
+    For the quadratic tetrahedron the curved element can bulge past its
+    nodes; it lies in the convex hull of its Bernstein control points (the
+    corners and ``2 m - (a + b) / 2`` for each edge), so those bound it.
+    """
+    mn = xe[0, c]
+    mx = xe[0, c]
+    ncorner = 4 if kind == 2 else xe.shape[0]
+    for a in range(1, ncorner):
+        mn = min(mn, xe[a, c])
+        mx = max(mx, xe[a, c])
+    if kind == 2:
+        ea = (0, 1, 0, 0, 1, 2)
+        eb = (1, 2, 2, 3, 3, 3)
+        for k in range(6):
+            v = 2.0 * xe[4 + k, c] - 0.5 * (xe[ea[k], c] + xe[eb[k], c])
+            mn = min(mn, v)
+            mx = max(mx, v)
+    return mn, mx
 
 
 @njit(cache=True, parallel=True)
@@ -192,11 +269,7 @@ def _rasterize(kind, elements, coords, values, nx, ny, nz, out, owner, tol):
         lim = (nx, ny, nz)
         skip = False
         for c in range(3):
-            mn = xe[0, c]
-            mx = xe[0, c]
-            for a in range(1, nn):
-                mn = min(mn, xe[a, c])
-                mx = max(mx, xe[a, c])
+            mn, mx = _element_box(kind, xe, c)
             lo[c] = max(int(np.ceil(mn - 1e-9)), 0)
             hi[c] = min(int(np.floor(mx + 1e-9)), lim[c] - 1)
             if lo[c] > hi[c]:
@@ -208,6 +281,7 @@ def _rasterize(kind, elements, coords, values, nx, ny, nz, out, owner, tol):
         xi = np.empty(3)
         p = np.empty(3)
         _centre(kind, xi)
+        warm = False
         for k in range(lo[2], hi[2] + 1):
             for j in range(lo[1], hi[1] + 1):
                 for i in range(lo[0], hi[0] + 1):
@@ -216,12 +290,8 @@ def _rasterize(kind, elements, coords, values, nx, ny, nz, out, owner, tol):
                     p[0] = i
                     p[1] = j
                     p[2] = k
-                    # Warm start from the neighbouring grid point's xi; a
-                    # diverged warm start is retried from the centre.
-                    ok = _invert(kind, xe, p, xi, N, dN, tol)
-                    if not ok and not _inside(kind, xi, 1.0):
-                        _centre(kind, xi)
-                        ok = _invert(kind, xe, p, xi, N, dN, tol)
+                    # Warm start from the neighbouring grid point's xi.
+                    ok = _invert_robust(kind, xe, p, xi, N, dN, tol, warm)
                     if ok:
                         _shape(kind, xi, N, dN)
                         for c in range(nv):
@@ -230,8 +300,7 @@ def _rasterize(kind, elements, coords, values, nx, ny, nz, out, owner, tol):
                                 acc += N[a] * values[elements[e, a], c]
                             out[k, j, i, c] = acc
                         owner[k, j, i] = e
-                    elif not _inside(kind, xi, 1.0):
-                        _centre(kind, xi)
+                    warm = ok
 
 
 def _check_inputs(mesh: Mesh, coords, values):
@@ -287,22 +356,24 @@ def rasterize_nodal_field(mesh: Mesh, index_coords, values, grid_shape, *, tol: 
 
 
 @njit(cache=True)
-def _bin_elements(elements, coords, lo, inv_h, dims):
+def _bin_elements(kind, elements, coords, lo, inv_h, dims):
     """CSR lists of the elements whose bounding box overlaps each bin."""
     ne, nn = elements.shape
     nbins = dims[0] * dims[1] * dims[2]
     counts = np.zeros(nbins + 1, dtype=np.int64)
     box = np.empty((ne, 6), dtype=np.int64)
+    xe = np.empty((nn, 3))
     for e in range(ne):
+        for a in range(nn):
+            for c in range(3):
+                xe[a, c] = coords[elements[e, a], c]
         for c in range(3):
-            mn = coords[elements[e, 0], c]
-            mx = mn
-            for a in range(1, nn):
-                v = coords[elements[e, a], c]
-                mn = min(mn, v)
-                mx = max(mx, v)
-            b0 = int((mn - lo[c]) * inv_h[c])
-            b1 = int((mx - lo[c]) * inv_h[c])
+            mn, mx = _element_box(kind, xe, c)
+            # Pad the box so that points on a face (inside by the natural-
+            # coordinate tolerance) still find the element from either bin.
+            pad = 1e-6 * (mx - mn) + 1e-12
+            b0 = int(np.floor((mn - pad - lo[c]) * inv_h[c]))
+            b1 = int(np.floor((mx + pad - lo[c]) * inv_h[c]))
             box[e, c] = min(max(b0, 0), dims[c] - 1)
             box[e, 3 + c] = min(max(b1, 0), dims[c] - 1)
         for bz in range(box[e, 2], box[e, 5] + 1):
@@ -346,8 +417,7 @@ def _locate(kind, elements, coords, ptr, items, lo, inv_h, dims, points, tol, el
             for a in range(nn):
                 for c in range(3):
                     xe[a, c] = coords[elements[e, a], c]
-            _centre(kind, xi)
-            if _invert(kind, xe, points[q], xi, N, dN, tol):
+            if _invert_robust(kind, xe, points[q], xi, N, dN, tol, False):
                 elem_out[q] = e
                 xi_out[q, 0] = xi[0]
                 xi_out[q, 1] = xi[1]
@@ -399,6 +469,13 @@ class PointLocator:
         self.tol = float(tol)
         self._kind = CELL_KIND[mesh.cell]
         used = self.positions[np.unique(mesh.elements)]
+        if self._kind == 2:
+            # Curved elements may bulge past their nodes, not past their
+            # Bernstein control points.
+            e = mesh.elements
+            ctrl = [2.0 * self.positions[e[:, 4 + k]] - 0.5 * (self.positions[e[:, a]] + self.positions[e[:, b]])
+                    for k, (a, b) in enumerate(((0, 1), (1, 2), (0, 2), (0, 3), (1, 3), (2, 3)))]
+            used = np.vstack([used] + ctrl)
         lo = used.min(axis=0)
         hi = used.max(axis=0)
         extent = np.maximum(hi - lo, 1e-12 * max(1.0, np.abs(hi).max()))
@@ -408,7 +485,7 @@ class PointLocator:
         self._lo = lo - 1e-9 * extent
         self._inv_h = dims / (extent * (1 + 2e-9))
         self._dims = dims
-        self._ptr, self._items = _bin_elements(mesh.elements, self.positions, self._lo, self._inv_h, dims)
+        self._ptr, self._items = _bin_elements(self._kind, mesh.elements, self.positions, self._lo, self._inv_h, dims)
 
     def locate(self, points):
         """Element index (-1 outside) and natural coordinates of each point.

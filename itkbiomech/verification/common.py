@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 
 @dataclass
@@ -26,16 +26,29 @@ class CaseResult:
     tolerance: float = 0.0
     description: str = ""
     seconds: float = 0.0
+    details: dict = field(default_factory=dict)
 
     @classmethod
-    def compare(cls, name, reference, computed, *, tolerance, dofs, unit="", description="", seconds=0.0):
+    def compare(cls, name, reference, computed, *, tolerance, dofs, unit="", description="", seconds=0.0,
+                details=None):
         if reference == 0:
             rel = abs(computed)
         else:
             rel = abs(computed - reference) / abs(reference)
         ok = bool(math.isfinite(rel) and rel <= tolerance)
         return cls(name, float(reference), float(computed), float(rel), int(dofs), ok,
-                   unit, float(tolerance), description, float(seconds))
+                   unit, float(tolerance), description, float(seconds), dict(details or {}))
+
+    @classmethod
+    def below(cls, name, bound, computed, *, dofs, unit="", description="", seconds=0.0, details=None):
+        """A case that passes when ``computed < bound`` (an ordering or a ceiling).
+
+        ``reference`` holds the bound and ``rel_error`` the ratio computed / bound.
+        """
+        ratio = computed / bound if bound else float("inf")
+        ok = bool(math.isfinite(computed) and computed < bound)
+        return cls(name, float(bound), float(computed), float(ratio), int(dofs), ok, unit, 1.0,
+                   description, float(seconds), dict(details or {}))
 
     def as_dict(self) -> dict:
         d = asdict(self)
