@@ -49,7 +49,7 @@ def _resample(image, transform, reference, interpolator, default_value):
 
 
 def warp_image(image, transform, *, reference_image=None, interpolator: str = "linear",
-               default_value: float = 0.0):
+               default_value: float = 0.0, mask=None):
     """Resample an intensity image through ``transform``.
 
     Parameters
@@ -64,6 +64,11 @@ def warp_image(image, transform, *, reference_image=None, interpolator: str = "l
         "bspline" is cubic.
     default_value : float
         Value outside the input image.
+    mask : itk.Image, optional
+        On the output grid: voxels where it is 0 get ``default_value``. Pass
+        an FE field's body ``mask`` so that nothing outside the deformed body
+        is sampled (with the "zero" outside policy those voxels would show
+        the source image in place, a ghost of the undeformed body).
 
     Returns
     -------
@@ -71,6 +76,10 @@ def warp_image(image, transform, *, reference_image=None, interpolator: str = "l
         Same pixel type as ``image``.
     """
     _check_image(image, "image")
+    if mask is not None:
+        out = warp_image(image, transform, reference_image=reference_image, interpolator=interpolator,
+                         default_value=default_value)
+        return _apply_mask(out, mask, default_value)
     if interpolator == "bspline":
         import itk
 
@@ -82,6 +91,18 @@ def warp_image(image, transform, *, reference_image=None, interpolator: str = "l
         out = _resample(src, transform, reference_image, interpolator, default_value)
         return out if src is image else _cast_like(out, image)
     return _resample(image, transform, reference_image, interpolator, default_value)
+
+
+def _apply_mask(image, mask, value):
+    import itk
+
+    grid = image_grid(image)
+    if not image_grid(mask).same_as(grid):
+        raise InputError("mask must lie on the output grid (same size, spacing, origin and direction)")
+    arr = itk.array_from_image(image)
+    m = itk.array_view_from_image(mask) != 0
+    arr[~m] = value
+    return image_from_array(arr, grid)
 
 
 def _cast_like(image, like):
@@ -106,7 +127,8 @@ def _check_image(image, name):
     return itk
 
 
-def warp_labels(labels, transform, *, reference_image=None, method: str = "nearest", background: int = 0):
+def warp_labels(labels, transform, *, reference_image=None, method: str = "nearest", background: int = 0,
+                mask=None):
     """Resample a label image so that its labels survive.
 
     Parameters
@@ -122,7 +144,9 @@ def warp_labels(labels, transform, *, reference_image=None, method: str = "neare
         the largest value, which gives smooth boundaries without inventing
         intermediate labels.
     background : int
-        Label written outside the input image.
+        Label written outside the input image (and outside ``mask``).
+    mask : itk.Image, optional
+        As in :func:`warp_image`.
 
     Returns
     -------
@@ -135,6 +159,9 @@ def warp_labels(labels, transform, *, reference_image=None, method: str = "neare
     arr = itk.array_view_from_image(labels)
     if not np.issubdtype(arr.dtype, np.integer):
         raise InputError(f"labels must have an integer pixel type, got {arr.dtype}")
+    if mask is not None:
+        out = warp_labels(labels, transform, reference_image=reference_image, method=method, background=background)
+        return _apply_mask(out, mask, background)
     if method == "nearest":
         return _resample(labels, transform, reference_image, "nearest", background)
     if method != "vote":
@@ -157,11 +184,17 @@ def warp_labels(labels, transform, *, reference_image=None, method: str = "neare
     return image_from_array(out, grid)
 
 
-def warp_mask(mask, transform, *, reference_image=None):
-    """Resample a binary mask (linear interpolation, threshold 0.5); returns uint8 0/1."""
+def warp_mask(mask, transform, *, reference_image=None, body=None):
+    """Resample a binary mask (linear interpolation, threshold 0.5); returns uint8 0/1.
+
+    ``body`` (optional, on the output grid) zeroes the result outside it, as
+    ``mask`` does in :func:`warp_image`.
+    """
     import itk
 
     _check_image(mask, "mask")
+    if body is not None:
+        return _apply_mask(warp_mask(mask, transform, reference_image=reference_image), body, 0)
     arr = itk.array_view_from_image(mask)
     ind = image_from_array((arr != 0).astype(np.float32), image_grid(mask))
     w = itk.array_from_image(_resample(ind, transform, reference_image, "linear", 0.0))

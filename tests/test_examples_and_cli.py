@@ -101,3 +101,30 @@ def test_readme_tour_runs(tmp_path, monkeypatch):
     base = sol.problem.mesh.node_set("base")
     weight = 1000.0 * 9.81 * sol.problem.mesh.element_volumes().sum()
     assert sol.reaction_forces[base, 2].sum() == pytest.approx(weight, rel=1e-6)
+
+
+def test_hybrid_fem_ffd_example(tmp_path):
+    """FEM, FFD and FEM+FFD on the compressed digital pair (1.5 mm voxels; at
+    2-3 mm the FFD stage degrades the FE prior, see the closing note of the
+    transforms issue): every method beats no registration, the hybrid has
+    the lowest vector error, and the transforms and the figure are written."""
+    mod = _load_example("hybrid_fem_ffd")
+    rows, paths = mod.run(tmp_path, spacing_mm=1.5, progress=False)
+    by = {r["method"]: r for r in rows}
+    assert set(by) == {"FEM", "FFD", "FEM+FFD"}
+    for r in rows:
+        assert r["tre_mean_mm"] < 1.0 and r["ncc"] > 0.9
+    assert by["FEM+FFD"]["mean_mm"] < min(by["FEM"]["mean_mm"], by["FFD"]["mean_mm"])
+    for name in ("FEM", "FFD", "FEM+FFD"):
+        assert paths[name].stat().st_size > 1000
+    assert paths["png"].stat().st_size > 20_000
+    assert "FEM+FFD" in mod.format_table(rows)
+
+
+def test_verify_transforms_json(capsys):
+    rc = cli.main(["verify", "transforms", "--json", "--case", "pullback_inverse", "--case", "roundtrip_files"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    assert [r["name"] for r in out] == ["pullback_inverse", "roundtrip_files", "roundtrip_files_nifti"]
+    assert all(r["passed"] for r in out)
+    assert out[0]["details"]["inside_disagreements"] == 0
