@@ -1,11 +1,13 @@
 """itkbiomech: finite-element soft-tissue mechanics as priors for ITK image registration.
 
 The public API. The mechanics core (``itkbiomech.mechanics``, ``itkbiomech.mesh``)
-works in SI units and never imports ITK; ``itkbiomech.itk_adapters`` converts
-ITK images (mm) at the boundary.
+works in SI units and never imports ITK; ``itkbiomech.itk_adapters``,
+``itkbiomech.transform``, ``itkbiomech.warp`` and ``itkbiomech.registration``
+convert to and from ITK images (mm) at the boundary and import ITK only
+inside their functions, so ``import itkbiomech`` stays fast.
 """
 
-from .errors import (InputError, ItkBiomechError, MaterialError, MeshError,
+from .errors import (InputError, ItkBiomechError, MaterialError, MeshError, RegistrationError,
                      SingularSystemError, SolverError)
 from .mechanics import (Displacement, Gravity, NeoHookean, NewtonSettings, NodalForce,
                         Problem, Solution, SurfaceTraction, TransverselyIsotropic, fixed,
@@ -13,6 +15,9 @@ from .mechanics import (Displacement, Gravity, NeoHookean, NewtonSettings, Nodal
 from .mechanics.contact import Contact, Frictional, Frictionless, RigidPlate, Tied
 from .mechanics.surface import RigidSurface
 from .mesh.core import Mesh
+from .registration import ffd_registration, fem_registration, hybrid_registration
+from .transform import fe_displacement_field, fe_transform, map_points
+from .warp import jacobian_determinant, warp_image, warp_labels, warp_mask
 
 __version__ = "0.1.0"
 
@@ -21,4 +26,6 @@ __all__ = [
     "NodalForce", "SurfaceTraction", "NewtonSettings", "Solution", "solve",
     "ItkBiomechError", "InputError", "MeshError", "MaterialError", "SolverError",
     "SingularSystemError", "Contact", "RigidPlate", "Frictionless", "Frictional", "Tied", "RigidSurface",
+    "RegistrationError", "fe_displacement_field", "fe_transform", "map_points", "warp_image", "warp_labels",
+    "warp_mask", "jacobian_determinant", "ffd_registration", "fem_registration", "hybrid_registration",
 ]
