@@ -43,7 +43,7 @@ from .units import MM, length_scale
 
 __all__ = ["FEDisplacementField", "fe_displacement_field", "fe_transform", "map_points",
            "to_simpleitk_transform", "write_transform", "read_transform", "write_displacement_field",
-           "read_displacement_field", "displacement_field_transform"]
+           "read_displacement_field", "displacement_field_transform", "downcast_transform"]
 
 DIRECTIONS = ("pullback", "pushforward")
 OUTSIDE_POLICIES = ("zero", "nearest")
@@ -319,14 +319,15 @@ def read_transform(path):
         raise InputError(f"transform file {path} does not exist")
     transforms = itk.transformread(str(path))
     if len(transforms) == 1:
-        return _downcast(transforms[0])
+        return downcast_transform(transforms[0])
     comp = itk.CompositeTransform[itk.D, 3].New()
     for t in transforms:
         comp.AddTransform(t)
     return comp
 
 
-def _downcast(transform):
+def downcast_transform(transform):
+    """The concrete ``[itk.D, 3]`` class of a transform returned as a base class (file reads, elastix)."""
     import itk
 
     name = transform.GetNameOfClass()

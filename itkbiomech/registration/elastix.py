@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, RegistrationError
+from ..transform import downcast_transform
 from .parameters import load_parameter_map
 
 __all__ = ["RegistrationResult", "ffd_registration", "fem_registration", "hybrid_registration",
@@ -225,7 +226,7 @@ def _run_elastix(fixed, moving, po, *, method, external=None, fixed_mask=None, m
         for r, h in enumerate(history):
             if len(h):
                 log.info("%s: resolution %d: %d iterations, metric %.6g -> %.6g", method, r, len(h), h[0], h[-1])
-        transform = _downcast(reg.ConvertToItkTransform(reg.GetCombinationTransform()))
+        transform = downcast_transform(reg.ConvertToItkTransform(reg.GetCombinationTransform()))
         tpo = reg.GetTransformParameterObject()
         maps = [{k: list(v) for k, v in tpo.GetParameterMap(i).items()}
                 for i in range(tpo.GetNumberOfParameterMaps())]
@@ -240,19 +241,6 @@ def _run_elastix(fixed, moving, po, *, method, external=None, fixed_mask=None, m
 def _read_log(outdir: Path) -> str:
     p = outdir / "elastix.log"
     return p.read_text(errors="replace") if p.is_file() else ""
-
-
-def _downcast(transform):
-    import itk
-
-    name = transform.GetNameOfClass()
-    cls = getattr(itk, name, None)
-    if cls is not None:
-        try:
-            return cls[itk.D, 3].cast(transform)
-        except Exception:  # a class not templated over (D, 3)
-            pass
-    return transform
 
 
 def ffd_registration(fixed, moving, *, stages=("bspline_ffd",), overrides=None, fixed_mask=None,
