@@ -1,0 +1,761 @@
+"""Hierarchical FFT block matching: the regional error vector field (thesis 3.1.2).
+
+Given a fixed image (for example the measured, compressed image) and a moving
+image on the same grid (for example the FE-warped prediction), block matching
+finds for every block of the fixed image the translation ``d`` (mm) with
+``fixed(x) ~ moving(x + d)``: the same convention as an ITK resampling
+transform. Where a model is right the vectors vanish; their pattern shows
+where and how it is wrong.
+
+The algorithm:
+
+1. a global rigid translation: FFT cross-correlation of blurred,
+   cosine-tapered images, with sub-voxel peak refinement;
+2. a hierarchy of 50 %-overlapping 3-D blocks halving in size down to the
+   final size (default 5 mm); at each level every block's translation is the
+   peak of the normalised cross-correlation (NCC) of the fixed block over a
+   search window of the moving image, computed for all shifts at once with
+   FFTs (numerator) and integral images (local energy), refined to sub-voxel
+   precision by a 3-point parabola per axis, and started from the
+   translation interpolated from the coarser level;
+3. images low-pass filtered at the coarse levels, unblurred at the last.
+
+Block and search sizes are set in mm and converted per axis, so anisotropic
+voxels are handled. Blocks with too little foreground in the masks, too
+little texture, a window outside the image, or a peak on the edge of the
+search window are dropped and counted by reason, never returned as zero.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from ..errors import InputError
+from .similarity import as_array
+
+__all__ = ["BlockMatchingSettings", "block_matching", "global_translation", "BlockMatchingMetric",
+           "match_blocks"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BlockMatchingSettings:
+    """Parameters of :func:`block_matching`.
+
+    Attributes
+    ----------
+    final_block_mm : float
+        Edge of the finest blocks (mm).
+    levels : int or None
+        Number of levels (block edge doubles per level up); default: as many
+        as fit, at most 4, with the coarsest block at most half the smallest
+        image extent.
+    search_fraction : float
+        Search radius at the finer levels as a fraction of the block edge
+        (the coarsest level searches half a block).
+    min_search_voxels : int
+        Smallest search radius (voxels).
+    min_foreground : float
+        Least fraction of a block inside the fixed mask (and of its window
+        inside the moving mask) for the block to count.
+    min_texture : float
+        Least standard deviation of a fixed block relative to the standard
+        deviation of the fixed image inside its mask.
+    min_ncc : float
+        Least NCC at the peak for a block to be valid.
+    blur_fraction : float
+        Gaussian sigma of the low-pass filter at coarse levels as a fraction
+        of the block edge (the last level is unblurred).
+    global_translation : bool
+        Start with the global rigid translation.
+    max_global_shift_mm : float or None
+        Bound on the global translation (default a quarter of the extent).
+    chunk_voxels : int
+        Work in batches of about this many window voxels (memory bound).
+    """
+
+    final_block_mm: float = 5.0
+    levels: int | None = None
+    search_fraction: float = 0.25
+    min_search_voxels: int = 2
+    min_foreground: float = 0.5
+    min_texture: float = 0.05
+    min_ncc: float = 0.2
+    blur_fraction: float = 0.1
+    global_translation: bool = True
+    max_global_shift_mm: float | None = None
+    chunk_voxels: int = 20_000_000
+
+
+@dataclass
+class ErrorField:
+    """Block-matching result: block centres and error vectors in ITK physical mm.
+
+    Attributes
+    ----------
+    centres : ndarray (n, 3)
+        Block centres (mm) of the final level.
+    vectors : ndarray (n, 3)
+        Error vectors (mm): ``fixed(c) ~ moving(c + v)``.
+    ncc2 : ndarray (n,)
+        Squared NCC at the peak (0 for dropped blocks).
+    valid : ndarray of bool (n,)
+    reasons : dict
+        Dropped blocks of the final level by reason.
+    block_mm : ndarray (3,)
+        Final block edge per axis (x, y, z) in mm, after rounding to voxels.
+    levels : list of dict
+        Per level: block size (mm), blocks, valid, dropped by reason, mean
+        magnitude (mm).
+    global_translation : ndarray (3,)
+        The global rigid translation (mm).
+    """
+
+    centres: np.ndarray
+    vectors: np.ndarray
+    ncc2: np.ndarray
+    valid: np.ndarray
+    reasons: dict
+    block_mm: np.ndarray
+    levels: list = field(default_factory=list)
+    global_translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __len__(self):
+        return int(self.valid.sum())
+
+    @property
+    def magnitudes(self) -> np.ndarray:
+        """|v| (mm) of the valid blocks."""
+        return np.linalg.norm(self.vectors[self.valid], axis=1)
+
+    def summary(self) -> dict:
+        """Mean +- standard error of the magnitudes with n, median and 95th percentile (mm)."""
+        from .statistics import describe
+
+        m = self.magnitudes
+        out = describe(m)
+        out["dropped"] = dict(self.reasons)
+        out["components_mean_mm"] = (self.vectors[self.valid].mean(axis=0).tolist() if len(m) else [np.nan] * 3)
+        return out
+
+    def subset(self, keep) -> "ErrorField":
+        """The blocks where the boolean array ``keep`` (n,) is true."""
+        keep = np.asarray(keep, dtype=bool)
+        if keep.shape != self.valid.shape:
+            raise InputError(f"keep must have one entry per block ({len(self.valid)}), got {keep.shape}")
+        return ErrorField(self.centres[keep], self.vectors[keep], self.ncc2[keep], self.valid[keep],
+                          dict(self.reasons), self.block_mm, self.levels, self.global_translation)
+
+    def in_mask(self, mask) -> "ErrorField":
+        """Blocks whose centre lies in the non-zero voxels of ``mask`` (an itk image)."""
+        return self.subset(_sample_image(mask, self.centres, order=0) != 0)
+
+    def in_label(self, label_image, label: int) -> "ErrorField":
+        """Blocks whose centre lies in voxels of ``label``."""
+        return self.subset(np.rint(_sample_image(label_image, self.centres, order=0)) == int(label))
+
+    def near_surface(self, points_mm, within_mm: float) -> "ErrorField":
+        """Blocks within ``within_mm`` of a surface given by points (n, 3) mm (e.g. mesh surface nodes)."""
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(np.asarray(points_mm, dtype=float)).query(self.centres)
+        return self.subset(d <= within_mm)
+
+    def normal_tangential(self, points_mm, normals) -> tuple[np.ndarray, np.ndarray]:
+        """Error components normal and tangential to a surface, per valid block.
+
+        Each block takes the normal of its nearest surface point. Returns
+        ``(normal, tangential)``: signed normal component (mm, along the
+        given normals) and tangential magnitude (mm).
+        """
+        from scipy.spatial import cKDTree
+
+        pts = np.asarray(points_mm, dtype=float)
+        nrm = np.asarray(normals, dtype=float)
+        if nrm.shape != pts.shape:
+            raise InputError(f"normals must match points, got {nrm.shape} and {pts.shape}")
+        nrm = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+        _, idx = cKDTree(pts).query(self.centres[self.valid])
+        v = self.vectors[self.valid]
+        vn = (v * nrm[idx]).sum(axis=1)
+        vt = np.linalg.norm(v - vn[:, None] * nrm[idx], axis=1)
+        return vn, vt
+
+    def to_csv(self, path) -> None:
+        """All blocks: centre, vector, |v| (mm), NCC^2, valid."""
+        mag = np.linalg.norm(self.vectors, axis=1)
+        data = np.column_stack([self.centres, self.vectors, mag, self.ncc2, self.valid.astype(int)])
+        np.savetxt(path, data, delimiter=",", comments="",
+                   header="x_mm,y_mm,z_mm,dx_mm,dy_mm,dz_mm,magnitude_mm,ncc2,valid", fmt="%.6g")
+
+    def to_vtk(self, path) -> None:
+        """Valid blocks as VTK points with the vectors (for ParaView's Glyph filter)."""
+        import meshio
+
+        c = self.centres[self.valid]
+        v = self.vectors[self.valid]
+        cells = [("vertex", np.arange(len(c))[:, None])]
+        meshio.write(str(path), meshio.Mesh(c, cells, point_data={"error_mm": v,
+                                                                   "magnitude_mm": np.linalg.norm(v, axis=1),
+                                                                   "ncc2": self.ncc2[self.valid]}))
+
+    def plot(self, background=None, path=None, *, slab_mm: float | None = None, title: str = ""):
+        """Error vectors over three orthogonal slices, coloured by magnitude (thesis figs 4.10-4.11).
+
+        Parameters
+        ----------
+        background : itk.Image, optional
+            Image shown under the vectors (axial, coronal, sagittal mid slices).
+        path : str or Path, optional
+            Write a PNG there.
+        slab_mm : float
+            Vectors within this distance of each slice are drawn (default one block).
+        """
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        c = self.centres[self.valid]
+        v = self.vectors[self.valid]
+        mag = np.linalg.norm(v, axis=1)
+        slab = float(slab_mm) if slab_mm is not None else float(self.block_mm.max())
+        centre = np.median(c, axis=0) if len(c) else np.zeros(3)
+        fig, axes = plt.subplots(1, 3, figsize=(15, 5), constrained_layout=True)
+        vmax = max(float(np.percentile(mag, 98)) if len(mag) else 1.0, 1e-6)
+        quiv = None
+        for ax, (normal, (a, b), name) in zip(axes, ((2, (0, 1), "axial (x-y)"), (1, (0, 2), "coronal (x-z)"),
+                                                   (0, (1, 2), "sagittal (y-z)"))):
+            if background is not None:
+                _show_slice(ax, background, normal, centre[normal], (a, b))
+            sel = np.abs(c[:, normal] - centre[normal]) <= 0.5 * slab
+            if sel.any():
+                quiv = ax.quiver(c[sel, a], c[sel, b], v[sel, a], v[sel, b], mag[sel], cmap="jet",
+                                 clim=(0, vmax), angles="xy", scale_units="xy", scale=0.25)
+            ax.set_title(f"{name}, {'xyz'[normal]} = {centre[normal]:.1f} mm")
+            ax.set_xlabel(f"{'xyz'[a]} (mm)")
+            ax.set_ylabel(f"{'xyz'[b]} (mm)")
+            ax.set_aspect("equal")
+        if quiv is not None:
+            fig.colorbar(quiv, ax=axes, shrink=0.8, label="error magnitude (mm); arrows x4")
+        if title:
+            fig.suptitle(title)
+        if path is not None:
+            fig.savefig(path, dpi=90)
+            plt.close(fig)
+        return fig
+
+
+def _show_slice(ax, image, normal, at_mm, axes2):
+    from ..itk_adapters import image_grid
+
+    grid = image_grid(image)
+    arr = as_array(image)
+    if not np.allclose(grid.direction, np.eye(3), atol=1e-6):
+        return      # oblique images: vectors only (a slice would not be axis-aligned)
+    idx = int(round((at_mm - grid.origin[normal]) / grid.spacing[normal]))
+    idx = min(max(idx, 0), grid.size[normal] - 1)
+    sl = [slice(None)] * 3
+    sl[2 - normal] = idx
+    img = arr[tuple(sl)]                      # remaining axes in numpy order (reversed xyz)
+    a, b = axes2
+    lo = grid.origin
+    hi = grid.origin + grid.spacing * (np.asarray(grid.size) - 1)
+    ax.imshow(img, cmap="gray", origin="lower", extent=(lo[a], hi[a], lo[b], hi[b]), aspect="auto")
+
+
+def _sample_image(image, points_mm, order=0):
+    from ..itk_adapters import image_grid
+
+    grid = image_grid(image)
+    arr = as_array(image)
+    idx = grid.physical_to_index(points_mm)[:, ::-1].T     # (k, j, i) rows
+    return ndimage.map_coordinates(arr, idx, order=order, mode="constant", cval=0.0)
+
+
+# ----------------------------------------------------------------------------
+# numerical core (numpy arrays, [z, y, x] order, voxel units)
+
+def _taper(shape, fraction=0.1):
+    """Separable Tukey (cosine) window."""
+    w = np.ones(shape)
+    for ax, n in enumerate(shape):
+        m = max(1, int(round(fraction * n)))
+        prof = np.ones(n)
+        ramp = 0.5 * (1 - np.cos(np.pi * (np.arange(m) + 0.5) / m))
+        prof[:m] = ramp
+        prof[n - m:] = ramp[::-1]
+        shp = [1, 1, 1]
+        shp[ax] = n
+        w = w * prof.reshape(shp)
+    return w
+
+
+def _parabolic(cm, c0, cp):
+    den = cm - 2.0 * c0 + cp
+    off = np.where(den < 0, 0.5 * (cm - cp) / np.where(den < 0, den, -1.0), 0.0)
+    return np.clip(off, -0.5, 0.5)
+
+
+def global_translation(fixed: np.ndarray, moving: np.ndarray, *, fixed_mask=None, moving_mask=None,
+                       sigma_voxels=2.0, max_shift_voxels=None) -> np.ndarray:
+    """Global translation (voxels, numpy axis order) with fixed(x) ~ moving(x + t).
+
+    FFT cross-correlation of blurred, masked, cosine-tapered, zero-mean
+    images, normalised by their energies (NCC^2 is its square); sub-voxel
+    by a parabola per axis.
+    """
+    def prep(a, m):
+        b = ndimage.gaussian_filter(a, sigma_voxels)
+        if m is not None:
+            mean = b[m].mean() if m.any() else 0.0
+            b = np.where(m, b, mean)
+        b = (b - b.mean()) * _taper(a.shape)
+        return b
+
+    f = prep(fixed, fixed_mask)
+    g = prep(moving, moving_mask)
+    shape = [s * 2 for s in f.shape]
+    cc = np.fft.irfftn(np.conj(np.fft.rfftn(f, shape)) * np.fft.rfftn(g, shape), shape)
+    den = np.sqrt((f * f).sum() * (g * g).sum())
+    if den == 0:
+        raise InputError("global translation: an image is constant (no texture to correlate)")
+    cc /= den
+    if max_shift_voxels is not None:
+        lim = np.asarray(max_shift_voxels, dtype=float)
+        for ax in range(3):
+            n = shape[ax]
+            s = np.fft.fftfreq(n, 1.0 / n)
+            bad = np.abs(s) > lim[ax]
+            shp = [1, 1, 1]
+            shp[ax] = n
+            cc = np.where(bad.reshape(shp), -np.inf, cc)
+    peak = np.array(np.unravel_index(np.argmax(cc), cc.shape))
+    t = np.empty(3)
+    for ax in range(3):
+        n = shape[ax]
+        i = peak.copy()
+        im, ip = i.copy(), i.copy()
+        im[ax] = (i[ax] - 1) % n
+        ip[ax] = (i[ax] + 1) % n
+        vals = [cc[tuple(im)], cc[tuple(i)], cc[tuple(ip)]]
+        off = _parabolic(*vals) if np.all(np.isfinite(vals)) else 0.0
+        s = peak[ax] if peak[ax] <= n // 2 else peak[ax] - n
+        t[ax] = s + float(off)
+    return t
+
+
+def _box_sums(w, n):
+    """Sums of every n-box (nz, ny, nx) in each window of the batch w (b, P, P, P)."""
+    c = np.cumsum(np.cumsum(np.cumsum(w, axis=1), axis=2), axis=3)
+    c = np.pad(c, ((0, 0), (1, 0), (1, 0), (1, 0)))
+    nz, ny, nx = n
+    return (c[:, nz:, ny:, nx:] - c[:, :-nz, ny:, nx:] - c[:, nz:, :-ny, nx:] - c[:, nz:, ny:, :-nx]
+            + c[:, :-nz, :-ny, nx:] + c[:, :-nz, ny:, :-nx] + c[:, nz:, :-ny, :-nx] - c[:, :-nz, :-ny, :-nx])
+
+
+def _ncc_surfaces(templates, windows, n):
+    """NCC of each template at every shift inside its window: (b, 2r+1, ...)."""
+    t = templates - templates.mean(axis=(1, 2, 3), keepdims=True)
+    tt = (t * t).sum(axis=(1, 2, 3))
+    P = windows.shape[1:]
+    num = np.fft.irfftn(np.conj(np.fft.rfftn(t, P, axes=(1, 2, 3))) * np.fft.rfftn(windows, P, axes=(1, 2, 3)),
+                        P, axes=(1, 2, 3))
+    S = tuple(P[a] - n[a] + 1 for a in range(3))
+    num = num[:, :S[0], :S[1], :S[2]]
+    s1 = _box_sums(windows, n)
+    s2 = _box_sums(windows * windows, n)
+    var = s2 - s1 * s1 / float(np.prod(n))
+    den = np.sqrt(np.maximum(var, 0.0) * tt[:, None, None, None])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(den > 1e-12 * np.maximum(tt[:, None, None, None], 1e-300), num / den, -1.0)
+    return out
+
+
+def _bspline_weights(f):
+    """Cubic B-spline weights of the 4 coefficients at floor-1 .. floor+2, for fractions f (b,)."""
+    f2, f3 = f * f, f * f * f
+    return np.stack([(1 - f) ** 3 / 6.0, (3 * f3 - 6 * f2 + 4) / 6.0, (-3 * f3 + 3 * f2 + 3 * f + 1) / 6.0,
+                     f3 / 6.0], axis=1)
+
+
+def _sample_blocks(coeffs, base, delta, n):
+    """Cubic B-spline samples on each block's voxels shifted by base + delta: (b, nz, ny, nx).
+
+    ``coeffs`` is the moving image after ``ndimage.spline_filter`` (order 3),
+    padded by 2 voxels (edge values). Every voxel of a block has the same
+    shift, so the interpolation is one separable 4-tap filter per axis on a
+    (n + 3)^3 patch. Cubic rather than linear interpolation keeps the
+    sub-voxel estimate free of the bias of linear interpolation's smoothing.
+    """
+    org = base + delta
+    fl = np.floor(org).astype(np.int64)
+    fr = org - fl
+    shape = np.asarray(coeffs.shape)
+    n = tuple(int(v) for v in n)
+    lo = np.clip(fl - 1 + 2, 0, shape - np.asarray(n) - 3)           # +2: the padding
+    view = np.lib.stride_tricks.sliding_window_view(coeffs, tuple(v + 3 for v in n))
+    P = view[lo[:, 0], lo[:, 1], lo[:, 2]]                           # (b, nz+3, ny+3, nx+3)
+    wz, wy, wx = (_bspline_weights(fr[:, a]) for a in range(3))
+    out = sum(wz[:, t, None, None, None] * P[:, t:t + n[0]] for t in range(4))
+    out = sum(wy[:, t, None, None, None] * out[:, :, t:t + n[1]] for t in range(4))
+    out = sum(wx[:, t, None, None, None] * out[:, :, :, t:t + n[2]] for t in range(4))
+    return out
+
+
+def _refine_subvoxel(T, coeffs, base, delta, n, iterations=10):
+    """Gauss-Newton refinement of sub-voxel shifts under the NCC's gain/offset invariance.
+
+    Minimises ``sum (T(x) - W_hat(x + base + delta))^2`` where ``W_hat`` is the
+    moving block (cubic B-spline samples) with its mean and standard
+    deviation matched to the template. The Jacobian is that of the
+    normalised block: the block gradient with its mean and its component
+    along the block itself projected out. Without that projection a small
+    block of smooth texture (nearly a ramp, whose shift looks like a change
+    of offset) converges only linearly. Unlike a parabola through the NCC
+    peak this is unbiased for a pure translation of a smooth image.
+    """
+    tm = T.mean(axis=(1, 2, 3), keepdims=True)
+    ts = T.std(axis=(1, 2, 3), keepdims=True)
+    d = delta.copy()
+    ok = np.ones(len(T), dtype=bool)
+    N = float(np.prod(n))
+    for _ in range(iterations):
+        W = _sample_blocks(coeffs, base, d, n)
+        w = W - W.mean(axis=(1, 2, 3), keepdims=True)
+        ww = (w * w).sum(axis=(1, 2, 3), keepdims=True)
+        sig = np.sqrt(np.maximum(ww, 1e-300) / N)
+        What = w / sig * ts + tm
+        g = np.stack(np.gradient(W, axis=(1, 2, 3)), axis=1)             # (b, 3, nz, ny, nx)
+        g = g - g.mean(axis=(2, 3, 4), keepdims=True)
+        proj = (g * w[:, None]).sum(axis=(2, 3, 4), keepdims=True) / ww[:, None]
+        J = (ts / sig)[:, None] * (g - proj * w[:, None])
+        H = np.einsum("bizyx,bjzyx->bij", J, J)
+        tr = np.einsum("bii->b", H)
+        ok = np.linalg.det(H) > 1e-12 * np.maximum(tr, 1e-300) ** 3
+        rhs = np.einsum("bizyx,bzyx->bi", J, T - What)
+        step = np.zeros_like(d)
+        if ok.any():
+            step[ok] = np.linalg.solve(H[ok], rhs[ok][..., None])[..., 0]
+        d = np.clip(d + step, -1.5, 1.5)
+        if np.abs(step).max(initial=0.0) < 1e-5:
+            break
+    return d, ok
+
+
+def match_blocks(fixed, moving, starts, n, radius, init, *, fixed_mask=None, moving_mask=None,
+                 min_foreground=0.5, texture_floor=0.0, min_ncc=0.2, chunk_voxels=20_000_000,
+                 subvoxel: str = "gauss-newton"):
+    """Translations of blocks (numpy order, voxels) by FFT NCC with sub-voxel peaks.
+
+    Parameters
+    ----------
+    fixed, moving : ndarray (nz, ny, nx)
+    starts : ndarray (b, 3) of int
+        Lowest corner of each fixed block.
+    n : tuple of 3 int
+        Block size (voxels per axis).
+    radius : tuple of 3 int
+        Search radius (voxels per axis) around the initial translation.
+    init : ndarray (b, 3)
+        Initial translations (voxels).
+    subvoxel : {"gauss-newton", "parabola"}
+        Sub-voxel refinement: Lucas-Kanade on the block (default, unbiased)
+        or a 3-point parabola per axis through the NCC peak (biased towards
+        integers, "peak locking").
+
+    Returns
+    -------
+    d : ndarray (b, 3)
+        Translations (voxels), NaN where dropped.
+    ncc : ndarray (b,)
+        Peak NCC (0 where dropped).
+    reason : ndarray of int (b,)
+        0 valid, 1 window outside the image, 2 too little foreground,
+        3 too little texture, 4 peak on the edge of the search window,
+        5 NCC below ``min_ncc``.
+    """
+    starts = np.asarray(starts, dtype=np.int64)
+    n = tuple(int(v) for v in n)
+    r = tuple(int(v) for v in radius)
+    b = len(starts)
+    d = np.full((b, 3), np.nan)
+    score = np.zeros(b)
+    reason = np.zeros(b, dtype=np.int64)
+    off = np.rint(np.asarray(init, dtype=float)).astype(np.int64)
+    wstart = starts + off - np.asarray(r)
+    P = np.asarray(n) + 2 * np.asarray(r)
+    shape = np.asarray(fixed.shape)
+    inside = np.all(wstart >= 0, axis=1) & np.all(wstart + P <= shape, axis=1) & \
+        np.all(starts >= 0, axis=1) & np.all(starts + np.asarray(n) <= shape, axis=1)
+    reason[~inside] = 1
+    fview = np.lib.stride_tricks.sliding_window_view(fixed, n)
+    mview = np.lib.stride_tricks.sliding_window_view(moving, tuple(P))
+    fmview = np.lib.stride_tricks.sliding_window_view(fixed_mask, n) if fixed_mask is not None else None
+    mmview = np.lib.stride_tricks.sliding_window_view(moving_mask, tuple(P)) if moving_mask is not None else None
+    todo = np.flatnonzero(inside)
+    coeffs = None
+    per_chunk = max(1, int(chunk_voxels // int(np.prod(P))))
+    for c0 in range(0, len(todo), per_chunk):
+        idx = todo[c0:c0 + per_chunk]
+        s = starts[idx]
+        w = wstart[idx]
+        if fmview is not None:
+            frac = fmview[s[:, 0], s[:, 1], s[:, 2]].mean(axis=(1, 2, 3))
+            low = frac < min_foreground
+            if mmview is not None:
+                low |= mmview[w[:, 0], w[:, 1], w[:, 2]].mean(axis=(1, 2, 3)) < min_foreground
+            reason[idx[low]] = 2
+            keep = ~low
+            idx, s, w = idx[keep], s[keep], w[keep]
+        if len(idx) == 0:
+            continue
+        T = fview[s[:, 0], s[:, 1], s[:, 2]].astype(np.float64)
+        sd = T.std(axis=(1, 2, 3))
+        flat = sd <= texture_floor
+        reason[idx[flat]] = 3
+        idx, s, w, T = idx[~flat], s[~flat], w[~flat], T[~flat]
+        if len(idx) == 0:
+            continue
+        W = mview[w[:, 0], w[:, 1], w[:, 2]].astype(np.float64)
+        surf = _ncc_surfaces(T, W, n)
+        flatidx = surf.reshape(len(idx), -1).argmax(axis=1)
+        pk = np.stack(np.unravel_index(flatidx, surf.shape[1:]), axis=1)
+        best = surf.reshape(len(idx), -1)[np.arange(len(idx)), flatidx]
+        edge = np.any((pk == 0) | (pk == np.asarray(surf.shape[1:]) - 1), axis=1)
+        sub = np.zeros((len(idx), 3))
+        rows = np.arange(len(idx))
+        for ax in range(3):
+            lo = pk.copy()
+            hi = pk.copy()
+            lo[:, ax] = np.maximum(pk[:, ax] - 1, 0)
+            hi[:, ax] = np.minimum(pk[:, ax] + 1, surf.shape[1 + ax] - 1)
+            cm = surf[rows, lo[:, 0], lo[:, 1], lo[:, 2]]
+            cp = surf[rows, hi[:, 0], hi[:, 1], hi[:, 2]]
+            sub[:, ax] = np.where(edge, 0.0, _parabolic(cm, best, cp))
+        if subvoxel == "gauss-newton" and (~edge).any():
+            ne = ~edge
+            base = w[ne] + pk[ne]
+            if coeffs is None:
+                coeffs = np.pad(ndimage.spline_filter(moving, order=3, mode="nearest"), 2, mode="edge")
+            sub[ne], _ = _refine_subvoxel(T[ne], coeffs, base, sub[ne], n)
+        disp = off[idx] - np.asarray(r) + pk + sub
+        ok = ~edge & (best >= min_ncc)
+        reason[idx[edge]] = 4
+        reason[idx[~edge & (best < min_ncc)]] = 5
+        d[idx[ok]] = disp[ok]
+        score[idx[ok]] = best[ok]
+    return d, score, reason
+
+
+REASONS = {1: "outside_image", 2: "foreground", 3: "texture", 4: "search_edge", 5: "low_ncc"}
+
+
+def _check_pair(fixed, moving, fixed_mask, moving_mask):
+    from ..itk_adapters import image_grid
+
+    gf, gm = image_grid(fixed), image_grid(moving)
+    if not gf.same_as(gm):
+        raise InputError("fixed and moving images must lie on the same grid (size, spacing, origin, "
+                         "direction); resample the moving image onto the fixed grid first (for an FE "
+                         "prediction: itkbiomech.warp.warp_image with the FE transform)")
+    F, M = as_array(fixed, "fixed"), as_array(moving, "moving")
+    for name, a in (("fixed", F), ("moving", M)):
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"{name} image contains non-finite values")
+    masks = []
+    for name, m in (("fixed_mask", fixed_mask), ("moving_mask", moving_mask)):
+        if m is None:
+            masks.append(None)
+            continue
+        if not image_grid(m).same_as(gf):
+            raise InputError(f"{name} must lie on the images' grid")
+        mm = as_array(m, name) != 0
+        if not mm.any():
+            raise InputError(f"{name} is empty (no non-zero voxel)")
+        masks.append(mm)
+    return gf, F, M, masks[0], masks[1]
+
+
+def block_matching(fixed, moving, *, fixed_mask=None, moving_mask=None,
+                   settings: BlockMatchingSettings = BlockMatchingSettings(), **overrides) -> ErrorField:
+    """Hierarchical block matching of two images on the same grid.
+
+    Parameters
+    ----------
+    fixed, moving : itk.Image or SimpleITK.Image
+        Scalar 3-D images on the same grid.
+    fixed_mask, moving_mask : image, optional
+        Non-zero where blocks may be placed / matched.
+    settings : BlockMatchingSettings
+    **overrides
+        Fields of :class:`BlockMatchingSettings` (e.g. ``final_block_mm=4``).
+
+    Returns
+    -------
+    ErrorField
+    """
+    import dataclasses
+
+    if overrides:
+        try:
+            settings = dataclasses.replace(settings, **overrides)
+        except TypeError as exc:
+            raise InputError(f"unknown block-matching setting: {exc}") from None
+    s = settings
+    grid, F, M, fm, mm = _check_pair(fixed, moving, fixed_mask, moving_mask)
+    sp = grid.spacing[::-1]                               # numpy axis order
+    shape = np.asarray(F.shape)
+    extent_mm = sp * (shape - 1)
+    if not np.isfinite(s.final_block_mm) or s.final_block_mm <= 0:
+        raise InputError(f"final_block_mm must be a positive length, got {s.final_block_mm!r}")
+    n_final = np.maximum(np.rint(s.final_block_mm / sp).astype(int), 3)
+    if np.any(n_final > shape):
+        raise InputError(f"final blocks of {s.final_block_mm} mm ({n_final[::-1].tolist()} voxels) are larger "
+                         f"than the image ({shape[::-1].tolist()} voxels)")
+    if s.levels is None:
+        levels = 1
+        while levels < 4 and np.all(n_final * 2 ** levels * sp <= 0.5 * extent_mm):
+            levels += 1
+    else:
+        levels = int(s.levels)
+        if levels < 1:
+            raise InputError(f"levels must be >= 1, got {s.levels!r}")
+    fstd = F[fm].std() if fm is not None else F.std()
+    if fstd == 0:
+        raise InputError("fixed image is constant inside its mask: NCC is undefined")
+    if np.ptp(M[mm] if mm is not None else M) == 0:
+        raise InputError("moving image is constant inside its mask: NCC is undefined")
+
+    t0 = np.zeros(3)
+    if s.global_translation:
+        max_shift = (0.25 * extent_mm if s.max_global_shift_mm is None else np.full(3, s.max_global_shift_mm)) / sp
+        t0 = global_translation(F, M, fixed_mask=fm, moving_mask=mm, sigma_voxels=np.maximum(2.0 / sp, 1.0),
+                                max_shift_voxels=max_shift)
+        log.info("block matching: global translation %s mm", np.round(_to_physical(grid, t0), 3).tolist())
+
+    prev = None
+    level_stats = []
+    for L in range(levels - 1, -1, -1):
+        n = n_final * 2 ** L
+        n = np.minimum(n, shape)
+        step = np.maximum(n // 2, 1)
+        coarsest = L == levels - 1
+        radius = np.maximum(np.rint((0.5 if coarsest else s.search_fraction) * n).astype(int),
+                            s.min_search_voxels)
+        axes = [np.arange(0, shape[a] - n[a] + 1, step[a]) for a in range(3)]
+        gz, gy, gx = np.meshgrid(*axes, indexing="ij")
+        starts = np.stack([gz.ravel(), gy.ravel(), gx.ravel()], axis=1)
+        centres = starts + 0.5 * (n - 1)
+        init = np.tile(t0, (len(starts), 1)) if prev is None else _interpolate_level(prev, centres, t0)
+        if L > 0 and s.blur_fraction > 0:
+            sigma = np.maximum(s.blur_fraction * n, 0.5)
+            Fl, Ml = ndimage.gaussian_filter(F, sigma), ndimage.gaussian_filter(M, sigma)
+        else:
+            Fl, Ml = F, M
+        d, score, reason = match_blocks(Fl, Ml, starts, n, radius, init, fixed_mask=fm, moving_mask=mm,
+                                        min_foreground=s.min_foreground, texture_floor=s.min_texture * fstd,
+                                        min_ncc=s.min_ncc, chunk_voxels=s.chunk_voxels)
+        valid = reason == 0
+        counts = {REASONS[k]: int((reason == k).sum()) for k in REASONS}
+        mags = np.linalg.norm(_to_physical_vectors(grid, d[valid]), axis=1) if valid.any() else np.array([])
+        level_stats.append({"level": int(L), "block_mm": (n * sp)[::-1].tolist(), "block_voxels": n[::-1].tolist(),
+                            "search_voxels": radius[::-1].tolist(), "blocks": int(len(starts)),
+                            "valid": int(valid.sum()), "dropped": counts,
+                            "mean_magnitude_mm": float(mags.mean()) if len(mags) else float("nan")})
+        log.info("block matching level %d: %s mm blocks, %d of %d valid, dropped %s", L,
+                 np.round((n * sp)[::-1], 2).tolist(), valid.sum(), len(starts), counts)
+        prev = (axes, n, d, valid)
+
+    axes, n, d, valid = prev
+    centres_idx = starts + 0.5 * (n - 1)
+    centres_mm = grid.index_to_physical_points(centres_idx[:, ::-1])
+    vectors = np.zeros((len(d), 3))
+    vectors[valid] = _to_physical_vectors(grid, d[valid])
+    ncc2 = np.where(valid, score ** 2, 0.0)
+    return ErrorField(centres_mm, vectors, ncc2, valid, level_stats[-1]["dropped"],
+                      (n * sp)[::-1].astype(float), level_stats, _to_physical(grid, t0))
+
+
+def _to_physical_vectors(grid, d_numpy_order):
+    """Voxel displacements [dz, dy, dx] -> physical mm vectors."""
+    d = np.asarray(d_numpy_order, dtype=float)[:, ::-1]
+    return d @ grid.index_to_physical.T
+
+
+def _to_physical(grid, t):
+    return _to_physical_vectors(grid, np.asarray(t)[None, :])[0]
+
+
+def _interpolate_level(prev, centres, t0):
+    """Coarse-level translations at finer block centres (trilinear; gaps by nearest valid)."""
+    axes, n, d, valid = prev
+    dims = tuple(len(a) for a in axes)
+    if not valid.any():
+        return np.tile(t0, (len(centres), 1))
+    vol = d.reshape(dims + (3,))
+    ok = valid.reshape(dims)
+    if not ok.all():
+        nearest = ndimage.distance_transform_edt(~ok, return_distances=False, return_indices=True)
+        vol = vol[nearest[0], nearest[1], nearest[2]]
+    coarse_centres = [a + 0.5 * (n[i] - 1) for i, a in enumerate(axes)]
+    coords = []
+    for i in range(3):
+        c = coarse_centres[i]
+        if len(c) == 1:
+            coords.append(np.zeros(len(centres)))
+        else:
+            coords.append(np.interp(centres[:, i], c, np.arange(len(c))))
+    coords = np.array(coords)
+    return np.stack([ndimage.map_coordinates(vol[..., k], coords, order=1, mode="nearest") for k in range(3)],
+                    axis=1)
+
+
+class BlockMatchingMetric:
+    """Block matching with ITK's metric vocabulary.
+
+    >>> metric = BlockMatchingMetric(fixed_image=measured, moving_image=predicted)
+    >>> metric.set_fixed_mask(body)
+    >>> metric.get_value()          # mean error magnitude (mm) over valid blocks
+    >>> field = metric.get_error_field()
+    """
+
+    def __init__(self, fixed_image=None, moving_image=None, *, fixed_mask=None, moving_mask=None, **settings):
+        self.fixed_image = fixed_image
+        self.moving_image = moving_image
+        self.fixed_mask = fixed_mask
+        self.moving_mask = moving_mask
+        self.settings = BlockMatchingSettings(**settings)
+        self._field = None
+
+    def set_fixed_image(self, image):
+        self.fixed_image, self._field = image, None
+
+    def set_moving_image(self, image):
+        self.moving_image, self._field = image, None
+
+    def set_fixed_mask(self, mask):
+        self.fixed_mask, self._field = mask, None
+
+    def set_moving_mask(self, mask):
+        self.moving_mask, self._field = mask, None
+
+    def get_error_field(self) -> ErrorField:
+        if self.fixed_image is None or self.moving_image is None:
+            raise InputError("set the fixed and the moving image first")
+        if self._field is None:
+            self._field = block_matching(self.fixed_image, self.moving_image, fixed_mask=self.fixed_mask,
+                                         moving_mask=self.moving_mask, settings=self.settings)
+        return self._field
+
+    def get_value(self) -> float:
+        """Mean error magnitude (mm) over the valid final blocks."""
+        f = self.get_error_field()
+        if len(f) == 0:
+            raise InputError(f"no valid block (dropped: {f.reasons}); check masks and texture")
+        return float(f.magnitudes.mean())
