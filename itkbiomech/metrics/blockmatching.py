@@ -68,6 +68,11 @@ class BlockMatchingSettings:
         deviation of the fixed image inside its mask.
     min_ncc : float
         Least NCC at the peak for a block to be valid.
+    min_eigen_ratio : float
+        Least ratio of the smallest to the largest eigenvalue of the block's
+        structure tensor (sum of gradient outer products): blocks below it
+        have nearly one-dimensional structure (the aperture problem) and are
+        dropped as "unstable".
     blur_fraction : float
         Gaussian sigma of the low-pass filter at coarse levels as a fraction
         of the block edge (the last level is unblurred).
@@ -86,6 +91,7 @@ class BlockMatchingSettings:
     min_foreground: float = 0.5
     min_texture: float = 0.05
     min_ncc: float = 0.2
+    min_eigen_ratio: float = 0.01
     blur_fraction: float = 0.1
     global_translation: bool = True
     max_global_shift_mm: float | None = None
@@ -384,7 +390,13 @@ def _bspline_weights(f):
                      f3 / 6.0], axis=1)
 
 
-def _sample_blocks(coeffs, base, delta, n):
+def _bspline_derivative_weights(f):
+    """Derivatives (d/df) of :func:`_bspline_weights`."""
+    f2 = f * f
+    return np.stack([-0.5 * (1 - f) ** 2, 1.5 * f2 - 2 * f, -1.5 * f2 + f + 0.5, 0.5 * f2], axis=1)
+
+
+def _sample_blocks(coeffs, base, delta, n, gradient: bool = False):
     """Cubic B-spline samples on each block's voxels shifted by base + delta: (b, nz, ny, nx).
 
     ``coeffs`` is the moving image after ``ndimage.spline_filter`` (order 3),
@@ -392,6 +404,10 @@ def _sample_blocks(coeffs, base, delta, n):
     shift, so the interpolation is one separable 4-tap filter per axis on a
     (n + 3)^3 patch. Cubic rather than linear interpolation keeps the
     sub-voxel estimate free of the bias of linear interpolation's smoothing.
+    With ``gradient=True`` also returns the exact spline derivatives with
+    respect to the shift, (b, 3, nz, ny, nx) in numpy axis order: finite
+    differences of the samples underestimate the gradient of near-Nyquist
+    texture, which makes Gauss-Newton overshoot.
     """
     org = base + delta
     fl = np.floor(org).astype(np.int64)
@@ -401,56 +417,108 @@ def _sample_blocks(coeffs, base, delta, n):
     lo = np.clip(fl - 1 + 2, 0, shape - np.asarray(n) - 3)           # +2: the padding
     view = np.lib.stride_tricks.sliding_window_view(coeffs, tuple(v + 3 for v in n))
     P = view[lo[:, 0], lo[:, 1], lo[:, 2]]                           # (b, nz+3, ny+3, nx+3)
-    wz, wy, wx = (_bspline_weights(fr[:, a]) for a in range(3))
-    out = sum(wz[:, t, None, None, None] * P[:, t:t + n[0]] for t in range(4))
-    out = sum(wy[:, t, None, None, None] * out[:, :, t:t + n[1]] for t in range(4))
-    out = sum(wx[:, t, None, None, None] * out[:, :, :, t:t + n[2]] for t in range(4))
-    return out
+    w = [_bspline_weights(fr[:, a]) for a in range(3)]
+
+    def along(arr, wt, axis):
+        sl = [slice(None)] * 4
+        acc = 0.0
+        for t in range(4):
+            sl[axis] = slice(t, t + n[axis - 1])
+            acc = acc + wt[:, t, None, None, None] * arr[tuple(sl)]
+        return acc
+
+    z = along(P, w[0], 1)
+    zy = along(z, w[1], 2)
+    out = along(zy, w[2], 3)
+    if not gradient:
+        return out
+    dw = [_bspline_derivative_weights(fr[:, a]) for a in range(3)]
+    dz = along(P, dw[0], 1)
+    grad = np.stack([along(along(dz, w[1], 2), w[2], 3),
+                     along(along(z, dw[1], 2), w[2], 3),
+                     along(zy, dw[2], 3)], axis=1)
+    return out, grad
 
 
-def _refine_subvoxel(T, coeffs, base, delta, n, iterations=10):
-    """Gauss-Newton refinement of sub-voxel shifts under the NCC's gain/offset invariance.
+def _refine_subvoxel(T, coeffs, base, delta, n, iterations=20, min_eigen_ratio=0.0, tol=1e-4):
+    """Levenberg-Marquardt refinement of sub-voxel shifts under the NCC's gain/offset invariance.
 
     Minimises ``sum (T(x) - W_hat(x + base + delta))^2`` where ``W_hat`` is the
     moving block (cubic B-spline samples) with its mean and standard
-    deviation matched to the template. The Jacobian is that of the
-    normalised block: the block gradient with its mean and its component
-    along the block itself projected out. Without that projection a small
-    block of smooth texture (nearly a ramp, whose shift looks like a change
-    of offset) converges only linearly. Unlike a parabola through the NCC
-    peak this is unbiased for a pure translation of a smooth image.
+    deviation matched to the template, which equals ``2 N var(T) (1 - NCC)``.
+    The Jacobian is that of the normalised block: the exact spline gradient
+    with its mean and its component along the block itself projected out.
+    Without that projection a small block of smooth texture (nearly a ramp,
+    whose shift looks like a change of offset) converges only linearly.
+    Steps that raise the cost are rejected and damped (Levenberg-Marquardt),
+    so a block converges or is reported as not converged. Unlike a parabola
+    through the NCC peak this is unbiased for a pure translation.
+
+    Returns
+    -------
+    delta : ndarray (b, 3)
+        Refined sub-voxel shifts (voxels, numpy axis order).
+    well : ndarray of bool (b,)
+        Converged (last step below ``tol`` voxel) with a well-conditioned
+        normal matrix (smallest / largest eigenvalue above ``min_eigen_ratio``).
+    ncc : ndarray (b,)
+        NCC at the refined shift.
     """
     tm = T.mean(axis=(1, 2, 3), keepdims=True)
     ts = T.std(axis=(1, 2, 3), keepdims=True)
-    d = delta.copy()
-    ok = np.ones(len(T), dtype=bool)
     N = float(np.prod(n))
+
+    d = delta.copy()
+    cost, H, rhs = _eval_subset(coeffs, base, d, n, T, tm, ts, N)
+    lam = np.full(len(T), 1e-3)
+    last = np.full(len(T), np.inf)
+    eye = np.eye(3)
     for _ in range(iterations):
-        W = _sample_blocks(coeffs, base, d, n)
-        w = W - W.mean(axis=(1, 2, 3), keepdims=True)
-        ww = (w * w).sum(axis=(1, 2, 3), keepdims=True)
-        sig = np.sqrt(np.maximum(ww, 1e-300) / N)
-        What = w / sig * ts + tm
-        g = np.stack(np.gradient(W, axis=(1, 2, 3)), axis=1)             # (b, 3, nz, ny, nx)
-        g = g - g.mean(axis=(2, 3, 4), keepdims=True)
-        proj = (g * w[:, None]).sum(axis=(2, 3, 4), keepdims=True) / ww[:, None]
-        J = (ts / sig)[:, None] * (g - proj * w[:, None])
-        H = np.einsum("bizyx,bjzyx->bij", J, J)
-        tr = np.einsum("bii->b", H)
-        ok = np.linalg.det(H) > 1e-12 * np.maximum(tr, 1e-300) ** 3
-        rhs = np.einsum("bizyx,bzyx->bi", J, T - What)
-        step = np.zeros_like(d)
-        if ok.any():
-            step[ok] = np.linalg.solve(H[ok], rhs[ok][..., None])[..., 0]
-        d = np.clip(d + step, -1.5, 1.5)
-        if np.abs(step).max(initial=0.0) < 1e-5:
+        act = last > tol
+        if not act.any():
             break
-    return d, ok
+        Ha = H[act]
+        A = Ha + lam[act, None, None] * Ha * eye          # Marquardt: scale the diagonal
+        try:
+            step = np.linalg.solve(A, rhs[act][..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            step = np.stack([np.linalg.lstsq(a, b, rcond=None)[0] for a, b in zip(A, rhs[act])])
+        trial = np.clip(d[act] + step, -1.5, 1.5)
+        c2, H2, r2 = _eval_subset(coeffs, base[act], trial, n, T[act], tm[act], ts[act], N)
+        better = c2 <= cost[act]
+        ia = np.flatnonzero(act)
+        ib = ia[better]
+        d[ib], cost[ib], H[ib], rhs[ib] = trial[better], c2[better], H2[better], r2[better]
+        last[ib] = np.abs(step[better]).max(axis=1)
+        lam[ib] = np.maximum(lam[ib] / 3.0, 1e-7)
+        iw = ia[~better]
+        lam[iw] *= 8.0
+        # A rejected step that is already below tol: converged at round-off.
+        last[iw] = np.where(np.abs(step[~better]).max(axis=1) < tol, 0.0, last[iw])
+    ev = np.linalg.eigvalsh(H)
+    # The aperture problem: a block whose structure is (nearly) one-
+    # dimensional cannot fix the shift along its weak direction.
+    well = (last <= tol) & (ev[:, 0] > min_eigen_ratio * np.maximum(ev[:, -1], 1e-300))
+    ncc = 1.0 - cost / (2.0 * N * np.maximum(ts[:, 0, 0, 0] ** 2, 1e-300))
+    return d, well, ncc
+
+
+def _eval_subset(coeffs, base, d, n, T, tm, ts, N):
+    """Cost, normal matrix and right-hand side of :func:`_refine_subvoxel` at shifts ``d``."""
+    W, g = _sample_blocks(coeffs, base, d, n, gradient=True)
+    w = W - W.mean(axis=(1, 2, 3), keepdims=True)
+    ww = (w * w).sum(axis=(1, 2, 3), keepdims=True)
+    sig = np.sqrt(np.maximum(ww, 1e-300) / N)
+    r = T - (w / sig * ts + tm)
+    g = g - g.mean(axis=(2, 3, 4), keepdims=True)
+    proj = (g * w[:, None]).sum(axis=(2, 3, 4), keepdims=True) / ww[:, None]
+    J = (ts / sig)[:, None] * (g - proj * w[:, None])
+    return (r * r).sum(axis=(1, 2, 3)), np.einsum("bizyx,bjzyx->bij", J, J), np.einsum("bizyx,bzyx->bi", J, r)
 
 
 def match_blocks(fixed, moving, starts, n, radius, init, *, fixed_mask=None, moving_mask=None,
                  min_foreground=0.5, texture_floor=0.0, min_ncc=0.2, chunk_voxels=20_000_000,
-                 subvoxel: str = "gauss-newton"):
+                 subvoxel: str = "gauss-newton", min_eigen_ratio: float = 0.01):
     """Translations of blocks (numpy order, voxels) by FFT NCC with sub-voxel peaks.
 
     Parameters
@@ -478,7 +546,7 @@ def match_blocks(fixed, moving, starts, n, radius, init, *, fixed_mask=None, mov
     reason : ndarray of int (b,)
         0 valid, 1 window outside the image, 2 too little foreground,
         3 too little texture, 4 peak on the edge of the search window,
-        5 NCC below ``min_ncc``.
+        5 NCC below ``min_ncc``, 6 unstable sub-voxel refinement.
     """
     starts = np.asarray(starts, dtype=np.int64)
     n = tuple(int(v) for v in n)
@@ -543,17 +611,29 @@ def match_blocks(fixed, moving, starts, n, radius, init, *, fixed_mask=None, mov
             base = w[ne] + pk[ne]
             if coeffs is None:
                 coeffs = np.pad(ndimage.spline_filter(moving, order=3, mode="nearest"), 2, mode="edge")
-            sub[ne], _ = _refine_subvoxel(T[ne], coeffs, base, sub[ne], n)
+            sub[ne], well, refined = _refine_subvoxel(T[ne], coeffs, base, sub[ne], n,
+                                                      min_eigen_ratio=min_eigen_ratio)
+            # A refinement that does not converge, leaves the integer peak's
+            # voxel or has a near-singular normal matrix means the block
+            # cannot fix its own translation.
+            unstable = np.zeros(len(idx), dtype=bool)
+            unstable[ne] = ~well | np.any(np.abs(sub[ne]) > 0.75, axis=1)
+            best = best.copy()
+            best[ne] = np.maximum(best[ne], refined)      # the NCC at the sub-voxel peak
+        else:
+            unstable = np.zeros(len(idx), dtype=bool)
         disp = off[idx] - np.asarray(r) + pk + sub
+        reason[idx[unstable & ~edge]] = 6
+        edge = edge | unstable
         ok = ~edge & (best >= min_ncc)
-        reason[idx[edge]] = 4
+        reason[idx[edge & ~unstable]] = 4
         reason[idx[~edge & (best < min_ncc)]] = 5
         d[idx[ok]] = disp[ok]
         score[idx[ok]] = best[ok]
     return d, score, reason
 
 
-REASONS = {1: "outside_image", 2: "foreground", 3: "texture", 4: "search_edge", 5: "low_ncc"}
+REASONS = {1: "outside_image", 2: "foreground", 3: "texture", 4: "search_edge", 5: "low_ncc", 6: "unstable"}
 
 
 def _check_pair(fixed, moving, fixed_mask, moving_mask):
@@ -614,7 +694,8 @@ def block_matching(fixed, moving, *, fixed_mask=None, moving_mask=None,
     extent_mm = sp * (shape - 1)
     if not np.isfinite(s.final_block_mm) or s.final_block_mm <= 0:
         raise InputError(f"final_block_mm must be a positive length, got {s.final_block_mm!r}")
-    n_final = np.maximum(np.rint(s.final_block_mm / sp).astype(int), 3)
+    # At least 4 voxels per axis: thinner blocks cannot fix a sub-voxel shift.
+    n_final = np.maximum(np.rint(s.final_block_mm / sp).astype(int), 4)
     if np.any(n_final > shape):
         raise InputError(f"final blocks of {s.final_block_mm} mm ({n_final[::-1].tolist()} voxels) are larger "
                          f"than the image ({shape[::-1].tolist()} voxels)")
@@ -660,7 +741,8 @@ def block_matching(fixed, moving, *, fixed_mask=None, moving_mask=None,
             Fl, Ml = F, M
         d, score, reason = match_blocks(Fl, Ml, starts, n, radius, init, fixed_mask=fm, moving_mask=mm,
                                         min_foreground=s.min_foreground, texture_floor=s.min_texture * fstd,
-                                        min_ncc=s.min_ncc, chunk_voxels=s.chunk_voxels)
+                                        min_ncc=s.min_ncc, chunk_voxels=s.chunk_voxels,
+                                        min_eigen_ratio=s.min_eigen_ratio)
         valid = reason == 0
         counts = {REASONS[k]: int((reason == k).sum()) for k in REASONS}
         mags = np.linalg.norm(_to_physical_vectors(grid, d[valid]), axis=1) if valid.any() else np.array([])

@@ -1,0 +1,201 @@
+"""Block-matching, similarity, landmark and statistics verification.
+
+Known synthetic deformations (a sub-voxel translation, a smooth random
+field made with ITK's resampler), closed forms (two shifted spheres) and
+published reference outputs (R's ``t.test`` on the sleep data, ``aov`` and
+``TukeyHSD`` on PlantGrowth).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy import integrate
+
+from ..itk_adapters import ImageGrid
+from .common import CaseResult, run_cases
+
+__all__ = ["run_blockmatching_verification", "CASES"]
+
+
+def _timed(fn):
+    def wrapper(*args, **kwargs):
+        t0 = time.perf_counter()
+        res = fn(*args, **kwargs)
+        for r in (res if isinstance(res, list) else [res]):
+            r.seconds = time.perf_counter() - t0
+        return res
+    wrapper.__name__ = fn.__name__
+    wrapper.__doc__ = fn.__doc__
+    return wrapper
+
+
+def _interior_mask(grid: ImageGrid, margin_mm: float):
+    from ..itk_adapters import image_from_array
+
+    m = np.zeros(grid.shape, dtype=np.uint8)
+    b = np.ceil(margin_mm / grid.spacing[::-1]).astype(int)
+    m[b[0]:-b[0], b[1]:-b[1], b[2]:-b[2]] = 1
+    return image_from_array(m, grid)
+
+
+@_timed
+def known_translation(shift_mm=(0.3, -1.7, 2.45)):
+    """A textured volume (1 x 1 x 1.5 mm voxels) and its sub-voxel shift: every valid block within 0.1 voxel."""
+    import itk
+
+    from ..metrics import block_matching
+    from ..studies.texture import textured_image
+    from ..warp import warp_image
+
+    grid = ImageGrid((56, 56, 40), np.array([1.0, 1.0, 1.5]), np.zeros(3), np.eye(3))
+    moving = textured_image(grid, correlation_mm=2.0, seed=1)
+    t = itk.TranslationTransform[itk.D, 3].New()
+    t.SetOffset([float(v) for v in shift_mm])
+    fixed = warp_image(moving, t, interpolator="bspline")       # fixed(x) = moving(x + shift)
+    field = block_matching(fixed, moving, fixed_mask=_interior_mask(grid, 6.0))
+    err_vox = np.abs(field.vectors[field.valid] - np.asarray(shift_mm)) / grid.spacing
+    worst = float(err_vox.max()) if len(field) else float("inf")
+    considered = len(field.valid) - field.reasons["outside_image"] - field.reasons["foreground"]
+    res = CaseResult.below("known_translation", 0.1, worst, dofs=0, unit="voxel",
+                           description="largest |error| of a component over the valid blocks",
+                           details={"valid": len(field), "considered": int(considered), "dropped": field.reasons,
+                                    "mean_vector_mm": field.vectors[field.valid].mean(axis=0).tolist()})
+    res.passed = bool(res.passed and len(field) >= 0.9 * considered)
+    return res
+
+
+def smooth_field_pair(*, amplitude_mm: float = 8.0, seed: int = 4):
+    """A textured volume and its warp by a smooth random displacement field (ITK resampling)."""
+    from ..itk_adapters import vector_image_from_array
+    from ..studies.texture import textured_image
+    from ..transform import displacement_field_transform
+    from ..warp import warp_image
+    from scipy import ndimage
+
+    grid = ImageGrid((80, 80, 64), np.array([1.5, 1.5, 1.5]), np.zeros(3), np.eye(3))
+    rng = np.random.default_rng(seed)
+    raw = np.stack([ndimage.gaussian_filter(rng.standard_normal(grid.shape), 14.0, mode="wrap")
+                    for _ in range(3)], axis=-1)
+    d = raw * (amplitude_mm / np.abs(raw).max())
+    moving = textured_image(grid, correlation_mm=3.0, seed=seed)
+    fixed = warp_image(moving, displacement_field_transform(vector_image_from_array(d, grid)),
+                       interpolator="bspline")
+    return grid, fixed, moving, d
+
+
+@_timed
+def known_smooth_field():
+    """A smooth random displacement field (up to 8 mm): mean vector error < 0.3 voxel, bias < 0.05 voxel."""
+    from scipy import ndimage
+
+    from ..metrics import block_matching
+
+    grid, fixed, moving, d = smooth_field_pair()
+    field = block_matching(fixed, moving, fixed_mask=_interior_mask(grid, 12.0))
+    c = field.centres[field.valid]
+    idx = grid.physical_to_index(c)[:, ::-1].T
+    truth = np.stack([ndimage.map_coordinates(d[..., k], idx, order=1) for k in range(3)], axis=1)
+    err = field.vectors[field.valid] - truth
+    vox = float(grid.spacing[0])
+    mean_err = float(np.linalg.norm(err, axis=1).mean()) / vox
+    bias = np.abs(err.mean(axis=0)) / vox
+    res = CaseResult.below("known_smooth_field", 0.3, mean_err, dofs=0, unit="voxel",
+                           description="mean |error| over valid blocks (bias < 0.05 voxel per component)",
+                           details={"bias_voxels": bias.tolist(), "valid": len(field), "dropped": field.reasons,
+                                    "max_true_mm": float(np.linalg.norm(d, axis=-1).max())})
+    res.passed = bool(res.passed and np.all(bias < 0.05))
+    return res
+
+
+@_timed
+def ncc2_meaning():
+    """NCC^2 of an image with itself is 1; with independent noise about 0 (< 0.005)."""
+    from ..metrics import ncc2
+    from ..studies.texture import textured_image
+
+    grid = ImageGrid((64, 64, 64), np.ones(3), np.zeros(3), np.eye(3))
+    img = textured_image(grid, correlation_mm=2.0, seed=2)
+    noise = np.random.default_rng(9).standard_normal(grid.shape)
+    same = ncc2(img, img)
+    indep = ncc2(img, noise)
+    return [CaseResult.compare("ncc2_self", 1.0, same, tolerance=1e-12, dofs=0),
+            CaseResult.below("ncc2_noise", 0.005, indep, dofs=0, description="NCC^2 with independent noise")]
+
+
+def _sphere_smad(R, d):
+    """Mean distance from the surface of one sphere to the other's (same R, centres d apart)."""
+    f = lambda c: abs(np.sqrt(R * R + d * d - 2 * R * d * c) - R)          # noqa: E731
+    return 0.5 * integrate.quad(f, -1.0, 1.0, points=[d / (2 * R)] if d < 2 * R else None)[0]
+
+
+@_timed
+def landmarks_analytic(R=10.0, shift=(3.0, 1.5, -2.0)):
+    """CENT, SMAD and DICE of two shifted spheres against closed forms (half a voxel / 2 %)."""
+    from ..itk_adapters import image_from_array
+    from ..metrics import landmark_measures
+
+    sp = np.array([0.5, 0.5, 0.75])
+    grid = ImageGrid((80, 80, 56), sp, np.array([-20.0, -20.0, -20.0]), np.eye(3))
+    P = grid.physical_points()
+    s = np.asarray(shift)
+    a = (np.linalg.norm(P, axis=-1) <= R).astype(np.uint8) * 3
+    b = (np.linalg.norm(P - s, axis=-1) <= R).astype(np.uint8) * 3
+    m = landmark_measures(image_from_array(a, grid), image_from_array(b, grid))[3]
+    d = float(np.linalg.norm(s))
+    dice_ref = np.pi * (4 * R + d) * (2 * R - d) ** 2 / 12.0 / (4.0 / 3.0 * np.pi * R ** 3)
+    half = 0.5 * float(sp.max())
+    return [
+        CaseResult.compare("landmarks_cent", d, m["cent_mm"], tolerance=half / d, dofs=0, unit="mm"),
+        CaseResult.compare("landmarks_smad", _sphere_smad(R, d), m["smad_mm"], tolerance=half / _sphere_smad(R, d),
+                           dofs=0, unit="mm"),
+        CaseResult.compare("landmarks_dice", dice_ref, m["dice"], tolerance=0.02, dofs=0),
+    ]
+
+
+# R 4.x: t.test(extra ~ group, data = sleep, paired = TRUE): t = -4.0621, df = 9, p = 0.002833
+SLEEP_1 = [0.7, -1.6, -0.2, -1.2, -0.1, 3.4, 3.7, 0.8, 0.0, 2.0]
+SLEEP_2 = [1.9, 0.8, 1.1, 0.1, -0.1, 4.4, 5.5, 1.6, 4.6, 3.4]
+# R: summary(aov(weight ~ group, PlantGrowth)): F = 4.846 on 2 and 27 df, p = 0.0159;
+# TukeyHSD: trt1-ctrl p = 0.3909, trt2-ctrl p = 0.1980, trt2-trt1 p = 0.0120
+PLANT = {
+    "ctrl": [4.17, 5.58, 5.18, 6.11, 4.50, 4.61, 5.17, 4.53, 5.33, 5.14],
+    "trt1": [4.81, 4.17, 4.41, 3.59, 5.87, 3.83, 6.03, 4.89, 4.32, 4.69],
+    "trt2": [6.31, 5.12, 5.54, 5.50, 5.37, 5.29, 4.92, 6.15, 5.80, 5.26],
+}
+
+
+@_timed
+def stats_reference():
+    """The statistics wrappers against R's published outputs (sleep, PlantGrowth)."""
+    from ..metrics import statistics as st
+
+    t = st.paired_t(SLEEP_1, SLEEP_2)
+    a = st.one_way_anova(*PLANT.values())
+    tk = st.tukey_hsd(PLANT)
+    return [
+        CaseResult.compare("stats_paired_t", -4.0621, t["t"], tolerance=1e-4, dofs=0),
+        CaseResult.compare("stats_paired_p", 0.002833, t["p"], tolerance=1e-3, dofs=0),
+        CaseResult.compare("stats_anova_F", 4.846, a["F"], tolerance=1e-3, dofs=0),
+        CaseResult.compare("stats_anova_p", 0.01591, a["p"], tolerance=2e-3, dofs=0),
+        CaseResult.compare("stats_tukey_trt2_trt1", 0.0120, tk["trt1 vs trt2"], tolerance=0.02, dofs=0),
+        CaseResult.compare("stats_tukey_trt1_ctrl", 0.3909, tk["ctrl vs trt1"], tolerance=0.01, dofs=0),
+    ]
+
+
+CASES = {
+    "known_translation": known_translation,
+    "known_smooth_field": known_smooth_field,
+    "ncc2_meaning": ncc2_meaning,
+    "landmarks_analytic": landmarks_analytic,
+    "stats_reference": stats_reference,
+}
+
+
+def run_blockmatching_verification(names=None, *, progress=None):
+    """Run the block-matching verification cases; returns a flat list of CaseResults."""
+    out = []
+    for r in run_cases(CASES, names, suite="blockmatching", progress=progress):
+        out.extend(r if isinstance(r, list) else [r])
+    return out
