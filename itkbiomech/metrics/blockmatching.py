@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from . import _bmkernels
+
 from ..errors import InputError
 from .similarity import as_array
 
@@ -383,139 +385,6 @@ def _ncc_surfaces(templates, windows, n):
     return out
 
 
-def _bspline_weights(f):
-    """Cubic B-spline weights of the 4 coefficients at floor-1 .. floor+2, for fractions f (b,)."""
-    f2, f3 = f * f, f * f * f
-    return np.stack([(1 - f) ** 3 / 6.0, (3 * f3 - 6 * f2 + 4) / 6.0, (-3 * f3 + 3 * f2 + 3 * f + 1) / 6.0,
-                     f3 / 6.0], axis=1)
-
-
-def _bspline_derivative_weights(f):
-    """Derivatives (d/df) of :func:`_bspline_weights`."""
-    f2 = f * f
-    return np.stack([-0.5 * (1 - f) ** 2, 1.5 * f2 - 2 * f, -1.5 * f2 + f + 0.5, 0.5 * f2], axis=1)
-
-
-def _sample_blocks(coeffs, base, delta, n, gradient: bool = False):
-    """Cubic B-spline samples on each block's voxels shifted by base + delta: (b, nz, ny, nx).
-
-    ``coeffs`` is the moving image after ``ndimage.spline_filter`` (order 3),
-    padded by 2 voxels (edge values). Every voxel of a block has the same
-    shift, so the interpolation is one separable 4-tap filter per axis on a
-    (n + 3)^3 patch. Cubic rather than linear interpolation keeps the
-    sub-voxel estimate free of the bias of linear interpolation's smoothing.
-    With ``gradient=True`` also returns the exact spline derivatives with
-    respect to the shift, (b, 3, nz, ny, nx) in numpy axis order: finite
-    differences of the samples underestimate the gradient of near-Nyquist
-    texture, which makes Gauss-Newton overshoot.
-    """
-    org = base + delta
-    fl = np.floor(org).astype(np.int64)
-    fr = org - fl
-    shape = np.asarray(coeffs.shape)
-    n = tuple(int(v) for v in n)
-    lo = np.clip(fl - 1 + 2, 0, shape - np.asarray(n) - 3)           # +2: the padding
-    view = np.lib.stride_tricks.sliding_window_view(coeffs, tuple(v + 3 for v in n))
-    P = view[lo[:, 0], lo[:, 1], lo[:, 2]]                           # (b, nz+3, ny+3, nx+3)
-    w = [_bspline_weights(fr[:, a]) for a in range(3)]
-
-    def along(arr, wt, axis):
-        sl = [slice(None)] * 4
-        acc = 0.0
-        for t in range(4):
-            sl[axis] = slice(t, t + n[axis - 1])
-            acc = acc + wt[:, t, None, None, None] * arr[tuple(sl)]
-        return acc
-
-    z = along(P, w[0], 1)
-    zy = along(z, w[1], 2)
-    out = along(zy, w[2], 3)
-    if not gradient:
-        return out
-    dw = [_bspline_derivative_weights(fr[:, a]) for a in range(3)]
-    dz = along(P, dw[0], 1)
-    grad = np.stack([along(along(dz, w[1], 2), w[2], 3),
-                     along(along(z, dw[1], 2), w[2], 3),
-                     along(zy, dw[2], 3)], axis=1)
-    return out, grad
-
-
-def _refine_subvoxel(T, coeffs, base, delta, n, iterations=20, min_eigen_ratio=0.0, tol=1e-4):
-    """Levenberg-Marquardt refinement of sub-voxel shifts under the NCC's gain/offset invariance.
-
-    Minimises ``sum (T(x) - W_hat(x + base + delta))^2`` where ``W_hat`` is the
-    moving block (cubic B-spline samples) with its mean and standard
-    deviation matched to the template, which equals ``2 N var(T) (1 - NCC)``.
-    The Jacobian is that of the normalised block: the exact spline gradient
-    with its mean and its component along the block itself projected out.
-    Without that projection a small block of smooth texture (nearly a ramp,
-    whose shift looks like a change of offset) converges only linearly.
-    Steps that raise the cost are rejected and damped (Levenberg-Marquardt),
-    so a block converges or is reported as not converged. Unlike a parabola
-    through the NCC peak this is unbiased for a pure translation.
-
-    Returns
-    -------
-    delta : ndarray (b, 3)
-        Refined sub-voxel shifts (voxels, numpy axis order).
-    well : ndarray of bool (b,)
-        Converged (last step below ``tol`` voxel) with a well-conditioned
-        normal matrix (smallest / largest eigenvalue above ``min_eigen_ratio``).
-    ncc : ndarray (b,)
-        NCC at the refined shift.
-    """
-    tm = T.mean(axis=(1, 2, 3), keepdims=True)
-    ts = T.std(axis=(1, 2, 3), keepdims=True)
-    N = float(np.prod(n))
-
-    d = delta.copy()
-    cost, H, rhs = _eval_subset(coeffs, base, d, n, T, tm, ts, N)
-    lam = np.full(len(T), 1e-3)
-    last = np.full(len(T), np.inf)
-    eye = np.eye(3)
-    for _ in range(iterations):
-        act = last > tol
-        if not act.any():
-            break
-        Ha = H[act]
-        A = Ha + lam[act, None, None] * Ha * eye          # Marquardt: scale the diagonal
-        try:
-            step = np.linalg.solve(A, rhs[act][..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            step = np.stack([np.linalg.lstsq(a, b, rcond=None)[0] for a, b in zip(A, rhs[act])])
-        trial = np.clip(d[act] + step, -1.5, 1.5)
-        c2, H2, r2 = _eval_subset(coeffs, base[act], trial, n, T[act], tm[act], ts[act], N)
-        better = c2 <= cost[act]
-        ia = np.flatnonzero(act)
-        ib = ia[better]
-        d[ib], cost[ib], H[ib], rhs[ib] = trial[better], c2[better], H2[better], r2[better]
-        last[ib] = np.abs(step[better]).max(axis=1)
-        lam[ib] = np.maximum(lam[ib] / 3.0, 1e-7)
-        iw = ia[~better]
-        lam[iw] *= 8.0
-        # A rejected step that is already below tol: converged at round-off.
-        last[iw] = np.where(np.abs(step[~better]).max(axis=1) < tol, 0.0, last[iw])
-    ev = np.linalg.eigvalsh(H)
-    # The aperture problem: a block whose structure is (nearly) one-
-    # dimensional cannot fix the shift along its weak direction.
-    well = (last <= tol) & (ev[:, 0] > min_eigen_ratio * np.maximum(ev[:, -1], 1e-300))
-    ncc = 1.0 - cost / (2.0 * N * np.maximum(ts[:, 0, 0, 0] ** 2, 1e-300))
-    return d, well, ncc
-
-
-def _eval_subset(coeffs, base, d, n, T, tm, ts, N):
-    """Cost, normal matrix and right-hand side of :func:`_refine_subvoxel` at shifts ``d``."""
-    W, g = _sample_blocks(coeffs, base, d, n, gradient=True)
-    w = W - W.mean(axis=(1, 2, 3), keepdims=True)
-    ww = (w * w).sum(axis=(1, 2, 3), keepdims=True)
-    sig = np.sqrt(np.maximum(ww, 1e-300) / N)
-    r = T - (w / sig * ts + tm)
-    g = g - g.mean(axis=(2, 3, 4), keepdims=True)
-    proj = (g * w[:, None]).sum(axis=(2, 3, 4), keepdims=True) / ww[:, None]
-    J = (ts / sig)[:, None] * (g - proj * w[:, None])
-    return (r * r).sum(axis=(1, 2, 3)), np.einsum("bizyx,bjzyx->bij", J, J), np.einsum("bizyx,bzyx->bi", J, r)
-
-
 def match_blocks(fixed, moving, starts, n, radius, init, *, fixed_mask=None, moving_mask=None,
                  min_foreground=0.5, texture_floor=0.0, min_ncc=0.2, chunk_voxels=20_000_000,
                  subvoxel: str = "gauss-newton", min_eigen_ratio: float = 0.01):
@@ -558,21 +427,40 @@ def match_blocks(fixed, moving, starts, n, radius, init, *, fixed_mask=None, mov
     off = np.rint(np.asarray(init, dtype=float)).astype(np.int64)
     wstart = starts + off - np.asarray(r)
     P = np.asarray(n) + 2 * np.asarray(r)
+    fixed = np.ascontiguousarray(fixed, dtype=np.float64)
+    moving = np.ascontiguousarray(moving, dtype=np.float64)
     shape = np.asarray(fixed.shape)
-    inside = np.all(wstart >= 0, axis=1) & np.all(wstart + P <= shape, axis=1) & \
-        np.all(starts >= 0, axis=1) & np.all(starts + np.asarray(n) <= shape, axis=1)
+    n_arr = np.asarray(n, dtype=np.int64)
+    S_arr = (2 * np.asarray(r) + 1).astype(np.int64)
+    # Direct correlation costs N * S multiply-adds per block, the FFT about
+    # P log P with a larger constant (measured: direct wins below ~16x).
+    direct = float(np.prod(n)) * float(np.prod(S_arr)) <= 16.0 * float(np.prod(P)) * np.log2(float(np.prod(P)))
+    # Shifts whose moving block leaves the image are excluded rather than the
+    # whole block: search windows are read from a zero-padded moving image
+    # and the surface is masked to the shifts that stay inside (lo..hi).
+    nn = np.asarray(n)
+    shift_lo = np.maximum(-wstart, 0)
+    shift_hi = np.minimum(2 * np.asarray(r), shape - nn - wstart)
+    inside = np.all(shift_lo <= shift_hi, axis=1) & \
+        np.all(starts >= 0, axis=1) & np.all(starts + nn <= shape, axis=1)
     reason[~inside] = 1
+    pad_lo = np.maximum(-wstart[inside].min(axis=0), 0) if inside.any() else np.zeros(3, int)
+    pad_hi = np.maximum((wstart[inside] + P).max(axis=0) - shape, 0) if inside.any() else np.zeros(3, int)
+    pad = tuple((int(a), int(b)) for a, b in zip(pad_lo, pad_hi))
+    moving_p = np.pad(moving, pad) if any(pad_lo) or any(pad_hi) else moving
+    wpad = wstart + pad_lo
     fview = np.lib.stride_tricks.sliding_window_view(fixed, n)
-    mview = np.lib.stride_tricks.sliding_window_view(moving, tuple(P))
+    mview = np.lib.stride_tricks.sliding_window_view(moving_p, tuple(P))
     fmview = np.lib.stride_tricks.sliding_window_view(fixed_mask, n) if fixed_mask is not None else None
-    mmview = np.lib.stride_tricks.sliding_window_view(moving_mask, tuple(P)) if moving_mask is not None else None
+    mmview = np.lib.stride_tricks.sliding_window_view(np.pad(moving_mask, pad), tuple(P)) \
+        if moving_mask is not None else None
     todo = np.flatnonzero(inside)
     coeffs = None
     per_chunk = max(1, int(chunk_voxels // int(np.prod(P))))
     for c0 in range(0, len(todo), per_chunk):
         idx = todo[c0:c0 + per_chunk]
         s = starts[idx]
-        w = wstart[idx]
+        w = wpad[idx]
         if fmview is not None:
             frac = fmview[s[:, 0], s[:, 1], s[:, 2]].mean(axis=(1, 2, 3))
             low = frac < min_foreground
@@ -590,12 +478,24 @@ def match_blocks(fixed, moving, starts, n, radius, init, *, fixed_mask=None, mov
         idx, s, w, T = idx[~flat], s[~flat], w[~flat], T[~flat]
         if len(idx) == 0:
             continue
-        W = mview[w[:, 0], w[:, 1], w[:, 2]].astype(np.float64)
-        surf = _ncc_surfaces(T, W, n)
+        if direct:
+            surf = _bmkernels.ncc_surfaces_direct(fixed, moving_p, s, w, n_arr, S_arr)
+        else:
+            W = mview[w[:, 0], w[:, 1], w[:, 2]].astype(np.float64)
+            surf = _ncc_surfaces(T, W, n)
+        lo_i, hi_i = shift_lo[idx], shift_hi[idx]
+        if np.any(lo_i > 0) or np.any(hi_i < 2 * np.asarray(r)):
+            for ax in range(3):
+                a = np.arange(surf.shape[1 + ax])
+                bad = (a[None, :] < lo_i[:, ax:ax + 1]) | (a[None, :] > hi_i[:, ax:ax + 1])
+                shp = [len(idx), 1, 1, 1]
+                shp[1 + ax] = len(a)
+                surf = np.where(bad.reshape(shp), -np.inf, surf)
         flatidx = surf.reshape(len(idx), -1).argmax(axis=1)
         pk = np.stack(np.unravel_index(flatidx, surf.shape[1:]), axis=1)
         best = surf.reshape(len(idx), -1)[np.arange(len(idx)), flatidx]
-        edge = np.any((pk == 0) | (pk == np.asarray(surf.shape[1:]) - 1), axis=1)
+        # A peak on the edge of the searchable shifts is not a confirmed maximum.
+        edge = np.any((pk <= lo_i) | (pk >= hi_i), axis=1)
         sub = np.zeros((len(idx), 3))
         rows = np.arange(len(idx))
         for ax in range(3):
@@ -605,14 +505,15 @@ def match_blocks(fixed, moving, starts, n, radius, init, *, fixed_mask=None, mov
             hi[:, ax] = np.minimum(pk[:, ax] + 1, surf.shape[1 + ax] - 1)
             cm = surf[rows, lo[:, 0], lo[:, 1], lo[:, 2]]
             cp = surf[rows, hi[:, 0], hi[:, 1], hi[:, 2]]
-            sub[:, ax] = np.where(edge, 0.0, _parabolic(cm, best, cp))
+            with np.errstate(invalid="ignore"):          # -inf neighbours of excluded shifts
+                sub[:, ax] = np.where(edge, 0.0, _parabolic(cm, best, cp))
         if subvoxel == "gauss-newton" and (~edge).any():
             ne = ~edge
-            base = w[ne] + pk[ne]
+            base = w[ne] - pad_lo + pk[ne]
             if coeffs is None:
                 coeffs = np.pad(ndimage.spline_filter(moving, order=3, mode="nearest"), 2, mode="edge")
-            sub[ne], well, refined = _refine_subvoxel(T[ne], coeffs, base, sub[ne], n,
-                                                      min_eigen_ratio=min_eigen_ratio)
+            sub[ne], well, refined = _bmkernels.refine_lm(fixed, s[ne], coeffs, base.astype(np.float64), sub[ne],
+                                                          n_arr, 20, 1e-4, float(min_eigen_ratio))
             # A refinement that does not converge, leaves the integer peak's
             # voxel or has a near-singular normal matrix means the block
             # cannot fix its own translation.
@@ -796,6 +697,101 @@ def _interpolate_level(prev, centres, t0):
     coords = np.array(coords)
     return np.stack([ndimage.map_coordinates(vol[..., k], coords, order=1, mode="nearest") for k in range(3)],
                     axis=1)
+
+
+def itk_safe_points(image, points_mm, block_radius, search_radius) -> np.ndarray:
+    """Which points ``itk.BlockMatchingImageFilter`` can match without reading past the border.
+
+    The filter walks neighbourhoods of ``block_radius + search_radius``
+    voxels around each point without a bounds check on the search window
+    and crashes (segfault) near the border, so such points must be masked.
+
+    Parameters
+    ----------
+    image : itk.Image
+        The grid of the images.
+    points_mm : array_like (n, 3)
+        Physical points (mm).
+    block_radius, search_radius : int or sequence of 3 int
+        Radii in voxels (x, y, z).
+
+    Returns
+    -------
+    ndarray of bool (n,)
+    """
+    from ..itk_adapters import image_grid
+
+    grid = image_grid(image)
+    idx = np.rint(grid.physical_to_index(np.asarray(points_mm, dtype=float))).astype(np.int64)
+    margin = np.broadcast_to(np.asarray(block_radius), 3) + np.broadcast_to(np.asarray(search_radius), 3)
+    size = np.asarray(grid.size)
+    return np.all((idx >= margin + 1) & (idx <= size - 2 - margin), axis=1)
+
+
+def itk_block_matching(fixed, moving, points_mm, *, block_radius=2, search_radius=3):
+    """ITK's ``BlockMatchingImageFilter`` in this module's convention (the reference implementation).
+
+    ITK takes a block around each point in its *moving* image and searches
+    for it in its *fixed* image, scoring integer shifts by NCC^2; so it is
+    called with the roles swapped, and the result means, as for
+    :func:`block_matching`, ``fixed(x) ~ moving(x + d)``. Integer voxels
+    only; exhaustive search over ``(2 search_radius + 1)^3`` shifts.
+
+    Parameters
+    ----------
+    fixed, moving : itk.Image
+        Scalar 3-D images on the same grid (cast to float32).
+    points_mm : array_like (n, 3)
+        Block centres (mm); every point must pass :func:`itk_safe_points`.
+    block_radius, search_radius : int or sequence of 3 int
+        Radii in voxels (x, y, z): blocks of ``2 block_radius + 1`` voxels.
+
+    Returns
+    -------
+    displacement : ndarray (n, 3)
+        mm, physical axes.
+    ncc2 : ndarray (n,)
+        ITK's similarity (squared NCC) at the chosen shift.
+    points_mm : ndarray (n, 3)
+        The points snapped to the nearest voxel centres, where ITK's blocks
+        are centred and from where ``displacement`` is measured.
+    """
+    import itk
+
+    from ..itk_adapters import image_from_array, image_grid
+
+    _check_pair(fixed, moving, None, None)
+    pts = np.asarray(points_mm, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.all(np.isfinite(pts)):
+        raise InputError(f"points_mm must be a non-empty finite (n, 3) array, got shape {pts.shape}")
+    safe = itk_safe_points(fixed, pts, block_radius, search_radius)
+    if not safe.all():
+        raise InputError(f"{int((~safe).sum())} of {len(pts)} points lie within block + search radius of the "
+                         "image border, where itk.BlockMatchingImageFilter crashes; drop them "
+                         "(itk_safe_points)")
+    grid = image_grid(fixed)
+    f32 = [image_from_array(as_array(im, name).astype(np.float32), grid) for im, name in
+           ((fixed, "fixed"), (moving, "moving"))]
+    IT = type(f32[0])
+    # ITK centres each block on the voxel nearest the point but returns the
+    # displacement from the point itself: snap the points to voxel centres
+    # so that the two agree.
+    snapped = grid.index_to_physical_points(np.rint(grid.physical_to_index(pts)))
+    ps = itk.PointSet[itk.Matrix[itk.D, 3, 3], 3].New()
+    for i, p in enumerate(snapped):
+        ps.SetPoint(i, [float(v) for v in p])
+    f = itk.BlockMatchingImageFilter[IT].New()
+    f.SetFixedImage(f32[1])          # swapped: ITK searches its fixed image for its moving blocks
+    f.SetMovingImage(f32[0])
+    f.SetFeaturePoints(ps)
+    f.SetBlockRadius([int(v) for v in np.broadcast_to(np.asarray(block_radius), 3)])
+    f.SetSearchRadius([int(v) for v in np.broadcast_to(np.asarray(search_radius), 3)])
+    f.Update()
+    disp = f.GetDisplacements().GetPointData()
+    sim = f.GetSimilarities().GetPointData()
+    d = np.array([[disp.GetElement(i)[k] for k in range(3)] for i in range(len(pts))])
+    c = np.array([float(sim.GetElement(i)) for i in range(len(pts))])
+    return d, c, snapped
 
 
 class BlockMatchingMetric:

@@ -110,6 +110,44 @@ def known_smooth_field():
 
 
 @_timed
+def itk_agreement(shifts=((1, -2, 3), (-3, 1, 0))):
+    """At integer shifts (anisotropic voxels), the same displacements as itk.BlockMatchingImageFilter."""
+    import itk
+
+    from ..itk_adapters import image_from_array
+    from ..metrics import block_matching
+    from ..metrics.blockmatching import itk_block_matching, itk_safe_points
+    from ..studies.texture import textured_image
+
+    grid = ImageGrid((48, 44, 40), np.array([1.0, 1.2, 1.5]), np.array([3.0, -2.0, 1.0]), np.eye(3))
+    moving = textured_image(grid, correlation_mm=2.0, seed=3)
+    M = itk.array_from_image(moving).astype(np.float64)
+    diffs, ours_err, itk_err, points = [], [], [], 0
+    for sx, sy, sz in shifts:
+        # F(x) = M(x - s), so fixed(x) = moving(x + d) with d = -s; the
+        # wrapped-around faces are outside the mask.
+        fixed = image_from_array(np.roll(M, (sz, sy, sx), axis=(0, 1, 2)), grid)
+        truth = -np.array([sx, sy, sz]) * grid.spacing
+        field = block_matching(fixed, moving, fixed_mask=_interior_mask(grid, 5.0))
+        radius = int(np.abs([sx, sy, sz]).max()) + 1
+        keep = field.valid & itk_safe_points(fixed, field.centres, 2, radius)
+        pts = field.centres[keep]
+        d_itk, _, _ = itk_block_matching(fixed, moving, pts, block_radius=2, search_radius=radius)
+        ours = field.vectors[keep]
+        diffs.append(np.max(np.abs(ours - d_itk) / grid.spacing))
+        ours_err.append(np.max(np.abs(ours - truth) / grid.spacing))
+        itk_err.append(np.max(np.abs(d_itk - truth) / grid.spacing))
+        points += len(pts)
+    res = CaseResult.below("itk_agreement", 0.01, float(max(diffs)), dofs=0, unit="voxel",
+                           description="largest component difference from itk.BlockMatchingImageFilter",
+                           details={"shifts_voxels": [list(v) for v in shifts], "points": int(points),
+                                    "ours_vs_truth_voxels": float(max(ours_err)),
+                                    "itk_vs_truth_voxels": float(max(itk_err))})
+    res.passed = bool(res.passed and points >= 200)
+    return res
+
+
+@_timed
 def ncc2_meaning():
     """NCC^2 of an image with itself is 1; with independent noise about 0 (< 0.005)."""
     from ..metrics import ncc2
@@ -187,6 +225,7 @@ def stats_reference():
 CASES = {
     "known_translation": known_translation,
     "known_smooth_field": known_smooth_field,
+    "itk_agreement": itk_agreement,
     "ncc2_meaning": ncc2_meaning,
     "landmarks_analytic": landmarks_analytic,
     "stats_reference": stats_reference,
