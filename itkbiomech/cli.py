@@ -25,8 +25,8 @@ def _progress(msg):
     print(msg, file=sys.stderr, flush=True)
 
 
-SUITES = ("mechanics", "contact", "transforms")
-BENCH_SUITES = ("mechanics", "contact", "transforms")
+SUITES = ("mechanics", "contact", "transforms", "blockmatching")
+BENCH_SUITES = ("mechanics", "contact", "transforms", "blockmatching")
 
 
 def _run_verify(suite: str, as_json: bool, cases=None) -> int:
@@ -40,6 +40,9 @@ def _run_verify(suite: str, as_json: bool, cases=None) -> int:
     elif suite == "transforms":
         from .verification.transforms import run_transforms_verification
         results = run_transforms_verification(cases, progress=None if as_json else _progress)
+    elif suite == "blockmatching":
+        from .verification.blockmatching import run_blockmatching_verification
+        results = run_blockmatching_verification(cases, progress=None if as_json else _progress)
     else:  # pragma: no cover - argparse restricts the choices
         raise SystemExit(f"unknown suite {suite!r}")
     if as_json:
@@ -54,6 +57,15 @@ def cmd_verify(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.suite == "blockmatching":
+        from .bench_blockmatching import format_blockmatching_benchmark, run_blockmatching_benchmark
+        out = run_blockmatching_benchmark(quick=args.quick, progress=_progress)
+        text = _json(out)
+        if args.out:
+            with open(args.out, "w") as fh:
+                fh.write(text + "\n")
+        print(text if args.json else format_blockmatching_benchmark(out))
+        return 0
     if args.suite == "transforms":
         from .bench_transforms import format_transforms_benchmark, run_transforms_benchmark
         out = run_transforms_benchmark(quick=args.quick, progress=_progress)

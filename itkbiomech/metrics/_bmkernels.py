@@ -88,7 +88,51 @@ def _weights(f, w, dw):
 
 
 @njit(cache=True)
-def _evaluate(t, tm, ts, coeffs, base, d, n, A0, A1, B00, B01, B10, W, G, H, rhs):
+def _solve3(A, b, x):
+    """x = A^-1 b for a 3x3 matrix by Cramer's rule; False if (nearly) singular."""
+    c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
+    c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
+    c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
+    det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
+    scale = abs(A[0, 0]) + abs(A[1, 1]) + abs(A[2, 2])
+    if not (abs(det) > 1e-14 * scale ** 3):
+        return False
+    inv = 1.0 / det
+    x[0] = inv * (b[0] * c00 + b[1] * (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2])
+                  + b[2] * (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]))
+    x[1] = inv * (b[0] * c01 + b[1] * (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0])
+                  + b[2] * (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]))
+    x[2] = inv * (b[0] * c02 + b[1] * (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1])
+                  + b[2] * (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]))
+    return True
+
+
+@njit(cache=True)
+def _eig_ratio3(H):
+    """Smallest over largest eigenvalue of a symmetric positive semi-definite 3x3 matrix.
+
+    Closed form (trigonometric solution of the characteristic cubic).
+    """
+    p1 = H[0, 1] ** 2 + H[0, 2] ** 2 + H[1, 2] ** 2
+    q = (H[0, 0] + H[1, 1] + H[2, 2]) / 3.0
+    if q <= 0.0:
+        return 0.0
+    p2 = (H[0, 0] - q) ** 2 + (H[1, 1] - q) ** 2 + (H[2, 2] - q) ** 2 + 2.0 * p1
+    p = np.sqrt(p2 / 6.0)
+    if p <= 1e-15 * q:
+        return 1.0                                   # a multiple of the identity
+    b00, b11, b22 = (H[0, 0] - q) / p, (H[1, 1] - q) / p, (H[2, 2] - q) / p
+    b01, b02, b12 = H[0, 1] / p, H[0, 2] / p, H[1, 2] / p
+    r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+    r = min(max(r, -1.0), 1.0)
+    phi = np.arccos(r) / 3.0
+    e_max = q + 2.0 * p * np.cos(phi)
+    e_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    return max(e_min, 0.0) / e_max if e_max > 0 else 0.0
+
+
+@njit(cache=True)
+def _evaluate(t, tm, ts, coeffs, base, d, n, A0, A1, B00, B01, B10, W, G, H, rhs, w, dw):
     """Cost, normal matrix and right-hand side of the gain/offset-invariant block residual.
 
     Samples the moving block and its exact spline gradient by separable
@@ -97,15 +141,18 @@ def _evaluate(t, tm, ts, coeffs, base, d, n, A0, A1, B00, B01, B10, W, G, H, rhs
     block itself (the NCC's invariance to gain and offset).
     """
     nz, ny, nx = n[0], n[1], n[2]
-    w = np.empty((3, 4))
-    dw = np.empty((3, 4))
-    lo = np.empty(3, dtype=np.int64)
+    z0 = y0 = x0 = 0
     for a in range(3):
         org = base[a] + d[a]
         fl = np.floor(org)
         _weights(org - fl, w[a], dw[a])
-        lo[a] = min(max(int(fl) - 1 + 2, 0), coeffs.shape[a] - n[a] - 3)
-    z0, y0, x0 = lo[0], lo[1], lo[2]
+        lo = min(max(int(fl) - 1 + 2, 0), coeffs.shape[a] - n[a] - 3)
+        if a == 0:
+            z0 = lo
+        elif a == 1:
+            y0 = lo
+        else:
+            x0 = lo
     for k in range(nz):
         for j in range(ny + 3):
             for m in range(nx + 3):
@@ -132,7 +179,9 @@ def _evaluate(t, tm, ts, coeffs, base, d, n, A0, A1, B00, B01, B10, W, G, H, rhs
                 B10[k, j, m] = s10
     N = nz * ny * nx
     wmean = 0.0
-    gmean = np.zeros(3)
+    gm0 = 0.0
+    gm1 = 0.0
+    gm2 = 0.0
     for k in range(nz):
         for j in range(ny):
             for m in range(nx):
@@ -150,47 +199,60 @@ def _evaluate(t, tm, ts, coeffs, base, d, n, A0, A1, B00, B01, B10, W, G, H, rhs
                 G[1, k, j, m] = gy
                 G[2, k, j, m] = gx
                 wmean += v
-                gmean[0] += gz
-                gmean[1] += gy
-                gmean[2] += gx
+                gm0 += gz
+                gm1 += gy
+                gm2 += gx
     wmean /= N
-    gmean /= N
+    gm0 /= N
+    gm1 /= N
+    gm2 /= N
     ww = 0.0
-    gw = np.zeros(3)
+    gw0 = 0.0
+    gw1 = 0.0
+    gw2 = 0.0
     for k in range(nz):
         for j in range(ny):
             for m in range(nx):
                 v = W[k, j, m] - wmean
                 W[k, j, m] = v
                 ww += v * v
-                for a in range(3):
-                    G[a, k, j, m] -= gmean[a]
-                    gw[a] += G[a, k, j, m] * v
+                G[0, k, j, m] -= gm0
+                G[1, k, j, m] -= gm1
+                G[2, k, j, m] -= gm2
+                gw0 += G[0, k, j, m] * v
+                gw1 += G[1, k, j, m] * v
+                gw2 += G[2, k, j, m] * v
     ww = max(ww, 1e-300)
     sig = np.sqrt(ww / N)
     scale = ts / sig
-    for a in range(3):
-        gw[a] /= ww
-        rhs[a] = 0.0
-        for c in range(3):
-            H[a, c] = 0.0
+    gw0 /= ww
+    gw1 /= ww
+    gw2 /= ww
+    h00 = h01 = h02 = h11 = h12 = h22 = 0.0
+    r0 = r1 = r2 = 0.0
     cost = 0.0
-    Jv = np.empty(3)
     for k in range(nz):
         for j in range(ny):
             for m in range(nx):
                 v = W[k, j, m]
                 r = t[k, j, m] - (v * scale + tm)
                 cost += r * r
-                for a in range(3):
-                    Jv[a] = scale * (G[a, k, j, m] - gw[a] * v)
-                for a in range(3):
-                    rhs[a] += Jv[a] * r
-                    for c in range(a, 3):
-                        H[a, c] += Jv[a] * Jv[c]
-    for a in range(3):
-        for c in range(a):
-            H[a, c] = H[c, a]
+                j0 = scale * (G[0, k, j, m] - gw0 * v)
+                j1 = scale * (G[1, k, j, m] - gw1 * v)
+                j2 = scale * (G[2, k, j, m] - gw2 * v)
+                r0 += j0 * r
+                r1 += j1 * r
+                r2 += j2 * r
+                h00 += j0 * j0
+                h01 += j0 * j1
+                h02 += j0 * j2
+                h11 += j1 * j1
+                h12 += j1 * j2
+                h22 += j2 * j2
+    rhs[0], rhs[1], rhs[2] = r0, r1, r2
+    H[0, 0], H[0, 1], H[0, 2] = h00, h01, h02
+    H[1, 0], H[1, 1], H[1, 2] = h01, h11, h12
+    H[2, 0], H[2, 1], H[2, 2] = h02, h12, h22
     return cost
 
 
@@ -251,9 +313,12 @@ def refine_lm(fixed, starts, coeffs, base, d0, n, iterations, tol, min_eigen_rat
         H2 = np.empty((3, 3))
         rhs2 = np.empty(3)
         A = np.empty((3, 3))
+        step = np.empty(3)
+        wts = np.empty((3, 4))
+        dwts = np.empty((3, 4))
         d = d0[i].copy()
         trial = np.empty(3)
-        cost = _evaluate(t, tm, ts, coeffs, base[i], d, n, A0, A1, B00, B01, B10, W, G, H, rhs)
+        cost = _evaluate(t, tm, ts, coeffs, base[i], d, n, A0, A1, B00, B01, B10, W, G, H, rhs, wts, dwts)
         lam = 1e-3
         last = np.inf
         for _ in range(iterations):
@@ -262,14 +327,13 @@ def refine_lm(fixed, starts, coeffs, base, d0, n, iterations, tol, min_eigen_rat
             for a in range(3):
                 for c in range(3):
                     A[a, c] = H[a, c] * (1.0 + lam) if a == c else H[a, c]
-            if np.abs(np.linalg.det(A)) <= 1e-300:
+            if not _solve3(A, rhs, step):
                 break
-            step = np.linalg.solve(A, rhs)
             smax = 0.0
             for a in range(3):
                 trial[a] = min(max(d[a] + step[a], -1.5), 1.5)
                 smax = max(smax, abs(step[a]))
-            c2 = _evaluate(t, tm, ts, coeffs, base[i], trial, n, A0, A1, B00, B01, B10, W, G, H2, rhs2)
+            c2 = _evaluate(t, tm, ts, coeffs, base[i], trial, n, A0, A1, B00, B01, B10, W, G, H2, rhs2, wts, dwts)
             if c2 <= cost:
                 cost = c2
                 d[:] = trial
@@ -281,10 +345,9 @@ def refine_lm(fixed, starts, coeffs, base, d0, n, iterations, tol, min_eigen_rat
                 lam *= 8.0
                 if smax < tol:          # rejected at round-off: converged
                     last = 0.0
-        ev = np.linalg.eigvalsh(H)
         # The aperture problem: nearly one-dimensional structure cannot fix
         # the shift along its weak direction.
-        well[i] = (last <= tol) and (ev[0] > min_eigen_ratio * max(ev[2], 1e-300))
+        well[i] = (last <= tol) and (_eig_ratio3(H) > min_eigen_ratio)
         d_out[i] = d
         ncc[i] = 1.0 - cost / (2.0 * N * max(ts * ts, 1e-300))
     return d_out, well, ncc

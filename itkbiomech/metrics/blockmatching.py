@@ -77,7 +77,10 @@ class BlockMatchingSettings:
         dropped as "unstable".
     blur_fraction : float
         Gaussian sigma of the low-pass filter at coarse levels as a fraction
-        of the block edge (the last level is unblurred).
+        of the block edge (the last level is unblurred). Coarse levels are
+        matched on an image pyramid: level L is filtered (sigma at least
+        2^(L-1) voxels, the anti-aliasing filter) and subsampled by 2^L, and
+        its blocks have the final block's voxel count.
     global_translation : bool
         Start with the global rigid translation.
     max_global_shift_mm : float or None
@@ -513,7 +516,7 @@ def match_blocks(fixed, moving, starts, n, radius, init, *, fixed_mask=None, mov
             if coeffs is None:
                 coeffs = np.pad(ndimage.spline_filter(moving, order=3, mode="nearest"), 2, mode="edge")
             sub[ne], well, refined = _bmkernels.refine_lm(fixed, s[ne], coeffs, base.astype(np.float64), sub[ne],
-                                                          n_arr, 20, 1e-4, float(min_eigen_ratio))
+                                                          n_arr, 20, 1e-3, float(min_eigen_ratio))
             # A refinement that does not converge, leaves the integer peak's
             # voxel or has a near-singular normal matrix means the block
             # cannot fix its own translation.
@@ -614,46 +617,67 @@ def block_matching(fixed, moving, *, fixed_mask=None, moving_mask=None,
     if np.ptp(M[mm] if mm is not None else M) == 0:
         raise InputError("moving image is constant inside its mask: NCC is undefined")
 
+    def pyramid(L):
+        """Level L of the image pyramid: low-pass filtered, then every 2^L-th voxel."""
+        f = 2 ** L
+        if L == 0:
+            return F, M, fm, mm
+        # The blur is the level's low-pass filter and the anti-aliasing
+        # filter of the subsampling (sigma at least half the factor).
+        sigma = np.maximum(s.blur_fraction * n_final * f, 0.5 * f)
+        sub = (slice(None, None, f),) * 3
+        return (ndimage.gaussian_filter(F, sigma)[sub], ndimage.gaussian_filter(M, sigma)[sub],
+                None if fm is None else fm[sub], None if mm is None else mm[sub])
+
+    # Every level matches blocks of n_final voxels on its pyramid level, so
+    # a level costs about 1/8 of the next finer one: blocks of 5 * 2^L mm
+    # without the cost of correlating (5 * 2^L)^3-voxel blocks.
+    cache = {levels - 1: pyramid(levels - 1)}
+    fc = 2 ** (levels - 1)
     t0 = np.zeros(3)
     if s.global_translation:
+        Fc, Mc, fmc, mmc = cache[levels - 1]
         max_shift = (0.25 * extent_mm if s.max_global_shift_mm is None else np.full(3, s.max_global_shift_mm)) / sp
-        t0 = global_translation(F, M, fixed_mask=fm, moving_mask=mm, sigma_voxels=np.maximum(2.0 / sp, 1.0),
-                                max_shift_voxels=max_shift)
+        # A 2 mm blur (at least a voxel) on the full grid; the coarsest
+        # pyramid level is already blurred by half its factor.
+        sigma = np.maximum(2.0 / sp, 1.0) if fc == 1 else 2.0 / (sp * fc)
+        t0 = fc * global_translation(Fc, Mc, fixed_mask=fmc, moving_mask=mmc, sigma_voxels=sigma,
+                                     max_shift_voxels=max_shift / fc)
         log.info("block matching: global translation %s mm", np.round(_to_physical(grid, t0), 3).tolist())
 
     prev = None
     level_stats = []
     for L in range(levels - 1, -1, -1):
-        n = n_final * 2 ** L
-        n = np.minimum(n, shape)
+        f = 2 ** L
+        Fl, Ml, fml, mml = cache.pop(L) if L in cache else pyramid(L)
+        shape_l = np.asarray(Fl.shape)
+        n = np.minimum(n_final, shape_l)
         step = np.maximum(n // 2, 1)
         coarsest = L == levels - 1
         radius = np.maximum(np.rint((0.5 if coarsest else s.search_fraction) * n).astype(int),
                             s.min_search_voxels)
-        axes = [np.arange(0, shape[a] - n[a] + 1, step[a]) for a in range(3)]
+        axes = [np.arange(0, shape_l[a] - n[a] + 1, step[a]) for a in range(3)]
         gz, gy, gx = np.meshgrid(*axes, indexing="ij")
         starts = np.stack([gz.ravel(), gy.ravel(), gx.ravel()], axis=1)
-        centres = starts + 0.5 * (n - 1)
+        centres = (starts + 0.5 * (n - 1)) * f                 # full-resolution voxels
         init = np.tile(t0, (len(starts), 1)) if prev is None else _interpolate_level(prev, centres, t0)
-        if L > 0 and s.blur_fraction > 0:
-            sigma = np.maximum(s.blur_fraction * n, 0.5)
-            Fl, Ml = ndimage.gaussian_filter(F, sigma), ndimage.gaussian_filter(M, sigma)
-        else:
-            Fl, Ml = F, M
-        d, score, reason = match_blocks(Fl, Ml, starts, n, radius, init, fixed_mask=fm, moving_mask=mm,
+        d, score, reason = match_blocks(Fl, Ml, starts, n, radius, init / f, fixed_mask=fml, moving_mask=mml,
                                         min_foreground=s.min_foreground, texture_floor=s.min_texture * fstd,
                                         min_ncc=s.min_ncc, chunk_voxels=s.chunk_voxels,
                                         min_eigen_ratio=s.min_eigen_ratio)
+        d = d * f
         valid = reason == 0
         counts = {REASONS[k]: int((reason == k).sum()) for k in REASONS}
         mags = np.linalg.norm(_to_physical_vectors(grid, d[valid]), axis=1) if valid.any() else np.array([])
-        level_stats.append({"level": int(L), "block_mm": (n * sp)[::-1].tolist(), "block_voxels": n[::-1].tolist(),
-                            "search_voxels": radius[::-1].tolist(), "blocks": int(len(starts)),
+        level_stats.append({"level": int(L), "block_mm": (n * f * sp)[::-1].tolist(),
+                            "block_voxels": (n * f)[::-1].tolist(), "downsampling": f,
+                            "search_voxels": (radius * f)[::-1].tolist(), "blocks": int(len(starts)),
                             "valid": int(valid.sum()), "dropped": counts,
                             "mean_magnitude_mm": float(mags.mean()) if len(mags) else float("nan")})
         log.info("block matching level %d: %s mm blocks, %d of %d valid, dropped %s", L,
-                 np.round((n * sp)[::-1], 2).tolist(), valid.sum(), len(starts), counts)
-        prev = (axes, n, d, valid)
+                 np.round((n * f * sp)[::-1], 2).tolist(), valid.sum(), len(starts), counts)
+        # Coarse block centres in full-resolution voxels: a*f + 0.5*((n-1)*f).
+        prev = ([ax * f for ax in axes], (n - 1) * f + 1, d, valid)
 
     axes, n, d, valid = prev
     centres_idx = starts + 0.5 * (n - 1)

@@ -66,17 +66,27 @@ def known_translation(shift_mm=(0.3, -1.7, 2.45)):
     return res
 
 
-def smooth_field_pair(*, amplitude_mm: float = 8.0, seed: int = 4):
-    """A textured volume and its warp by a smooth random displacement field (ITK resampling)."""
+def smooth_field_pair(*, shape=(80, 80, 64), spacing_mm: float = 1.5, amplitude_mm: float = 8.0, seed: int = 4):
+    """A textured volume and its warp by a smooth random displacement field (ITK resampling).
+
+    The field is three Gaussian-filtered noise volumes (sigma 21 mm, periodic)
+    scaled so that the largest component is ``amplitude_mm``; ``fixed(x) =
+    moving(x + d(x))`` with cubic B-spline interpolation.
+
+    Returns
+    -------
+    grid, fixed, moving, d
+        ``d`` is (nz, ny, nx, 3) in mm (x, y, z components).
+    """
     from ..itk_adapters import vector_image_from_array
     from ..studies.texture import textured_image
     from ..transform import displacement_field_transform
     from ..warp import warp_image
     from scipy import ndimage
 
-    grid = ImageGrid((80, 80, 64), np.array([1.5, 1.5, 1.5]), np.zeros(3), np.eye(3))
+    grid = ImageGrid(tuple(int(v) for v in shape), np.full(3, float(spacing_mm)), np.zeros(3), np.eye(3))
     rng = np.random.default_rng(seed)
-    raw = np.stack([ndimage.gaussian_filter(rng.standard_normal(grid.shape), 14.0, mode="wrap")
+    raw = np.stack([ndimage.gaussian_filter(rng.standard_normal(grid.shape), 21.0 / spacing_mm, mode="wrap")
                     for _ in range(3)], axis=-1)
     d = raw * (amplitude_mm / np.abs(raw).max())
     moving = textured_image(grid, correlation_mm=3.0, seed=seed)
