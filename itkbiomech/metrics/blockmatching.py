@@ -332,7 +332,8 @@ def global_translation(fixed: np.ndarray, moving: np.ndarray, *, fixed_mask=None
     f = prep(fixed, fixed_mask)
     g = prep(moving, moving_mask)
     shape = [s * 2 for s in f.shape]
-    cc = np.fft.irfftn(np.conj(np.fft.rfftn(f, shape)) * np.fft.rfftn(g, shape), shape)
+    ax = (0, 1, 2)
+    cc = np.fft.irfftn(np.conj(np.fft.rfftn(f, shape, axes=ax)) * np.fft.rfftn(g, shape, axes=ax), shape, axes=ax)
     den = np.sqrt((f * f).sum() * (g * g).sum())
     if den == 0:
         raise InputError("global translation: an image is constant (no texture to correlate)")
