@@ -128,3 +128,13 @@ def test_verify_transforms_json(capsys):
     assert [r["name"] for r in out] == ["pullback_inverse", "roundtrip_files", "roundtrip_files_nifti"]
     assert all(r["passed"] for r in out)
     assert out[0]["details"]["inside_disagreements"] == 0
+
+
+def test_verify_blockmatching_json(capsys):
+    rc = cli.main(["verify", "blockmatching", "--json", "--case", "known_translation", "--case", "itk_agreement"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    assert [r["name"] for r in out] == ["known_translation", "itk_agreement"]
+    assert all(r["passed"] for r in out)
+    assert out[0]["computed"] < 0.1 and out[0]["details"]["valid"] > 1000
+    assert out[1]["details"]["points"] >= 200

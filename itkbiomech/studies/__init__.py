@@ -1,5 +1,5 @@
 """Digital phantoms and study inputs (textures, synthetic image pairs)."""
 
-from .texture import ncc, textured_image
+from .texture import textured_image
 
-__all__ = ["textured_image", "ncc"]
+__all__ = ["textured_image"]

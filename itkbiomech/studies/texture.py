@@ -13,7 +13,7 @@ from scipy import ndimage
 from ..errors import InputError
 from ..itk_adapters import ImageGrid, image_from_array, image_grid
 
-__all__ = ["textured_image", "ncc"]
+__all__ = ["textured_image"]
 
 
 def textured_image(reference, *, correlation_mm: float = 3.0, seed: int = 0, body=None,
@@ -46,24 +46,3 @@ def textured_image(reference, *, correlation_mm: float = 3.0, seed: int = 0, bod
             raise InputError(f"body mask has shape {body.shape}, expected {grid.shape}")
         tex = np.where(body, body_offset + 0.5 * tex, background)
     return image_from_array(tex.astype(np.float32), grid)
-
-
-def ncc(a, b, mask=None) -> float:
-    """Normalised cross-correlation of two images (arrays or itk images) over ``mask``."""
-    import itk
-
-    x = itk.array_from_image(a) if not isinstance(a, np.ndarray) else a
-    y = itk.array_from_image(b) if not isinstance(b, np.ndarray) else b
-    if x.shape != y.shape:
-        raise InputError(f"images must share a grid, got shapes {x.shape} and {y.shape}")
-    if mask is not None:
-        m = itk.array_from_image(mask).astype(bool) if not isinstance(mask, np.ndarray) else mask.astype(bool)
-        if not m.any():
-            raise InputError("ncc: the mask is empty")
-        x, y = x[m], y[m]
-    x = np.asarray(x, dtype=np.float64).ravel() - np.mean(x)
-    y = np.asarray(y, dtype=np.float64).ravel() - np.mean(y)
-    den = np.sqrt((x * x).sum() * (y * y).sum())
-    if den == 0:
-        raise InputError("ncc: an image is constant over the mask")
-    return float((x * y).sum() / den)

@@ -87,7 +87,8 @@ def homogeneous_fe_warp(stretch: float = 0.7, *, n: int = 4, edge_mm: float = 40
     """
     import itk
 
-    from ..studies.texture import ncc, textured_image
+    from ..metrics import ncc
+    from ..studies.texture import textured_image
     from ..transform import fe_displacement_field
     from ..warp import warp_image
 
@@ -384,7 +385,7 @@ def registration_errors(result, pair, metric_mask=None) -> dict:
     ``ncc_body`` is over the deformed body, ``ncc_mask`` over
     ``metric_mask`` (the region the registration optimised), when given.
     """
-    from ..studies.texture import ncc
+    from ..metrics import ncc
     from ..warp import transform_to_field
 
     est = transform_to_field(result.transform, pair["grid"])
