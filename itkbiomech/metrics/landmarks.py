@@ -19,7 +19,8 @@ from scipy import ndimage
 from ..errors import InputError
 from .similarity import as_array
 
-__all__ = ["centroid_distance", "surface_distance", "dice", "landmark_measures"]
+__all__ = ["centroid_distance", "surface_distance", "dice", "landmark_measures", "mask_measures",
+           "mask_centroid_distance", "mask_surface_distance", "mask_dice"]
 
 
 def _labels(a, b):
@@ -38,14 +39,62 @@ def _require(mask, label, which):
         raise InputError(f"label {label} is absent from the {which} label image")
 
 
-def centroid_distance(a, b, label: int) -> float:
-    """CENT (mm) of one label."""
+def _masks(a, b, label):
     grid, A, B = _labels(a, b)
     ma, mb = A == label, B == label
     _require(ma, label, "first")
     _require(mb, label, "second")
-    pts = grid.physical_points()
-    return float(np.linalg.norm(pts[ma].mean(axis=0) - pts[mb].mean(axis=0)))
+    return ma, mb, grid.spacing[::-1]
+
+
+def _check_masks(ma, mb, spacing):
+    ma, mb = np.asarray(ma, dtype=bool), np.asarray(mb, dtype=bool)
+    if ma.shape != mb.shape:
+        raise InputError(f"masks must share a grid, got shapes {ma.shape} and {mb.shape}")
+    sp = np.broadcast_to(np.asarray(spacing, dtype=float), (ma.ndim,))
+    if not np.all(np.isfinite(sp) & (sp > 0)):
+        raise InputError(f"spacing must be positive, got {spacing!r}")
+    if not ma.any() or not mb.any():
+        raise InputError("a mask is empty (no true pixel)")
+    return ma, mb, sp
+
+
+def mask_centroid_distance(ma, mb, spacing) -> float:
+    """CENT (mm) of two boolean masks of any dimension on one grid (``spacing`` in numpy axis order)."""
+    ma, mb, sp = _check_masks(ma, mb, spacing)
+    ca = np.argwhere(ma).mean(axis=0)
+    cb = np.argwhere(mb).mean(axis=0)
+    # A rotation (the direction matrix) does not change distances.
+    return float(np.linalg.norm((ca - cb) * sp))
+
+
+def mask_surface_distance(ma, mb, spacing) -> float:
+    """SMAD (mm) of two boolean masks of any dimension (boundary pixels in 2-D, surface voxels in 3-D)."""
+    ma, mb, sp = _check_masks(ma, mb, spacing)
+    sa, sb = _surface(ma), _surface(mb)
+    da = ndimage.distance_transform_edt(~sb, sampling=sp)        # distance to B's surface
+    db = ndimage.distance_transform_edt(~sa, sampling=sp)
+    return float(0.5 * (da[sa].mean() + db[sb].mean()))
+
+
+def mask_dice(ma, mb) -> float:
+    """DICE of two boolean masks."""
+    ma, mb = np.asarray(ma, dtype=bool), np.asarray(mb, dtype=bool)
+    total = ma.sum() + mb.sum()
+    if total == 0:
+        raise InputError("both masks are empty")
+    return float(2.0 * (ma & mb).sum() / total)
+
+
+def mask_measures(ma, mb, spacing) -> dict:
+    """CENT, SMAD (mm) and DICE of two boolean masks (e.g. projected tumour masks on a detector)."""
+    return {"cent_mm": mask_centroid_distance(ma, mb, spacing), "smad_mm": mask_surface_distance(ma, mb, spacing),
+            "dice": mask_dice(ma, mb)}
+
+
+def centroid_distance(a, b, label: int) -> float:
+    """CENT (mm) of one label."""
+    return mask_centroid_distance(*_masks(a, b, label))
 
 
 def _surface(mask):
@@ -54,25 +103,16 @@ def _surface(mask):
 
 def surface_distance(a, b, label: int) -> float:
     """SMAD (mm) of one label."""
-    grid, A, B = _labels(a, b)
-    ma, mb = A == label, B == label
-    _require(ma, label, "first")
-    _require(mb, label, "second")
-    sp = grid.spacing[::-1]
-    sa, sb = _surface(ma), _surface(mb)
-    da = ndimage.distance_transform_edt(~sb, sampling=sp)        # distance to B's surface
-    db = ndimage.distance_transform_edt(~sa, sampling=sp)
-    return float(0.5 * (da[sa].mean() + db[sb].mean()))
+    return mask_surface_distance(*_masks(a, b, label))
 
 
 def dice(a, b, label: int) -> float:
     """DICE overlap of one label."""
     _, A, B = _labels(a, b)
     ma, mb = A == label, B == label
-    total = ma.sum() + mb.sum()
-    if total == 0:
+    if ma.sum() + mb.sum() == 0:
         raise InputError(f"label {label} is absent from both label images")
-    return float(2.0 * (ma & mb).sum() / total)
+    return mask_dice(ma, mb)
 
 
 def landmark_measures(a, b, labels=None) -> dict:

@@ -1,0 +1,164 @@
+"""Pseudo X-rays of ITK images: label path lengths, intensity DRRs, ITK's ray caster as reference.
+
+The numba kernels (:mod:`.raycast`) trace rays in the volume's own
+coordinates: the source and the detector pixels are mapped there by the
+inverse of the volume pose. Results come back as numpy arrays (rows along
+v, columns along u) or as 2-D ``itk.Image`` on the detector
+(:func:`detector_image`): spacing the pixel pitch, origin the (u, v)
+position of pixel (0, 0) with the beam axis at (0, 0).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import InputError
+from .geometry import ProjectionGeometry, VolumePose
+from .raycast import label_path_lengths, line_integrals
+from .xray import beer_lambert
+
+__all__ = ["project_labels", "project_intensity", "pseudo_xray", "detector_image", "itk_ray_cast_drr",
+           "projected_mask"]
+
+
+def _volume(image, name):
+    from ..itk_adapters import image_grid
+    from ..metrics.similarity import as_array
+
+    return image_grid(image), as_array(image, name)
+
+
+def _rays(grid, geometry: ProjectionGeometry, pose: VolumePose | None):
+    """Source and pixel centres in volume coordinates, with the geometry checks on the volume."""
+    if not isinstance(geometry, ProjectionGeometry):
+        raise InputError(f"geometry must be a ProjectionGeometry, got {type(geometry).__name__}")
+    pose = VolumePose() if pose is None else pose
+    src = pose.inverse_apply(geometry.source[None, :])[0]
+    tgt = pose.inverse_apply(geometry.pixel_centres().reshape(-1, 3))
+    q = grid.physical_to_index(src[None, :])[0]
+    if np.all((q >= -0.5) & (q <= np.asarray(grid.size) - 0.5)):
+        raise InputError(f"the source {np.round(geometry.source, 2).tolist()} mm lies inside the volume; "
+                         "increase source_to_isocentre_mm or move the volume")
+    return src, tgt
+
+
+def _check_hit(values, what):
+    if not np.any(values > 0):
+        raise InputError(f"no ray of the detector crosses the {what}: the volume lies outside the beam "
+                         "(check the isocentre, the pose and the detector size)")
+
+
+def project_labels(label_image, geometry: ProjectionGeometry, *, pose: VolumePose | None = None,
+                   labels=None) -> tuple[np.ndarray, list]:
+    """Exact path length (mm) through each tissue label per detector pixel.
+
+    Returns
+    -------
+    lengths : ndarray (nv, nu, k)
+    labels : list of int
+        The label of each of the k tissues (default: every non-zero label).
+    """
+    grid, lab = _volume(label_image, "label_image")
+    if labels is None:
+        labels = [int(v) for v in np.unique(lab) if v != 0]
+        if not labels:
+            raise InputError("label_image has no non-zero label")
+    src, tgt = _rays(grid, geometry, pose)
+    L = label_path_lengths(np.rint(lab).astype(np.int64), grid, src, tgt, labels)
+    _check_hit(L.sum(axis=1), "labelled volume")
+    nu, nv = geometry.detector_pixels
+    return L.reshape(nv, nu, len(labels)), list(labels)
+
+
+def project_intensity(image, geometry: ProjectionGeometry, *, pose: VolumePose | None = None,
+                      step_mm: float | None = None) -> np.ndarray:
+    """Line integral of the (trilinear) intensity per detector pixel, (nv, nu), intensity x mm."""
+    grid, vol = _volume(image, "image")
+    src, tgt = _rays(grid, geometry, pose)
+    out = line_integrals(vol, grid, src, tgt, step_mm=step_mm)
+    nu, nv = geometry.detector_pixels
+    return out.reshape(nv, nu)
+
+
+def projected_mask(label_image, geometry: ProjectionGeometry, label: int, *, pose=None,
+                   min_path_mm: float = 0.0) -> np.ndarray:
+    """Detector pixels whose ray crosses ``label`` (path > ``min_path_mm``): the projected mask, bool (nv, nu)."""
+    L, _ = project_labels(label_image, geometry, pose=pose, labels=[int(label)])
+    return L[..., 0] > float(min_path_mm)
+
+
+def pseudo_xray(label_image, geometry: ProjectionGeometry, mu_per_m: dict, *, pose=None,
+                i0: float = 1.0) -> np.ndarray:
+    """Raw transmitted intensity ``I0 exp(-sum mu_t L_t)`` of a tissue-labelled volume, (nv, nu).
+
+    Every non-zero label of the volume must have an attenuation value in
+    ``mu_per_m`` (1/m); label 0 is air.
+    """
+    grid, lab = _volume(label_image, "label_image")
+    present = [int(v) for v in np.unique(np.rint(lab)) if v != 0]
+    missing = [v for v in present if v not in {int(k) for k in mu_per_m}]
+    if missing:
+        raise InputError(f"labels {missing} of the volume have no attenuation value; give mu_per_m for them "
+                         f"(e.g. attenuation_from_tissues({{{missing[0]}: 'glandular'}}))")
+    L, labels = project_labels(label_image, geometry, pose=pose, labels=present)
+    return beer_lambert(L, labels, mu_per_m, i0=i0)
+
+
+def detector_image(array2d, geometry: ProjectionGeometry):
+    """A (nv, nu) array as a 2-D ``itk.Image[F, 2]`` on the detector (mm in the detector plane)."""
+    import itk
+
+    a = np.asarray(array2d, dtype=np.float32)
+    nu, nv = geometry.detector_pixels
+    if a.shape != (nv, nu):
+        raise InputError(f"array has shape {a.shape}, the detector {(nv, nu)} (rows, columns)")
+    img = itk.image_from_array(np.ascontiguousarray(a))
+    img.SetSpacing([float(v) for v in geometry.pixel_spacing_mm])
+    img.SetOrigin([float(v) for v in geometry.detector_origin_2d()])
+    return img
+
+
+def itk_ray_cast_drr(image, geometry: ProjectionGeometry, *, pose: VolumePose | None = None,
+                     threshold: float = 0.0) -> np.ndarray:
+    """ITK's ``RayCastInterpolateImageFunction`` DRR (the DigitallyReconstructedRadiograph1 set-up).
+
+    A ``ResampleImageFilter`` places a one-slice output grid on the detector
+    (its direction ``[u, v, w]``); the interpolator casts a ray from the
+    focal point (the source) to each output point and integrates the
+    intensities above ``threshold``. The inverse of the volume pose is the
+    transform of both, so rays are traced in the volume's coordinates as by
+    :func:`project_intensity`. The reference implementation, and slow.
+    """
+    import itk
+
+    grid, vol = _volume(image, "image")
+    pose = VolumePose() if pose is None else pose
+    _rays(grid, geometry, pose)                       # the same input checks
+    from ..itk_adapters import image_from_array
+
+    img = image_from_array(vol.astype(np.float32), grid)
+    IT = type(img)
+    T = itk.AffineTransform[itk.D, 3].New()
+    # world -> volume: p = R^T (x - c - t) + c = R^T (x - c) + c - R^T t
+    Rt = pose.rotation.T
+    T.SetCenter([float(v) for v in pose.centre_mm])
+    T.SetMatrix(itk.matrix_from_array(np.ascontiguousarray(Rt)))
+    T.SetTranslation([float(v) for v in -(Rt @ pose.translation_mm)])
+    interp = itk.RayCastInterpolateImageFunction[IT, itk.D].New()
+    interp.SetTransform(T)
+    interp.SetThreshold(float(threshold))
+    interp.SetFocalPoint([float(v) for v in geometry.source])
+    f = itk.ResampleImageFilter[IT, IT].New()
+    f.SetInput(img)
+    f.SetDefaultPixelValue(0)
+    f.SetInterpolator(interp)
+    f.SetTransform(T)
+    nu, nv = geometry.detector_pixels
+    f.SetSize([int(nu), int(nv), 1])
+    f.SetOutputSpacing([float(geometry.pixel_spacing_mm[0]), float(geometry.pixel_spacing_mm[1]), 1.0])
+    origin = geometry.pixel_centres()[0, 0]
+    f.SetOutputOrigin([float(v) for v in origin])
+    D = np.column_stack([geometry.u, geometry.v, geometry.w])
+    f.SetOutputDirection(itk.matrix_from_array(np.ascontiguousarray(D)))
+    f.Update()
+    return itk.array_from_image(f.GetOutput())[0].astype(np.float64)
