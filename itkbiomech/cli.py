@@ -25,8 +25,8 @@ def _progress(msg):
     print(msg, file=sys.stderr, flush=True)
 
 
-SUITES = ("mechanics", "contact", "transforms", "blockmatching")
-BENCH_SUITES = ("mechanics", "contact", "transforms", "blockmatching")
+SUITES = ("mechanics", "contact", "transforms", "blockmatching", "drr")
+BENCH_SUITES = ("mechanics", "contact", "transforms", "blockmatching", "drr")
 
 
 def _run_verify(suite: str, as_json: bool, cases=None) -> int:
@@ -43,6 +43,9 @@ def _run_verify(suite: str, as_json: bool, cases=None) -> int:
     elif suite == "blockmatching":
         from .verification.blockmatching import run_blockmatching_verification
         results = run_blockmatching_verification(cases, progress=None if as_json else _progress)
+    elif suite == "drr":
+        from .verification.drr import run_drr_verification
+        results = run_drr_verification(cases, progress=None if as_json else _progress)
     else:  # pragma: no cover - argparse restricts the choices
         raise SystemExit(f"unknown suite {suite!r}")
     if as_json:
@@ -56,51 +59,39 @@ def cmd_verify(args) -> int:
     return _run_verify(args.suite, args.json, args.case or None)
 
 
+def _emit(args, out, formatter) -> int:
+    text = _json(out)
+    if args.out:
+        with open(args.out, "w") as fh:
+            fh.write(text + "\n")
+    print(text if args.json else formatter(out))
+    return 0
+
+
 def cmd_bench(args) -> int:
     if args.suite == "blockmatching":
         from .bench_blockmatching import format_blockmatching_benchmark, run_blockmatching_benchmark
-        out = run_blockmatching_benchmark(quick=args.quick, progress=_progress)
-        text = _json(out)
-        if args.out:
-            with open(args.out, "w") as fh:
-                fh.write(text + "\n")
-        print(text if args.json else format_blockmatching_benchmark(out))
-        return 0
+        return _emit(args, run_blockmatching_benchmark(quick=args.quick, progress=_progress),
+                     format_blockmatching_benchmark)
+    if args.suite == "drr":
+        from .bench_drr import format_drr_benchmark, run_drr_benchmark
+        return _emit(args, run_drr_benchmark(quick=args.quick, progress=_progress), format_drr_benchmark)
     if args.suite == "transforms":
         from .bench_transforms import format_transforms_benchmark, run_transforms_benchmark
-        out = run_transforms_benchmark(quick=args.quick, progress=_progress)
-        text = _json(out)
-        if args.out:
-            with open(args.out, "w") as fh:
-                fh.write(text + "\n")
-        print(text if args.json else format_transforms_benchmark(out))
-        return 0
+        return _emit(args, run_transforms_benchmark(quick=args.quick, progress=_progress),
+                     format_transforms_benchmark)
     if args.suite == "contact":
         from .bench import format_contact_benchmark, run_contact_benchmark
-        out = run_contact_benchmark(n=16 if args.quick else 32, progress=_progress)
-        text = _json(out)
-        if args.out:
-            with open(args.out, "w") as fh:
-                fh.write(text + "\n")
-        print(text if args.json else format_contact_benchmark(out))
-        return 0
+        return _emit(args, run_contact_benchmark(n=16 if args.quick else 32, progress=_progress),
+                     format_contact_benchmark)
     from .bench import run_mechanics_benchmark
     kwargs = {}
     if args.quick:
         kwargs.update(dofs_targets=(5_000, 25_000), repeats=2)
     if args.no_baseline:
         kwargs["baseline"] = False
-    out = run_mechanics_benchmark(progress=_progress, **kwargs)
-    text = _json(out)
-    if args.out:
-        with open(args.out, "w") as fh:
-            fh.write(text + "\n")
-    if args.json:
-        print(text)
-    else:
-        from .bench import format_mechanics_benchmark
-        print(format_mechanics_benchmark(out))
-    return 0
+    from .bench import format_mechanics_benchmark
+    return _emit(args, run_mechanics_benchmark(progress=_progress, **kwargs), format_mechanics_benchmark)
 
 
 def cmd_demo(args) -> int:

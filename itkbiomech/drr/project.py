@@ -39,6 +39,16 @@ def _rays(grid, geometry: ProjectionGeometry, pose: VolumePose | None):
     if np.all((q >= -0.5) & (q <= np.asarray(grid.size) - 0.5)):
         raise InputError(f"the source {np.round(geometry.source, 2).tolist()} mm lies inside the volume; "
                          "increase source_to_isocentre_mm or move the volume")
+    # The object must lie between the source and the detector: a detector
+    # plane through the volume would cut every ray short (ITK's ray caster
+    # would instead integrate past the detector).
+    n = np.asarray(grid.size, dtype=float)
+    corners = np.array([[i, j, k] for i in (-0.5, n[0] - 0.5) for j in (-0.5, n[1] - 0.5) for k in (-0.5, n[2] - 0.5)])
+    depth = (pose.apply(grid.index_to_physical_points(corners)) - geometry.source) @ geometry.w
+    if depth.max() > geometry.source_to_detector_mm:
+        raise InputError(f"the detector plane cuts the volume (it reaches {depth.max():.1f} mm from the source, "
+                         f"the detector is at {geometry.source_to_detector_mm:.1f} mm); increase "
+                         "source_to_detector_mm or move the isocentre towards the source")
     return src, tgt
 
 

@@ -9,8 +9,9 @@ long in the world, whatever the spacing and direction.
   incrementally (Jacobs et al. 1998): every voxel boundary crossed in turn,
   every label accumulated in one pass.
 * :func:`line_integrals`: the integral of a trilinearly interpolated
-  intensity along each ray, midpoint rule with a fixed step, within the hull
-  of the voxel centres (where trilinear interpolation is defined).
+  intensity (held constant over the outer half voxel) along each ray within
+  the voxel box: one sample per voxel plane of the dominant axis (default,
+  as ITK's ray caster) or the midpoint rule.
 """
 
 from __future__ import annotations
@@ -153,6 +154,11 @@ def label_path_lengths(labels: np.ndarray, grid, source_mm, targets_mm, label_va
 @njit(cache=True)
 def _trilinear(vol, x, y, z):
     nz, ny, nx = vol.shape
+    # Constant extension over the outer half voxel (rays are clipped to the
+    # voxel box [-1/2, n - 1/2]).
+    x = min(max(x, 0.0), nx - 1.0)
+    y = min(max(y, 0.0), ny - 1.0)
+    z = min(max(z, 0.0), nz - 1.0)
     i = min(max(int(np.floor(x)), 0), nx - 2)
     j = min(max(int(np.floor(y)), 0), ny - 2)
     k = min(max(int(np.floor(z)), 0), nz - 2)
@@ -169,8 +175,8 @@ def _integrate(vol, q0, q1, length, step_mm):  # pragma: no cover - compiled
     m = q1.shape[0]
     nz, ny, nx = vol.shape
     out = np.zeros(m)
-    lo = np.zeros(3)
-    hi = np.array([nx - 1.0, ny - 1.0, nz - 1.0])
+    lo = np.full(3, -0.5)
+    hi = np.array([nx - 0.5, ny - 0.5, nz - 0.5])
     for r in prange(m):
         dq = q1[r] - q0
         a0, a1 = _clip(q0, dq, lo, hi)
@@ -188,6 +194,42 @@ def _integrate(vol, q0, q1, length, step_mm):  # pragma: no cover - compiled
     return out
 
 
+@njit(parallel=True, cache=True)
+def _integrate_planes(vol, q0, q1, length):  # pragma: no cover - compiled
+    m = q1.shape[0]
+    nz, ny, nx = vol.shape
+    n = np.array([nx, ny, nz], dtype=np.int64)
+    out = np.zeros(m)
+    lo = np.full(3, -0.5)
+    hi = np.array([nx - 0.5, ny - 0.5, nz - 0.5])
+    for r in prange(m):
+        dq = q1[r] - q0
+        a0, a1 = _clip(q0, dq, lo, hi)
+        if not a1 > a0:
+            continue
+        # The dominant axis: one sample where the ray crosses each of its
+        # voxel-centre planes, bilinear in the plane (trilinear there).
+        k = 0
+        if abs(dq[1]) > abs(dq[k]):
+            k = 1
+        if abs(dq[2]) > abs(dq[k]):
+            k = 2
+        c0 = q0[k] + a0 * dq[k]
+        c1 = q0[k] + a1 * dq[k]
+        lo_p = int(np.ceil(min(c0, c1) - 1e-9))
+        hi_p = int(np.floor(max(c0, c1) + 1e-9))
+        lo_p = max(lo_p, 0)
+        hi_p = min(hi_p, n[k] - 1)
+        acc = 0.0
+        for p in range(lo_p, hi_p + 1):
+            a = (p - q0[k]) / dq[k]
+            acc += _trilinear(vol, q0[0] + a * dq[0], q0[1] + a * dq[1], q0[2] + a * dq[2])
+        # Each plane stands for one voxel of the dominant axis: a parameter
+        # step of 1 / |dq_k|.
+        out[r] = acc * length[r] / abs(dq[k])
+    return out
+
+
 def line_integrals(volume: np.ndarray, grid, source_mm, targets_mm, *, step_mm: float | None = None) -> np.ndarray:
     """Integral of the trilinearly interpolated ``volume`` along rays (intensity x mm).
 
@@ -198,7 +240,12 @@ def line_integrals(volume: np.ndarray, grid, source_mm, targets_mm, *, step_mm: 
     source_mm, targets_mm
         As in :func:`label_path_lengths`.
     step_mm : float, optional
-        Midpoint-rule step; default a quarter of the smallest voxel spacing.
+        Without it (default), one sample per voxel plane crossed along the
+        ray's dominant axis, interpolated within the plane, times the step
+        between planes: the sampling of ITK's ``RayCastInterpolateImageFunction``
+        and of most DRR codes (fast; a sum over planes). With it, the midpoint
+        rule with that step (e.g. a quarter voxel: closer to the exact
+        integral of the trilinear interpolant).
     """
     vol = np.ascontiguousarray(volume, dtype=np.float64)
     if vol.ndim != 3 or vol.shape != grid.shape:
@@ -207,8 +254,10 @@ def line_integrals(volume: np.ndarray, grid, source_mm, targets_mm, *, step_mm: 
         raise InputError("volume needs at least 2 voxels per axis for trilinear interpolation")
     if not np.all(np.isfinite(vol)):
         raise InputError("volume contains non-finite values")
-    h = 0.25 * float(np.min(grid.spacing)) if step_mm is None else float(step_mm)
+    q0, q1, L = rays_to_index(grid, source_mm, targets_mm)
+    if step_mm is None:
+        return _integrate_planes(vol, q0, q1, L)
+    h = float(step_mm)
     if not (np.isfinite(h) and h > 0):
         raise InputError(f"step_mm must be positive, got {step_mm!r}")
-    q0, q1, L = rays_to_index(grid, source_mm, targets_mm)
     return _integrate(vol, q0, q1, L, h)

@@ -1,0 +1,102 @@
+"""DRR benchmark: numba ray casting against ITK's ray caster on the same geometry.
+
+``itkbiomech bench drr`` calls :func:`run_drr_benchmark`. A 256^3 volume
+(1 mm; a smooth random texture inside an ellipsoid, and a 4-tissue label
+volume of the same shape) is projected onto a 1024 x 1024 detector
+(0.3 mm pixels, SDD 1000 mm, SOD 750 mm, the volume slightly rotated).
+Timed in the same process: the intensity DRR of :func:`project_intensity`
+(one sample per voxel plane, as ITK), ITK's ``RayCastInterpolateImageFunction``
+through ``ResampleImageFilter`` (its own threads), and the exact per-tissue
+path lengths of :func:`project_labels` (Siddon, all labels in one pass).
+Medians over ``repeats``; the first numba call (compilation) is a warm-up.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+
+from .bench import machine_info
+
+__all__ = ["run_drr_benchmark", "format_drr_benchmark"]
+
+
+def _median(fn, repeats):
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), times, out
+
+
+def run_drr_benchmark(*, size: int = 256, detector: int = 1024, quick: bool = False, repeats: int = 3,
+                      progress=print) -> dict:
+    """Time the intensity and label DRRs and ITK's ray caster; JSON-ready dict."""
+    from scipy import ndimage
+
+    from .drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
+    from .drr.project import itk_ray_cast_drr, project_intensity, project_labels
+    from .itk_adapters import ImageGrid, image_from_array
+
+    if quick:
+        size, detector, repeats = 96, 256, 1
+    h = 256.0 / size                                   # the same physical volume at every size
+    grid = ImageGrid((size,) * 3, np.full(3, h), np.full(3, -128.0 + 0.5 * h), np.eye(3))
+    progress(f"DRR bench: {size}^3 volume, {detector}^2 detector")
+    rng = np.random.default_rng(0)
+    P = grid.physical_points()
+    r = np.linalg.norm(P / np.array([110.0, 95.0, 80.0]), axis=-1)
+    vol = (ndimage.gaussian_filter(rng.random(grid.shape).astype(np.float32), 2.0) * (r < 1)).astype(np.float32)
+    labels = np.zeros(grid.shape, np.uint8)
+    labels[r < 1] = 1
+    labels[(r < 1) & (vol > np.percentile(vol[r < 1], 60))] = 2
+    labels[np.linalg.norm((P - [30.0, -20.0, 10.0]) / 12.0, axis=-1) < 1] = 3
+    labels[np.linalg.norm((P - [-40.0, 25.0, -15.0]) / 9.0, axis=-1) < 1] = 4
+    img, lab = image_from_array(vol, grid), image_from_array(labels, grid)
+    del P, r
+    # The volume between source and detector (a 256 mm cube needs room).
+    geom = ProjectionGeometry(1000.0, 750.0, (detector, detector), (0.3 * 1024 / detector,) * 2)
+    pose = VolumePose(rotation_matrix((1.0, 0.3, 0.2), 8.0), np.array([2.0, -1.0, 0.0]), np.zeros(3))
+    g_small = ProjectionGeometry(1000.0, 750.0, (16, 16), (10.0, 10.0))
+    project_intensity(img, g_small, pose=pose)         # compile
+    project_labels(lab, g_small, pose=pose)
+    ours_s, ours_runs, ours = _median(lambda: project_intensity(img, geom, pose=pose), repeats)
+    progress(f"  ours, intensity: {ours_s:.2f} s")
+    lab_s, lab_runs, (L, names) = _median(lambda: project_labels(lab, geom, pose=pose), repeats)
+    progress(f"  ours, labels ({len(names)} tissues, exact path lengths): {lab_s:.2f} s")
+    itk_s, itk_runs, ref = _median(lambda: itk_ray_cast_drr(img, geom, pose=pose), repeats)
+    progress(f"  itk RayCastInterpolateImageFunction: {itk_s:.2f} s")
+    m = ref > 0.05 * ref.max()
+    rel = float(np.sqrt(np.mean((ours[m] - ref[m]) ** 2)) / np.sqrt(np.mean(ref[m] ** 2)))
+    return {
+        "benchmark": "drr",
+        "machine": machine_info(),
+        "volume_voxels": [size] * 3,
+        "voxel_mm": h,
+        "detector_pixels": [detector, detector],
+        "pixel_mm": geom.pixel_spacing_mm[0],
+        "rays": detector * detector,
+        "ours_s": ours_s,
+        "ours_runs_s": ours_runs,
+        "ours_labels_s": lab_s,
+        "ours_labels_runs_s": lab_runs,
+        "labels": names,
+        "itk_s": itk_s,
+        "itk_runs_s": itk_runs,
+        "ratio": itk_s / ours_s,
+        "ratio_labels": itk_s / lab_s,
+        "rel_rms_vs_itk": rel,
+        "max_path_mm": float(L.sum(axis=-1).max()),
+    }
+
+
+def format_drr_benchmark(r: dict) -> str:
+    return "\n".join([
+        f"DRR, {r['volume_voxels'][0]}^3 volume ({r['voxel_mm']:.2f} mm) -> {r['detector_pixels'][0]}^2 detector",
+        f"  ours, intensity: {r['ours_s']:.2f} s (median); relative RMS vs ITK {r['rel_rms_vs_itk']:.2e}",
+        f"  ours, {len(r['labels'])} tissue path lengths (Siddon): {r['ours_labels_s']:.2f} s",
+        f"  itk ray caster: {r['itk_s']:.2f} s",
+        f"  ratio itk / ours: {r['ratio']:.1f} (intensity), {r['ratio_labels']:.1f} (labels)"])

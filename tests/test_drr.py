@@ -1,0 +1,191 @@
+"""Pseudo X-rays: geometry, exact path lengths, ITK's ray caster, Beer-Lambert, presentation, alignment."""
+
+import numpy as np
+import pytest
+
+from itkbiomech.drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
+from itkbiomech.errors import InputError
+from itkbiomech.itk_adapters import ImageGrid
+
+
+def _box_labels(h=0.5):
+    from itkbiomech.itk_adapters import image_from_array
+
+    n = (int(40 / h), int(36 / h), int(20 / h))
+    grid = ImageGrid(n, np.full(3, h), np.array([-20.0, -18.0, -10.0]) + 0.5 * h, np.eye(3))
+    P = grid.physical_points()
+    lo, hi = np.array([-12.0, -9.0, -6.0]), np.array([10.0, 11.0, 7.0])     # on voxel boundaries
+    lab = np.all((P > lo) & (P < hi), axis=-1).astype(np.uint8) * 5
+    return image_from_array(lab, grid), lo, hi
+
+
+def test_geometry_projects_pixel_centres_onto_their_detector_coordinates():
+    g = ProjectionGeometry(800.0, 600.0, (7, 5), (1.5, 2.0), isocentre_mm=(3.0, -2.0, 10.0),
+                           beam_axis=(0.2, -0.1, 1.0), detector_u=(1.0, 0.3, 0.0), detector_offset_mm=(4.0, -1.0))
+    assert np.allclose(np.cross(g.u, g.v), g.w) and abs(g.u @ g.w) < 1e-12
+    uv = g.project_points(g.pixel_centres().reshape(-1, 3)).reshape(5, 7, 2)
+    u0, v0 = g.detector_origin_2d()
+    np.testing.assert_allclose(uv[0, :, 0], u0 + 1.5 * np.arange(7), atol=1e-9)
+    np.testing.assert_allclose(uv[:, 0, 1], v0 + 2.0 * np.arange(5), atol=1e-9)
+    # A point at the isocentre, offset by d in the plane, lands at M d on the detector.
+    p = np.asarray(g.isocentre_mm) + 3.0 * g.u - 2.0 * g.v
+    np.testing.assert_allclose(g.project_points(p[None])[0], g.magnification * np.array([3.0, -2.0]))
+    pose = VolumePose(rotation_matrix((1, 2, 3), 17.0), np.array([1.0, -2.0, 3.0]), np.array([0.5, 0.0, -1.0]))
+    x = np.random.default_rng(0).standard_normal((4, 3))
+    np.testing.assert_allclose(pose.inverse_apply(pose.apply(x)), x, atol=1e-12)
+    Q = rotation_matrix(g.w, 5.0)
+    moved = pose.compose_in_beam(Q, np.array([1.0, 0.0, 0.0]), g.source)
+    np.testing.assert_allclose(moved.apply(x), (pose.apply(x) - g.source) @ Q.T + g.source + [1.0, 0, 0],
+                               atol=1e-12)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(source_to_detector_mm=0.0, source_to_isocentre_mm=1.0), "positive distance"),
+    (dict(source_to_detector_mm=500.0, source_to_isocentre_mm=600.0), "source_to_isocentre_mm"),
+    (dict(source_to_detector_mm=500.0, source_to_isocentre_mm=-1.0), "source_to_isocentre_mm"),
+    (dict(source_to_detector_mm=500.0, source_to_isocentre_mm=300.0, detector_pixels=(0, 4)), "detector_pixels"),
+    (dict(source_to_detector_mm=500.0, source_to_isocentre_mm=300.0, pixel_spacing_mm=(1.0, -1.0)), "pixel_spacing"),
+    (dict(source_to_detector_mm=500.0, source_to_isocentre_mm=300.0, detector_u=(0.0, 0.0, 2.0)), "parallel"),
+])
+def test_bad_geometry_is_named(kwargs, match):
+    with pytest.raises(InputError, match=match):
+        ProjectionGeometry(**kwargs)
+
+
+def test_siddon_path_lengths_are_exact_for_a_box():
+    from itkbiomech.drr.project import project_labels
+
+    labels, lo, hi = _box_labels()
+    g = ProjectionGeometry(700.0, 500.0, (40, 36), (1.2, 1.2), beam_axis=(0.1, 0.05, 1.0))
+    pose = VolumePose(rotation_matrix((1.0, -1.0, 0.3), 10.0), np.array([1.0, -0.5, 2.0]), np.zeros(3))
+    L, names = project_labels(labels, g, pose=pose)
+    assert names == [5]
+    src = pose.inverse_apply(g.source[None])[0]
+    tgt = pose.inverse_apply(g.pixel_centres().reshape(-1, 3))
+    d = tgt - src
+    t1, t2 = (lo - src) / d, (hi - src) / d
+    a0 = np.maximum(np.minimum(t1, t2).max(axis=1), 0.0)
+    a1 = np.minimum(np.maximum(t1, t2).min(axis=1), 1.0)
+    ref = np.clip(a1 - a0, 0.0, None) * np.linalg.norm(d, axis=1)
+    assert (ref > 1).sum() > 500
+    np.testing.assert_allclose(L[..., 0].ravel(), ref, atol=1e-9)
+
+
+def test_intensity_drr_matches_itk_ray_caster():
+    from itkbiomech.verification.drr import itk_agreement
+
+    results = itk_agreement()
+    assert all(r.passed for r in results), [(r.name, r.computed) for r in results]
+    assert max(r.computed for r in results) < 1e-6        # the same sampling: agreement to float32
+
+
+def test_beer_lambert_slabs_and_analytic_ellipsoid():
+    from itkbiomech.verification.drr import analytic_ellipsoid, beer_lambert
+
+    r = beer_lambert()
+    assert r.passed and r.computed < 1e-9
+    res = analytic_ellipsoid()
+    assert all(x.passed for x in res), [(x.name, x.computed) for x in res]
+
+
+def test_plane_sum_and_fine_midpoint_rule_agree():
+    """Two quadratures of the same interpolant: one sample per voxel plane, and a 0.02 mm midpoint rule."""
+    from itkbiomech.drr.raycast import line_integrals
+
+    grid = ImageGrid((30, 32, 24), np.array([1.0, 1.0, 1.5]), np.zeros(3), np.eye(3))
+    P = grid.physical_points()
+    vol = np.exp(-(((P - [15.0, 16.0, 17.0]) / [7.0, 8.0, 9.0]) ** 2).sum(-1))     # smooth, ~0 at the border
+    src = np.array([14.0, 15.0, -300.0])
+    tgt = np.array([[15.5, 16.5, 200.0], [4.0, 25.0, 200.0], [30.0, 5.0, 150.0]])
+    a = line_integrals(vol, grid, src, tgt)
+    b = line_integrals(vol, grid, src, tgt, step_mm=0.02)
+    assert np.all(b > 0.5)
+    np.testing.assert_allclose(a, b, rtol=2e-3)
+
+
+def test_effective_mu_and_presentation():
+    from itkbiomech.drr.xray import attenuation_from_tissues, beer_lambert, effective_mu, for_presentation
+
+    # Monoenergetic: exactly mu; two energies: the closed form; beam hardening.
+    assert effective_mu([5.0], [0.8], 1.02, 0.03) == pytest.approx(0.8 * 1.02 * 100)
+    mu1, mu2 = 0.9 * 100, 0.5 * 100
+    x = 0.04
+    ref = -np.log(0.5 * np.exp(-mu1 * x) + 0.5 * np.exp(-mu2 * x)) / x
+    assert effective_mu([1, 1], [0.9, 0.5], 1.0, x) == pytest.approx(ref)
+    assert effective_mu([1, 1], [0.9, 0.5], 1.0, 0.08) < effective_mu([1, 1], [0.9, 0.5], 1.0, 0.02)
+    mu = attenuation_from_tissues({1: "adipose", 2: "carcinoma"})
+    assert mu == {1: 73.0, 2: 109.0}
+    I = beer_lambert(np.array([[[10.0, 5.0]]]), [1, 2], mu)
+    assert I[0, 0] == pytest.approx(np.exp(-(0.073 * 10 + 0.109 * 5)))
+    with pytest.raises(InputError, match="no attenuation"):
+        attenuation_from_tissues({3: "bone"})
+    with pytest.raises(InputError, match="no attenuation"):
+        beer_lambert(np.ones((2, 2, 2)), [1, 7], mu)
+    # Presentation: -log, and unsharp masking leaves a flat image alone.
+    flat = np.full((20, 30), 0.25)
+    y = for_presentation(flat, (1.0, 1.0), equalise_sigma_mm=None)
+    np.testing.assert_allclose(y, -np.log(0.25))
+    ramp = np.exp(-np.linspace(0.1, 2.0, 30))[None, :].repeat(20, 0)
+    eq = for_presentation(ramp, (1.0, 1.0), unsharp_amount=0.0, equalise_sigma_mm=5.0)
+    assert np.ptp(eq[5:15, 8:22]) < 0.2 * np.ptp(-np.log(ramp[5:15, 8:22]))
+    with pytest.raises(InputError, match="positive"):
+        for_presentation(np.zeros((4, 4)), (1.0, 1.0))
+
+
+def test_projection_bad_input():
+    from itkbiomech.drr.project import project_labels, pseudo_xray
+
+    labels, _, _ = _box_labels(1.0)
+    with pytest.raises(InputError, match="outside the beam"):
+        project_labels(labels, ProjectionGeometry(700.0, 500.0, (8, 8), (1.0, 1.0), isocentre_mm=(300.0, 0, 0)))
+    with pytest.raises(InputError, match="inside the volume"):
+        project_labels(labels, ProjectionGeometry(700.0, 5.0, (8, 8), (1.0, 1.0)))
+    with pytest.raises(InputError, match="detector plane cuts the volume"):
+        project_labels(labels, ProjectionGeometry(505.0, 500.0, (8, 8), (1.0, 1.0)))
+    with pytest.raises(InputError, match=r"labels \[5\]"):
+        pseudo_xray(labels, ProjectionGeometry(700.0, 500.0, (8, 8), (1.0, 1.0)), {1: 80.0})
+
+
+def test_rigid_2d_recovers_a_known_motion_and_the_pose_loop_converges():
+    from scipy import ndimage
+
+    from itkbiomech.drr.align import _resample, rigid_2d
+    from itkbiomech.verification.drr import pose_recovery
+
+    g = ProjectionGeometry(700.0, 600.0, (90, 80), (1.0, 1.0))
+    rng = np.random.default_rng(4)
+    img = ndimage.gaussian_filter(rng.random((80, 90)), 3.0)
+    yy, xx = np.mgrid[:80, :90]
+    img *= np.exp(-((xx - 45) ** 2 / 900 + (yy - 40) ** 2 / 700))
+    moved = _resample(img, g, (2.5, -1.5, 3.0))          # moved(x) = img(T x)
+    T = rigid_2d(moved, img, g)
+    assert T.tu_mm == pytest.approx(2.5, abs=0.1) and T.tv_mm == pytest.approx(-1.5, abs=0.1)
+    assert T.angle_deg == pytest.approx(3.0, abs=0.1)
+    res = pose_recovery()
+    assert all(r.passed for r in res), [(r.name, r.computed) for r in res]
+
+
+def test_mask_measures_of_two_discs():
+    from itkbiomech.metrics.landmarks import mask_measures
+
+    sp = (0.1, 0.1)
+    yy, xx = np.mgrid[:400, :400] * 0.1
+    R, d = 8.0, 3.0
+    a = (xx - 20) ** 2 + (yy - 20) ** 2 <= R * R
+    b = (xx - 20 - d) ** 2 + (yy - 20) ** 2 <= R * R
+    m = mask_measures(a, b, sp)
+    lens = 2 * R * R * np.arccos(d / (2 * R)) - 0.5 * d * np.sqrt(4 * R * R - d * d)
+    assert m["cent_mm"] == pytest.approx(d, abs=0.05)
+    assert m["dice"] == pytest.approx(lens / (np.pi * R * R), abs=0.01)
+    assert 0 < m["smad_mm"] < d
+
+
+def test_detector_image_has_detector_spacing_and_origin():
+    from itkbiomech.drr.project import detector_image
+
+    g = ProjectionGeometry(700.0, 600.0, (6, 4), (0.5, 0.25), detector_offset_mm=(1.0, 2.0))
+    img = detector_image(np.arange(24.0).reshape(4, 6), g)
+    assert tuple(img.GetSpacing()) == (0.5, 0.25)
+    assert np.allclose(tuple(img.GetOrigin()), g.detector_origin_2d())
+    with pytest.raises(InputError, match="rows, columns"):
+        detector_image(np.zeros((6, 4)), g)
