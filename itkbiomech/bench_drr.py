@@ -4,11 +4,15 @@
 (1 mm; a smooth random texture inside an ellipsoid, and a 4-tissue label
 volume of the same shape) is projected onto a 1024 x 1024 detector
 (0.3 mm pixels, SDD 1000 mm, SOD 750 mm, the volume slightly rotated).
-Timed in the same process: the intensity DRR of :func:`project_intensity`
-(one sample per voxel plane, as ITK), ITK's ``RayCastInterpolateImageFunction``
-through ``ResampleImageFilter`` (its own threads), and the exact per-tissue
-path lengths of :func:`project_labels` (Siddon, all labels in one pass).
-Medians over ``repeats``; the first numba call (compilation) is a warm-up.
+Timed in the same process, for a beam-aligned volume (the grid the
+pipeline warps the FE labels onto: separable plane sums) and for the volume
+rotated by 8 degrees (the general ray kernel): the intensity DRR of
+:func:`project_intensity` (one sample per voxel plane, as ITK) and ITK's
+``RayCastInterpolateImageFunction`` through ``ResampleImageFilter`` (its own
+threads); and the exact per-tissue path lengths of :func:`project_labels`
+(Siddon, all labels in one pass; ITK has no counterpart).
+Medians over ``repeats`` (ITK: ``itk_repeats``, default 1); a first call of each on a
+16 x 16 detector (numba compilation, ITK's lazy module loading) is a warm-up.
 """
 
 from __future__ import annotations
@@ -33,8 +37,12 @@ def _median(fn, repeats):
 
 
 def run_drr_benchmark(*, size: int = 256, detector: int = 1024, quick: bool = False, repeats: int = 3,
-                      progress=print) -> dict:
-    """Time the intensity and label DRRs and ITK's ray caster; JSON-ready dict."""
+                      itk_repeats: int = 1, progress=print) -> dict:
+    """Time the intensity and label DRRs and ITK's ray caster; JSON-ready dict.
+
+    ITK's ray caster runs ``itk_repeats`` times (default once: minutes at
+    full size, so its own noise is small against its length).
+    """
     from scipy import ndimage
 
     from .drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
@@ -63,14 +71,24 @@ def run_drr_benchmark(*, size: int = 256, detector: int = 1024, quick: bool = Fa
     g_small = ProjectionGeometry(1000.0, 750.0, (16, 16), (10.0, 10.0))
     project_intensity(img, g_small, pose=pose)         # compile
     project_labels(lab, g_small, pose=pose)
-    ours_s, ours_runs, ours = _median(lambda: project_intensity(img, geom, pose=pose), repeats)
-    progress(f"  ours, intensity: {ours_s:.2f} s")
-    lab_s, lab_runs, (L, names) = _median(lambda: project_labels(lab, geom, pose=pose), repeats)
+    itk_ray_cast_drr(img, g_small, pose=pose)          # ITK loads its ray-casting module lazily
+    rotated = pose
+    aligned = VolumePose(np.eye(3), np.array([2.0, -1.0, 0.0]), np.zeros(3))
+    ours_s, ours_runs, ours = _median(lambda: project_intensity(img, geom, pose=aligned), repeats)
+    progress(f"  ours, intensity, beam-aligned volume (separable planes): {ours_s:.2f} s")
+    rot_s, rot_runs, ours_rot = _median(lambda: project_intensity(img, geom, pose=rotated), repeats)
+    progress(f"  ours, intensity, rotated volume (ray kernel): {rot_s:.2f} s")
+    lab_s, lab_runs, (L, names) = _median(lambda: project_labels(lab, geom, pose=aligned), repeats)
     progress(f"  ours, labels ({len(names)} tissues, exact path lengths): {lab_s:.2f} s")
-    itk_s, itk_runs, ref = _median(lambda: itk_ray_cast_drr(img, geom, pose=pose), repeats)
-    progress(f"  itk RayCastInterpolateImageFunction: {itk_s:.2f} s")
-    m = ref > 0.05 * ref.max()
-    rel = float(np.sqrt(np.mean((ours[m] - ref[m]) ** 2)) / np.sqrt(np.mean(ref[m] ** 2)))
+    itk_s, itk_runs, ref = _median(lambda: itk_ray_cast_drr(img, geom, pose=aligned), itk_repeats)
+    progress(f"  itk RayCastInterpolateImageFunction, aligned: {itk_s:.2f} s")
+    itk_rot_s, itk_rot_runs, ref_rot = _median(lambda: itk_ray_cast_drr(img, geom, pose=rotated), itk_repeats)
+    progress(f"  itk RayCastInterpolateImageFunction, rotated: {itk_rot_s:.2f} s")
+
+    def rel_rms(a, b):
+        m = b > 0.05 * b.max()
+        return float(np.sqrt(np.mean((a[m] - b[m]) ** 2)) / np.sqrt(np.mean(b[m] ** 2)))
+
     return {
         "benchmark": "drr",
         "machine": machine_info(),
@@ -79,16 +97,22 @@ def run_drr_benchmark(*, size: int = 256, detector: int = 1024, quick: bool = Fa
         "detector_pixels": [detector, detector],
         "pixel_mm": geom.pixel_spacing_mm[0],
         "rays": detector * detector,
+        "pose": "beam-aligned volume (translation only), the FE-warped grid of the pipeline",
         "ours_s": ours_s,
         "ours_runs_s": ours_runs,
-        "ours_labels_s": lab_s,
-        "ours_labels_runs_s": lab_runs,
-        "labels": names,
         "itk_s": itk_s,
         "itk_runs_s": itk_runs,
         "ratio": itk_s / ours_s,
-        "ratio_labels": itk_s / lab_s,
-        "rel_rms_vs_itk": rel,
+        "rel_rms_vs_itk": rel_rms(ours, ref),
+        "rotated_pose_deg": 8.0,
+        "ours_rotated_s": rot_s,
+        "ours_rotated_runs_s": rot_runs,
+        "itk_rotated_s": itk_rot_s,
+        "ratio_rotated": itk_rot_s / rot_s,
+        "rel_rms_vs_itk_rotated": rel_rms(ours_rot, ref_rot),
+        "ours_labels_s": lab_s,
+        "ours_labels_runs_s": lab_runs,
+        "labels": names,
         "max_path_mm": float(L.sum(axis=-1).max()),
     }
 
@@ -96,7 +120,8 @@ def run_drr_benchmark(*, size: int = 256, detector: int = 1024, quick: bool = Fa
 def format_drr_benchmark(r: dict) -> str:
     return "\n".join([
         f"DRR, {r['volume_voxels'][0]}^3 volume ({r['voxel_mm']:.2f} mm) -> {r['detector_pixels'][0]}^2 detector",
-        f"  ours, intensity: {r['ours_s']:.2f} s (median); relative RMS vs ITK {r['rel_rms_vs_itk']:.2e}",
-        f"  ours, {len(r['labels'])} tissue path lengths (Siddon): {r['ours_labels_s']:.2f} s",
-        f"  itk ray caster: {r['itk_s']:.2f} s",
-        f"  ratio itk / ours: {r['ratio']:.1f} (intensity), {r['ratio_labels']:.1f} (labels)"])
+        f"  beam-aligned volume: ours {r['ours_s']:.2f} s, itk {r['itk_s']:.2f} s, ratio {r['ratio']:.1f}, "
+        f"relative RMS {r['rel_rms_vs_itk']:.1e}",
+        f"  rotated volume ({r['rotated_pose_deg']} deg): ours {r['ours_rotated_s']:.2f} s, "
+        f"itk {r['itk_rotated_s']:.2f} s, ratio {r['ratio_rotated']:.1f}, relative RMS {r['rel_rms_vs_itk_rotated']:.1e}",
+        f"  {len(r['labels'])} tissue path lengths (Siddon, exact): {r['ours_labels_s']:.2f} s"])

@@ -189,3 +189,26 @@ def test_detector_image_has_detector_spacing_and_origin():
     assert np.allclose(tuple(img.GetOrigin()), g.detector_origin_2d())
     with pytest.raises(InputError, match="rows, columns"):
         detector_image(np.zeros((6, 4)), g)
+
+
+def test_separable_plane_sums_equal_the_ray_kernel():
+    """Two implementations of the same plane sums: separable (aligned detector) and per ray."""
+    from itkbiomech.drr.project import _rays, project_intensity
+    from itkbiomech.drr.raycast import line_integrals
+    from itkbiomech.itk_adapters import image_from_array
+    from itkbiomech.verification.drr import _smooth_volume
+
+    grid = ImageGrid((40, 36, 30), np.array([1.0, 1.1, 1.2]), np.array([-20.0, -20.0, -18.0]), np.eye(3))
+    vol = _smooth_volume(grid).astype(np.float32)
+    img = image_from_array(vol, grid)
+    for g, pose in (
+            (ProjectionGeometry(700.0, 500.0, (50, 44), (1.0, 1.0), isocentre_mm=(0.0, -3.0, 0.0)), None),
+            (ProjectionGeometry(700.0, 500.0, (50, 44), (0.7, 1.3), beam_axis=(1, 0, 0), detector_u=(0, 0, -1),
+                                detector_offset_mm=(3, -4)), VolumePose(np.eye(3), np.array([1.0, 2.0, -1.0]))),
+            (ProjectionGeometry(700.0, 500.0, (50, 44), (1.0, 1.0)),                # rotated: the ray kernel
+             VolumePose(rotation_matrix((0, 0, 1), 10.0), np.zeros(3)))):
+        fast = project_intensity(img, g, pose=pose)
+        src, tgt = _rays(grid, g, pose)
+        ref = line_integrals(vol, grid, src, tgt).reshape(fast.shape)
+        assert ref.max() > 1.0
+        np.testing.assert_allclose(fast, ref, rtol=1e-6, atol=1e-9 * ref.max())

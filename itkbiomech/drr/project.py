@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import InputError
 from .geometry import ProjectionGeometry, VolumePose
-from .raycast import label_path_lengths, line_integrals
+from .raycast import detector_line_integrals, label_path_lengths, line_integrals
 from .xray import beer_lambert
 
 __all__ = ["project_labels", "project_intensity", "pseudo_xray", "detector_image", "itk_ray_cast_drr",
@@ -28,13 +28,28 @@ def _volume(image, name):
     return image_grid(image), as_array(image, name)
 
 
-def _rays(grid, geometry: ProjectionGeometry, pose: VolumePose | None):
-    """Source and pixel centres in volume coordinates, with the geometry checks on the volume."""
+def _native_array(image):
+    """Pixels as float32 when the image is float32 (no float64 copy), else float64."""
+    from ..metrics.similarity import as_array
+
+    if isinstance(image, np.ndarray):
+        return image if image.dtype == np.float32 else image.astype(np.float64)
+    if type(image).__module__.split(".")[0] == "itk":
+        import itk
+
+        a = itk.array_view_from_image(image)
+        if a.dtype == np.float32:
+            return np.asarray(a)
+    return as_array(image, "image")
+
+
+def _rays(grid, geometry: ProjectionGeometry, pose: VolumePose | None, *, targets: bool = True):
+    """Source and pixel centres (None unless ``targets``) in volume coordinates, with the geometry checks."""
     if not isinstance(geometry, ProjectionGeometry):
         raise InputError(f"geometry must be a ProjectionGeometry, got {type(geometry).__name__}")
     pose = VolumePose() if pose is None else pose
     src = pose.inverse_apply(geometry.source[None, :])[0]
-    tgt = pose.inverse_apply(geometry.pixel_centres().reshape(-1, 3))
+    tgt = pose.inverse_apply(geometry.pixel_centres().reshape(-1, 3)) if targets else None
     q = grid.physical_to_index(src[None, :])[0]
     if np.all((q >= -0.5) & (q <= np.asarray(grid.size) - 0.5)):
         raise InputError(f"the source {np.round(geometry.source, 2).tolist()} mm lies inside the volume; "
@@ -83,10 +98,24 @@ def project_labels(label_image, geometry: ProjectionGeometry, *, pose: VolumePos
 def project_intensity(image, geometry: ProjectionGeometry, *, pose: VolumePose | None = None,
                       step_mm: float | None = None) -> np.ndarray:
     """Line integral of the (trilinear) intensity per detector pixel, (nv, nu), intensity x mm."""
-    grid, vol = _volume(image, "image")
+    from ..itk_adapters import image_grid
+
+    grid = image_grid(image)
+    vol = _native_array(image)
+    nu, nv = geometry.detector_pixels
+    if step_mm is None:
+        src, _ = _rays(grid, geometry, pose, targets=False)
+        # Pixel (0, 0) and the column / row steps in volume coordinates (the
+        # pose is rigid, so the detector stays a regular grid).
+        pose = VolumePose() if pose is None else pose
+        u0, v0 = geometry.detector_origin_2d()
+        c = geometry.detector_centre - np.asarray(geometry.detector_offset_mm) @ np.stack([geometry.u, geometry.v])
+        p00 = pose.inverse_apply((c + u0 * geometry.u + v0 * geometry.v)[None, :])[0]
+        du = pose.rotation.T @ (geometry.pixel_spacing_mm[0] * geometry.u)
+        dv = pose.rotation.T @ (geometry.pixel_spacing_mm[1] * geometry.v)
+        return detector_line_integrals(vol, grid, src, p00, du, dv, (nv, nu))
     src, tgt = _rays(grid, geometry, pose)
     out = line_integrals(vol, grid, src, tgt, step_mm=step_mm)
-    nu, nv = geometry.detector_pixels
     return out.reshape(nv, nu)
 
 

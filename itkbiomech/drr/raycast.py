@@ -24,6 +24,20 @@ from ..errors import InputError
 __all__ = ["label_path_lengths", "line_integrals", "rays_to_index"]
 
 
+def _ray_major_layout(vol, q0, q1):
+    """Reorder the volume so that the rays' dominant axis is contiguous in memory.
+
+    Rays that are nearly parallel to one axis step a whole slice per sample
+    when that axis is the slowest in memory (cache-miss bound); with it the
+    fastest, consecutive samples share cache lines. The kernels index
+    ``vol[q2, q1, q0]``, so the dominant axis becomes ``q0``.
+    """
+    d = int(np.argmax(np.abs(q1 - q0[None, :]).mean(axis=0)))
+    p = [d] + [a for a in range(3) if a != d]
+    v = np.ascontiguousarray(np.transpose(vol, (2 - p[2], 2 - p[1], 2 - p[0])))
+    return v, np.ascontiguousarray(q0[p]), np.ascontiguousarray(q1[:, p])
+
+
 def rays_to_index(grid, source_mm, targets_mm):
     """Source and ray targets in continuous index coordinates (x, y, z order) of ``grid``.
 
@@ -148,7 +162,8 @@ def label_path_lengths(labels: np.ndarray, grid, source_mm, targets_mm, label_va
             raise InputError(f"label values must be non-negative, got {v}")
         lut[v] = i
     q0, q1, L = rays_to_index(grid, source_mm, targets_mm)
-    return _siddon(np.ascontiguousarray(lab), lut, len(vals), q0, q1, L)
+    lab, q0, q1 = _ray_major_layout(lab, q0, q1)
+    return _siddon(lab, lut, len(vals), q0, q1, L)
 
 
 @njit(cache=True)
@@ -196,37 +211,60 @@ def _integrate(vol, q0, q1, length, step_mm):  # pragma: no cover - compiled
 
 @njit(parallel=True, cache=True)
 def _integrate_planes(vol, q0, q1, length):  # pragma: no cover - compiled
+    """One bilinear sample per plane of q0 (the contiguous, dominant axis) along each ray."""
     m = q1.shape[0]
-    nz, ny, nx = vol.shape
-    n = np.array([nx, ny, nz], dtype=np.int64)
+    n2, n1, n0 = vol.shape
     out = np.zeros(m)
     lo = np.full(3, -0.5)
-    hi = np.array([nx - 0.5, ny - 0.5, nz - 0.5])
+    hi = np.array([n0 - 0.5, n1 - 0.5, n2 - 0.5])
     for r in prange(m):
+        d0 = q1[r, 0] - q0[0]
         dq = q1[r] - q0
         a0, a1 = _clip(q0, dq, lo, hi)
         if not a1 > a0:
             continue
-        # The dominant axis: one sample where the ray crosses each of its
-        # voxel-centre planes, bilinear in the plane (trilinear there).
-        k = 0
-        if abs(dq[1]) > abs(dq[k]):
-            k = 1
-        if abs(dq[2]) > abs(dq[k]):
-            k = 2
-        c0 = q0[k] + a0 * dq[k]
-        c1 = q0[k] + a1 * dq[k]
-        lo_p = int(np.ceil(min(c0, c1) - 1e-9))
-        hi_p = int(np.floor(max(c0, c1) + 1e-9))
-        lo_p = max(lo_p, 0)
-        hi_p = min(hi_p, n[k] - 1)
+        if abs(d0) < abs(dq[1]) or abs(d0) < abs(dq[2]):
+            # A ray whose own dominant axis is another one (far off the
+            # beam): sample the planes of that axis, trilinearly.
+            k = 1 if abs(dq[1]) >= abs(dq[2]) else 2
+            c0 = q0[k] + a0 * dq[k]
+            c1 = q0[k] + a1 * dq[k]
+            acc = 0.0
+            for p in range(max(int(np.ceil(min(c0, c1) - 1e-9)), 0),
+                           min(int(np.floor(max(c0, c1) + 1e-9)), vol.shape[2 - k] - 1) + 1):
+                a = (p - q0[k]) / dq[k]
+                acc += _trilinear(vol, q0[0] + a * dq[0], q0[1] + a * dq[1], q0[2] + a * dq[2])
+            out[r] = acc * length[r] / abs(dq[k])
+            continue
+        c0 = q0[0] + a0 * d0
+        c1 = q0[0] + a1 * d0
+        p_lo = max(int(np.ceil(min(c0, c1) - 1e-9)), 0)
+        p_hi = min(int(np.floor(max(c0, c1) + 1e-9)), n0 - 1)
+        if p_hi < p_lo:
+            continue
+        # Positions on the other axes at the first plane, and per plane.
+        s1 = dq[1] / d0
+        s2 = dq[2] / d0
+        y = q0[1] + (p_lo - q0[0]) * s1
+        z = q0[2] + (p_lo - q0[0]) * s2
         acc = 0.0
-        for p in range(lo_p, hi_p + 1):
-            a = (p - q0[k]) / dq[k]
-            acc += _trilinear(vol, q0[0] + a * dq[0], q0[1] + a * dq[1], q0[2] + a * dq[2])
+        for p in range(p_lo, p_hi + 1):
+            yc = min(max(y, 0.0), n1 - 1.0)
+            zc = min(max(z, 0.0), n2 - 1.0)
+            j = min(int(yc), n1 - 2)
+            k = min(int(zc), n2 - 2)
+            fy = yc - j
+            fz = zc - k
+            v00 = vol[k, j, p]
+            v10 = vol[k, j + 1, p]
+            v01 = vol[k + 1, j, p]
+            v11 = vol[k + 1, j + 1, p]
+            acc += (v00 + fy * (v10 - v00)) * (1.0 - fz) + (v01 + fy * (v11 - v01)) * fz
+            y += s1
+            z += s2
         # Each plane stands for one voxel of the dominant axis: a parameter
-        # step of 1 / |dq_k|.
-        out[r] = acc * length[r] / abs(dq[k])
+        # step of 1 / |dq_0|.
+        out[r] = acc * length[r] / abs(d0)
     return out
 
 
@@ -247,7 +285,9 @@ def line_integrals(volume: np.ndarray, grid, source_mm, targets_mm, *, step_mm: 
         rule with that step (e.g. a quarter voxel: closer to the exact
         integral of the trilinear interpolant).
     """
-    vol = np.ascontiguousarray(volume, dtype=np.float64)
+    vol = np.asarray(volume)
+    # float32 (as ITK's images) halves the memory traffic; sums are float64.
+    vol = vol.astype(np.float32 if vol.dtype == np.float32 else np.float64, copy=False)
     if vol.ndim != 3 or vol.shape != grid.shape:
         raise InputError(f"volume must be a 3-D array of the grid's shape {grid.shape}, got {vol.shape}")
     if min(vol.shape) < 2:
@@ -255,9 +295,115 @@ def line_integrals(volume: np.ndarray, grid, source_mm, targets_mm, *, step_mm: 
     if not np.all(np.isfinite(vol)):
         raise InputError("volume contains non-finite values")
     q0, q1, L = rays_to_index(grid, source_mm, targets_mm)
+    vol, q0, q1 = _ray_major_layout(vol, q0, q1)
     if step_mm is None:
         return _integrate_planes(vol, q0, q1, L)
     h = float(step_mm)
     if not (np.isfinite(h) and h > 0):
         raise InputError(f"step_mm must be positive, got {step_mm!r}")
     return _integrate(vol, q0, q1, L, h)
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def _separable_planes(V, ja, fa, wa, kb, gb, wb, band):  # pragma: no cover - compiled
+    """Plane sums for a detector parallel to the volume planes and aligned with its axes.
+
+    ``V`` is (planes, rows b, columns a). For plane ``p`` every detector
+    column ``i`` samples volume column ``ja[p, i] + fa[p, i]`` and every row
+    ``j`` volume row ``kb[p, j] + gb[p, j]``, so the bilinear interpolation
+    separates: the plane's rows are first interpolated to the detector
+    columns, then combined per detector row (contiguous, vectorised).
+    ``wa``/``wb`` are 1 inside the voxel box and 0 outside.
+    """
+    n_p = V.shape[0]
+    nu = ja.shape[1]
+    nv = kb.shape[1]
+    nbands = (nv + band - 1) // band
+    out = np.zeros((nv, nu))
+    for bnd in prange(nbands):
+        j0 = bnd * band
+        j1 = min(nv, j0 + band)
+        acc = np.zeros((j1 - j0, nu))
+        for p in range(n_p):
+            kmin = min(kb[p, j0], kb[p, j1 - 1])
+            kmax = max(kb[p, j0], kb[p, j1 - 1]) + 1
+            rows = np.empty((kmax - kmin + 1, nu))
+            for kk in range(kmax - kmin + 1):
+                k = kmin + kk
+                for i in range(nu):
+                    j = ja[p, i]
+                    rows[kk, i] = wa[p, i] * (V[p, k, j] + fa[p, i] * (V[p, k, j + 1] - V[p, k, j]))
+            for jj in range(j1 - j0):
+                w = wb[p, j0 + jj]
+                if w == 0.0:
+                    continue
+                k = kb[p, j0 + jj] - kmin
+                g = gb[p, j0 + jj]
+                for i in range(nu):
+                    acc[jj, i] += rows[k, i] + g * (rows[k + 1, i] - rows[k, i])
+        out[j0:j1, :] = acc
+    return out
+
+
+def _axis_positions(qs, A, step, n_plane, n_axis, d, a, count):
+    """Index and weight along axis ``a`` of detector samples ``A + i step`` projected on each plane of ``d``."""
+    p = np.arange(n_plane, dtype=float)[:, None]
+    t = (p - qs[d]) / (A[d] - qs[d])
+    pos = qs[a] + t * (A[a] + np.arange(count)[None, :] * step[a] - qs[a])
+    inside = ((pos >= -0.5) & (pos <= n_axis - 0.5)).astype(np.float64)
+    c = np.clip(pos, 0.0, n_axis - 1.0)
+    idx = np.minimum(c.astype(np.int64), n_axis - 2)
+    return idx, c - idx, inside
+
+
+def detector_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, du_mm, dv_mm, shape, *,
+                            tol: float = 1e-9):
+    """Plane-sum line integrals onto a regular detector, separable when the geometry allows.
+
+    When the detector is parallel to a family of voxel planes and its rows
+    and columns run along the other two voxel axes (the volume resampled
+    into the beam frame, the usual craniocaudal set-up), each plane's
+    bilinear samples separate into a column and a row interpolation, which
+    vectorise: the same sums as :func:`line_integrals` (one sample per
+    plane of the dominant axis) at a fraction of the cost. Otherwise this is
+    :func:`line_integrals` on every pixel centre.
+
+    Parameters
+    ----------
+    pixel00_mm : (3,)
+        World position of pixel (0, 0).
+    du_mm, dv_mm : (3,)
+        World step from one column / row to the next.
+    shape : (nv, nu)
+    """
+    vol = np.asarray(volume)
+    vol = vol.astype(np.float32 if vol.dtype == np.float32 else np.float64, copy=False)
+    nv, nu = (int(v) for v in shape)
+    src = np.asarray(source_mm, dtype=float)
+    P0, U, W = (np.asarray(v, dtype=float) for v in (pixel00_mm, du_mm, dv_mm))
+    M = np.linalg.inv(grid.index_to_physical)
+    qs = grid.physical_to_index(src[None, :])[0]
+    A = grid.physical_to_index(P0[None, :])[0]
+    B, C = M @ U, M @ W                                   # index steps per column / row
+    scale = np.abs(np.concatenate([B, C])).max()
+    d = int(np.argmax(np.abs(A - qs)))
+    a_axes = [k for k in range(3) if abs(B[k]) > tol * scale]
+    b_axes = [k for k in range(3) if abs(C[k]) > tol * scale]
+    separable = (len(a_axes) == 1 and len(b_axes) == 1 and a_axes[0] != b_axes[0]
+                 and d not in (a_axes[0], b_axes[0]) and min(vol.shape) >= 2 and np.all(np.isfinite(vol)))
+    if not separable:
+        uu, vv = np.meshgrid(np.arange(nu), np.arange(nv))
+        targets = P0 + uu.reshape(-1, 1) * U + vv.reshape(-1, 1) * W
+        return line_integrals(vol, grid, src, targets).reshape(nv, nu)
+    a, b = a_axes[0], b_axes[0]
+    n = np.asarray(grid.size)
+    V = np.ascontiguousarray(np.transpose(vol, (2 - d, 2 - b, 2 - a)))
+    ja, fa, wa = _axis_positions(qs, A, B, n[d], n[a], d, a, nu)
+    kb, gb, wb = _axis_positions(qs, A, C, n[d], n[b], d, b, nv)
+    sums = _separable_planes(V, ja, fa, wa, kb, gb, wb, 64)
+    # |P0 + i U + j W - src|^2 expanded: no (nv, nu, 3) temporary.
+    r0 = P0 - src
+    i = np.arange(nu, dtype=float)[None, :]
+    j = np.arange(nv, dtype=float)[:, None]
+    sq = (r0 @ r0 + 2 * i * (r0 @ U) + 2 * j * (r0 @ W) + i * i * (U @ U) + j * j * (W @ W) + 2 * i * j * (U @ W))
+    return sums * np.sqrt(sq) / abs(A[d] - qs[d])

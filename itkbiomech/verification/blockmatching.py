@@ -8,27 +8,14 @@ published reference outputs (R's ``t.test`` on the sleep data, ``aov`` and
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 from scipy import integrate
 
 from ..itk_adapters import ImageGrid
-from .common import CaseResult, run_cases
+from .common import CaseResult, run_flat, timed
 
 __all__ = ["run_blockmatching_verification", "CASES"]
-
-
-def _timed(fn):
-    def wrapper(*args, **kwargs):
-        t0 = time.perf_counter()
-        res = fn(*args, **kwargs)
-        for r in (res if isinstance(res, list) else [res]):
-            r.seconds = time.perf_counter() - t0
-        return res
-    wrapper.__name__ = fn.__name__
-    wrapper.__doc__ = fn.__doc__
-    return wrapper
 
 
 def _interior_mask(grid: ImageGrid, margin_mm: float):
@@ -40,7 +27,7 @@ def _interior_mask(grid: ImageGrid, margin_mm: float):
     return image_from_array(m, grid)
 
 
-@_timed
+@timed
 def known_translation(shift_mm=(0.3, -1.7, 2.45)):
     """A textured volume (1 x 1 x 1.5 mm voxels) and its sub-voxel shift: every valid block within 0.1 voxel."""
     import itk
@@ -95,7 +82,7 @@ def smooth_field_pair(*, shape=(80, 80, 64), spacing_mm: float = 1.5, amplitude_
     return grid, fixed, moving, d
 
 
-@_timed
+@timed
 def known_smooth_field():
     """A smooth random displacement field (up to 8 mm): mean vector error < 0.3 voxel, bias < 0.05 voxel."""
     from scipy import ndimage
@@ -119,7 +106,7 @@ def known_smooth_field():
     return res
 
 
-@_timed
+@timed
 def itk_agreement(shifts=((1, -2, 3), (-3, 1, 0))):
     """At integer shifts (anisotropic voxels), the same displacements as itk.BlockMatchingImageFilter."""
     import itk
@@ -157,7 +144,7 @@ def itk_agreement(shifts=((1, -2, 3), (-3, 1, 0))):
     return res
 
 
-@_timed
+@timed
 def ncc2_meaning():
     """NCC^2 of an image with itself is 1; with independent noise about 0 (< 0.005)."""
     from ..metrics import ncc2
@@ -178,7 +165,7 @@ def _sphere_smad(R, d):
     return 0.5 * integrate.quad(f, -1.0, 1.0, points=[d / (2 * R)] if d < 2 * R else None)[0]
 
 
-@_timed
+@timed
 def landmarks_analytic(R=10.0, shift=(3.0, 1.5, -2.0)):
     """CENT, SMAD and DICE of two shifted spheres against closed forms (half a voxel / 2 %)."""
     from ..itk_adapters import image_from_array
@@ -214,7 +201,7 @@ PLANT = {
 }
 
 
-@_timed
+@timed
 def stats_reference():
     """The statistics wrappers against R's published outputs (sleep, PlantGrowth)."""
     from ..metrics import statistics as st
@@ -244,7 +231,4 @@ CASES = {
 
 def run_blockmatching_verification(names=None, *, progress=None):
     """Run the block-matching verification cases; returns a flat list of CaseResults."""
-    out = []
-    for r in run_cases(CASES, names, suite="blockmatching", progress=progress):
-        out.extend(r if isinstance(r, list) else [r])
-    return out
+    return run_flat(CASES, names, suite="blockmatching", progress=progress)

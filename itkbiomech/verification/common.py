@@ -84,3 +84,26 @@ def run_cases(cases: dict, names=None, *, suite: str, progress=None):
             progress(f"running {name} ...")
         out.append(cases[name]())
     return out
+
+
+def timed(fn):
+    """Decorator: set ``seconds`` on the CaseResult (or each of a list) a case returns."""
+    import functools
+    import time
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        t0 = time.perf_counter()
+        res = fn(*args, **kwargs)
+        for r in (res if isinstance(res, list) else [res]):
+            r.seconds = time.perf_counter() - t0
+        return res
+    return wrapper
+
+
+def run_flat(cases: dict, names=None, *, suite: str, progress=None) -> list:
+    """:func:`run_cases` with the lists of multi-result cases flattened."""
+    out = []
+    for r in run_cases(cases, names, suite=suite, progress=progress):
+        out.extend(r if isinstance(r, list) else [r])
+    return out

@@ -2,26 +2,13 @@
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 
 from ..itk_adapters import ImageGrid
-from .common import CaseResult, run_cases
+from .common import CaseResult, run_flat, timed
 
 __all__ = ["run_drr_verification", "CASES", "phantom_labels"]
-
-
-def _timed(fn):
-    def wrapper(*args, **kwargs):
-        t0 = time.perf_counter()
-        res = fn(*args, **kwargs)
-        for r in (res if isinstance(res, list) else [res]):
-            r.seconds = time.perf_counter() - t0
-        return res
-    wrapper.__name__ = fn.__name__
-    wrapper.__doc__ = fn.__doc__
-    return wrapper
 
 
 def _ellipsoid_chords(src, targets, centre, axes):
@@ -43,7 +30,7 @@ def _box_chords(src, targets, lo, hi):
     return np.clip(np.minimum(a1, 1.0) - np.maximum(a0, 0.0), 0.0, None) * np.linalg.norm(d, axis=1)
 
 
-@_timed
+@timed
 def analytic_ellipsoid():
     """Path lengths through a voxelised ellipsoid and box (oblique beam, rotated pose) against the closed forms.
 
@@ -107,7 +94,7 @@ def _smooth_volume(grid, seed=0):
     return ndimage.gaussian_filter(vol, 1.0)
 
 
-@_timed
+@timed
 def itk_agreement():
     """The intensity DRR against ITK's RayCastInterpolateImageFunction: relative RMS < 0.5 %."""
     from ..drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
@@ -131,7 +118,7 @@ def itk_agreement():
     return out
 
 
-@_timed
+@timed
 def beer_lambert():
     """Two tissue slabs: I / I0 = exp(-(mu1 L1 + mu2 L2)) with L = thickness / cos(angle) on every ray."""
     from ..drr.geometry import ProjectionGeometry
@@ -168,7 +155,7 @@ def phantom_labels(spacing_mm: float = 1.0):
     return image_from_array(lab, grid)
 
 
-@_timed
+@timed
 def pose_recovery(offset_mm=(3.0, -2.0), angle_deg=4.0):
     """A pseudo X-ray at a known pose (in-plane offset, rotation about the beam) registered back: 0.5 mm, 0.5 deg."""
     from ..drr.align import align_pose
@@ -210,7 +197,4 @@ CASES = {
 
 def run_drr_verification(names=None, *, progress=None):
     """Run the DRR verification cases; returns a flat list of CaseResults."""
-    out = []
-    for r in run_cases(CASES, names, suite="drr", progress=progress):
-        out.extend(r if isinstance(r, list) else [r])
-    return out
+    return run_flat(CASES, names, suite="drr", progress=progress)

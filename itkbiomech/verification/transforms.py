@@ -9,7 +9,6 @@ or a known synthetic truth.
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 from scipy import ndimage, optimize
@@ -18,21 +17,9 @@ from ..itk_adapters import ImageGrid
 from ..mechanics import NeoHookean, Problem, fixed, prescribed, solve
 from ..mesh.generators import box_mesh, quadratic_tetrahedra, tetrahedralize
 from ..units import MM
-from .common import CaseResult, run_cases
+from .common import CaseResult, run_flat, timed
 
 __all__ = ["run_transforms_verification", "CASES", "grid_around"]
-
-
-def _timed(fn):
-    def wrapper(*args, **kwargs):
-        t0 = time.perf_counter()
-        res = fn(*args, **kwargs)
-        for r in (res if isinstance(res, list) else [res]):
-            r.seconds = time.perf_counter() - t0
-        return res
-    wrapper.__name__ = fn.__name__
-    wrapper.__doc__ = fn.__doc__
-    return wrapper
 
 
 def rotation(axis, angle):
@@ -76,7 +63,7 @@ def _body_mask(grid: ImageGrid, lo_mm, hi_mm) -> np.ndarray:
     return np.all((p >= np.asarray(lo_mm)) & (p <= np.asarray(hi_mm)), axis=-1)
 
 
-@_timed
+@timed
 def homogeneous_fe_warp(stretch: float = 0.7, *, n: int = 4, edge_mm: float = 40.0,
                         spacing_mm: float = 1.0):
     """FE uniaxial compression of a block, as a field on an oblique grid, vs the analytic map.
@@ -146,7 +133,7 @@ def _bent_configuration(mesh, amplitude=0.12):
     return x
 
 
-@_timed
+@timed
 def pullback_inverse(*, n_points: int = 2000, seed: int = 0):
     """Push-forward then pull-back of random interior points (hex8 and curved tet10).
 
@@ -194,7 +181,7 @@ def pullback_inverse(*, n_points: int = 2000, seed: int = 0):
     return res
 
 
-@_timed
+@timed
 def roundtrip_files(*, tmpdir=None):
     """Write and read the FE transform as .h5/.tfm and as .nii.gz/.nrrd/.mha images.
 
@@ -283,7 +270,7 @@ def _random_bspline(grid: ImageGrid, *, control_mm: float, amplitude_mm: float, 
     return t
 
 
-@_timed
+@timed
 def ffd_recovers_bspline(*, size: int = 48, spacing_mm: float = 2.0, amplitude_mm: float = 12.0, seed: int = 3):
     """elastix's multi-level FFD recovers a known ITK B-spline deformation of a textured volume.
 
@@ -398,7 +385,7 @@ def registration_errors(result, pair, metric_mask=None) -> dict:
     return out
 
 
-@_timed
+@timed
 def hybrid_beats_both(*, spacing_mm: float = 1.5):
     """FEM+FFD has a lower residual than FEM alone and FFD alone (thesis tables 3-4 ordering).
 
@@ -435,7 +422,4 @@ CASES = {
 
 def run_transforms_verification(names=None, *, progress=None):
     """Run the transform verification cases; returns a flat list of CaseResults."""
-    out = []
-    for r in run_cases(CASES, names, suite="transforms", progress=progress):
-        out.extend(r if isinstance(r, list) else [r])
-    return out
+    return run_flat(CASES, names, suite="transforms", progress=progress)
