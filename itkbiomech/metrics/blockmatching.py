@@ -1,4 +1,4 @@
-"""Hierarchical FFT block matching: the regional error vector field (thesis 3.1.2).
+"""Hierarchical block matching: the regional error vector field (thesis 3.1.2).
 
 Given a fixed image (for example the measured, compressed image) and a moving
 image on the same grid (for example the FE-warped prediction), block matching
@@ -10,20 +10,26 @@ where and how it is wrong.
 The algorithm:
 
 1. a global rigid translation: FFT cross-correlation of blurred,
-   cosine-tapered images, with sub-voxel peak refinement;
+   cosine-tapered images (on the coarsest pyramid level), with sub-voxel
+   peak refinement;
 2. a hierarchy of 50 %-overlapping 3-D blocks halving in size down to the
-   final size (default 5 mm); at each level every block's translation is the
-   peak of the normalised cross-correlation (NCC) of the fixed block over a
-   search window of the moving image, computed for all shifts at once with
-   FFTs (numerator) and integral images (local energy), refined to sub-voxel
-   precision by a 3-point parabola per axis, and started from the
-   translation interpolated from the coarser level;
-3. images low-pass filtered at the coarse levels, unblurred at the last.
+   final size (default 5 mm), each level matched on an image pyramid (low-pass
+   filtered and subsampled by 2^L, so every level's blocks have the final
+   block's voxel count; the last level unfiltered); every block's
+   translation is the peak of the normalised cross-correlation (NCC) of the
+   fixed block over a search window of the moving image (all integer shifts:
+   directly in compiled code for small blocks, by FFT and integral images
+   for large ones), started from the translation interpolated from the
+   coarser level, and refined to sub-voxel precision by Levenberg-Marquardt
+   on cubic B-spline samples of the moving image, invariant to gain and
+   offset like the NCC (:mod:`._bmkernels`).
 
 Block and search sizes are set in mm and converted per axis, so anisotropic
-voxels are handled. Blocks with too little foreground in the masks, too
-little texture, a window outside the image, or a peak on the edge of the
-search window are dropped and counted by reason, never returned as zero.
+voxels are handled. Search windows are clipped to the image. Blocks with too
+little foreground in the masks, too little texture, no shift inside the
+image, a peak on the edge of the search window, a low NCC or a sub-voxel
+refinement that does not converge are dropped and counted by reason, never
+returned as zero.
 """
 
 from __future__ import annotations
@@ -61,7 +67,8 @@ class BlockMatchingSettings:
         Search radius at the finer levels as a fraction of the block edge
         (the coarsest level searches half a block).
     min_search_voxels : int
-        Smallest search radius (voxels).
+        Smallest search radius (voxels of the level's pyramid image, i.e.
+        ``2^L`` voxels of the full image at level L).
     min_foreground : float
         Least fraction of a block inside the fixed mask (and of its window
         inside the moving mask) for the block to count.
@@ -392,7 +399,7 @@ def _ncc_surfaces(templates, windows, n):
 def match_blocks(fixed, moving, starts, n, radius, init, *, fixed_mask=None, moving_mask=None,
                  min_foreground=0.5, texture_floor=0.0, min_ncc=0.2, chunk_voxels=20_000_000,
                  subvoxel: str = "gauss-newton", min_eigen_ratio: float = 0.01):
-    """Translations of blocks (numpy order, voxels) by FFT NCC with sub-voxel peaks.
+    """Translations of blocks (numpy order, voxels) by NCC peaks with sub-voxel refinement.
 
     Parameters
     ----------
@@ -406,9 +413,9 @@ def match_blocks(fixed, moving, starts, n, radius, init, *, fixed_mask=None, mov
     init : ndarray (b, 3)
         Initial translations (voxels).
     subvoxel : {"gauss-newton", "parabola"}
-        Sub-voxel refinement: Lucas-Kanade on the block (default, unbiased)
-        or a 3-point parabola per axis through the NCC peak (biased towards
-        integers, "peak locking").
+        Sub-voxel refinement: Levenberg-Marquardt (damped Gauss-Newton) on
+        the block (default, unbiased) or a 3-point parabola per axis through
+        the NCC peak (biased towards integers, "peak locking").
 
     Returns
     -------
