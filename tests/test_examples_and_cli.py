@@ -138,3 +138,15 @@ def test_verify_blockmatching_json(capsys):
     assert all(r["passed"] for r in out)
     assert out[0]["computed"] < 0.1 and out[0]["details"]["valid"] > 1000
     assert out[1]["details"]["points"] >= 200
+
+
+def test_phantom_xray_example(tmp_path):
+    """The phantom's pseudo X-ray realigned to a noisy image at an unknown pose (1 mm pixels)."""
+    mod = _load_example("phantom_xray")
+    r = mod.run(tmp_path, pixel_mm=1.0, progress=None)
+    assert r["converged"]
+    assert np.allclose(r["offset_mm"], mod.TRUE_OFFSET_MM, atol=0.3)
+    assert r["angle_error_deg"] < 0.3
+    assert r["solid_before"]["dice"] < 0.7 < 0.95 < r["solid_after"]["dice"]
+    assert r["solid_after"]["cent_mm"] < 0.3 < r["solid_before"]["cent_mm"]
+    assert r["png"].stat().st_size > 20_000
