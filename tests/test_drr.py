@@ -212,3 +212,14 @@ def test_separable_plane_sums_equal_the_ray_kernel():
         ref = line_integrals(vol, grid, src, tgt).reshape(fast.shape)
         assert ref.max() > 1.0
         np.testing.assert_allclose(fast, ref, rtol=1e-6, atol=1e-9 * ref.max())
+
+
+def test_mammography_study_bad_input():
+    from itkbiomech.studies.mammography import BreastPhantom, CompressionView, estimate_pose, simulate_view
+
+    with pytest.raises(InputError, match="compression"):
+        simulate_view(BreastPhantom(), CompressionView(compression=1.2))
+    ph = BreastPhantom(voxel_mm=3.0, mesh_n=4)
+    with pytest.raises(InputError, match="detector"):
+        estimate_pose(ph, {"image": np.zeros((5, 5)), "nipple_uv": (0.0, 0.0)}, rolls=(0,), c1_values=(),
+                      base_view=CompressionView(pixel_mm=2.0))

@@ -150,3 +150,17 @@ def test_phantom_xray_example(tmp_path):
     assert r["solid_before"]["dice"] < 0.7 < 0.95 < r["solid_after"]["dice"]
     assert r["solid_after"]["cent_mm"] < 0.3 < r["solid_before"]["cent_mm"]
     assert r["png"].stat().st_size > 20_000
+
+
+def test_mri_to_mammogram_example(tmp_path):
+    """Roll recovered by the FE sweep and yaw by NCC about the nipple (coarse phantom, three rolls)."""
+    mod = _load_example("mri_to_mammogram")
+    r = mod.run(tmp_path, voxel_mm=2.0, mesh_n=6, pixel_mm=1.0, rolls=(-30, -20, 0), c1_values=(200.0, 400.0),
+                progress=None)
+    res = r["result"]
+    assert res["best"]["roll_deg"] == mod.TRUE_ROLL_DEG
+    assert abs(res["best"]["yaw_deg"] - mod.TRUE_YAW_DEG) < 0.5
+    # The thesis' story: each step cuts the tumour's projected surface distance.
+    assert res["initial"]["smad_mm"] > r["after_yaw"]["smad_mm"] > res["best"]["smad_mm"]
+    assert res["best"]["smad_mm"] < 1.0 < res["initial"]["smad_mm"]
+    assert r["png"].stat().st_size > 20_000 and r["images_png"].stat().st_size > 20_000
