@@ -10,7 +10,9 @@ rotated by 8 degrees (the general ray kernel): the intensity DRR of
 :func:`project_intensity` (one sample per voxel plane, as ITK) and ITK's
 ``RayCastInterpolateImageFunction`` through ``ResampleImageFilter`` (its own
 threads); and the exact per-tissue path lengths of :func:`project_labels`
-(Siddon, all labels in one pass; ITK has no counterpart).
+(Siddon, all labels in one pass; ITK has no counterpart). The rotated
+volume is also projected with ``method="resample"`` (resampled into the beam
+frame, then separable: faster, one more interpolation).
 Medians over ``repeats`` (ITK: ``itk_repeats``, default 1); a first call of each on a
 16 x 16 detector (numba compilation, ITK's lazy module loading) is a warm-up.
 """
@@ -78,6 +80,10 @@ def run_drr_benchmark(*, size: int = 256, detector: int = 1024, quick: bool = Fa
     progress(f"  ours, intensity, beam-aligned volume (separable planes): {ours_s:.2f} s")
     rot_s, rot_runs, ours_rot = _median(lambda: project_intensity(img, geom, pose=rotated), repeats)
     progress(f"  ours, intensity, rotated volume (ray kernel): {rot_s:.2f} s")
+    project_intensity(img, g_small, pose=rotated, method="resample")     # compile
+    res_s, res_runs, ours_res = _median(lambda: project_intensity(img, geom, pose=rotated, method="resample"),
+                                        repeats)
+    progress(f"  ours, intensity, rotated volume resampled into the beam frame: {res_s:.2f} s")
     lab_s, lab_runs, (L, names) = _median(lambda: project_labels(lab, geom, pose=aligned), repeats)
     progress(f"  ours, labels ({len(names)} tissues, exact path lengths): {lab_s:.2f} s")
     itk_s, itk_runs, ref = _median(lambda: itk_ray_cast_drr(img, geom, pose=aligned), itk_repeats)
@@ -110,6 +116,10 @@ def run_drr_benchmark(*, size: int = 256, detector: int = 1024, quick: bool = Fa
         "itk_rotated_s": itk_rot_s,
         "ratio_rotated": itk_rot_s / rot_s,
         "rel_rms_vs_itk_rotated": rel_rms(ours_rot, ref_rot),
+        "ours_rotated_resample_s": res_s,
+        "ours_rotated_resample_runs_s": res_runs,
+        "ratio_rotated_resample": itk_rot_s / res_s,
+        "rel_rms_vs_itk_rotated_resample": rel_rms(ours_res, ref_rot),
         "ours_labels_s": lab_s,
         "ours_labels_runs_s": lab_runs,
         "labels": names,
@@ -124,4 +134,6 @@ def format_drr_benchmark(r: dict) -> str:
         f"relative RMS {r['rel_rms_vs_itk']:.1e}",
         f"  rotated volume ({r['rotated_pose_deg']} deg): ours {r['ours_rotated_s']:.2f} s, "
         f"itk {r['itk_rotated_s']:.2f} s, ratio {r['ratio_rotated']:.1f}, relative RMS {r['rel_rms_vs_itk_rotated']:.1e}",
+        f"  rotated, resampled into the beam frame: ours {r['ours_rotated_resample_s']:.2f} s, ratio "
+        f"{r['ratio_rotated_resample']:.1f}, relative RMS {r['rel_rms_vs_itk_rotated_resample']:.1e}",
         f"  {len(r['labels'])} tissue path lengths (Siddon, exact): {r['ours_labels_s']:.2f} s"])

@@ -223,3 +223,21 @@ def test_mammography_study_bad_input():
     with pytest.raises(InputError, match="detector"):
         estimate_pose(ph, {"image": np.zeros((5, 5)), "nipple_uv": (0.0, 0.0)}, rolls=(0,), c1_values=(),
                       base_view=CompressionView(pixel_mm=2.0))
+
+
+def test_resample_method_is_close_to_itk_for_a_rotated_volume():
+    from itkbiomech.drr.project import itk_ray_cast_drr, project_intensity
+    from itkbiomech.itk_adapters import image_from_array
+    from itkbiomech.verification.drr import _smooth_volume
+
+    grid = ImageGrid((48, 44, 40), np.array([1.0, 1.1, 1.2]), np.array([-24.0, -24.0, -24.0]), np.eye(3))
+    img = image_from_array(_smooth_volume(grid).astype(np.float32), grid)
+    g = ProjectionGeometry(700.0, 500.0, (60, 56), (1.0, 1.0))
+    pose = VolumePose(rotation_matrix((0.2, 1.0, 0.1), 12.0), np.array([2.0, -3.0, 1.0]), np.zeros(3))
+    ref = itk_ray_cast_drr(img, g, pose=pose)
+    fast = project_intensity(img, g, pose=pose, method="resample")
+    m = ref > 0.05 * ref.max()
+    rel = np.sqrt(np.mean((fast[m] - ref[m]) ** 2)) / np.sqrt(np.mean(ref[m] ** 2))
+    assert 1e-6 < rel < 0.005          # a second interpolation: close, not identical
+    with pytest.raises(InputError, match="method"):
+        project_intensity(img, g, method="fast")

@@ -95,14 +95,58 @@ def project_labels(label_image, geometry: ProjectionGeometry, *, pose: VolumePos
     return L.reshape(nv, nu, len(labels)), list(labels)
 
 
+def _beam_frame_volume(vol, grid, geometry: ProjectionGeometry, pose: VolumePose):
+    """The volume resampled onto a grid aligned with (u, v, w), at its smallest spacing."""
+    from ..itk_adapters import ImageGrid
+    from .raycast import resample_to_frame
+
+    D = np.column_stack([geometry.u, geometry.v, geometry.w])
+    n = np.asarray(grid.size, dtype=float)
+    corners = np.array([[i, j, k] for i in (-0.5, n[0] - 0.5) for j in (-0.5, n[1] - 0.5) for k in (-0.5, n[2] - 0.5)])
+    c = pose.apply(grid.index_to_physical_points(corners)) @ D          # (u, v, w) coordinates
+    h = float(np.min(grid.spacing))
+    lo, hi = c.min(axis=0) + 0.5 * h, c.max(axis=0) - 0.5 * h
+    size = np.maximum(np.ceil((hi - lo) / h).astype(int) + 1, 2)
+    frame = ImageGrid(tuple(int(v) for v in size), np.full(3, h), D @ lo, D)
+    # output index -> world -> volume point -> volume index, all affine
+    M = np.linalg.inv(grid.index_to_physical)
+    A = M @ pose.rotation.T @ (D * h)
+    b = M @ (pose.rotation.T @ (D @ lo - pose.centre_mm - pose.translation_mm) + pose.centre_mm - grid.origin)
+    return resample_to_frame(vol, grid, (A, b), frame.shape), frame
+
+
 def project_intensity(image, geometry: ProjectionGeometry, *, pose: VolumePose | None = None,
-                      step_mm: float | None = None) -> np.ndarray:
-    """Line integral of the (trilinear) intensity per detector pixel, (nv, nu), intensity x mm."""
+                      step_mm: float | None = None, method: str = "auto") -> np.ndarray:
+    """Line integral of the (trilinear) intensity per detector pixel, (nv, nu), intensity x mm.
+
+    Parameters
+    ----------
+    step_mm : float, optional
+        Midpoint rule with this step instead of one sample per voxel plane.
+    method : {"auto", "rays", "resample"}
+        ``"auto"``: separable plane sums when the volume's axes line up with
+        the detector and the beam (:func:`~.raycast.detector_line_integrals`),
+        the per-ray kernel otherwise; both take ITK's samples.
+        ``"rays"``: always the per-ray kernel. ``"resample"``: a volume that
+        does not line up is first resampled (trilinear) onto a beam-aligned
+        grid of its smallest spacing and summed separably: several times
+        faster for rotated poses (the pose loop), at the price of a second
+        interpolation (no longer ITK's samples exactly).
+    """
     from ..itk_adapters import image_grid
 
+    if method not in ("auto", "rays", "resample"):
+        raise InputError(f"method must be 'auto', 'rays' or 'resample', got {method!r}")
     grid = image_grid(image)
     vol = _native_array(image)
     nu, nv = geometry.detector_pixels
+    if method == "resample" and step_mm is None and pose is not None and not np.allclose(pose.rotation, np.eye(3)):
+        _rays(grid, geometry, pose, targets=False)          # the checks on the original volume
+        vol, grid = _beam_frame_volume(vol, grid, geometry, pose)
+        pose = None
+    if method == "rays" and step_mm is None:
+        src, tgt = _rays(grid, geometry, pose)
+        return line_integrals(vol, grid, src, tgt).reshape(nv, nu)
     if step_mm is None:
         src, _ = _rays(grid, geometry, pose, targets=False)
         # Pixel (0, 0) and the column / row steps in volume coordinates (the

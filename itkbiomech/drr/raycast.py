@@ -407,3 +407,34 @@ def detector_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, du_
     j = np.arange(nv, dtype=float)[:, None]
     sq = (r0 @ r0 + 2 * i * (r0 @ U) + 2 * j * (r0 @ W) + i * i * (U @ U) + j * j * (W @ W) + 2 * i * j * (U @ W))
     return sums * np.sqrt(sq) / abs(A[d] - qs[d])
+
+
+@njit(parallel=True, cache=True)
+def _resample_affine(vol, A, b, shape):  # pragma: no cover - compiled
+    """out[k, j, i] = trilinear vol at q = A (i, j, k) + b (index space; 0 outside the voxel box)."""
+    nz, ny, nx = vol.shape
+    out = np.zeros((shape[0], shape[1], shape[2]), dtype=vol.dtype)
+    for k in prange(shape[0]):
+        for j in range(shape[1]):
+            for i in range(shape[2]):
+                x = A[0, 0] * i + A[0, 1] * j + A[0, 2] * k + b[0]
+                y = A[1, 0] * i + A[1, 1] * j + A[1, 2] * k + b[1]
+                z = A[2, 0] * i + A[2, 1] * j + A[2, 2] * k + b[2]
+                if x < -0.5 or y < -0.5 or z < -0.5 or x > nx - 0.5 or y > ny - 0.5 or z > nz - 0.5:
+                    continue
+                out[k, j, i] = _trilinear(vol, x, y, z)
+    return out
+
+
+def resample_to_frame(volume: np.ndarray, grid, to_volume_index, out_shape) -> np.ndarray:
+    """Trilinear resampling onto another grid given the affine map of its indices to ``grid``'s.
+
+    ``to_volume_index = (A, b)`` maps an output index (i, j, k) to the
+    continuous index of ``volume``: ``A @ (i, j, k) + b``. Zero outside the
+    volume's voxel box, the interpolant of :func:`line_integrals` inside.
+    """
+    vol = np.asarray(volume)
+    vol = np.ascontiguousarray(vol.astype(np.float32 if vol.dtype == np.float32 else np.float64, copy=False))
+    A, b = (np.asarray(v, dtype=float) for v in to_volume_index)
+    return _resample_affine(vol, np.ascontiguousarray(A), np.ascontiguousarray(b),
+                            np.asarray(out_shape, dtype=np.int64))
