@@ -424,7 +424,7 @@ def match_blocks(fixed, moving, starts, n, radius, init, *, fixed_mask=None, mov
     ncc : ndarray (b,)
         Peak NCC (0 where dropped).
     reason : ndarray of int (b,)
-        0 valid, 1 window outside the image, 2 too little foreground,
+        0 valid, 1 no shift keeps the block inside the image, 2 too little foreground,
         3 too little texture, 4 peak on the edge of the search window,
         5 NCC below ``min_ncc``, 6 unstable sub-voxel refinement.
     """

@@ -94,7 +94,8 @@ class CompressionView:
         Rotation of the breast about its antero-posterior (x) axis relative
         to the plates, through the chest-wall centre.
     compression : float
-        Plate separation as a fraction of the breast's extent along z.
+        Plate separation as a fraction of the phantom's height (its extent
+        along z before the roll); the plates close symmetrically about z = 0.
     c1_pa : float
         Neo-Hookean C1 of all tissues (Pa).
     pixel_mm : float
