@@ -142,6 +142,12 @@ def test_projection_bad_input():
         project_labels(labels, ProjectionGeometry(700.0, 5.0, (8, 8), (1.0, 1.0)))
     with pytest.raises(InputError, match="detector plane cuts the volume"):
         project_labels(labels, ProjectionGeometry(505.0, 500.0, (8, 8), (1.0, 1.0)))
+    from itkbiomech.drr.project import project_intensity
+
+    far = ProjectionGeometry(700.0, 500.0, (8, 8), (1.0, 1.0), isocentre_mm=(300.0, 0, 0))
+    for method in ("auto", "rays"):
+        with pytest.raises(InputError, match="outside the beam"):
+            project_intensity(labels, far, method=method)
     with pytest.raises(InputError, match=r"labels \[5\]"):
         pseudo_xray(labels, ProjectionGeometry(700.0, 500.0, (8, 8), (1.0, 1.0)), {1: 80.0})
 

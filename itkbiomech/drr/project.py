@@ -139,11 +139,19 @@ def project_intensity(image, geometry: ProjectionGeometry, *, pose: VolumePose |
         raise InputError(f"method must be 'auto', 'rays' or 'resample', got {method!r}")
     grid = image_grid(image)
     vol = _native_array(image)
-    nu, nv = geometry.detector_pixels
     if method == "resample" and step_mm is None and pose is not None and not np.allclose(pose.rotation, np.eye(3)):
         _rays(grid, geometry, pose, targets=False)          # the checks on the original volume
         vol, grid = _beam_frame_volume(vol, grid, geometry, pose)
         pose = None
+    out = _intensity(vol, grid, geometry, pose, step_mm, method)
+    # An all-zero DRR of a non-zero volume: no ray met it.
+    if not np.any(out) and np.any(vol):
+        _check_hit(out, "volume")
+    return out
+
+
+def _intensity(vol, grid, geometry, pose, step_mm, method):
+    nu, nv = geometry.detector_pixels
     if method == "rays" and step_mm is None:
         src, tgt = _rays(grid, geometry, pose)
         return line_integrals(vol, grid, src, tgt).reshape(nv, nu)
