@@ -132,6 +132,16 @@ def _median(xs):
     return float(statistics.median(xs)) if xs else None
 
 
+def median_time(fn, repeats: int):
+    """Run ``fn`` ``repeats`` times: (median seconds, all times, the last result)."""
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return float(statistics.median(times)), times, out
+
+
 def _rel_residual(A, x, b) -> float:
     return float(np.linalg.norm(A @ x - b) / max(np.linalg.norm(b), 1e-300))
 

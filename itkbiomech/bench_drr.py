@@ -19,23 +19,12 @@ Medians over ``repeats`` (ITK: ``itk_repeats``, default 1); a first call of each
 
 from __future__ import annotations
 
-import statistics
-import time
 
 import numpy as np
 
-from .bench import machine_info
+from .bench import machine_info, median_time
 
 __all__ = ["run_drr_benchmark", "format_drr_benchmark"]
-
-
-def _median(fn, repeats):
-    times, out = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), times, out
 
 
 def run_drr_benchmark(*, size: int = 256, detector: int = 1024, quick: bool = False, repeats: int = 3,
@@ -76,19 +65,19 @@ def run_drr_benchmark(*, size: int = 256, detector: int = 1024, quick: bool = Fa
     itk_ray_cast_drr(img, g_small, pose=pose)          # ITK loads its ray-casting module lazily
     rotated = pose
     aligned = VolumePose(np.eye(3), np.array([2.0, -1.0, 0.0]), np.zeros(3))
-    ours_s, ours_runs, ours = _median(lambda: project_intensity(img, geom, pose=aligned), repeats)
+    ours_s, ours_runs, ours = median_time(lambda: project_intensity(img, geom, pose=aligned), repeats)
     progress(f"  ours, intensity, beam-aligned volume (separable planes): {ours_s:.2f} s")
-    rot_s, rot_runs, ours_rot = _median(lambda: project_intensity(img, geom, pose=rotated), repeats)
+    rot_s, rot_runs, ours_rot = median_time(lambda: project_intensity(img, geom, pose=rotated), repeats)
     progress(f"  ours, intensity, rotated volume (ray kernel): {rot_s:.2f} s")
     project_intensity(img, g_small, pose=rotated, method="resample")     # compile
-    res_s, res_runs, ours_res = _median(lambda: project_intensity(img, geom, pose=rotated, method="resample"),
+    res_s, res_runs, ours_res = median_time(lambda: project_intensity(img, geom, pose=rotated, method="resample"),
                                         repeats)
     progress(f"  ours, intensity, rotated volume resampled into the beam frame: {res_s:.2f} s")
-    lab_s, lab_runs, (L, names) = _median(lambda: project_labels(lab, geom, pose=aligned), repeats)
+    lab_s, lab_runs, (L, names) = median_time(lambda: project_labels(lab, geom, pose=aligned), repeats)
     progress(f"  ours, labels ({len(names)} tissues, exact path lengths): {lab_s:.2f} s")
-    itk_s, itk_runs, ref = _median(lambda: itk_ray_cast_drr(img, geom, pose=aligned), itk_repeats)
+    itk_s, itk_runs, ref = median_time(lambda: itk_ray_cast_drr(img, geom, pose=aligned), itk_repeats)
     progress(f"  itk RayCastInterpolateImageFunction, aligned: {itk_s:.2f} s")
-    itk_rot_s, itk_rot_runs, ref_rot = _median(lambda: itk_ray_cast_drr(img, geom, pose=rotated), itk_repeats)
+    itk_rot_s, itk_rot_runs, ref_rot = median_time(lambda: itk_ray_cast_drr(img, geom, pose=rotated), itk_repeats)
     progress(f"  itk RayCastInterpolateImageFunction, rotated: {itk_rot_s:.2f} s")
 
     def rel_rms(a, b):

@@ -20,24 +20,13 @@ timed.
 
 from __future__ import annotations
 
-import statistics
 import time
 
 import numpy as np
 
-from .bench import machine_info
+from .bench import machine_info, median_time
 
 __all__ = ["run_transforms_benchmark", "format_transforms_benchmark"]
-
-
-def _median_time(fn, repeats):
-    times = []
-    out = None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
 
 
 def _bench_mesh(n):
@@ -70,7 +59,7 @@ def run_transforms_benchmark(*, quick: bool = False, repeats: int = 3, progress=
     progress(f"bench transforms: {mesh.n_elements} hexahedra onto {size}^3 ({size ** 3 / 1e6:.1f} M voxels)")
 
     fe_displacement_field(mesh, x, grid)                      # JIT warm-up, ITK load
-    t_field, fe = _median_time(lambda: fe_displacement_field(mesh, x, grid), repeats)
+    t_field, _, fe = median_time(lambda: fe_displacement_field(mesh, x, grid), repeats)
     inside = fe.mask_array()
     d_exact = fe.array()
     progress(f"  rasterised pull-back field: {t_field:.2f} s (median of {repeats})")
@@ -100,9 +89,9 @@ def run_transforms_benchmark(*, quick: bool = False, repeats: int = 3, progress=
 
     image = textured_image(grid, correlation_mm=3 * spacing, seed=0)
     warp_image(image, fe.transform)
-    t_warp, _ = _median_time(lambda: warp_image(image, fe.transform), repeats)
+    t_warp, _, _ = median_time(lambda: warp_image(image, fe.transform), repeats)
     affine = itk.AffineTransform[itk.D, 3].New()
-    t_affine, _ = _median_time(lambda: warp_image(image, affine), repeats)
+    t_affine, _, _ = median_time(lambda: warp_image(image, affine), repeats)
     progress(f"  warp {size}^3 with the field: {t_warp:.2f} s; with an affine: {t_affine:.2f} s")
 
     ffd = _bench_ffd(quick=quick, progress=progress)

@@ -149,10 +149,9 @@ class ProjectionGeometry:
 
 def rotation_matrix(axis, angle_deg: float) -> np.ndarray:
     """Rotation by ``angle_deg`` about ``axis`` (right hand, Rodrigues)."""
-    k = _unit(axis, "axis")
-    a = np.deg2rad(float(angle_deg))
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+    from ..mechanics.contact import _rotation
+
+    return _rotation(_unit(axis, "axis"), np.deg2rad(float(angle_deg)))
 
 
 @dataclass(frozen=True)

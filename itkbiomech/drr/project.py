@@ -43,6 +43,13 @@ def _native_array(image):
     return as_array(image, "image")
 
 
+def _box_corners(grid) -> np.ndarray:
+    """The 8 corners (mm) of the volume's voxel box (voxel centres +- half a voxel)."""
+    n = np.asarray(grid.size, dtype=float)
+    idx = np.array([[i, j, k] for i in (-0.5, n[0] - 0.5) for j in (-0.5, n[1] - 0.5) for k in (-0.5, n[2] - 0.5)])
+    return grid.index_to_physical_points(idx)
+
+
 def _rays(grid, geometry: ProjectionGeometry, pose: VolumePose | None, *, targets: bool = True):
     """Source and pixel centres (None unless ``targets``) in volume coordinates, with the geometry checks."""
     if not isinstance(geometry, ProjectionGeometry):
@@ -57,9 +64,7 @@ def _rays(grid, geometry: ProjectionGeometry, pose: VolumePose | None, *, target
     # The object must lie between the source and the detector: a detector
     # plane through the volume would cut every ray short (ITK's ray caster
     # would instead integrate past the detector).
-    n = np.asarray(grid.size, dtype=float)
-    corners = np.array([[i, j, k] for i in (-0.5, n[0] - 0.5) for j in (-0.5, n[1] - 0.5) for k in (-0.5, n[2] - 0.5)])
-    depth = (pose.apply(grid.index_to_physical_points(corners)) - geometry.source) @ geometry.w
+    depth = (pose.apply(_box_corners(grid)) - geometry.source) @ geometry.w
     if depth.max() > geometry.source_to_detector_mm:
         raise InputError(f"the detector plane cuts the volume (it reaches {depth.max():.1f} mm from the source, "
                          f"the detector is at {geometry.source_to_detector_mm:.1f} mm); increase "
@@ -101,9 +106,7 @@ def _beam_frame_volume(vol, grid, geometry: ProjectionGeometry, pose: VolumePose
     from .raycast import resample_to_frame
 
     D = np.column_stack([geometry.u, geometry.v, geometry.w])
-    n = np.asarray(grid.size, dtype=float)
-    corners = np.array([[i, j, k] for i in (-0.5, n[0] - 0.5) for j in (-0.5, n[1] - 0.5) for k in (-0.5, n[2] - 0.5)])
-    c = pose.apply(grid.index_to_physical_points(corners)) @ D          # (u, v, w) coordinates
+    c = pose.apply(_box_corners(grid)) @ D                             # (u, v, w) coordinates
     h = float(np.min(grid.spacing))
     lo, hi = c.min(axis=0) + 0.5 * h, c.max(axis=0) - 0.5 * h
     size = np.maximum(np.ceil((hi - lo) / h).astype(int) + 1, 2)

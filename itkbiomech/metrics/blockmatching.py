@@ -790,9 +790,9 @@ def itk_block_matching(fixed, moving, points_mm, *, block_radius=2, search_radiu
     """
     import itk
 
-    from ..itk_adapters import image_from_array, image_grid
+    from ..itk_adapters import image_from_array
 
-    _check_pair(fixed, moving, None, None)
+    grid, F, M, _, _ = _check_pair(fixed, moving, None, None)
     pts = np.asarray(points_mm, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.all(np.isfinite(pts)):
         raise InputError(f"points_mm must be a non-empty finite (n, 3) array, got shape {pts.shape}")
@@ -801,9 +801,7 @@ def itk_block_matching(fixed, moving, points_mm, *, block_radius=2, search_radiu
         raise InputError(f"{int((~safe).sum())} of {len(pts)} points lie within block + search radius of the "
                          "image border, where itk.BlockMatchingImageFilter crashes; drop them "
                          "(itk_safe_points)")
-    grid = image_grid(fixed)
-    f32 = [image_from_array(as_array(im, name).astype(np.float32), grid) for im, name in
-           ((fixed, "fixed"), (moving, "moving"))]
+    f32 = [image_from_array(a.astype(np.float32), grid) for a in (F, M)]
     IT = type(f32[0])
     # ITK centres each block on the voxel nearest the point but returns the
     # displacement from the point itself: snap the points to voxel centres
