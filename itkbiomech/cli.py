@@ -1,4 +1,4 @@
-"""Command line: ``itkbiomech {demo,verify,bench} ...`` (also ``python -m itkbiomech``)."""
+"""Command line: ``itkbiomech {demo,phantom,diagnose,verify,bench} ...`` (also ``python -m itkbiomech``)."""
 
 from __future__ import annotations
 
@@ -94,11 +94,89 @@ def cmd_bench(args) -> int:
     return _emit(args, run_mechanics_benchmark(progress=_progress, **kwargs), format_mechanics_benchmark)
 
 
+def _settings(args):
+    from .diagnosis import DiagnosisSettings
+
+    kw = {}
+    if getattr(args, "element_mm", None):
+        kw["element_mm"] = args.element_mm
+    if getattr(args, "no_mesh_check", False):
+        kw["mesh_check"] = False
+    return DiagnosisSettings(**kw)
+
+
+def _report_errors(fn):
+    """Bad input (a study folder that cannot be used) ends with its message, not a traceback."""
+    from .errors import InputError
+
+    try:
+        return fn()
+    except InputError as exc:
+        print(f"itkbiomech: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def cmd_phantom(args) -> int:
+    from .studies.phantoms import generate_phantom
+
+    def run():
+        study, truth = generate_phantom(args.out, kind=args.kind, effect=args.effect, seed=args.seed, size=args.size,
+                                        progress=_progress)
+        print(f"study folder written to {args.out} (truth in {args.out}/truth/truth.json)")
+        return 0
+    return _report_errors(run)
+
+
+def cmd_diagnose(args) -> int:
+    from .diagnosis import diagnose
+
+    def run():
+        d = diagnose(args.study, args.out, settings=_settings(args), scheduler=args.scheduler or "local",
+                     progress=_progress, n_workers=args.workers)
+        _print_outcome(d)
+        return 0
+    return _report_errors(run)
+
+
+def _print_outcome(d):
+    s = d.summary
+    print(f"report: {d.out / 'report.html'} (summary.json, report.md beside it)")
+    if not d.claimed:
+        print("no cause claimed: the recorded model explains the data up to the noise floor "
+              f"({s['noise_floor_mm']:.2f} mm)")
+    for c in s["causes"]:
+        if c["claimed"]:
+            print(f"cause: {c['effect']} ({c['parameters']}): {c['evidence']}")
+    g = s["gain"].get("block_matching")
+    if g:
+        print(f"gain: block matching {g['baseline_mean_mm']:.2f} -> {g['model_mean_mm']:.2f} mm (p = {g['p']:.2g}, "
+              f"n = {g['n']})")
+
+
 def cmd_demo(args) -> int:
-    print("itkbiomech demo: the study runner is not built yet, so the demo runs the mechanics "
-          "verification suite (analytic and published benchmarks of the finite-element engine).",
-          flush=True)
-    return _run_verify("mechanics", args.json)
+    """The main job: a phantom study with a hidden effect, its diagnosis and the report."""
+    from pathlib import Path
+
+    from .diagnosis import diagnose
+    from .studies.phantoms import generate_phantom
+
+    out = Path(args.out)
+    study_dir = out / "study"
+    print(f"itkbiomech demo: a {args.size} compression phantom with a hidden effect (seed {args.seed}); the "
+          "diagnosis does not know which. Study in", study_dir, flush=True)
+
+    def run():
+        generate_phantom(study_dir, effect=args.effect, seed=args.seed, size=args.size, progress=_progress)
+        d = diagnose(study_dir, out / "diagnosis", settings=_settings(args), scheduler=args.scheduler or "local",
+                     progress=_progress, n_workers=args.workers)
+        _print_outcome(d)
+        import json as _j
+
+        truth = _j.loads((study_dir / "truth" / "truth.json").read_text())
+        print(f"hidden effect (from {study_dir / 'truth' / 'truth.json'}): {'+'.join(truth['effects'])} "
+              f"{truth['parameters']}")
+        return 0
+    return _report_errors(run)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -107,10 +185,37 @@ def build_parser() -> argparse.ArgumentParser:
                    help="log each load step (-v) or every Newton iteration with its residual (-vv)")
     sub = p.add_subparsers(dest="command", required=True)
 
-    d = sub.add_parser("demo", help="run the main job on the embedded digital phantom "
-                                    "(for now: the mechanics verification)")
-    d.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    def diag_options(q):
+        q.add_argument("--scheduler", help="Dask scheduler address (default: a local cluster)")
+        q.add_argument("--workers", type=int, default=2, help="workers of the local cluster (default 2)")
+        q.add_argument("--element-mm", type=float, help="model element edge (default 5 voxels)")
+        q.add_argument("--no-mesh-check", action="store_true", help="skip the NCC mesh convergence check")
+
+    from .studies.phantoms import EFFECTS, SIZES
+
+    d = sub.add_parser("demo", help="the main job: generate a phantom study with a hidden effect, diagnose it, "
+                                    "write the report")
+    d.add_argument("--out", default="itkbiomech-demo", help="output folder (default ./itkbiomech-demo)")
+    d.add_argument("--size", choices=sorted(SIZES), default="small")
+    d.add_argument("--effect", default="chest_wall_sliding",
+                   help=f"the hidden effect: one of {', '.join(EFFECTS)} or several joined by '+'")
+    d.add_argument("--seed", type=int, default=0)
+    diag_options(d)
     d.set_defaults(func=cmd_demo)
+
+    ph = sub.add_parser("phantom", help="write a digital-phantom study folder with a hidden effect")
+    ph.add_argument("--kind", default="compression", help="compression (the phantom in the compression device)")
+    ph.add_argument("--effect", default="none", help=f"one of {', '.join(EFFECTS)}, or several joined by '+'")
+    ph.add_argument("--seed", type=int, default=0, help="picks the anatomy and the effect's size and location")
+    ph.add_argument("--size", choices=sorted(SIZES), default="small")
+    ph.add_argument("--out", required=True)
+    ph.set_defaults(func=cmd_phantom)
+
+    dg = sub.add_parser("diagnose", help="diagnose a study folder: causes, extended model, gain, report")
+    dg.add_argument("study", help="study folder (with study.toml)")
+    dg.add_argument("--out", required=True)
+    diag_options(dg)
+    dg.set_defaults(func=cmd_diagnose)
 
     v = sub.add_parser("verify", help="verification against analytic and published results")
     v.add_argument("suite", choices=SUITES)

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import logging
 
+import os
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -57,6 +59,12 @@ class PardisoSolver(LinearSolver):
         self.symmetric = bool(symmetric)
         self.name = "pardiso" + ("-sym" if symmetric else "")
         self._ps = PyPardisoSolver(mtype=-2 if symmetric else 11)
+        # pypardiso finds MKL by walking sys.prefix with glob (~2 s each time
+        # here); its own environment variable skips the walk for the next
+        # solver of this process and of the worker processes it starts.
+        lib = getattr(getattr(self._ps, "libmkl", None), "_name", None)
+        if lib and "PYPARDISO_MKL_RT" not in os.environ:
+            os.environ["PYPARDISO_MKL_RT"] = str(lib)
         self._pattern = None
         self._upper = None
         self._A = None

@@ -1,0 +1,296 @@
+"""Candidate model extensions, one per cause, each fitted by bounded least squares.
+
+Each candidate names the effect it explains (the names of
+:data:`~itkbiomech.studies.phantoms.EFFECTS`), the parameters it adds to a
+:class:`~.model.ModelSpec`, their bounds, and the blocks its estimation
+uses (the chest-wall candidate is estimated on the boundary layer only:
+the thesis' staged estimation that separates CT from C1, figure 4.7). The
+objective is the measured correspondences' residual ``phi(X) - c``
+(:mod:`.evidence`), with a soft-L1 loss that stops a few false block
+matches from steering the fit; :func:`scipy.optimize.least_squares` with
+bounds does the fitting, a forward-difference Jacobian from FE re-solves
+that start from the nearest solution already computed.
+
+:func:`fit_candidate` is a plain function of picklable values, so a Dask
+worker can run it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+
+import numpy as np
+
+from ..errors import InputError, SolverError
+
+__all__ = ["Candidate", "CandidateFit", "candidates_for", "fit_candidate", "screen_candidate", "WALL_LAYER_MM"]
+
+log = logging.getLogger(__name__)
+
+#: Boundary layer of the staged chest-wall estimation (the thesis used 8 and 14 mm rib masks).
+WALL_LAYER_MM = 15.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    """One model extension: ``effect`` name, parameter names, start, bounds, Jacobian step."""
+
+    effect: str
+    names: tuple
+    x0: tuple
+    lower: tuple
+    upper: tuple
+    step: tuple
+    region: str = "all"             # "all" or "chest_wall": the blocks the estimation uses
+    options: tuple = ()             # extra fixed settings (e.g. the fibre axis)
+    description: str = ""
+    sweep: tuple | None = None      # screening points; None: screen by a least-squares fit
+    warm: bool = False              # re-solves may start from the current solution (no contact change)
+
+    def apply(self, spec, theta):
+        """The extended spec at parameters ``theta``."""
+        t = np.asarray(theta, dtype=float)
+        e = self.effect
+        opts = dict(self.options)
+        if e == "global_stiffness":
+            return spec.scaled_c1(float(np.exp(t[0])))
+        if e == "inclusion_stiffness":
+            bulk = spec.c1_of(opts["bulk"])
+            return spec.with_c1({int(n.split("_")[-1]): bulk * float(np.exp(v)) for n, v in zip(self.names, t)})
+        if e == "plate_friction":
+            return spec.with_friction(float(t[0]))
+        if e == "plate_pose":
+            s = spec
+            for target, axes in opts["plates"]:
+                rot = np.zeros(3)
+                for ax, name in zip(axes, self.names):
+                    if name.startswith(target + ":"):
+                        rot[ax] = t[self.names.index(name)]
+                s = s.with_plate_rotation(target, 0, rot)
+            return s
+        if e == "chest_wall_sliding":
+            return spec.with_tied_chest_wall(float(10.0 ** t[0]))
+        if e == "unloaded_reference":
+            return spec.with_unloading()
+        if e == "anisotropy":
+            return spec.with_fibre(np.eye(3)[opts["axis"]], float(np.exp(t[0])))
+        raise InputError(f"unknown candidate effect {e!r}")
+
+    def physical(self, theta) -> dict:
+        """Parameters in physical units for reports."""
+        t = np.asarray(theta, dtype=float)
+        e = self.effect
+        if e == "global_stiffness":
+            return {"c1_factor": float(np.exp(t[0]))}
+        if e == "inclusion_stiffness":
+            return {n.replace("log_c1_factor", "c1_factor"): float(np.exp(v)) for n, v in zip(self.names, t)}
+        if e == "plate_friction":
+            return {"mu": float(t[0])}
+        if e == "plate_pose":
+            return {f"{n} (deg)": float(v) for n, v in zip(self.names, t)}
+        if e == "chest_wall_sliding":
+            return {"ct_pa_per_m": float(10 ** t[0])}
+        if e == "anisotropy":
+            return {"fibre_axis": "xyz"[dict(self.options)["axis"]], "fibre_ratio": float(np.exp(t[0]))}
+        return {}
+
+
+def candidates_for(study, spec, mesh) -> list:
+    """The candidate extensions that make sense for a study and a current model.
+
+    A candidate already in the model (frictional plates, a tied wall, the
+    unloaded state, fibres) is not offered again; the plate candidates need
+    plates, the chest-wall candidate a fixed chest wall.
+    """
+    out = []
+    out.append(Candidate("global_stiffness", ("log_c1_factor",), (0.0,), (np.log(0.2),), (np.log(5.0),), (0.1,),
+                         description="scale C1 of every tissue", warm=True))
+    known = {t.label for t in study.tissues if t.c1_pa is not None}
+    carried = _labels_with_volume(mesh)
+    unknown = [t.label for t in study.tissues if t.label not in known and t.label in carried]
+    if unknown and known:
+        bulk = next(t.label for t in study.tissues if t.c1_pa is not None)   # the first known tissue is the bulk
+        names = tuple(f"log_c1_factor_{L}" for L in unknown)
+        n = len(names)
+        out.append(Candidate("inclusion_stiffness", names, (0.0,) * n, (np.log(0.05),) * n, (np.log(20.0),) * n,
+                             (0.15,) * n, options=(("bulk", bulk),),
+                             description="C1 per tissue label from the segmentation", warm=True))
+    plated = [t for t in study.targets if t.plates]
+    if plated and spec.plate_law == "frictionless":
+        out.append(Candidate("plate_friction", ("mu",), (0.5,), (0.0,), (1.5,), (0.15,),
+                             description="Coulomb friction at the plates (CT 29 kPa/m)",
+                             sweep=((0.8,),)))
+    if plated:
+        names, plates = [], []
+        for t in plated:
+            ax = int(np.argmax(np.abs(t.plates[0].normal)))
+            axes = tuple(a for a in range(3) if a != ax)
+            names += [f"{t.name}:rot_{'xyz'[a]}" for a in axes]
+            plates.append((t.name, axes))
+        n = len(names)
+        # screen by a yaw of the first plate both ways (the refinement fits every axis)
+        pts = []
+        for v in (-5.0, 5.0):
+            th = [0.0] * n
+            th[1] = v
+            pts.append(tuple(th))
+        out.append(Candidate("plate_pose", tuple(names), (0.0,) * n, (-12.0,) * n, (12.0,) * n, (1.0,) * n,
+                             options=(("plates", tuple(plates)),),
+                             description="rotation of each target's first (moving) plate", sweep=tuple(pts)))
+    if study.chest_wall is not None and spec.chest_wall == "fixed":
+        out.append(Candidate("chest_wall_sliding", ("log10_ct",), (5.0,), (3.0,), (7.5,), (0.2,), region="chest_wall",
+                             description=f"tied chest wall, CT estimated on the {WALL_LAYER_MM:g} mm boundary layer",
+                             sweep=((4.7,),)))
+    if not spec.loaded and any(g != 0 for g in study.source.gravity):
+        out.append(Candidate("unloaded_reference", (), (), (), (), (),
+                             description="unloaded state under the source gravity before the target load",
+                             sweep=((),)))
+    if spec.fibre is None:
+        for axis in range(3):
+            out.append(Candidate("anisotropy", ("log_fibre_ratio",), (0.0,), (np.log(0.05),), (np.log(10.0),), (0.2,),
+                                 options=(("axis", axis),),
+                                 description=f"transversely isotropic, fibres along {'xyz'[axis]}",
+                                 sweep=((np.log(3.0),),)))
+    return out
+
+
+def _labels_with_volume(mesh, min_elements: float = 0.5) -> set:
+    """Tissue labels whose Gauss-point fractions add up to at least ``min_elements`` elements.
+
+    A label with less weight cannot change the deformation measurably, and
+    its C1 would be unidentifiable.
+    """
+    fr = mesh.tissue_fractions()
+    w = fr.mean(axis=1).sum(axis=0)
+    return {int(L) for L, v in zip(mesh.tissue_labels, w) if v >= min_elements}
+
+
+@dataclasses.dataclass
+class CandidateFit:
+    """A fitted candidate: parameters, residuals per target, the FE solutions, the evaluations."""
+
+    effect: str
+    candidate: Candidate
+    theta: np.ndarray
+    spec: object
+    residuals: dict
+    positions: dict
+    evaluations: list
+    n_solves: int
+    seconds: float
+    error: str | None = None
+
+    @property
+    def parameters(self) -> dict:
+        return self.candidate.physical(self.theta)
+
+
+def _objective_rows(corr, region):
+    if region == "chest_wall":
+        return [c.wall_distance_mm <= WALL_LAYER_MM for c in corr]
+    return [np.ones(len(c), bool) for c in corr]
+
+
+def screen_candidate(task, spec, mesh, study, corr, warm: dict, *, f_scale: float = 1.0) -> CandidateFit:
+    """One screening task: ``(candidate, theta)`` evaluates one sweep point; ``(candidate, None)`` fits.
+
+    Sweep points of the candidates whose re-solves cannot start from the
+    current solution (contact or boundary conditions change) each cost one
+    FE solve with load steps; they run as separate tasks so that a cluster
+    spreads them.
+    """
+    candidate, theta = task
+    if theta is None:
+        return fit_candidate(candidate, spec, mesh, study, corr, warm, f_scale=f_scale)
+    return fit_candidate(candidate, spec, mesh, study, corr, warm, f_scale=f_scale, x0=theta, max_nfev=0)
+
+
+def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, f_scale: float = 1.0,
+                  max_nfev: int | None = None, x0=None) -> CandidateFit:
+    """Fit one candidate by bounded least squares; a failed FE solve is reported, not raised.
+
+    Parameters
+    ----------
+    candidate : Candidate
+    spec : ModelSpec
+        The current model (the candidate extends it).
+    mesh : Mesh
+        Model mesh in the source configuration (m).
+    study : Study
+    corr : list of Correspondences
+        One per target, the measured pairs.
+    warm : dict
+        Target name -> nodal target positions (m) of the current model.
+    f_scale : float
+        Soft-L1 scale (mm): residuals beyond it count linearly.
+    """
+    from scipy import optimize
+
+    from .model import simulate
+
+    t0 = time.perf_counter()
+    targets = {t.name: t for t in study.targets}
+    rows = _objective_rows(corr, candidate.region)
+    cache = {}
+    last = {"pos": dict(warm)}
+    n_solves = [0]
+
+    def evaluate(theta):
+        key = tuple(np.round(np.asarray(theta, float), 9))
+        if key in cache:
+            return cache[key]
+        s = candidate.apply(spec, theta)
+        pos, res = {}, {}
+        for c in corr:
+            x = simulate(mesh, s, study, targets[c.target],
+                         warm=last["pos"].get(c.target) if candidate.warm else None)
+            n_solves[0] += 1
+            pos[c.target] = x
+            res[c.target] = c.residuals(mesh, x)
+        last["pos"] = pos
+        vec = np.concatenate([res[c.target][r].ravel() for c, r in zip(corr, rows)])
+        cache[key] = (vec, res, pos, s)
+        return cache[key]
+
+    evaluations = []
+
+    def fun(theta):
+        vec = evaluate(theta)[0]
+        evaluations.append({"theta": [float(v) for v in theta],
+                            "mean_error_mm": float(np.linalg.norm(vec.reshape(-1, 3), axis=1).mean())})
+        return vec
+
+    def jac(theta):
+        f0 = evaluate(theta)[0]
+        J = np.empty((f0.size, len(theta)))
+        for k, h in enumerate(candidate.step):
+            th = np.array(theta, dtype=float)
+            # step inward at an upper bound so the probe stays feasible
+            hk = h if th[k] + h <= candidate.upper[k] else -h
+            th[k] += hk
+            J[:, k] = (evaluate(th)[0] - f0) / hk
+        return J
+
+    start = np.asarray(candidate.x0 if x0 is None else x0, float)
+    try:
+        if not candidate.names or max_nfev == 0:
+            theta = start
+            fun(theta)
+        else:
+            n = len(candidate.names)
+            r = optimize.least_squares(fun, start, jac=jac,
+                                       bounds=(np.asarray(candidate.lower), np.asarray(candidate.upper)),
+                                       loss="soft_l1", f_scale=float(f_scale), x_scale=np.asarray(candidate.step),
+                                       max_nfev=max_nfev or (4 + 2 * n), xtol=1e-3, ftol=1e-4)
+            theta = r.x
+            # least_squares may stop at a point it never evaluated exactly as returned
+            fun(theta)
+        vec, res, pos, s = evaluate(theta)
+        return CandidateFit(candidate.effect, candidate, np.asarray(theta), s, res, pos, evaluations, n_solves[0],
+                            time.perf_counter() - t0)
+    except (SolverError, InputError) as exc:
+        log.warning("candidate %s failed: %s", candidate.effect, exc)
+        return CandidateFit(candidate.effect, candidate, start, None, {}, {}, evaluations,
+                            n_solves[0], time.perf_counter() - t0, error=str(exc))

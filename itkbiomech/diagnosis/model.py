@@ -1,0 +1,372 @@
+"""The FE model of a study: the recorded set-up plus the extensions a diagnosis may add.
+
+A :class:`ModelSpec` is a frozen description of everything the physics
+needs beyond the mesh: stiffness per tissue label, density, anisotropy, the
+chest-wall condition, the plate contact law and pose corrections, and
+whether the imaged source shape carries its gravity load (so that the
+unloaded state must be computed first). :func:`baseline_spec` reads the
+recorded set-up of a study; the ``with_*`` methods return extended copies
+(the old model is never changed). :func:`simulate` solves one target and
+returns the target positions of the mesh nodes, with the source
+configuration as reference, whatever the spec says about unloading.
+
+Units: the mesh in m (the mechanics core's unit); the study in mm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+
+from ..errors import InputError, SolverError
+
+__all__ = ["ModelSpec", "baseline_spec", "model_mesh", "chest_wall_nodes", "chest_wall_faces", "build_problem", "simulate",
+           "SOLVER_SETTINGS", "PLATE_CN"]
+
+log = logging.getLogger(__name__)
+
+#: Penalty normal stiffness of plates and tied walls (Pa/m); the thesis' CN = 50 MPa/m.
+PLATE_CN = 5.0e7
+
+
+def _settings():
+    from ..mechanics import NewtonSettings
+
+    # Image-level accuracy: 1e-6 of the force scale moves nodes by far less
+    # than a micrometre here, and frictional stick/slip sets settle at it.
+    return NewtonSettings(rtol=1e-6)
+
+
+SOLVER_SETTINGS = _settings
+
+
+def _rotate(v, rot_deg):
+    from ..mechanics.contact import _rotation
+
+    r = np.deg2rad(np.asarray(rot_deg, dtype=float))
+    a = float(np.linalg.norm(r))
+    if a == 0:
+        return np.asarray(v, dtype=float)
+    return _rotation(r / a, a) @ np.asarray(v, dtype=float)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSpec:
+    """Parameters of a study's FE model.
+
+    Attributes
+    ----------
+    c1 : tuple of (label, Pa)
+        Neo-Hookean C1 per tissue label.
+    density : tuple of (label, kg/m^3)
+    fibre : (3,) tuple or None
+        Fibre direction (source image frame) of a transversely isotropic
+        material, or None for isotropic tissue.
+    fibre_ratio : float
+        c2 / C1 of the fibre term (see
+        :class:`~itkbiomech.mechanics.materials.TransverselyIsotropic`).
+    chest_wall : {"fixed", "tied", "frictionless"}
+    chest_wall_ct : float
+        Tangential stiffness of a tied chest wall (Pa/m).
+    plate_law : {"frictionless", "frictional"}
+    plate_mu, plate_ct : float
+        Coulomb coefficient and stick stiffness (Pa/m) of frictional plates.
+    plate_rotation : tuple of (target, plate index, (3,) degrees)
+        Rotation vectors (deg) applied to a plate's normal about its point:
+        a pose correction to the recorded set-up.
+    loaded : bool
+        The source image shows the shape loaded by the source gravity; the
+        unloaded state is computed before the target load.
+    """
+
+    c1: tuple
+    density: tuple
+    fibre: tuple | None = None
+    fibre_ratio: float = 0.0
+    chest_wall: str = "fixed"
+    chest_wall_ct: float = 0.0
+    plate_law: str = "frictionless"
+    plate_mu: float = 0.0
+    plate_ct: float = 2.9e4
+    plate_rotation: tuple = ()
+    loaded: bool = False
+
+    def c1_of(self, label: int) -> float:
+        return dict(self.c1)[int(label)]
+
+    def with_c1(self, updates: dict) -> "ModelSpec":
+        c = dict(self.c1)
+        for k, v in updates.items():
+            if int(k) not in c:
+                raise InputError(f"label {k} is not a tissue of this model (labels {sorted(c)})")
+            if not (np.isfinite(v) and v > 0):
+                raise InputError(f"C1 of label {k} must be a positive number of Pa, got {v!r}")
+            c[int(k)] = float(v)
+        return dataclasses.replace(self, c1=tuple(sorted(c.items())))
+
+    def scaled_c1(self, factor: float) -> "ModelSpec":
+        return self.with_c1({k: v * factor for k, v in self.c1})
+
+    def with_fibre(self, direction, ratio: float) -> "ModelSpec":
+        d = np.asarray(direction, dtype=float)
+        return dataclasses.replace(self, fibre=tuple(float(x) for x in d / np.linalg.norm(d)),
+                                   fibre_ratio=float(ratio))
+
+    def with_tied_chest_wall(self, ct: float) -> "ModelSpec":
+        return dataclasses.replace(self, chest_wall="tied", chest_wall_ct=float(ct))
+
+    def with_friction(self, mu: float, ct: float | None = None) -> "ModelSpec":
+        return dataclasses.replace(self, plate_law="frictional", plate_mu=float(mu),
+                                   plate_ct=float(self.plate_ct if ct is None else ct))
+
+    def with_plate_rotation(self, target: str, plate: int, rotation_deg) -> "ModelSpec":
+        rest = tuple(r for r in self.plate_rotation if not (r[0] == target and r[1] == plate))
+        rot = tuple(float(x) for x in rotation_deg)
+        return dataclasses.replace(self, plate_rotation=rest + ((target, int(plate), rot),))
+
+    def with_unloading(self) -> "ModelSpec":
+        return dataclasses.replace(self, loaded=True)
+
+    def describe(self) -> dict:
+        """Plain JSON-able parameters."""
+        d = {"c1_pa": {str(k): v for k, v in self.c1}, "density": {str(k): v for k, v in self.density},
+             "chest_wall": self.chest_wall, "plate_law": self.plate_law, "loaded": self.loaded}
+        if self.fibre is not None:
+            d["fibre"] = list(self.fibre)
+            d["fibre_ratio"] = self.fibre_ratio
+        if self.chest_wall == "tied":
+            d["chest_wall_ct_pa_per_m"] = self.chest_wall_ct
+        if self.plate_law == "frictional":
+            d["plate_mu"] = self.plate_mu
+            d["plate_ct_pa_per_m"] = self.plate_ct
+        if self.plate_rotation:
+            d["plate_rotation_deg"] = [{"target": t, "plate": p, "rotation": list(r)}
+                                       for t, p, r in self.plate_rotation]
+        return d
+
+
+def baseline_spec(study) -> ModelSpec:
+    """The model exactly as the study records it; unknown C1 start from the bulk (largest known) value.
+
+    The bulk value is the C1 of the tissue with a known C1 and the most
+    voxels is not known here without the image, so the first tissue with a
+    known C1 is taken, as the study format documents.
+    """
+    known = [t for t in study.tissues if t.c1_pa is not None]
+    if not known:
+        raise InputError(f"study {study.name!r}: no tissue has a C1; give at least the bulk tissue's c1 (Pa)")
+    bulk = known[0].c1_pa
+    c1 = tuple(sorted((t.label, t.c1_pa if t.c1_pa is not None else bulk) for t in study.tissues))
+    dens = tuple(sorted((t.label, t.density if t.density is not None else 1000.0) for t in study.tissues))
+    cw = study.chest_wall
+    contact = {t.contact for t in study.targets if t.plates}
+    law = "frictionless" if not contact or contact == {None} or contact == {"frictionless"} else contact.pop()
+    if law not in ("frictionless", "frictional"):
+        raise InputError(f"plate contact {law!r} is not supported by the diagnosis (frictionless or frictional)")
+    return ModelSpec(c1=c1, density=dens, chest_wall=cw.condition if cw else "fixed",
+                     chest_wall_ct=float(cw.ct_pa_per_m or 0.0) if cw else 0.0, plate_law=law,
+                     loaded=bool(study.source.loaded) and any(g != 0 for g in study.source.gravity))
+
+
+def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, smoothing_iterations: int = 5):
+    """Hexahedral FE mesh (m) of a label array on ``grid`` with element edge about ``element_mm``.
+
+    With a chest-wall plane normal to an image axis the voxel blocks start
+    at the plane, so that the body's back face is flat and lies on it;
+    Taubin smoothing of the outer surface keeps the wall nodes in place.
+
+    Parameters
+    ----------
+    labels : ndarray (nz, ny, nx)
+    grid : ImageGrid
+        The labels' grid (mm); its direction must be the identity when a
+        chest wall is given.
+    element_mm : float
+    chest_wall : ChestWall, optional
+    """
+    from ..mesh import hex_mesh_from_labels
+    from ..mesh.smoothing import smooth_surface
+
+    lab = np.asarray(labels)
+    h = np.asarray(grid.spacing, float)
+    block = max(1, int(round(element_mm / float(h.min()))))
+    origin = np.asarray(grid.origin, float).copy()
+    wall = None
+    if chest_wall is not None and chest_wall.point_mm is not None:
+        n = np.asarray(chest_wall.normal, float)
+        n = n / np.linalg.norm(n)
+        ax = int(np.argmax(np.abs(n)))
+        if np.count_nonzero(np.abs(n) > 1e-9) != 1 or not np.allclose(grid.direction, np.eye(3)):
+            raise InputError("the chest-wall plane must be normal to an image axis of an image with identity "
+                             f"direction (normal {chest_wall.normal})")
+        if n[ax] < 0:
+            raise InputError("the chest-wall normal must point along +axis into the body (flip the image axis)")
+        npax = 2 - ax                                           # numpy axis of image axis ax
+        edge = origin[ax] - 0.5 * h[ax]
+        i0 = int(round((chest_wall.point_mm[ax] - edge) / h[ax]))
+        if i0 < 0 or i0 > lab.shape[npax]:
+            raise InputError(f"the chest-wall plane at {chest_wall.point_mm} lies outside the label image")
+        behind = np.take(lab, np.arange(0, i0), axis=npax)
+        if np.any(behind > 0):
+            raise InputError(f"the label image has {int(np.count_nonzero(behind))} tissue voxels behind the "
+                             "chest-wall plane")
+        lab = np.ascontiguousarray(np.take(lab, np.arange(i0, lab.shape[npax]), axis=npax))
+        origin[ax] += i0 * h[ax]
+        wall = (ax, float(chest_wall.point_mm[ax]) * 1e-3)
+    tissue = tuple(int(v) for v in np.unique(lab) if v != 0)
+    mesh = hex_mesh_from_labels(lab, h, origin, np.eye(3) if wall else grid.direction, block=block,
+                                tissue_labels=tissue)
+    if smoothing_iterations:
+        fixed_nodes = np.flatnonzero(np.abs(mesh.nodes[:, wall[0]] - wall[1]) < 1e-9) if wall else None
+        mesh = smooth_surface(mesh, smoothing_iterations, fixed_nodes=fixed_nodes)
+    return mesh
+
+
+def _plane_distance(mesh, point_mm, normal):
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    return (mesh.nodes * 1e3 - np.asarray(point_mm, float)) @ n
+
+
+def chest_wall_nodes(mesh, chest_wall, *, tolerance_mm: float = 0.5) -> np.ndarray:
+    """Mesh nodes on the chest-wall plane (within ``tolerance_mm``)."""
+    if chest_wall is None:
+        return np.zeros(0, dtype=np.int64)
+    if chest_wall.point_mm is None:
+        raise InputError("the diagnosis supports a chest wall given as a plane; a surface file is not supported yet")
+    dist = _plane_distance(mesh, chest_wall.point_mm, chest_wall.normal)
+    nodes = np.flatnonzero(np.abs(dist) <= tolerance_mm)
+    if nodes.size < 3:
+        raise InputError(f"the chest-wall plane (point {chest_wall.point_mm}, normal {chest_wall.normal}) touches "
+                         f"{nodes.size} mesh nodes; it must lie on the body's flat back face")
+    return nodes
+
+
+def chest_wall_faces(mesh, chest_wall) -> np.ndarray:
+    """Boundary faces lying on the chest-wall plane (the slave surface of a tied wall)."""
+    on = np.zeros(mesh.n_nodes, bool)
+    on[chest_wall_nodes(mesh, chest_wall)] = True
+    faces = mesh.boundary_faces()
+    return faces[on[faces].all(axis=1)]
+
+
+def _materials(spec: ModelSpec):
+    from ..mechanics import NeoHookean, TransverselyIsotropic
+
+    dens = dict(spec.density)
+    out = {}
+    for lab, c1 in spec.c1:
+        if spec.fibre is not None and spec.fibre_ratio > 0:
+            out[lab] = TransverselyIsotropic(c1=c1, c2=spec.fibre_ratio * c1, fibre=spec.fibre,
+                                             density=dens.get(lab, 1000.0))
+        else:
+            out[lab] = NeoHookean(c1=c1, density=dens.get(lab, 1000.0))
+    return out
+
+
+def _chest_wall_bcs(mesh, chest_wall, spec):
+    """Constraints and contacts that the chest wall contributes."""
+    from ..mechanics import Contact, RigidPlate, Tied, fixed
+
+    if chest_wall is None:
+        return [], []
+    nodes = chest_wall_nodes(mesh, chest_wall)
+    cond = spec.chest_wall
+    if cond == "fixed":
+        return [fixed(nodes)], []
+    n = np.asarray(chest_wall.normal, float)
+    wall = RigidPlate(tuple(np.asarray(chest_wall.point_mm) * 1e-3), tuple(n / np.linalg.norm(n)))
+    faces = chest_wall_faces(mesh, chest_wall)
+    if cond == "tied":
+        return [], [Contact(wall, Tied(cn=PLATE_CN, ct=float(spec.chest_wall_ct)), slave=faces, name="chest wall")]
+    if cond == "frictionless":
+        # normal held by the wall; the in-plane rigid motions by one node
+        return [fixed(nodes, _normal_components(n)), fixed(nodes[:1])], []
+    raise InputError(f"chest-wall condition {cond!r} is not known")
+
+
+def _normal_components(n):
+    axis = int(np.argmax(np.abs(n)))
+    if np.count_nonzero(np.abs(n) > 1e-12) != 1:
+        raise InputError("a frictionless chest wall must be normal to an image axis")
+    return "xyz"[axis]
+
+
+def build_problem(mesh, spec: ModelSpec, scan, chest_wall):
+    """The FE problem of one scan on ``mesh`` (its reference configuration)."""
+    from ..mechanics import Contact, Frictional, Frictionless, Gravity, Problem, RigidPlate
+
+    cons, contacts = _chest_wall_bcs(mesh, chest_wall, spec)
+    rot = {(t, p): r for t, p, r in spec.plate_rotation}
+    for i, p in enumerate(scan.plates):
+        normal = _rotate(p.normal, rot.get((scan.name, i), (0.0, 0.0, 0.0)))
+        if spec.plate_law == "frictional":
+            law = Frictional(cn=PLATE_CN, ct=spec.plate_ct, mu=spec.plate_mu, onset=1e-6)
+        else:
+            law = Frictionless(cn=PLATE_CN, onset=1e-6)
+        plate_kw = {}
+        if p.rotation_deg:
+            plate_kw = {"pivot": tuple(np.asarray(p.pivot_mm) * 1e-3), "axis": p.axis,
+                        "rotation": float(np.deg2rad(p.rotation_deg))}
+        contacts.append(Contact(RigidPlate(tuple(np.asarray(p.point_mm) * 1e-3), tuple(normal),
+                                           translation=tuple(np.asarray(p.travel_mm) * 1e-3), **plate_kw),
+                                law, slave="boundary", name=f"{scan.name} plate {i}"))
+    loads = [Gravity(tuple(scan.gravity))] if any(g != 0 for g in scan.gravity) else []
+    return Problem(mesh, _materials(spec), cons, loads, contacts=contacts)
+
+
+def _solve(problem, *, n_steps, warm=None):
+    """Newton solve; from ``warm`` positions in one step when given, cold with load steps if that fails."""
+    from ..mechanics import solve
+
+    settings = _settings()
+    if warm is not None:
+        try:
+            return solve(problem, n_steps=1, initial_positions=warm, settings=settings,
+                         check_initial_contact=False)
+        except SolverError:
+            log.info("warm start failed; solving with load steps")
+    try:
+        return solve(problem, n_steps=n_steps, settings=settings)
+    except SolverError as exc:
+        # Contact sets that cycle at a large increment settle at smaller ones.
+        log.info("solve failed with %d load steps (%s); retrying with %d", n_steps, exc, 3 * n_steps)
+        return solve(problem, n_steps=3 * n_steps, settings=settings)
+
+
+def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 6) -> np.ndarray:
+    """Target positions (m) of the mesh nodes; ``mesh`` is the source (imaged) configuration.
+
+    With ``spec.loaded`` the unloaded state under the source gravity comes
+    first and the target load acts on it; either way the returned nodal
+    positions pair with ``mesh.nodes`` as reference, so source points map
+    to the target by interpolation on ``mesh``.
+
+    ``warm`` (target positions of a nearby model) starts Newton at the
+    full load from there: a parameter change of a few percent converges in
+    a few iterations. Path-dependent laws (frictional plates) and the
+    unloaded state always solve with load steps.
+    """
+    from ..mechanics.inverse import unloaded_reference
+
+    ref = mesh
+    if spec.loaded:
+        src = build_problem(mesh, spec, study.source, study.chest_wall)
+        try:
+            state = unloaded_reference(src, tolerance=2e-5, max_iterations=30, n_steps=3,
+                                       settings=_settings())
+        except SolverError as exc:
+            best = exc.last_converged
+            if best is None:
+                raise
+            log.warning("unloaded state not fully converged (best max error %.3g mm); using it",
+                        best.max_error * 1e3)
+            state = best
+        ref = state.mesh
+        warm = None
+    prob = build_problem(ref, spec, target, study.chest_wall)
+    if spec.plate_law == "frictional":
+        warm = None
+    sol = _solve(prob, n_steps=n_steps, warm=warm)
+    return np.asarray(sol.positions)

@@ -1,0 +1,571 @@
+"""The self-diagnosing study: baseline, error field, ranked causes, extended model, measured gain.
+
+:func:`diagnose` runs the whole chain on a study folder:
+
+1. the baseline model exactly as the study records it, on a mesh of the
+   source labels; forward solve of every target; warp; block matching
+   against the target image; the noise floor (the target matched with a
+   re-noised copy of itself);
+2. the measured correspondences (:mod:`.evidence`) and the regional
+   statistics of the baseline error;
+3. every candidate extension fitted by bounded least squares, in parallel
+   through Dask (:mod:`.candidates`); the candidates ranked by the error
+   they remove, with a one-sided paired t-test on non-overlapping blocks;
+   a cause is claimed only if p < ``alpha`` and the gain is material (at
+   least ``min_gain_fraction`` of the baseline error and ``min_gain_mm``);
+   a runner-up that removes nearly as much (and is not significantly worse)
+   is reported as not separable from the top cause;
+4. the top cause is added to the model and the remaining candidates are
+   tried again on top of it, while the gain stays significant;
+5. every model of this ladder is warped and block-matched again (the gain
+   measured on images, not on the correspondences), with landmark (CENT,
+   SMAD, DICE per inclusion) tables, the paired tests, and the NCC mesh
+   convergence check of the thesis' appendix A.
+
+The result is written as ``summary.json``, ``report.md``, ``report.html``
+and figures by :func:`itkbiomech.report.write_report`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = ["DiagnosisSettings", "Diagnosis", "diagnose", "Executor"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class DiagnosisSettings:
+    """Settings of :func:`diagnose`.
+
+    Attributes
+    ----------
+    element_mm : float or None
+        Model element edge (default 5 source voxels).
+    block_mm : float or None
+        Final block edge of the block matching (default 5 target voxels).
+    alpha : float
+        Significance level of a claimed cause.
+    min_gain_fraction, min_gain_mm : float
+        A claimed cause must remove at least this fraction of the current
+        mean error and this many mm.
+    separable_fraction : float
+        A runner-up removing at least this fraction of the top cause's gain,
+        and not significantly worse, makes the pair "not separable".
+    max_causes : int
+        Rungs of the model ladder.
+    mesh_check : bool
+        Run the NCC mesh convergence check (one solve on a finer mesh).
+    """
+
+    element_mm: float | None = None
+    block_mm: float | None = None
+    alpha: float = 0.01
+    min_gain_fraction: float = 0.10
+    min_gain_mm: float = 0.15
+    separable_fraction: float = 0.8
+    max_causes: int = 3
+    mesh_check: bool = True
+
+
+class Executor:
+    """Runs independent tasks: through a Dask cluster, or in this process (``scheduler="sync"``).
+
+    ``scheduler`` is ``"local"`` (a :class:`distributed.LocalCluster` of
+    ``n_workers`` single-threaded processes, started on first use),
+    ``"sync"``, a scheduler address (``tcp://host:8786``) or a
+    :class:`distributed.Client`.
+    """
+
+    def __init__(self, scheduler="local", *, n_workers: int = 2):
+        self.scheduler = scheduler
+        self.n_workers = int(n_workers)
+        self._client = None
+        self._cluster = None
+
+    def _ensure(self):
+        if self._client is not None or self.scheduler == "sync":
+            return
+        from distributed import Client, LocalCluster
+
+        if isinstance(self.scheduler, Client):
+            self._client = self.scheduler
+        elif self.scheduler == "local":
+            # One thread per worker process: the FE kernels and PARDISO are
+            # themselves threaded, and two solves per core only contend.
+            self._cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1, processes=True,
+                                         dashboard_address=None,
+                                         env={"NUMBA_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                                              "OMP_NUM_THREADS": "1"})
+            self._client = Client(self._cluster)
+        else:
+            self._client = Client(str(self.scheduler))
+
+    @property
+    def description(self) -> str:
+        if self.scheduler == "sync":
+            return "in process (sync)"
+        self._ensure()
+        return f"dask {self._client.scheduler.address} ({len(self._client.scheduler_info()['workers'])} workers)"
+
+    def map(self, fn, items, *args, **kwargs):
+        items = list(items)
+        if self.scheduler == "sync":
+            return [fn(it, *args, **kwargs) for it in items]
+        self._ensure()
+        scattered = [self._client.scatter(a, broadcast=True) for a in args]
+        futures = [self._client.submit(fn, it, *scattered, pure=False, **kwargs) for it in items]
+        return self._client.gather(futures)
+
+    def close(self):
+        if self._cluster is not None:
+            self._client.close()
+            self._cluster.close()
+        self._client = self._cluster = None
+
+
+@dataclasses.dataclass
+class Diagnosis:
+    """Everything :func:`diagnose` found (``summary`` is what summary.json holds)."""
+
+    summary: dict
+    out: Path
+    figures: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def causes(self) -> list:
+        return self.summary["causes"]
+
+    @property
+    def claimed(self) -> list:
+        return [c["effect"] for c in self.summary["causes"] if c["claimed"]]
+
+
+def _target_data(study, scan):
+    import itk
+
+    from .evidence import TargetData
+
+    img = study.read_image(scan.image)
+    img = itk.cast_image_filter(img, ttype=(type(img), itk.Image[itk.F, 3]))
+    labels = None
+    if scan.labels:
+        labels = study.read_image(scan.labels)
+        mask = itk.array_from_image(labels) > 0
+    else:
+        a = itk.array_from_image(img)
+        mask = a > 0.3 * np.percentile(a, 99)
+    if not mask.any():
+        raise InputError(f"target {scan.name!r}: the body mask is empty")
+    return TargetData(scan.name, img, mask, labels, study.landmarks(scan))
+
+
+def _one_sided_paired(before, after):
+    """p of the one-sided paired t-test 'after < before' (nan for fewer than 3 pairs)."""
+    from scipy import stats
+
+    if len(before) < 3:
+        return float("nan")
+    d = np.asarray(before) - np.asarray(after)
+    if np.all(d == 0):
+        return 1.0
+    return float(stats.ttest_rel(before, after, alternative="greater").pvalue)
+
+
+def _mags(res: dict, corr) -> np.ndarray:
+    return np.concatenate([np.linalg.norm(res[c.target], axis=1) for c in corr])
+
+
+def _indep(corr) -> np.ndarray:
+    return np.concatenate([c.independent for c in corr])
+
+
+def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), scheduler="local",
+             progress=None, n_workers: int = 2) -> Diagnosis:
+    """Diagnose a study folder; writes ``out/summary.json``, ``out/report.md``, ``out/report.html``.
+
+    Parameters
+    ----------
+    study : Study or path
+        A study folder (read and validated here).
+    out : path
+        Output folder.
+    settings : DiagnosisSettings
+    scheduler : "local", "sync", address or distributed.Client
+        Where the candidate fits run (see :class:`Executor`).
+    progress : callable(str), optional
+        Receives one line per stage.
+    """
+    import itk
+
+    from ..itk_adapters import image_grid
+    from ..studies.folder import Study, read_study
+    from .candidates import WALL_LAYER_MM, candidates_for, fit_candidate, screen_candidate
+    from .evidence import block_errors, measure_correspondences, noise_floor, regional_statistics, warp_source
+    from .model import baseline_spec, model_mesh, simulate
+
+    t_start = time.perf_counter()
+    say = progress or (lambda m: log.info(m))
+    if not isinstance(study, Study):
+        study = read_study(study)
+    study.validate()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    s = settings
+
+    source = study.read_image(study.source.image)
+    source = itk.cast_image_filter(source, ttype=(type(source), itk.Image[itk.F, 3]))
+    src_labels = study.read_image(study.source.labels)
+    g = image_grid(src_labels)
+    element_mm = s.element_mm or 5.0 * float(np.min(g.spacing))
+    mesh = model_mesh(itk.array_from_image(src_labels), g, element_mm, study.chest_wall)
+    targets = [_target_data(study, t) for t in study.targets]
+    block_mm = s.block_mm or 5.0 * float(np.min(image_grid(targets[0].image).spacing))
+    spec0 = baseline_spec(study)
+    say(f"study {study.name!r}: model mesh {mesh.n_elements} hexahedra ({element_mm:g} mm, {3 * mesh.n_nodes} DOFs), "
+        f"{len(targets)} target(s), blocks {block_mm:g} mm")
+
+    # 1. baseline
+    t0 = time.perf_counter()
+    base_pos = {t.name: simulate(mesh, spec0, study, study.target(t.name)) for t in targets}
+    say(f"baseline model solved in {time.perf_counter() - t0:.1f} s")
+    corr, fields0, floors = [], {}, {}
+    for td in targets:
+        warped, wmask = warp_source(mesh, base_pos[td.name], source, td.image)
+        f = block_errors(td, warped, wmask, block_mm=block_mm)
+        fields0[td.name] = f
+        corr.append(measure_correspondences(mesh, base_pos[td.name], f, td, source_labels=src_labels,
+                                            chest_wall=study.chest_wall))
+        floors[td.name] = noise_floor(td, block_mm=block_mm)
+        say(f"target {td.name!r}: baseline block-matching error {f.summary()['mean']:.2f} mm "
+            f"(n = {f.summary()['n']}), noise floor {floors[td.name]['mean_mm']:.2f} mm")
+    floor_mm = float(np.mean([v["mean_mm"] for v in floors.values()]))
+    ind = _indep(corr)
+
+    # 2.-4. the ladder
+    executor = Executor(scheduler, n_workers=n_workers)
+    spec, pos = spec0, base_pos
+    res = {c.target: c.residuals(mesh, pos[c.target]) for c in corr}
+    baseline_regional = regional_statistics(corr, res, {c.target: np.linalg.norm(
+        c.residuals(mesh, pos[c.target]) + c.target_mm - c.source_mm, axis=1) for c in corr})
+    ladder = [{"name": "baseline", "spec": spec0, "positions": base_pos, "residuals": res, "adds": None,
+               "parameters": {}}]
+    rounds, causes, adopted = [], [], []
+    f_scale = max(floor_mm, 0.5)
+    try:
+        for rung in range(s.max_causes):
+            cands = [c for c in candidates_for(study, spec, mesh) if c.effect not in adopted]
+            if not cands:
+                break
+            tasks = [(c, None) for c in cands if c.sweep is None] + \
+                [(c, th) for c in cands if c.sweep is not None for th in c.sweep]
+            say(f"round {rung + 1}: screening {len(cands)} candidate extensions ({len(tasks)} tasks) on "
+                f"{executor.description}")
+            t0 = time.perf_counter()
+            fits = executor.map(screen_candidate, tasks, spec, mesh, study, corr, pos, f_scale=f_scale)
+            say(f"round {rung + 1}: {sum(f.n_solves for f in fits)} FE solves in {time.perf_counter() - t0:.1f} s")
+            cur = _mags(res, corr)
+            near = np.concatenate([c.wall_distance_mm for c in corr]) <= WALL_LAYER_MM
+            landscapes = {}
+            for f in fits:
+                landscapes.setdefault(f.candidate, []).extend(f.evaluations)
+
+            def score(f):
+                entry = {"effect": f.effect, "description": f.candidate.description, "parameters": f.parameters,
+                         "n_solves": f.n_solves, "seconds": round(f.seconds, 1),
+                         "landscape": landscapes.get(f.candidate, f.evaluations), "error": f.error}
+                if f.error is None:
+                    m = _mags(f.residuals, corr)
+                    entry.update(mean_mm=float(m.mean()), gain_mm=float(cur.mean() - m.mean()),
+                                 p_value=_one_sided_paired(cur[ind], m[ind]), n=int(ind.sum()), _fit=f, _mags=m)
+                    if f.candidate.region == "chest_wall" and near.any():
+                        entry["region_gain_mm"] = float(cur[near].mean() - m[near].mean())
+                else:
+                    entry.update(mean_mm=None, gain_mm=float("-inf"), p_value=float("nan"), n=0)
+                return entry
+
+            scored = {}
+            solves = {}
+            for f in fits:
+                entry = score(f)
+                solves[f.effect] = solves.get(f.effect, 0) + f.n_solves
+                # one entry per effect: the best of its sweep points and variants (the fibre axes)
+                if f.effect not in scored or entry["gain_mm"] > scored[f.effect]["gain_mm"]:
+                    scored[f.effect] = entry
+            for k, e in scored.items():
+                e["n_solves"] = solves[k]
+            # refine the best screened point of the leading candidate by bounded least squares
+            lead = max(scored.values(), key=lambda e: e["gain_mm"])
+            if lead["error"] is None and lead["_fit"].candidate.sweep is not None and lead["_fit"].candidate.names:
+                t0 = time.perf_counter()
+                f0 = lead["_fit"]
+                ref = fit_candidate(f0.candidate, spec, mesh, study, corr, f0.positions, f_scale=f_scale,
+                                    x0=f0.theta, max_nfev=3)
+                if ref.error is None:
+                    e = score(ref)
+                    e["landscape"] = lead["landscape"] + ref.evaluations
+                    e["n_solves"] = lead["n_solves"] + ref.n_solves
+                    if e["gain_mm"] >= lead["gain_mm"]:
+                        scored[lead["effect"]] = e
+                say(f"round {rung + 1}: refined {lead['effect']} by least squares ({ref.n_solves} solves, "
+                    f"{time.perf_counter() - t0:.1f} s)")
+            ranked = sorted(scored.values(), key=lambda e: -e["gain_mm"])
+            threshold = max(s.min_gain_mm, s.min_gain_fraction * float(cur.mean()))
+            for e in ranked:
+                e["claimable"] = bool(e["error"] is None and e["p_value"] < s.alpha and e["gain_mm"] >= threshold)
+            top = ranked[0]
+            rnd = {"round": rung + 1, "current_mean_mm": float(cur.mean()), "threshold_mm": threshold,
+                   "candidates": [_public(e) for e in ranked]}
+            rounds.append(rnd)
+            if not top["claimable"]:
+                say(f"round {rung + 1}: no candidate removes a significant, material error "
+                    f"(best {top['effect']}: {top['gain_mm']:.2f} mm, p = {top['p_value']:.2g}); stopping")
+                break
+            ambiguous = []
+            for e in ranked[1:]:
+                if e["claimable"] and e["gain_mm"] >= s.separable_fraction * top["gain_mm"]:
+                    p_pair = _one_sided_paired(e["_mags"][ind], top["_mags"][ind])
+                    if not p_pair < s.alpha:
+                        ambiguous.append({"effect": e["effect"], "gain_mm": e["gain_mm"], "p_worse_than_top": p_pair})
+            fit = top["_fit"]
+            evidence = (f"the {top['description']} extension removes {top['gain_mm']:.2f} mm of the "
+                        f"{cur.mean():.2f} mm mean correspondence error (one-sided paired t-test on "
+                        f"{top['n']} non-overlapping blocks, p = {top['p_value']:.2g})")
+            if top.get("region_gain_mm") is not None:
+                evidence += (f"; estimated on the {WALL_LAYER_MM:g} mm chest-wall layer, where it removes "
+                             f"{top['region_gain_mm']:.2f} mm")
+            causes.append({"effect": top["effect"], "evidence": evidence, "p_value": top["p_value"],
+                           "gain_mm": top["gain_mm"], "parameters": top["parameters"], "round": rung + 1,
+                           "claimed": True, "not_separable_from": ambiguous})
+            say(f"round {rung + 1}: cause {top['effect']} ({top['gain_mm']:.2f} mm, p = {top['p_value']:.2g}, "
+                f"{top['parameters']})" + (f"; not separable from {[a['effect'] for a in ambiguous]}"
+                                           if ambiguous else ""))
+            adopted.append(top["effect"])
+            spec, pos, res = fit.spec, fit.positions, fit.residuals
+            ladder.append({"name": " + ".join(["baseline"] + adopted), "spec": spec, "positions": pos,
+                           "residuals": res, "adds": top["effect"], "parameters": top["parameters"]})
+        # the unclaimed candidates of the last round, for the record
+        if rounds:
+            for e in rounds[-1]["candidates"]:
+                if e["effect"] not in adopted:
+                    causes.append({"effect": e["effect"], "evidence": _unclaimed_evidence(e), "p_value": e["p_value"],
+                                   "gain_mm": e["gain_mm"], "parameters": e["parameters"],
+                                   "round": rounds[-1]["round"], "claimed": False, "not_separable_from": []})
+
+        # 5. the gain measured on images
+        say("measuring every model of the ladder by block matching and landmarks")
+        models = []
+        for step in ladder:
+            models.append(_measure_model(step, mesh, study, source, src_labels, targets, block_mm))
+        base_bm = models[0]["_bm"]
+        for m in models[1:]:
+            m["vs_baseline"] = _paired_blocks(base_bm, m["_bm"])
+        final = models[-1]
+        gain = {"baseline": models[0]["name"], "final": final["name"],
+                "block_matching": final.get("vs_baseline"),
+                "landmarks": _landmark_test(models[0], final) if len(models) > 1 else None}
+        convergence = None
+        if s.mesh_check:
+            say("mesh convergence: the final model on a finer mesh (NCC of the warped images)")
+            convergence = _mesh_convergence(ladder[-1]["spec"], study, source, src_labels, targets, element_mm)
+    finally:
+        executor.close()
+
+    summary = {
+        "study": study.name, "root": str(study.root), "seconds": round(time.perf_counter() - t_start, 1),
+        "mesh": {"element_mm": element_mm, "elements": int(mesh.n_elements), "dofs": int(3 * mesh.n_nodes)},
+        "block_mm": block_mm, "alpha": s.alpha,
+        "noise_floor_mm": floor_mm, "noise": floors,
+        "causes": [_public(c) for c in causes],
+        "models": [_public(m) for m in models],
+        "gain": gain, "rounds": rounds, "baseline_regional": baseline_regional,
+        "mesh_convergence": convergence, "scheduler": str(scheduler) if not hasattr(scheduler, "scheduler") else
+        "client",
+    }
+    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    diag = Diagnosis(summary, out)
+    from ..report import write_report
+
+    diag.figures = write_report(diag, fields={"baseline": fields0, "final": models[-1]["_bm"]},
+                                targets=targets, mesh=mesh, ladder=ladder)
+    say(f"diagnosis written to {out} in {summary['seconds']:.0f} s: "
+        f"{diag.claimed or 'no cause claimed'}")
+    return diag
+
+
+def _unclaimed_evidence(e):
+    if e.get("error"):
+        return f"the fit failed: {e['error']}"
+    return (f"removes {e['gain_mm']:.2f} mm (p = {e['p_value']:.2g}): below the claim rule "
+            f"(p < alpha and a material gain)")
+
+
+def _public(d):
+    return {k: v for k, v in d.items() if not k.startswith("_")}
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return None if not np.isfinite(x) else float(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def _measure_model(step, mesh, study, source, src_labels, targets, block_mm):
+    """Block matching and per-inclusion landmarks of one model on every target."""
+    from ..metrics.statistics import describe
+    from .evidence import block_errors, warp_source
+
+    bm, lm = {}, []
+    for td in targets:
+        warped, wmask = warp_source(mesh, step["positions"][td.name], source, td.image)
+        f = block_errors(td, warped, wmask, block_mm=block_mm)
+        bm[td.name] = f
+        if td.labels is not None:
+            wl, _ = warp_source(mesh, step["positions"][td.name], src_labels, td.image, labels=True)
+            lm += _inclusion_measures(wl, td, study)
+    mags = np.concatenate([f.magnitudes for f in bm.values()])
+    d = describe(mags)
+    out = {"name": step["name"], "adds": step["adds"], "parameters": step["parameters"],
+           "spec": step["spec"].describe(),
+           "block_matching": {"mean_mm": d["mean"], "se_mm": d["se"], "n": d["n"]},
+           "landmarks": _landmark_summary(lm), "landmarks_per_inclusion": lm, "_bm": bm}
+    return out
+
+
+def _inclusion_measures(warped_labels, td, study):
+    """CENT, SMAD, DICE of each landmarked inclusion: the label component nearest its landmark."""
+    import itk
+    from scipy import ndimage
+
+    from ..itk_adapters import image_grid
+    from ..metrics.landmarks import mask_measures
+
+    if not td.landmarks:
+        return []
+    a = itk.array_from_image(warped_labels)
+    b = itk.array_from_image(td.labels)
+    g = image_grid(td.labels)
+    out = []
+    for name, p in td.landmarks.items():
+        idx = np.rint(g.physical_to_index(np.asarray(p)[None])[0]).astype(int)[::-1]
+        if np.any(idx < 0) or np.any(idx >= np.array(b.shape)):
+            continue
+        L = int(b[tuple(idx)])
+        if L <= 1:
+            continue
+
+        def component(arr):
+            comp, n = ndimage.label(arr == L)
+            if n == 0:
+                return None
+            c = comp[tuple(idx)]
+            if c == 0:      # the model put the inclusion elsewhere: the nearest component
+                cm = ndimage.center_of_mass(np.ones_like(comp), comp, range(1, n + 1))
+                c = 1 + int(np.argmin([np.linalg.norm(np.asarray(q) - idx) for q in cm]))
+            return comp == c
+
+        mb, ma = component(b), component(a)
+        if ma is None or mb is None:
+            continue
+        m = mask_measures(ma, mb, g.spacing[::-1])
+        out.append({"target": td.name, "inclusion": name, "label": L, **{k: float(v) for k, v in m.items()}})
+    return out
+
+
+def _landmark_summary(lm):
+    from ..metrics.statistics import describe
+
+    if not lm:
+        return None
+    out = {}
+    for k in ("cent_mm", "smad_mm", "dice"):
+        d = describe([r[k] for r in lm])
+        out[k] = {"mean": d["mean"], "se": d["se"], "n": d["n"]}
+    return out
+
+
+def _landmark_test(base, final):
+    from scipy import stats
+
+    a = {(r["target"], r["inclusion"]): r for r in base["landmarks_per_inclusion"]}
+    b = {(r["target"], r["inclusion"]): r for r in final["landmarks_per_inclusion"]}
+    keys = sorted(set(a) & set(b))
+    if len(keys) < 2:
+        return None
+    out = {}
+    for k in ("cent_mm", "smad_mm", "dice"):
+        x = np.array([a[q][k] for q in keys])
+        y = np.array([b[q][k] for q in keys])
+        r = stats.ttest_rel(x, y)
+        out[k] = {"baseline": float(x.mean()), "final": float(y.mean()), "t": float(r.statistic),
+                  "p": float(r.pvalue), "n": len(keys)}
+    return out
+
+
+def _paired_blocks(base: dict, model: dict) -> dict:
+    """Paired test of block-matching error magnitudes on non-overlapping blocks valid in both."""
+    from scipy import stats
+
+    from .evidence import independent_blocks
+
+    xs, ys = [], []
+    for name, fb in base.items():
+        fm = model[name]
+        if not np.array_equal(fb.centres, fm.centres):
+            raise InputError("block lattices differ between models; the paired test needs the same target grid")
+        ok = fb.valid & fm.valid & independent_blocks(fb.centres, fb.block_mm)
+        xs.append(np.linalg.norm(fb.vectors[ok], axis=1))
+        ys.append(np.linalg.norm(fm.vectors[ok], axis=1))
+    x, y = np.concatenate(xs), np.concatenate(ys)
+    r = stats.ttest_rel(x, y, alternative="greater")
+    return {"test": "one-sided paired t-test on non-overlapping blocks valid in both models",
+            "baseline_mean_mm": float(x.mean()), "model_mean_mm": float(y.mean()), "t": float(r.statistic),
+            "p": float(r.pvalue), "n": int(x.size)}
+
+
+def _mesh_convergence(spec, study, source, src_labels, targets, element_mm):
+    """Thesis appendix A: NCC between the source warped by the model on its mesh and on a finer one."""
+    import itk
+
+    from ..itk_adapters import image_grid
+    from ..metrics.similarity import ncc
+    from .evidence import warp_source
+    from .model import model_mesh, simulate
+
+    g = image_grid(src_labels)
+    lab = itk.array_from_image(src_labels)
+    fine_mm = max(float(np.min(g.spacing)), 0.6 * element_mm)
+    out = []
+    meshes = {element_mm: model_mesh(lab, g, element_mm, study.chest_wall),
+              fine_mm: model_mesh(lab, g, fine_mm, study.chest_wall)}
+    for td in targets:
+        imgs = {}
+        for h, m in meshes.items():
+            x = simulate(m, spec, study, study.target(td.name))
+            imgs[h], mask = warp_source(m, x, source, td.image)
+        a = itk.array_from_image(imgs[element_mm])
+        b = itk.array_from_image(imgs[fine_mm])
+        body = td.mask
+        out.append({"target": td.name, "element_mm": element_mm, "fine_element_mm": fine_mm,
+                    "dofs": int(3 * meshes[element_mm].n_nodes), "fine_dofs": int(3 * meshes[fine_mm].n_nodes),
+                    "ncc": float(ncc(a[body], b[body]))})
+    return out

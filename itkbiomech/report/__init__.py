@@ -1,0 +1,278 @@
+"""The diagnosis report: Markdown and HTML with figures and thesis-style tables.
+
+:func:`write_report` turns a :class:`~itkbiomech.diagnosis.run.Diagnosis`
+into ``report.md`` and ``report.html`` in its output folder, with PNG
+figures: error vectors on slices (baseline and final model), the gain of
+every candidate extension (the sensitivity of the error to each
+extension), the parameter landscape of each claimed cause, and a 3-D
+render of the model mesh coloured by the baseline error near it.
+"""
+
+from __future__ import annotations
+
+import html
+import logging
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["write_report"]
+
+log = logging.getLogger(__name__)
+
+
+def _fmt(x, nd=2):
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        if not np.isfinite(x):
+            return "-"
+        if x != 0 and (abs(x) < 1e-3 or abs(x) >= 1e5):
+            return f"{x:.2e}"
+        return f"{x:.{nd}f}"
+    return str(x)
+
+
+def _p(p):
+    if p is None or not np.isfinite(p):
+        return "-"
+    return "< 1e-16" if p < 1e-16 else f"{p:.2g}"
+
+
+def _figures(diag, fields, targets, mesh, ladder) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = diag.out
+    figs = {}
+    for td in targets:
+        for which in ("baseline", "final"):
+            f = fields[which].get(td.name)
+            if f is None:
+                continue
+            p = out / f"error_{which}_{td.name}.png"
+            f.plot(td.image, p, title=f"{which} model, target {td.name}: block-matching error vectors")
+            figs[f"error_{which}_{td.name}"] = p.name
+    rounds = diag.summary["rounds"]
+    if rounds:
+        fig, axes = plt.subplots(1, len(rounds), figsize=(6 * len(rounds), 4), squeeze=False, constrained_layout=True)
+        for ax, rnd in zip(axes[0], rounds):
+            c = [e for e in rnd["candidates"] if e.get("error") is None]
+            names = [e["effect"] for e in c]
+            gains = [e["gain_mm"] for e in c]
+            colours = ["tab:green" if e["claimable"] else "tab:grey" for e in c]
+            ax.barh(names[::-1], gains[::-1], color=colours[::-1])
+            ax.axvline(rnd["threshold_mm"], color="k", ls="--", lw=1, label="claim threshold")
+            ax.set_xlabel("error removed (mm)")
+            ax.set_title(f"round {rnd['round']}: from {rnd['current_mean_mm']:.2f} mm")
+            ax.legend(loc="lower right")
+        p = out / "candidate_gains.png"
+        fig.savefig(p, dpi=90)
+        plt.close(fig)
+        figs["candidate_gains"] = p.name
+        claimed = [c for c in diag.summary["causes"] if c["claimed"]]
+        land = []
+        for c in claimed:
+            rnd = rounds[c["round"] - 1]
+            e = next(e for e in rnd["candidates"] if e["effect"] == c["effect"])
+            pts = [(q["theta"], q["mean_error_mm"]) for q in e["landscape"] if len(q["theta"]) >= 1]
+            if pts:
+                land.append((c["effect"], pts))
+        if land:
+            fig, axes = plt.subplots(1, len(land), figsize=(5 * len(land), 4), squeeze=False, constrained_layout=True)
+            for ax, (name, pts) in zip(axes[0], land):
+                th = np.array([p[0][0] for p in pts])
+                err = np.array([p[1] for p in pts])
+                order = np.argsort(th)
+                ax.plot(th[order], err[order], "o-")
+                ax.set_xlabel("first parameter (fit units)")
+                ax.set_ylabel("mean correspondence error (mm)")
+                ax.set_title(f"{name}: evaluated landscape")
+            p = out / "landscapes.png"
+            fig.savefig(p, dpi=90)
+            plt.close(fig)
+            figs["landscapes"] = p.name
+    try:
+        figs.update(_render_3d(diag, mesh, fields["baseline"], ladder))
+    except Exception as exc:            # a missing OpenGL stack must not lose the report
+        log.warning("3-D render skipped: %s", exc)
+    return figs
+
+
+def _render_3d(diag, mesh, fields, ladder) -> dict:
+    import os
+
+    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+    import pyvista as pv
+    from scipy.spatial import cKDTree
+
+    pv.OFF_SCREEN = True
+    name, f = next(iter(fields.items()))
+    pos = ladder[0]["positions"][name] * 1e3
+    c = f.centres[f.valid]
+    mag = np.linalg.norm(f.vectors[f.valid], axis=1)
+    _, idx = cKDTree(c).query(pos)
+    cells = np.hstack([np.full((mesh.n_elements, 1), 8), mesh.elements]).ravel()
+    grid = pv.UnstructuredGrid(cells, np.full(mesh.n_elements, pv.CellType.HEXAHEDRON, dtype=np.uint8), pos)
+    grid.point_data["baseline error (mm)"] = mag[idx]
+    pl = pv.Plotter(off_screen=True, window_size=(900, 700))
+    pl.add_mesh(grid, scalars="baseline error (mm)", cmap="jet", show_edges=True)
+    pl.add_axes()
+    pl.view_isometric()
+    p = diag.out / f"render_baseline_{name}.png"
+    pl.screenshot(str(p))
+    pl.close()
+    return {f"render_baseline_{name}": p.name}
+
+
+def _markdown(diag, figs) -> str:
+    s = diag.summary
+    L = [f"# Diagnosis of study `{s['study']}`", ""]
+    L += [f"Model mesh: {s['mesh']['elements']} hexahedra of {s['mesh']['element_mm']:g} mm ({s['mesh']['dofs']} "
+          f"DOFs); blocks of {s['block_mm']:g} mm; significance level {s['alpha']}; run time {s['seconds']:.0f} s.",
+          "", f"**Noise floor** (target block-matched against a re-noised copy of itself): "
+          f"{s['noise_floor_mm']:.2f} mm.", ""]
+    claimed = [c for c in s["causes"] if c["claimed"]]
+    L += ["## Causes", ""]
+    if not claimed:
+        L += ["**No cause is claimed**: no candidate extension removes a significant and material part of the "
+              "error; the recorded model explains the data up to the noise and discretisation floor.", ""]
+    for i, c in enumerate(claimed, 1):
+        L.append(f"{i}. **{c['effect']}** ({', '.join(f'{k} = {_fmt(v, 3)}' for k, v in c['parameters'].items())}): "
+                 f"{c['evidence']}.")
+        for a in c["not_separable_from"]:
+            L.append(f"   - *Not separable from* **{a['effect']}** on these data: it removes {a['gain_mm']:.2f} mm and "
+                     f"is not significantly worse (p = {_p(a['p_worse_than_top'])}).")
+    L.append("")
+    L += ["## Candidate extensions, round by round", ""]
+    for rnd in s["rounds"]:
+        L += [f"Round {rnd['round']}: current mean correspondence error {rnd['current_mean_mm']:.2f} mm, "
+              f"claim threshold {rnd['threshold_mm']:.2f} mm.", "",
+              "| candidate | parameters | mean (mm) | gain (mm) | p | n | FE solves | claimable |",
+              "|---|---|---|---|---|---|---|---|"]
+        for e in rnd["candidates"]:
+            par = ", ".join(f"{k} = {_fmt(v, 3)}" for k, v in e["parameters"].items()) or "-"
+            if e.get("error"):
+                L.append(f"| {e['effect']} | fit failed: {e['error'][:80]} | - | - | - | - | {e['n_solves']} | no |")
+                continue
+            L.append(f"| {e['effect']} | {par} | {_fmt(e['mean_mm'])} | {_fmt(e['gain_mm'])} | {_p(e['p_value'])} | "
+                     f"{e['n']} | {e['n_solves']} | {'yes' if e['claimable'] else 'no'} |")
+        L.append("")
+    if "candidate_gains" in figs:
+        L += [f"![candidate gains]({figs['candidate_gains']})", ""]
+    if "landscapes" in figs:
+        L += [f"![parameter landscapes]({figs['landscapes']})", ""]
+    L += ["## Models (measured on images)", "",
+          "Block matching of the target against the source warped by each model; landmark measures per inclusion "
+          "(mean +- SE (n)).", "",
+          "| model | block matching (mm) | CENT (mm) | SMAD (mm) | DICE | vs baseline (block matching) |",
+          "|---|---|---|---|---|---|"]
+    for m in s["models"]:
+        bm = m["block_matching"]
+        lm = m.get("landmarks") or {}
+
+        def cell(k):
+            v = lm.get(k)
+            return f"{_fmt(v['mean'])} +- {_fmt(v['se'])} ({v['n']})" if v else "-"
+        vs = m.get("vs_baseline")
+        vs_s = f"t = {vs['t']:.2f}, p = {_p(vs['p'])} (n = {vs['n']})" if vs else "-"
+        L.append(f"| {m['name']} | {_fmt(bm['mean_mm'])} +- {_fmt(bm['se_mm'], 3)} ({bm['n']}) | {cell('cent_mm')} | "
+                 f"{cell('smad_mm')} | {cell('dice')} | {vs_s} |")
+    L.append("")
+    g = s["gain"]
+    if g.get("block_matching"):
+        b = g["block_matching"]
+        L += [f"**Gain** ({g['baseline']} -> {g['final']}): block matching {b['baseline_mean_mm']:.2f} -> "
+              f"{b['model_mean_mm']:.2f} mm, {b['test']}, t = {b['t']:.2f}, p = {_p(b['p'])}, n = {b['n']}.", ""]
+    if g.get("landmarks"):
+        for k, v in g["landmarks"].items():
+            L.append(f"- {k}: {v['baseline']:.3f} -> {v['final']:.3f} (paired t-test over {v['n']} inclusions, "
+                     f"p = {_p(v['p'])})")
+        L.append("")
+    for k, v in figs.items():
+        if k.startswith("error_") or k.startswith("render_"):
+            L += [f"![{k}]({v})", ""]
+    reg = s.get("baseline_regional") or {}
+    L += ["## Where the baseline is wrong", ""]
+    if "near_chest_wall" in reg:
+        r = reg["near_chest_wall"]
+        L.append(f"- Within {r['within_mm']:g} mm of the chest wall: {r['near']['mean_mm']:.2f} mm (n = {r['near']['n']}) "
+                 f"vs {r['rest']['mean_mm']:.2f} mm elsewhere (Mann-Whitney p = {_p(r['mann_whitney_p'])}).")
+    for lab, d in (reg.get("by_label") or {}).items():
+        L.append(f"- Tissue label {lab}: {d['mean_mm']:.2f} +- {d['se_mm']:.3f} mm (n = {d['n']})")
+    if "error_vs_displacement" in reg:
+        r = reg["error_vs_displacement"]
+        L.append(f"- Error vs the model's own displacement: Spearman r = {r['spearman_r']:.2f} (p = {_p(r['p'])})")
+    L.append("")
+    if s.get("mesh_convergence"):
+        L += ["## Mesh convergence (thesis appendix A)", ""]
+        for r in s["mesh_convergence"]:
+            L.append(f"- Target {r['target']}: NCC between the warped images of the final model on "
+                     f"{r['element_mm']:g} mm ({r['dofs']} DOFs) and {r['fine_element_mm']:g} mm "
+                     f"({r['fine_dofs']} DOFs) elements: {r['ncc']:.4f}")
+        L.append("")
+    return "\n".join(L) + "\n"
+
+
+def _html(md: str, title: str) -> str:
+    """A small, dependency-free Markdown-to-HTML conversion for the report's own constructs."""
+    import re
+
+    def inline(t):
+        t = html.escape(t)
+        t = re.sub(r"!\[([^\]]*)\]\(([^)]+)\)", r'<img alt="\1" src="\2" style="max-width:100%">', t)
+        t = re.sub(r"\*\*([^*]+)\*\*", r"<b>\1</b>", t)
+        t = re.sub(r"\*([^*]+)\*", r"<i>\1</i>", t)
+        t = re.sub(r"`([^`]+)`", r"<code>\1</code>", t)
+        return t
+
+    out, table, lst = [], [], False
+    for line in md.splitlines() + [""]:
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if not all(set(c) <= set("-") for c in cells):
+                table.append(cells)
+            continue
+        if table:
+            out.append("<table border=1 cellspacing=0 cellpadding=4>")
+            out.append("<tr>" + "".join(f"<th>{inline(c)}</th>" for c in table[0]) + "</tr>")
+            for r in table[1:]:
+                out.append("<tr>" + "".join(f"<td>{inline(c)}</td>" for c in r) + "</tr>")
+            out.append("</table>")
+            table = []
+        is_item = bool(re.match(r"^\s*(-|\d+\.) ", line))
+        if lst and not is_item:
+            out.append("</ul>")
+            lst = False
+        if line.startswith("## "):
+            out.append(f"<h2>{inline(line[3:])}</h2>")
+        elif line.startswith("# "):
+            out.append(f"<h1>{inline(line[2:])}</h1>")
+        elif is_item:
+            if not lst:
+                out.append("<ul>")
+                lst = True
+            item = re.sub(r"^\s*(-|\d+\.) ", "", line)
+            out.append(f"<li>{inline(item)}</li>")
+        elif line.strip():
+            out.append(f"<p>{inline(line)}</p>")
+    body = "\n".join(out)
+    return (f"<!DOCTYPE html>\n<html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+            "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto}td,th{font-size:90%}</style>"
+            f"</head><body>\n{body}\n</body></html>\n")
+
+
+def write_report(diag, *, fields, targets, mesh, ladder) -> dict:
+    """Write the figures, ``report.md`` and ``report.html``; returns figure name -> file name."""
+    try:
+        figs = _figures(diag, fields, targets, mesh, ladder)
+    except Exception as exc:            # figures are a view of the results; the tables must still be written
+        log.warning("figures failed: %s", exc)
+        figs = {}
+    md = _markdown(diag, figs)
+    out = Path(diag.out)
+    (out / "report.md").write_text(md)
+    (out / "report.html").write_text(_html(md, f"Diagnosis of {diag.summary['study']}"))
+    return figs

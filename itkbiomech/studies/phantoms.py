@@ -1,0 +1,392 @@
+"""Digital twins: study folders whose "measured" images hide a known model error.
+
+:func:`generate_phantom` writes a study folder (``study.toml``, images,
+labels, landmarks; see :mod:`.folder`) for the breast phantom in the
+compression device of the thesis (chapter 3): a half-ellipsoid 100 mm deep
+(x, away from the chest wall at x = 0), 120 mm wide (y) and 90 mm high (z),
+its flat back fixed to the wall, with stiff and soft inclusions and a dense
+(fibroglandular-like) region. The source scan shows it with gravity along
++x (lying prone, pulling away from the wall); the targets are plate
+compressions under gravity along -z: antero-posterior plates normal to y
+("ap"), and in the full size also craniocaudal plates normal to z ("cc").
+
+The "measured" images come from a truth configuration the diagnosis never
+sees: an analytic anatomy rendered at twice the image resolution (partial
+volume when averaged down), an MR-like texture, a smooth multiplicative
+bias per scan and Rician noise; the truth FE mesh is finer than any model
+mesh and is built from the fine labels. The hidden ``effect`` changes the
+truth physics only; the recorded set-up in ``study.toml`` is the nominal
+one. The truth itself goes to ``DIR/truth/truth.json``, which the
+diagnosis never reads (tests compare with it).
+
+Effects (the names of the diagnosis' causes):
+
+==========================  ===========================================================
+``none``                    the recorded model is right (up to noise and discretisation)
+``global_stiffness``        bulk C1 differs from the recorded prior by a factor 1.6-2.2
+``inclusion_stiffness``     stiff inclusions x4-8, soft x0.15-0.3, dense region x3-6
+``plate_friction``          frictional plates, mu 0.6-1.0 (recorded frictionless)
+``plate_pose``              the first plate of each target is yawed 4-8 deg (and tilted)
+``chest_wall_sliding``      the back slides on the wall: tied, CT 20-100 kPa/m
+``unloaded_reference``      the source shape is loaded by its gravity (recorded unloaded)
+``anisotropy``              transversely isotropic, stiffer along x (AP), c2/C1 = 2-5
+==========================  ===========================================================
+
+Effects combine with ``+`` (``"global_stiffness+plate_friction"``). The seed
+picks the anatomy (inclusion places and sizes) and the effect's size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from ..errors import InputError
+
+__all__ = ["EFFECTS", "SIZES", "PhantomTruth", "generate_phantom", "parse_effects"]
+
+log = logging.getLogger(__name__)
+
+EFFECTS = ("none", "global_stiffness", "inclusion_stiffness", "plate_friction", "plate_pose",
+           "chest_wall_sliding", "unloaded_reference", "anisotropy")
+
+#: Size presets: image voxel (mm), fine render voxel, truth element edge (mm),
+#: inclusions per kind and their radius range (mm), targets.
+SIZES = {
+    "small": {"voxel_mm": 2.0, "render_factor": 2, "truth_element_mm": 7.0, "inclusions": 2,
+              "inclusion_radius_mm": (5.0, 7.0), "targets": ("ap",), "compression": 0.30},
+    "full": {"voxel_mm": 1.0, "render_factor": 2, "truth_element_mm": 4.0, "inclusions": 6,
+             "inclusion_radius_mm": (1.5, 5.0), "targets": ("ap", "cc"), "compression": 0.46},
+}
+
+SEMI_AXES_MM = (100.0, 60.0, 45.0)      # depth from the wall (x), half width (y), half height (z)
+FOV_MM = ((-10.0, 150.0), (-100.0, 100.0), (-90.0, 70.0))
+TISSUES = {1: ("bulk", 1.0), 2: ("stiff", 1.6), 3: ("soft", 0.45), 4: ("dense", 1.3)}   # label: name, MR intensity
+BULK_C1_PA = 1000.0                     # Zerdine-like, thesis C1 = 1.07-1.21 kPa
+DENSITY = 1000.0
+SOURCE_GRAVITY = (9.81, 0.0, 0.0)
+TARGET_GRAVITY = (0.0, 0.0, -9.81)
+PLATE_CLEARANCE_MM = 8.0
+NOISE_SIGMA = 0.03                      # Rician noise sigma relative to the bulk intensity
+
+
+def parse_effects(effect: str) -> tuple:
+    """``"a+b"`` -> ("a", "b"), checked against :data:`EFFECTS`."""
+    parts = tuple(p.strip() for p in str(effect).split("+") if p.strip())
+    if not parts:
+        raise InputError(f"effect must name one of {EFFECTS}, got {effect!r}")
+    bad = [p for p in parts if p not in EFFECTS]
+    if bad:
+        raise InputError(f"unknown effect(s) {bad}; expected {EFFECTS} (combine with '+')")
+    if "none" in parts and len(parts) > 1:
+        raise InputError("'none' cannot be combined with another effect")
+    if len(set(parts)) != len(parts):
+        raise InputError(f"effect {effect!r} names an effect twice")
+    return parts
+
+
+@dataclasses.dataclass(frozen=True)
+class PhantomTruth:
+    """What the generator hid: the effects and the truth parameters (written to truth/truth.json)."""
+
+    kind: str
+    effects: tuple
+    seed: int
+    size: str
+    parameters: dict
+    inclusions: list
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# ---------------------------------------------------------------- anatomy
+def _draw_anatomy(rng, n_incl, r_range):
+    """Inclusion spheres and the dense ellipsoid, inside the body, not overlapping, away from the wall."""
+    a = np.array(SEMI_AXES_MM)
+    dense_c = np.array([rng.uniform(30, 50), rng.uniform(-15, 15), rng.uniform(-10, 10)])
+    dense_r = np.array([rng.uniform(22, 30), rng.uniform(18, 25), rng.uniform(13, 18)])
+    incl = []
+    tries = 0
+    while len(incl) < 2 * n_incl:
+        tries += 1
+        if tries > 10000:
+            raise RuntimeError("could not place the inclusions")
+        r = rng.uniform(*r_range)
+        c = (rng.uniform(-1, 1, 3) * a * np.array([1, 1, 1]))
+        c[0] = abs(c[0])
+        if c[0] < 15 + r or np.sum((c / (a - r - 6)) ** 2) > 1:
+            continue
+        if any(np.linalg.norm(c - q["centre_mm"]) < r + q["radius_mm"] + 4 for q in incl):
+            continue
+        if np.sum(((c - dense_c) / (dense_r + r + 2)) ** 2) <= 1:     # keep inclusions out of the dense region
+            continue
+        label = 2 if len(incl) % 2 == 0 else 3
+        incl.append({"name": f"{TISSUES[label][0]}{len(incl) // 2 + 1}", "label": label,
+                     "centre_mm": c, "radius_mm": float(r)})
+    return {"dense_centre_mm": dense_c, "dense_semi_axes_mm": dense_r, "inclusions": incl}
+
+
+def _grid(voxel_mm):
+    from ..itk_adapters import ImageGrid
+
+    lo = np.array([f[0] for f in FOV_MM])
+    hi = np.array([f[1] for f in FOV_MM])
+    n = np.round((hi - lo) / voxel_mm).astype(int)
+    return ImageGrid(tuple(int(v) for v in n), np.full(3, voxel_mm), lo + 0.5 * voxel_mm, np.eye(3))
+
+
+def _coords(grid):
+    ax = [grid.origin[i] + grid.spacing[i] * np.arange(grid.size[i]) for i in range(3)]
+    Z, Y, X = np.meshgrid(ax[2], ax[1], ax[0], indexing="ij")
+    return X, Y, Z
+
+
+def _render_labels(anat, grid):
+    a = np.array(SEMI_AXES_MM)
+    X, Y, Z = _coords(grid)
+    lab = np.zeros(X.shape, np.uint8)
+    lab[((X / a[0]) ** 2 + (Y / a[1]) ** 2 + (Z / a[2]) ** 2 <= 1) & (X >= 0)] = 1
+    dc, dr = anat["dense_centre_mm"], anat["dense_semi_axes_mm"]
+    lab[(((X - dc[0]) / dr[0]) ** 2 + ((Y - dc[1]) / dr[1]) ** 2 + ((Z - dc[2]) / dr[2]) ** 2 <= 1) & (lab > 0)] = 4
+    for q in anat["inclusions"]:
+        c = q["centre_mm"]
+        lab[((X - c[0]) ** 2 + (Y - c[1]) ** 2 + (Z - c[2]) ** 2 <= q["radius_mm"] ** 2) & (lab > 0)] = q["label"]
+    return lab
+
+
+def _mr_intensity(lab, grid, rng):
+    """Tissue intensities plus a parenchyma-like texture (correlation 2 mm) inside the body."""
+    tex = ndimage.gaussian_filter(rng.standard_normal(lab.shape), 2.0 / grid.spacing[::-1], mode="wrap")
+    tex /= tex.std()
+    base = np.zeros(lab.shape)
+    for k, (_, v) in TISSUES.items():
+        base[lab == k] = v
+    return np.where(lab > 0, base * (1.0 + 0.22 * tex), 0.0)
+
+
+def _downsample(a, f):
+    """Mean over f^3 blocks: the partial-volume effect of a coarser scanner voxel."""
+    s = tuple(n // f for n in a.shape)
+    a = a[:s[0] * f, :s[1] * f, :s[2] * f]
+    return a.reshape(s[0], f, s[1], f, s[2], f).mean(axis=(1, 3, 5))
+
+
+def _measure(fine, f, rng):
+    """Scanner model: partial volume, a smooth bias (+-8 %), Rician noise."""
+    img = _downsample(fine, f)
+    zz, yy, xx = np.meshgrid(*[np.linspace(-1, 1, n) for n in img.shape], indexing="ij")
+    c = rng.uniform(-1, 1, 6) * 0.04
+    bias = 1.0 + c[0] * xx + c[1] * yy + c[2] * zz + c[3] * xx * yy + c[4] * (zz ** 2 - 0.33) + c[5] * yy * zz
+    s = NOISE_SIGMA
+    return np.hypot(img * bias + s * rng.standard_normal(img.shape), s * rng.standard_normal(img.shape))
+
+
+def _majority_labels(fine_lab, f):
+    """Label of the coarse voxel: the most frequent fine label (background if half or more)."""
+    s = tuple(n // f for n in fine_lab.shape)
+    a = fine_lab[:s[0] * f, :s[1] * f, :s[2] * f].reshape(s[0], f, s[1], f, s[2], f)
+    a = a.transpose(0, 2, 4, 1, 3, 5).reshape(*s, f ** 3)
+    counts = np.stack([(a == k).sum(-1) for k in range(5)], axis=-1)
+    return np.argmax(counts, axis=-1).astype(np.uint8)
+
+
+# ---------------------------------------------------------------- physics
+def _targets(size, body_extent_mm):
+    """Target scans (mm): plates clear of the body, closing symmetrically to the compression.
+
+    The plates start ``PLATE_CLEARANCE_MM`` outside the analytic body so
+    that no voxel mesh of it (whose blocks may stand out by half an
+    element) starts in contact, and travel that much further.
+    """
+    from .folder import Plate, Scan
+
+    lo, hi = body_extent_mm
+    comp = SIZES[size]["compression"]
+    out = []
+    for name in SIZES[size]["targets"]:
+        ax = 1 if name == "ap" else 2
+        e = np.eye(3)[ax]
+        width = hi[ax] - lo[ax]
+        travel = 0.5 * comp * width + PLATE_CLEARANCE_MM
+        mid = np.zeros(3)
+        mid[0] = 0.5 * SEMI_AXES_MM[0]
+        p_hi, p_lo = mid.copy(), mid.copy()
+        p_hi[ax], p_lo[ax] = hi[ax] + PLATE_CLEARANCE_MM, lo[ax] - PLATE_CLEARANCE_MM
+        plates = (Plate(tuple(p_hi), tuple(-e), tuple(-travel * e)),
+                  Plate(tuple(p_lo), tuple(e), tuple(travel * e)))
+        out.append(Scan(name, f"{name}.nii.gz", TARGET_GRAVITY, f"{name}_labels.nii.gz", plates, "frictionless",
+                        landmarks=f"landmarks_{name}.csv"))
+    return tuple(out)
+
+
+def _truth_spec(effects, rng, study):
+    """The truth model: the recorded one with the hidden effects, sizes drawn from ``rng``."""
+    from ..diagnosis.model import baseline_spec
+
+    spec = baseline_spec(study)
+    params = {}
+    for e in effects:
+        if e == "global_stiffness":
+            f = float(np.exp(rng.choice([-1.0, 1.0]) * rng.uniform(np.log(1.6), np.log(2.2))))
+            spec = spec.scaled_c1(f)
+            params["c1_factor"] = f
+            params["c1_bulk_pa"] = BULK_C1_PA * f
+        elif e == "inclusion_stiffness":
+            bulk = spec.c1_of(1)
+            f = {2: rng.uniform(4, 8), 3: rng.uniform(0.15, 0.3), 4: rng.uniform(3, 6)}
+            spec = spec.with_c1({k: bulk * v for k, v in f.items()})
+            params["c1_pa"] = {str(k): bulk * v for k, v in f.items()}
+        elif e == "plate_friction":
+            mu = float(rng.uniform(0.6, 1.0))
+            spec = spec.with_friction(mu, 2.9e4)
+            params["plate_mu"] = mu
+        elif e == "plate_pose":
+            for t in study.targets:
+                yaw = float(rng.choice([-1.0, 1.0]) * rng.uniform(4, 8))
+                tilt = float(rng.uniform(-2, 2))
+                ax = int(np.argmax(np.abs(t.plates[0].normal)))
+                # yaw about the axis that is neither the plate normal nor x
+                rot = np.zeros(3)
+                rot[3 - ax] = yaw          # ap (normal y): about z; cc (normal z): about y
+                rot[0] = tilt
+                spec = spec.with_plate_rotation(t.name, 0, rot)
+                params.setdefault("plate_rotation_deg", {})[t.name] = rot.tolist()
+        elif e == "chest_wall_sliding":
+            ct = float(10 ** rng.uniform(np.log10(2e4), np.log10(1e5)))
+            spec = spec.with_tied_chest_wall(ct)
+            params["chest_wall_ct_pa_per_m"] = ct
+        elif e == "unloaded_reference":
+            params["source_loaded"] = True
+        elif e == "anisotropy":
+            ratio = float(rng.uniform(2, 5))
+            spec = spec.with_fibre((1.0, 0.0, 0.0), ratio)
+            params["fibre"] = [1.0, 0.0, 0.0]
+            params["fibre_ratio"] = ratio
+    return spec, params
+
+
+def generate_phantom(out, *, kind: str = "compression", effect: str = "none", seed: int = 0, size: str = "small",
+                     progress=None):
+    """Write a phantom study folder with a hidden effect; returns ``(Study, PhantomTruth)``.
+
+    Parameters
+    ----------
+    out : path
+        Folder to write (created; existing study files are overwritten).
+    kind : {"compression"}
+        The breast phantom in the compression device.
+    effect : str
+        One of :data:`EFFECTS`, or several joined by ``+``.
+    seed : int
+        Picks the anatomy and the effect's size and location.
+    size : {"small", "full"}
+        See :data:`SIZES`; "small" runs in about a minute on 2 cores.
+    progress : callable(str), optional
+        Receives one line per stage.
+    """
+    import itk
+
+    from ..diagnosis.model import simulate
+    from ..itk_adapters import image_from_array
+    from ..transform import map_points
+    from .folder import ChestWall, Scan, Study, Tissue, write_landmarks, write_study
+
+    if kind != "compression":
+        raise InputError(f"phantom kind {kind!r} is not available; this version generates 'compression' "
+                         "(the chest-wall phantom for prone-to-supine is not built yet)")
+    if size not in SIZES:
+        raise InputError(f"size must be one of {sorted(SIZES)}, got {size!r}")
+    effects = parse_effects(effect)
+    say = progress or (lambda msg: log.info(msg))
+    cfg = SIZES[size]
+    rng = np.random.default_rng(int(seed))
+    out = Path(out)
+    (out / "truth").mkdir(parents=True, exist_ok=True)
+
+    h = cfg["voxel_mm"]
+    f = cfg["render_factor"]
+    grid = _grid(h)
+    fine = _grid(h / f)
+    anat = _draw_anatomy(rng, cfg["inclusions"], cfg["inclusion_radius_mm"])
+    say(f"phantom: {size} ({grid.size[0]}x{grid.size[1]}x{grid.size[2]} voxels of {h} mm), effect "
+        f"{'+'.join(effects)}, seed {seed}")
+    lab_fine = _render_labels(anat, fine)
+    intensity_fine = _mr_intensity(lab_fine, fine, rng).astype(np.float32)
+
+    # The recorded set-up (what study.toml says), independent of the effect.
+    body = lab_fine > 0
+    X, Y, Z = _coords(fine)
+    ext = (np.array([X[body].min(), Y[body].min(), Z[body].min()]) - 0.5 * h / f,
+           np.array([X[body].max(), Y[body].max(), Z[body].max()]) + 0.5 * h / f)
+    tissues = tuple(Tissue(TISSUES[k][0], k, BULK_C1_PA if k == 1 else None, DENSITY) for k in TISSUES)
+    source = Scan("source", "source.nii.gz", SOURCE_GRAVITY, "source_labels.nii.gz", landmarks="landmarks_source.csv",
+                  loaded=False)
+    study = Study(out, f"phantom-{'+'.join(effects)}-{seed}", "compression", source, _targets(size, ext), tissues,
+                  ChestWall("fixed", (0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
+    spec, params = _truth_spec(effects, rng, study)
+
+    # Truth physics on a fine mesh of the analytic anatomy (the truth reference).
+    from ..diagnosis.model import model_mesh
+
+    mesh = model_mesh(lab_fine, fine, cfg["truth_element_mm"], study.chest_wall)
+    say(f"truth mesh: {mesh.n_elements} hexahedra ({cfg['truth_element_mm']} mm), {3 * mesh.n_nodes} DOFs")
+    ref_img = image_from_array(intensity_fine, fine)
+    ref_lab = image_from_array(lab_fine, fine)
+    centres = np.array([q["centre_mm"] for q in anat["inclusions"]])
+    if "unloaded_reference" in effects:
+        from ..mechanics import solve
+
+        from ..diagnosis.model import _settings, build_problem
+
+        say("truth: the source shape carries the source gravity")
+        sol = solve(build_problem(mesh, spec, source, study.chest_wall), n_steps=4, settings=_settings())
+        x_source = sol.positions
+    else:
+        x_source = mesh.nodes
+    fine_src = _warp_fine(mesh, x_source, ref_img, ref_lab, fine)
+    src_centres = map_points(mesh, x_source, centres, outside="nearest")
+    scans = {"source": (fine_src, src_centres)}
+    for t in study.targets:
+        say(f"truth: target {t.name!r} ({len(t.plates)} plates, gravity {t.gravity})")
+        x_t = simulate(mesh, dataclasses.replace(spec, loaded=False), study, t)
+        scans[t.name] = (_warp_fine(mesh, x_t, ref_img, ref_lab, fine), map_points(mesh, x_t, centres,
+                                                                                    outside="nearest"))
+
+    # "Measure" every scan on the coarse grid.
+    for s in (source,) + study.targets:
+        (img_f, lab_f), pts = scans[s.name]
+        img = _measure(img_f, f, rng).astype(np.float32)
+        lab = _majority_labels(lab_f, f)
+        itk.imwrite(image_from_array(img, grid), str(out / s.image), compression=True)
+        itk.imwrite(image_from_array(lab, grid), str(out / s.labels), compression=True)
+        write_landmarks(out / s.landmarks, {q["name"]: p for q, p in zip(anat["inclusions"], pts)})
+    write_study(study)
+    truth = PhantomTruth(kind, effects, int(seed), size, params,
+                         [{**q, "centre_mm": list(map(float, q["centre_mm"]))} for q in anat["inclusions"]])
+    (out / "truth" / "truth.json").write_text(json.dumps({**truth.to_json(), "truth_spec": spec.describe(),
+                                                          "truth_mesh_elements": mesh.n_elements}, indent=2))
+    say(f"wrote {out / 'study.toml'}")
+    from .folder import read_study
+
+    return read_study(out).validate(), truth
+
+
+def _warp_fine(mesh, x_def, ref_img, ref_lab, fine):
+    """The analytic anatomy carried to the deformed positions, on the fine grid (pull-back, body only)."""
+    import itk
+
+    from ..itk_adapters import image_from_array
+    from ..transform import fe_displacement_field
+    from ..warp import warp_image, warp_labels
+
+    fe = fe_displacement_field(mesh, x_def, fine)
+    blank = image_from_array(np.zeros(fine.shape, np.float32), fine)
+    img = warp_image(ref_img, fe.transform, reference_image=blank, mask=fe.mask)
+    lab = warp_labels(ref_lab, fe.transform, reference_image=blank, mask=fe.mask)
+    return itk.array_from_image(img), itk.array_from_image(lab).astype(np.uint8)

@@ -1,0 +1,145 @@
+"""The self-diagnosing study: hidden effects must be found, named, fitted and shown to help.
+
+The end-to-end cases generate a phantom study whose "measured" images hide
+one effect (a finer truth mesh, MR-like texture, bias and Rician noise that
+the model does not share), run :func:`itkbiomech.diagnosis.diagnose`, and
+pass only if the top claimed cause is the hidden effect, the measured gain
+is significant (p < 0.01, block matching on the warped images) and the
+re-estimated parameter lands near the truth; with no effect nothing may be
+claimed. CI runs one effect (the thesis' chest-wall sliding) at the small
+size; ``ITKBIOMECH_HEAVY=full`` runs every effect over two seeds and a
+combined case.
+"""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from itkbiomech.errors import InputError
+from itkbiomech.studies.phantoms import EFFECTS, parse_effects
+
+FULL = os.environ.get("ITKBIOMECH_HEAVY", "") == "full"
+
+
+def test_parse_effects():
+    assert parse_effects("global_stiffness+plate_friction") == ("global_stiffness", "plate_friction")
+    with pytest.raises(InputError, match="unknown effect"):
+        parse_effects("gravity_wrong")
+    with pytest.raises(InputError, match="cannot be combined"):
+        parse_effects("none+anisotropy")
+    with pytest.raises(InputError, match="twice"):
+        parse_effects("anisotropy+anisotropy")
+
+
+def test_generator_rejects_bad_requests(tmp_path):
+    from itkbiomech.studies.phantoms import generate_phantom
+
+    with pytest.raises(InputError, match="kind"):
+        generate_phantom(tmp_path, kind="chest-wall")
+    with pytest.raises(InputError, match="size"):
+        generate_phantom(tmp_path, size="huge")
+
+
+def test_independent_blocks_do_not_overlap():
+    from itkbiomech.diagnosis.evidence import independent_blocks
+
+    block = np.array([10.0, 10.0, 10.0])
+    g = np.stack(np.meshgrid(*[np.arange(6) * 5.0] * 3, indexing="ij"), -1).reshape(-1, 3) + 3.0
+    keep = independent_blocks(g, block)
+    c = g[keep]
+    assert keep.sum() == 27
+    d = np.abs(c[:, None, :] - c[None, :, :]).max(axis=-1)
+    np.fill_diagonal(d, np.inf)
+    assert d.min() >= 10.0          # no two kept blocks share a voxel
+
+
+def test_model_spec_extensions_return_new_models():
+    from itkbiomech.diagnosis.model import ModelSpec
+
+    s = ModelSpec(c1=((1, 1000.0), (2, 1000.0)), density=((1, 1000.0), (2, 1000.0)))
+    t = s.scaled_c1(2.0).with_friction(0.7).with_tied_chest_wall(3e4).with_unloading()
+    assert s.c1_of(1) == 1000.0 and s.plate_law == "frictionless" and not s.loaded
+    assert t.c1_of(2) == 2000.0 and t.plate_mu == 0.7 and t.chest_wall == "tied" and t.loaded
+    with pytest.raises(InputError, match="label 7"):
+        s.with_c1({7: 10.0})
+    with pytest.raises(InputError, match="positive"):
+        s.with_c1({1: -1.0})
+
+
+def test_model_mesh_puts_the_back_face_on_the_chest_wall():
+    from itkbiomech.diagnosis.model import chest_wall_nodes, model_mesh
+    from itkbiomech.itk_adapters import ImageGrid
+    from itkbiomech.studies.folder import ChestWall
+
+    grid = ImageGrid((20, 10, 10), np.full(3, 2.0), np.array([-9.0, -9.0, -9.0]), np.eye(3))
+    lab = np.zeros((10, 10, 20), np.uint8)
+    lab[2:8, 2:8, 5:15] = 1                          # x from 0 to 20 mm
+    wall = ChestWall("fixed", (0.0, 0.0, 0.0), (1.0, 0.0, 0.0))
+    mesh = model_mesh(lab, grid, 4.0, wall)
+    nodes = chest_wall_nodes(mesh, wall)
+    assert np.allclose(mesh.nodes[nodes, 0], 0.0)
+    assert len(nodes) == 16                          # the 4 x 4 node grid of the 12 x 12 mm back face
+    lab[2:8, 2:8, 3] = 1                             # tissue behind the wall
+    with pytest.raises(InputError, match="behind the chest-wall plane"):
+        model_mesh(lab, grid, 4.0, wall)
+
+
+def test_diagnose_refuses_a_broken_study(tmp_path, capsys):
+    from itkbiomech.cli import main
+
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "study.toml").write_text(
+        '[study]\nname = "x"\n[source]\nimage = "missing.nii.gz"\nlabels = "l.nii.gz"\n'
+        '[tissues.bulk]\nlabel = 1\nc1 = 100.0\n[[targets]]\nname = "t"\nimage = "t.nii.gz"\n')
+    assert main(["diagnose", str(tmp_path / "s"), "--out", str(tmp_path / "d")]) == 2
+    assert "missing file" in capsys.readouterr().err
+
+
+CI_CASES = [("chest_wall_sliding", 3)]
+FULL_CASES = [(e, s) for e in EFFECTS for s in (1, 2)] + [("global_stiffness+plate_friction", 4)]
+
+
+def _near_truth(effect, params, truth):
+    """The re-estimated parameter of ``effect`` against the generator's truth."""
+    if effect == "global_stiffness":
+        return abs(np.log(params["c1_factor"] / truth["c1_factor"])) < np.log(1.3)
+    if effect == "chest_wall_sliding":
+        return abs(np.log10(params["ct_pa_per_m"] / truth["chest_wall_ct_pa_per_m"])) < 0.5
+    if effect == "plate_friction":
+        return abs(params["mu"] - truth["plate_mu"]) < 0.3
+    if effect == "plate_pose":
+        yaw = [v for k, v in params.items() if "rot_z" in k][0]
+        return abs(yaw - truth["plate_rotation_deg"]["ap"][2]) < 2.5
+    if effect == "inclusion_stiffness":
+        f = params["c1_factor_4"] * 1000.0
+        return abs(np.log(f / truth["c1_pa"]["4"])) < np.log(2.0)
+    if effect == "anisotropy":
+        return params["fibre_axis"] == "x" and abs(np.log(params["fibre_ratio"] / truth["fibre_ratio"])) < np.log(2)
+    return True
+
+
+@pytest.mark.heavy
+@pytest.mark.parametrize("effect,seed", FULL_CASES if FULL else CI_CASES)
+def test_hidden_effect_is_found(tmp_path, effect, seed):
+    from itkbiomech.diagnosis import DiagnosisSettings, diagnose
+    from itkbiomech.studies.phantoms import generate_phantom
+
+    study, truth = generate_phantom(tmp_path / "study", effect=effect, seed=seed)
+    d = diagnose(study, tmp_path / "diag", settings=DiagnosisSettings(mesh_check=False))
+    summary = json.loads((tmp_path / "diag" / "summary.json").read_text())
+    assert (tmp_path / "diag" / "report.md").is_file() and (tmp_path / "diag" / "report.html").is_file()
+    assert summary["noise_floor_mm"] > 0
+    hidden = parse_effects(effect)
+    if hidden == ("none",):
+        assert d.claimed == [], f"claimed {d.claimed} with no hidden effect"
+        return
+    assert d.claimed, f"nothing claimed; candidates {summary['rounds'][0]['candidates']}"
+    assert d.claimed[0] in hidden, f"top cause {d.claimed[0]} is not the hidden {hidden}"
+    assert set(hidden) <= set(d.claimed), f"claimed {d.claimed}, hidden {hidden}"
+    assert summary["gain"]["block_matching"]["p"] < 0.01
+    assert summary["gain"]["block_matching"]["model_mean_mm"] < summary["gain"]["block_matching"]["baseline_mean_mm"]
+    for c in summary["causes"]:
+        if c["claimed"] and c["effect"] in hidden:
+            assert _near_truth(c["effect"], c["parameters"], truth.parameters), (c, truth.parameters)
