@@ -102,6 +102,8 @@ def _settings(args):
         kw["element_mm"] = args.element_mm
     if getattr(args, "no_mesh_check", False):
         kw["mesh_check"] = False
+    if getattr(args, "max_causes", None):
+        kw["max_causes"] = args.max_causes
     return DiagnosisSettings(**kw)
 
 
@@ -165,6 +167,11 @@ def cmd_demo(args) -> int:
     print(f"itkbiomech demo: a {args.size} compression phantom with a hidden effect (seed {args.seed}); the "
           "diagnosis does not know which. Study in", study_dir, flush=True)
 
+    if args.size == "small" and not args.max_causes:
+        # one rung keeps the default demo inside 10 minutes on 2 cores; the
+        # full size (and `diagnose`) climb the ladder while the gain holds
+        args.max_causes = 1
+
     def run():
         generate_phantom(study_dir, effect=args.effect, seed=args.seed, size=args.size, progress=_progress)
         d = diagnose(study_dir, out / "diagnosis", settings=_settings(args), scheduler=args.scheduler or "local",
@@ -190,6 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--workers", type=int, default=2, help="workers of the local cluster (default 2)")
         q.add_argument("--element-mm", type=float, help="model element edge (default 5 voxels)")
         q.add_argument("--no-mesh-check", action="store_true", help="skip the NCC mesh convergence check")
+        q.add_argument("--max-causes", type=int, help="rungs of the model ladder (default 3; the small demo 1)")
 
     from .studies.phantoms import EFFECTS, SIZES
 
@@ -199,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--size", choices=sorted(SIZES), default="small")
     d.add_argument("--effect", default="chest_wall_sliding",
                    help=f"the hidden effect: one of {', '.join(EFFECTS)} or several joined by '+'")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--seed", type=int, default=3, help="picks the anatomy and the effect size (default 3)")
     diag_options(d)
     d.set_defaults(func=cmd_demo)
 

@@ -97,7 +97,6 @@ def test_diagnose_refuses_a_broken_study(tmp_path, capsys):
     assert "missing file" in capsys.readouterr().err
 
 
-CI_CASES = [("chest_wall_sliding", 3)]
 FULL_CASES = [(e, s) for e in EFFECTS for s in (1, 2)] + [("global_stiffness+plate_friction", 4)]
 
 
@@ -120,26 +119,52 @@ def _near_truth(effect, params, truth):
     return True
 
 
+def _check(summary, truth_params, hidden):
+    claimed = [c["effect"] for c in summary["causes"] if c["claimed"]]
+    if hidden == ("none",):
+        assert claimed == [], f"claimed {claimed} with no hidden effect"
+        return
+    assert claimed, f"nothing claimed; candidates {summary['rounds'][0]['candidates']}"
+    assert claimed[0] in hidden, f"top cause {claimed[0]} is not the hidden {hidden}"
+    assert set(hidden) <= set(claimed), f"claimed {claimed}, hidden {hidden}"
+    assert summary["causes"][0]["p_value"] < 0.01
+    assert summary["gain"]["block_matching"]["p"] < 0.01
+    assert summary["gain"]["block_matching"]["model_mean_mm"] < summary["gain"]["block_matching"]["baseline_mean_mm"]
+    for c in summary["causes"]:
+        if c["claimed"] and c["effect"] in hidden:
+            assert _near_truth(c["effect"], c["parameters"], truth_params), (c, truth_params)
+
+
 @pytest.mark.heavy
-@pytest.mark.parametrize("effect,seed", FULL_CASES if FULL else CI_CASES)
+def test_demo_finds_the_hidden_chest_wall_sliding(tmp_path, capsys):
+    """The README's main job, as CI runs it: the hidden effect must be named, fitted and shown to help."""
+    from itkbiomech.cli import main
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--effect", "chest_wall_sliding", "--seed", "3",
+                 "--no-mesh-check"]) == 0
+    summary = json.loads((out / "diagnosis" / "summary.json").read_text())
+    truth = json.loads((out / "study" / "truth" / "truth.json").read_text())
+    for f in ("report.md", "report.html", "candidate_gains.png"):
+        assert (out / "diagnosis" / f).is_file(), f
+    assert summary["noise_floor_mm"] > 0
+    _check(summary, truth["parameters"], ("chest_wall_sliding",))
+    lm = summary["gain"]["landmarks"]
+    assert lm["cent_mm"]["final"] < lm["cent_mm"]["baseline"]
+    assert "cause: chest_wall_sliding" in capsys.readouterr().out
+
+
+@pytest.mark.heavy
+@pytest.mark.skipif(not FULL, reason="every effect over two seeds runs with ITKBIOMECH_HEAVY=full "
+                                     "(CI runs the chest-wall case through the demo)")
+@pytest.mark.parametrize("effect,seed", FULL_CASES)
 def test_hidden_effect_is_found(tmp_path, effect, seed):
     from itkbiomech.diagnosis import DiagnosisSettings, diagnose
     from itkbiomech.studies.phantoms import generate_phantom
 
     study, truth = generate_phantom(tmp_path / "study", effect=effect, seed=seed)
-    d = diagnose(study, tmp_path / "diag", settings=DiagnosisSettings(mesh_check=False))
+    diagnose(study, tmp_path / "diag", settings=DiagnosisSettings(mesh_check=False))
     summary = json.loads((tmp_path / "diag" / "summary.json").read_text())
     assert (tmp_path / "diag" / "report.md").is_file() and (tmp_path / "diag" / "report.html").is_file()
     assert summary["noise_floor_mm"] > 0
-    hidden = parse_effects(effect)
-    if hidden == ("none",):
-        assert d.claimed == [], f"claimed {d.claimed} with no hidden effect"
-        return
-    assert d.claimed, f"nothing claimed; candidates {summary['rounds'][0]['candidates']}"
-    assert d.claimed[0] in hidden, f"top cause {d.claimed[0]} is not the hidden {hidden}"
-    assert set(hidden) <= set(d.claimed), f"claimed {d.claimed}, hidden {hidden}"
-    assert summary["gain"]["block_matching"]["p"] < 0.01
-    assert summary["gain"]["block_matching"]["model_mean_mm"] < summary["gain"]["block_matching"]["baseline_mean_mm"]
-    for c in summary["causes"]:
-        if c["claimed"] and c["effect"] in hidden:
-            assert _near_truth(c["effect"], c["parameters"], truth.parameters), (c, truth.parameters)
+    _check(summary, truth.parameters, parse_effects(effect))

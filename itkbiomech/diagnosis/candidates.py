@@ -283,7 +283,7 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
             r = optimize.least_squares(fun, start, jac=jac,
                                        bounds=(np.asarray(candidate.lower), np.asarray(candidate.upper)),
                                        loss="soft_l1", f_scale=float(f_scale), x_scale=np.asarray(candidate.step),
-                                       max_nfev=max_nfev or (4 + 2 * n), xtol=1e-3, ftol=1e-4)
+                                       max_nfev=max_nfev or 3, xtol=1e-3, ftol=1e-4)
             theta = r.x
             # least_squares may stop at a point it never evaluated exactly as returned
             fun(theta)

@@ -34,9 +34,10 @@ PLATE_CN = 5.0e7
 def _settings():
     from ..mechanics import NewtonSettings
 
-    # Image-level accuracy: 1e-6 of the force scale moves nodes by far less
-    # than a micrometre here, and frictional stick/slip sets settle at it.
-    return NewtonSettings(rtol=1e-6)
+    # Image-level accuracy: 1e-5 of the force scale moves nodes by far less
+    # than the 2 mm voxels here; tighter tolerances stall on contact and
+    # stick/slip sets (a 4.6e-6 plateau was seen with fibres and plates).
+    return NewtonSettings(rtol=1e-5)
 
 
 SOLVER_SETTINGS = _settings

@@ -57,7 +57,11 @@ class DiagnosisSettings:
         Significance level of a claimed cause.
     min_gain_fraction, min_gain_mm : float
         A claimed cause must remove at least this fraction of the current
-        mean error and this many mm.
+        mean error and this many mm. The model's own discretisation error
+        (about 1.2 mm with 10 mm elements against the phantoms' 7 mm truth)
+        is partly absorbed by any free parameter: with 1500 blocks a 2 %
+        change of C1 removing 0.15 mm of it is "significant" at p = 1e-170,
+        so significance alone cannot be the rule.
     separable_fraction : float
         A runner-up removing at least this fraction of the top cause's gain,
         and not significantly worse, makes the pair "not separable".
@@ -70,7 +74,7 @@ class DiagnosisSettings:
     element_mm: float | None = None
     block_mm: float | None = None
     alpha: float = 0.01
-    min_gain_fraction: float = 0.10
+    min_gain_fraction: float = 0.20
     min_gain_mm: float = 0.15
     separable_fraction: float = 0.8
     max_causes: int = 3
