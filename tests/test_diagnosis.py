@@ -6,9 +6,10 @@ the model does not share), run :func:`itkbiomech.diagnosis.diagnose`, and
 pass only if the top claimed cause is the hidden effect, the measured gain
 is significant (p < 0.01, block matching on the warped images) and the
 re-estimated parameter lands near the truth; with no effect nothing may be
-claimed. CI runs one effect (the thesis' chest-wall sliding) at the small
-size; ``ITKBIOMECH_HEAVY=full`` runs every effect over two seeds and a
-combined case.
+claimed. CI runs the README's demo (hidden chest-wall sliding, the thesis'
+chapter 4 finding) and the no-effect case at the small size;
+``ITKBIOMECH_HEAVY=full`` runs every effect over two seeds and a combined
+case.
 """
 
 import json
@@ -155,15 +156,15 @@ def test_demo_finds_the_hidden_chest_wall_sliding(tmp_path, capsys):
 
 
 @pytest.mark.heavy
-@pytest.mark.skipif(not FULL, reason="every effect over two seeds runs with ITKBIOMECH_HEAVY=full "
-                                     "(CI runs the chest-wall case through the demo)")
-@pytest.mark.parametrize("effect,seed", FULL_CASES)
+@pytest.mark.parametrize("effect,seed", FULL_CASES if FULL else [("none", 1)])
 def test_hidden_effect_is_found(tmp_path, effect, seed):
+    """CI: the no-effect case (nothing may be claimed); ITKBIOMECH_HEAVY=full: every effect, two seeds, a pair."""
     from itkbiomech.diagnosis import DiagnosisSettings, diagnose
     from itkbiomech.studies.phantoms import generate_phantom
 
     study, truth = generate_phantom(tmp_path / "study", effect=effect, seed=seed)
-    diagnose(study, tmp_path / "diag", settings=DiagnosisSettings(mesh_check=False))
+    # one rung in CI (the claim rule decides on the first); the full run climbs the ladder
+    diagnose(study, tmp_path / "diag", settings=DiagnosisSettings(mesh_check=False, max_causes=3 if FULL else 1))
     summary = json.loads((tmp_path / "diag" / "summary.json").read_text())
     assert (tmp_path / "diag" / "report.md").is_file() and (tmp_path / "diag" / "report.html").is_file()
     assert summary["noise_floor_mm"] > 0

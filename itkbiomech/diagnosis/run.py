@@ -12,7 +12,9 @@
    through Dask (:mod:`.candidates`); the candidates ranked by the error
    they remove, with a one-sided paired t-test on non-overlapping blocks;
    a cause is claimed only if p < ``alpha`` and the gain is material (at
-   least ``min_gain_fraction`` of the baseline error and ``min_gain_mm``);
+   least ``min_gain_fraction`` of the current error, ``min_gain_mm``, and
+   the discretisation floor: how far the predictions move when the mesh
+   is refined);
    a runner-up that removes nearly as much (and is not significantly worse)
    is reported as not separable from the top cause;
 4. the top cause is added to the model and the remaining candidates are
@@ -68,7 +70,8 @@ class DiagnosisSettings:
     max_causes : int
         Rungs of the model ladder.
     mesh_check : bool
-        Run the NCC mesh convergence check (one solve on a finer mesh).
+        Run the NCC mesh convergence check of the final model (one solve on
+        a 0.7x finer mesh).
     """
 
     element_mm: float | None = None
@@ -254,6 +257,11 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
             f"(n = {f.summary()['n']}), noise floor {floors[td.name]['mean_mm']:.2f} mm")
     floor_mm = float(np.mean([v["mean_mm"] for v in floors.values()]))
     ind = _indep(corr)
+    t0 = time.perf_counter()
+    discretisation = _discretisation_floor(spec0, study, src_labels, element_mm, corr, mesh, base_pos)
+    say(f"discretisation floor: refining the mesh {element_mm:g} -> {discretisation['fine_element_mm']:g} mm moves "
+        f"the predicted correspondences by {discretisation['mean_mm']:.2f} mm "
+        f"({time.perf_counter() - t0:.1f} s)")
 
     # 2.-4. the ladder
     executor = Executor(scheduler, n_workers=n_workers)
@@ -309,7 +317,7 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
                 e["n_solves"] = solves[k]
             # refine the best screened point of the leading candidate by bounded least squares
             lead = max(scored.values(), key=lambda e: e["gain_mm"])
-            if lead["error"] is None and lead["_fit"].candidate.sweep is not None and lead["_fit"].candidate.names:
+            if lead["error"] is None and lead["_fit"].candidate.names:
                 t0 = time.perf_counter()
                 f0 = lead["_fit"]
                 ref = fit_candidate(f0.candidate, spec, mesh, study, corr, f0.positions, f_scale=f_scale,
@@ -323,7 +331,7 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
                 say(f"round {rung + 1}: refined {lead['effect']} by least squares ({ref.n_solves} solves, "
                     f"{time.perf_counter() - t0:.1f} s)")
             ranked = sorted(scored.values(), key=lambda e: -e["gain_mm"])
-            threshold = max(s.min_gain_mm, s.min_gain_fraction * float(cur.mean()))
+            threshold = max(s.min_gain_mm, s.min_gain_fraction * float(cur.mean()), discretisation["mean_mm"])
             for e in ranked:
                 e["claimable"] = bool(e["error"] is None and e["p_value"] < s.alpha and e["gain_mm"] >= threshold)
             top = ranked[0]
@@ -341,7 +349,7 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
                     if not p_pair < s.alpha:
                         ambiguous.append({"effect": e["effect"], "gain_mm": e["gain_mm"], "p_worse_than_top": p_pair})
             fit = top["_fit"]
-            evidence = (f"the {top['description']} extension removes {top['gain_mm']:.2f} mm of the "
+            evidence = (f"extending the model with: {top['description']}, removes {top['gain_mm']:.2f} mm of the "
                         f"{cur.mean():.2f} mm mean correspondence error (one-sided paired t-test on "
                         f"{top['n']} non-overlapping blocks, p = {top['p_value']:.2g})")
             if top.get("region_gain_mm") is not None:
@@ -388,7 +396,7 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
         "study": study.name, "root": str(study.root), "seconds": round(time.perf_counter() - t_start, 1),
         "mesh": {"element_mm": element_mm, "elements": int(mesh.n_elements), "dofs": int(3 * mesh.n_nodes)},
         "block_mm": block_mm, "alpha": s.alpha,
-        "noise_floor_mm": floor_mm, "noise": floors,
+        "noise_floor_mm": floor_mm, "noise": floors, "discretisation_floor": discretisation,
         "causes": [_public(c) for c in causes],
         "models": [_public(m) for m in models],
         "gain": gain, "rounds": rounds, "baseline_regional": baseline_regional,
@@ -404,6 +412,38 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
     say(f"diagnosis written to {out} in {summary['seconds']:.0f} s: "
         f"{diag.claimed or 'no cause claimed'}")
     return diag
+
+
+def _discretisation_floor(spec, study, src_labels, element_mm, corr, mesh, positions, factor: float = 0.7):
+    """How far the baseline's predictions move when the mesh is refined (mm, mean over correspondences).
+
+    An error smaller than this is not attributable to the physics: any free
+    parameter can trade with the discretisation error (with no hidden
+    effect, a 5 deg plate yaw removed 0.49 mm of a 1.26 mm error of 10 mm
+    elements against the phantom's 7 mm truth). A claimed cause must remove
+    more than it.
+    """
+    import itk
+
+    from ..itk_adapters import image_grid
+    from ..mesh.locate import PointLocator
+    from .model import model_mesh, simulate
+
+    g = image_grid(src_labels)
+    fine_mm = max(float(np.min(g.spacing)), factor * element_mm)
+    fine = model_mesh(itk.array_from_image(src_labels), g, fine_mm, study.chest_wall)
+    loc = PointLocator(fine, fine.nodes * 1e3)
+    moved = []
+    for c in corr:
+        x = simulate(fine, spec, study, study.target(c.target))
+        elem, xi = loc.locate(c.source_mm)
+        ok = elem >= 0
+        pf = loc.interpolate(x * 1e3, elem, xi)
+        pc = c.residuals(mesh, positions[c.target]) + c.target_mm
+        moved.append(np.linalg.norm(pf[ok] - pc[ok], axis=1))
+    m = np.concatenate(moved)
+    return {"element_mm": element_mm, "fine_element_mm": fine_mm, "fine_dofs": int(3 * fine.n_nodes),
+            "mean_mm": float(m.mean()), "n": int(m.size)}
 
 
 def _unclaimed_evidence(e):
@@ -557,7 +597,7 @@ def _mesh_convergence(spec, study, source, src_labels, targets, element_mm):
 
     g = image_grid(src_labels)
     lab = itk.array_from_image(src_labels)
-    fine_mm = max(float(np.min(g.spacing)), 0.6 * element_mm)
+    fine_mm = max(float(np.min(g.spacing)), 0.7 * element_mm)
     out = []
     meshes = {element_mm: model_mesh(lab, g, element_mm, study.chest_wall),
               fine_mm: model_mesh(lab, g, fine_mm, study.chest_wall)}

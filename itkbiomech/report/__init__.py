@@ -133,7 +133,9 @@ def _markdown(diag, figs) -> str:
     L += [f"Model mesh: {s['mesh']['elements']} hexahedra of {s['mesh']['element_mm']:g} mm ({s['mesh']['dofs']} "
           f"DOFs); blocks of {s['block_mm']:g} mm; significance level {s['alpha']}; run time {s['seconds']:.0f} s.",
           "", f"**Noise floor** (target block-matched against a re-noised copy of itself): "
-          f"{s['noise_floor_mm']:.2f} mm.", ""]
+          f"{s['noise_floor_mm']:.2f} mm. **Discretisation floor** (how far the baseline's predictions move when "
+          f"the mesh is refined to {s['discretisation_floor']['fine_element_mm']:g} mm): "
+          f"{s['discretisation_floor']['mean_mm']:.2f} mm. A claimed cause must remove more than both.", ""]
     claimed = [c for c in s["causes"] if c["claimed"]]
     L += ["## Causes", ""]
     if not claimed:
