@@ -149,11 +149,10 @@ class ModelSpec:
 
 
 def baseline_spec(study) -> ModelSpec:
-    """The model exactly as the study records it; unknown C1 start from the bulk (largest known) value.
+    """The model exactly as the study records it; tissues without a C1 start from the bulk value.
 
-    The bulk value is the C1 of the tissue with a known C1 and the most
-    voxels is not known here without the image, so the first tissue with a
-    known C1 is taken, as the study format documents.
+    The bulk tissue is the first ``[tissues]`` entry with a known C1 (the
+    README's study format lists the bulk first).
     """
     known = [t for t in study.tissues if t.c1_pa is not None]
     if not known:

@@ -286,7 +286,8 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     seed : int
         Picks the anatomy and the effect's size and location.
     size : {"small", "full"}
-        See :data:`SIZES`; "small" runs in about a minute on 2 cores.
+        See :data:`SIZES`; "small" takes about 1.5 minutes on 2 cores (most
+        of it the truth FE solve).
     progress : callable(str), optional
         Receives one line per stage.
     """
