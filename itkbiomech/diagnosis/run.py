@@ -104,6 +104,8 @@ class Executor:
             return
         from distributed import Client, LocalCluster
 
+        # the scheduler's and nannies' start-up chatter would drown the progress lines
+        logging.getLogger("distributed").setLevel(logging.WARNING)
         if isinstance(self.scheduler, Client):
             self._client = self.scheduler
         elif self.scheduler == "local":
