@@ -279,7 +279,6 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
             theta = start
             fun(theta)
         else:
-            n = len(candidate.names)
             r = optimize.least_squares(fun, start, jac=jac,
                                        bounds=(np.asarray(candidate.lower), np.asarray(candidate.upper)),
                                        loss="soft_l1", f_scale=float(f_scale), x_scale=np.asarray(candidate.step),

@@ -76,11 +76,10 @@ class Correspondences:
 
     def residuals(self, mesh, x_target_m) -> np.ndarray:
         """Predicted minus measured target positions (n, 3) mm for nodal target positions (m)."""
-        from ..mesh.locate import PointLocator
+        from ..mesh.locate import interpolate_at
 
-        loc = PointLocator(mesh, mesh.nodes * 1e3)
-        pred = loc.interpolate(np.asarray(x_target_m) * 1e3, self.element, self.xi)
-        return pred - self.target_mm
+        # the points were located once; each model only interpolates its nodal positions
+        return interpolate_at(mesh, np.asarray(x_target_m) * 1e3, self.element, self.xi) - self.target_mm
 
 
 def warp_source(mesh, x_target_m, source_image, target_image, *, labels=False):

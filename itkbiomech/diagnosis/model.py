@@ -23,7 +23,7 @@ import numpy as np
 from ..errors import InputError, SolverError
 
 __all__ = ["ModelSpec", "baseline_spec", "model_mesh", "chest_wall_nodes", "chest_wall_faces", "build_problem", "simulate",
-           "SOLVER_SETTINGS", "PLATE_CN"]
+           "solver_settings", "PLATE_CN"]
 
 log = logging.getLogger(__name__)
 
@@ -31,16 +31,13 @@ log = logging.getLogger(__name__)
 PLATE_CN = 5.0e7
 
 
-def _settings():
+def solver_settings():
     from ..mechanics import NewtonSettings
 
     # Image-level accuracy: 1e-5 of the force scale moves nodes by far less
     # than the 2 mm voxels here; tighter tolerances stall on contact and
     # stick/slip sets (a 4.6e-6 plateau was seen with fibres and plates).
     return NewtonSettings(rtol=1e-5)
-
-
-SOLVER_SETTINGS = _settings
 
 
 def _rotate(v, rot_deg):
@@ -320,7 +317,7 @@ def _solve(problem, *, n_steps, warm=None):
     """Newton solve; from ``warm`` positions in one step when given, cold with load steps if that fails."""
     from ..mechanics import solve
 
-    settings = _settings()
+    settings = solver_settings()
     if warm is not None:
         try:
             return solve(problem, n_steps=1, initial_positions=warm, settings=settings,
@@ -355,7 +352,7 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         src = build_problem(mesh, spec, study.source, study.chest_wall)
         try:
             state = unloaded_reference(src, tolerance=2e-5, max_iterations=30, n_steps=3,
-                                       settings=_settings())
+                                       settings=solver_settings())
         except SolverError as exc:
             best = exc.last_converged
             if best is None:

@@ -44,6 +44,9 @@ __all__ = ["DiagnosisSettings", "Diagnosis", "diagnose", "Executor"]
 
 log = logging.getLogger(__name__)
 
+#: Element edge of the refined mesh (discretisation floor and mesh check) relative to the model's.
+FINE_FACTOR = 0.7
+
 
 @dataclasses.dataclass(frozen=True)
 class DiagnosisSettings:
@@ -260,7 +263,9 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
     floor_mm = float(np.mean([v["mean_mm"] for v in floors.values()]))
     ind = _indep(corr)
     t0 = time.perf_counter()
-    discretisation = _discretisation_floor(spec0, study, src_labels, element_mm, corr, mesh, base_pos)
+    fine_mm = max(float(np.min(g.spacing)), FINE_FACTOR * element_mm)
+    fine_mesh = model_mesh(itk.array_from_image(src_labels), g, fine_mm, study.chest_wall)
+    discretisation = _discretisation_floor(spec0, study, corr, mesh, base_pos, fine_mesh, element_mm, fine_mm)
     say(f"discretisation floor: refining the mesh {element_mm:g} -> {discretisation['fine_element_mm']:g} mm moves "
         f"the predicted correspondences by {discretisation['mean_mm']:.2f} mm "
         f"({time.perf_counter() - t0:.1f} s)")
@@ -270,7 +275,7 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
     spec, pos = spec0, base_pos
     res = {c.target: c.residuals(mesh, pos[c.target]) for c in corr}
     baseline_regional = regional_statistics(corr, res, {c.target: np.linalg.norm(
-        c.residuals(mesh, pos[c.target]) + c.target_mm - c.source_mm, axis=1) for c in corr})
+        res[c.target] + c.target_mm - c.source_mm, axis=1) for c in corr})
     ladder = [{"name": "baseline", "spec": spec0, "positions": base_pos, "residuals": res, "adds": None,
                "parameters": {}}]
     rounds, causes, adopted = [], [], []
@@ -390,7 +395,7 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
         convergence = None
         if s.mesh_check:
             say("mesh convergence: the final model on a finer mesh (NCC of the warped images)")
-            convergence = _mesh_convergence(ladder[-1]["spec"], study, source, src_labels, targets, element_mm)
+            convergence = _mesh_convergence(ladder[-1], study, source, targets, mesh, fine_mesh, element_mm, fine_mm)
     finally:
         executor.close()
 
@@ -416,7 +421,7 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
     return diag
 
 
-def _discretisation_floor(spec, study, src_labels, element_mm, corr, mesh, positions, factor: float = 0.7):
+def _discretisation_floor(spec, study, corr, mesh, positions, fine, element_mm, fine_mm):
     """How far the baseline's predictions move when the mesh is refined (mm, mean over correspondences).
 
     An error smaller than this is not attributable to the physics: any free
@@ -425,15 +430,9 @@ def _discretisation_floor(spec, study, src_labels, element_mm, corr, mesh, posit
     elements against the phantom's 7 mm truth). A claimed cause must remove
     more than it.
     """
-    import itk
-
-    from ..itk_adapters import image_grid
     from ..mesh.locate import PointLocator
-    from .model import model_mesh, simulate
+    from .model import simulate
 
-    g = image_grid(src_labels)
-    fine_mm = max(float(np.min(g.spacing)), factor * element_mm)
-    fine = model_mesh(itk.array_from_image(src_labels), g, fine_mm, study.chest_wall)
     loc = PointLocator(fine, fine.nodes * 1e3)
     moved = []
     for c in corr:
@@ -588,30 +587,22 @@ def _paired_blocks(base: dict, model: dict) -> dict:
             "p": float(r.pvalue), "n": int(x.size)}
 
 
-def _mesh_convergence(spec, study, source, src_labels, targets, element_mm):
-    """Thesis appendix A: NCC between the source warped by the model on its mesh and on a finer one."""
+def _mesh_convergence(final, study, source, targets, mesh, fine, element_mm, fine_mm):
+    """Thesis appendix A: NCC between the source warped by the final model on its mesh and on a finer one."""
     import itk
 
-    from ..itk_adapters import image_grid
     from ..metrics.similarity import ncc
     from .evidence import warp_source
-    from .model import model_mesh, simulate
+    from .model import simulate
 
-    g = image_grid(src_labels)
-    lab = itk.array_from_image(src_labels)
-    fine_mm = max(float(np.min(g.spacing)), 0.7 * element_mm)
     out = []
-    meshes = {element_mm: model_mesh(lab, g, element_mm, study.chest_wall),
-              fine_mm: model_mesh(lab, g, fine_mm, study.chest_wall)}
     for td in targets:
-        imgs = {}
-        for h, m in meshes.items():
-            x = simulate(m, spec, study, study.target(td.name))
-            imgs[h], mask = warp_source(m, x, source, td.image)
-        a = itk.array_from_image(imgs[element_mm])
-        b = itk.array_from_image(imgs[fine_mm])
-        body = td.mask
+        coarse_img, _ = warp_source(mesh, final["positions"][td.name], source, td.image)
+        x = simulate(fine, final["spec"], study, study.target(td.name))
+        fine_img, _ = warp_source(fine, x, source, td.image)
+        a = itk.array_from_image(coarse_img)
+        b = itk.array_from_image(fine_img)
         out.append({"target": td.name, "element_mm": element_mm, "fine_element_mm": fine_mm,
-                    "dofs": int(3 * meshes[element_mm].n_nodes), "fine_dofs": int(3 * meshes[fine_mm].n_nodes),
-                    "ncc": float(ncc(a[body], b[body]))})
+                    "dofs": int(3 * mesh.n_nodes), "fine_dofs": int(3 * fine.n_nodes),
+                    "ncc": float(ncc(a[td.mask], b[td.mask]))})
     return out

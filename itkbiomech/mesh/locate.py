@@ -31,7 +31,7 @@ from numba import njit, prange
 from ..errors import InputError
 from .core import Mesh
 
-__all__ = ["PointLocator", "rasterize_nodal_field", "CELL_KIND"]
+__all__ = ["PointLocator", "interpolate_at", "rasterize_nodal_field", "CELL_KIND"]
 
 # Cell kinds known to the kernels.
 CELL_KIND = {"hexahedron": 0, "tetra": 1, "tetra10": 2}
@@ -442,6 +442,20 @@ def _interpolate(kind, elements, values, elem, xi, out):
             out[q, c] = acc
 
 
+def interpolate_at(mesh: Mesh, values, element, xi) -> np.ndarray:
+    """FE interpolation of nodal ``values`` at points already located (``element``, natural ``xi``).
+
+    Located points do not need the search structure of a
+    :class:`PointLocator`: interpolating new nodal values at the same
+    points (another deformed configuration) is only this.
+    """
+    _, vals = _check_inputs(mesh, mesh.nodes, values)
+    out = np.zeros((len(element), vals.shape[1]))
+    _interpolate(CELL_KIND[mesh.cell], mesh.elements, vals, np.asarray(element, dtype=np.int64),
+                 np.ascontiguousarray(xi, dtype=np.float64), out)
+    return out
+
+
 class PointLocator:
     """Find the element and natural coordinates of scattered points.
 
@@ -512,8 +526,4 @@ class PointLocator:
 
     def interpolate(self, values, element, xi):
         """FE interpolation of nodal ``values`` at located points (zero where element < 0)."""
-        _, vals = _check_inputs(self.mesh, self.positions, values)
-        out = np.zeros((len(element), vals.shape[1]))
-        _interpolate(self._kind, self.mesh.elements, vals, np.asarray(element, dtype=np.int64),
-                     np.ascontiguousarray(xi, dtype=np.float64), out)
-        return out
+        return interpolate_at(self.mesh, values, element, xi)

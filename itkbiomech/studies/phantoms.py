@@ -343,10 +343,10 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     if "unloaded_reference" in effects:
         from ..mechanics import solve
 
-        from ..diagnosis.model import _settings, build_problem
+        from ..diagnosis.model import build_problem, solver_settings
 
         say("truth: the source shape carries the source gravity")
-        sol = solve(build_problem(mesh, spec, source, study.chest_wall), n_steps=4, settings=_settings())
+        sol = solve(build_problem(mesh, spec, source, study.chest_wall), n_steps=4, settings=solver_settings())
         x_source = sol.positions
     else:
         x_source = mesh.nodes
