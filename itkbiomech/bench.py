@@ -591,18 +591,70 @@ def benchmark_plate_compression(n: int, *, master: str = "plate", progress=print
     }
 
 
-def run_contact_benchmark(n: int = 32, *, progress=print) -> dict:
+def benchmark_phantom_compression(element_mm: float = 10.0, *, indefinite_shift: float | None = None,
+                                  repeats: int = 3, progress=print) -> dict:
+    """The compression phantom's recorded AP set-up (seed 0, small), cold solve, as the diagnosis solves it.
+
+    ``indefinite_shift`` = 0 turns off the shift of indefinite tangents
+    (:class:`~itkbiomech.mechanics.NewtonSettings`), the baseline; None keeps
+    the diagnosis' settings. Wall time and Newton counts are medians over
+    ``repeats`` solves (the first, which compiles nothing new but warms
+    caches, is included).
+    """
+    import dataclasses
+
+    from .diagnosis.model import baseline_spec, build_problem, model_mesh, solver_settings
+    from .mechanics import solve
+    from .studies.phantoms import recorded_setup
+
+    study, labels, grid = recorded_setup(seed=0, size="small")
+    mesh = model_mesh(labels, grid, element_mm, study.chest_wall)
+    prob = build_problem(mesh, baseline_spec(study), study.targets[0], study.chest_wall)
+    settings = solver_settings()
+    if indefinite_shift is not None:
+        settings = dataclasses.replace(settings, indefinite_shift=float(indefinite_shift))
+    progress(f"contact: phantom AP compression, {3 * mesh.n_nodes} DOF, indefinite_shift = "
+             f"{settings.indefinite_shift:g} ...")
+    runs = []
+    for _ in range(int(repeats)):
+        t0 = time.perf_counter()
+        sol = solve(prob, n_steps=6, settings=settings)
+        wall = time.perf_counter() - t0
+        runs.append({"wall_s": wall, "newton_iterations": int(sum(s.iterations for s in sol.steps)),
+                     "iterations_incl_failed": int(sum(len(s.residual_norms) for s in sol.steps)),
+                     "load_steps": int(sum(s.converged for s in sol.steps)),
+                     "failed_steps": int(sum(not s.converged for s in sol.steps)),
+                     "shifted_factorisations": int(sum(s.shifted_iterations for s in sol.steps))})
+    med = {k: _median([r[k] for r in runs]) for k in runs[0]}
+    return {"case": "phantom_ap_compression_30", "dofs": 3 * mesh.n_nodes, "elements": mesh.n_elements,
+            "element_mm": element_mm, "indefinite_shift": settings.indefinite_shift, "repeats": len(runs),
+            **med, "wall_s_all": [r["wall_s"] for r in runs], "positions": sol.positions}
+
+
+def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int = 3) -> dict:
     """Contact speed: the same compression with analytic plates and with the
-    plates as triangulated surfaces (closest-point search), side by side."""
+    plates as triangulated surfaces (closest-point search), side by side; and
+    the compression phantom's cold solve with and without the shift of
+    indefinite tangents, side by side."""
     plate = benchmark_plate_compression(n, master="plate", progress=progress)
     surf = benchmark_plate_compression(n, master="surface", progress=progress)
+    base = benchmark_phantom_compression(indefinite_shift=0.0, repeats=phantom_repeats, progress=progress)
+    shifted = benchmark_phantom_compression(repeats=phantom_repeats, progress=progress)
+    # the shift changes the path, not the equilibrium
+    same = float(np.abs(base.pop("positions") - shifted.pop("positions")).max() * 1e3)
     return {"machine": machine_info(), "cases": [plate, surf],
             "ratio_surface_over_plate_wall": surf["wall_s"] / plate["wall_s"],
             "ratio_surface_over_plate_contact_s": surf["contact_search_s"] / max(plate["contact_search_s"], 1e-12),
+            "phantom": {"baseline_no_shift": base, "shifted": shifted,
+                        "ratio_baseline_over_shifted_wall": base["wall_s"] / shifted["wall_s"],
+                        "max_position_difference_mm": same},
             "notes": ("Quarter hemisphere R = 50 mm (hexahedra, Q1/P0), C1 = 1 kPa, squeezed to 50 % of its "
                       "height between frictionless plates (CN = 100 MPa/m, smooth onset 0.01 mm, no augmentation); "
                       "contact_search_s is the wall time inside contact evaluation (search + forces + "
-                      "tangent blocks). The NiftySim case is not part of this benchmark yet.")}
+                      "tangent blocks). phantom: the compression phantom (seed 0, small) on its 10 mm model "
+                      "mesh, fixed chest wall, gravity, frictionless AP plates closing 30 %, Newton rtol 1e-5, "
+                      "6 initial load steps; baseline without the Levenberg-Marquardt shift of indefinite "
+                      "tangents, medians over the repeats. The NiftySim case is not part of this benchmark yet.")}
 
 
 def format_contact_benchmark(result: dict) -> str:
@@ -614,4 +666,13 @@ def format_contact_benchmark(result: dict) -> str:
                      f"{c['contact_search_s']:>9.2f} {c['max_penetration_over_travel']:>10.2e}")
     lines.append(f"surface / plate: wall x{result['ratio_surface_over_plate_wall']:.2f}, "
                  f"contact time x{result['ratio_surface_over_plate_contact_s']:.1f}")
+    ph = result.get("phantom")
+    if ph:
+        for key in ("baseline_no_shift", "shifted"):
+            c = ph[key]
+            lines.append(f"phantom {key:<17} {c['dofs']:>6} DOF: wall {c['wall_s']:.1f} s (median of {c['repeats']}), "
+                         f"Newton {c['newton_iterations']:g} converged / {c['iterations_incl_failed']:g} in all, "
+                         f"failed steps {c['failed_steps']:g}, shifted factorisations {c['shifted_factorisations']:g}")
+        lines.append(f"phantom: no shift / shift wall x{ph['ratio_baseline_over_shifted_wall']:.2f}; "
+                     f"largest position difference {ph['max_position_difference_mm']:.2e} mm")
     return "\n".join(lines)

@@ -82,7 +82,8 @@ def cmd_bench(args) -> int:
                      format_transforms_benchmark)
     if args.suite == "contact":
         from .bench import format_contact_benchmark, run_contact_benchmark
-        return _emit(args, run_contact_benchmark(n=16 if args.quick else 32, progress=_progress),
+        return _emit(args, run_contact_benchmark(n=16 if args.quick else 32, progress=_progress,
+                                                 phantom_repeats=1 if args.quick else 3),
                      format_contact_benchmark)
     from .bench import run_mechanics_benchmark
     kwargs = {}

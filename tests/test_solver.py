@@ -212,3 +212,33 @@ def test_step_with_no_load_yet_converges():
     sol = solve(prob, n_steps=4)
     assert sol.converged and all(s.converged for s in sol.steps)
     assert sol.displacement[mesh.node_set("zmax"), 2] == pytest.approx(0.004)
+
+
+def test_indefinite_tangent_shift_changes_the_path_not_the_equilibrium():
+    """A hemisphere squeezed to half its height by frictionless plates: away
+    from equilibrium the tangent has negative pivots, and the solver shifts
+    it (Levenberg-Marquardt) into a descent direction. The shifted path and
+    plain Newton reach the same equilibrium (to the Newton tolerance), and
+    the force balance holds: the two plates push with equal and opposite
+    total force."""
+    from itkbiomech.mechanics import Contact, Frictionless, RigidPlate
+
+    R, travel = 0.05, 0.025
+    mesh = hemisphere_mesh(R, 8, dome="up", quadrant=True)
+    law = Frictionless(cn=1e7, onset=1e-5)
+    prob = Problem(mesh, NeoHookean(c1=1e3), [fixed("x0", "x"), fixed("y0", "y")],
+                   contacts=[Contact(RigidPlate((0, 0, R), (0, 0, -1), translation=(0, 0, -travel)), law,
+                                     slave="dome", name="top"),
+                             Contact(RigidPlate((0, 0, 0), (0, 0, 1)), law, slave="base", name="bottom")])
+    runs = {}
+    for shift in (1e-3, 0.0):
+        sol = solve(prob, n_steps=4, settings=NewtonSettings(max_iterations=30, indefinite_shift=shift))
+        assert sol.converged
+        runs[shift] = sol
+    assert sum(s.shifted_iterations for s in runs[1e-3].steps) > 0          # the shift did act
+    assert sum(s.shifted_iterations for s in runs[0.0].steps) == 0
+    assert np.abs(runs[1e-3].positions - runs[0.0].positions).max() < 1e-6 * R
+    sol = runs[1e-3]
+    top = sol.contact_forces[sol.contact["top"]["nodes"], 2].sum()
+    fz = sol.contact_forces[:, 2].sum()
+    assert top < 0 and abs(fz) < 1e-4 * abs(top)

@@ -45,6 +45,13 @@ class NewtonSettings:
         diagonal is added to the tangent (never to the residual, so the
         converged equilibrium is unchanged) to steer Newton through
         directions that the contact has not yet closed.
+    indefinite_shift : float
+        Where a symmetric tangent has negative pivots (PARDISO reports the
+        inertia), it is shifted by this fraction of its mean absolute
+        diagonal, raised tenfold until positive definite, so that the step
+        descends the potential energy (see ``_factorize_descent``). 0 turns
+        it off; solvers that report no inertia (SuperLU, unsymmetric
+        PARDISO for friction) never shift.
     """
 
     rtol: float = 1e-8
@@ -56,6 +63,7 @@ class NewtonSettings:
     max_augmentations: int = 20
     freeze_contact_after: int = 6
     support_regularization: float = 1e-8
+    indefinite_shift: float = 1e-3
 
 
 @dataclass
@@ -73,6 +81,7 @@ class StepRecord:
     solve_s: float = 0.0
     augmentations: int = 0
     contact_refreezes: int = 0
+    shifted_iterations: int = 0
     reason: str = ""
 
     def as_dict(self) -> dict:
@@ -458,6 +467,42 @@ def _force_scale(system, fl, r, free):
     return max(np.linalg.norm(fl[free]), np.linalg.norm((r - fl)[~free]), system.contact_norm, 1e-300)
 
 
+def _negative_pivots(ls) -> int:
+    """Negative eigenvalues of the last factorised matrix (0 when the solver cannot tell)."""
+    if not getattr(ls, "symmetric", False):
+        return 0
+    return int(ls.info().get("negative_eigenvalues", 0))
+
+
+def _factorize_descent(ls, A, st, rec):
+    """Factorise the tangent, shifted until positive definite where it is indefinite.
+
+    Away from equilibrium a compressed, nearly incompressible body has an
+    indefinite tangent (geometric stiffness under compression; hundreds of
+    negative pivots were seen in a 30 % plate compression). The Newton step
+    of an indefinite tangent is no descent direction of the potential
+    energy: it inverts elements and the line search crawls. A shift
+    ``K + s mean|diag(K)| I``, raised tenfold until the factorisation has no
+    negative pivots (Levenberg-Marquardt), gives a descent direction; near a
+    stable equilibrium the tangent is positive definite and Newton is
+    unchanged, so the converged state and quadratic convergence are too.
+    Returns the matrix that was factorised (the linear-solve check uses it).
+    """
+    ls.factorize(A)
+    if st.indefinite_shift <= 0 or _negative_pivots(ls) == 0:
+        return A
+    d = np.abs(A.diagonal()).mean()
+    shift = st.indefinite_shift
+    for _ in range(12):
+        As = A + sp.identity(A.shape[0], format="csr") * (shift * d)
+        ls.factorize(As)
+        rec.shifted_iterations += 1
+        if _negative_pivots(ls) == 0:
+            return As
+        shift *= 10.0
+    return As
+
+
 def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, reducer):
     # ``asm`` is the _System (elasticity + contact) evaluated at load factor ``lam``
     """One load increment; returns (x, r, W, reducer) or None on failure."""
@@ -529,7 +574,7 @@ def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, r
         t0 = time.perf_counter()
         A = reducer(K)
         try:
-            ls.factorize(A)
+            A = _factorize_descent(ls, A, st, rec)
             duf = ls.solve(-Rf)
         except SingularSystemError as exc:
             rec.reason = f"singular tangent ({exc})"

@@ -271,6 +271,43 @@ def _truth_spec(effects, rng, study):
     return spec, params
 
 
+def _recorded_setup(rng, size, out, name):
+    """The anatomy (drawn from ``rng``) on the fine render grid and the recorded set-up
+    (what study.toml says, independent of any hidden effect)."""
+    from .folder import ChestWall, Scan, Study, Tissue
+
+    cfg = SIZES[size]
+    h, f = cfg["voxel_mm"], cfg["render_factor"]
+    fine = _grid(h / f)
+    anat = _draw_anatomy(rng, cfg["inclusions"], cfg["inclusion_radius_mm"])
+    lab_fine = _render_labels(anat, fine)
+    body = lab_fine > 0
+    X, Y, Z = _coords(fine)
+    ext = (np.array([X[body].min(), Y[body].min(), Z[body].min()]) - 0.5 * h / f,
+           np.array([X[body].max(), Y[body].max(), Z[body].max()]) + 0.5 * h / f)
+    tissues = tuple(Tissue(TISSUES[k][0], k, BULK_C1_PA if k == 1 else None, DENSITY) for k in TISSUES)
+    source = Scan("source", "source.nii.gz", SOURCE_GRAVITY, "source_labels.nii.gz", landmarks="landmarks_source.csv",
+                  loaded=False)
+    study = Study(Path(out), name, "compression", source, _targets(size, ext), tissues,
+                  ChestWall("fixed", (0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
+    return study, anat, lab_fine, fine
+
+
+def recorded_setup(*, seed: int = 0, size: str = "small"):
+    """The compression phantom's recorded set-up without rendering or solving anything.
+
+    Returns ``(study, labels, grid)``: the :class:`~itkbiomech.studies.folder.Study`
+    (in memory, nothing written; its images do not exist) and the anatomy's
+    labels on the fine render grid (mm), the same ones
+    :func:`generate_phantom` draws for this ``seed``. Meant for benchmarks and
+    solver studies on the phantom's geometry and plates.
+    """
+    if size not in SIZES:
+        raise InputError(f"size must be one of {sorted(SIZES)}, got {size!r}")
+    study, _, lab_fine, fine = _recorded_setup(np.random.default_rng(int(seed)), size, ".", f"phantom-setup-{seed}")
+    return study, lab_fine, fine
+
+
 def generate_phantom(out, *, kind: str = "compression", effect: str = "none", seed: int = 0, size: str = "small",
                      progress=None):
     """Write a phantom study folder with a hidden effect; returns ``(Study, PhantomTruth)``.
@@ -296,7 +333,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     from ..diagnosis.model import simulate
     from ..itk_adapters import image_from_array
     from ..transform import map_points
-    from .folder import ChestWall, Scan, Study, Tissue, write_landmarks, write_study
+    from .folder import write_landmarks, write_study
 
     if kind != "compression":
         raise InputError(f"phantom kind {kind!r} is not available; this version generates 'compression' "
@@ -313,23 +350,11 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     h = cfg["voxel_mm"]
     f = cfg["render_factor"]
     grid = _grid(h)
-    fine = _grid(h / f)
-    anat = _draw_anatomy(rng, cfg["inclusions"], cfg["inclusion_radius_mm"])
     say(f"phantom: {size} ({grid.size[0]}x{grid.size[1]}x{grid.size[2]} voxels of {h} mm), effect "
         f"{'+'.join(effects)}, seed {seed}")
-    lab_fine = _render_labels(anat, fine)
+    study, anat, lab_fine, fine = _recorded_setup(rng, size, out, f"phantom-{'+'.join(effects)}-{seed}")
+    source = study.source
     intensity_fine = _mr_intensity(lab_fine, fine, rng).astype(np.float32)
-
-    # The recorded set-up (what study.toml says), independent of the effect.
-    body = lab_fine > 0
-    X, Y, Z = _coords(fine)
-    ext = (np.array([X[body].min(), Y[body].min(), Z[body].min()]) - 0.5 * h / f,
-           np.array([X[body].max(), Y[body].max(), Z[body].max()]) + 0.5 * h / f)
-    tissues = tuple(Tissue(TISSUES[k][0], k, BULK_C1_PA if k == 1 else None, DENSITY) for k in TISSUES)
-    source = Scan("source", "source.nii.gz", SOURCE_GRAVITY, "source_labels.nii.gz", landmarks="landmarks_source.csv",
-                  loaded=False)
-    study = Study(out, f"phantom-{'+'.join(effects)}-{seed}", "compression", source, _targets(size, ext), tissues,
-                  ChestWall("fixed", (0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
     spec, params = _truth_spec(effects, rng, study)
 
     # Truth physics on a fine mesh of the analytic anatomy (the truth reference).
