@@ -155,17 +155,54 @@ def test_demo_finds_the_hidden_chest_wall_sliding(tmp_path, capsys):
     assert "cause: chest_wall_sliding" in capsys.readouterr().out
 
 
+@pytest.fixture(scope="module")
+def none_study(tmp_path_factory):
+    """The no-effect phantom (seed 1), generated once for the tests that share it."""
+    from itkbiomech.studies.phantoms import generate_phantom
+
+    return generate_phantom(tmp_path_factory.mktemp("none") / "study", effect="none", seed=1)
+
+
 @pytest.mark.heavy
 @pytest.mark.parametrize("effect,seed", FULL_CASES if FULL else [("none", 1)])
-def test_hidden_effect_is_found(tmp_path, effect, seed):
+def test_hidden_effect_is_found(tmp_path, effect, seed, request):
     """CI: the no-effect case (nothing may be claimed); ITKBIOMECH_HEAVY=full: every effect, two seeds, a pair."""
     from itkbiomech.diagnosis import DiagnosisSettings, diagnose
     from itkbiomech.studies.phantoms import generate_phantom
 
-    study, truth = generate_phantom(tmp_path / "study", effect=effect, seed=seed)
+    if (effect, seed) == ("none", 1):
+        study, truth = request.getfixturevalue("none_study")
+    else:
+        study, truth = generate_phantom(tmp_path / "study", effect=effect, seed=seed)
     # one rung in CI (the claim rule decides on the first); the full run climbs the ladder
     diagnose(study, tmp_path / "diag", settings=DiagnosisSettings(mesh_check=False, max_causes=3 if FULL else 1))
     summary = json.loads((tmp_path / "diag" / "summary.json").read_text())
     assert (tmp_path / "diag" / "report.md").is_file() and (tmp_path / "diag" / "report.html").is_file()
     assert summary["noise_floor_mm"] > 0
     _check(summary, truth.parameters, parse_effects(effect))
+
+
+@pytest.mark.heavy
+def test_a_failed_diagnosis_keeps_what_it_computed(none_study, tmp_path, monkeypatch):
+    """An error in the candidate rounds (after the baseline, the noise floor and the
+    discretisation floor are known) re-raises, and summary.json keeps those
+    results with the error (a coarse 20 mm model keeps this test short)."""
+    import itkbiomech.diagnosis.candidates as candidates
+    from itkbiomech.diagnosis import DiagnosisSettings, diagnose
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("candidate generation broke")
+
+    monkeypatch.setattr(candidates, "candidates_for", broken)
+    study, _ = none_study
+    with pytest.raises(RuntimeError, match="candidate generation broke"):
+        diagnose(study, tmp_path / "diag", scheduler="sync",
+                 settings=DiagnosisSettings(mesh_check=False, max_causes=1, element_mm=20.0))
+    partial = json.loads((tmp_path / "diag" / "summary.json").read_text())
+    assert partial["status"] == "failed" and "candidate generation broke" in partial["error"]
+    assert partial["mesh"]["element_mm"] == 20.0
+    assert partial["noise_floor_mm"] > 0
+    bm = partial["baseline_block_matching"]["ap"]
+    assert bm["n"] > 100 and bm["mean"] > partial["noise_floor_mm"]
+    assert partial["discretisation_floor"]["mean_mm"] > 0
+    assert partial["rounds"] == [] and partial["causes"] == []

@@ -217,13 +217,7 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
     progress : callable(str), optional
         Receives one line per stage.
     """
-    import itk
-
-    from ..itk_adapters import image_grid
     from ..studies.folder import Study, read_study
-    from .candidates import WALL_LAYER_MM, candidates_for, fit_candidate, screen_candidate
-    from .evidence import block_errors, measure_correspondences, noise_floor, regional_statistics, warp_source
-    from .model import baseline_spec, model_mesh, simulate
 
     t_start = time.perf_counter()
     say = progress or (lambda m: log.info(m))
@@ -232,7 +226,31 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
     study.validate()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    s = settings
+    # What is known so far; written to summary.json if a later stage fails,
+    # so that an error (or an interrupt) in round 3 does not lose rounds 1-2.
+    partial = {"study": study.name, "root": str(study.root), "status": "running"}
+    try:
+        return _diagnose(study, out, settings, scheduler, say, n_workers, partial, t_start)
+    except BaseException as exc:
+        partial.update(status="failed", error=f"{type(exc).__name__}: {exc}",
+                       seconds=round(time.perf_counter() - t_start, 1))
+        path = out / "summary.json"
+        try:
+            path.write_text(json.dumps(_jsonable(partial), indent=2))
+            say(f"diagnosis failed ({type(exc).__name__}: {exc}); what was computed is in {path}")
+        except Exception as write_exc:  # never mask the original error
+            log.error("could not write the partial summary %s: %s", path, write_exc)
+        raise
+
+
+def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
+    """The stages of :func:`diagnose`; records its results in ``partial`` as they come."""
+    import itk
+
+    from ..itk_adapters import image_grid
+    from .candidates import WALL_LAYER_MM, candidates_for, fit_candidate, screen_candidate
+    from .evidence import block_errors, measure_correspondences, noise_floor, regional_statistics, warp_source
+    from .model import baseline_spec, model_mesh, simulate
 
     source = study.read_image(study.source.image)
     source = itk.cast_image_filter(source, ttype=(type(source), itk.Image[itk.F, 3]))
@@ -243,6 +261,7 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
     targets = [_target_data(study, t) for t in study.targets]
     block_mm = s.block_mm or 5.0 * float(np.min(image_grid(targets[0].image).spacing))
     spec0 = baseline_spec(study)
+    partial["mesh"] = {"element_mm": element_mm, "elements": int(mesh.n_elements), "dofs": int(3 * mesh.n_nodes)}
     say(f"study {study.name!r}: model mesh {mesh.n_elements} hexahedra ({element_mm:g} mm, {3 * mesh.n_nodes} DOFs), "
         f"{len(targets)} target(s), blocks {block_mm:g} mm")
 
@@ -261,6 +280,8 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
         say(f"target {td.name!r}: baseline block-matching error {f.summary()['mean']:.2f} mm "
             f"(n = {f.summary()['n']}), noise floor {floors[td.name]['mean_mm']:.2f} mm")
     floor_mm = float(np.mean([v["mean_mm"] for v in floors.values()]))
+    partial.update(noise_floor_mm=floor_mm, noise=floors,
+                   baseline_block_matching={k: f.summary() for k, f in fields0.items()})
     ind = _indep(corr)
     t0 = time.perf_counter()
     fine_mm = max(float(np.min(g.spacing)), FINE_FACTOR * element_mm)
@@ -279,6 +300,8 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
     ladder = [{"name": "baseline", "spec": spec0, "positions": base_pos, "residuals": res, "adds": None,
                "parameters": {}}]
     rounds, causes, adopted = [], [], []
+    partial.update(discretisation_floor=discretisation, baseline_regional=baseline_regional, rounds=rounds,
+                   causes=causes)
     f_scale = max(floor_mm, 0.5)
     try:
         for rung in range(s.max_causes):
@@ -389,6 +412,7 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
         for m in models[1:]:
             m["vs_baseline"] = _paired_blocks(base_bm, m["_bm"])
         final = models[-1]
+        partial["models"] = [_public(m) for m in models]
         gain = {"baseline": models[0]["name"], "final": final["name"],
                 "block_matching": final.get("vs_baseline"),
                 "landmarks": _landmark_test(models[0], final) if len(models) > 1 else None}
@@ -400,7 +424,8 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
         executor.close()
 
     summary = {
-        "study": study.name, "root": str(study.root), "seconds": round(time.perf_counter() - t_start, 1),
+        "study": study.name, "root": str(study.root), "status": "complete",
+        "seconds": round(time.perf_counter() - t_start, 1),
         "mesh": {"element_mm": element_mm, "elements": int(mesh.n_elements), "dofs": int(3 * mesh.n_nodes)},
         "block_mm": block_mm, "alpha": s.alpha,
         "noise_floor_mm": floor_mm, "noise": floors, "discretisation_floor": discretisation,
@@ -411,6 +436,8 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
         "client",
     }
     (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    partial.clear()
+    partial.update(summary, failed_stage="report")      # a failing report keeps the whole summary
     diag = Diagnosis(summary, out)
     from ..report import write_report
 
