@@ -213,7 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_demo)
 
     ph = sub.add_parser("phantom", help="write a digital-phantom study folder with a hidden effect")
-    ph.add_argument("--kind", default="compression", help="compression (the phantom in the compression device)")
+    ph.add_argument("--kind", default="compression",
+                    help="compression (the phantom in the compression device) or chest-wall (prone to supine)")
     ph.add_argument("--effect", default="none", help=f"one of {', '.join(EFFECTS)}, or several joined by '+'")
     ph.add_argument("--seed", type=int, default=0, help="picks the anatomy and the effect's size and location")
     ph.add_argument("--size", choices=sorted(SIZES), default="small")

@@ -37,8 +37,12 @@ def test_parse_effects():
 def test_generator_rejects_bad_requests(tmp_path):
     from itkbiomech.studies.phantoms import generate_phantom
 
-    with pytest.raises(InputError, match="kind"):
-        generate_phantom(tmp_path, kind="chest-wall")
+    with pytest.raises(InputError, match="kind must be one of"):
+        generate_phantom(tmp_path, kind="ribcage")
+    with pytest.raises(InputError, match="'plate_pose' needs plates"):
+        generate_phantom(tmp_path, kind="chest-wall", effect="global_stiffness+plate_pose")
+    with pytest.raises(InputError, match="cannot be hidden in the chest-wall phantom"):
+        generate_phantom(tmp_path, kind="chest-wall", effect="unloaded_reference")
     with pytest.raises(InputError, match="size"):
         generate_phantom(tmp_path, size="huge")
 

@@ -409,3 +409,43 @@ def test_adapter_errors(itk_image):
         mesh_from_label_image(itk.image_from_array(np.ones((2, 2, 2), np.float32)))
     with pytest.raises(InputError, match="3-D"):
         mesh_from_label_image(itk.image_from_array(np.ones((3, 3), np.uint8)))
+
+
+def test_snapping_puts_a_block_mesh_of_an_ellipsoid_on_its_surface():
+    """Blocks of 5 voxels stand out of, or fall short of, a voxel ellipsoid by up to
+    half a block; snapped to the signed distance of its labels, the surface nodes lie
+    on the analytic ellipsoid within a third of a voxel (RMS of the radial error),
+    nodes on the flat back (held fixed) do not move, and no element inverts. The
+    signed distance itself matches the analytic one within a voxel."""
+    from itkbiomech.diagnosis.model import body_signed_distance
+    from itkbiomech.itk_adapters import ImageGrid
+    from itkbiomech.mesh.smoothing import snap_to_surface
+
+    h, n = 2.0, (40, 40, 30)                        # mm, voxels (x, y, z)
+    a = np.array([30.0, 26.0, 18.0])                # semi-axes, mm; the back is the plane x = 0
+    origin = np.array([0.5 * h, -(n[1] - 1) / 2 * h, -(n[2] - 1) / 2 * h])
+    ax = [origin[i] + h * np.arange(n[i]) for i in range(3)]
+    Z, Y, X = np.meshgrid(ax[2], ax[1], ax[0], indexing="ij")
+    lab = (((X / a[0]) ** 2 + (Y / a[1]) ** 2 + (Z / a[2]) ** 2 <= 1)).astype(np.uint8)
+    grid = ImageGrid(n, np.full(3, h), origin, np.eye(3))
+    mesh = hex_mesh_from_labels(lab, (h, h, h), origin, block=5)
+    back = np.flatnonzero(np.abs(mesh.nodes[:, 0]) < 1e-9)
+    sdf = body_signed_distance(lab, grid)
+
+    def radial_rms_mm(m):
+        b = np.unique(m.boundary_faces())
+        b = b[m.nodes[b, 0] > 1e-3]
+        p = m.nodes[b] / MM
+        s = np.sqrt(((p / a) ** 2).sum(axis=1))
+        return np.sqrt(np.mean(((s - 1) * np.linalg.norm(p, axis=1) / s) ** 2))
+
+    snapped = snap_to_surface(mesh, sdf, fixed_nodes=back)
+    snapped.check_elements()
+    assert radial_rms_mm(mesh) > 1.0 * h
+    assert radial_rms_mm(snapped) < h / 3
+    np.testing.assert_array_equal(snapped.nodes[back], mesh.nodes[back])
+    # the signed distance along the x axis, against the analytic distance to the tip
+    pts = np.array([[x, 0.0, 0.0] for x in (20.0, 26.0, 34.0, 40.0)]) * MM
+    d, g = sdf(pts)
+    np.testing.assert_allclose(d / MM, pts[:, 0] / MM - a[0], atol=h)
+    assert np.all(g[:, 0] > 0.9 * np.linalg.norm(g, axis=1))

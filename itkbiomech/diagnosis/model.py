@@ -167,7 +167,43 @@ def baseline_spec(study) -> ModelSpec:
                      loaded=bool(study.source.loaded) and any(g != 0 for g in study.source.gravity))
 
 
-def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, smoothing_iterations: int = 5):
+def body_signed_distance(labels, grid, *, smoothing_voxels: float = 1.0):
+    """Signed distance (m, negative inside) to the body (labels > 0) and its gradient, as a callable.
+
+    From Euclidean distance transforms of the mask and its complement on
+    the label grid (the boundary half a voxel from the voxel centres),
+    Gaussian-smoothed by ``smoothing_voxels`` so that the voxel staircase
+    does not pull nodes into its steps; trilinear interpolation between
+    voxel centres.
+    """
+    from scipy import ndimage
+
+    body = np.asarray(labels) > 0
+    h = np.asarray(grid.spacing, float)
+    samp = h[::-1]                                           # numpy axes (z, y, x)
+    half = 0.5 * float(h.min())
+    d_out = ndimage.distance_transform_edt(~body, sampling=samp)
+    d_in = ndimage.distance_transform_edt(body, sampling=samp)
+    sdf = np.where(body, half - d_in, d_out - half)
+    if smoothing_voxels > 0:
+        sdf = ndimage.gaussian_filter(sdf, smoothing_voxels, mode="nearest")
+    grads = np.gradient(sdf)                                 # per index step, numpy axes
+    M = np.linalg.inv(np.asarray(grid.direction, float) @ np.diag(h))   # physical mm -> index (x, y, z)
+    origin = np.asarray(grid.origin, float)
+
+    def evaluate(points_m):
+        idx = (np.asarray(points_m, float) * 1e3 - origin) @ M.T          # (k, 3) index x, y, z
+        coords = idx[:, ::-1].T
+        d = ndimage.map_coordinates(sdf, coords, order=1, mode="nearest")
+        gi = np.stack([ndimage.map_coordinates(grads[2 - a], coords, order=1, mode="nearest")
+                       for a in range(3)], axis=1)                        # d/d index x, y, z
+        return d * 1e-3, gi @ M                                           # chain rule: d/dp = M^T d/di
+
+    return evaluate
+
+
+def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, smoothing_iterations: int = 5,
+               snap: bool = True):
     """Hexahedral FE mesh (m) of a label array on ``grid`` with element edge about ``element_mm``.
 
     With a chest-wall plane normal to an image axis the voxel blocks start
@@ -215,9 +251,13 @@ def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, smoothing_it
     tissue = tuple(int(v) for v in np.unique(lab) if v != 0)
     mesh = hex_mesh_from_labels(lab, h, origin, np.eye(3) if wall else grid.direction, block=block,
                                 tissue_labels=tissue)
+    fixed_nodes = np.flatnonzero(np.abs(mesh.nodes[:, wall[0]] - wall[1]) < 1e-9) if wall else None
     if smoothing_iterations:
-        fixed_nodes = np.flatnonzero(np.abs(mesh.nodes[:, wall[0]] - wall[1]) < 1e-9) if wall else None
         mesh = smooth_surface(mesh, smoothing_iterations, fixed_nodes=fixed_nodes)
+    if snap:
+        from ..mesh.smoothing import snap_to_surface
+
+        mesh = snap_to_surface(mesh, body_signed_distance(labels, grid), fixed_nodes=fixed_nodes)
     return mesh
 
 

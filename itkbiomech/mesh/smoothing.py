@@ -18,7 +18,7 @@ import scipy.sparse as sp
 from ..errors import InputError, MeshError
 from .core import Mesh
 
-__all__ = ["smooth_surface"]
+__all__ = ["smooth_surface", "snap_to_surface"]
 
 
 def _edge_adjacency(faces: np.ndarray, n: int) -> sp.csr_matrix:
@@ -164,3 +164,73 @@ def smooth_surface(mesh: Mesh, iterations: int = 10, lam: float = 0.5, mu: float
     raise MeshError(
         f"smooth_surface inverts elements even with iterations={n}, lam={l_:.3g}, mu={m_:.3g} "
         f"after {max_retries} retries ({err}); use a larger block or fewer iterations")
+
+
+def snap_to_surface(mesh: Mesh, signed_distance, *, fixed_nodes=None, iterations: int = 3,
+                    relax_interior: int = 2, max_retries: int = 3) -> Mesh:
+    """Move the outer-surface nodes onto the zero level of a signed distance.
+
+    A voxel-block mesh stands out of, or falls short of, the imaged body
+    by up to half a block (a 10 mm block mesh of a 90 mm high body was 81 mm
+    high); smoothing removes the staircase but not that offset. Each free
+    surface node moves by ``-d n`` (``d`` the signed distance, ``n`` its unit
+    gradient), repeated ``iterations`` times, and the interior nodes follow
+    by Jacobi sweeps as in :func:`smooth_surface`.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Coordinates in m.
+    signed_distance : callable
+        ``signed_distance(points) -> (d, grad)`` for points (k, 3) in m:
+        distance in m, negative inside, and its gradient (k, 3).
+    fixed_nodes : int array or node-set name(s), optional
+        Nodes that stay (a chest wall).
+    iterations, relax_interior : int
+    max_retries : int
+        When an element inverts, the move is halved and redone, at most
+        this many times.
+
+    Returns
+    -------
+    Mesh
+
+    Raises
+    ------
+    MeshError
+        If every retry inverts an element.
+    """
+    faces = mesh.surfaces.get("boundary")
+    if faces is None or faces.size == 0:
+        faces = mesh.boundary_faces()
+    fixed = np.zeros(mesh.n_nodes, dtype=bool)
+    fixed[_fixed_indices(mesh, fixed_nodes)] = True
+    surf = np.unique(faces)
+    movable = surf[~fixed[surf]]
+    on_surface = np.zeros(mesh.n_nodes, dtype=bool)
+    on_surface[surf] = True
+    vol_adj = _edge_adjacency(mesh.elements[:, mesh.cell_type.faces].reshape(-1, mesh.cell_type.faces.shape[1]),
+                              mesh.n_nodes)
+    interior = np.flatnonzero(~on_surface & ~fixed)
+    vdeg = np.asarray(vol_adj.sum(axis=1)).ravel()
+    rows = vol_adj[interior]
+    w = 1.0 / np.maximum(vdeg[interior], 1.0)[:, None]
+    fraction = 1.0
+    err = None
+    for _ in range(max_retries + 1):
+        x = mesh.nodes.copy()
+        for _ in range(int(iterations)):
+            d, g = signed_distance(x[movable])
+            gn = np.linalg.norm(g, axis=1, keepdims=True)
+            step = np.where(gn > 0, d[:, None] * g / np.where(gn > 0, gn, 1.0), 0.0)
+            x[movable] -= fraction * step
+        for _ in range(int(relax_interior)):
+            x[interior] = rows @ x * w
+        try:
+            mesh.check_elements(x, what="snapped mesh")
+            return mesh.with_nodes(x)
+        except MeshError as exc:
+            err = exc
+            fraction *= 0.5
+    raise MeshError(f"snapping the surface to the body inverts elements even at {fraction * 2:.3g} of the move "
+                    f"({err}); use a smaller block")

@@ -9,6 +9,11 @@ its flat back fixed to the wall, with stiff and soft inclusions and a dense
 +x (lying prone, pulling away from the wall); the targets are plate
 compressions under gravity along -z: antero-posterior plates normal to y
 ("ap"), and in the full size also craniocaudal plates normal to z ("cc").
+The chest-wall kind (prone to supine) is the same breast with an 8 mm
+pectoral muscle layer on the wall (label 5, C1 three times the bulk's,
+recorded in study.toml); its one target is supine: gravity along -x,
+towards the wall, no plates. The chest wall is the plane x = 0 (a flat rib
+surface); a curved rib surface is not generated.
 
 The "measured" images come from a truth configuration the diagnosis never
 sees: an analytic anatomy rendered at twice the image resolution (partial
@@ -48,7 +53,7 @@ from scipy import ndimage
 
 from ..errors import InputError
 
-__all__ = ["EFFECTS", "SIZES", "PhantomTruth", "generate_phantom", "parse_effects"]
+__all__ = ["EFFECTS", "KINDS", "SIZES", "PhantomTruth", "generate_phantom", "parse_effects", "recorded_setup"]
 
 log = logging.getLogger(__name__)
 
@@ -66,11 +71,19 @@ SIZES = {
 
 SEMI_AXES_MM = (100.0, 60.0, 45.0)      # depth from the wall (x), half width (y), half height (z)
 FOV_MM = ((-10.0, 150.0), (-100.0, 100.0), (-90.0, 70.0))
-TISSUES = {1: ("bulk", 1.0), 2: ("stiff", 1.6), 3: ("soft", 0.45), 4: ("dense", 1.3)}   # label: name, MR intensity
+TISSUES = {1: ("bulk", 1.0), 2: ("stiff", 1.6), 3: ("soft", 0.45), 4: ("dense", 1.3),
+           5: ("muscle", 0.7)}   # label: name, MR intensity (muscle: the chest-wall kind only)
+#: Phantom kinds and the study kind each writes.
+KINDS = {"compression": "compression", "chest-wall": "reorientation"}
+PLATE_EFFECTS = ("plate_friction", "plate_pose")
+MUSCLE_MM = 8.0                          # pectoral muscle layer on the chest wall (chest-wall kind)
+MUSCLE_C1_FACTOR = 3.0                   # its C1 (recorded, known) relative to the bulk
 BULK_C1_PA = 1000.0                     # Zerdine-like, thesis C1 = 1.07-1.21 kPa
+BREAST_C1_PA = 300.0                    # chest-wall kind: adipose-dominated breast tissue
 DENSITY = 1000.0
 SOURCE_GRAVITY = (9.81, 0.0, 0.0)
 TARGET_GRAVITY = (0.0, 0.0, -9.81)
+SUPINE_GRAVITY = (-9.81, 0.0, 0.0)       # chest-wall kind: lying on the back, towards the wall
 PLATE_CLEARANCE_MM = 8.0
 NOISE_SIGMA = 0.03                      # Rician noise sigma relative to the bulk intensity
 
@@ -147,13 +160,15 @@ def _coords(grid):
     return X, Y, Z
 
 
-def _render_labels(anat, grid):
+def _render_labels(anat, grid, muscle_mm=0.0):
     a = np.array(SEMI_AXES_MM)
     X, Y, Z = _coords(grid)
     lab = np.zeros(X.shape, np.uint8)
     lab[((X / a[0]) ** 2 + (Y / a[1]) ** 2 + (Z / a[2]) ** 2 <= 1) & (X >= 0)] = 1
     dc, dr = anat["dense_centre_mm"], anat["dense_semi_axes_mm"]
     lab[(((X - dc[0]) / dr[0]) ** 2 + ((Y - dc[1]) / dr[1]) ** 2 + ((Z - dc[2]) / dr[2]) ** 2 <= 1) & (lab > 0)] = 4
+    if muscle_mm > 0:
+        lab[(X < muscle_mm) & (lab > 0)] = 5
     for q in anat["inclusions"]:
         c = q["centre_mm"]
         lab[((X - c[0]) ** 2 + (Y - c[1]) ** 2 + (Z - c[2]) ** 2 <= q["radius_mm"] ** 2) & (lab > 0)] = q["label"]
@@ -192,20 +207,24 @@ def _majority_labels(fine_lab, f):
     s = tuple(n // f for n in fine_lab.shape)
     a = fine_lab[:s[0] * f, :s[1] * f, :s[2] * f].reshape(s[0], f, s[1], f, s[2], f)
     a = a.transpose(0, 2, 4, 1, 3, 5).reshape(*s, f ** 3)
-    counts = np.stack([(a == k).sum(-1) for k in range(5)], axis=-1)
+    counts = np.stack([(a == k).sum(-1) for k in range(max(TISSUES) + 1)], axis=-1)
     return np.argmax(counts, axis=-1).astype(np.uint8)
 
 
 # ---------------------------------------------------------------- physics
-def _targets(size, body_extent_mm):
+def _targets(size, body_extent_mm, kind="compression"):
     """Target scans (mm): plates clear of the body, closing symmetrically to the compression.
 
     The plates start ``PLATE_CLEARANCE_MM`` outside the analytic body so
     that no voxel mesh of it (whose blocks may stand out by half an
-    element) starts in contact, and travel that much further.
+    element) starts in contact, and travel that much further. The
+    chest-wall kind has one target: supine, gravity towards the wall, no plates.
     """
     from .folder import Plate, Scan
 
+    if kind == "chest-wall":
+        return (Scan("supine", "supine.nii.gz", SUPINE_GRAVITY, "supine_labels.nii.gz",
+                     landmarks="landmarks_supine.csv"),)
     lo, hi = body_extent_mm
     comp = SIZES[size]["compression"]
     out = []
@@ -236,7 +255,7 @@ def _truth_spec(effects, rng, study):
             f = float(np.exp(rng.choice([-1.0, 1.0]) * rng.uniform(np.log(1.6), np.log(2.2))))
             spec = spec.scaled_c1(f)
             params["c1_factor"] = f
-            params["c1_bulk_pa"] = BULK_C1_PA * f
+            params["c1_bulk_pa"] = spec.c1_of(1)
         elif e == "inclusion_stiffness":
             bulk = spec.c1_of(1)
             f = {2: rng.uniform(4, 8), 3: rng.uniform(0.15, 0.3), 4: rng.uniform(3, 6)}
@@ -271,7 +290,7 @@ def _truth_spec(effects, rng, study):
     return spec, params
 
 
-def _recorded_setup(rng, size, out, name):
+def _recorded_setup(rng, size, out, name, kind="compression"):
     """The anatomy (drawn from ``rng``) on the fine render grid and the recorded set-up
     (what study.toml says, independent of any hidden effect)."""
     from .folder import ChestWall, Scan, Study, Tissue
@@ -280,20 +299,33 @@ def _recorded_setup(rng, size, out, name):
     h, f = cfg["voxel_mm"], cfg["render_factor"]
     fine = _grid(h / f)
     anat = _draw_anatomy(rng, cfg["inclusions"], cfg["inclusion_radius_mm"])
-    lab_fine = _render_labels(anat, fine)
+    lab_fine = _render_labels(anat, fine, MUSCLE_MM if kind == "chest-wall" else 0.0)
     body = lab_fine > 0
     X, Y, Z = _coords(fine)
     ext = (np.array([X[body].min(), Y[body].min(), Z[body].min()]) - 0.5 * h / f,
            np.array([X[body].max(), Y[body].max(), Z[body].max()]) + 0.5 * h / f)
-    tissues = tuple(Tissue(TISSUES[k][0], k, BULK_C1_PA if k == 1 else None, DENSITY) for k in TISSUES)
+    bulk = BREAST_C1_PA if kind == "chest-wall" else BULK_C1_PA
+    known = {1: bulk, 5: MUSCLE_C1_FACTOR * bulk}
+    tissues = tuple(Tissue(TISSUES[k][0], k, known.get(k), DENSITY) for k in TISSUES
+                    if k != 5 or kind == "chest-wall")
+    # The compression phantom's source is recorded unloaded (the phantom in
+    # the device's frame); a prone breast is loaded by its own weight, and
+    # the chest-wall kind records that, so its baseline unloads it.
     source = Scan("source", "source.nii.gz", SOURCE_GRAVITY, "source_labels.nii.gz", landmarks="landmarks_source.csv",
-                  loaded=False)
-    study = Study(Path(out), name, "compression", source, _targets(size, ext), tissues,
+                  loaded=kind == "chest-wall")
+    study = Study(Path(out), name, KINDS[kind], source, _targets(size, ext, kind), tissues,
                   ChestWall("fixed", (0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
     return study, anat, lab_fine, fine
 
 
-def recorded_setup(*, seed: int = 0, size: str = "small"):
+def _check_kind_size(kind, size):
+    if kind not in KINDS:
+        raise InputError(f"phantom kind must be one of {sorted(KINDS)}, got {kind!r}")
+    if size not in SIZES:
+        raise InputError(f"size must be one of {sorted(SIZES)}, got {size!r}")
+
+
+def recorded_setup(*, seed: int = 0, size: str = "small", kind: str = "compression"):
     """The compression phantom's recorded set-up without rendering or solving anything.
 
     Returns ``(study, labels, grid)``: the :class:`~itkbiomech.studies.folder.Study`
@@ -302,9 +334,9 @@ def recorded_setup(*, seed: int = 0, size: str = "small"):
     :func:`generate_phantom` draws for this ``seed``. Meant for benchmarks and
     solver studies on the phantom's geometry and plates.
     """
-    if size not in SIZES:
-        raise InputError(f"size must be one of {sorted(SIZES)}, got {size!r}")
-    study, _, lab_fine, fine = _recorded_setup(np.random.default_rng(int(seed)), size, ".", f"phantom-setup-{seed}")
+    _check_kind_size(kind, size)
+    study, _, lab_fine, fine = _recorded_setup(np.random.default_rng(int(seed)), size, ".", f"phantom-setup-{seed}",
+                                               kind)
     return study, lab_fine, fine
 
 
@@ -316,8 +348,12 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     ----------
     out : path
         Folder to write (created; existing study files are overwritten).
-    kind : {"compression"}
-        The breast phantom in the compression device.
+    kind : {"compression", "chest-wall"}
+        The breast phantom in the compression device, or the same breast on
+        its chest wall imaged prone (source) and supine (target; study kind
+        "reorientation"), with an 8 mm pectoral muscle layer of known C1 on
+        the wall. The plate effects need plates and are refused for the
+        chest-wall kind.
     effect : str
         One of :data:`EFFECTS`, or several joined by ``+``.
     seed : int
@@ -335,12 +371,14 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     from ..transform import map_points
     from .folder import write_landmarks, write_study
 
-    if kind != "compression":
-        raise InputError(f"phantom kind {kind!r} is not available; this version generates 'compression' "
-                         "(the chest-wall phantom for prone-to-supine is not built yet)")
-    if size not in SIZES:
-        raise InputError(f"size must be one of {sorted(SIZES)}, got {size!r}")
+    _check_kind_size(kind, size)
     effects = parse_effects(effect)
+    if kind == "chest-wall" and set(effects) & set(PLATE_EFFECTS):
+        raise InputError(f"effect {'+'.join(sorted(set(effects) & set(PLATE_EFFECTS)))!r} needs plates; the "
+                         "chest-wall phantom (prone to supine) has none. Use --kind compression")
+    if kind == "chest-wall" and "unloaded_reference" in effects:
+        raise InputError("effect 'unloaded_reference' cannot be hidden in the chest-wall phantom: its prone source "
+                         "is recorded as loaded, so the baseline already computes the unloaded state")
     say = progress or (lambda msg: log.info(msg))
     cfg = SIZES[size]
     rng = np.random.default_rng(int(seed))
@@ -352,7 +390,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     grid = _grid(h)
     say(f"phantom: {size} ({grid.size[0]}x{grid.size[1]}x{grid.size[2]} voxels of {h} mm), effect "
         f"{'+'.join(effects)}, seed {seed}")
-    study, anat, lab_fine, fine = _recorded_setup(rng, size, out, f"phantom-{'+'.join(effects)}-{seed}")
+    study, anat, lab_fine, fine = _recorded_setup(rng, size, out, f"phantom-{'+'.join(effects)}-{seed}", kind)
     source = study.source
     intensity_fine = _mr_intensity(lab_fine, fine, rng).astype(np.float32)
     spec, params = _truth_spec(effects, rng, study)
@@ -365,7 +403,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     ref_img = image_from_array(intensity_fine, fine)
     ref_lab = image_from_array(lab_fine, fine)
     centres = np.array([q["centre_mm"] for q in anat["inclusions"]])
-    if "unloaded_reference" in effects:
+    if "unloaded_reference" in effects or study.source.loaded:
         from ..mechanics import solve
 
         from ..diagnosis.model import build_problem, solver_settings
