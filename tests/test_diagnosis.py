@@ -7,9 +7,9 @@ pass only if the top claimed cause is the hidden effect, the measured gain
 is significant (p < 0.01, block matching on the warped images) and the
 re-estimated parameter lands near the truth; with no effect nothing may be
 claimed. CI runs the README's demo (hidden chest-wall sliding, the thesis'
-chapter 4 finding) and the no-effect case at the small size;
-``ITKBIOMECH_HEAVY=full`` runs every effect over two seeds and a combined
-case.
+chapter 4 finding), the no-effect case and chest-wall sliding in the
+prone-to-supine phantom at the small size; ``ITKBIOMECH_HEAVY=full`` runs
+every effect of both phantom kinds over two seeds and a combined case each.
 """
 
 import json
@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from itkbiomech.errors import InputError
-from itkbiomech.studies.phantoms import EFFECTS, parse_effects
+from itkbiomech.studies.phantoms import EFFECTS, PLATE_EFFECTS, parse_effects
 
 FULL = os.environ.get("ITKBIOMECH_HEAVY", "") == "full"
 
@@ -102,7 +102,11 @@ def test_diagnose_refuses_a_broken_study(tmp_path, capsys):
     assert "missing file" in capsys.readouterr().err
 
 
-FULL_CASES = [(e, s) for e in EFFECTS for s in (1, 2)] + [("global_stiffness+plate_friction", 4)]
+FULL_CASES = ([("compression", e, s) for e in EFFECTS for s in (1, 2)]
+              + [("compression", "global_stiffness+plate_friction", 4)]
+              + [("chest-wall", e, s) for e in EFFECTS if e not in PLATE_EFFECTS + ("unloaded_reference",)
+                 for s in (1, 2)]
+              + [("chest-wall", "chest_wall_sliding+inclusion_stiffness", 4)])
 
 
 def _near_truth(effect, params, truth):
@@ -117,8 +121,7 @@ def _near_truth(effect, params, truth):
         yaw = [v for k, v in params.items() if "rot_z" in k][0]
         return abs(yaw - truth["plate_rotation_deg"]["ap"][2]) < 2.5
     if effect == "inclusion_stiffness":
-        f = params["c1_factor_4"] * 1000.0
-        return abs(np.log(f / truth["c1_pa"]["4"])) < np.log(2.0)
+        return abs(np.log(params["c1_factor_4"] / truth["c1_factor_per_label"]["4"])) < np.log(2.0)
     if effect == "anisotropy":
         return params["fibre_axis"] == "x" and abs(np.log(params["fibre_ratio"] / truth["fibre_ratio"])) < np.log(2)
     return True
@@ -167,17 +170,21 @@ def none_study(tmp_path_factory):
     return generate_phantom(tmp_path_factory.mktemp("none") / "study", effect="none", seed=1)
 
 
+CI_CASES = [("compression", "none", 1), ("chest-wall", "chest_wall_sliding", 1)]
+
+
 @pytest.mark.heavy
-@pytest.mark.parametrize("effect,seed", FULL_CASES if FULL else [("none", 1)])
-def test_hidden_effect_is_found(tmp_path, effect, seed, request):
-    """CI: the no-effect case (nothing may be claimed); ITKBIOMECH_HEAVY=full: every effect, two seeds, a pair."""
+@pytest.mark.parametrize("kind,effect,seed", FULL_CASES if FULL else CI_CASES)
+def test_hidden_effect_is_found(tmp_path, kind, effect, seed, request):
+    """CI: the no-effect case (nothing may be claimed) and prone-to-supine sliding on the chest wall;
+    ITKBIOMECH_HEAVY=full: every effect of both phantom kinds, two seeds, and a pair each."""
     from itkbiomech.diagnosis import DiagnosisSettings, diagnose
     from itkbiomech.studies.phantoms import generate_phantom
 
-    if (effect, seed) == ("none", 1):
+    if (kind, effect, seed) == ("compression", "none", 1):
         study, truth = request.getfixturevalue("none_study")
     else:
-        study, truth = generate_phantom(tmp_path / "study", effect=effect, seed=seed)
+        study, truth = generate_phantom(tmp_path / "study", kind=kind, effect=effect, seed=seed)
     # one rung in CI (the claim rule decides on the first); the full run climbs the ladder
     diagnose(study, tmp_path / "diag", settings=DiagnosisSettings(mesh_check=False, max_causes=3 if FULL else 1))
     summary = json.loads((tmp_path / "diag" / "summary.json").read_text())

@@ -11,8 +11,9 @@ compressions under gravity along -z: antero-posterior plates normal to y
 ("ap"), and in the full size also craniocaudal plates normal to z ("cc").
 The chest-wall kind (prone to supine) is the same breast with an 8 mm
 pectoral muscle layer on the wall (label 5, C1 three times the bulk's,
-recorded in study.toml); its one target is supine: gravity along -x,
-towards the wall, no plates. The chest wall is the plane x = 0 (a flat rib
+recorded in study.toml); its one target is supine, rolled 20 deg to one
+side (a wedge, as in surgery): gravity towards the wall and along -y, no
+plates. The chest wall is the plane x = 0 (a flat rib
 surface); a curved rib surface is not generated.
 
 The "measured" images come from a truth configuration the diagnosis never
@@ -83,7 +84,11 @@ BREAST_C1_PA = 300.0                    # chest-wall kind: adipose-dominated bre
 DENSITY = 1000.0
 SOURCE_GRAVITY = (9.81, 0.0, 0.0)
 TARGET_GRAVITY = (0.0, 0.0, -9.81)
-SUPINE_GRAVITY = (-9.81, 0.0, 0.0)       # chest-wall kind: lying on the back, towards the wall
+#: Chest-wall kind: supine, rolled 20 deg about the body axis z (a wedge under
+#: one side, as in surgery and ultrasound): towards the wall and to one side.
+SUPINE_ROLL_DEG = 20.0
+SUPINE_GRAVITY = (-9.81 * float(np.cos(np.deg2rad(SUPINE_ROLL_DEG))),
+                  -9.81 * float(np.sin(np.deg2rad(SUPINE_ROLL_DEG))), 0.0)
 PLATE_CLEARANCE_MM = 8.0
 NOISE_SIGMA = 0.03                      # Rician noise sigma relative to the bulk intensity
 
@@ -261,6 +266,7 @@ def _truth_spec(effects, rng, study):
             f = {2: rng.uniform(4, 8), 3: rng.uniform(0.15, 0.3), 4: rng.uniform(3, 6)}
             spec = spec.with_c1({k: bulk * v for k, v in f.items()})
             params["c1_pa"] = {str(k): bulk * v for k, v in f.items()}
+            params["c1_factor_per_label"] = {str(k): float(v) for k, v in f.items()}
         elif e == "plate_friction":
             mu = float(rng.uniform(0.6, 1.0))
             spec = spec.with_friction(mu, 2.9e4)
