@@ -217,3 +217,35 @@ def test_a_failed_diagnosis_keeps_what_it_computed(none_study, tmp_path, monkeyp
     assert bm["n"] > 100 and bm["mean"] > partial["noise_floor_mm"]
     assert partial["discretisation_floor"]["mean_mm"] > 0
     assert partial["rounds"] == [] and partial["causes"] == []
+
+
+def test_model_mesh_on_a_curved_chest_wall_surface(tmp_path):
+    """A chest wall given as a surface file (the chest-wall phantom's rib surface):
+    the mesh's back nodes lie on the surface, nothing inverts, and the tied wall
+    (CT 30 kPa/m) holds the supine breast in a converged solve in which it slides
+    along the wall; a surface whose normals face away from the body is refused."""
+    import meshio
+
+    from itkbiomech.diagnosis.model import (baseline_spec, build_problem, chest_wall_nodes, model_mesh,
+                                            solver_settings, wall_signed_distance_mm)
+    from itkbiomech.mechanics import solve
+    from itkbiomech.studies.folder import ChestWall
+    from itkbiomech.studies.phantoms import recorded_setup
+
+    study, lab, grid = recorded_setup(kind="chest-wall", wall="ribs", seed=1)
+    mesh = model_mesh(lab, grid, 10.0, study.chest_wall)
+    mesh.check_elements()
+    wall = chest_wall_nodes(mesh, study.chest_wall)
+    assert wall.size > 50
+    assert np.abs(wall_signed_distance_mm(study.chest_wall, mesh.nodes[wall] * 1e3)).max() < 1e-6
+    assert mesh.nodes[wall, 0].min() < -0.005                 # the wall curves back behind x = 0
+    spec = baseline_spec(study).with_tied_chest_wall(3e4)
+    sol = solve(build_problem(mesh, spec, study.targets[0], study.chest_wall), n_steps=4, settings=solver_settings())
+    assert sol.converged
+    slide = np.linalg.norm(sol.displacement[wall], axis=1).max()
+    assert slide > 1e-3
+    m = meshio.read(study.chest_wall.surface)
+    flipped = tmp_path / "flipped.vtk"
+    meshio.write(flipped, meshio.Mesh(m.points, [("triangle", m.cells_dict["triangle"][:, ::-1])]))
+    with pytest.raises(InputError, match="face away from the body"):
+        model_mesh(lab, grid, 10.0, ChestWall("fixed", surface=str(flipped)))

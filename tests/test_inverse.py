@@ -64,3 +64,22 @@ def test_unload_and_compress_matches_compression_from_the_true_reference():
     assert chain.converged and direct.converged
     assert np.abs(chain.positions - direct.positions).max() < 1e-4
     assert -chain.displacement[:, 2].min() > 0.2 * R        # really compressed
+
+
+def test_fixed_point_update_is_damped_only_where_it_would_fold_elements():
+    """An update that folds the elements next to one corner is halved at their
+    nodes until no element inverts; every other node takes the full step."""
+    from itkbiomech.mechanics.inverse import _update_without_inversion
+    from itkbiomech.mesh.generators import box_mesh
+
+    mesh = box_mesh((4, 4, 4), (0.04, 0.04, 0.04))
+    X = mesh.nodes
+    step = np.tile([0.001, 0.0, 0.0], (len(X), 1))            # a uniform shift: never folds
+    corner = np.flatnonzero(np.all(X < 0.011, axis=1))         # the 8 nodes of the corner element
+    step[corner[np.argmax(X[corner].sum(axis=1))]] = [0.025, 0.025, 0.025]   # folds the corner element
+    assert np.any(mesh.gauss_jacobians(X - step) <= 0)
+    Xn, damped = _update_without_inversion(mesh, X, step)
+    assert np.all(mesh.gauss_jacobians(Xn) > 0)
+    assert 0 < damped < len(X) // 4
+    untouched = np.linalg.norm(Xn - (X - step), axis=1) == 0
+    assert untouched.sum() == len(X) - damped

@@ -102,3 +102,48 @@ def test_flipped_surface_is_reported_as_penetration():
     from itkbiomech import Gravity
     with pytest.raises(InputError, match="penetrates"):
         solve(Problem(mesh, NeoHookean(c1=1e3), [fixed("zmax")], [Gravity((0, 0, -9.81))], contacts=[c]))
+
+
+def test_tied_to_a_curved_triangulation_matches_the_fixed_base():
+    """A block whose base lies on a cylinder (R = 50 mm), tied to that cylinder
+    triangulated through the base nodes (every slave node on facet edges, the
+    facet normal jumping between neighbours as nodes move), with CT = 1e9 Pa/m:
+    under a sideways gravity it matches the block with its base fixed, within
+    1 % of the largest displacement (the tied_limits criterion). The springs
+    keep each node's starting normal, so facet switches do not stall Newton."""
+    from itkbiomech import Gravity
+
+    L, n, R = 0.02, 4, 0.05
+    mesh = box_mesh((n, n, 3), (L, L, L), origin=(-L / 2, -L / 2, 0.0))
+    X = mesh.nodes.copy()
+    X[:, 2] -= X[:, 0] ** 2 / (2 * R) * (1 - X[:, 2] / L)          # curved base, flat top
+    mesh = mesh.with_nodes(X)
+    g = np.linspace(-L / 2, L / 2, n + 1)
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+    v = np.column_stack([gx.ravel(), gy.ravel(), -gx.ravel() ** 2 / (2 * R)])
+    idx = np.arange(gx.size).reshape(gx.shape)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[:-1, 1:], idx[1:, 1:]
+    tris = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
+    wall = RigidSurface(v, tris)
+    load = [Gravity((60.0, 20.0, -9.81))]
+    mat = NeoHookean(c1=1e3)
+    fixed_sol = solve(Problem(mesh, mat, [fixed("zmin")], load), n_steps=2)
+    tied_sol = solve(Problem(mesh, mat, [], load, contacts=[Contact(wall, Tied(1e9, 1e9), slave="zmin")]),
+                     n_steps=2)
+    assert tied_sol.converged
+    umax = np.linalg.norm(fixed_sol.displacement, axis=1).max()
+    assert umax > 0.05 * L
+    assert np.abs(tied_sol.positions - fixed_sol.positions).max() < 0.01 * umax
+    # A soft tangential spring (CT = 100 kPa/m, CN = 1 GPa/m) and a stronger pull:
+    # the base slides over several facets and stays on the curved wall
+    # (the analytic cylinder), since the tangent plane follows each node.
+    soft = Problem(mesh, mat, [], [Gravity((20.0, 5.0, -9.81))],
+                   contacts=[Contact(wall, Tied(1e9, 1e5), slave="zmin")])
+    sol = solve(soft, n_steps=2)
+    assert sol.converged
+    base = mesh.node_set("zmin")
+    xb = sol.positions[base]
+    assert np.abs(sol.displacement[base, 0]).max() > L / n               # slid past a facet
+    inside = np.abs(xb[:, 0]) < L / 2                                    # still over the triangulation
+    off = np.abs(xb[inside, 2] + xb[inside, 0] ** 2 / (2 * R))
+    assert off.max() < 0.05e-3

@@ -137,9 +137,10 @@ def measure_correspondences(mesh, x_target_m, field, target: TargetData, *, sour
     elem, xi = loc.locate(X)
     inside = elem >= 0
     indep = independent_blocks(field.centres, field.block_mm)[ok]
-    if chest_wall is not None and chest_wall.point_mm is not None:
-        n = np.asarray(chest_wall.normal, float)
-        wall = np.abs((X - np.asarray(chest_wall.point_mm)) @ (n / np.linalg.norm(n)))
+    if chest_wall is not None:
+        from .model import wall_signed_distance_mm
+
+        wall = np.abs(wall_signed_distance_mm(chest_wall, X))
     else:
         wall = np.full(len(X), np.inf)
     lab = (np.rint(_sample_image(source_labels, X)).astype(int) if source_labels is not None

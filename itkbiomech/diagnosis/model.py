@@ -16,6 +16,7 @@ Units: the mesh in m (the mechanics core's unit); the study in mm.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 
 import numpy as np
@@ -23,7 +24,8 @@ import numpy as np
 from ..errors import InputError, SolverError
 
 __all__ = ["ModelSpec", "baseline_spec", "model_mesh", "chest_wall_nodes", "chest_wall_faces", "build_problem", "simulate",
-           "solver_settings", "PLATE_CN"]
+           "solver_settings", "PLATE_CN", "resolve_chest_wall", "wall_master", "wall_signed_distance_mm",
+           "body_signed_distance"]
 
 log = logging.getLogger(__name__)
 
@@ -167,6 +169,45 @@ def baseline_spec(study) -> ModelSpec:
                      loaded=bool(study.source.loaded) and any(g != 0 for g in study.source.gravity))
 
 
+def resolve_chest_wall(study):
+    """The study with its chest-wall surface file (if any) as an absolute path, for worker processes."""
+    cw = study.chest_wall
+    if cw is None or cw.surface is None:
+        return study
+    return dataclasses.replace(study, chest_wall=dataclasses.replace(cw, surface=str(study.path(cw.surface))))
+
+
+@functools.lru_cache(maxsize=8)
+def _wall_surface(path: str):
+    from ..mechanics.surface import RigidSurface
+
+    return RigidSurface.from_file(path, length_unit="mm")
+
+
+def wall_master(chest_wall):
+    """The chest wall as a rigid contact master (m): a RigidPlate for a plane, a RigidSurface for a file.
+
+    A surface file is in mm; its triangles' normals must face the body
+    (checked by :func:`model_mesh`).
+    """
+    from ..mechanics import RigidPlate
+
+    if chest_wall.surface is not None:
+        return _wall_surface(str(chest_wall.surface))
+    n = np.asarray(chest_wall.normal, float)
+    return RigidPlate(tuple(np.asarray(chest_wall.point_mm, float) * 1e-3), tuple(n / np.linalg.norm(n)))
+
+
+def wall_signed_distance_mm(chest_wall, points_mm) -> np.ndarray:
+    """Distance (mm) of points to the chest wall, positive on the body's side."""
+    p = np.asarray(points_mm, float).reshape(-1, 3)
+    if chest_wall.surface is None:
+        n = np.asarray(chest_wall.normal, float)
+        return (p - np.asarray(chest_wall.point_mm, float)) @ (n / np.linalg.norm(n))
+    cp, n, g, _ = wall_master(chest_wall).project(p * 1e-3, 0.0)
+    return np.sign(g) * np.linalg.norm(p * 1e-3 - cp, axis=1) * 1e3
+
+
 def body_signed_distance(labels, grid, *, smoothing_voxels: float = 1.0):
     """Signed distance (m, negative inside) to the body (labels > 0) and its gradient, as a callable.
 
@@ -207,8 +248,10 @@ def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, smoothing_it
     """Hexahedral FE mesh (m) of a label array on ``grid`` with element edge about ``element_mm``.
 
     With a chest-wall plane normal to an image axis the voxel blocks start
-    at the plane, so that the body's back face is flat and lies on it;
-    Taubin smoothing of the outer surface keeps the wall nodes in place.
+    at the plane, so that the body's back face is flat and lies on it; with
+    a chest-wall surface file the back nodes move onto the surface. Taubin
+    smoothing of the outer surface and the snapping onto the labels' signed
+    distance keep the wall nodes in place.
 
     Parameters
     ----------
@@ -252,6 +295,8 @@ def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, smoothing_it
     mesh = hex_mesh_from_labels(lab, h, origin, np.eye(3) if wall else grid.direction, block=block,
                                 tissue_labels=tissue)
     fixed_nodes = np.flatnonzero(np.abs(mesh.nodes[:, wall[0]] - wall[1]) < 1e-9) if wall else None
+    if chest_wall is not None and chest_wall.surface is not None:
+        mesh, fixed_nodes = _onto_wall_surface(mesh, chest_wall, block * float(h.min()))
     if smoothing_iterations:
         mesh = smooth_surface(mesh, smoothing_iterations, fixed_nodes=fixed_nodes)
     if snap:
@@ -261,22 +306,54 @@ def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, smoothing_it
     return mesh
 
 
-def _plane_distance(mesh, point_mm, normal):
-    n = np.asarray(normal, float) / np.linalg.norm(normal)
-    return (mesh.nodes * 1e3 - np.asarray(point_mm, float)) @ n
+def _onto_wall_surface(mesh, chest_wall, block_mm):
+    """Put the back of a block mesh onto a curved chest-wall surface.
+
+    The voxel blocks at the back stand off the surface by up to a block;
+    boundary nodes within 0.75 of a block of it move to their closest points
+    on it and become the wall nodes (held by the smoothing and the snapping
+    that follow).
+    """
+    from ..errors import MeshError
+
+    d = wall_signed_distance_mm(chest_wall, mesh.nodes * 1e3)
+    inside = np.median(d)
+    if inside < 0:
+        raise InputError(f"the chest-wall surface {chest_wall.surface}: its triangle normals face away from the "
+                         "body (the body lies on their back side); reverse the triangles' orientation")
+    b = np.unique(mesh.boundary_faces())
+    wall = b[d[b] <= 0.75 * block_mm]
+    if wall.size < 3:
+        raise InputError(f"the chest-wall surface {chest_wall.surface} is not within {0.75 * block_mm:g} mm of "
+                         f"the body's surface (closest boundary node {d[b].min():.1f} mm away)")
+    cp, _, _, _ = wall_master(chest_wall).project(mesh.nodes[wall], 0.0)
+    keep = np.ones(wall.size, bool)
+    for _ in range(5):
+        x = mesh.nodes.copy()
+        x[wall[keep]] = cp[keep]
+        bad = np.flatnonzero(np.any(mesh.gauss_jacobians(x) <= 0, axis=1))
+        if bad.size == 0:
+            return mesh.with_nodes(x), wall[keep]
+        # a back node whose move would invert an element stays where it is
+        # (and off the wall): a block corner the curved surface cuts through
+        keep &= ~np.isin(wall, mesh.elements[bad])
+    try:
+        mesh.check_elements(x, what="mesh with its back on the chest-wall surface")
+    except MeshError as exc:
+        raise MeshError(f"{exc}; the chest-wall surface cuts the back elements: use a smaller element size") from None
+    return mesh.with_nodes(x), wall[keep]
 
 
 def chest_wall_nodes(mesh, chest_wall, *, tolerance_mm: float = 0.5) -> np.ndarray:
-    """Mesh nodes on the chest-wall plane (within ``tolerance_mm``)."""
+    """Mesh nodes on the chest wall, plane or surface (within ``tolerance_mm``)."""
     if chest_wall is None:
         return np.zeros(0, dtype=np.int64)
-    if chest_wall.point_mm is None:
-        raise InputError("the diagnosis supports a chest wall given as a plane; a surface file is not supported yet")
-    dist = _plane_distance(mesh, chest_wall.point_mm, chest_wall.normal)
+    dist = wall_signed_distance_mm(chest_wall, mesh.nodes * 1e3)
     nodes = np.flatnonzero(np.abs(dist) <= tolerance_mm)
     if nodes.size < 3:
-        raise InputError(f"the chest-wall plane (point {chest_wall.point_mm}, normal {chest_wall.normal}) touches "
-                         f"{nodes.size} mesh nodes; it must lie on the body's flat back face")
+        what = (f"surface {chest_wall.surface}" if chest_wall.surface is not None else
+                f"plane (point {chest_wall.point_mm}, normal {chest_wall.normal})")
+        raise InputError(f"the chest-wall {what} touches {nodes.size} mesh nodes; it must lie on the body's back")
     return nodes
 
 
@@ -304,7 +381,7 @@ def _materials(spec: ModelSpec):
 
 def _chest_wall_bcs(mesh, chest_wall, spec):
     """Constraints and contacts that the chest wall contributes."""
-    from ..mechanics import Contact, RigidPlate, Tied, fixed
+    from ..mechanics import Contact, Tied, fixed
 
     if chest_wall is None:
         return [], []
@@ -312,12 +389,15 @@ def _chest_wall_bcs(mesh, chest_wall, spec):
     cond = spec.chest_wall
     if cond == "fixed":
         return [fixed(nodes)], []
-    n = np.asarray(chest_wall.normal, float)
-    wall = RigidPlate(tuple(np.asarray(chest_wall.point_mm) * 1e-3), tuple(n / np.linalg.norm(n)))
+    wall = wall_master(chest_wall)
     faces = chest_wall_faces(mesh, chest_wall)
     if cond == "tied":
         return [], [Contact(wall, Tied(cn=PLATE_CN, ct=float(spec.chest_wall_ct)), slave=faces, name="chest wall")]
     if cond == "frictionless":
+        if chest_wall.surface is not None:
+            raise InputError("a frictionless chest wall is supported for a plane only; for the surface "
+                             f"{chest_wall.surface} use condition 'fixed' or 'tied'")
+        n = np.asarray(chest_wall.normal, float)
         # normal held by the wall; the in-plane rigid motions by one node
         return [fixed(nodes, _normal_components(n)), fixed(nodes[:1])], []
     raise InputError(f"chest-wall condition {cond!r} is not known")

@@ -218,12 +218,14 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
         Receives one line per stage.
     """
     from ..studies.folder import Study, read_study
+    from .model import resolve_chest_wall
 
     t_start = time.perf_counter()
     say = progress or (lambda m: log.info(m))
     if not isinstance(study, Study):
         study = read_study(study)
     study.validate()
+    study = resolve_chest_wall(study)          # worker processes need the surface file's full path
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     # What is known so far; written to summary.json if a later stage fails,

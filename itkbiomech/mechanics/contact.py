@@ -144,6 +144,10 @@ class RigidPlate:
             inside = (np.abs(d @ u) <= self.half_size[0]) & (np.abs(d @ v) <= self.half_size[1])
         return cp, np.broadcast_to(n, xs.shape).copy(), g, inside
 
+    def rotation_matrix(self, lam):
+        """The plate's rotation matrix at load factor ``lam`` (from its load-factor-0 frame)."""
+        return self.pose(lam)[4]
+
     def to_world(self, points_ref, lam):
         """Points attached to the plate: from its load-factor-0 frame to ``lam``."""
         p0 = np.asarray(self.point)
@@ -296,6 +300,18 @@ class ContactState:
         # tied nodes are attached where they start: normal springs act on the
         # gap change, so the starting configuration is free of contact force
         self.gap0 = g0.copy() if self.tied else np.zeros(len(self.nodes))
+        if self.tied:
+            # Within a load step each tied node sees the master's tangent plane
+            # at its closest point of the last converged state (point and normal
+            # in the master's load-factor-0 frame, so they ride on its motion).
+            # On a triangulated wall the nearest facet, and with it the normal,
+            # jumps between neighbours as a node moves over an edge: with the
+            # plane held during Newton, force and tangent stay smooth, and
+            # :meth:`commit` moves the plane along with the node over a curved
+            # wall. For a plane master nothing changes.
+            _, n0, _, _ = self._local(x0.reshape(-1, 3)[self.nodes], 0.0)
+            self.plane_point = cp.copy()
+            self.plane_normal = n0.copy()
         self.slip_total = np.zeros(len(self.nodes))      # accumulated slip (m), frictional
         self.fields = {}
         self.last = None
@@ -308,13 +324,19 @@ class ContactState:
     def evaluate(self, x, lam, *, tangent=True):
         """Contact forces on the body (n_dof,) and 3x3 tangent blocks dR/dx per slave node."""
         xs = x.reshape(-1, 3)[self.nodes]
-        cp, n, g, inside = self._local(xs, lam)
         A = self.area
         if self.tied:
-            fn = -(self.cn * A * (g - self.gap0)) + self.multiplier    # bilateral
+            master = self.contact.master
+            n = self.plane_normal @ master.rotation_matrix(lam).T
+            g = np.einsum("ki,ki->k", xs - master.to_world(self.plane_point, lam), n)
+            gn = g - self.gap0                                    # approach since the start
+            cp = xs - g[:, None] * n
+            inside = np.ones(len(xs), dtype=bool)
+            fn = -(self.cn * A * gn) + self.multiplier            # bilateral
             active = inside
             kn = self.cn * A
         else:
+            cp, n, g, inside = self._local(xs, lam)
             # The augmented-Lagrangian multiplier (N) shifts the penetration
             # (Uzawa form), so that a node can still separate after an update.
             d = -g + self.multiplier / (self.cn * A)
@@ -421,6 +443,12 @@ class ContactState:
             return
         self.fields = self._fields()
         if self.tied:
+            # the tangent plane moves to the node's new closest point (the
+            # springs' anchors stay where the node started)
+            master, lam = self.contact.master, last["lam"]
+            cp, n, _, _ = self._local(last["xs"], lam)
+            self.plane_point = master.to_reference(cp, lam)
+            self.plane_normal = n @ master.rotation_matrix(lam)
             return
         master, lam = self.contact.master, last["lam"]
         cp_ref = master.to_reference(last["closest"], lam)

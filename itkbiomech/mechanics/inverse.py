@@ -114,7 +114,8 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
                                       last_converged=None, failed_step=k) from exc
                 # the last update overshot: halve it from the best state
                 w *= 0.5
-                X = _settle_on_supports(loaded, best.problem.mesh.nodes - w * best_r)
+                X, _ = _update_without_inversion(loaded.mesh, best.problem.mesh.nodes, w * best_r)
+                X = _settle_on_supports(loaded, X)
                 history.append({"iteration": k, "max_error": float("nan"), "rms_error": float("nan"),
                                 "relaxation": w, "seconds": time.perf_counter() - t0,
                                 "newton_iterations": 0, "note": "forward solve failed; step halved"})
@@ -144,7 +145,8 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
                     w = -w * float(r_prev.ravel() @ dr) / denom
                     w = float(np.clip(w, 0.05, 2.0))
             r_prev = r
-            X = _settle_on_supports(loaded, X - w * r)
+            X, rec["damped_nodes"] = _update_without_inversion(loaded.mesh, X, w * r)
+            X = _settle_on_supports(loaded, X)
     finally:
         if bar is not None:
             bar.close()
@@ -152,6 +154,26 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
         f"unloaded_reference did not reach {tolerance * 1e3:.3g} mm in {max_iterations} iterations "
         f"(best max error {best.max_error * 1e3:.3g} mm); the best state is kept in error.last_converged",
         last_converged=best, failed_step=max_iterations)
+
+
+def _update_without_inversion(mesh, X: np.ndarray, step: np.ndarray, *, max_halvings: int = 12):
+    """``X - step``, with the step halved at the nodes of elements it would invert.
+
+    Where the loaded shape is sheared hard (tissue hanging from a curved
+    chest wall), the full fixed-point update can fold a few elements next
+    to the supports while it is fine everywhere else; halving it only there
+    keeps the rest of the iteration at full speed (those nodes catch up in
+    the next iterations). Returns the new reference and the number of
+    damped nodes.
+    """
+    scale = np.ones(len(X))
+    for _ in range(max_halvings):
+        Xn = X - scale[:, None] * step
+        bad = np.flatnonzero(np.any(mesh.gauss_jacobians(Xn) <= 0, axis=1))
+        if bad.size == 0:
+            return Xn, int(np.count_nonzero(scale < 1))
+        scale[np.unique(mesh.elements[bad])] *= 0.5
+    return Xn, int(np.count_nonzero(scale < 1))       # the forward solve will report the inversion
 
 
 def _settle_on_supports(problem: Problem, X: np.ndarray) -> np.ndarray:

@@ -159,6 +159,10 @@ class RigidSurface:
         g = np.einsum("ij,ij->i", p - cp, n)
         return cp + off, n, g, np.ones(len(p), dtype=bool)
 
+    def rotation_matrix(self, lam):
+        """Surfaces only translate: the identity."""
+        return np.eye(3)
+
     def to_world(self, points_ref, lam):
         return np.asarray(points_ref) + self._offset(lam)
 

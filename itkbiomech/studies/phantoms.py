@@ -72,6 +72,11 @@ SIZES = {
 
 SEMI_AXES_MM = (100.0, 60.0, 45.0)      # depth from the wall (x), half width (y), half height (z)
 FOV_MM = ((-10.0, 150.0), (-100.0, 100.0), (-90.0, 70.0))
+#: Chest-wall kind: the rib surface x = -(y^2 / 2 Ry + z^2 / 2 Rz) (mm), convex towards
+#: the breast, and the field of view that holds the tissue behind x = 0.
+RIB_RADII_MM = (150.0, 400.0)
+FOV_RIBS_MM = ((-30.0, 150.0), (-100.0, 100.0), (-90.0, 70.0))
+RIB_SURFACE_FILE = "chest_wall.vtk"
 TISSUES = {1: ("bulk", 1.0), 2: ("stiff", 1.6), 3: ("soft", 0.45), 4: ("dense", 1.3),
            5: ("muscle", 0.7)}   # label: name, MR intensity (muscle: the chest-wall kind only)
 #: Phantom kinds and the study kind each writes.
@@ -150,11 +155,12 @@ def _draw_anatomy(rng, n_incl, r_range):
     return {"dense_centre_mm": dense_c, "dense_semi_axes_mm": dense_r, "inclusions": incl}
 
 
-def _grid(voxel_mm):
+def _grid(voxel_mm, wall="plane"):
     from ..itk_adapters import ImageGrid
 
-    lo = np.array([f[0] for f in FOV_MM])
-    hi = np.array([f[1] for f in FOV_MM])
+    fov = FOV_RIBS_MM if wall == "ribs" else FOV_MM
+    lo = np.array([f[0] for f in fov])
+    hi = np.array([f[1] for f in fov])
     n = np.round((hi - lo) / voxel_mm).astype(int)
     return ImageGrid(tuple(int(v) for v in n), np.full(3, voxel_mm), lo + 0.5 * voxel_mm, np.eye(3))
 
@@ -165,15 +171,36 @@ def _coords(grid):
     return X, Y, Z
 
 
-def _render_labels(anat, grid, muscle_mm=0.0):
+def _rib_x(Y, Z):
+    """x (mm) of the curved chest wall at (y, z) (chest-wall kind)."""
+    return -(Y ** 2 / (2 * RIB_RADII_MM[0]) + Z ** 2 / (2 * RIB_RADII_MM[1]))
+
+
+def _write_rib_surface(path):
+    """The rib surface as triangles (mm), normals towards the breast (+x)."""
+    import meshio
+
+    y = np.arange(-120.0, 120.1, 5.0)
+    z = np.arange(-110.0, 110.1, 5.0)
+    Y, Z = np.meshgrid(y, z, indexing="ij")
+    pts = np.stack([_rib_x(Y, Z), Y, Z], axis=-1).reshape(-1, 3)
+    idx = np.arange(Y.size).reshape(Y.shape)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[:-1, 1:], idx[1:, 1:]
+    # (dP/dy x dP/dz) has a positive x component: (a, b, c) faces +x
+    tris = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([b, d, c], -1).reshape(-1, 3)])
+    meshio.write(str(path), meshio.Mesh(pts, [("triangle", tris)]))
+
+
+def _render_labels(anat, grid, muscle_mm=0.0, curved_wall=False):
     a = np.array(SEMI_AXES_MM)
     X, Y, Z = _coords(grid)
+    wall = _rib_x(Y, Z) if curved_wall else 0.0
     lab = np.zeros(X.shape, np.uint8)
-    lab[((X / a[0]) ** 2 + (Y / a[1]) ** 2 + (Z / a[2]) ** 2 <= 1) & (X >= 0)] = 1
+    lab[((X / a[0]) ** 2 + (Y / a[1]) ** 2 + (Z / a[2]) ** 2 <= 1) & (X >= wall)] = 1
     dc, dr = anat["dense_centre_mm"], anat["dense_semi_axes_mm"]
     lab[(((X - dc[0]) / dr[0]) ** 2 + ((Y - dc[1]) / dr[1]) ** 2 + ((Z - dc[2]) / dr[2]) ** 2 <= 1) & (lab > 0)] = 4
     if muscle_mm > 0:
-        lab[(X < muscle_mm) & (lab > 0)] = 5
+        lab[(X < wall + muscle_mm) & (lab > 0)] = 5
     for q in anat["inclusions"]:
         c = q["centre_mm"]
         lab[((X - c[0]) ** 2 + (Y - c[1]) ** 2 + (Z - c[2]) ** 2 <= q["radius_mm"] ** 2) & (lab > 0)] = q["label"]
@@ -296,16 +323,18 @@ def _truth_spec(effects, rng, study):
     return spec, params
 
 
-def _recorded_setup(rng, size, out, name, kind="compression"):
+def _recorded_setup(rng, size, out, name, kind="compression", wall="plane"):
     """The anatomy (drawn from ``rng``) on the fine render grid and the recorded set-up
     (what study.toml says, independent of any hidden effect)."""
     from .folder import ChestWall, Scan, Study, Tissue
 
     cfg = SIZES[size]
     h, f = cfg["voxel_mm"], cfg["render_factor"]
-    fine = _grid(h / f)
+    fine = _grid(h / f, wall)
     anat = _draw_anatomy(rng, cfg["inclusions"], cfg["inclusion_radius_mm"])
-    lab_fine = _render_labels(anat, fine, MUSCLE_MM if kind == "chest-wall" else 0.0)
+    cw = kind == "chest-wall"
+    ribs = cw and wall == "ribs"
+    lab_fine = _render_labels(anat, fine, MUSCLE_MM if cw else 0.0, curved_wall=ribs)
     body = lab_fine > 0
     X, Y, Z = _coords(fine)
     ext = (np.array([X[body].min(), Y[body].min(), Z[body].min()]) - 0.5 * h / f,
@@ -319,35 +348,47 @@ def _recorded_setup(rng, size, out, name, kind="compression"):
     # the chest-wall kind records that, so its baseline unloads it.
     source = Scan("source", "source.nii.gz", SOURCE_GRAVITY, "source_labels.nii.gz", landmarks="landmarks_source.csv",
                   loaded=kind == "chest-wall")
-    study = Study(Path(out), name, KINDS[kind], source, _targets(size, ext, kind), tissues,
-                  ChestWall("fixed", (0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
+    recorded = (ChestWall("fixed", surface=RIB_SURFACE_FILE) if ribs
+                else ChestWall("fixed", (0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
+    study = Study(Path(out), name, KINDS[kind], source, _targets(size, ext, kind), tissues, recorded)
+    if ribs:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        _write_rib_surface(Path(out) / RIB_SURFACE_FILE)
     return study, anat, lab_fine, fine
 
 
-def _check_kind_size(kind, size):
+def _check_kind_size(kind, size, wall="plane"):
     if kind not in KINDS:
         raise InputError(f"phantom kind must be one of {sorted(KINDS)}, got {kind!r}")
     if size not in SIZES:
         raise InputError(f"size must be one of {sorted(SIZES)}, got {size!r}")
+    if wall not in ("plane", "ribs") or (wall == "ribs" and kind != "chest-wall"):
+        raise InputError(f"wall must be 'plane', or 'ribs' for the chest-wall kind; got {wall!r} for {kind!r}")
 
 
-def recorded_setup(*, seed: int = 0, size: str = "small", kind: str = "compression"):
-    """The compression phantom's recorded set-up without rendering or solving anything.
+def recorded_setup(*, seed: int = 0, size: str = "small", kind: str = "compression", wall: str = "plane"):
+    """A phantom's recorded set-up without rendering or solving anything.
 
     Returns ``(study, labels, grid)``: the :class:`~itkbiomech.studies.folder.Study`
-    (in memory, nothing written; its images do not exist) and the anatomy's
-    labels on the fine render grid (mm), the same ones
-    :func:`generate_phantom` draws for this ``seed``. Meant for benchmarks and
-    solver studies on the phantom's geometry and plates.
+    (in memory; its images do not exist, and the chest-wall kind's rib
+    surface is written to a temporary folder) and the anatomy's labels on
+    the fine render grid (mm), the same ones :func:`generate_phantom` draws
+    for this ``seed``. Meant for benchmarks and solver studies on the
+    phantom's geometry, chest wall and plates.
     """
-    _check_kind_size(kind, size)
-    study, _, lab_fine, fine = _recorded_setup(np.random.default_rng(int(seed)), size, ".", f"phantom-setup-{seed}",
-                                               kind)
-    return study, lab_fine, fine
+    import tempfile
+
+    from ..diagnosis.model import resolve_chest_wall
+
+    _check_kind_size(kind, size, wall)
+    root = tempfile.mkdtemp(prefix="itkbiomech-setup-") if wall == "ribs" else "."
+    study, _, lab_fine, fine = _recorded_setup(np.random.default_rng(int(seed)), size, root, f"phantom-setup-{seed}",
+                                               kind, wall)
+    return resolve_chest_wall(study), lab_fine, fine
 
 
 def generate_phantom(out, *, kind: str = "compression", effect: str = "none", seed: int = 0, size: str = "small",
-                     progress=None):
+                     wall: str = "plane", progress=None):
     """Write a phantom study folder with a hidden effect; returns ``(Study, PhantomTruth)``.
 
     Parameters
@@ -360,6 +401,13 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
         "reorientation"), with an 8 mm pectoral muscle layer of known C1 on
         the wall. The plate effects need plates and are refused for the
         chest-wall kind.
+    wall : {"plane", "ribs"}
+        The chest wall: the plane x = 0, or (chest-wall kind only) a curved
+        rib surface written as ``chest_wall.vtk``, convex towards the breast
+        (radii :data:`RIB_RADII_MM`). With "ribs" the unloaded state of the
+        prone source does not yet converge near the curved wall at the small
+        size (best 4.3 mm on a 7 mm mesh): the diagnosis' discretisation floor
+        is then meaningless. Not used by the CLI or the tests.
     effect : str
         One of :data:`EFFECTS`, or several joined by ``+``.
     seed : int
@@ -377,7 +425,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     from ..transform import map_points
     from .folder import write_landmarks, write_study
 
-    _check_kind_size(kind, size)
+    _check_kind_size(kind, size, wall)
     effects = parse_effects(effect)
     if kind == "chest-wall" and set(effects) & set(PLATE_EFFECTS):
         raise InputError(f"effect {'+'.join(sorted(set(effects) & set(PLATE_EFFECTS)))!r} needs plates; the "
@@ -393,18 +441,19 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
 
     h = cfg["voxel_mm"]
     f = cfg["render_factor"]
-    grid = _grid(h)
+    grid = _grid(h, wall)
     say(f"phantom: {size} ({grid.size[0]}x{grid.size[1]}x{grid.size[2]} voxels of {h} mm), effect "
         f"{'+'.join(effects)}, seed {seed}")
-    study, anat, lab_fine, fine = _recorded_setup(rng, size, out, f"phantom-{'+'.join(effects)}-{seed}", kind)
+    study, anat, lab_fine, fine = _recorded_setup(rng, size, out, f"phantom-{'+'.join(effects)}-{seed}", kind, wall)
     source = study.source
     intensity_fine = _mr_intensity(lab_fine, fine, rng).astype(np.float32)
     spec, params = _truth_spec(effects, rng, study)
 
     # Truth physics on a fine mesh of the analytic anatomy (the truth reference).
-    from ..diagnosis.model import model_mesh
+    from ..diagnosis.model import model_mesh, resolve_chest_wall
 
-    mesh = model_mesh(lab_fine, fine, cfg["truth_element_mm"], study.chest_wall)
+    rstudy = resolve_chest_wall(study)          # the surface file's full path, for the model functions
+    mesh = model_mesh(lab_fine, fine, cfg["truth_element_mm"], rstudy.chest_wall)
     say(f"truth mesh: {mesh.n_elements} hexahedra ({cfg['truth_element_mm']} mm), {3 * mesh.n_nodes} DOFs")
     ref_img = image_from_array(intensity_fine, fine)
     ref_lab = image_from_array(lab_fine, fine)
@@ -415,7 +464,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
         from ..diagnosis.model import build_problem, solver_settings
 
         say("truth: the source shape carries the source gravity")
-        sol = solve(build_problem(mesh, spec, source, study.chest_wall), n_steps=4, settings=solver_settings())
+        sol = solve(build_problem(mesh, spec, source, rstudy.chest_wall), n_steps=4, settings=solver_settings())
         x_source = sol.positions
     else:
         x_source = mesh.nodes
@@ -424,7 +473,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     scans = {"source": (fine_src, src_centres)}
     for t in study.targets:
         say(f"truth: target {t.name!r} ({len(t.plates)} plates, gravity {t.gravity})")
-        x_t = simulate(mesh, dataclasses.replace(spec, loaded=False), study, t)
+        x_t = simulate(mesh, dataclasses.replace(spec, loaded=False), rstudy, t)
         scans[t.name] = (_warp_fine(mesh, x_t, ref_img, ref_lab, fine), map_points(mesh, x_t, centres,
                                                                                     outside="nearest"))
 
