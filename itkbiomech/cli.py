@@ -109,14 +109,18 @@ def _settings(args):
 
 
 def _report_errors(fn):
-    """Bad input (a study folder that cannot be used) ends with its message, not a traceback."""
-    from .errors import InputError
+    """Bad input (a study folder that cannot be used) ends with its message, not a traceback
+    (exit 2); so does a simulation that fails (a Newton solve that does not converge: exit 1)."""
+    from .errors import InputError, SolverError
 
     try:
         return fn()
     except InputError as exc:
         print(f"itkbiomech: error: {exc}", file=sys.stderr)
         return 2
+    except SolverError as exc:
+        print(f"itkbiomech: simulation failed: {exc}", file=sys.stderr)
+        return 1
 
 
 def cmd_phantom(args) -> int:
