@@ -331,9 +331,12 @@ class ContactState:
             g = np.einsum("ki,ki->k", xs - master.to_world(self.plane_point, lam), n)
             gn = g - self.gap0                                    # approach since the start
             cp = xs - g[:, None] * n
-            inside = np.ones(len(xs), dtype=bool)
-            fn = -(self.cn * A * gn) + self.multiplier            # bilateral
+            if getattr(master, "half_size", None) is not None:
+                inside = master.project(xs, lam)[3]               # a finite plate holds what is over it
+            else:
+                inside = np.ones(len(xs), dtype=bool)
             active = inside
+            fn = np.where(active, -(self.cn * A * gn) + self.multiplier, 0.0)     # bilateral
             kn = self.cn * A
         else:
             cp, n, g, inside = self._local(xs, lam)
