@@ -331,7 +331,7 @@ def _onto_wall_surface(mesh, chest_wall, block_mm):
     for _ in range(5):
         x = mesh.nodes.copy()
         x[wall[keep]] = cp[keep]
-        bad = np.flatnonzero(np.any(mesh.gauss_jacobians(x) <= 0, axis=1))
+        bad = mesh.inverted_elements(x)
         if bad.size == 0:
             return mesh.with_nodes(x), wall[keep]
         # a back node whose move would invert an element stays where it is

@@ -288,7 +288,8 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
     t0 = time.perf_counter()
     fine_mm = max(float(np.min(g.spacing)), FINE_FACTOR * element_mm)
     fine_mesh = model_mesh(itk.array_from_image(src_labels), g, fine_mm, study.chest_wall)
-    discretisation = _discretisation_floor(spec0, study, corr, mesh, base_pos, fine_mesh, element_mm, fine_mm)
+    res = {c.target: c.residuals(mesh, base_pos[c.target]) for c in corr}
+    discretisation = _discretisation_floor(spec0, study, corr, res, fine_mesh, element_mm, fine_mm)
     say(f"discretisation floor: refining the mesh {element_mm:g} -> {discretisation['fine_element_mm']:g} mm moves "
         f"the predicted correspondences by {discretisation['mean_mm']:.2f} mm "
         f"({time.perf_counter() - t0:.1f} s)")
@@ -296,7 +297,6 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
     # 2.-4. the ladder
     executor = Executor(scheduler, n_workers=n_workers)
     spec, pos = spec0, base_pos
-    res = {c.target: c.residuals(mesh, pos[c.target]) for c in corr}
     baseline_regional = regional_statistics(corr, res, {c.target: np.linalg.norm(
         res[c.target] + c.target_mm - c.source_mm, axis=1) for c in corr})
     ladder = [{"name": "baseline", "spec": spec0, "positions": base_pos, "residuals": res, "adds": None,
@@ -450,7 +450,7 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
     return diag
 
 
-def _discretisation_floor(spec, study, corr, mesh, positions, fine, element_mm, fine_mm):
+def _discretisation_floor(spec, study, corr, residuals, fine, element_mm, fine_mm):
     """How far the baseline's predictions move when the mesh is refined (mm, mean over correspondences).
 
     An error smaller than this is not attributable to the physics: any free
@@ -469,7 +469,7 @@ def _discretisation_floor(spec, study, corr, mesh, positions, fine, element_mm, 
         elem, xi = loc.locate(c.source_mm)
         ok = elem >= 0
         pf = loc.interpolate(x * 1e3, elem, xi)
-        pc = c.residuals(mesh, positions[c.target]) + c.target_mm
+        pc = residuals[c.target] + c.target_mm              # the model mesh's predictions
         moved.append(np.linalg.norm(pf[ok] - pc[ok], axis=1))
     m = np.concatenate(moved)
     return {"element_mm": element_mm, "fine_element_mm": fine_mm, "fine_dofs": int(3 * fine.n_nodes),

@@ -169,7 +169,7 @@ def _update_without_inversion(mesh, X: np.ndarray, step: np.ndarray, *, max_halv
     scale = np.ones(len(X))
     for _ in range(max_halvings):
         Xn = X - scale[:, None] * step
-        bad = np.flatnonzero(np.any(mesh.gauss_jacobians(Xn) <= 0, axis=1))
+        bad = mesh.inverted_elements(Xn)
         if bad.size == 0:
             return Xn, int(np.count_nonzero(scale < 1))
         scale[np.unique(mesh.elements[bad])] *= 0.5

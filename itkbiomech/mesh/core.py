@@ -260,11 +260,15 @@ class Mesh:
         """Element volumes in m^3 (reference, or for the given coordinates)."""
         return self.gauss_jacobians(nodes) @ self.cell_type.gauss_weights
 
-    def check_elements(self, nodes: np.ndarray | None = None, *, what: str = "mesh") -> None:
-        """Raise :class:`MeshError` if any element is inverted or degenerate."""
+    def inverted_elements(self, nodes: np.ndarray | None = None) -> np.ndarray:
+        """Indices of the elements inverted or degenerate (a non-positive Jacobian at a Gauss point)."""
         detj = self.gauss_jacobians(nodes)
         scale = np.abs(detj).max() if detj.size else 1.0
-        bad = np.flatnonzero((detj <= 1e-12 * scale).any(axis=1))
+        return np.flatnonzero((detj <= 1e-12 * scale).any(axis=1))
+
+    def check_elements(self, nodes: np.ndarray | None = None, *, what: str = "mesh") -> None:
+        """Raise :class:`MeshError` if any element is inverted or degenerate."""
+        bad = self.inverted_elements(nodes)
         if bad.size:
             raise MeshError(
                 f"{what}: {bad.size} of {self.n_elements} elements are inverted or degenerate "

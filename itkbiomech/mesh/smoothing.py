@@ -53,8 +53,43 @@ def _fixed_indices(mesh: Mesh, fixed_nodes) -> np.ndarray:
     return np.unique(idx)
 
 
-def _smoothed_nodes(x0, surf_adj, surf_nodes, surf_free, vol_adj, interior_free,
-                    iterations, lam, mu, relax_interior):
+def _outer_surface(mesh: Mesh, fixed_nodes):
+    """The outer surface's faces and nodes, the fixed-node mask, and the free interior nodes.
+
+    The surface is ``mesh.surfaces["boundary"]`` when present, else
+    :meth:`Mesh.boundary_faces`.
+    """
+    faces = mesh.surfaces.get("boundary")
+    if faces is None or faces.size == 0:
+        faces = mesh.boundary_faces()
+    fixed = np.zeros(mesh.n_nodes, dtype=bool)
+    fixed[_fixed_indices(mesh, fixed_nodes)] = True
+    surf_nodes = np.unique(faces)
+    on_surface = np.zeros(mesh.n_nodes, dtype=bool)
+    on_surface[surf_nodes] = True
+    in_elements = np.zeros(mesh.n_nodes, dtype=bool)
+    in_elements[mesh.elements.ravel()] = True
+    return faces, surf_nodes, fixed, np.flatnonzero(~on_surface & ~fixed & in_elements)
+
+
+def _interior_relaxation(mesh: Mesh, interior_free: np.ndarray):
+    """``relax(x, sweeps)``: Jacobi sweeps moving each free interior node to the mean of
+    its element-edge neighbours, so the elements under a moved surface follow it."""
+    cell_edges = mesh.cell_type.faces
+    vol_adj = _edge_adjacency(mesh.elements[:, cell_edges].reshape(-1, cell_edges.shape[1]), mesh.n_nodes)
+    rows = vol_adj[interior_free]
+    w = 1.0 / np.asarray(vol_adj.sum(axis=1)).ravel()[interior_free][:, None]
+
+    def relax(x, sweeps):
+        if interior_free.size:
+            for _ in range(int(sweeps)):
+                x[interior_free] = rows @ x * w
+        return x
+
+    return relax
+
+
+def _smoothed_nodes(x0, surf_adj, surf_nodes, surf_free, relax, iterations, lam, mu, relax_interior):
     x = x0.copy()
     xs = x[surf_nodes]
     deg = np.asarray(surf_adj.sum(axis=1)).ravel()
@@ -64,13 +99,7 @@ def _smoothed_nodes(x0, surf_adj, surf_nodes, surf_free, vol_adj, interior_free,
             lap = surf_adj @ xs * inv_deg - xs
             xs[surf_free] += step * lap[surf_free]
     x[surf_nodes] = xs
-    if relax_interior and interior_free.size:
-        vdeg = np.asarray(vol_adj.sum(axis=1)).ravel()
-        rows = vol_adj[interior_free]
-        w = 1.0 / vdeg[interior_free][:, None]
-        for _ in range(relax_interior):
-            x[interior_free] = rows @ x * w
-    return x
+    return relax(x, relax_interior)
 
 
 def smooth_surface(mesh: Mesh, iterations: int = 10, lam: float = 0.5, mu: float = -0.53, *,
@@ -124,31 +153,17 @@ def smooth_surface(mesh: Mesh, iterations: int = 10, lam: float = 0.5, mu: float
     if iterations == 0:
         return mesh
 
-    faces = mesh.surfaces.get("boundary")
-    if faces is None or faces.size == 0:
-        faces = mesh.boundary_faces()
-    fixed = np.zeros(mesh.n_nodes, dtype=bool)
-    fixed[_fixed_indices(mesh, fixed_nodes)] = True
-
-    surf_nodes = np.unique(faces)
+    faces, surf_nodes, fixed, interior_free = _outer_surface(mesh, fixed_nodes)
     local = np.full(mesh.n_nodes, -1, dtype=np.int64)
     local[surf_nodes] = np.arange(surf_nodes.size)
     surf_adj = _edge_adjacency(local[faces], surf_nodes.size)
     surf_free = ~fixed[surf_nodes]
-
-    cell_edges = mesh.cell_type.faces
-    el_faces = mesh.elements[:, cell_edges].reshape(-1, cell_edges.shape[1])
-    vol_adj = _edge_adjacency(el_faces, mesh.n_nodes)
-    on_surface = np.zeros(mesh.n_nodes, dtype=bool)
-    on_surface[surf_nodes] = True
-    in_elements = np.zeros(mesh.n_nodes, dtype=bool)
-    in_elements[mesh.elements.ravel()] = True
-    interior_free = np.flatnonzero(~on_surface & ~fixed & in_elements)
+    relax = _interior_relaxation(mesh, interior_free)
 
     n, scale = int(iterations), 1.0
     last = None
     for attempt in range(max_retries + 1):
-        x = _smoothed_nodes(mesh.nodes, surf_adj, surf_nodes, surf_free, vol_adj, interior_free,
+        x = _smoothed_nodes(mesh.nodes, surf_adj, surf_nodes, surf_free, relax,
                             n, scale * lam, scale * mu, int(relax_interior))
         try:
             mesh.check_elements(x, what="smoothed mesh")
@@ -200,21 +215,9 @@ def snap_to_surface(mesh: Mesh, signed_distance, *, fixed_nodes=None, iterations
     MeshError
         If every retry inverts an element.
     """
-    faces = mesh.surfaces.get("boundary")
-    if faces is None or faces.size == 0:
-        faces = mesh.boundary_faces()
-    fixed = np.zeros(mesh.n_nodes, dtype=bool)
-    fixed[_fixed_indices(mesh, fixed_nodes)] = True
-    surf = np.unique(faces)
+    _, surf, fixed, interior_free = _outer_surface(mesh, fixed_nodes)
     movable = surf[~fixed[surf]]
-    on_surface = np.zeros(mesh.n_nodes, dtype=bool)
-    on_surface[surf] = True
-    vol_adj = _edge_adjacency(mesh.elements[:, mesh.cell_type.faces].reshape(-1, mesh.cell_type.faces.shape[1]),
-                              mesh.n_nodes)
-    interior = np.flatnonzero(~on_surface & ~fixed)
-    vdeg = np.asarray(vol_adj.sum(axis=1)).ravel()
-    rows = vol_adj[interior]
-    w = 1.0 / np.maximum(vdeg[interior], 1.0)[:, None]
+    relax = _interior_relaxation(mesh, interior_free)
     fraction = 1.0
     err = None
     for _ in range(max_retries + 1):
@@ -224,8 +227,7 @@ def snap_to_surface(mesh: Mesh, signed_distance, *, fixed_nodes=None, iterations
             gn = np.linalg.norm(g, axis=1, keepdims=True)
             step = np.where(gn > 0, d[:, None] * g / np.where(gn > 0, gn, 1.0), 0.0)
             x[movable] -= fraction * step
-        for _ in range(int(relax_interior)):
-            x[interior] = rows @ x * w
+        relax(x, relax_interior)
         try:
             mesh.check_elements(x, what="snapped mesh")
             return mesh.with_nodes(x)

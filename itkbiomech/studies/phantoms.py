@@ -13,8 +13,9 @@ The chest-wall kind (prone to supine) is the same breast with an 8 mm
 pectoral muscle layer on the wall (label 5, C1 three times the bulk's,
 recorded in study.toml); its one target is supine, rolled 20 deg to one
 side (a wedge, as in surgery): gravity towards the wall and along -y, no
-plates. The chest wall is the plane x = 0 (a flat rib
-surface); a curved rib surface is not generated.
+plates. Its chest wall is the plane x = 0 by default; ``wall="ribs"``
+writes a curved rib surface instead (its prone unloaded state does not
+converge yet, see :func:`generate_phantom`).
 
 The "measured" images come from a truth configuration the diagnosis never
 sees: an analytic anatomy rendered at twice the image resolution (partial
