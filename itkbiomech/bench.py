@@ -631,18 +631,61 @@ def benchmark_phantom_compression(element_mm: float = 10.0, *, indefinite_shift:
             **med, "wall_s_all": [r["wall_s"] for r in runs], "positions": sol.positions}
 
 
-def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int = 3) -> dict:
+def benchmark_niftysim(*, progress=print) -> dict | None:
+    """NiftySim's breast compression (tet4, 52,785 DOF) solved statically, with
+    the validation's settings (secant predictor, augmented Lagrangian at the
+    last step) and, as the baseline in the same process, the solver defaults.
+
+    None when the shared data folder is absent.
+    """
+    import dataclasses
+
+    from .mechanics import NewtonSettings, solve
+    from .mesh.io import read_niftysim_model
+    from .validation import niftysim as nsim
+
+    d = nsim.default_data_dir()
+    if not (d / nsim.MODEL_FILE).is_file():
+        progress(f"contact: NiftySim case skipped ({d / nsim.MODEL_FILE} not found)")
+        return None
+    prob = nsim.niftysim_problem(read_niftysim_model(d / nsim.MODEL_FILE))
+    runs = {}
+    for name, st in (("baseline_defaults", dataclasses.replace(NewtonSettings(), max_iterations=30)),
+                     ("validation_settings", nsim.SETTINGS)):
+        progress(f"contact: NiftySim breast compression, {3 * prob.mesh.n_nodes} DOF, {name} ...")
+        t0 = time.perf_counter()
+        sol = solve(prob, n_steps=20, settings=st)
+        wall = time.perf_counter() - t0
+        runs[name] = {"wall_s": wall, "load_steps": int(sum(s.converged for s in sol.steps)),
+                      "failed_steps": int(sum(not s.converged for s in sol.steps)),
+                      "newton_iterations": int(sum(len(s.residual_norms) for s in sol.steps)),
+                      "factorisations_shifted": int(sum(s.shifted_iterations for s in sol.steps)),
+                      "assembly_s": float(sum(s.assembly_s for s in sol.steps)),
+                      "linear_solve_s": float(sum(s.solve_s for s in sol.steps)),
+                      "contact_search_s": float(sol.contact_seconds), "positions": sol.positions}
+    a, b = runs["baseline_defaults"], runs["validation_settings"]
+    same = float(np.abs(a.pop("positions") - b.pop("positions")).max() * 1e3)
+    return {"case": "niftysim_breast_compression_tet4", "dofs": 3 * prob.mesh.n_nodes, **runs,
+            "ratio_baseline_over_validation_wall": a["wall_s"] / b["wall_s"],
+            "max_position_difference_mm": same}
+
+
+def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int = 3,
+                          niftysim: bool = True) -> dict:
     """Contact speed: the same compression with analytic plates and with the
-    plates as triangulated surfaces (closest-point search), side by side; and
-    the compression phantom's cold solve with and without the shift of
-    indefinite tangents, side by side."""
+    plates as triangulated surfaces (closest-point search), side by side; the
+    compression phantom's cold solve with and without the shift of
+    indefinite tangents, side by side; and NiftySim's breast compression
+    (when the shared data is there) with the solver defaults and with the
+    validation's settings."""
     plate = benchmark_plate_compression(n, master="plate", progress=progress)
     surf = benchmark_plate_compression(n, master="surface", progress=progress)
     base = benchmark_phantom_compression(indefinite_shift=0.0, repeats=phantom_repeats, progress=progress)
     shifted = benchmark_phantom_compression(repeats=phantom_repeats, progress=progress)
     # the shift changes the path, not the equilibrium
     same = float(np.abs(base.pop("positions") - shifted.pop("positions")).max() * 1e3)
-    return {"machine": machine_info(), "cases": [plate, surf],
+    nifty = benchmark_niftysim(progress=progress) if niftysim else None
+    return {"machine": machine_info(), "cases": [plate, surf], "niftysim": nifty,
             "ratio_surface_over_plate_wall": surf["wall_s"] / plate["wall_s"],
             "ratio_surface_over_plate_contact_s": surf["contact_search_s"] / max(plate["contact_search_s"], 1e-12),
             "phantom": {"baseline_no_shift": base, "shifted": shifted,
@@ -654,7 +697,9 @@ def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int =
                       "tangent blocks). phantom: the compression phantom (seed 0, small) on its 10 mm model "
                       "mesh, fixed chest wall, gravity, frictionless AP plates closing 30 %, Newton rtol 1e-5, "
                       "6 initial load steps; baseline without the Levenberg-Marquardt shift of indefinite "
-                      "tangents, medians over the repeats. The NiftySim case is not part of this benchmark yet.")}
+                      "tangents, medians over the repeats. niftysim: NiftySim's breast model (volmesh3, linear "
+                      "tetrahedra, frictionless plates, CN = 20 MPa/m, augmented Lagrangian to 0.1 mm), 20 initial "
+                      "load steps, Newton rtol 1e-8; newton_iterations count failed tries too.")}
 
 
 def format_contact_benchmark(result: dict) -> str:
@@ -675,4 +720,13 @@ def format_contact_benchmark(result: dict) -> str:
                          f"failed steps {c['failed_steps']:g}, shifted factorisations {c['shifted_factorisations']:g}")
         lines.append(f"phantom: no shift / shift wall x{ph['ratio_baseline_over_shifted_wall']:.2f}; "
                      f"largest position difference {ph['max_position_difference_mm']:.2e} mm")
+    ns = result.get("niftysim")
+    if ns:
+        for key in ("baseline_defaults", "validation_settings"):
+            c = ns[key]
+            lines.append(f"NiftySim {key:<19} {ns['dofs']:>6} DOF: wall {c['wall_s']:.0f} s, {c['load_steps']} "
+                         f"steps ({c['failed_steps']} failed), Newton {c['newton_iterations']}, solve "
+                         f"{c['linear_solve_s']:.0f} s, contact {c['contact_search_s']:.1f} s")
+        lines.append(f"NiftySim: defaults / validation wall x{ns['ratio_baseline_over_validation_wall']:.2f}; "
+                     f"largest position difference {ns['max_position_difference_mm']:.2e} mm")
     return "\n".join(lines)

@@ -1,4 +1,4 @@
-"""Command line: ``itkbiomech {demo,phantom,diagnose,verify,bench} ...`` (also ``python -m itkbiomech``)."""
+"""Command line: ``itkbiomech {demo,phantom,diagnose,verify,validate,bench} ...`` (also ``python -m itkbiomech``)."""
 
 from __future__ import annotations
 
@@ -59,6 +59,29 @@ def cmd_verify(args) -> int:
     return _run_verify(args.suite, args.json, args.case or None)
 
 
+def format_niftysim_validation(out) -> str:
+    """The runs of ``validate niftysim`` as a table (distances to NiftySim's nodal positions)."""
+    ns = out["niftysim"]
+    lines = [f"NiftySim: {ns['nodes']} nodes, mean displacement {ns['mean_displacement_mm']:.1f} mm, "
+             f"max {ns['max_displacement_mm']:.1f} mm, thickness {ns['thickness_mm']:.1f} mm",
+             f"{'element':8s} {'DOF':>7s} {'RMS mm':>7s} {'p95 mm':>7s} {'max mm':>7s} {'thick mm':>8s} "
+             f"{'pen mm':>7s} {'wall s':>7s} {'Newton':>6s} {'steps':>5s}"]
+    for r in out["runs"]:
+        lines.append(f"{r['element']:8s} {r['dofs']:7d} {r['rms_mm']:7.2f} {r['p95_mm']:7.2f} {r['max_mm']:7.2f} "
+                     f"{r['thickness_mm']:8.1f} {r['max_penetration_mm']:7.3f} {r['wall_s']:7.0f} "
+                     f"{r['newton_iterations']:6d} {r['load_steps']:5d}")
+    return "\n".join(lines)
+
+
+def cmd_validate(args) -> int:
+    from .validation.niftysim import run_niftysim_comparison
+
+    elements = tuple(args.element) if args.element else ("tet4", "hex8")
+    return _report_errors(lambda: _emit(args, run_niftysim_comparison(
+        args.data, elements=elements, hex_element_mm=args.hex_mm, progress=_progress,
+        solve_progress=not args.json), format_niftysim_validation))
+
+
 def _emit(args, out, formatter) -> int:
     text = _json(out)
     if args.out:
@@ -83,7 +106,8 @@ def cmd_bench(args) -> int:
     if args.suite == "contact":
         from .bench import format_contact_benchmark, run_contact_benchmark
         return _emit(args, run_contact_benchmark(n=16 if args.quick else 32, progress=_progress,
-                                                 phantom_repeats=1 if args.quick else 3),
+                                                 phantom_repeats=1 if args.quick else 3,
+                                                 niftysim=not args.quick),
                      format_contact_benchmark)
     from .bench import run_mechanics_benchmark
     kwargs = {}
@@ -236,6 +260,19 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--json", action="store_true", help="print a JSON list of cases")
     v.add_argument("--case", action="append", help="run only this case (repeatable)")
     v.set_defaults(func=cmd_verify)
+
+    va = sub.add_parser("validate", help="cross-solver validation on real data (NiftySim's breast compression)")
+    va.add_argument("case", choices=("niftysim",))
+    va.add_argument("--data", help="the breast_ct_compression folder (default ../shared/data/breast_ct_compression "
+                                   "beside the checkout, or $ITKBIOMECH_SHARED_DATA/breast_ct_compression)")
+    va.add_argument("--element", action="append", choices=("tet4", "hex8", "tet10"),
+                    help="tet4: NiftySim's mesh and element (like for like); hex8: locking-free Q1/P0 mesh of the "
+                         "label image; tet10: P2/P0 on NiftySim's mesh (about 400k DOF). Repeatable; default "
+                         "tet4 and hex8")
+    va.add_argument("--hex-mm", type=float, default=3.3, help="element edge of the hex8 mesh, mm (default 3.3)")
+    va.add_argument("--json", action="store_true", help="print only JSON")
+    va.add_argument("--out", help="also write the JSON to this file")
+    va.set_defaults(func=cmd_validate)
 
     b = sub.add_parser("bench", help="speed benchmarks (JSON with a baseline in the same run)")
     b.add_argument("suite", choices=BENCH_SUITES)

@@ -15,7 +15,8 @@ from .errors import InputError
 from .mesh.core import Mesh
 from .mesh.from_labels import hex_mesh_from_labels
 
-__all__ = ["label_geometry", "mesh_from_label_image", "ImageGrid", "image_grid", "image_from_array",
+__all__ = ["label_geometry", "mesh_from_label_image", "ImageGrid", "image_grid", "read_image_array",
+           "image_from_array",
            "vector_image_from_array", "vector_array", "to_simpleitk_image", "from_simpleitk_image"]
 
 
@@ -176,6 +177,24 @@ def image_grid(image) -> ImageGrid:
                          np.array(itk.array_from_matrix(image.GetDirection()), dtype=float))
     raise InputError(f"expected an itk.Image or a SimpleITK.Image, got {type(image).__module__}."
                      f"{type(image).__name__}")
+
+
+def read_image_array(path):
+    """Read a 3-D image file (NRRD, NIfTI, MetaImage, ...) as ``(array [z, y, x], ImageGrid)``.
+
+    The pixels keep their stored type (labels stay integers).
+    """
+    import itk
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"image file not found: {p}")
+    try:
+        image = itk.imread(str(p))
+    except Exception as exc:            # ITK raises RuntimeError with its own text
+        raise InputError(f"cannot read the image {p}: {exc}") from None
+    return np.asarray(itk.array_from_image(image)), image_grid(image)
 
 
 def _set_geometry(image, grid: ImageGrid):

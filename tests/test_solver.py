@@ -242,3 +242,41 @@ def test_indefinite_tangent_shift_changes_the_path_not_the_equilibrium():
     top = sol.contact_forces[sol.contact["top"]["nodes"], 2].sum()
     fz = sol.contact_forces[:, 2].sum()
     assert top < 0 and abs(fz) < 1e-4 * abs(top)
+
+
+def test_indefinite_shift_follows_the_negative_eigenvalue_down():
+    """One barely negative eigenvalue (-2e-6 of the mean diagonal, as in
+    NiftySim's breast compression at half the plate travel): the first
+    shift is the configured 1e-3, later ones start a tenth below the last
+    shift that worked and settle at the smallest rung that makes the matrix
+    positive definite (1e-5), not below the floor of 1e-3 of the first try;
+    every factorised matrix is positive definite."""
+    import scipy.sparse as sp
+
+    from itkbiomech.mechanics.linear import make_linear_solver
+    from itkbiomech.mechanics.solver import StepRecord, _factorize_descent, _negative_pivots
+
+    ls = make_linear_solver("auto", symmetric=True)
+    if not getattr(ls, "symmetric", False) or "negative_eigenvalues" not in ls.info():
+        pytest.skip("the linear solver reports no inertia (no PARDISO)")
+    rng = np.random.default_rng(0)
+    n = 40
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    lam = np.linspace(1.0, 2.0, n)
+    lam[0] = -2e-6 * lam.mean()
+    A = sp.csr_matrix(Q @ np.diag(lam) @ Q.T)
+    d = np.abs(A.diagonal()).mean()
+    st = NewtonSettings(indefinite_shift=1e-3)
+    memory, rec = {}, StepRecord(step=0, load_factor=1.0, converged=False)
+    shifts = []
+    for _ in range(6):
+        As = _factorize_descent(ls, A, st, rec, memory)
+        assert _negative_pivots(ls) == 0
+        shifts.append((As - A).diagonal().mean() / d)
+    np.testing.assert_allclose(shifts, [1e-3, 1e-4, 1e-5, 1e-5, 1e-5, 1e-5], rtol=1e-9)
+    # the rungs tried: 1, 1, 1, then 1e-6 (fails) + 1e-5 three times
+    assert rec.shifted_iterations == 3 + 2 * 3
+    # a positive definite matrix is factorised as it is
+    B = (A + sp.identity(n) * 0.1).tocsr()
+    assert _factorize_descent(ls, B, st, rec, memory) is B
+    assert rec.shifted_iterations == 9

@@ -47,11 +47,25 @@ class NewtonSettings:
         directions that the contact has not yet closed.
     indefinite_shift : float
         Where a symmetric tangent has negative pivots (PARDISO reports the
-        inertia), it is shifted by this fraction of its mean absolute
+        inertia), it is shifted by a fraction of its mean absolute
         diagonal, raised tenfold until positive definite, so that the step
-        descends the potential energy (see ``_factorize_descent``). 0 turns
-        it off; solvers that report no inertia (SuperLU, unsymmetric
-        PARDISO for friction) never shift.
+        descends the potential energy (see ``_factorize_descent``). This is
+        the first fraction tried; after a shifted factorisation the next
+        one starts a tenth below the shift that worked (down to a
+        thousandth of this value), so that the shift
+        follows the most negative eigenvalue down instead of staying
+        orders of magnitude above it. 0 turns it off; solvers that report
+        no inertia (SuperLU, unsymmetric PARDISO for friction) never shift.
+    extrapolate : bool
+        Start each load step from the secant extrapolation of the last two
+        converged states (``x + dlam / dlam_prev (x - x_prev)``) instead of
+        the last converged state, when that start inverts no element. Nodes
+        carried by a moving plate then start on the plate instead of
+        ``travel / n_steps`` inside it. After a failed try the next try
+        starts from the converged state. Changes the Newton path only: the
+        equilibria are the same. Off by default: it saved a quarter of the
+        Newton iterations of NiftySim's breast compression (a large plate
+        travel), but cost a third more on the compression phantom.
     """
 
     rtol: float = 1e-8
@@ -64,6 +78,7 @@ class NewtonSettings:
     freeze_contact_after: int = 6
     support_regularization: float = 1e-8
     indefinite_shift: float = 1e-3
+    extrapolate: bool = False
 
 
 @dataclass
@@ -82,6 +97,7 @@ class StepRecord:
     augmentations: int = 0
     contact_refreezes: int = 0
     shifted_iterations: int = 0
+    extrapolated: bool = False
     reason: str = ""
 
     def as_dict(self) -> dict:
@@ -310,13 +326,20 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
         bar = tqdm(total=1.0, desc="load", unit="", bar_format="{l_bar}{bar}| {n:.3f}/1 [{elapsed}]")
     cutbacks = 0
     step = 0
+    x_prev, lam_prev = None, None        # the converged state before x (secant predictor)
     try:
         while lam < 1.0 - 1e-12:
             lam_new = min(1.0, lam + dlam)
             rec = StepRecord(step=step, load_factor=lam_new, converged=False)
             records.append(rec)
             saved = system.save()
-            out = _newton_step(system, ls, x, lam_new, fext, cdofs, cvals, u_c0, X, free,
+            x_start = x
+            if settings.extrapolate and x_prev is not None and cutbacks == 0:
+                x_try = x + (lam_new - lam) / (lam - lam_prev) * (x - x_prev)
+                if mesh.inverted_elements(x_try.reshape(-1, 3)).size == 0:
+                    x_start = x_try
+                    rec.extrapolated = True
+            out = _newton_step(system, ls, x_start, lam_new, fext, cdofs, cvals, u_c0, X, free,
                                settings, rec, reducer)
             for _aug in range(settings.max_augmentations):
                 if out is None or not system.needs_augmentation():
@@ -331,6 +354,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
                                   f"{settings.max_augmentations} updates")
                     warnings.warn(f"load step {step}: {rec.reason}", stacklevel=2)
             if out is not None:
+                x_prev, lam_prev = x, lam
                 x, r_conv, W_conv, reducer = out
                 system.commit()
                 rec.converged = True
@@ -375,6 +399,7 @@ class _System:
         self.regularize0 = regularize
         self.force_floor = 0.0
         self.contact_s = 0.0          # wall time in contact search and forces, s
+        self.shift_memory = {}        # the last shift of an indefinite tangent (_factorize_descent)
         for st in contacts:
             st.ever_active = False
 
@@ -474,7 +499,7 @@ def _negative_pivots(ls) -> int:
     return int(ls.info().get("negative_eigenvalues", 0))
 
 
-def _factorize_descent(ls, A, st, rec):
+def _factorize_descent(ls, A, st, rec, memory):
     """Factorise the tangent, shifted until positive definite where it is indefinite.
 
     Away from equilibrium a compressed, nearly incompressible body has an
@@ -486,18 +511,30 @@ def _factorize_descent(ls, A, st, rec):
     negative pivots (Levenberg-Marquardt), gives a descent direction; near a
     stable equilibrium the tangent is positive definite and Newton is
     unchanged, so the converged state and quadratic convergence are too.
+
+    The shift that worked is remembered (``memory["shift"]``) and the next
+    shifted factorisation starts a tenth below it (not below 1e-3 of
+    ``st.indefinite_shift``). A fixed first shift fails
+    where one soft mode is barely unstable: in NiftySim's breast compression
+    the one negative eigenvalue at half the plate travel was -2e-6 of the
+    mean diagonal, a shift of 1e-2 made every soft mode (eigenvalues
+    1e-6..1e-5) contract by 0.1 % per iteration, and Newton stalled at a
+    relative residual of 2e-3 for 30 iterations.
     Returns the matrix that was factorised (the linear-solve check uses it).
     """
     ls.factorize(A)
     if st.indefinite_shift <= 0 or _negative_pivots(ls) == 0:
         return A
     d = np.abs(A.diagonal()).mean()
-    shift = st.indefinite_shift
-    for _ in range(12):
+    last = memory.get("shift")
+    # not below 1e-3 of the first try, so that climbing back costs few rungs
+    shift = max(0.1 * last, 1e-3 * st.indefinite_shift) if last else st.indefinite_shift
+    for _ in range(16):
         As = A + sp.identity(A.shape[0], format="csr") * (shift * d)
         ls.factorize(As)
         rec.shifted_iterations += 1
         if _negative_pivots(ls) == 0:
+            memory["shift"] = shift
             return As
         shift *= 10.0
     return As
@@ -574,7 +611,7 @@ def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, r
         t0 = time.perf_counter()
         A = reducer(K)
         try:
-            A = _factorize_descent(ls, A, st, rec)
+            A = _factorize_descent(ls, A, st, rec, asm.shift_memory)
             duf = ls.solve(-Rf)
         except SingularSystemError as exc:
             rec.reason = f"singular tangent ({exc})"

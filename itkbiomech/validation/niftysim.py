@@ -8,12 +8,20 @@ was solved by NiftySim with explicit dynamics. Here the same mesh, materials,
 constraints, gravity and plate travel are solved as a static problem by
 Newton's method and the nodal positions are compared with NiftySim's.
 
-Status (2026-12-13): work in progress, not yet a verification. The problem
-is built and the first load steps converge quadratically, but the static
-solve of the full plate travel is too slow on 2 cores (about 9 % of the
-travel in 8 minutes: each step needs many Newton iterations as new nodes
-come into contact with the moving plates). No CLI command or test uses it
-yet; see the closing note of the contact issue for what was learned.
+Two elements are compared:
+
+- ``tet4``, like for like: NiftySim's own mesh and element (linear
+  tetrahedra, standard displacement formulation), node by node;
+- ``hex8``, locking-free: a Q1/P0 (mean dilatation) hexahedral mesh of the
+  same breast made from the label image (``UncompressedBreast3_resampled.nrrd``)
+  by :func:`itkbiomech.diagnosis.model.model_mesh`, with the same
+  materials per label, chest wall, gravity and plates. NiftySim's
+  displacement is interpolated at its nodes. The P2/P0 tetrahedra on
+  NiftySim's mesh (``tet10``) would be about 400k DOF, too many for 2 cores.
+
+Linear tetrahedra lock in near incompressibility (kappa / mu = 500 here),
+so the hex8 run is expected to differ more from NiftySim than the tet4 run;
+the difference is reported, not tuned away.
 """
 
 from __future__ import annotations
@@ -30,8 +38,16 @@ from ..mechanics.problem import Gravity
 from ..errors import InputError
 from ..mesh.generators import quadratic_tetrahedra
 
+__all__ = ["ELEMENTS", "default_data_dir", "niftysim_problem", "niftysim_hex_problem",
+           "run_niftysim_comparison"]
+
 MODEL_FILE = "volmesh3-model.xml"
 RESULT_FILE = "volmesh3_niftysim.vtk"
+LABEL_FILE = "UncompressedBreast3_resampled.nrrd"
+ELEMENTS = ("tet4", "hex8", "tet10")
+# The secant predictor carries the nodes on the plates along (tet4: a
+# quarter fewer Newton iterations per step).
+SETTINGS = NewtonSettings(max_iterations=20, extrapolate=True)
 
 
 def default_data_dir() -> Path:
@@ -42,7 +58,7 @@ def default_data_dir() -> Path:
 
 
 def niftysim_problem(model, *, element: str = "tet4", cn: float = 2.0e7,
-                     penetration_tolerance: float = 1e-4) -> Problem:
+                     penetration_tolerance: float | None = None) -> Problem:
     """The NiftySim model as an itkbiomech :class:`Problem`.
 
     Parameters
@@ -56,8 +72,12 @@ def niftysim_problem(model, *, element: str = "tet4", cn: float = 2.0e7,
         locking-free).
     cn : float
         Normal penalty of the plates, Pa/m.
-    penetration_tolerance : float
-        Augmented-Lagrangian target for the largest penetration, m.
+    penetration_tolerance : float, optional
+        Augmented-Lagrangian target for the largest penetration, m. None
+        (default): plain penalty, the penetration is reported. With updates
+        at every load step (0.1 mm) Newton stalled near half the plate
+        travel where the contact patch edges release nodes that still carry
+        multipliers; deferred to the last step, the updates did not converge.
     """
     mesh = model.mesh
     formulation = "standard"
@@ -79,17 +99,99 @@ def niftysim_problem(model, *, element: str = "tet4", cn: float = 2.0e7,
     # plates (NiftySim's damped dynamics does not care). Hold x at the two
     # chest-wall nodes farthest apart in y; no load acts along x, and the
     # comparison reports the reaction these two supports carry.
-    base = mesh.node_sets["fixed_z"]
-    y = mesh.nodes[base, 1]
-    anchors = [int(base[np.argmin(y)]), int(base[np.argmax(y)])]
-    cons.append(fixed(anchors, "x"))
+    cons.append(fixed(_x_anchors(mesh, mesh.node_sets["fixed_z"]), "x"))
+    return Problem(mesh, mats, cons, [Gravity(tuple(model.gravity))], formulation=formulation,
+                   contacts=_plates(model, cn, penetration_tolerance))
+
+
+def _plates(model, cn, penetration_tolerance):
     contacts = []
     for k, plate in enumerate(model.plates):
         rp = RigidPlate(tuple(plate.point), tuple(plate.normal), translation=tuple(plate.displacement))
         contacts.append(Contact(rp, Frictionless(cn=cn, onset=1e-5), slave=None, name=f"plate{k}",
                                 augmented_tolerance=penetration_tolerance))
-    return Problem(mesh, mats, cons, [Gravity(tuple(model.gravity))], formulation=formulation,
-                   contacts=contacts)
+    return contacts
+
+
+def _x_anchors(mesh, base):
+    """The two chest-wall nodes farthest apart in y (held in x; see :func:`niftysim_problem`)."""
+    y = mesh.nodes[base, 1]
+    return [int(base[np.argmin(y)]), int(base[np.argmax(y)])]
+
+
+def niftysim_hex_problem(model, labels, grid, *, element_mm: float = 3.3, cn: float = 2.0e7,
+                         penetration_tolerance: float | None = None) -> Problem:
+    """The NiftySim set-up on a locking-free hexahedral mesh of the label image.
+
+    Parameters
+    ----------
+    model : NiftySimModel
+        Materials (label L takes the model's material L), gravity and plates.
+    labels : ndarray of int (nz, ny, nx)
+        The breast-CT label image (0 background, 1 adipose, 2
+        fibroglandular, 3 skin); its first z slice lies on the chest wall.
+    grid : ImageGrid
+        The label image's grid (mm); identity direction.
+    element_mm : float
+        Element edge, mm. The labels are first sampled down to about a
+        third of it (nearest voxel at the block centre), which keeps the
+        surface snapping cheap.
+    cn, penetration_tolerance : float
+        As in :func:`niftysim_problem`.
+
+    Notes
+    -----
+    The chest wall is NiftySim's plane z = 0: the mesh's nodes on it are
+    held in z (two of them in x, as in :func:`niftysim_problem`). The
+    smoothed and snapped surface may stand up to a fraction of a voxel
+    beyond the plates, which touch NiftySim's mesh at the start; such nodes
+    are put on the plate planes.
+    """
+    from ..diagnosis.model import model_mesh
+    from ..itk_adapters import ImageGrid
+    from ..studies.folder import ChestWall
+
+    lab = np.asarray(labels)
+    if lab.ndim != 3 or not np.issubdtype(lab.dtype, np.integer):
+        raise InputError(f"labels must be a 3-D integer array (nz, ny, nx), got {lab.dtype} {lab.shape}")
+    if not np.allclose(grid.direction, np.eye(3)):
+        raise InputError("the label image of the NiftySim breast must have identity direction")
+    if not element_mm > 0:
+        raise InputError(f"element_mm must be positive, got {element_mm!r}")
+    h = np.asarray(grid.spacing, float)
+    stride = max(1, int(round(element_mm / 3.0 / float(h.min()))))
+    off = stride // 2
+    coarse = np.ascontiguousarray(lab[off::stride, off::stride, off::stride])
+    # the coarse voxel (0, 0, 0) covers the fine voxels 0 .. stride-1 of each
+    # axis, so the coarse image starts where the fine one does
+    origin = np.asarray(grid.origin, float) + (0.5 * (stride - 1)) * h
+    cgrid = ImageGrid(coarse.shape[::-1], h * stride, origin, np.eye(3))
+    wall_z = float(origin[2] - 0.5 * h[2] * stride)
+    if abs(wall_z - 0.0) > 0.5 * float(h[2]):
+        raise InputError(f"the label image should start at the chest wall z = 0 mm, its first slice "
+                         f"starts at z = {wall_z:.3g} mm")
+    mesh = model_mesh(coarse, cgrid, element_mm,
+                      ChestWall(condition="fixed", point_mm=(0.0, 0.0, wall_z), normal=(0.0, 0.0, 1.0)))
+    tissue = set(int(v) for v in mesh.tissue_labels)
+    if not tissue <= set(range(1, len(model.materials) + 1)):
+        raise InputError(f"labels {sorted(tissue)} of the image have no NiftySim material "
+                         f"(the model has {len(model.materials)})")
+    # nodes beyond the plate planes go onto them
+    nodes = mesh.nodes.copy()
+    for plate in model.plates:
+        n = np.asarray(plate.normal, float)
+        d = (nodes - np.asarray(plate.point, float)) @ n
+        nodes -= np.minimum(d, 0.0)[:, None] * n[None, :]
+    mesh = mesh.with_nodes(nodes)
+    mesh.check_elements(what="hexahedral mesh of the NiftySim breast")
+    base = np.flatnonzero(np.abs(mesh.nodes[:, 2] - wall_z * 1e-3) < 1e-9)
+    if base.size < 3:
+        raise InputError("the hexahedral mesh has no nodes on the chest wall z = 0")
+    mats = {L: NeoHookean.from_niftysim(model.materials[L - 1].mu, model.materials[L - 1].kappa,
+                                        density=model.density) for L in sorted(tissue)}
+    cons = [fixed(base, "z"), fixed(_x_anchors(mesh, base), "x")]
+    return Problem(mesh, mats, cons, [Gravity(tuple(model.gravity))], formulation="mean_dilatation",
+                   contacts=_plates(model, cn, penetration_tolerance))
 
 
 def anchors_of(problem) -> np.ndarray:
@@ -97,57 +199,136 @@ def anchors_of(problem) -> np.ndarray:
     return np.asarray(problem.constraints[-1].nodes)
 
 
-def run_niftysim_comparison(data_dir=None, *, elements=("tet4",), n_steps: int = 20,
-                            progress=None) -> dict:
+
+
+def _niftysim_displacement_at(model, u_ref, points):
+    """NiftySim's displacement (m) interpolated at reference points (m).
+
+    Linear interpolation in NiftySim's tetrahedra; points outside its mesh
+    (the hex surface stands off the tet surface by a fraction of a voxel)
+    take the displacement of the nearest NiftySim node. Returns the
+    displacements and the number of points outside.
+    """
+    from scipy.spatial import cKDTree
+
+    from ..mesh.locate import PointLocator
+
+    loc = PointLocator(model.mesh, tol=1e-6)
+    elem, xi = loc.locate(points)
+    u = loc.interpolate(u_ref, elem, xi)
+    out = elem < 0
+    if np.any(out):
+        _, near = cKDTree(model.mesh.nodes).query(points[out])
+        u[out] = u_ref[near]
+    return u, int(out.sum())
+
+
+def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), n_steps: int = 20,
+                            hex_element_mm: float = 3.3, progress=None, solve_progress: bool = False) -> dict:
     """Solve the NiftySim model statically and compare with NiftySim's result.
+
+    Parameters
+    ----------
+    data_dir : path, optional
+        The ``breast_ct_compression`` folder (default :func:`default_data_dir`).
+    elements : sequence of {"tet4", "hex8", "tet10"}
+        The runs (see the module docstring).
+    n_steps : int
+        Initial number of load steps (the solver adapts them).
+    hex_element_mm : float
+        Element edge of the hex8 mesh, mm.
+    progress : callable(str), optional
+        Receives a line per stage.
+    solve_progress : bool
+        Show the solver's load bar.
 
     Returns
     -------
     dict
         ``{"runs": [{"element", "rms_mm", "p95_mm", "max_mm", "thickness_mm",
         "niftysim_thickness_mm", "max_penetration_mm", "wall_s",
-        "newton_iterations", "load_steps", "dofs"}], "niftysim": {...}}``.
+        "newton_iterations", "load_steps", "failed_steps", "contact_search_s",
+        "dofs", "compared_nodes", "nodes_outside_niftysim_mesh",
+        "x_anchor_reaction_N", "plate_force_N"}], "niftysim": {...}}``.
+        Distances in mm; thickness is the extent along the plate normal (y).
     """
     import meshio
 
     from ..mesh.io import read_niftysim_model
 
+    bad = [e for e in elements if e not in ELEMENTS]
+    if bad or not elements:
+        raise InputError(f"elements must be a non-empty selection of {ELEMENTS}, got {list(elements)}")
     d = Path(data_dir) if data_dir is not None else default_data_dir()
-    if not (d / MODEL_FILE).exists() or not (d / RESULT_FILE).exists():
-        raise InputError(f"NiftySim data not found: expected {MODEL_FILE} and {RESULT_FILE} in {d}")
+    need = [MODEL_FILE, RESULT_FILE] + ([LABEL_FILE] if "hex8" in elements else [])
+    missing = [f for f in need if not (d / f).is_file()]
+    if missing:
+        raise InputError(f"NiftySim data not found: {', '.join(missing)} missing in {d}")
+    say = progress or (lambda msg: None)
     model = read_niftysim_model(d / MODEL_FILE)
     ref = meshio.read(d / RESULT_FILE)
     u_ref = np.asarray(ref.point_data["displacements"], dtype=float) * 1e-3     # mm -> m
+    if u_ref.shape != model.mesh.nodes.shape:
+        raise InputError(f"{d / RESULT_FILE}: {u_ref.shape[0]} displacements for the model's "
+                         f"{model.mesh.n_nodes} nodes")
     x_ref = model.mesh.nodes + u_ref
     out = {"niftysim": {"mean_displacement_mm": float(np.linalg.norm(u_ref, axis=1).mean() * 1e3),
                         "max_displacement_mm": float(np.linalg.norm(u_ref, axis=1).max() * 1e3),
-                        "thickness_mm": float(np.ptp(x_ref[:, 1]) * 1e3)},
+                        "thickness_mm": float(np.ptp(x_ref[:, 1]) * 1e3),
+                        "nodes": int(model.mesh.n_nodes), "elements": int(model.mesh.n_elements)},
            "runs": []}
     for element in elements:
-        if progress:
-            progress(f"NiftySim model, {element}: solving ...")
-        prob = niftysim_problem(model, element=element)
+        t_build = time.perf_counter()
+        if element == "hex8":
+            from ..itk_adapters import read_image_array
+
+            say(f"hex8: meshing {LABEL_FILE} at {hex_element_mm:g} mm ...")
+            labels, grid = read_image_array(d / LABEL_FILE)
+            prob = niftysim_hex_problem(model, labels, grid, element_mm=hex_element_mm)
+            del labels
+        else:
+            prob = niftysim_problem(model, element=element)
+        build_s = time.perf_counter() - t_build
+        say(f"{element}: {prob.mesh.n_elements} elements, {3 * prob.mesh.n_nodes} DOF; solving "
+            f"the plate compression ...")
         t0 = time.perf_counter()
-        sol = solve(prob, n_steps=n_steps, settings=NewtonSettings(max_iterations=30),
-                    progress=progress is not None)
+        sol = solve(prob, n_steps=n_steps, settings=SETTINGS, progress=solve_progress)
         wall = time.perf_counter() - t0
-        x = sol.positions[: model.mesh.n_nodes]          # corner nodes are the NiftySim nodes
-        err = np.linalg.norm(x - x_ref, axis=1) * 1e3
+        if element == "hex8":
+            X = prob.mesh.nodes
+            u_n, outside = _niftysim_displacement_at(model, u_ref, X)
+            x_n = X + u_n
+            x = sol.positions
+        else:
+            x_n, outside = x_ref, 0
+            x = sol.positions[: model.mesh.n_nodes]      # the corner nodes are NiftySim's nodes
+        err = np.linalg.norm(x - x_n, axis=1) * 1e3
         pen = max(max(0.0, -float(c["gap"].min())) for c in sol.contact.values())
-        out["runs"].append({
+        run = {
             "element": element,
             "rms_mm": float(np.sqrt(np.mean(err ** 2))),
             "p95_mm": float(np.percentile(err, 95)),
             "max_mm": float(err.max()),
+            "mean_mm": float(err.mean()),
             "thickness_mm": float(np.ptp(sol.positions[:, 1]) * 1e3),
             "niftysim_thickness_mm": out["niftysim"]["thickness_mm"],
             "max_penetration_mm": pen * 1e3,
             "wall_s": wall,
+            "build_s": build_s,
             "newton_iterations": int(sum(s.iterations for s in sol.steps if s.converged)),
             "load_steps": int(sum(s.converged for s in sol.steps)),
             "failed_steps": int(sum(not s.converged for s in sol.steps)),
+            "contact_search_s": float(sol.contact_seconds),
             "dofs": 3 * prob.mesh.n_nodes,
+            "compared_nodes": int(len(err)),
+            "nodes_outside_niftysim_mesh": outside,
             "x_anchor_reaction_N": float(np.abs(sol.reaction_forces[anchors_of(prob), 0]).max()),
-            "plate_force_N": float(max(abs(np.sum(sol.contact_forces[c["nodes"], 1])) for c in sol.contact.values())),
-        })
+            "plate_force_N": float(max(abs(np.sum(sol.contact_forces[c["nodes"], 1]))
+                                       for c in sol.contact.values())),
+        }
+        say(f"{element}: RMS {run['rms_mm']:.2f} mm, 95th percentile {run['p95_mm']:.2f} mm, max "
+            f"{run['max_mm']:.2f} mm from NiftySim; thickness {run['thickness_mm']:.1f} mm (NiftySim "
+            f"{run['niftysim_thickness_mm']:.1f}); {run['wall_s']:.0f} s, {run['newton_iterations']} "
+            f"Newton iterations")
+        out["runs"].append(run)
     return out

@@ -1,0 +1,67 @@
+"""Cross-solver validation: NiftySim's plate compression of a real breast (``validate niftysim``).
+
+Needs ``../shared/data/breast_ct_compression`` (or ``$ITKBIOMECH_SHARED_DATA``);
+skips with a message where it is absent (a clone outside the project, CI).
+The like-for-like run (NiftySim's mesh and linear tetrahedra) takes about
+ten minutes on 2 cores; ``ITKBIOMECH_HEAVY=full`` adds the locking-free
+hexahedral run.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import shared_data_dir
+from itkbiomech.errors import InputError
+from itkbiomech.validation.niftysim import MODEL_FILE, run_niftysim_comparison
+
+
+def niftysim_data():
+    folder = shared_data_dir() / "breast_ct_compression"
+    if not (folder / MODEL_FILE).is_file():
+        pytest.skip(f"breast CT compression data not found in {folder} "
+                    f"(set ITKBIOMECH_SHARED_DATA to the folder holding breast_ct_compression/)")
+    return folder
+
+
+def test_missing_data_folder_is_named(tmp_path):
+    with pytest.raises(InputError, match="volmesh3-model.xml.*missing in"):
+        run_niftysim_comparison(tmp_path)
+
+
+def test_unknown_element_is_refused(tmp_path):
+    with pytest.raises(InputError, match="elements must be"):
+        run_niftysim_comparison(tmp_path, elements=("tet8",))
+
+
+@pytest.mark.heavy
+def test_static_solve_reproduces_niftysim_compression(heavy_full, capsys):
+    from itkbiomech.cli import main
+
+    data = niftysim_data()
+    elements = ["tet4", "hex8"] if heavy_full else ["tet4"]
+    argv = ["validate", "niftysim", "--json", "--data", str(data)]
+    for e in elements:
+        argv += ["--element", e]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    runs = {r["element"]: r for r in out["runs"]}
+    assert sorted(runs) == sorted(elements)
+    ns = out["niftysim"]
+    assert ns["mean_displacement_mm"] == pytest.approx(17.4, abs=0.1)     # the data's README
+    tet = runs["tet4"]
+    # The issue's bound: like for like, the RMS nodal difference is below
+    # 2 mm against a mean NiftySim displacement of 17.4 mm.
+    assert tet["rms_mm"] < 2.0
+    assert tet["compared_nodes"] == ns["nodes"] and tet["nodes_outside_niftysim_mesh"] == 0
+    # the plates close the breast to NiftySim's thickness (126.7 -> 65.1 mm)
+    # up to the penetration the augmented Lagrangian leaves (0.1 mm target)
+    assert tet["thickness_mm"] == pytest.approx(ns["thickness_mm"], abs=0.5)
+    assert tet["max_penetration_mm"] < 0.2
+    # the two x anchors carry (next to) nothing: no load acts along x
+    assert tet["x_anchor_reaction_N"] < 1e-3 * tet["plate_force_N"]
+    if "hex8" in runs:
+        hx = runs["hex8"]
+        assert hx["thickness_mm"] == pytest.approx(ns["thickness_mm"], abs=0.5)
+        assert np.isfinite(hx["rms_mm"]) and hx["rms_mm"] < 10.0
