@@ -79,7 +79,7 @@ def cmd_validate(args) -> int:
     elements = tuple(args.element) if args.element else ("tet4", "hex8")
     return _report_errors(lambda: _emit(args, run_niftysim_comparison(
         args.data, elements=elements, hex_element_mm=args.hex_mm, progress=_progress,
-        solve_progress=not args.json), format_niftysim_validation))
+        solve_progress=not args.json, mesh_dir=args.meshes), format_niftysim_validation))
 
 
 def _emit(args, out, formatter) -> int:
@@ -270,6 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "label image; tet10: P2/P0 on NiftySim's mesh (about 400k DOF). Repeatable; default "
                          "tet4 and hex8")
     va.add_argument("--hex-mm", type=float, default=3.3, help="element edge of the hex8 mesh, mm (default 3.3)")
+    va.add_argument("--meshes", help="write niftysim_<element>.vtu (displacements and the difference, mm) "
+                                     "to this folder")
     va.add_argument("--json", action="store_true", help="print only JSON")
     va.add_argument("--out", help="also write the JSON to this file")
     va.set_defaults(func=cmd_validate)

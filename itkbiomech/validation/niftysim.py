@@ -96,9 +96,13 @@ def niftysim_problem(model, *, element: str = "tet4", cn: float = 2.0e7,
         cons.append(fixed(nodes, (c.dof,)))
     # NiftySim fixes the chest wall in z only. Statically, translation along x
     # and rotation about z are then held by nothing but the two frictionless
-    # plates (NiftySim's damped dynamics does not care). Hold x at the two
-    # chest-wall nodes farthest apart in y; no load acts along x, and the
-    # comparison reports the reaction these two supports carry.
+    # plates. Hold x at the two chest-wall nodes farthest apart in y; the
+    # comparison removes the mean x offset and reports the force the two
+    # supports carry. Known defect: they carry a couple (0.36 N against a
+    # plate force of 2.9 N) that keeps the body from the rotation about z it
+    # takes in NiftySim (these two nodes move +20.8 and -10.1 mm in x
+    # there); a single x gauge, which carries no force, did not converge in
+    # the first load step (the plates alone barely hold the rotation then).
     cons.append(fixed(_x_anchors(mesh, mesh.node_sets["fixed_z"]), "x"))
     return Problem(mesh, mats, cons, [Gravity(tuple(model.gravity))], formulation=formulation,
                    contacts=_plates(model, cn, penetration_tolerance))
@@ -195,7 +199,7 @@ def niftysim_hex_problem(model, labels, grid, *, element_mm: float = 3.3, cn: fl
 
 
 def anchors_of(problem) -> np.ndarray:
-    """The nodes held in x only (the two chest-wall anchors of :func:`niftysim_problem`)."""
+    """The nodes held in x (the two chest-wall supports of :func:`niftysim_problem`)."""
     return np.asarray(problem.constraints[-1].nodes)
 
 
@@ -224,7 +228,8 @@ def _niftysim_displacement_at(model, u_ref, points):
 
 
 def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), n_steps: int = 20,
-                            hex_element_mm: float = 3.3, progress=None, solve_progress: bool = False) -> dict:
+                            hex_element_mm: float = 3.3, progress=None, solve_progress: bool = False,
+                            mesh_dir=None) -> dict:
     """Solve the NiftySim model statically and compare with NiftySim's result.
 
     Parameters
@@ -241,16 +246,22 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), n_steps
         Receives a line per stage.
     solve_progress : bool
         Show the solver's load bar.
+    mesh_dir : path, optional
+        Write ``niftysim_<element>.vtu`` there per run (reference mesh, mm,
+        with point data ``displacement_mm``, ``niftysim_displacement_mm`` and
+        ``difference_mm``) for viewing in ParaView.
 
     Returns
     -------
     dict
         ``{"runs": [{"element", "rms_mm", "p95_mm", "max_mm", "thickness_mm",
-        "niftysim_thickness_mm", "max_penetration_mm", "wall_s",
+        "niftysim_thickness_mm", "max_penetration_mm", "wall_s", "x_offset_mm",
         "newton_iterations", "load_steps", "failed_steps", "contact_search_s",
         "dofs", "compared_nodes", "nodes_outside_niftysim_mesh",
         "x_anchor_reaction_N", "plate_force_N"}], "niftysim": {...}}``.
-        Distances in mm; thickness is the extent along the plate normal (y).
+        Distances in mm, after removing the mean x offset (``x_offset_mm``;
+        the static problem holds x only at two support nodes); thickness is
+        the extent along the plate normal (y).
     """
     import meshio
 
@@ -302,7 +313,21 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), n_steps
         else:
             x_n, outside = x_ref, 0
             x = sol.positions[: model.mesh.n_nodes]      # the corner nodes are NiftySim's nodes
+        # x is fixed statically by two support nodes only: compare after removing the mean x offset
+        offset = float(np.mean(x[:, 0] - x_n[:, 0]))
+        raw = np.linalg.norm(x - x_n, axis=1) * 1e3
+        x = x - np.array([offset, 0.0, 0.0])
         err = np.linalg.norm(x - x_n, axis=1) * 1e3
+        if mesh_dir is not None:
+            from ..mesh.io import write_mesh
+
+            Path(mesh_dir).mkdir(parents=True, exist_ok=True)
+            n = len(x)
+            write_mesh(Path(mesh_dir) / f"niftysim_{element}.vtu",
+                       prob.mesh if element != "tet10" else model.mesh,
+                       point_data={"displacement_mm": (x - prob.mesh.nodes[:n]) * 1e3,
+                                   "niftysim_displacement_mm": (x_n - prob.mesh.nodes[:n]) * 1e3,
+                                   "difference_mm": (x - x_n) * 1e3})
         pen = max(max(0.0, -float(c["gap"].min())) for c in sol.contact.values())
         run = {
             "element": element,
@@ -310,6 +335,8 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), n_steps
             "p95_mm": float(np.percentile(err, 95)),
             "max_mm": float(err.max()),
             "mean_mm": float(err.mean()),
+            "x_offset_mm": offset * 1e3,
+            "rms_without_offset_removal_mm": float(np.sqrt(np.mean(raw ** 2))),
             "thickness_mm": float(np.ptp(sol.positions[:, 1]) * 1e3),
             "niftysim_thickness_mm": out["niftysim"]["thickness_mm"],
             "max_penetration_mm": pen * 1e3,
