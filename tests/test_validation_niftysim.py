@@ -69,3 +69,29 @@ def test_static_solve_reproduces_niftysim_compression(heavy_full, capsys):
         hx = runs["hex8"]
         assert hx["thickness_mm"] == pytest.approx(ns["thickness_mm"], abs=0.5)
         assert np.isfinite(hx["rms_mm"]) and hx["rms_mm"] < 10.0
+
+
+def test_hex_mesh_of_the_label_image_matches_niftysims_breast():
+    """The locking-free run's mesh: the label image meshed at 3.3 mm has
+    the tetrahedral mesh's volume (within 0.5 %), its chest-wall nodes on
+    z = 0 (to the image's half voxel) held in z, no node beyond a plate, and
+    every label takes its NiftySim material."""
+    from itkbiomech.itk_adapters import read_image_array
+    from itkbiomech.mesh.io import read_niftysim_model
+    from itkbiomech.validation.niftysim import LABEL_FILE, niftysim_hex_problem
+
+    data = niftysim_data()
+    model = read_niftysim_model(data / MODEL_FILE)
+    labels, grid = read_image_array(data / LABEL_FILE)
+    prob = niftysim_hex_problem(model, labels, grid, element_mm=3.3)
+    mesh = prob.mesh
+    assert mesh.cell == "hexahedron" and prob.formulation == "mean_dilatation"
+    v_tet = model.mesh.element_volumes().sum()
+    assert mesh.element_volumes().sum() == pytest.approx(v_tet, rel=5e-3)
+    base = prob.constraints[0].nodes
+    assert base.size > 500 and np.abs(mesh.nodes[base, 2]).max() <= 0.5 * grid.spacing[2] * 1e-3 + 1e-12
+    for plate in model.plates:
+        gap = (mesh.nodes - np.asarray(plate.point)) @ np.asarray(plate.normal)
+        assert gap.min() > -1e-12
+    for L, mat in prob.materials.items():
+        assert mat.c1 == pytest.approx(model.materials[L - 1].mu / 2)
