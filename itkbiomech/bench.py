@@ -670,6 +670,47 @@ def benchmark_niftysim(*, progress=print) -> dict | None:
             "max_position_difference_mm": same}
 
 
+def benchmark_explicit(mesh=None, *, steps: int = 300, repeats: int = 3, progress=print) -> dict:
+    """Explicit central-difference steps per second, in reverse Cuthill-McKee
+    order against the mesh's own node order (baseline), same process.
+
+    The default mesh is a 50 mm tetrahedral block with its nodes shuffled
+    (the order of a mesh generator that does not sort them, like NiftySim's
+    breast mesh); gravity, fixed base, C1 = 750 Pa, kappa = 743 kPa.
+    """
+    from .mechanics import Gravity, NeoHookean, Problem, fixed
+    from .mechanics.explicit import ExplicitSettings, critical_time_step, solve_explicit
+    from .mesh.generators import box_mesh, tetrahedralize
+
+    if mesh is None:
+        m = tetrahedralize(box_mesh((24, 24, 24), (0.05, 0.05, 0.05)))
+        order = np.random.default_rng(0).permutation(m.n_nodes)
+        inv = np.empty_like(order)
+        inv[order] = np.arange(m.n_nodes)
+        mesh = m.replace(nodes=m.nodes[order], elements=inv[m.elements],
+                         node_sets={k: inv[v] for k, v in m.node_sets.items()}, surfaces={})
+    prob = Problem(mesh, NeoHookean(c1=750.0, kappa=743e3), [fixed("zmin")], [Gravity((0.0, 0.0, -4.9))],
+                   formulation="standard")
+    c1, kappa, rho = prob.gauss_point_properties()
+    dt = 0.8 * critical_time_step(mesh, c1, kappa, rho)
+    st = ExplicitSettings(time_step=dt, total_time=1e6 * dt, mass_damping=0.065)
+    out = {"case": "explicit_tet4", "elements": int(mesh.n_elements), "nodes": int(mesh.n_nodes), "steps": steps}
+    pos = {}
+    for order in ("input", "rcm"):
+        solve_explicit(prob, st, stop_time=10 * dt, node_order=order)          # compile, warm caches
+        times = []
+        for _ in range(repeats):
+            sol = solve_explicit(prob, st, stop_time=steps * dt, node_order=order)
+            times.append(sol.wall_s / sol.steps * 1e3)
+        pos[order] = sol.positions
+        out[f"{order}_order_ms_per_step"] = _median(times)
+        progress(f"contact: explicit tet4, {mesh.n_elements} elements, {order} order: "
+                 f"{out[f'{order}_order_ms_per_step']:.2f} ms/step (median of {repeats})")
+    out["ratio_input_over_rcm"] = out["input_order_ms_per_step"] / out["rcm_order_ms_per_step"]
+    out["max_position_difference_m"] = float(np.abs(pos["input"] - pos["rcm"]).max())
+    return out
+
+
 def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int = 3,
                           niftysim: bool = True) -> dict:
     """Contact speed: the same compression with analytic plates and with the
@@ -685,7 +726,8 @@ def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int =
     # the shift changes the path, not the equilibrium
     same = float(np.abs(base.pop("positions") - shifted.pop("positions")).max() * 1e3)
     nifty = benchmark_niftysim(progress=progress) if niftysim else None
-    return {"machine": machine_info(), "cases": [plate, surf], "niftysim": nifty,
+    explicit = benchmark_explicit(progress=progress)
+    return {"machine": machine_info(), "cases": [plate, surf], "niftysim": nifty, "explicit": explicit,
             "ratio_surface_over_plate_wall": surf["wall_s"] / plate["wall_s"],
             "ratio_surface_over_plate_contact_s": surf["contact_search_s"] / max(plate["contact_search_s"], 1e-12),
             "phantom": {"baseline_no_shift": base, "shifted": shifted,
@@ -699,7 +741,9 @@ def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int =
                       "6 initial load steps; baseline without the Levenberg-Marquardt shift of indefinite "
                       "tangents, medians over the repeats. niftysim: NiftySim's breast model (volmesh3, linear "
                       "tetrahedra, frictionless plates, CN = 20 MPa/m, augmented Lagrangian to 0.1 mm), 20 initial "
-                      "load steps, Newton rtol 1e-8; newton_iterations count failed tries too.")}
+                      "load steps, Newton rtol 1e-8; newton_iterations count failed tries too. explicit: "
+                      "central-difference steps of a shuffled 83k-tetrahedron block, reverse Cuthill-McKee "
+                      "order against the input order, medians over 3 runs of 300 steps.")}
 
 
 def format_contact_benchmark(result: dict) -> str:
@@ -720,6 +764,10 @@ def format_contact_benchmark(result: dict) -> str:
                          f"failed steps {c['failed_steps']:g}, shifted factorisations {c['shifted_factorisations']:g}")
         lines.append(f"phantom: no shift / shift wall x{ph['ratio_baseline_over_shifted_wall']:.2f}; "
                      f"largest position difference {ph['max_position_difference_mm']:.2e} mm")
+    ex = result.get("explicit")
+    if ex:
+        lines.append(f"explicit tet4 {ex['elements']} elements: {ex['input_order_ms_per_step']:.2f} ms/step in "
+                     f"input order, {ex['rcm_order_ms_per_step']:.2f} in RCM order (x{ex['ratio_input_over_rcm']:.2f})")
     ns = result.get("niftysim")
     if ns:
         for key in ("baseline_defaults", "validation_settings"):

@@ -62,14 +62,23 @@ def cmd_verify(args) -> int:
 def format_niftysim_validation(out) -> str:
     """The runs of ``validate niftysim`` as a table (distances to NiftySim's nodal positions)."""
     ns = out["niftysim"]
+    ck = ns["state_check"]
     lines = [f"NiftySim: {ns['nodes']} nodes, mean displacement {ns['mean_displacement_mm']:.1f} mm, "
              f"max {ns['max_displacement_mm']:.1f} mm, thickness {ns['thickness_mm']:.1f} mm",
-             f"{'element':8s} {'DOF':>7s} {'RMS mm':>7s} {'p95 mm':>7s} {'max mm':>7s} {'thick mm':>8s} "
-             f"{'pen mm':>7s} {'wall s':>7s} {'Newton':>6s} {'steps':>5s}"]
+             f"NiftySim's final state under its own model: interior nodes out of balance by "
+             f"{ck['residual_to_load_median']:.0f}x their weight (median), 40 mm regions by "
+             f"{ck['residual_to_load_block']:.1f}x; plates carry "
+             + " and ".join(f"{f:.1f}" for f in ck["plate_forces_N"]) + f" N, the weight is {ck['load_N']:.2f} N",
+             f"{'element':8s} {'analysis':8s} {'DOF':>7s} {'RMS mm':>7s} {'p95 mm':>7s} {'max mm':>7s} "
+             f"{'thick mm':>8s} {'pen mm':>7s} {'wall s':>7s} {'Newton':>6s} {'plates N':>12s}"]
     for r in out["runs"]:
-        lines.append(f"{r['element']:8s} {r['dofs']:7d} {r['rms_mm']:7.2f} {r['p95_mm']:7.2f} {r['max_mm']:7.2f} "
-                     f"{r['thickness_mm']:8.1f} {r['max_penetration_mm']:7.3f} {r['wall_s']:7.0f} "
-                     f"{r['newton_iterations']:6d} {r['load_steps']:5d}")
+        if r.get("status") == "failed":
+            lines.append(f"{r['element']:8s} {r['analysis']:8s} failed: {r['error']}")
+            continue
+        plates = "/".join(f"{f:.1f}" for f in r.get("plate_forces_N", []))
+        lines.append(f"{r['element']:8s} {r['analysis']:8s} {r['dofs']:7d} {r['rms_mm']:7.2f} {r['p95_mm']:7.2f} "
+                     f"{r['max_mm']:7.2f} {r['thickness_mm']:8.1f} {r['max_penetration_mm']:7.3f} "
+                     f"{r['wall_s']:7.0f} {r['newton_iterations']:6d} {plates:>12s}")
     return "\n".join(lines)
 
 
@@ -77,9 +86,15 @@ def cmd_validate(args) -> int:
     from .validation.niftysim import run_niftysim_comparison
 
     elements = tuple(args.element) if args.element else ("tet4", "hex8")
-    return _report_errors(lambda: _emit(args, run_niftysim_comparison(
-        args.data, elements=elements, hex_element_mm=args.hex_mm, progress=_progress,
-        solve_progress=not args.json, mesh_dir=args.meshes), format_niftysim_validation))
+    analyses = tuple(args.analysis) if args.analysis else ("static", "explicit")
+    def run():
+        out = run_niftysim_comparison(args.data, elements=elements, analyses=analyses, hex_element_mm=args.hex_mm,
+                                      progress=_progress, solve_progress=not args.json, mesh_dir=args.meshes)
+        _emit(args, out, format_niftysim_validation)
+        # every run is reported; a failed one makes the exit status 1
+        return 1 if any(r.get("status") == "failed" for r in out["runs"]) else 0
+
+    return _report_errors(run)
 
 
 def _emit(args, out, formatter) -> int:
@@ -269,6 +284,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="tet4: NiftySim's mesh and element (like for like); hex8: locking-free Q1/P0 mesh of the "
                          "label image; tet10: P2/P0 on NiftySim's mesh (about 400k DOF). Repeatable; default "
                          "tet4 and hex8")
+    va.add_argument("--analysis", action="append", choices=("static", "explicit"),
+                    help="static: Newton's method on each --element; explicit: NiftySim's own scheme (central "
+                         "differences with its time step, damping and load curves, kinematic plates) on its "
+                         "tet4 mesh. Repeatable; default both")
     va.add_argument("--hex-mm", type=float, default=3.3, help="element edge of the hex8 mesh, mm (default 3.3)")
     va.add_argument("--meshes", help="write niftysim_<element>.vtu (displacements and the difference, mm) "
                                      "to this folder")

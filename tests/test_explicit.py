@@ -170,3 +170,35 @@ def test_a_blow_up_raises_and_keeps_the_last_good_state():
                        check_every=20)
     assert np.all(np.isfinite(info.value.last_good))
     assert info.value.last_good.shape == prob.mesh.nodes.shape
+
+
+def test_single_precision_storage_stays_close_to_double():
+    """float32 storage (as GPU codes) changes a damped cantilever's answer
+    only at round-off scale."""
+    prob = _cantilever()
+    st = dict(time_step=_dt(prob), total_time=0.5, mass_damping=40.0, load_curve="smooth")
+    a = solve_explicit(prob, ExplicitSettings(**st))
+    b = solve_explicit(prob, ExplicitSettings(**st, precision="single"))
+    rel = np.abs(a.displacement - b.displacement).max() / np.abs(a.displacement).max()
+    assert 0 < rel < 2e-3
+    with pytest.raises(InputError, match="precision"):
+        ExplicitSettings(time_step=1e-4, total_time=1.0, precision="half")
+
+
+def test_equilibrium_check_is_zero_at_a_static_solution_and_the_weight_in_free_fall():
+    """The static-balance measure used on NiftySim's result: a Newton
+    solution balances (to its tolerance); a freely falling body is out of
+    balance by exactly its weight (f_int = 0)."""
+    from itkbiomech.validation.niftysim import equilibrium_check
+
+    mesh = tetrahedralize(box_mesh((8, 4, 4), (0.08, 0.04, 0.04)))
+    prob = Problem(mesh, MAT, [fixed("xmin")], [Gravity((0.0, -9.81, 0.0))], formulation="standard")
+    static = solve(prob, n_steps=2)
+    ok = equilibrium_check(prob, static.positions, block=0.02)
+    assert ok["residual_to_load_median"] < 1e-5 and ok["residual_to_load_block"] < 1e-5
+    moving = equilibrium_check(prob, mesh.nodes + np.array([0.0, -0.01, 0.0]), block=0.02)
+    assert moving["residual_to_load_median"] == pytest.approx(1.0, rel=1e-9)
+    assert moving["acceleration_median_m_s2"] == pytest.approx(9.81, rel=1e-9)
+    assert moving["load_N"] == pytest.approx(MAT.density * 0.08 * 0.04 * 0.04 * 9.81, rel=1e-9)
+    with pytest.raises(InputError, match="positions"):
+        equilibrium_check(prob, mesh.nodes[:-1])

@@ -30,9 +30,33 @@ def test_missing_data_folder_is_named(tmp_path):
         run_niftysim_comparison(tmp_path)
 
 
-def test_unknown_element_is_refused(tmp_path):
+def test_unknown_element_or_analysis_is_refused(tmp_path):
     with pytest.raises(InputError, match="elements must be"):
         run_niftysim_comparison(tmp_path, elements=("tet8",))
+    with pytest.raises(InputError, match="analyses must be"):
+        run_niftysim_comparison(tmp_path, analyses=("implicit",))
+
+
+def test_niftysim_final_state_is_not_a_static_equilibrium():
+    """NiftySim's result, under its own model (tet4, its materials, gravity):
+    the interior nodes are out of balance by tens of times their weight, and
+    whole 40 mm regions by more than their weight, while the plates carry
+    about 19 N each against a weight of 2.9 N. A static solution would give
+    zero (``test_equilibrium_check_is_zero_at_a_static_solution...``): the
+    explicit run (mass damping 0.065 1/s over 1 s) ended in motion."""
+    import meshio
+
+    from itkbiomech.mesh.io import read_niftysim_model
+    from itkbiomech.validation.niftysim import RESULT_FILE, niftysim_state_check
+
+    data = niftysim_data()
+    model = read_niftysim_model(data / MODEL_FILE)
+    u = np.asarray(meshio.read(data / RESULT_FILE).point_data["displacements"], float) * 1e-3
+    ck = niftysim_state_check(model, u)
+    assert ck["load_N"] == pytest.approx(0.599 * 4.905, rel=1e-2)          # 599 cm^3 at 0.5 g
+    assert ck["residual_to_load_median"] > 10.0
+    assert ck["residual_to_load_block"] > 1.0
+    assert min(ck["plate_forces_N"]) > 5 * ck["load_N"]
 
 
 @pytest.mark.heavy
@@ -45,7 +69,7 @@ def test_static_solve_reproduces_niftysim_compression(heavy_full, capsys):
 
     data = niftysim_data()
     elements = ["tet4", "hex8"] if heavy_full else ["tet4"]
-    argv = ["validate", "niftysim", "--json", "--data", str(data)]
+    argv = ["validate", "niftysim", "--json", "--data", str(data), "--analysis", "static"]
     for e in elements:
         argv += ["--element", e]
     assert main(argv) == 0

@@ -475,7 +475,7 @@ class ContactState:
 
     def result_fields(self):
         """Per-node contact state of the last converged step: ``nodes``, ``gap`` (m),
-        ``pressure`` (Pa), ``slip`` (m: accumulated slip for friction, the
+        ``pressure`` (Pa), ``normal_force`` (N, per node), ``slip`` (m: accumulated slip for friction, the
         tangential spring stretch for tied contact, 0 frictionless) and
         ``status`` (0 open, 1 closed/stick, 2 slip)."""
         return self.fields
@@ -496,4 +496,4 @@ class ContactState:
         else:
             slip = np.zeros(n_sl)
         return {"nodes": self.nodes, "gap": last["gap"], "pressure": last["normal_force"] / self.area,
-                "slip": slip, "status": status}
+                "normal_force": last["normal_force"], "slip": slip, "status": status}

@@ -86,6 +86,11 @@ class ExplicitSettings:
         Curve of the rigid plates' motion.
     history_every : int
         Record time, kinetic energy and plate forces every this many steps.
+    precision : {"double", "single"}
+        Storage of displacements, forces and element data: ``"single"``
+        rounds them to float32 every step, as GPU codes such as NiftySim do
+        (the element arithmetic itself stays double): a probe of how much a
+        result depends on round-off.
     """
 
     time_step: float
@@ -94,6 +99,7 @@ class ExplicitSettings:
     load_curve: str = "ramp"
     plate_curve: str = "smooth"
     history_every: int = 1000
+    precision: str = "double"
 
     def __post_init__(self):
         for name in ("time_step", "total_time"):
@@ -105,6 +111,8 @@ class ExplicitSettings:
         for name in ("load_curve", "plate_curve"):
             if getattr(self, name) not in CURVES:
                 raise InputError(f"ExplicitSettings.{name} must be one of {CURVES}, got {getattr(self, name)!r}")
+        if self.precision not in ("double", "single"):
+            raise InputError(f"ExplicitSettings.precision must be 'double' or 'single', got {self.precision!r}")
         if int(self.history_every) < 1:
             raise InputError(f"ExplicitSettings.history_every must be >= 1, got {self.history_every!r}")
 
@@ -293,7 +301,7 @@ def critical_time_step(mesh, c1, kappa, rho) -> float:
 
 def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bool = False,
                    check_every: int = 1000, stop_time: float | None = None,
-                   watch=None) -> ExplicitSolution:
+                   watch=None, node_order: str = "rcm") -> ExplicitSolution:
     """Integrate the equations of motion from rest by central differences.
 
     Parameters
@@ -314,6 +322,9 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
     watch : node set name or sequence of node indices, optional
         Record these nodes' displacements (m) in ``history["watch"]``,
         shape (n_records, n_watched, 3), every ``history_every`` steps.
+    node_order : {"rcm", "input"}
+        Work in a reverse Cuthill-McKee node order (default; faster) or in
+        the mesh's own (the benchmark's baseline). The result is the same.
 
     Returns
     -------
@@ -356,7 +367,9 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
     # Work in a reverse Cuthill-McKee node order (elements sorted to match):
     # neighbouring elements then touch nearby memory, 1.5x faster on the
     # breast mesh. ``perm`` maps work to problem node numbers.
-    perm = _bandwidth_order(asm)
+    if node_order not in ("rcm", "input"):
+        raise InputError(f"node_order must be 'rcm' or 'input', got {node_order!r}")
+    perm = _bandwidth_order(asm) if node_order == "rcm" else np.arange(n, dtype=np.int64)
     inv = np.empty_like(perm)
     inv[perm] = np.arange(n)
     X = np.ascontiguousarray(X[perm])
@@ -368,18 +381,21 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
     plates = [(pl, np.sort(inv[nodes])) for pl, nodes in plates]
     watched = None if watch is None else inv[problem.node_indices(watch)]
     alpha = float(settings.mass_damping)
+    real = np.float32 if settings.precision == "single" else np.float64
     A = 1.0 / (M / dt ** 2 + alpha * M / (2.0 * dt))
     B = 2.0 * M * A / dt ** 2
     C = alpha * M * A / (2.0 * dt) - B / 2.0
+    A, B, C = (np.ascontiguousarray(v, dtype=real) for v in (A, B, C))
     if tet4:
         conn = inv[mesh.elements]
-        eo = np.argsort(conn.min(axis=1), kind="stable")
+        eo = (np.argsort(conn.min(axis=1), kind="stable") if node_order == "rcm"
+              else np.arange(len(conn)))
         conn = np.ascontiguousarray(conn[eo], dtype=np.int64)
-        dNdX = np.ascontiguousarray(asm.dNdX[eo, 0])
-        vol = np.ascontiguousarray(asm.w0[eo, 0])
-        mu = np.ascontiguousarray(2.0 * c1[eo, 0])
-        kap = np.ascontiguousarray(kappa[eo, 0])
-        fe = np.zeros((mesh.n_elements, 4, 3))
+        dNdX = np.ascontiguousarray(asm.dNdX[eo, 0], dtype=real)
+        vol = np.ascontiguousarray(asm.w0[eo, 0], dtype=real)
+        mu = np.ascontiguousarray(2.0 * c1[eo, 0], dtype=real)
+        kap = np.ascontiguousarray(kappa[eo, 0], dtype=real)
+        fe = np.zeros((mesh.n_elements, 4, 3), dtype=real)
         ptr, items = _node_map(conn, n)
 
         def internal(u, out):
@@ -392,10 +408,10 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
             out[:] = r.reshape(-1, 3)[perm]
             return bad.size
 
-    u_prev = np.zeros((n, 3))
-    u = np.zeros((n, 3))
-    u_next = np.zeros((n, 3))
-    fint = np.zeros((n, 3))
+    u_prev = np.zeros((n, 3), dtype=real)
+    u = np.zeros((n, 3), dtype=real)
+    u_next = np.zeros((n, 3), dtype=real)
+    fint = np.zeros((n, 3), dtype=real)
     T = settings.n_steps * dt
     steps = settings.n_steps
     if stop_time is not None:
@@ -416,7 +432,7 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
         for k in range(steps):
             s = (k + 1) * dt / T
             lam_load = float(load_curve(settings.load_curve, s))
-            fext = fext_parts.at(lam_load).reshape(-1, 3)
+            fext = fext_parts.at(lam_load).reshape(-1, 3).astype(real, copy=False)
             bad = internal(u, fint)
             _central_difference(u_next, u, u_prev, fext, fint, A, B, C)
             if flat_c.size:

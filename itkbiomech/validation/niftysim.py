@@ -35,16 +35,17 @@ import numpy as np
 from ..mechanics import NeoHookean, NewtonSettings, Problem, fixed, solve
 from ..mechanics.contact import Contact, Frictionless, RigidPlate
 from ..mechanics.problem import Gravity
-from ..errors import InputError
+from ..errors import InputError, SolverError
 from ..mesh.generators import quadratic_tetrahedra
 
-__all__ = ["ELEMENTS", "default_data_dir", "niftysim_problem", "niftysim_hex_problem",
-           "run_niftysim_comparison"]
+__all__ = ["ANALYSES", "ELEMENTS", "default_data_dir", "niftysim_problem", "niftysim_hex_problem",
+           "niftysim_state_check", "equilibrium_check", "run_niftysim_comparison"]
 
 MODEL_FILE = "volmesh3-model.xml"
 RESULT_FILE = "volmesh3_niftysim.vtk"
 LABEL_FILE = "UncompressedBreast3_resampled.nrrd"
 ELEMENTS = ("tet4", "hex8", "tet10")
+ANALYSES = ("static", "explicit")
 # The secant predictor carries the nodes on the plates along (tet4: a
 # quarter fewer Newton iterations per step).
 SETTINGS = NewtonSettings(max_iterations=20, extrapolate=True)
@@ -58,7 +59,7 @@ def default_data_dir() -> Path:
 
 
 def niftysim_problem(model, *, element: str = "tet4", cn: float = 2.0e7,
-                     penetration_tolerance: float | None = None) -> Problem:
+                     penetration_tolerance: float | None = None, x_supports: bool = True) -> Problem:
     """The NiftySim model as an itkbiomech :class:`Problem`.
 
     Parameters
@@ -78,6 +79,10 @@ def niftysim_problem(model, *, element: str = "tet4", cn: float = 2.0e7,
         at every load step (0.1 mm) Newton stalled near half the plate
         travel where the contact patch edges release nodes that still carry
         multipliers; deferred to the last step, the updates did not converge.
+    x_supports : bool
+        Hold x at two chest-wall nodes (below) for the static solve; False
+        gives NiftySim's constraints exactly (explicit dynamics, where
+        nothing needs to stop the rigid motion along x).
     """
     mesh = model.mesh
     formulation = "standard"
@@ -103,7 +108,8 @@ def niftysim_problem(model, *, element: str = "tet4", cn: float = 2.0e7,
     # takes in NiftySim (these two nodes move +20.8 and -10.1 mm in x
     # there); a single x gauge, which carries no force, did not converge in
     # the first load step (the plates alone barely hold the rotation then).
-    cons.append(fixed(_x_anchors(mesh, mesh.node_sets["fixed_z"]), "x"))
+    if x_supports:
+        cons.append(fixed(_x_anchors(mesh, mesh.node_sets["fixed_z"]), "x"))
     return Problem(mesh, mats, cons, [Gravity(tuple(model.gravity))], formulation=formulation,
                    contacts=_plates(model, cn, penetration_tolerance))
 
@@ -227,51 +233,149 @@ def _niftysim_displacement_at(model, u_ref, points):
     return u, int(out.sum())
 
 
-def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), n_steps: int = 20,
-                            hex_element_mm: float = 3.3, progress=None, solve_progress: bool = False,
-                            mesh_dir=None) -> dict:
-    """Solve the NiftySim model statically and compare with NiftySim's result.
+def equilibrium_check(problem, positions, plates=(), *, block: float = 0.04) -> dict:
+    """How far a configuration is from static equilibrium under a problem's loads.
+
+    The internal forces of ``problem`` (its element formulation and
+    materials) at ``positions`` are compared with its loads at full value.
+    Only interior nodes count (no contact, support or surface load acts on
+    them), so the supports need not be known. A static solution gives zero;
+    a body in motion is out of balance by its inertia, m a.
+
+    Parameters
+    ----------
+    problem : Problem
+        With its loads (gravity, nodal forces) at load factor 1.
+    positions : ndarray (n_nodes, 3)
+        The configuration to check, m.
+    plates : sequence of (point, normal)
+        Rigid planes at their final pose (m; normal into the body): the force
+        each carries is read off the imbalance of the nodes lying on it
+        (within 0.1 um).
+    block : float
+        Edge of the cubes (m) over which imbalances are summed for the
+        region-scale measure.
+
+    Returns
+    -------
+    dict
+        ``residual_to_load_median``: median over interior nodes of
+        |f_int - f_ext| / |f_ext|; ``residual_to_load_block``: the same for
+        the sums over ``block``-sized cubes of interior nodes (the
+        imbalance of whole regions, not element-scale noise);
+        ``acceleration_median_m_s2``: median |f_int - f_ext| / m over
+        interior nodes; ``plate_forces_N``; ``load_N``: |sum f_ext|.
+    """
+    from ..mechanics.assembly import Assembler
+
+    mesh = problem.mesh
+    x = np.asarray(positions, dtype=float)
+    if x.shape != mesh.nodes.shape or not np.all(np.isfinite(x)):
+        raise InputError(f"positions must be a finite array of shape {mesh.nodes.shape}, got {x.shape}")
+    c1, kappa, rho = problem.gauss_point_properties()
+    asm = Assembler(mesh, c1, kappa, mean_dilatation=problem.formulation == "mean_dilatation")
+    f = problem.external_force_history(asm, rho).at(1.0).reshape(-1, 3)
+    r = asm.assemble(x.ravel(), tangent=False)[0].reshape(-1, 3) - f
+    inner = np.ones(mesh.n_nodes, dtype=bool)
+    inner[np.unique(mesh.boundary_faces())] = False
+    loaded = inner & (np.linalg.norm(f, axis=1) > 0)
+    if not loaded.any():
+        raise InputError("equilibrium_check needs a body load (gravity) on interior nodes")
+    ratio = np.linalg.norm(r[loaded], axis=1) / np.linalg.norm(f[loaded], axis=1)
+    _, cube = np.unique(np.floor(x[loaded] / block).astype(np.int64), axis=0, return_inverse=True)
+    cube = cube.ravel()
+    R = np.zeros((cube.max() + 1, 3))
+    G = np.zeros_like(R)
+    np.add.at(R, cube, r[loaded])
+    np.add.at(G, cube, f[loaded])
+    forces = []
+    for point, normal in plates:
+        n = np.asarray(normal, dtype=float) / np.linalg.norm(normal)
+        on = np.abs((x - np.asarray(point, dtype=float)) @ n) < 1e-7
+        forces.append(float(np.sum(r[on] @ n)))
+    m = asm.lumped_mass(rho)
+    return {"residual_to_load_median": float(np.median(ratio)),
+            "residual_to_load_block": float(np.median(np.linalg.norm(R, axis=1) / np.linalg.norm(G, axis=1))),
+            "block_m": float(block),
+            "acceleration_median_m_s2": float(np.median(np.linalg.norm(r[loaded], axis=1) / m[loaded])),
+            "plate_forces_N": forces, "load_N": float(np.linalg.norm(f.sum(axis=0)))}
+
+
+def niftysim_state_check(model, u_ref) -> dict:
+    """How far NiftySim's final state is from a static equilibrium of its own model.
+
+    :func:`equilibrium_check` with the like-for-like model (linear
+    tetrahedra, NiftySim's neo-Hookean, gravity) at NiftySim's nodal
+    positions, and its plates at their final pose.
+    """
+    prob = niftysim_problem(model, x_supports=False)
+    plates = [(np.asarray(p.point) + np.asarray(p.displacement), p.normal) for p in model.plates]
+    return equilibrium_check(prob, prob.mesh.nodes + u_ref, plates)
+
+
+def _distances(x, x_n, offset_x=True):
+    """RMS, 95th percentile, max and mean of |x - x_n| (mm), after the mean x offset if asked."""
+    offset = float(np.mean(x[:, 0] - x_n[:, 0])) if offset_x else 0.0
+    raw = np.linalg.norm(x - x_n, axis=1) * 1e3
+    err = np.linalg.norm(x - np.array([offset, 0.0, 0.0]) - x_n, axis=1) * 1e3
+    return err, {"rms_mm": float(np.sqrt(np.mean(err ** 2))), "p95_mm": float(np.percentile(err, 95)),
+                 "max_mm": float(err.max()), "mean_mm": float(err.mean()), "x_offset_mm": offset * 1e3,
+                 "rms_without_offset_removal_mm": float(np.sqrt(np.mean(raw ** 2))), "compared_nodes": int(len(err))}
+
+
+def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyses=("static", "explicit"),
+                            n_steps: int = 20, hex_element_mm: float = 3.3, progress=None,
+                            solve_progress: bool = False, mesh_dir=None) -> dict:
+    """Solve the NiftySim model and compare with NiftySim's result.
 
     Parameters
     ----------
     data_dir : path, optional
         The ``breast_ct_compression`` folder (default :func:`default_data_dir`).
     elements : sequence of {"tet4", "hex8", "tet10"}
-        The runs (see the module docstring).
+        The static runs (see the module docstring).
+    analyses : sequence of {"static", "explicit"}
+        ``"static"``: Newton's method on each element of ``elements``;
+        ``"explicit"``: NiftySim's own scheme (central differences, its time
+        step, damping and load curves, kinematic plate contact) on its mesh
+        and element, by :func:`itkbiomech.mechanics.explicit.solve_explicit`.
     n_steps : int
-        Initial number of load steps (the solver adapts them).
+        Initial number of load steps of the static runs (the solver adapts them).
     hex_element_mm : float
         Element edge of the hex8 mesh, mm.
     progress : callable(str), optional
         Receives a line per stage.
     solve_progress : bool
-        Show the solver's load bar.
+        Show the solver's progress bar.
     mesh_dir : path, optional
-        Write ``niftysim_<element>.vtu`` there per run (reference mesh, mm,
-        with point data ``displacement_mm``, ``niftysim_displacement_mm`` and
-        ``difference_mm``) for viewing in ParaView.
+        Write ``niftysim_<element>[_explicit].vtu`` there per run (reference
+        mesh, mm, with point data ``displacement_mm``,
+        ``niftysim_displacement_mm`` and ``difference_mm``).
 
     Returns
     -------
     dict
-        ``{"runs": [{"element", "rms_mm", "p95_mm", "max_mm", "thickness_mm",
-        "niftysim_thickness_mm", "max_penetration_mm", "wall_s", "x_offset_mm",
-        "newton_iterations", "load_steps", "failed_steps", "contact_search_s",
-        "dofs", "compared_nodes", "nodes_outside_niftysim_mesh",
-        "x_anchor_reaction_N", "plate_force_N"}], "niftysim": {...}}``.
-        Distances in mm, after removing the mean x offset (``x_offset_mm``;
-        the static problem holds x only at two support nodes); thickness is
-        the extent along the plate normal (y).
+        ``{"runs": [{"element", "analysis", "status", "rms_mm", "p95_mm",
+        "max_mm", "thickness_mm", "max_penetration_mm", "wall_s",
+        "newton_iterations", ...}], "niftysim": {..., "state_check": {...}}}``.
+        Distances in mm; static runs after removing the mean x offset
+        (``x_offset_mm``: the static problem holds x at two support nodes
+        only), explicit runs as they are. Thickness is the extent along the
+        plate normal (y). A run that fails has ``status = "failed"`` and
+        ``error``; the others are still made.
     """
     import meshio
 
     from ..mesh.io import read_niftysim_model
 
     bad = [e for e in elements if e not in ELEMENTS]
-    if bad or not elements:
+    if bad or (not elements and "static" in analyses):
         raise InputError(f"elements must be a non-empty selection of {ELEMENTS}, got {list(elements)}")
+    bad = [a for a in analyses if a not in ANALYSES]
+    if bad or not analyses:
+        raise InputError(f"analyses must be a non-empty selection of {ANALYSES}, got {list(analyses)}")
     d = Path(data_dir) if data_dir is not None else default_data_dir()
-    need = [MODEL_FILE, RESULT_FILE] + ([LABEL_FILE] if "hex8" in elements else [])
+    need = [MODEL_FILE, RESULT_FILE] + ([LABEL_FILE] if "hex8" in elements and "static" in analyses else [])
     missing = [f for f in need if not (d / f).is_file()]
     if missing:
         raise InputError(f"NiftySim data not found: {', '.join(missing)} missing in {d}")
@@ -283,79 +387,121 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), n_steps
         raise InputError(f"{d / RESULT_FILE}: {u_ref.shape[0]} displacements for the model's "
                          f"{model.mesh.n_nodes} nodes")
     x_ref = model.mesh.nodes + u_ref
+    check = niftysim_state_check(model, u_ref)
+    say(f"NiftySim's final state: interior nodes out of balance by {check['residual_to_load_median']:.0f}x "
+        f"their weight (median; 40 mm cubes {check['residual_to_load_block']:.1f}x), plates carrying "
+        + ", ".join(f"{f:.1f}" for f in check["plate_forces_N"]) + f" N against a weight of "
+        f"{check['load_N']:.2f} N")
     out = {"niftysim": {"mean_displacement_mm": float(np.linalg.norm(u_ref, axis=1).mean() * 1e3),
                         "max_displacement_mm": float(np.linalg.norm(u_ref, axis=1).max() * 1e3),
                         "thickness_mm": float(np.ptp(x_ref[:, 1]) * 1e3),
-                        "nodes": int(model.mesh.n_nodes), "elements": int(model.mesh.n_elements)},
+                        "nodes": int(model.mesh.n_nodes), "elements": int(model.mesh.n_elements),
+                        "time_step_s": model.time_step, "total_time_s": model.total_time,
+                        "mass_damping_per_s": model.damping, "state_check": check},
            "runs": []}
-    for element in elements:
-        t_build = time.perf_counter()
-        if element == "hex8":
-            from ..itk_adapters import read_image_array
-
-            say(f"hex8: meshing {LABEL_FILE} at {hex_element_mm:g} mm ...")
-            labels, grid = read_image_array(d / LABEL_FILE)
-            prob = niftysim_hex_problem(model, labels, grid, element_mm=hex_element_mm)
-            del labels
-        else:
-            prob = niftysim_problem(model, element=element)
-        build_s = time.perf_counter() - t_build
-        say(f"{element}: {prob.mesh.n_elements} elements, {3 * prob.mesh.n_nodes} DOF; solving "
-            f"the plate compression ...")
-        t0 = time.perf_counter()
-        sol = solve(prob, n_steps=n_steps, settings=SETTINGS, progress=solve_progress)
-        wall = time.perf_counter() - t0
-        if element == "hex8":
-            X = prob.mesh.nodes
-            u_n, outside = _niftysim_displacement_at(model, u_ref, X)
-            x_n = X + u_n
-            x = sol.positions
-        else:
-            x_n, outside = x_ref, 0
-            x = sol.positions[: model.mesh.n_nodes]      # the corner nodes are NiftySim's nodes
-        # x is fixed statically by two support nodes only: compare after removing the mean x offset
-        offset = float(np.mean(x[:, 0] - x_n[:, 0]))
-        raw = np.linalg.norm(x - x_n, axis=1) * 1e3
-        x = x - np.array([offset, 0.0, 0.0])
-        err = np.linalg.norm(x - x_n, axis=1) * 1e3
+    plan = [(e, "static") for e in elements if "static" in analyses]
+    if "explicit" in analyses:
+        plan.append(("tet4", "explicit"))
+    for element, analysis in plan:
+        try:
+            if analysis == "static":
+                run, x, x_n, mesh = _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm,
+                                                say, solve_progress)
+            else:
+                run, x, x_n, mesh = _explicit_run(model, x_ref, say, solve_progress)
+        except SolverError as err:
+            say(f"{element} {analysis}: failed: {err}")
+            out["runs"].append({"element": element, "analysis": analysis, "status": "failed", "error": str(err)})
+            continue
+        run["niftysim_thickness_mm"] = out["niftysim"]["thickness_mm"]
         if mesh_dir is not None:
             from ..mesh.io import write_mesh
 
             Path(mesh_dir).mkdir(parents=True, exist_ok=True)
             n = len(x)
-            write_mesh(Path(mesh_dir) / f"niftysim_{element}.vtu",
-                       prob.mesh if element != "tet10" else model.mesh,
-                       point_data={"displacement_mm": (x - prob.mesh.nodes[:n]) * 1e3,
-                                   "niftysim_displacement_mm": (x_n - prob.mesh.nodes[:n]) * 1e3,
+            name = f"niftysim_{element}" + ("_explicit" if analysis == "explicit" else "") + ".vtu"
+            write_mesh(Path(mesh_dir) / name, mesh,
+                       point_data={"displacement_mm": (x - mesh.nodes[:n]) * 1e3,
+                                   "niftysim_displacement_mm": (x_n - mesh.nodes[:n]) * 1e3,
                                    "difference_mm": (x - x_n) * 1e3})
-        pen = max(max(0.0, -float(c["gap"].min())) for c in sol.contact.values())
-        run = {
-            "element": element,
-            "rms_mm": float(np.sqrt(np.mean(err ** 2))),
-            "p95_mm": float(np.percentile(err, 95)),
-            "max_mm": float(err.max()),
-            "mean_mm": float(err.mean()),
-            "x_offset_mm": offset * 1e3,
-            "rms_without_offset_removal_mm": float(np.sqrt(np.mean(raw ** 2))),
+        say(f"{element} {analysis}: RMS {run['rms_mm']:.2f} mm, 95th percentile {run['p95_mm']:.2f} mm, max "
+            f"{run['max_mm']:.2f} mm from NiftySim; thickness {run['thickness_mm']:.1f} mm (NiftySim "
+            f"{run['niftysim_thickness_mm']:.1f}); {run['wall_s']:.0f} s")
+        out["runs"].append(run)
+    return out
+
+
+def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, solve_progress):
+    t_build = time.perf_counter()
+    if element == "hex8":
+        from ..itk_adapters import read_image_array
+
+        say(f"hex8: meshing {LABEL_FILE} at {hex_element_mm:g} mm ...")
+        labels, grid = read_image_array(d / LABEL_FILE)
+        prob = niftysim_hex_problem(model, labels, grid, element_mm=hex_element_mm)
+        del labels
+    else:
+        prob = niftysim_problem(model, element=element)
+    build_s = time.perf_counter() - t_build
+    say(f"{element}: {prob.mesh.n_elements} elements, {3 * prob.mesh.n_nodes} DOF; solving "
+        f"the plate compression statically ...")
+    t0 = time.perf_counter()
+    sol = solve(prob, n_steps=n_steps, settings=SETTINGS, progress=solve_progress)
+    wall = time.perf_counter() - t0
+    outside = 0
+    if element == "hex8":
+        u_n, outside = _niftysim_displacement_at(model, u_ref, prob.mesh.nodes)
+        x_n = prob.mesh.nodes + u_n
+        x = sol.positions
+        mesh = prob.mesh
+    else:
+        x_n = x_ref
+        x = sol.positions[: model.mesh.n_nodes]      # the corner nodes are NiftySim's nodes
+        mesh = model.mesh
+    _, dist = _distances(x, x_n)
+    pen = max(max(0.0, -float(c["gap"].min())) for c in sol.contact.values())
+    forces = [float(np.sum(c["normal_force"])) for c in sol.contact.values()]
+    return {"element": element, "analysis": "static", "status": "converged", **dist,
             "thickness_mm": float(np.ptp(sol.positions[:, 1]) * 1e3),
-            "niftysim_thickness_mm": out["niftysim"]["thickness_mm"],
-            "max_penetration_mm": pen * 1e3,
-            "wall_s": wall,
-            "build_s": build_s,
+            "max_penetration_mm": pen * 1e3, "wall_s": wall, "build_s": build_s,
             "newton_iterations": int(sum(s.iterations for s in sol.steps if s.converged)),
             "load_steps": int(sum(s.converged for s in sol.steps)),
             "failed_steps": int(sum(not s.converged for s in sol.steps)),
-            "contact_search_s": float(sol.contact_seconds),
-            "dofs": 3 * prob.mesh.n_nodes,
-            "compared_nodes": int(len(err)),
+            "contact_search_s": float(sol.contact_seconds), "dofs": 3 * prob.mesh.n_nodes,
             "nodes_outside_niftysim_mesh": outside,
             "x_anchor_reaction_N": float(np.abs(sol.reaction_forces[anchors_of(prob), 0]).max()),
-            "plate_force_N": float(max(abs(np.sum(sol.contact_forces[c["nodes"], 1]))
-                                       for c in sol.contact.values())),
-        }
-        say(f"{element}: RMS {run['rms_mm']:.2f} mm, 95th percentile {run['p95_mm']:.2f} mm, max "
-            f"{run['max_mm']:.2f} mm from NiftySim; thickness {run['thickness_mm']:.1f} mm (NiftySim "
-            f"{run['niftysim_thickness_mm']:.1f}); {run['wall_s']:.0f} s, {run['newton_iterations']} "
-            f"Newton iterations")
-        out["runs"].append(run)
-    return out
+            # each plate's own normal force (the plates share their slave
+            # nodes: the total contact force summed over them is the net)
+            "plate_forces_N": forces, "plate_force_N": max(forces)}, x, x_n, mesh
+
+
+def _explicit_run(model, x_ref, say, solve_progress):
+    """NiftySim's scheme on its mesh: central differences from rest to TotalTime."""
+    from ..mechanics.explicit import ExplicitSettings, solve_explicit
+
+    prob = niftysim_problem(model, x_supports=False)
+    shape = {"RAMP": "ramp", "POLY345": "smooth", "STEP": "step"}.get(model.gravity_load_shape.upper())
+    if shape is None:
+        raise InputError(f"gravity LoadShape {model.gravity_load_shape!r} is not supported "
+                         f"(RAMP, POLY345 or STEP)")
+    # NiftySim moves its plates by the POLY345 amplitude of the time ratio
+    st = ExplicitSettings(time_step=model.time_step, total_time=model.total_time,
+                          mass_damping=model.damping, load_curve=shape, plate_curve="smooth",
+                          history_every=max(1, int(round(0.01 / model.time_step))))
+    say(f"tet4 explicit: {st.n_steps} central-difference steps of {st.time_step:g} s "
+        f"(mass damping {st.mass_damping:g} 1/s) ...")
+    sol = solve_explicit(prob, st, progress=solve_progress)
+    x = sol.positions
+    _, dist = _distances(x, x_ref, offset_x=False)
+    ke = sol.history["kinetic_energy"]
+    return {"element": "tet4", "analysis": "explicit", "status": "converged", **dist,
+            "thickness_mm": float(np.ptp(x[:, 1]) * 1e3),
+            "max_penetration_mm": 1e3 * max(max(0.0, -float(np.min((x - (np.asarray(p.point)
+                                                                          + np.asarray(p.displacement)))
+                                                                   @ np.asarray(p.normal))))
+                                            for p in model.plates),
+            "wall_s": sol.wall_s, "newton_iterations": 0, "time_steps": sol.steps,
+            "time_step_s": sol.time_step, "critical_time_step_s": sol.critical_time_step,
+            "kinetic_energy_end_J": float(ke[-1]), "kinetic_energy_max_J": float(ke.max()),
+            "plate_forces_N": [float(f) for f in sol.plate_forces], "dofs": 3 * prob.mesh.n_nodes,
+            "nodes_outside_niftysim_mesh": 0}, x, x_ref, model.mesh
