@@ -165,7 +165,7 @@ def test_a_blow_up_raises_and_keeps_the_last_good_state():
     checked state, not NaN."""
     prob = Problem(_bar(), MAT, [fixed("xmin")], [Gravity((0.0, -5e5, 0.0))], formulation="standard")
     dt = _dt(prob)
-    with pytest.raises(SolverError, match="inverted elements or NaN") as info:
+    with pytest.raises(SolverError, match="inverted elements .* or NaN") as info:
         solve_explicit(prob, ExplicitSettings(time_step=dt, total_time=2000 * dt, load_curve="step"),
                        check_every=20)
     assert np.all(np.isfinite(info.value.last_good))

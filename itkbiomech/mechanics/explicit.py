@@ -428,12 +428,13 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
     last_good, last_t = u.copy(), 0.0
     t0 = time.perf_counter()
     flat_c = cdofs
+    bad_total = 0           # inverted elements seen since the last check
     try:
         for k in range(steps):
             s = (k + 1) * dt / T
             lam_load = float(load_curve(settings.load_curve, s))
             fext = fext_parts.at(lam_load).reshape(-1, 3).astype(real, copy=False)
-            bad = internal(u, fint)
+            bad_total += internal(u, fint)
             _central_difference(u_next, u, u_prev, fext, fint, A, B, C)
             if flat_c.size:
                 u_next.reshape(-1)[flat_c] = chist.at(lam_load)
@@ -445,9 +446,10 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
                 pf[j] = _project_on_plate(u_next, X, nodes, A, p, nrm, ua, va, hs[0], hs[1],
                                           plate.half_size is not None)
             if (k + 1) % check_every == 0 or k == steps - 1:
-                if bad or not np.all(np.isfinite(u_next)):
-                    err = SolverError(f"explicit dynamics failed at t = {(k + 1) * dt:.6g} s: "
-                                      f"{bad} inverted elements or NaN (time step {dt:.3g} s, "
+                if bad_total or not np.all(np.isfinite(u_next)):
+                    err = SolverError(f"explicit dynamics failed by t = {(k + 1) * dt:.6g} s: "
+                                      f"{bad_total} inverted elements (summed over the steps since "
+                                      f"t = {last_t:.6g} s) or NaN (time step {dt:.3g} s, "
                                       f"stability limit {dt_crit:.3g} s)")
                     err.last_good = (X + last_good)[inv]
                     err.time = last_t

@@ -306,11 +306,26 @@ def niftysim_state_check(model, u_ref) -> dict:
 
     :func:`equilibrium_check` with the like-for-like model (linear
     tetrahedra, NiftySim's neo-Hookean, gravity) at NiftySim's nodal
-    positions, and its plates at their final pose.
+    positions, and its plates at their final pose; plus the resolution of
+    NiftySim's single-precision time stepping there:
+    ``float32_acceleration_resolution_median_m_s2`` (median over nodes of
+    half the float32 spacing of the displacement in mm, over dt^2: a smaller
+    acceleration is rounded away in a step) and
+    ``nodes_below_float32_gravity_resolution`` (the fraction of nodes at
+    which the gravity acceleration alone is below it).
     """
     prob = niftysim_problem(model, x_supports=False)
     plates = [(np.asarray(p.point) + np.asarray(p.displacement), p.normal) for p in model.plates]
-    return equilibrium_check(prob, prob.mesh.nodes + u_ref, plates)
+    out = equilibrium_check(prob, prob.mesh.nodes + u_ref, plates)
+    # NiftySim keeps displacements in float32 (mm). A central-difference step
+    # adds a dt^2 to u; an acceleration below half the float32 spacing of u
+    # over dt^2 is rounded away and never moves the node.
+    spacing_mm = np.spacing(np.abs(u_ref * 1e3).astype(np.float32)).max(axis=1).astype(float)
+    a_min = spacing_mm * 1e-3 / (2.0 * model.time_step ** 2)
+    g = float(np.linalg.norm(model.gravity))
+    out["float32_acceleration_resolution_median_m_s2"] = float(np.median(a_min))
+    out["nodes_below_float32_gravity_resolution"] = float(np.mean(a_min > g))
+    return out
 
 
 def _distances(x, x_n, offset_x=True):
