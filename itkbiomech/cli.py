@@ -87,6 +87,7 @@ def cmd_validate(args) -> int:
 
     elements = tuple(args.element) if args.element else ("tet4", "hex8")
     analyses = tuple(args.analysis) if args.analysis else ("static", "explicit")
+
     def run():
         out = run_niftysim_comparison(args.data, elements=elements, analyses=analyses, hex_element_mm=args.hex_mm,
                                       progress=_progress, solve_progress=not args.json, mesh_dir=args.meshes)
@@ -289,8 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "differences with its time step, damping and load curves, kinematic plates) on its "
                          "tet4 mesh. Repeatable; default both")
     va.add_argument("--hex-mm", type=float, default=3.3, help="element edge of the hex8 mesh, mm (default 3.3)")
-    va.add_argument("--meshes", help="write niftysim_<element>.vtu (displacements and the difference, mm) "
-                                     "to this folder")
+    va.add_argument("--meshes", help="write niftysim_<element>[_explicit].vtu (displacements and the difference, "
+                                     "mm) to this folder")
     va.add_argument("--json", action="store_true", help="print only JSON")
     va.add_argument("--out", help="also write the JSON to this file")
     va.set_defaults(func=cmd_validate)
