@@ -90,7 +90,8 @@ class ExplicitSettings:
         Storage of displacements, forces and element data: ``"single"``
         rounds them to float32 every step, as GPU codes such as NiftySim do
         (the element arithmetic itself stays double): a probe of how much a
-        result depends on round-off.
+        result depends on round-off. On NiftySim's breast model (time step
+        0.82 of the limit) it diverged at t = 0.8 s.
     """
 
     time_step: float
