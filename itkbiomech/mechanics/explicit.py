@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit, prange
@@ -154,7 +154,6 @@ class ExplicitSolution:
     wall_s: float
     time_step: float
     critical_time_step: float
-    extra: dict = field(default_factory=dict)
 
     @property
     def displacement(self) -> np.ndarray:
@@ -428,7 +427,6 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
         bar = tqdm(total=steps, desc="explicit", unit="step", mininterval=1.0)
     last_good, last_t = u.copy(), 0.0
     t0 = time.perf_counter()
-    flat_c = cdofs
     bad_total = 0           # inverted elements seen since the last check
     try:
         for k in range(steps):
@@ -437,8 +435,8 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
             fext = fext_parts.at(lam_load).reshape(-1, 3).astype(real, copy=False)
             bad_total += internal(u, fint)
             _central_difference(u_next, u, u_prev, fext, fint, A, B, C)
-            if flat_c.size:
-                u_next.reshape(-1)[flat_c] = chist.at(lam_load)
+            if cdofs.size:
+                u_next.reshape(-1)[cdofs] = chist.at(lam_load)
             lam_plate = float(load_curve(settings.plate_curve, s))
             record = (k + 1) % every == 0 or k == steps - 1
             for j, (plate, nodes) in enumerate(plates):

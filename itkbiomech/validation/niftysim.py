@@ -315,7 +315,7 @@ def niftysim_state_check(model, u_ref) -> dict:
     which the gravity acceleration alone is below it).
     """
     prob = niftysim_problem(model, x_supports=False)
-    plates = [(np.asarray(p.point) + np.asarray(p.displacement), p.normal) for p in model.plates]
+    plates = [c.master.pose(1.0)[:2] for c in prob.contacts]
     out = equilibrium_check(prob, prob.mesh.nodes + u_ref, plates)
     # NiftySim keeps displacements in float32 (mm). A central-difference step
     # adds a dt^2 to u; an acceleration below half the float32 spacing of u
@@ -333,7 +333,7 @@ def _distances(x, x_n, offset_x=True):
     offset = float(np.mean(x[:, 0] - x_n[:, 0])) if offset_x else 0.0
     raw = np.linalg.norm(x - x_n, axis=1) * 1e3
     err = np.linalg.norm(x - np.array([offset, 0.0, 0.0]) - x_n, axis=1) * 1e3
-    return err, {"rms_mm": float(np.sqrt(np.mean(err ** 2))), "p95_mm": float(np.percentile(err, 95)),
+    return {"rms_mm": float(np.sqrt(np.mean(err ** 2))), "p95_mm": float(np.percentile(err, 95)),
                  "max_mm": float(err.max()), "mean_mm": float(err.mean()), "x_offset_mm": offset * 1e3,
                  "rms_without_offset_removal_mm": float(np.sqrt(np.mean(raw ** 2))), "compared_nodes": int(len(err))}
 
@@ -473,7 +473,7 @@ def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, s
         x_n = x_ref
         x = sol.positions[: model.mesh.n_nodes]      # the corner nodes are NiftySim's nodes
         mesh = model.mesh
-    _, dist = _distances(x, x_n)
+    dist = _distances(x, x_n)
     pen = max(max(0.0, -float(c["gap"].min())) for c in sol.contact.values())
     forces = [float(np.sum(c["normal_force"])) for c in sol.contact.values()]
     return {"element": element, "analysis": "static", "status": "converged", **dist,
@@ -507,14 +507,13 @@ def _explicit_run(model, x_ref, say, solve_progress):
         f"(mass damping {st.mass_damping:g} 1/s) ...")
     sol = solve_explicit(prob, st, progress=solve_progress)
     x = sol.positions
-    _, dist = _distances(x, x_ref, offset_x=False)
+    dist = _distances(x, x_ref, offset_x=False)
+    # kinematic plates: the largest gap below zero (0 up to round-off)
+    pen = max(max(0.0, -float(c.master.project(x, 1.0)[2].min())) for c in prob.contacts)
     ke = sol.history["kinetic_energy"]
     return {"element": "tet4", "analysis": "explicit", "status": "converged", **dist,
             "thickness_mm": float(np.ptp(x[:, 1]) * 1e3),
-            "max_penetration_mm": 1e3 * max(max(0.0, -float(np.min((x - (np.asarray(p.point)
-                                                                          + np.asarray(p.displacement)))
-                                                                   @ np.asarray(p.normal))))
-                                            for p in model.plates),
+            "max_penetration_mm": pen * 1e3,
             "wall_s": sol.wall_s, "newton_iterations": 0, "time_steps": sol.steps,
             "time_step_s": sol.time_step, "critical_time_step_s": sol.critical_time_step,
             "kinetic_energy_end_J": float(ke[-1]), "kinetic_energy_max_J": float(ke.max()),
