@@ -280,3 +280,42 @@ def test_indefinite_shift_follows_the_negative_eigenvalue_down():
     B = (A + sp.identity(n) * 0.1).tocsr()
     assert _factorize_descent(ls, B, st, rec, memory) is B
     assert rec.shifted_iterations == 9
+
+
+def test_intermediate_tolerance_changes_the_path_not_the_final_equilibrium():
+    """The hemisphere squeezed by frictionless plates, with the load steps
+    before the last converged only to 1e-4: the final state is the one of
+    the strict solve (both end at rtol 1e-8 on the last step), every step
+    records the tolerance it met, and the loose steps take fewer iterations.
+    With friction the option is ignored (the slip history makes the path
+    part of the answer)."""
+    from itkbiomech.mechanics import Contact, Frictional, Frictionless, RigidPlate
+
+    R, travel = 0.05, 0.02
+    mesh = hemisphere_mesh(R, 8, dome="up", quadrant=True)
+    law = Frictionless(cn=1e7, onset=1e-5)
+
+    def problem(base_law):
+        return Problem(mesh, NeoHookean(c1=1e3), [fixed("x0", "x"), fixed("y0", "y")],
+                       contacts=[Contact(RigidPlate((0, 0, R), (0, 0, -1), translation=(0, 0, -travel)),
+                                         law, slave="dome", name="top"),
+                                 Contact(RigidPlate((0, 0, 0), (0, 0, 1)), base_law, slave="base",
+                                         name="bottom")])
+
+    strict = solve(problem(law), n_steps=5, settings=NewtonSettings(max_iterations=30))
+    loose = solve(problem(law), n_steps=5, settings=NewtonSettings(max_iterations=30, intermediate_rtol=1e-4))
+    assert strict.converged and loose.converged
+    done = [s for s in loose.steps if s.converged]
+    assert all(s.rtol == 1e-4 for s in done[:-1]) and done[-1].rtol == 1e-8
+    assert done[-1].relative_residuals[-1] <= 1e-8
+    assert max(s.relative_residuals[-1] for s in done[:-1]) > 1e-8      # the loose steps did stop early
+    n_strict = sum(s.iterations for s in strict.steps)
+    n_loose = sum(s.iterations for s in loose.steps)
+    assert n_loose < n_strict
+    assert np.abs(loose.positions - strict.positions).max() < 1e-6 * R
+
+    fric = solve(problem(Frictional(mu=0.3, cn=1e7, ct=1e6)), n_steps=5,
+                 settings=NewtonSettings(max_iterations=30, intermediate_rtol=1e-4))
+    assert all(s.rtol == 1e-8 for s in fric.steps)
+    with pytest.raises(InputError, match="intermediate_rtol"):
+        solve(problem(law), settings=NewtonSettings(intermediate_rtol=0.0))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -66,6 +66,15 @@ class NewtonSettings:
         equilibria are the same. Off by default: it saved a quarter of the
         Newton iterations of NiftySim's breast compression (a large plate
         travel), but cost a third more on the compression phantom.
+    intermediate_rtol : float, optional
+        Looser tolerance for the load steps before the last one (the last
+        step, load factor 1, always converges to ``rtol``). For a
+        hyperelastic body with frictionless, tied or no contact the final
+        equilibrium does not depend on the path, so the intermediate states
+        only have to be close enough to start the next step from. Ignored
+        (every step uses ``rtol``) when a contact is frictional: there the
+        slip history makes the path part of the answer. None: ``rtol``
+        everywhere.
     """
 
     rtol: float = 1e-8
@@ -79,6 +88,7 @@ class NewtonSettings:
     support_regularization: float = 1e-8
     indefinite_shift: float = 1e-3
     extrapolate: bool = False
+    intermediate_rtol: float | None = None
 
 
 @dataclass
@@ -98,6 +108,7 @@ class StepRecord:
     contact_refreezes: int = 0
     shifted_iterations: int = 0
     extrapolated: bool = False
+    rtol: float = 0.0             # the tolerance this step converged to (or tried)
     reason: str = ""
 
     def as_dict(self) -> dict:
@@ -286,6 +297,13 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     free = np.ones(asm.n_dof, dtype=bool)
     free[cdofs] = False
     unsymmetric = any(isinstance(c.law, Frictional) for c in problem.contacts)
+    step_settings = settings               # the load steps before the last one
+    if settings.intermediate_rtol is not None:
+        if not settings.intermediate_rtol > 0:
+            raise InputError(f"NewtonSettings.intermediate_rtol must be > 0 or None, got "
+                             f"{settings.intermediate_rtol}")
+        if not unsymmetric:            # friction: the path is part of the answer
+            step_settings = replace(settings, rtol=max(settings.rtol, settings.intermediate_rtol))
     ls = (make_linear_solver(linear_solver, symmetric=not unsymmetric)
           if isinstance(linear_solver, str) else linear_solver)
 
@@ -339,15 +357,17 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
                 if mesh.inverted_elements(x_try.reshape(-1, 3)).size == 0:
                     x_start = x_try
                     rec.extrapolated = True
+            st_step = settings if lam_new >= 1.0 else step_settings
+            rec.rtol = st_step.rtol
             out = _newton_step(system, ls, x_start, lam_new, fext, cdofs, cvals, u_c0, X, free,
-                               settings, rec, reducer)
+                               st_step, rec, reducer)
             for _aug in range(settings.max_augmentations):
                 if out is None or not system.needs_augmentation():
                     break
                 system.augment()
                 rec.augmentations += 1
                 out = _newton_step(system, ls, out[0], lam_new, fext, cdofs, cvals, u_c0, X,
-                                   free, settings, rec, out[3])
+                                   free, st_step, rec, out[3])
             else:
                 if out is not None and system.needs_augmentation():
                     rec.reason = (f"penetration still above the augmented-Lagrangian tolerance after "
