@@ -202,3 +202,40 @@ def test_equilibrium_check_is_zero_at_a_static_solution_and_the_weight_in_free_f
     assert moving["load_N"] == pytest.approx(MAT.density * 0.08 * 0.04 * 0.04 * 9.81, rel=1e-9)
     with pytest.raises(InputError, match="positions"):
         equilibrium_check(prob, mesh.nodes[:-1])
+
+
+def test_float32_update_coefficients_carry_a_spurious_spring():
+    """NiftySim evaluates its central-difference coefficients in float32.
+    Exact coefficients satisfy B + C = 1 (a body at rest feels no force);
+    float32 ones agree with the closed forms B = 2/(1 + alpha dt/2),
+    C = -(1 - alpha dt/2)/(1 + alpha dt/2) to float32 rounding but leave
+    eps = B + C - 1 != 0, and with no force a node displaced by u0 then
+    oscillates about its reference position with the angular frequency
+    sqrt(-eps)/dt of a spring (eps < 0), as the recurrence shows."""
+    from itkbiomech.mechanics.explicit import update_coefficients
+
+    dt, alpha = 1e-5, 0.065            # NiftySim's breast model
+    M = np.geomspace(1.7e-6, 7.8e-5, 400)          # its range of lumped masses, kg
+    A, B, C = update_coefficients(M, dt, alpha)
+    assert np.abs(B + C - 1.0).max() < 1e-15
+    A32, B32, C32 = update_coefficients(M, dt, alpha, "float32")
+    b = 2.0 / (1.0 + alpha * dt / 2.0)
+    c = -(1.0 - alpha * dt / 2.0) / (1.0 + alpha * dt / 2.0)
+    assert np.abs(B32 - b).max() < 4 * np.spacing(np.float32(2.0))
+    assert np.abs(C32 - c).max() < 4 * np.spacing(np.float32(1.0))
+    assert np.allclose(A32, A, rtol=1e-6)
+    eps = B32 + C32 - 1.0
+    assert np.any(eps != 0.0) and np.abs(eps).max() < 1e-6
+    # a node with eps < 0, released at u0 with no force: u_n follows the
+    # recurrence u+ = B u + C u-; its first zero crossing is a quarter period
+    k = int(np.argmin(eps))
+    assert eps[k] < 0
+    omega = np.sqrt(-eps[k]) / dt
+    quarter = np.pi / 2.0 / omega / dt          # steps
+    u_prev, u, n = 1.0, 1.0, 0
+    while u > 0.0 and n < 10 * quarter:
+        u_prev, u = u, B32[k] * u + C32[k] * u_prev
+        n += 1
+    assert n == pytest.approx(quarter, rel=0.02)
+    with pytest.raises(InputError, match="coefficients"):
+        ExplicitSettings(time_step=1e-4, total_time=1.0, coefficients="float16")

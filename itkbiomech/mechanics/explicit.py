@@ -92,6 +92,18 @@ class ExplicitSettings:
         (the element arithmetic itself stays double): a probe of how much a
         result depends on round-off. On NiftySim's breast model (time step
         0.82 of the limit) it diverged at t = 0.8 s.
+    coefficients : {"exact", "float32"}
+        The update's per-node coefficients A, B, C. ``"exact"``: computed in
+        double, so that B + C = 1 (no force on a body at rest). ``"float32"``:
+        computed in single-precision arithmetic in NiftySim's order
+        (``A = 1/(M/dt/dt + alpha M/2/dt)``, ``B = 2 M A/dt/dt``,
+        ``C = alpha M A/2/dt - B/2``), as NiftySim's GPU time stepper does;
+        then ``B + C - 1 = eps`` differs from zero by round-off at each node,
+        and the update carries a spurious force ``-eps u / A`` on the
+        displacement ``u``: a spring that pulls each node back to its
+        reference position where ``eps < 0`` (on NiftySim's breast mesh
+        94 % of the nodes, mean eps = -3.8e-8, a pull of the order of the
+        weight at 10 mm). Replicates NiftySim's scheme, round-off included.
     """
 
     time_step: float
@@ -101,6 +113,7 @@ class ExplicitSettings:
     plate_curve: str = "smooth"
     history_every: int = 1000
     precision: str = "double"
+    coefficients: str = "exact"
 
     def __post_init__(self):
         for name in ("time_step", "total_time"):
@@ -114,6 +127,9 @@ class ExplicitSettings:
                 raise InputError(f"ExplicitSettings.{name} must be one of {CURVES}, got {getattr(self, name)!r}")
         if self.precision not in ("double", "single"):
             raise InputError(f"ExplicitSettings.precision must be 'double' or 'single', got {self.precision!r}")
+        if self.coefficients not in ("exact", "float32"):
+            raise InputError(f"ExplicitSettings.coefficients must be 'exact' or 'float32', got "
+                             f"{self.coefficients!r}")
         if int(self.history_every) < 1:
             raise InputError(f"ExplicitSettings.history_every must be >= 1, got {self.history_every!r}")
 
@@ -271,6 +287,28 @@ def _bandwidth_order(asm) -> np.ndarray:
     return np.asarray(reverse_cuthill_mckee(g, symmetric_mode=True), dtype=np.int64)
 
 
+def update_coefficients(M, dt, alpha, arithmetic="exact"):
+    """Per-node coefficients of ``u_next = A f + B u + C u_prev``.
+
+    ``M`` lumped masses (kg), ``dt`` the time step (s), ``alpha`` the mass
+    damping (1/s). ``arithmetic="float32"`` evaluates them in single
+    precision in NiftySim's order (see :class:`ExplicitSettings`); the
+    result is returned as float64 either way.
+    """
+    if arithmetic == "float32":
+        f = np.float32
+        m, h, a = np.asarray(M, dtype=f), f(dt), f(alpha)
+        A = f(1) / (m / h / h + a * m / f(2) / h)
+        B = f(2) * m * A / h / h
+        C = a * m * A / f(2) / h - B / f(2)
+        return A.astype(float), B.astype(float), C.astype(float)
+    M = np.asarray(M, dtype=float)
+    A = 1.0 / (M / dt ** 2 + alpha * M / (2.0 * dt))
+    B = 2.0 * M * A / dt ** 2
+    C = alpha * M * A / (2.0 * dt) - B / 2.0
+    return A, B, C
+
+
 def critical_time_step(mesh, c1, kappa, rho) -> float:
     """Central-difference stability limit, s: min over elements of ``h_e / c_p``.
 
@@ -382,9 +420,7 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
     watched = None if watch is None else inv[problem.node_indices(watch)]
     alpha = float(settings.mass_damping)
     real = np.float32 if settings.precision == "single" else np.float64
-    A = 1.0 / (M / dt ** 2 + alpha * M / (2.0 * dt))
-    B = 2.0 * M * A / dt ** 2
-    C = alpha * M * A / (2.0 * dt) - B / 2.0
+    A, B, C = update_coefficients(M, dt, alpha, settings.coefficients)
     A, B, C = (np.ascontiguousarray(v, dtype=real) for v in (A, B, C))
     if tet4:
         conn = inv[mesh.elements]

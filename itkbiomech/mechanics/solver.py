@@ -107,6 +107,7 @@ class StepRecord:
     augmentations: int = 0
     contact_refreezes: int = 0
     shifted_iterations: int = 0
+    factorizations: int = 0       # tangent factorisations, shifted ones included
     extrapolated: bool = False
     rtol: float = 0.0             # the tolerance this step converged to (or tried)
     reason: str = ""
@@ -543,6 +544,7 @@ def _factorize_descent(ls, A, st, rec, memory):
     Returns the matrix that was factorised (the linear-solve check uses it).
     """
     ls.factorize(A)
+    rec.factorizations += 1
     if st.indefinite_shift <= 0 or _negative_pivots(ls) == 0:
         return A
     d = np.abs(A.diagonal()).mean()
@@ -552,6 +554,7 @@ def _factorize_descent(ls, A, st, rec, memory):
     for _ in range(16):
         As = A + sp.identity(A.shape[0], format="csr") * (shift * d)
         ls.factorize(As)
+        rec.factorizations += 1
         rec.shifted_iterations += 1
         if _negative_pivots(ls) == 0:
             memory["shift"] = shift

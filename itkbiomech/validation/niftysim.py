@@ -47,8 +47,11 @@ LABEL_FILE = "UncompressedBreast3_resampled.nrrd"
 ELEMENTS = ("tet4", "hex8", "tet10")
 ANALYSES = ("static", "explicit")
 # The secant predictor carries the nodes on the plates along (tet4: a
-# quarter fewer Newton iterations per step).
-SETTINGS = NewtonSettings(max_iterations=20, extrapolate=True)
+# quarter fewer Newton iterations per step). The load steps before the last
+# converge to 1e-4 only (frictionless plates: the final equilibrium does not
+# depend on the path): tet4 took 202 Newton iterations in 21 steps instead
+# of 230 in 26, and the two final states differ by 4e-7 mm.
+SETTINGS = NewtonSettings(max_iterations=20, extrapolate=True, intermediate_rtol=1e-4)
 
 
 def default_data_dir() -> Path:
