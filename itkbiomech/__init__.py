@@ -9,7 +9,7 @@ inside their functions, so ``import itkbiomech`` stays fast.
 
 from .errors import (InputError, ItkBiomechError, MaterialError, MeshError, RegistrationError,
                      SingularSystemError, SolverError)
-from .mechanics import (Displacement, Gravity, NeoHookean, NewtonSettings, NodalForce,
+from .mechanics import (Displacement, Gravity, NeoHookean, NewtonSettings, NodalForce, NodalSpring,
                         Problem, Solution, SurfaceTraction, TransverselyIsotropic, fixed,
                         prescribed, solve)
 from .mechanics.contact import Contact, Frictional, Frictionless, RigidPlate, Tied
@@ -23,7 +23,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "Mesh", "NeoHookean", "TransverselyIsotropic", "Problem", "Displacement", "fixed", "prescribed", "Gravity",
-    "NodalForce", "SurfaceTraction", "NewtonSettings", "Solution", "solve",
+    "NodalForce", "NodalSpring", "SurfaceTraction", "NewtonSettings", "Solution", "solve",
     "ItkBiomechError", "InputError", "MeshError", "MaterialError", "SolverError",
     "SingularSystemError", "Contact", "RigidPlate", "Frictionless", "Frictional", "Tied", "RigidSurface",
     "RegistrationError", "fe_displacement_field", "fe_transform", "map_points", "warp_image", "warp_labels",

@@ -319,3 +319,30 @@ def test_intermediate_tolerance_changes_the_path_not_the_final_equilibrium():
     assert all(s.rtol == 1e-8 for s in fric.steps)
     with pytest.raises(InputError, match="intermediate_rtol"):
         solve(problem(law), settings=NewtonSettings(intermediate_rtol=0.0))
+
+
+def test_nodal_springs_hold_a_free_body_against_gravity():
+    """A stiff block with no supports, every node tied to its reference by
+    a spring k: under gravity it translates by m g / (n k) (the springs share
+    the weight equally; the block barely deforms), Newton converges
+    quadratically (the springs' tangent is consistent), and bad
+    stiffnesses and explicit dynamics are refused."""
+    from itkbiomech import NodalSpring
+    from itkbiomech.mechanics.explicit import ExplicitSettings, solve_explicit
+
+    mesh = box_mesh((2, 2, 2), (0.02, 0.02, 0.02))
+    mat = NeoHookean(c1=1e6, kappa=1e8, density=1000.0)
+    n = mesh.n_nodes
+    weight = 1000.0 * 0.02 ** 3 * 9.81
+    k = weight / (n * 1e-3)                       # 1 mm translation
+    prob = Problem(mesh, mat, [], [Gravity((0.0, 0.0, -9.81)), NodalSpring(np.arange(n), k)])
+    sol = solve(prob, n_steps=1)
+    u = sol.displacement
+    assert np.mean(u[:, 2]) == pytest.approx(-1e-3, rel=1e-4)
+    assert np.abs(u[:, :2]).max() < 1e-6 and np.ptp(u[:, 2]) < 1e-5
+    rel = sol.steps[-1].relative_residuals
+    assert rel[-1] <= 1e-8 and len(rel) <= 3
+    with pytest.raises(InputError, match="NodalSpring.stiffness"):
+        solve(Problem(mesh, mat, [], [NodalSpring([0, 1], [1.0, np.nan])]))
+    with pytest.raises(InputError, match="NodalSpring"):
+        solve_explicit(prob, ExplicitSettings(time_step=1e-7, total_time=1e-6))

@@ -1,12 +1,12 @@
 """Large-deformation finite elasticity (numpy/numba, SI units; never imports ITK)."""
 
 from .materials import NeoHookean, TransverselyIsotropic
-from .problem import (Displacement, Gravity, NodalForce, Problem, SurfaceTraction,
+from .problem import (Displacement, Gravity, NodalForce, NodalSpring, Problem, SurfaceTraction,
                       fixed, prescribed)
 from .solver import NewtonSettings, Solution, StepRecord, solve
 from .linear import make_linear_solver
 from .contact import Contact, Frictional, Frictionless, RigidPlate, Tied
 
 __all__ = ["NeoHookean", "TransverselyIsotropic", "Problem", "Displacement", "fixed", "prescribed", "Gravity",
-           "NodalForce", "SurfaceTraction", "NewtonSettings", "Solution", "StepRecord",
+           "NodalForce", "NodalSpring", "SurfaceTraction", "NewtonSettings", "Solution", "StepRecord",
            "solve", "make_linear_solver", "Contact", "RigidPlate", "Frictionless", "Frictional", "Tied"]

@@ -382,6 +382,8 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
         if not isinstance(c.master, RigidPlate) or not isinstance(c.law, Frictionless):
             raise InputError(f"contact {c.name!r}: explicit dynamics supports frictionless rigid plates "
                              f"only, got {type(c.master).__name__} with {type(c.law).__name__}")
+    if problem.nodal_springs()[0].size:
+        raise InputError("explicit dynamics does not support NodalSpring loads (use the static solve)")
     c1, kappa, rho = problem.gauss_point_properties()
     dt_crit = critical_time_step(mesh, c1, kappa, rho)
     dt = float(settings.time_step)

@@ -3,7 +3,7 @@
 The vocabulary follows FEBio's input sections: a mesh with named node sets and
 surfaces, materials per tissue label, boundary conditions (fixed and prescribed
 displacements per component), loads (gravity, nodal forces, surface
-tractions), all ramped linearly with the load factor of the load steps.
+tractions; nodal springs to the reference), the dead loads ramped linearly with the load factor of the load steps.
 Problems are immutable; ``with_*`` methods return new problems.
 """
 
@@ -132,6 +132,30 @@ class NodalForce:
 
 
 @dataclass(frozen=True)
+class NodalSpring:
+    """Linear springs that tie nodes to their reference positions.
+
+    Each listed node feels ``f = -k (x - X)`` (isotropic), at every load
+    factor (at the reference it carries nothing, so there is no ramp): an
+    elastic foundation. The solver adds it to the internal forces and its
+    stiffness to the tangent's diagonal.
+
+    Parameters
+    ----------
+    nodes : indices or node set name
+    stiffness : float or (n,) array
+        N/m per node. Negative values are allowed (a destabilising spring,
+        such as the round-off term of single-precision central differences
+        at some nodes; see
+        :func:`itkbiomech.validation.niftysim.niftysim_roundoff_springs`);
+        the total tangent must still be positive definite at equilibrium.
+    """
+
+    nodes: object
+    stiffness: object
+
+
+@dataclass(frozen=True)
 class SurfaceTraction:
     """Dead traction (Pa, force per reference area, at load factor 1) on faces.
 
@@ -187,8 +211,9 @@ class Problem:
             if not isinstance(c, Displacement):
                 raise InputError(f"constraints must be Displacement objects (fixed/prescribed), got {c!r}")
         for ld in self.loads:
-            if not isinstance(ld, (Gravity, NodalForce, SurfaceTraction)):
-                raise InputError(f"loads must be Gravity, NodalForce or SurfaceTraction, got {ld!r}")
+            if not isinstance(ld, (Gravity, NodalForce, SurfaceTraction, NodalSpring)):
+                raise InputError(f"loads must be Gravity, NodalForce, SurfaceTraction or NodalSpring, "
+                                 f"got {ld!r}")
         self.material_map()  # validate early
 
     # ------------------------------------------------------------ builders
@@ -261,6 +286,22 @@ class Problem:
             raise InputError(f"node indices must be within 0..{self.mesh.n_nodes - 1}")
         return idx
 
+    def nodal_springs(self):
+        """The :class:`NodalSpring` loads as DOF indices and stiffnesses (N/m), summed per DOF."""
+        k = np.zeros(3 * self.mesh.n_nodes)
+        for ld in self.loads:
+            if not isinstance(ld, NodalSpring):
+                continue
+            nodes = self.node_indices(ld.nodes)
+            kk = np.broadcast_to(np.asarray(ld.stiffness, dtype=float), (len(nodes),)) \
+                if np.ndim(ld.stiffness) <= 1 else None
+            if kk is None or not np.all(np.isfinite(kk)):
+                raise InputError(f"NodalSpring.stiffness must be finite N/m, one value or one per node "
+                                 f"({len(nodes)}), got shape {np.shape(ld.stiffness)}")
+            np.add.at(k.reshape(-1, 3), nodes, kk[:, None])
+        dofs = np.flatnonzero(k)
+        return dofs, k[dofs]
+
     def dirichlet(self):
         """Constrained DOF indices and their values (m) at load factor 1.
 
@@ -305,6 +346,8 @@ class Problem:
         """Dead external forces (N) with their ramps over the load factor."""
         hist = LoadHistory(3 * self.mesh.n_nodes)
         for ld in self.loads:
+            if isinstance(ld, NodalSpring):
+                continue                # not a dead load: see nodal_springs
             _check_ramp(ld.ramp, type(ld).__name__)
             f = np.zeros(3 * self.mesh.n_nodes)
             if isinstance(ld, Gravity):

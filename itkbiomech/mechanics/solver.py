@@ -288,13 +288,17 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     fext = problem.external_force_history(asm, rho)
     cdofs, cvals = problem.dirichlet_history()
     supported = True
+    springs = problem.nodal_springs()
     if check_supports:
         try:
             check_rigid_body_constraint(mesh.nodes, cdofs)
         except SingularSystemError:
-            if not problem.contacts:
+            # springs to the reference hold the body themselves (a singular
+            # tangent is still caught by the linear solve); otherwise
+            # contact has to hold it
+            if not problem.contacts and not np.any(springs[1] > 0):
                 raise
-            supported = False          # contact has to hold the body
+            supported = bool(np.any(springs[1] > 0))
     free = np.ones(asm.n_dof, dtype=bool)
     free[cdofs] = False
     unsymmetric = any(isinstance(c.law, Frictional) for c in problem.contacts)
@@ -314,7 +318,8 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
         raise InputError(f"initial_positions must be a finite array of shape {mesh.nodes.shape}")
     u_c0 = x[cdofs] - X[cdofs]
     system = _System(asm, [ContactState(c, mesh, x) for c in problem.contacts],
-                     regularize=0.0 if supported else settings.support_regularization)
+                     regularize=0.0 if supported else settings.support_regularization,
+                     springs=springs)
     # Residual forces below this are round-off (the bulk stress times an area
     # at machine precision): a step with no load yet (a later ramp) is then
     # converged instead of chasing a relative residual of noise.
@@ -413,8 +418,11 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
 class _System:
     """Elasticity plus contact: residual r = f_int - f_contact and its tangent."""
 
-    def __init__(self, asm, contacts, *, regularize=0.0):
+    def __init__(self, asm, contacts, *, regularize=0.0, springs=None):
         self.asm = asm
+        # nodal springs to the reference (Problem.nodal_springs): DOFs, N/m
+        self.spring_dofs, self.spring_k = springs if springs is not None else (np.zeros(0, int), np.zeros(0))
+        self.X = asm.mesh.nodes.ravel()
         self.contacts = contacts
         self.regularize = regularize
         self.regularize0 = regularize
@@ -442,6 +450,14 @@ class _System:
         self.contact_norm = 0.0
         if bad.size:
             return r, K, W, bad
+        if self.spring_dofs.size:
+            d = self.spring_dofs
+            stretch = x[d] - self.X[d]
+            r[d] += self.spring_k * stretch
+            W = W + 0.5 * float(np.sum(self.spring_k * stretch ** 2))
+            if tangent:
+                pos = self.asm.diagonal_block_positions()
+                K.data[pos[d // 3, d % 3, d % 3]] += self.spring_k
         if self.contacts:
             ftot = np.zeros_like(r)
             if tangent:
