@@ -35,6 +35,8 @@ def test_unknown_element_or_analysis_is_refused(tmp_path):
         run_niftysim_comparison(tmp_path, elements=("tet8",))
     with pytest.raises(InputError, match="analyses must be"):
         run_niftysim_comparison(tmp_path, analyses=("implicit",))
+    with pytest.raises(InputError, match="coefficients must be"):
+        run_niftysim_comparison(tmp_path, coefficients=("float16",))
 
 
 def test_niftysim_final_state_is_not_a_static_equilibrium():
@@ -61,6 +63,14 @@ def test_niftysim_final_state_is_not_a_static_equilibrium():
     # median node, accelerations of about the gravity load itself (4.9 m/s^2)
     assert 1.0 < ck["float32_acceleration_resolution_median_m_s2"] < 20.0
     assert ck["nodes_below_float32_gravity_resolution"] > 0.1
+    # NiftySim's float32 update coefficients add springs to the reference
+    # (B + C - 1 < 0 at most nodes) of the order of the weight at its
+    # displacements; with them the regions' imbalance halves (measured
+    # 1.64x -> 0.81x the weight)
+    sc = ck["with_roundoff_springs"]
+    assert sc["eps_mean"] < 0 and sc["eps_negative_fraction"] > 0.5
+    assert 0.5 < sc["spring_force_to_load_median"] < 5.0
+    assert sc["residual_to_load_block"] < 0.6 * ck["residual_to_load_block"]
 
 
 @pytest.mark.heavy

@@ -102,8 +102,9 @@ class ExplicitSettings:
         and the update carries a spurious force ``-eps u / A`` on the
         displacement ``u``: a spring that pulls each node back to its
         reference position where ``eps < 0`` (on NiftySim's breast mesh
-        94 % of the nodes, mean eps = -3.8e-8, a pull of the order of the
-        weight at 10 mm). Replicates NiftySim's scheme, round-off included.
+        55 % of the nodes, zero at 38 %; mean eps = -3.8e-8; at NiftySim's
+        displacements 1.6x the weight, median). Replicates NiftySim's
+        scheme, round-off in the coefficients included.
     """
 
     time_step: float

@@ -22,6 +22,23 @@ Two elements are compared:
 Linear tetrahedra lock in near incompressibility (kappa / mu = 500 here),
 so the hex8 run is expected to differ more from NiftySim than the tet4 run;
 the difference is reported, not tuned away.
+
+NiftySim's round-off. NiftySim evaluates the coefficients of its
+central-difference update ``u+ = A f + B u + C u-`` in single precision
+(``tledCentralDifferenceTimeStepperGPU``). Exactly, ``B + C = 1``; in
+float32, ``eps = B + C - 1`` is a few 1e-8 at a node or zero (on this mesh
+negative at 55 % of the nodes, zero at 38 %, positive at 6.5 %; mean
+-3.8e-8), so each step adds ``eps u``: a spring of stiffness ``-eps / A``
+(N/m) that pulls a node back to its reference position (median 0.010 N/m,
+from -0.08 to 0.12). At NiftySim's displacements these forces are 1.6x the
+nodes' weight (median). NiftySim's result is the compression of the model
+*with* these springs.
+``coefficients="float32"`` replicates it: statically with
+:class:`~itkbiomech.mechanics.problem.NodalSpring` loads of that stiffness
+(:func:`niftysim_roundoff_springs`; the springs also hold the rigid motions,
+so no x supports), and by explicit dynamics with
+``ExplicitSettings(coefficients="float32")``. ``coefficients="exact"`` is the
+stated model.
 """
 
 from __future__ import annotations
@@ -38,7 +55,8 @@ from ..mechanics.problem import Gravity
 from ..errors import InputError, SolverError
 from ..mesh.generators import quadratic_tetrahedra
 
-__all__ = ["ANALYSES", "ELEMENTS", "default_data_dir", "niftysim_problem", "niftysim_hex_problem",
+__all__ = ["ANALYSES", "COEFFICIENTS", "ELEMENTS", "default_data_dir", "niftysim_problem",
+           "niftysim_hex_problem", "niftysim_roundoff_springs",
            "niftysim_state_check", "equilibrium_check", "run_niftysim_comparison"]
 
 MODEL_FILE = "volmesh3-model.xml"
@@ -46,6 +64,7 @@ RESULT_FILE = "volmesh3_niftysim.vtk"
 LABEL_FILE = "UncompressedBreast3_resampled.nrrd"
 ELEMENTS = ("tet4", "hex8", "tet10")
 ANALYSES = ("static", "explicit")
+COEFFICIENTS = ("exact", "float32")
 # The secant predictor carries the nodes on the plates along (tet4: a
 # quarter fewer Newton iterations per step). The load steps before the last
 # converge to 1e-4 only (frictionless plates: the final equilibrium does not
@@ -208,8 +227,32 @@ def niftysim_hex_problem(model, labels, grid, *, element_mm: float = 3.3, cn: fl
 
 
 def anchors_of(problem) -> np.ndarray:
-    """The nodes held in x (the two chest-wall supports of :func:`niftysim_problem`)."""
+    """The nodes held in x (the two chest-wall supports of :func:`niftysim_problem`); empty if none."""
+    if len(problem.constraints) < 2:
+        return np.zeros(0, dtype=np.int64)
     return np.asarray(problem.constraints[-1].nodes)
+
+
+def niftysim_roundoff_springs(model, problem):
+    """The springs that NiftySim's float32 update coefficients add, as a :class:`NodalSpring`.
+
+    With ``A, B, C`` evaluated in single precision as NiftySim does
+    (:func:`itkbiomech.mechanics.explicit.update_coefficients`), a state at
+    rest satisfies ``u = A f + (B + C) u``, i.e. ``f_ext - f_int = -eps u / A``
+    with ``eps = B + C - 1``: each node carries a spring of stiffness
+    ``-eps / A`` (N/m) to its reference position. ``problem`` supplies the
+    lumped masses (its mesh, densities); ``model`` the time step and damping.
+    Returns ``(NodalSpring, eps)``.
+    """
+    from ..mechanics import NodalSpring
+    from ..mechanics.assembly import Assembler
+    from ..mechanics.explicit import update_coefficients
+
+    c1, kappa, rho = problem.gauss_point_properties()
+    M = Assembler(problem.mesh, c1, kappa).lumped_mass(rho)
+    A, B, C = update_coefficients(M, model.time_step, model.damping, "float32")
+    eps = B + C - 1.0
+    return NodalSpring(np.arange(problem.mesh.n_nodes), -eps / A), eps
 
 
 
@@ -279,6 +322,8 @@ def equilibrium_check(problem, positions, plates=(), *, block: float = 0.04) -> 
     asm = Assembler(mesh, c1, kappa, mean_dilatation=problem.formulation == "mean_dilatation")
     f = problem.external_force_history(asm, rho).at(1.0).reshape(-1, 3)
     r = asm.assemble(x.ravel(), tangent=False)[0].reshape(-1, 3) - f
+    dofs, k = problem.nodal_springs()            # springs act as internal forces
+    r.reshape(-1)[dofs] += k * (x.reshape(-1)[dofs] - mesh.nodes.reshape(-1)[dofs])
     inner = np.ones(mesh.n_nodes, dtype=bool)
     inner[np.unique(mesh.boundary_faces())] = False
     loaded = inner & (np.linalg.norm(f, axis=1) > 0)
@@ -315,7 +360,11 @@ def niftysim_state_check(model, u_ref) -> dict:
     half the float32 spacing of the displacement in mm, over dt^2: a smaller
     acceleration is rounded away in a step) and
     ``nodes_below_float32_gravity_resolution`` (the fraction of nodes at
-    which the gravity acceleration alone is below it).
+    which the gravity acceleration alone is below it); and under
+    ``with_roundoff_springs`` the same balance with the springs of NiftySim's
+    float32 update coefficients (:func:`niftysim_roundoff_springs`) added,
+    with their median size relative to the weight
+    (``spring_force_to_load_median``).
     """
     prob = niftysim_problem(model, x_supports=False)
     plates = [c.master.pose(1.0)[:2] for c in prob.contacts]
@@ -328,7 +377,23 @@ def niftysim_state_check(model, u_ref) -> dict:
     g = float(np.linalg.norm(model.gravity))
     out["float32_acceleration_resolution_median_m_s2"] = float(np.median(a_min))
     out["nodes_below_float32_gravity_resolution"] = float(np.mean(a_min > g))
+    springs, eps = niftysim_roundoff_springs(model, prob)
+    sp_check = equilibrium_check(prob.with_loads(springs), prob.mesh.nodes + u_ref, plates)
+    weight = np.linalg.norm(prob.external_force_history(*_mass_assembler(prob)).at(1.0).reshape(-1, 3), axis=1)
+    fs = np.abs(springs.stiffness) * np.linalg.norm(u_ref, axis=1)
+    sp_check["spring_force_to_load_median"] = float(np.median(fs[weight > 0] / weight[weight > 0]))
+    sp_check["eps_mean"] = float(eps.mean())
+    sp_check["eps_negative_fraction"] = float(np.mean(eps < 0))
+    out["with_roundoff_springs"] = sp_check
     return out
+
+
+def _mass_assembler(problem):
+    """(Assembler, densities) of a problem, for its dead loads."""
+    from ..mechanics.assembly import Assembler
+
+    c1, kappa, rho = problem.gauss_point_properties()
+    return Assembler(problem.mesh, c1, kappa), rho
 
 
 def _distances(x, x_n, offset_x=True):
@@ -342,8 +407,8 @@ def _distances(x, x_n, offset_x=True):
 
 
 def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyses=("static", "explicit"),
-                            n_steps: int = 20, hex_element_mm: float = 3.3, progress=None,
-                            solve_progress: bool = False, mesh_dir=None) -> dict:
+                            coefficients=COEFFICIENTS, n_steps: int = 20, hex_element_mm: float = 3.3,
+                            progress=None, solve_progress: bool = False, mesh_dir=None) -> dict:
     """Solve the NiftySim model and compare with NiftySim's result.
 
     Parameters
@@ -357,6 +422,11 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyse
         ``"explicit"``: NiftySim's own scheme (central differences, its time
         step, damping and load curves, kinematic plate contact) on its mesh
         and element, by :func:`itkbiomech.mechanics.explicit.solve_explicit`.
+    coefficients : sequence of {"exact", "float32"}
+        ``"exact"``: the stated model. ``"float32"``: with the springs of
+        NiftySim's single-precision update coefficients (module docstring),
+        on NiftySim's mesh: a static tet4 run (if "static" and "tet4" are
+        asked for) and an explicit run (if "explicit" is).
     n_steps : int
         Initial number of load steps of the static runs (the solver adapts them).
     hex_element_mm : float
@@ -373,12 +443,12 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyse
     Returns
     -------
     dict
-        ``{"runs": [{"element", "analysis", "status", "rms_mm", "p95_mm",
+        ``{"runs": [{"element", "analysis", "coefficients", "status", "rms_mm", "p95_mm",
         "max_mm", "thickness_mm", "max_penetration_mm", "wall_s",
         "newton_iterations", ...}], "niftysim": {..., "state_check": {...}}}``.
-        Distances in mm; static runs after removing the mean x offset
+        Distances in mm; exact static runs after removing the mean x offset
         (``x_offset_mm``: the static problem holds x at two support nodes
-        only), explicit runs as they are. Thickness is the extent along the
+        only), the other runs as they are. Thickness is the extent along the
         plate normal (y). A run that fails has ``status = "failed"`` and
         ``error``; the others are still made.
     """
@@ -392,6 +462,10 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyse
     bad = [a for a in analyses if a not in ANALYSES]
     if bad or not analyses:
         raise InputError(f"analyses must be a non-empty selection of {ANALYSES}, got {list(analyses)}")
+    bad = [c for c in coefficients if c not in COEFFICIENTS]
+    if bad or not coefficients:
+        raise InputError(f"coefficients must be a non-empty selection of {COEFFICIENTS}, got "
+                         f"{list(coefficients)}")
     d = Path(data_dir) if data_dir is not None else default_data_dir()
     need = [MODEL_FILE, RESULT_FILE] + ([LABEL_FILE] if "hex8" in elements and "static" in analyses else [])
     missing = [f for f in need if not (d / f).is_file()]
@@ -417,19 +491,24 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyse
                         "time_step_s": model.time_step, "total_time_s": model.total_time,
                         "mass_damping_per_s": model.damping, "state_check": check},
            "runs": []}
-    plan = [(e, "static") for e in elements if "static" in analyses]
+    plan = []
+    if "static" in analyses:
+        plan += [(e, "static", "exact") for e in elements if "exact" in coefficients]
+        if "float32" in coefficients and "tet4" in elements:
+            plan.append(("tet4", "static", "float32"))
     if "explicit" in analyses:
-        plan.append(("tet4", "explicit"))
-    for element, analysis in plan:
+        plan += [("tet4", "explicit", c) for c in COEFFICIENTS if c in coefficients]
+    for element, analysis, coef in plan:
         try:
             if analysis == "static":
                 run, x, x_n, mesh = _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm,
-                                                say, solve_progress)
+                                                say, solve_progress, coef)
             else:
-                run, x, x_n, mesh = _explicit_run(model, x_ref, say, solve_progress)
+                run, x, x_n, mesh = _explicit_run(model, x_ref, say, solve_progress, coef)
         except SolverError as err:
-            say(f"{element} {analysis}: failed: {err}")
-            out["runs"].append({"element": element, "analysis": analysis, "status": "failed", "error": str(err)})
+            say(f"{element} {analysis} ({coef}): failed: {err}")
+            out["runs"].append({"element": element, "analysis": analysis, "coefficients": coef,
+                                "status": "failed", "error": str(err)})
             continue
         run["niftysim_thickness_mm"] = out["niftysim"]["thickness_mm"]
         if mesh_dir is not None:
@@ -437,19 +516,21 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyse
 
             Path(mesh_dir).mkdir(parents=True, exist_ok=True)
             n = len(x)
-            name = f"niftysim_{element}" + ("_explicit" if analysis == "explicit" else "") + ".vtu"
+            name = (f"niftysim_{element}" + ("_explicit" if analysis == "explicit" else "")
+                    + ("_float32" if coef == "float32" else "") + ".vtu")
             write_mesh(Path(mesh_dir) / name, mesh,
                        point_data={"displacement_mm": (x - mesh.nodes[:n]) * 1e3,
                                    "niftysim_displacement_mm": (x_n - mesh.nodes[:n]) * 1e3,
                                    "difference_mm": (x - x_n) * 1e3})
-        say(f"{element} {analysis}: RMS {run['rms_mm']:.2f} mm, 95th percentile {run['p95_mm']:.2f} mm, max "
+        say(f"{element} {analysis} ({coef}): RMS {run['rms_mm']:.2f} mm, 95th percentile {run['p95_mm']:.2f} mm, max "
             f"{run['max_mm']:.2f} mm from NiftySim; thickness {run['thickness_mm']:.1f} mm (NiftySim "
             f"{run['niftysim_thickness_mm']:.1f}); {run['wall_s']:.0f} s")
         out["runs"].append(run)
     return out
 
 
-def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, solve_progress):
+def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, solve_progress,
+                coefficients="exact"):
     t_build = time.perf_counter()
     if element == "hex8":
         from ..itk_adapters import read_image_array
@@ -458,6 +539,11 @@ def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, s
         labels, grid = read_image_array(d / LABEL_FILE)
         prob = niftysim_hex_problem(model, labels, grid, element_mm=hex_element_mm)
         del labels
+    elif coefficients == "float32":
+        # NiftySim's round-off springs hold the rigid motions: no x supports
+        prob = niftysim_problem(model, element=element, x_supports=False)
+        springs, _ = niftysim_roundoff_springs(model, prob)
+        prob = prob.with_loads(springs)
     else:
         prob = niftysim_problem(model, element=element)
     build_s = time.perf_counter() - t_build
@@ -476,10 +562,12 @@ def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, s
         x_n = x_ref
         x = sol.positions[: model.mesh.n_nodes]      # the corner nodes are NiftySim's nodes
         mesh = model.mesh
-    dist = _distances(x, x_n)
+    dist = _distances(x, x_n, offset_x=coefficients == "exact")
     pen = max(max(0.0, -float(c["gap"].min())) for c in sol.contact.values())
     forces = [float(np.sum(c["normal_force"])) for c in sol.contact.values()]
-    return {"element": element, "analysis": "static", "status": "converged", **dist,
+    anchors = anchors_of(prob)
+    return {"element": element, "analysis": "static", "coefficients": coefficients, "status": "converged",
+            **dist,
             "thickness_mm": float(np.ptp(sol.positions[:, 1]) * 1e3),
             "max_penetration_mm": pen * 1e3, "wall_s": wall, "build_s": build_s,
             "newton_iterations": int(sum(s.iterations for s in sol.steps if s.converged)),
@@ -487,13 +575,14 @@ def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, s
             "failed_steps": int(sum(not s.converged for s in sol.steps)),
             "contact_search_s": float(sol.contact_seconds), "dofs": 3 * prob.mesh.n_nodes,
             "nodes_outside_niftysim_mesh": outside,
-            "x_anchor_reaction_N": float(np.abs(sol.reaction_forces[anchors_of(prob), 0]).max()),
+            "x_anchor_reaction_N": (float(np.abs(sol.reaction_forces[anchors, 0]).max()) if anchors.size
+                                    else 0.0),
             # each plate's own normal force (the plates share their slave
             # nodes: the total contact force summed over them is the net)
             "plate_forces_N": forces, "plate_force_N": max(forces)}, x, x_n, mesh
 
 
-def _explicit_run(model, x_ref, say, solve_progress):
+def _explicit_run(model, x_ref, say, solve_progress, coefficients="exact"):
     """NiftySim's scheme on its mesh: central differences from rest to TotalTime."""
     from ..mechanics.explicit import ExplicitSettings, solve_explicit
 
@@ -505,16 +594,18 @@ def _explicit_run(model, x_ref, say, solve_progress):
     # NiftySim moves its plates by the POLY345 amplitude of the time ratio
     st = ExplicitSettings(time_step=model.time_step, total_time=model.total_time,
                           mass_damping=model.damping, load_curve=shape, plate_curve="smooth",
-                          history_every=max(1, int(round(0.01 / model.time_step))))
-    say(f"tet4 explicit: {st.n_steps} central-difference steps of {st.time_step:g} s "
-        f"(mass damping {st.mass_damping:g} 1/s) ...")
+                          history_every=max(1, int(round(0.01 / model.time_step))),
+                          coefficients=coefficients)
+    say(f"tet4 explicit ({coefficients} coefficients): {st.n_steps} central-difference steps of "
+        f"{st.time_step:g} s (mass damping {st.mass_damping:g} 1/s) ...")
     sol = solve_explicit(prob, st, progress=solve_progress)
     x = sol.positions
     dist = _distances(x, x_ref, offset_x=False)
     # kinematic plates: the largest gap below zero (0 up to round-off)
     pen = max(max(0.0, -float(c.master.project(x, 1.0)[2].min())) for c in prob.contacts)
     ke = sol.history["kinetic_energy"]
-    return {"element": "tet4", "analysis": "explicit", "status": "converged", **dist,
+    return {"element": "tet4", "analysis": "explicit", "coefficients": coefficients, "status": "converged",
+            **dist,
             "thickness_mm": float(np.ptp(x[:, 1]) * 1e3),
             "max_penetration_mm": pen * 1e3,
             "wall_s": sol.wall_s, "newton_iterations": 0, "time_steps": sol.steps,
