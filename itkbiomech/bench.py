@@ -671,8 +671,11 @@ def benchmark_niftysim(*, progress=print) -> dict | None:
 
 
 def benchmark_explicit(mesh=None, *, steps: int = 300, repeats: int = 3, progress=print) -> dict:
-    """Explicit central-difference steps per second, in reverse Cuthill-McKee
-    order against the mesh's own node order (baseline), same process.
+    """Explicit central-difference step time of three linear-tetrahedron
+    kernels, same process: element forces gathered per node in the mesh's
+    own node order (baseline), the same in reverse Cuthill-McKee order, and
+    element forces summed straight into the nodes by element colour in RCM
+    order (the default).
 
     The default mesh is a 50 mm tetrahedral block with its nodes shuffled
     (the order of a mesh generator that does not sort them, like NiftySim's
@@ -696,18 +699,22 @@ def benchmark_explicit(mesh=None, *, steps: int = 300, repeats: int = 3, progres
     st = ExplicitSettings(time_step=dt, total_time=1e6 * dt, mass_damping=0.065)
     out = {"case": "explicit_tet4", "elements": int(mesh.n_elements), "nodes": int(mesh.n_nodes), "steps": steps}
     pos = {}
-    for order in ("input", "rcm"):
-        solve_explicit(prob, st, stop_time=10 * dt, node_order=order)          # compile, warm caches
+    variants = {"input_order": ("input", "gather"), "rcm_order": ("rcm", "gather"),
+                "rcm_colored": ("rcm", "colored")}
+    for name, (order, kernel) in variants.items():
+        solve_explicit(prob, st, stop_time=10 * dt, node_order=order, tet4_kernel=kernel)   # compile, warm caches
         times = []
         for _ in range(repeats):
-            sol = solve_explicit(prob, st, stop_time=steps * dt, node_order=order)
+            sol = solve_explicit(prob, st, stop_time=steps * dt, node_order=order, tet4_kernel=kernel)
             times.append(sol.wall_s / sol.steps * 1e3)
-        pos[order] = sol.positions
-        out[f"{order}_order_ms_per_step"] = _median(times)
-        progress(f"contact: explicit tet4, {mesh.n_elements} elements, {order} order: "
-                 f"{out[f'{order}_order_ms_per_step']:.2f} ms/step (median of {repeats})")
+        pos[name] = sol.positions
+        out[f"{name}_ms_per_step"] = _median(times)
+        progress(f"contact: explicit tet4, {mesh.n_elements} elements, {order} order, {kernel} kernel: "
+                 f"{out[f'{name}_ms_per_step']:.2f} ms/step (median of {repeats})")
     out["ratio_input_over_rcm"] = out["input_order_ms_per_step"] / out["rcm_order_ms_per_step"]
-    out["max_position_difference_m"] = float(np.abs(pos["input"] - pos["rcm"]).max())
+    out["ratio_gather_over_colored"] = out["rcm_order_ms_per_step"] / out["rcm_colored_ms_per_step"]
+    out["ratio_input_over_colored"] = out["input_order_ms_per_step"] / out["rcm_colored_ms_per_step"]
+    out["max_position_difference_m"] = float(max(np.abs(p - pos["input_order"]).max() for p in pos.values()))
     return out
 
 
@@ -742,8 +749,9 @@ def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int =
                       "tangents, medians over the repeats. niftysim: NiftySim's breast model (volmesh3, linear "
                       "tetrahedra, frictionless plates, CN = 20 MPa/m, augmented Lagrangian to 0.1 mm), 20 initial "
                       "load steps, Newton rtol 1e-8; newton_iterations count failed tries too. explicit: "
-                      "central-difference steps of a shuffled 83k-tetrahedron block, reverse Cuthill-McKee "
-                      "order against the input order, medians over 3 runs of 300 steps.")}
+                      "central-difference steps of a shuffled 83k-tetrahedron block: element forces gathered per "
+                      "node in the input order and in reverse Cuthill-McKee order, and summed into the nodes "
+                      "colour by colour in RCM order; medians over 3 runs of 300 steps.")}
 
 
 def format_contact_benchmark(result: dict) -> str:
@@ -767,7 +775,10 @@ def format_contact_benchmark(result: dict) -> str:
     ex = result.get("explicit")
     if ex:
         lines.append(f"explicit tet4 {ex['elements']} elements: {ex['input_order_ms_per_step']:.2f} ms/step in "
-                     f"input order, {ex['rcm_order_ms_per_step']:.2f} in RCM order (x{ex['ratio_input_over_rcm']:.2f})")
+                     f"input order, {ex['rcm_order_ms_per_step']:.2f} in RCM order (x{ex['ratio_input_over_rcm']:.2f})"
+                     + (f", {ex['rcm_colored_ms_per_step']:.2f} colour by colour "
+                        f"(x{ex['ratio_gather_over_colored']:.2f} over RCM gather)"
+                        if "rcm_colored_ms_per_step" in ex else ""))
     ns = result.get("niftysim")
     if ns:
         for key in ("baseline_defaults", "validation_settings"):

@@ -239,3 +239,21 @@ def test_float32_update_coefficients_carry_a_spurious_spring():
     assert n == pytest.approx(quarter, rel=0.02)
     with pytest.raises(InputError, match="coefficients"):
         ExplicitSettings(time_step=1e-4, total_time=1.0, coefficients="float16")
+
+
+def test_colored_and_gathered_tet4_forces_agree_in_any_node_order():
+    """The two linear-tetrahedron kernels (element forces summed straight
+    into the nodes colour by colour, or written per element and gathered)
+    and the two node orders give the same motion of a loaded cantilever up
+    to the order of the floating-point sums."""
+    prob = _cantilever()
+    st = ExplicitSettings(time_step=_dt(prob), total_time=0.05, load_curve="smooth")
+    ref = solve_explicit(prob, st, tet4_kernel="gather", node_order="input")
+    scale = np.abs(ref.displacement).max()
+    assert scale > 0
+    for kernel in ("colored", "gather"):
+        for order in ("rcm", "input"):
+            sol = solve_explicit(prob, st, tet4_kernel=kernel, node_order=order)
+            assert np.abs(sol.displacement - ref.displacement).max() < 1e-9 * scale, (kernel, order)
+    with pytest.raises(InputError, match="tet4_kernel"):
+        solve_explicit(prob, st, tet4_kernel="atomic")

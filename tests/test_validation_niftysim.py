@@ -75,52 +75,62 @@ def test_niftysim_final_state_is_not_a_static_equilibrium():
 
 @pytest.mark.heavy
 def test_niftysim_compression_like_for_like(heavy_full, capsys):
-    """NiftySim's model solved statically (Newton, tet4) and with NiftySim's
-    own explicit scheme (central differences, its time step, damping, load
-    curves and kinematic plates), about 8 + 12 minutes on 2 cores.
+    """NiftySim's model on its mesh and element (tet4), statically (Newton)
+    and with NiftySim's own explicit scheme (central differences, its time
+    step, damping, load curves and kinematic plates), each with exact update
+    coefficients (the stated model) and with NiftySim's float32 ones (the
+    springs B + C - 1 != 0 puts on every node); about 40 minutes on 2 cores.
 
-    Both runs must reproduce what the set-up fixes: the plate gap (NiftySim's
-    final thickness), no penetration beyond the penalty's, supports that
-    carry next to nothing, and (explicit) plate forces near those NiftySim's
-    state implies. The issue's bound, RMS < 2 mm to NiftySim's nodes, is not
-    met (measured 2026-12-17: static 7.8 mm, explicit 28.0 mm): NiftySim's
-    final state is in motion (``test_niftysim_final_state_is_not_a_static
-    _equilibrium``), and the test records that as an expected failure.
+    With NiftySim's float32 coefficients both analyses meet the issue's
+    bound, RMS < 2 mm to NiftySim's nodes. With the stated model they do not
+    (measured 2026-12-17: static 7.8 mm, explicit 28.0 mm), and must not be
+    expected to: NiftySim's result is the model plus its round-off springs.
+    Every run must reproduce what the set-up fixes: the plate gap, no
+    penetration beyond the penalty's, supports that carry next to nothing,
+    and plate forces near those NiftySim's state implies.
     """
     from itkbiomech.cli import main
 
     data = niftysim_data()
     elements = ["tet4", "hex8"] if heavy_full else ["tet4"]
-    argv = ["validate", "niftysim", "--json", "--data", str(data), "--analysis", "static", "--analysis", "explicit"]
+    argv = ["validate", "niftysim", "--json", "--data", str(data)]
     for e in elements:
         argv += ["--element", e]
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
-    runs = {(r["element"], r["analysis"]): r for r in out["runs"]}
-    assert sorted(runs) == sorted([(e, "static") for e in elements] + [("tet4", "explicit")])
+    runs = {(r["element"], r["analysis"], r["coefficients"]): r for r in out["runs"]}
+    expected = ([(e, "static", "exact") for e in elements] + [("tet4", "static", "float32")]
+                + [("tet4", "explicit", c) for c in ("exact", "float32")])
+    assert sorted(runs) == sorted(expected)
     ns = out["niftysim"]
     assert ns["mean_displacement_mm"] == pytest.approx(17.4, abs=0.1)     # the data's README
-    st, ex = runs[("tet4", "static")], runs[("tet4", "explicit")]
-    assert st["compared_nodes"] == ns["nodes"] and st["nodes_outside_niftysim_mesh"] == 0
-    # the plates close the breast to NiftySim's thickness (126.7 -> 65.1 mm),
-    # statically up to the penalty's penetration, explicitly exactly
-    assert st["thickness_mm"] == pytest.approx(ns["thickness_mm"] + 2 * st["max_penetration_mm"], abs=0.5)
-    assert st["max_penetration_mm"] < 1.0
-    assert ex["thickness_mm"] == pytest.approx(ns["thickness_mm"], abs=0.01)
-    assert ex["max_penetration_mm"] < 1e-6
-    # no load acts along x: the two static x supports carry little against the plates
-    assert st["x_anchor_reaction_N"] < 0.05 * min(st["plate_forces_N"])
-    # the explicit plates carry what NiftySim's state says its plates carry
-    for ours, theirs in zip(ex["plate_forces_N"], ns["state_check"]["plate_forces_N"]):
-        assert ours == pytest.approx(theirs, rel=0.25)
+    for key, r in runs.items():
+        assert r["status"] == "converged", key
+        if key[0] != "tet4":
+            continue
+        assert r["compared_nodes"] == ns["nodes"] and r["nodes_outside_niftysim_mesh"] == 0
+        if key[1] == "static":
+            # the plates close the breast to NiftySim's thickness (126.7 ->
+            # 65.1 mm) up to the penalty's penetration
+            assert r["thickness_mm"] == pytest.approx(ns["thickness_mm"] + 2 * r["max_penetration_mm"], abs=0.5)
+            assert r["max_penetration_mm"] < 1.0
+            # no load acts along x: x supports (exact run only) carry little
+            assert r["x_anchor_reaction_N"] < 0.05 * min(r["plate_forces_N"])
+        else:
+            assert r["thickness_mm"] == pytest.approx(ns["thickness_mm"], abs=0.01)
+            assert r["max_penetration_mm"] < 1e-6
+        # the plates carry what NiftySim's state says its plates carry
+        for ours, theirs in zip(r["plate_forces_N"], ns["state_check"]["plate_forces_N"]):
+            assert ours == pytest.approx(theirs, rel=0.25), key
+    # issue 3's bound, met by the replica of NiftySim's arithmetic
+    for analysis in ("static", "explicit"):
+        assert runs[("tet4", analysis, "float32")]["rms_mm"] < 2.0, analysis
+    # the stated model is farther from NiftySim's state than the replica
+    for analysis in ("static", "explicit"):
+        assert runs[("tet4", analysis, "exact")]["rms_mm"] > 2 * runs[("tet4", analysis, "float32")]["rms_mm"]
     if "hex8" in elements:
-        hx = runs[("hex8", "static")]
-        assert hx["status"] == "converged"
-        assert hx["thickness_mm"] == pytest.approx(ns["thickness_mm"], abs=2.0)
-    worst = max(st["rms_mm"], ex["rms_mm"])
-    if worst >= 2.0:
-        pytest.xfail(f"issue 3's bound RMS < 2 mm not met: static {st['rms_mm']:.1f} mm, explicit "
-                     f"{ex['rms_mm']:.1f} mm (NiftySim's final state is not at rest)")
+        hx = runs[("hex8", "static", "exact")]
+        assert hx["thickness_mm"] == pytest.approx(ns["thickness_mm"] + 2 * hx["max_penetration_mm"], abs=2.0)
 
 
 def test_hex_mesh_of_the_label_image_matches_niftysims_breast():

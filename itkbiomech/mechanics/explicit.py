@@ -42,6 +42,7 @@ from numba import njit, prange
 from ..errors import InputError, SolverError
 from .assembly import Assembler
 from .contact import ContactState, Frictionless, RigidPlate
+from .kernels import color_elements
 from .problem import LoadHistory, Problem
 
 __all__ = ["ExplicitSettings", "ExplicitSolution", "load_curve", "solve_explicit",
@@ -178,45 +179,77 @@ class ExplicitSolution:
 
 
 # ----------------------------------------------------------------- kernels
+@njit(cache=True, inline="always")
+def _tet4_piola(e, u, conn, dNdX, mu, kappa):
+    """First Piola stress of linear tetrahedron ``e`` (neo-Hookean), and 1 if it is inverted."""
+    F00 = 1.0; F01 = 0.0; F02 = 0.0
+    F10 = 0.0; F11 = 1.0; F12 = 0.0
+    F20 = 0.0; F21 = 0.0; F22 = 1.0
+    for a in range(4):
+        n = conn[e, a]
+        g0 = dNdX[e, a, 0]; g1 = dNdX[e, a, 1]; g2 = dNdX[e, a, 2]
+        u0 = u[n, 0]; u1 = u[n, 1]; u2 = u[n, 2]
+        F00 += u0 * g0; F01 += u0 * g1; F02 += u0 * g2
+        F10 += u1 * g0; F11 += u1 * g1; F12 += u1 * g2
+        F20 += u2 * g0; F21 += u2 * g1; F22 += u2 * g2
+    # cofactor matrix = J F^{-T}
+    c00 = F11 * F22 - F12 * F21; c01 = F12 * F20 - F10 * F22; c02 = F10 * F21 - F11 * F20
+    c10 = F02 * F21 - F01 * F22; c11 = F00 * F22 - F02 * F20; c12 = F01 * F20 - F00 * F21
+    c20 = F01 * F12 - F02 * F11; c21 = F02 * F10 - F00 * F12; c22 = F00 * F11 - F01 * F10
+    J = F00 * c00 + F01 * c01 + F02 * c02
+    bad = 0
+    if not (J > 0.0):
+        bad = 1
+        J = 1e-12
+    I1 = (F00 * F00 + F01 * F01 + F02 * F02 + F10 * F10 + F11 * F11 + F12 * F12
+          + F20 * F20 + F21 * F21 + F22 * F22)
+    r = 1.0 / np.cbrt(J)
+    s = mu[e] * r * r
+    # P = s F + q cof(F),  q = kappa (J - 1) - s I1 / (3 J)
+    q = kappa[e] * (J - 1.0) - s * I1 / (3.0 * J)
+    return (s * F00 + q * c00, s * F01 + q * c01, s * F02 + q * c02,
+            s * F10 + q * c10, s * F11 + q * c11, s * F12 + q * c12,
+            s * F20 + q * c20, s * F21 + q * c21, s * F22 + q * c22, bad)
+
+
 @njit(cache=True, parallel=True)
 def _tet4_element_forces(u, conn, dNdX, vol, mu, kappa, fe):
     """Internal nodal forces of each linear tetrahedron into ``fe`` (n_el, 4, 3), N."""
     n_el = conn.shape[0]
     bad = 0
     for e in prange(n_el):
-        F00 = 1.0; F01 = 0.0; F02 = 0.0
-        F10 = 0.0; F11 = 1.0; F12 = 0.0
-        F20 = 0.0; F21 = 0.0; F22 = 1.0
-        for a in range(4):
-            n = conn[e, a]
-            g0 = dNdX[e, a, 0]; g1 = dNdX[e, a, 1]; g2 = dNdX[e, a, 2]
-            u0 = u[n, 0]; u1 = u[n, 1]; u2 = u[n, 2]
-            F00 += u0 * g0; F01 += u0 * g1; F02 += u0 * g2
-            F10 += u1 * g0; F11 += u1 * g1; F12 += u1 * g2
-            F20 += u2 * g0; F21 += u2 * g1; F22 += u2 * g2
-        # cofactor matrix = J F^{-T}
-        c00 = F11 * F22 - F12 * F21; c01 = F12 * F20 - F10 * F22; c02 = F10 * F21 - F11 * F20
-        c10 = F02 * F21 - F01 * F22; c11 = F00 * F22 - F02 * F20; c12 = F01 * F20 - F00 * F21
-        c20 = F01 * F12 - F02 * F11; c21 = F02 * F10 - F00 * F12; c22 = F00 * F11 - F01 * F10
-        J = F00 * c00 + F01 * c01 + F02 * c02
-        if not (J > 0.0):
-            bad += 1
-            J = 1e-12
-        I1 = (F00 * F00 + F01 * F01 + F02 * F02 + F10 * F10 + F11 * F11 + F12 * F12
-              + F20 * F20 + F21 * F21 + F22 * F22)
-        r = 1.0 / np.cbrt(J)
-        s = mu[e] * r * r
-        # P = s F + q cof(F),  q = kappa (J - 1) - s I1 / (3 J)
-        q = kappa[e] * (J - 1.0) - s * I1 / (3.0 * J)
-        P00 = s * F00 + q * c00; P01 = s * F01 + q * c01; P02 = s * F02 + q * c02
-        P10 = s * F10 + q * c10; P11 = s * F11 + q * c11; P12 = s * F12 + q * c12
-        P20 = s * F20 + q * c20; P21 = s * F21 + q * c21; P22 = s * F22 + q * c22
+        P00, P01, P02, P10, P11, P12, P20, P21, P22, b = _tet4_piola(e, u, conn, dNdX, mu, kappa)
+        bad += b
         v = vol[e]
         for a in range(4):
             g0 = dNdX[e, a, 0]; g1 = dNdX[e, a, 1]; g2 = dNdX[e, a, 2]
             fe[e, a, 0] = v * (P00 * g0 + P01 * g1 + P02 * g2)
             fe[e, a, 1] = v * (P10 * g0 + P11 * g1 + P12 * g2)
             fe[e, a, 2] = v * (P20 * g0 + P21 * g1 + P22 * g2)
+    return bad
+
+
+@njit(cache=True, parallel=True)
+def _tet4_colored_forces(u, conn, dNdX, vol, mu, kappa, color_ptr, out):
+    """Internal nodal forces (N) of the linear tetrahedra summed straight into ``out`` (n_nodes, 3).
+
+    The elements are sorted by colour (``color_ptr``): elements of one colour
+    share no node, so the threads of a colour never add to the same node.
+    Saves writing and re-reading the (n_el, 4, 3) element forces.
+    """
+    out[:] = 0.0
+    bad = 0
+    for c in range(color_ptr.shape[0] - 1):
+        for e in prange(color_ptr[c], color_ptr[c + 1]):
+            P00, P01, P02, P10, P11, P12, P20, P21, P22, b = _tet4_piola(e, u, conn, dNdX, mu, kappa)
+            bad += b
+            v = vol[e]
+            for a in range(4):
+                n = conn[e, a]
+                g0 = dNdX[e, a, 0]; g1 = dNdX[e, a, 1]; g2 = dNdX[e, a, 2]
+                out[n, 0] += v * (P00 * g0 + P01 * g1 + P02 * g2)
+                out[n, 1] += v * (P10 * g0 + P11 * g1 + P12 * g2)
+                out[n, 2] += v * (P20 * g0 + P21 * g1 + P22 * g2)
     return bad
 
 
@@ -340,7 +373,7 @@ def critical_time_step(mesh, c1, kappa, rho) -> float:
 
 def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bool = False,
                    check_every: int = 1000, stop_time: float | None = None,
-                   watch=None, node_order: str = "rcm") -> ExplicitSolution:
+                   watch=None, node_order: str = "rcm", tet4_kernel: str = "colored") -> ExplicitSolution:
     """Integrate the equations of motion from rest by central differences.
 
     Parameters
@@ -364,6 +397,11 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
     node_order : {"rcm", "input"}
         Work in a reverse Cuthill-McKee node order (default; faster) or in
         the mesh's own (the benchmark's baseline). The result is the same.
+    tet4_kernel : {"colored", "gather"}
+        Linear tetrahedra: sum the element forces straight into the nodes,
+        one element colour at a time (default), or write them per element
+        and gather them per node (the earlier kernel, the benchmark's
+        baseline). The same forces up to the order of the sums.
 
     Returns
     -------
@@ -410,6 +448,8 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
     # breast mesh. ``perm`` maps work to problem node numbers.
     if node_order not in ("rcm", "input"):
         raise InputError(f"node_order must be 'rcm' or 'input', got {node_order!r}")
+    if tet4_kernel not in ("colored", "gather"):
+        raise InputError(f"tet4_kernel must be 'colored' or 'gather', got {tet4_kernel!r}")
     perm = _bandwidth_order(asm) if node_order == "rcm" else np.arange(n, dtype=np.int64)
     inv = np.empty_like(perm)
     inv[perm] = np.arange(n)
@@ -430,17 +470,28 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
         eo = (np.argsort(conn.min(axis=1), kind="stable") if node_order == "rcm"
               else np.arange(len(conn)))
         conn = np.ascontiguousarray(conn[eo], dtype=np.int64)
+        if tet4_kernel == "colored":
+            colors, status = color_elements(conn, n)
+            if status != 0:
+                raise InputError("the tetrahedra need more than 63 colours (a node in too many elements)")
+            by_color = np.argsort(colors, kind="stable")       # keeps the node order within a colour
+            eo, conn = eo[by_color], np.ascontiguousarray(conn[by_color])
+            color_ptr = np.concatenate([[0], np.cumsum(np.bincount(colors))]).astype(np.int64)
         dNdX = np.ascontiguousarray(asm.dNdX[eo, 0], dtype=real)
         vol = np.ascontiguousarray(asm.w0[eo, 0], dtype=real)
         mu = np.ascontiguousarray(2.0 * c1[eo, 0], dtype=real)
         kap = np.ascontiguousarray(kappa[eo, 0], dtype=real)
-        fe = np.zeros((mesh.n_elements, 4, 3), dtype=real)
-        ptr, items = _node_map(conn, n)
+        if tet4_kernel == "colored":
+            def internal(u, out):
+                return _tet4_colored_forces(u, conn, dNdX, vol, mu, kap, color_ptr, out)
+        else:
+            fe = np.zeros((mesh.n_elements, 4, 3), dtype=real)
+            ptr, items = _node_map(conn, n)
 
-        def internal(u, out):
-            bad = _tet4_element_forces(u, conn, dNdX, vol, mu, kap, fe)
-            _gather(fe.reshape(-1, 3), ptr, items, out)
-            return bad
+            def internal(u, out):
+                bad = _tet4_element_forces(u, conn, dNdX, vol, mu, kap, fe)
+                _gather(fe.reshape(-1, 3), ptr, items, out)
+                return bad
     else:
         def internal(u, out):
             r, _, _, bad = asm.assemble((X + u)[inv].ravel(), tangent=False)
