@@ -3,8 +3,9 @@
 Needs ``../shared/data/breast_ct_compression`` (or ``$ITKBIOMECH_SHARED_DATA``);
 skips with a message where it is absent (a clone outside the project, CI).
 The like-for-like runs (NiftySim's mesh and linear tetrahedra, static and
-explicit) take about twenty minutes on 2 cores; ``ITKBIOMECH_HEAVY=full``
-adds the locking-free hexahedral run.
+explicit, each with exact and with NiftySim's float32 update coefficients)
+take about forty minutes on 2 cores; ``ITKBIOMECH_HEAVY=full`` adds the
+locking-free hexahedral run.
 """
 
 import json
@@ -44,8 +45,9 @@ def test_niftysim_final_state_is_not_a_static_equilibrium():
     the interior nodes are out of balance by tens of times their weight, and
     whole 40 mm regions by more than their weight, while the plates carry
     about 19 N each against a weight of 2.9 N. A static solution would give
-    zero (``test_equilibrium_check_is_zero_at_a_static_solution...``): the
-    explicit run (mass damping 0.065 1/s over 1 s) ended in motion."""
+    zero (``test_equilibrium_check_is_zero_at_a_static_solution...``). Half
+    of the regions' imbalance is the springs that NiftySim's float32 update
+    coefficients put on every node (``niftysim_roundoff_springs``)."""
     import meshio
 
     from itkbiomech.mesh.io import read_niftysim_model
