@@ -300,8 +300,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "tet4 mesh. Repeatable; default both")
     va.add_argument("--coefficients", action="append", choices=("exact", "float32"),
                     help="exact: the stated model; float32: with the springs that NiftySim's single-precision "
-                         "update coefficients add (B + C - 1 != 0), on its tet4 mesh, statically and "
-                         "explicitly. Repeatable; default both")
+                         "update coefficients add (B + C - 1 != 0), statically on each --element and "
+                         "explicitly on its tet4 mesh. Repeatable; default both")
     va.add_argument("--hex-mm", type=float, default=3.3, help="element edge of the hex8 mesh, mm (default 3.3)")
     va.add_argument("--meshes", help="write niftysim_<element>[_explicit][_float32].vtu (displacements and the "
                                      "difference, mm) to this folder")

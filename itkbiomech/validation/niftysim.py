@@ -152,7 +152,7 @@ def _x_anchors(mesh, base):
 
 
 def niftysim_hex_problem(model, labels, grid, *, element_mm: float = 3.3, cn: float = 2.0e7,
-                         penetration_tolerance: float | None = None) -> Problem:
+                         penetration_tolerance: float | None = None, x_supports: bool = True) -> Problem:
     """The NiftySim set-up on a locking-free hexahedral mesh of the label image.
 
     Parameters
@@ -168,7 +168,7 @@ def niftysim_hex_problem(model, labels, grid, *, element_mm: float = 3.3, cn: fl
         Element edge, mm. The labels are first sampled down to about a
         third of it (nearest voxel at the block centre), which keeps the
         surface snapping cheap.
-    cn, penetration_tolerance : float
+    cn, penetration_tolerance, x_supports
         As in :func:`niftysim_problem`.
 
     Notes
@@ -221,7 +221,7 @@ def niftysim_hex_problem(model, labels, grid, *, element_mm: float = 3.3, cn: fl
         raise InputError("the hexahedral mesh has no nodes on the chest wall z = 0")
     mats = {L: NeoHookean.from_niftysim(model.materials[L - 1].mu, model.materials[L - 1].kappa,
                                         density=model.density) for L in sorted(tissue)}
-    cons = [fixed(base, "z"), fixed(_x_anchors(mesh, base), "x")]
+    cons = [fixed(base, "z")] + ([fixed(_x_anchors(mesh, base), "x")] if x_supports else [])
     return Problem(mesh, mats, cons, [Gravity(tuple(model.gravity))], formulation="mean_dilatation",
                    contacts=_plates(model, cn, penetration_tolerance))
 
@@ -424,9 +424,10 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyse
         and element, by :func:`itkbiomech.mechanics.explicit.solve_explicit`.
     coefficients : sequence of {"exact", "float32"}
         ``"exact"``: the stated model. ``"float32"``: with the springs of
-        NiftySim's single-precision update coefficients (module docstring),
-        on NiftySim's mesh: a static tet4 run (if "static" and "tet4" are
-        asked for) and an explicit run (if "explicit" is).
+        NiftySim's single-precision update coefficients (module docstring):
+        a static run per element (on the hex8 mesh, the springs NiftySim's
+        scheme would put on its nodes) and, with "explicit", an explicit
+        run on NiftySim's mesh.
     n_steps : int
         Initial number of load steps of the static runs (the solver adapts them).
     hex_element_mm : float
@@ -494,8 +495,7 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyse
     plan = []
     if "static" in analyses:
         plan += [(e, "static", "exact") for e in elements if "exact" in coefficients]
-        if "float32" in coefficients and "tet4" in elements:
-            plan.append(("tet4", "static", "float32"))
+        plan += [(e, "static", "float32") for e in elements if "float32" in coefficients]
     if "explicit" in analyses:
         plan += [("tet4", "explicit", c) for c in COEFFICIENTS if c in coefficients]
     for element, analysis, coef in plan:
@@ -537,8 +537,12 @@ def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, s
 
         say(f"hex8: meshing {LABEL_FILE} at {hex_element_mm:g} mm ...")
         labels, grid = read_image_array(d / LABEL_FILE)
-        prob = niftysim_hex_problem(model, labels, grid, element_mm=hex_element_mm)
+        prob = niftysim_hex_problem(model, labels, grid, element_mm=hex_element_mm,
+                                    x_supports=coefficients == "exact")
         del labels
+        if coefficients == "float32":
+            # the springs NiftySim's scheme would put on this mesh's nodes
+            prob = prob.with_loads(niftysim_roundoff_springs(model, prob)[0])
     elif coefficients == "float32":
         # NiftySim's round-off springs hold the rigid motions: no x supports
         prob = niftysim_problem(model, element=element, x_supports=False)
