@@ -92,7 +92,10 @@ class ExplicitSettings:
         rounds them to float32 every step, as GPU codes such as NiftySim do
         (the element arithmetic itself stays double): a probe of how much a
         result depends on round-off. On NiftySim's breast model (time step
-        0.82 of the limit) it diverged at t = 0.8 s.
+        0.82 of the limit) it diverged at t = 0.8 s: with the ``"exact"``
+        coefficients cast to float32, B + C - 1 = +5.96e-8 at every node, a
+        uniform negative spring under which the free rigid motions (x,
+        rotation about z) grow as exp(24 t).
     coefficients : {"exact", "float32"}
         The update's per-node coefficients A, B, C. ``"exact"``: computed in
         double, so that B + C = 1 (no force on a body at rest). ``"float32"``:
