@@ -376,7 +376,7 @@ def critical_time_step(mesh, c1, kappa, rho) -> float:
 
 def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bool = False,
                    check_every: int = 1000, stop_time: float | None = None,
-                   watch=None, node_order: str = "rcm", tet4_kernel: str = "colored") -> ExplicitSolution:
+                   watch=None, node_order: str = "rcm", tet4_kernel: str = "gather") -> ExplicitSolution:
     """Integrate the equations of motion from rest by central differences.
 
     Parameters
@@ -400,11 +400,13 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
     node_order : {"rcm", "input"}
         Work in a reverse Cuthill-McKee node order (default; faster) or in
         the mesh's own (the benchmark's baseline). The result is the same.
-    tet4_kernel : {"colored", "gather"}
-        Linear tetrahedra: sum the element forces straight into the nodes,
-        one element colour at a time (default), or write them per element
-        and gather them per node (the earlier kernel, the benchmark's
-        baseline). The same forces up to the order of the sums.
+    tet4_kernel : {"gather", "colored"}
+        Linear tetrahedra: write the element forces per element and gather
+        them per node (default), or sum them straight into the nodes one
+        element colour at a time. The same forces up to the order of the
+        sums. On NiftySim's breast mesh (2 cores, 3 x 1000 steps, same
+        process) "colored" took 5.25 ms/step against 4.78: it saves the
+        element-force traffic but loses the RCM locality within a colour.
 
     Returns
     -------
