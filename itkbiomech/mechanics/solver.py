@@ -289,6 +289,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     cdofs, cvals = problem.dirichlet_history()
     supported = True
     springs = problem.nodal_springs()
+    held_by_springs = bool(np.any(springs[1] > 0))
     if check_supports:
         try:
             check_rigid_body_constraint(mesh.nodes, cdofs)
@@ -296,9 +297,9 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
             # springs to the reference hold the body themselves (a singular
             # tangent is still caught by the linear solve); otherwise
             # contact has to hold it
-            if not problem.contacts and not np.any(springs[1] > 0):
+            if not problem.contacts and not held_by_springs:
                 raise
-            supported = bool(np.any(springs[1] > 0))
+            supported = held_by_springs
     free = np.ones(asm.n_dof, dtype=bool)
     free[cdofs] = False
     unsymmetric = any(isinstance(c.law, Frictional) for c in problem.contacts)
@@ -423,6 +424,7 @@ class _System:
         # nodal springs to the reference (Problem.nodal_springs): DOFs, N/m
         self.spring_dofs, self.spring_k = springs if springs is not None else (np.zeros(0, int), np.zeros(0))
         self.X = asm.mesh.nodes.ravel()
+        self._spring_pos = None       # CSR data positions of the springs' diagonal entries
         self.contacts = contacts
         self.regularize = regularize
         self.regularize0 = regularize
@@ -456,8 +458,10 @@ class _System:
             r[d] += self.spring_k * stretch
             W = W + 0.5 * float(np.sum(self.spring_k * stretch ** 2))
             if tangent:
-                pos = self.asm.diagonal_block_positions()
-                K.data[pos[d // 3, d % 3, d % 3]] += self.spring_k
+                if self._spring_pos is None:
+                    pos = self.asm.diagonal_block_positions()
+                    self._spring_pos = pos[d // 3, d % 3, d % 3]
+                K.data[self._spring_pos] += self.spring_k
         if self.contacts:
             ftot = np.zeros_like(r)
             if tangent:

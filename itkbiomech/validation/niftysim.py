@@ -233,7 +233,7 @@ def anchors_of(problem) -> np.ndarray:
     return np.asarray(problem.constraints[-1].nodes)
 
 
-def niftysim_roundoff_springs(model, problem):
+def niftysim_roundoff_springs(model, problem, masses=None):
     """The springs that NiftySim's float32 update coefficients add, as a :class:`NodalSpring`.
 
     With ``A, B, C`` evaluated in single precision as NiftySim does
@@ -241,15 +241,18 @@ def niftysim_roundoff_springs(model, problem):
     rest satisfies ``u = A f + (B + C) u``, i.e. ``f_ext - f_int = -eps u / A``
     with ``eps = B + C - 1``: each node carries a spring of stiffness
     ``-eps / A`` (N/m) to its reference position. ``problem`` supplies the
-    lumped masses (its mesh, densities); ``model`` the time step and damping.
+    lumped masses (its mesh, densities) unless ``masses`` (kg per node)
+    are given; ``model`` the time step and damping.
     Returns ``(NodalSpring, eps)``.
     """
     from ..mechanics import NodalSpring
     from ..mechanics.assembly import Assembler
     from ..mechanics.explicit import update_coefficients
 
-    c1, kappa, rho = problem.gauss_point_properties()
-    M = Assembler(problem.mesh, c1, kappa).lumped_mass(rho)
+    M = masses
+    if M is None:
+        c1, kappa, rho = problem.gauss_point_properties()
+        M = Assembler(problem.mesh, c1, kappa).lumped_mass(rho)
     A, B, C = update_coefficients(M, model.time_step, model.damping, "float32")
     eps = B + C - 1.0
     return NodalSpring(np.arange(problem.mesh.n_nodes), -eps / A), eps
@@ -377,9 +380,13 @@ def niftysim_state_check(model, u_ref) -> dict:
     g = float(np.linalg.norm(model.gravity))
     out["float32_acceleration_resolution_median_m_s2"] = float(np.median(a_min))
     out["nodes_below_float32_gravity_resolution"] = float(np.mean(a_min > g))
-    springs, eps = niftysim_roundoff_springs(model, prob)
+    from ..mechanics.assembly import Assembler
+
+    c1, kappa, rho = prob.gauss_point_properties()
+    asm = Assembler(prob.mesh, c1, kappa)      # one assembler for the masses and the weights
+    springs, eps = niftysim_roundoff_springs(model, prob, masses=asm.lumped_mass(rho))
     sp_check = equilibrium_check(prob.with_loads(springs), prob.mesh.nodes + u_ref, plates)
-    weight = np.linalg.norm(prob.external_force_history(*_mass_assembler(prob)).at(1.0).reshape(-1, 3), axis=1)
+    weight = np.linalg.norm(prob.external_force_history(asm, rho).at(1.0).reshape(-1, 3), axis=1)
     fs = np.abs(springs.stiffness) * np.linalg.norm(u_ref, axis=1)
     sp_check["spring_force_to_load_median"] = float(np.median(fs[weight > 0] / weight[weight > 0]))
     sp_check["eps_mean"] = float(eps.mean())
@@ -387,13 +394,6 @@ def niftysim_state_check(model, u_ref) -> dict:
     out["with_roundoff_springs"] = sp_check
     return out
 
-
-def _mass_assembler(problem):
-    """(Assembler, densities) of a problem, for its dead loads."""
-    from ..mechanics.assembly import Assembler
-
-    c1, kappa, rho = problem.gauss_point_properties()
-    return Assembler(problem.mesh, c1, kappa), rho
 
 
 def _distances(x, x_n, offset_x=True):
