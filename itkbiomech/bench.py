@@ -675,7 +675,8 @@ def benchmark_explicit(mesh=None, *, steps: int = 300, repeats: int = 3, progres
     kernels, same process: element forces gathered per node in the mesh's
     own node order (baseline), the same in reverse Cuthill-McKee order, and
     element forces summed straight into the nodes by element colour in RCM
-    order (the default).
+    order. RCM with gathering is the default (measured on NiftySim's mesh:
+    the colour-by-colour kernel is 0.91x as fast).
 
     The default mesh is a 50 mm tetrahedral block with its nodes shuffled
     (the order of a mesh generator that does not sort them, like NiftySim's

@@ -74,15 +74,17 @@ def format_niftysim_validation(out) -> str:
         lines.append(f"with the springs of NiftySim's float32 update coefficients "
                      f"({sc['spring_force_to_load_median']:.1f}x the weight, median): 40 mm regions out of "
                      f"balance by {sc['residual_to_load_block']:.1f}x")
-    lines.append(f"{'element':8s} {'analysis':8s} {'coef':7s} {'DOF':>7s} {'RMS mm':>7s} {'p95 mm':>7s} {'max mm':>7s} "
+    lines.append(f"{'element':8s} {'analysis':8s} {'coef':7s} {'from':8s} {'DOF':>7s} {'RMS mm':>7s} {'p95 mm':>7s} {'max mm':>7s} "
                  f"{'thick mm':>8s} {'pen mm':>7s} {'wall s':>7s} {'Newton':>6s} {'plates N':>12s}")
     for r in out["runs"]:
         coef = r.get("coefficients", "exact")
         if r.get("status") == "failed":
-            lines.append(f"{r['element']:8s} {r['analysis']:8s} {coef:7s} failed: {r['error']}")
+            lines.append(f"{r['element']:8s} {r['analysis']:8s} {coef:7s} {r.get('start', 'rest'):8s} "
+                         f"failed: {r['error']}")
             continue
         plates = "/".join(f"{f:.1f}" for f in r.get("plate_forces_N", []))
-        lines.append(f"{r['element']:8s} {r['analysis']:8s} {coef:7s} {r['dofs']:7d} {r['rms_mm']:7.2f} "
+        lines.append(f"{r['element']:8s} {r['analysis']:8s} {coef:7s} {r.get('start', 'rest'):8s} "
+                     f"{r['dofs']:7d} {r['rms_mm']:7.2f} "
                      f"{r['p95_mm']:7.2f} "
                      f"{r['max_mm']:7.2f} {r['thickness_mm']:8.1f} {r['max_penetration_mm']:7.3f} "
                      f"{r['wall_s']:7.0f} {r['newton_iterations']:6d} {plates:>12s}")
@@ -93,12 +95,15 @@ def cmd_validate(args) -> int:
     from .validation.niftysim import run_niftysim_comparison
 
     elements = tuple(args.element) if args.element else ("tet4", "hex8")
-    analyses = tuple(args.analysis) if args.analysis else ("static", "explicit")
+    # the explicit run always starts from rest: a start from NiftySim's state
+    # is static only
+    analyses = (tuple(args.analysis) if args.analysis
+                else ("static",) if args.start == "niftysim" else ("static", "explicit"))
     coefficients = tuple(args.coefficients) if args.coefficients else ("exact", "float32")
 
     def run():
         out = run_niftysim_comparison(args.data, elements=elements, analyses=analyses,
-                                      coefficients=coefficients, hex_element_mm=args.hex_mm,
+                                      coefficients=coefficients, hex_element_mm=args.hex_mm, start=args.start,
                                       progress=_progress, solve_progress=not args.json, mesh_dir=args.meshes)
         _emit(args, out, format_niftysim_validation)
         # every run is reported; a failed one makes the exit status 1
@@ -302,6 +307,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="exact: the stated model; float32: with the springs that NiftySim's single-precision "
                          "update coefficients add (B + C - 1 != 0), statically on each --element and "
                          "explicitly on its tet4 mesh. Repeatable; default both")
+    va.add_argument("--start", choices=("rest", "niftysim"), default="rest",
+                    help="rest: the static runs ramp the loads and plates from the unloaded mesh (default); "
+                         "niftysim: they start at NiftySim's final state with the full load, and Newton finds "
+                         "the model's equilibrium nearest it (a check of a minute; static runs only, the "
+                         "default --analysis becomes static)")
     va.add_argument("--hex-mm", type=float, default=3.3, help="element edge of the hex8 mesh, mm (default 3.3)")
     va.add_argument("--meshes", help="write niftysim_<element>[_explicit][_float32].vtu (displacements and the "
                                      "difference, mm) to this folder")

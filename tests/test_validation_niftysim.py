@@ -1,11 +1,12 @@
 """Cross-solver validation: NiftySim's plate compression of a real breast (``validate niftysim``).
 
 Needs ``../shared/data/breast_ct_compression`` (or ``$ITKBIOMECH_SHARED_DATA``);
-skips with a message where it is absent (a clone outside the project, CI).
+skips with a message where it is absent (a clone outside the project; CI has it).
 The like-for-like runs (NiftySim's mesh and linear tetrahedra, static and
 explicit, each with exact and with NiftySim's float32 update coefficients)
-take about forty minutes on 2 cores; ``ITKBIOMECH_HEAVY=full`` adds the
-locking-free hexahedral run.
+take about forty minutes on 2 cores and run only with
+``ITKBIOMECH_HEAVY=full`` (with the locking-free hexahedral run too); CI
+runs the same check from NiftySim's state, about a minute.
 """
 
 import json
@@ -15,7 +16,7 @@ import pytest
 
 from conftest import shared_data_dir
 from itkbiomech.errors import InputError
-from itkbiomech.validation.niftysim import MODEL_FILE, run_niftysim_comparison
+from itkbiomech.validation.niftysim import MODEL_FILE, SETTINGS, run_niftysim_comparison
 
 
 def niftysim_data():
@@ -38,6 +39,10 @@ def test_unknown_element_or_analysis_is_refused(tmp_path):
         run_niftysim_comparison(tmp_path, analyses=("implicit",))
     with pytest.raises(InputError, match="coefficients must be"):
         run_niftysim_comparison(tmp_path, coefficients=("float16",))
+    with pytest.raises(InputError, match="start must be one of"):
+        run_niftysim_comparison(tmp_path, start="loaded")
+    with pytest.raises(InputError, match="static runs only"):
+        run_niftysim_comparison(tmp_path, start="niftysim", analyses=("static", "explicit"))
 
 
 def test_niftysim_final_state_is_not_a_static_equilibrium():
@@ -75,13 +80,53 @@ def test_niftysim_final_state_is_not_a_static_equilibrium():
     assert sc["residual_to_load_block"] < 0.6 * ck["residual_to_load_block"]
 
 
+def test_niftysim_state_is_near_an_equilibrium_of_the_float32_replica(capsys):
+    """The one-minute form of the like-for-like check (CI runs it; the full
+    one, from rest, is the heavy test below). From NiftySim's final state
+    with the full load, Newton finds the nearest equilibrium of NiftySim's
+    model on its mesh and element (tet4) with the springs of NiftySim's
+    float32 update coefficients. It lies within the issue's 2 mm (RMS) of
+    NiftySim's nodes: measured 0.53 mm in 8 Newton iterations, the state the
+    solve from rest reaches (0.53 mm). It must also close the plates to
+    NiftySim's gap up to the penalty's penetration, and the plates must carry
+    what NiftySim's state says its plates carry."""
+    from itkbiomech.cli import main
+
+    data = niftysim_data()
+    rc = main(["validate", "niftysim", "--json", "--data", str(data), "--element", "tet4",
+               "--coefficients", "float32", "--start", "niftysim"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    (r,) = out["runs"]
+    ns = out["niftysim"]
+    assert (r["element"], r["analysis"], r["coefficients"], r["start"]) == ("tet4", "static", "float32", "niftysim")
+    assert r["status"] == "converged" and r["load_steps"] == 1 and r["newton_iterations"] <= SETTINGS.max_iterations
+    assert r["compared_nodes"] == ns["nodes"]
+    assert r["rms_mm"] < 2.0
+    assert r["max_penetration_mm"] < 1.0
+    assert r["thickness_mm"] == pytest.approx(ns["thickness_mm"] + 2 * r["max_penetration_mm"], abs=0.5)
+    for ours, theirs in zip(r["plate_forces_N"], ns["state_check"]["plate_forces_N"]):
+        assert ours == pytest.approx(theirs, rel=0.25)
+    # the text table names the start and carries the numbers
+    from itkbiomech.cli import format_niftysim_validation
+
+    row = format_niftysim_validation(out).splitlines()[-1].split()
+    assert row[:4] == ["tet4", "static", "float32", "niftysim"]
+    assert float(row[5]) == pytest.approx(r["rms_mm"], abs=0.005)
+
+
 @pytest.mark.heavy
 def test_niftysim_compression_like_for_like(heavy_full, capsys, tmp_path):
     """NiftySim's model on its mesh and element (tet4), statically (Newton)
     and with NiftySim's own explicit scheme (central differences, its time
     step, damping, load curves and kinematic plates), each with exact update
     coefficients (the stated model) and with NiftySim's float32 ones (the
-    springs B + C - 1 != 0 puts on every node); about 40 minutes on 2 cores.
+    springs B + C - 1 != 0 puts on every node), all from rest.
+
+    About 40 minutes on 2 cores (an hour or more with hex8), so it runs only
+    with ``ITKBIOMECH_HEAVY=full``; CI's reduced size is the one-minute
+    check above (from NiftySim's state). CI once ran this test in full and
+    took 37 minutes.
 
     With NiftySim's float32 coefficients both analyses meet the issue's
     bound, RMS < 2 mm to NiftySim's nodes. With the stated model they do not
@@ -93,8 +138,11 @@ def test_niftysim_compression_like_for_like(heavy_full, capsys, tmp_path):
     """
     from itkbiomech.cli import main
 
+    if not heavy_full:
+        pytest.skip("the like-for-like runs from rest take about 40 minutes on 2 cores: "
+                    "ITKBIOMECH_HEAVY=full runs them (CI runs the check from NiftySim's state)")
     data = niftysim_data()
-    elements = ["tet4", "hex8"] if heavy_full else ["tet4"]
+    elements = ["tet4", "hex8"]
     argv = ["validate", "niftysim", "--json", "--data", str(data), "--out", str(tmp_path / "niftysim.json")]
     for e in elements:
         argv += ["--element", e]

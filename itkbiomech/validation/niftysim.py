@@ -55,7 +55,7 @@ from ..mechanics.problem import Gravity
 from ..errors import InputError, SolverError
 from ..mesh.generators import quadratic_tetrahedra
 
-__all__ = ["ANALYSES", "COEFFICIENTS", "ELEMENTS", "default_data_dir", "niftysim_problem",
+__all__ = ["ANALYSES", "COEFFICIENTS", "ELEMENTS", "STARTS", "default_data_dir", "niftysim_problem",
            "niftysim_hex_problem", "niftysim_roundoff_springs",
            "niftysim_state_check", "equilibrium_check", "run_niftysim_comparison"]
 
@@ -65,6 +65,7 @@ LABEL_FILE = "UncompressedBreast3_resampled.nrrd"
 ELEMENTS = ("tet4", "hex8", "tet10")
 ANALYSES = ("static", "explicit")
 COEFFICIENTS = ("exact", "float32")
+STARTS = ("rest", "niftysim")
 # The secant predictor carries the nodes on the plates along (tet4: a
 # quarter fewer Newton iterations per step). The load steps before the last
 # converge to 1e-4 only (frictionless plates: the final equilibrium does not
@@ -263,23 +264,38 @@ def niftysim_roundoff_springs(model, problem, masses=None):
 def _niftysim_displacement_at(model, u_ref, points):
     """NiftySim's displacement (m) interpolated at reference points (m).
 
-    Linear interpolation in NiftySim's tetrahedra; points outside its mesh
+    Linear interpolation in NiftySim's tetrahedra. Points outside its mesh
     (the hex surface stands off the tet surface by a fraction of a voxel)
-    take the displacement of the nearest NiftySim node. Returns the
-    displacements and the number of points outside.
+    are extrapolated linearly from one tetrahedron at the nearest NiftySim
+    node: the one in which the point's smallest barycentric coordinate is
+    largest (taking the nearest node's displacement instead left 73 hex8
+    elements inverted in NiftySim's state). Returns the displacements and
+    the number of points outside.
     """
     from scipy.spatial import cKDTree
 
     from ..mesh.locate import PointLocator
 
-    loc = PointLocator(model.mesh, tol=1e-6)
+    mesh = model.mesh
+    loc = PointLocator(mesh, tol=1e-6)
     elem, xi = loc.locate(points)
     u = loc.interpolate(u_ref, elem, xi)
-    out = elem < 0
-    if np.any(out):
-        _, near = cKDTree(model.mesh.nodes).query(points[out])
-        u[out] = u_ref[near]
-    return u, int(out.sum())
+    out = np.flatnonzero(elem < 0)
+    if out.size:
+        _, near = cKDTree(mesh.nodes).query(points[out])
+        tets = mesh.elements[:, :4]
+        # the tetrahedra around each node (CSR)
+        order = np.argsort(tets.ravel(), kind="stable")
+        ptr = np.searchsorted(tets.ravel()[order], np.arange(mesh.n_nodes + 1))
+        for i, n in zip(out, near):
+            cand = order[ptr[n]:ptr[n + 1]] // 4
+            xe = mesh.nodes[tets[cand]]                           # (c, 4, 3)
+            J = np.transpose(xe[:, 1:] - xe[:, :1], (0, 2, 1))    # (c, 3, 3)
+            lam = np.linalg.solve(J, (points[i] - xe[:, 0])[..., None])[..., 0]
+            bary = np.column_stack([1.0 - lam.sum(axis=1), lam])
+            best = int(np.argmax(bary.min(axis=1)))
+            u[i] = bary[best] @ u_ref[tets[cand[best]]]
+    return u, int(out.size)
 
 
 def equilibrium_check(problem, positions, plates=(), *, block: float = 0.04) -> dict:
@@ -408,7 +424,8 @@ def _distances(x, x_n, offset_x=True):
 
 def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyses=("static", "explicit"),
                             coefficients=COEFFICIENTS, n_steps: int = 20, hex_element_mm: float = 3.3,
-                            progress=None, solve_progress: bool = False, mesh_dir=None) -> dict:
+                            start: str = "rest", progress=None, solve_progress: bool = False,
+                            mesh_dir=None) -> dict:
     """Solve the NiftySim model and compare with NiftySim's result.
 
     Parameters
@@ -432,6 +449,16 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyse
         Initial number of load steps of the static runs (the solver adapts them).
     hex_element_mm : float
         Element edge of the hex8 mesh, mm.
+    start : {"rest", "niftysim"}
+        Where the static runs start. ``"rest"`` (default): the unloaded
+        mesh, loads and plates ramped over the load steps (the full
+        comparison). ``"niftysim"``: NiftySim's final state (interpolated at
+        the nodes of another mesh), full load in one step: Newton finds the
+        equilibrium of the model nearest NiftySim's state, a check of a
+        minute instead of a quarter of an hour (tet4, float32: 8 Newton
+        iterations, RMS 0.53 mm to NiftySim as from rest). Constrained
+        DOFs keep their initial displacement (the x supports of an exact
+        run stay where NiftySim put them). Static runs only.
     progress : callable(str), optional
         Receives a line per stage.
     solve_progress : bool
@@ -467,6 +494,11 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyse
     if bad or not coefficients:
         raise InputError(f"coefficients must be a non-empty selection of {COEFFICIENTS}, got "
                          f"{list(coefficients)}")
+    if start not in STARTS:
+        raise InputError(f"start must be one of {STARTS}, got {start!r}")
+    if start == "niftysim" and "explicit" in analyses:
+        raise InputError("start='niftysim' applies to static runs only: the explicit run integrates "
+                         "NiftySim's load history from rest (analyses=('static',))")
     d = Path(data_dir) if data_dir is not None else default_data_dir()
     need = [MODEL_FILE, RESULT_FILE] + ([LABEL_FILE] if "hex8" in elements and "static" in analyses else [])
     missing = [f for f in need if not (d / f).is_file()]
@@ -502,7 +534,7 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyse
         try:
             if analysis == "static":
                 run, x, x_n, mesh = _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm,
-                                                say, solve_progress, coef)
+                                                say, solve_progress, coef, start)
             else:
                 run, x, x_n, mesh = _explicit_run(model, x_ref, say, solve_progress, coef)
         except SolverError as err:
@@ -530,7 +562,7 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyse
 
 
 def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, solve_progress,
-                coefficients="exact"):
+                coefficients="exact", start="rest"):
     t_build = time.perf_counter()
     if element == "hex8":
         from ..itk_adapters import read_image_array
@@ -550,15 +582,23 @@ def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, s
         prob = prob.with_loads(springs)
     else:
         prob = niftysim_problem(model, element=element)
-    build_s = time.perf_counter() - t_build
-    say(f"{element}: {prob.mesh.n_elements} elements, {3 * prob.mesh.n_nodes} DOF; solving "
-        f"the plate compression statically ...")
-    t0 = time.perf_counter()
-    sol = solve(prob, n_steps=n_steps, settings=SETTINGS, progress=solve_progress)
-    wall = time.perf_counter() - t0
     outside = 0
-    if element == "hex8":
+    if element == "tet4":
+        u_n = u_ref
+    else:
+        # hex8 nodes (and the tet10 edge nodes) lie between NiftySim's nodes
         u_n, outside = _niftysim_displacement_at(model, u_ref, prob.mesh.nodes)
+    build_s = time.perf_counter() - t_build
+    initial = None
+    if start == "niftysim":
+        # full load in one step from NiftySim's state: its nearest equilibrium
+        initial, n_steps = prob.mesh.nodes + u_n, 1
+    say(f"{element}: {prob.mesh.n_elements} elements, {3 * prob.mesh.n_nodes} DOF; solving "
+        f"the plate compression statically from {'NiftySim' if initial is not None else 'rest'} ...")
+    t0 = time.perf_counter()
+    sol = solve(prob, n_steps=n_steps, settings=SETTINGS, progress=solve_progress, initial_positions=initial)
+    wall = time.perf_counter() - t0
+    if element == "hex8":
         x_n = prob.mesh.nodes + u_n
         x = sol.positions
         mesh = prob.mesh
@@ -570,7 +610,8 @@ def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, s
     pen = max(max(0.0, -float(c["gap"].min())) for c in sol.contact.values())
     forces = [float(np.sum(c["normal_force"])) for c in sol.contact.values()]
     anchors = anchors_of(prob)
-    return {"element": element, "analysis": "static", "coefficients": coefficients, "status": "converged",
+    return {"element": element, "analysis": "static", "coefficients": coefficients, "start": start,
+            "status": "converged",
             **dist,
             "thickness_mm": float(np.ptp(sol.positions[:, 1]) * 1e3),
             "max_penetration_mm": pen * 1e3, "wall_s": wall, "build_s": build_s,
@@ -608,7 +649,8 @@ def _explicit_run(model, x_ref, say, solve_progress, coefficients="exact"):
     # kinematic plates: the largest gap below zero (0 up to round-off)
     pen = max(max(0.0, -float(c.master.project(x, 1.0)[2].min())) for c in prob.contacts)
     ke = sol.history["kinetic_energy"]
-    return {"element": "tet4", "analysis": "explicit", "coefficients": coefficients, "status": "converged",
+    return {"element": "tet4", "analysis": "explicit", "coefficients": coefficients, "start": "rest",
+            "status": "converged",
             **dist,
             "thickness_mm": float(np.ptp(x[:, 1]) * 1e3),
             "max_penetration_mm": pen * 1e3,
