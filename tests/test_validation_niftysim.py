@@ -215,3 +215,26 @@ def test_hex_mesh_of_the_label_image_matches_niftysims_breast():
         assert gap.min() > -1e-12
     for L, mat in prob.materials.items():
         assert mat.c1 == pytest.approx(model.materials[L - 1].mu / 2)
+    # NiftySim's final state carried onto these nodes (the start of
+    # ``--start niftysim``): interpolated inside its mesh, extrapolated
+    # linearly outside (nearest-node values inverted 73 elements), then put
+    # on the plates where it ends behind them
+    import meshio
+
+    from itkbiomech.validation.niftysim import RESULT_FILE, _niftysim_displacement_at, _on_the_plates
+
+    u_ref = np.asarray(meshio.read(data / RESULT_FILE).point_data["displacements"], float) * 1e-3
+    u, outside = _niftysim_displacement_at(model, u_ref, mesh.nodes)
+    assert 0 < outside < mesh.n_nodes // 4
+    x = mesh.nodes + u
+    assert mesh.inverted_elements(x).size == 0
+    # points of NiftySim's own mesh come back exactly (linear interpolation)
+    u_t, out_t = _niftysim_displacement_at(model, u_ref, model.mesh.nodes[::50])
+    assert out_t == 0 and np.abs(u_t - u_ref[::50]).max() < 1e-9
+    x_on = _on_the_plates(model, x)
+    for plate in model.plates:
+        n = np.asarray(plate.normal)
+        P = np.asarray(plate.point) + np.asarray(plate.displacement)
+        assert ((x - P) @ n).min() < -1e-4             # behind the plate by more than 0.1 mm ...
+        assert ((x_on - P) @ n).min() > -1e-12         # ... until put on it
+    assert np.abs(x_on - x).max() < 2e-3

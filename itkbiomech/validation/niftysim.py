@@ -146,6 +146,23 @@ def _plates(model, cn, penetration_tolerance):
     return contacts
 
 
+def _on_the_plates(model, x):
+    """``x`` (m) with the points behind a plate at its final position put on it.
+
+    NiftySim's nodes end on the plates; points of another mesh interpolated
+    or extrapolated from them can end behind one (hex8 at 3.3 mm: up to 1.5
+    mm, 378 nodes), where the penalty's force (CN = 20 MPa/m) would throw
+    Newton's first iterations far off.
+    """
+    x = np.array(x, dtype=float)
+    for plate in model.plates:
+        n = np.asarray(plate.normal, dtype=float)
+        gap = (x - (np.asarray(plate.point) + np.asarray(plate.displacement))) @ n
+        behind = gap < 0
+        x[behind] -= gap[behind, None] * n
+    return x
+
+
 def _x_anchors(mesh, base):
     """The two chest-wall nodes farthest apart in y (held in x; see :func:`niftysim_problem`)."""
     y = mesh.nodes[base, 1]
@@ -592,7 +609,7 @@ def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, s
     initial = None
     if start == "niftysim":
         # full load in one step from NiftySim's state: its nearest equilibrium
-        initial, n_steps = prob.mesh.nodes + u_n, 1
+        initial, n_steps = _on_the_plates(model, prob.mesh.nodes + u_n), 1
     say(f"{element}: {prob.mesh.n_elements} elements, {3 * prob.mesh.n_nodes} DOF; solving "
         f"the plate compression statically from {'NiftySim' if initial is not None else 'rest'} ...")
     t0 = time.perf_counter()
