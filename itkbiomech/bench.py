@@ -30,6 +30,8 @@ from datetime import datetime, timezone
 import numpy as np
 import scipy.sparse as sp
 
+from .errors import InputError
+
 RESIDUAL_TOL = 1e-8
 
 #: Block dimensions (m) and material of the benchmark cases.
@@ -632,9 +634,12 @@ def benchmark_phantom_compression(element_mm: float = 10.0, *, indefinite_shift:
 
 
 def benchmark_niftysim(*, progress=print) -> dict | None:
-    """NiftySim's breast compression (tet4, 52,785 DOF) solved statically, with
-    the validation's settings (secant predictor, augmented Lagrangian at the
-    last step) and, as the baseline in the same process, the solver defaults.
+    """NiftySim's breast compression (tet4, 52,785 DOF) solved statically from
+    rest: the stated model with the solver defaults (the baseline, same
+    process) and with the validation's settings (secant predictor, loose
+    intermediate steps), and the like-for-like replica (the springs of
+    NiftySim's float32 update coefficients, no x supports) with the
+    validation's settings: the run that reproduces NiftySim's result.
 
     None when the shared data folder is absent.
     """
@@ -648,13 +653,17 @@ def benchmark_niftysim(*, progress=print) -> dict | None:
     if not (d / nsim.MODEL_FILE).is_file():
         progress(f"contact: NiftySim case skipped ({d / nsim.MODEL_FILE} not found)")
         return None
-    prob = nsim.niftysim_problem(read_niftysim_model(d / nsim.MODEL_FILE))
+    model = read_niftysim_model(d / nsim.MODEL_FILE)
+    prob = nsim.niftysim_problem(model)
+    replica = nsim.niftysim_problem(model, x_supports=False)
+    replica = replica.with_loads(nsim.niftysim_roundoff_springs(model, replica)[0])
     runs = {}
-    for name, st in (("baseline_defaults", dataclasses.replace(NewtonSettings(), max_iterations=30)),
-                     ("validation_settings", nsim.SETTINGS)):
-        progress(f"contact: NiftySim breast compression, {3 * prob.mesh.n_nodes} DOF, {name} ...")
+    for name, pr, st in (("baseline_defaults", prob, dataclasses.replace(NewtonSettings(), max_iterations=30)),
+                         ("validation_settings", prob, nsim.SETTINGS),
+                         ("float32_replica", replica, nsim.SETTINGS)):
+        progress(f"contact: NiftySim breast compression, {3 * pr.mesh.n_nodes} DOF, {name} ...")
         t0 = time.perf_counter()
-        sol = solve(prob, n_steps=20, settings=st)
+        sol = solve(pr, n_steps=20, settings=st)
         wall = time.perf_counter() - t0
         runs[name] = {"wall_s": wall, "load_steps": int(sum(s.converged for s in sol.steps)),
                       "failed_steps": int(sum(not s.converged for s in sol.steps)),
@@ -665,6 +674,7 @@ def benchmark_niftysim(*, progress=print) -> dict | None:
                       "contact_search_s": float(sol.contact_seconds), "positions": sol.positions}
     a, b = runs["baseline_defaults"], runs["validation_settings"]
     same = float(np.abs(a.pop("positions") - b.pop("positions")).max() * 1e3)
+    runs["float32_replica"].pop("positions")
     return {"case": "niftysim_breast_compression_tet4", "dofs": 3 * prob.mesh.n_nodes, **runs,
             "ratio_baseline_over_validation_wall": a["wall_s"] / b["wall_s"],
             "max_position_difference_mm": same}
@@ -719,28 +729,42 @@ def benchmark_explicit(mesh=None, *, steps: int = 300, repeats: int = 3, progres
     return out
 
 
+CONTACT_CASES = ("plates", "phantom", "niftysim", "explicit")
+
+
 def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int = 3,
-                          niftysim: bool = True) -> dict:
+                          niftysim: bool = True, cases=CONTACT_CASES) -> dict:
     """Contact speed: the same compression with analytic plates and with the
-    plates as triangulated surfaces (closest-point search), side by side; the
-    compression phantom's cold solve with and without the shift of
-    indefinite tangents, side by side; and NiftySim's breast compression
-    (when the shared data is there) with the solver defaults and with the
-    validation's settings."""
-    plate = benchmark_plate_compression(n, master="plate", progress=progress)
-    surf = benchmark_plate_compression(n, master="surface", progress=progress)
-    base = benchmark_phantom_compression(indefinite_shift=0.0, repeats=phantom_repeats, progress=progress)
-    shifted = benchmark_phantom_compression(repeats=phantom_repeats, progress=progress)
-    # the shift changes the path, not the equilibrium
-    same = float(np.abs(base.pop("positions") - shifted.pop("positions")).max() * 1e3)
-    nifty = benchmark_niftysim(progress=progress) if niftysim else None
-    explicit = benchmark_explicit(progress=progress)
-    return {"machine": machine_info(), "cases": [plate, surf], "niftysim": nifty, "explicit": explicit,
-            "ratio_surface_over_plate_wall": surf["wall_s"] / plate["wall_s"],
-            "ratio_surface_over_plate_contact_s": surf["contact_search_s"] / max(plate["contact_search_s"], 1e-12),
-            "phantom": {"baseline_no_shift": base, "shifted": shifted,
-                        "ratio_baseline_over_shifted_wall": base["wall_s"] / shifted["wall_s"],
-                        "max_position_difference_mm": same},
+    plates as triangulated surfaces (closest-point search), side by side
+    (``"plates"``); the compression phantom's cold solve with and without
+    the shift of indefinite tangents, side by side (``"phantom"``);
+    NiftySim's breast compression (``"niftysim"``, when the shared data is
+    there and ``niftysim``) with the solver defaults, with the validation's
+    settings and as the float32 replica; and the explicit kernels
+    (``"explicit"``). ``cases`` picks a subset; the others are null."""
+    bad = [c for c in cases if c not in CONTACT_CASES]
+    if bad or not cases:
+        raise InputError(f"cases must be a non-empty selection of {CONTACT_CASES}, got {list(cases)}")
+    out = {"machine": machine_info(), "cases": [], "niftysim": None, "explicit": None, "phantom": None}
+    if "plates" in cases:
+        plate = benchmark_plate_compression(n, master="plate", progress=progress)
+        surf = benchmark_plate_compression(n, master="surface", progress=progress)
+        out.update(cases=[plate, surf], ratio_surface_over_plate_wall=surf["wall_s"] / plate["wall_s"],
+                   ratio_surface_over_plate_contact_s=(surf["contact_search_s"]
+                                                       / max(plate["contact_search_s"], 1e-12)))
+    if "phantom" in cases:
+        base = benchmark_phantom_compression(indefinite_shift=0.0, repeats=phantom_repeats, progress=progress)
+        shifted = benchmark_phantom_compression(repeats=phantom_repeats, progress=progress)
+        # the shift changes the path, not the equilibrium
+        same = float(np.abs(base.pop("positions") - shifted.pop("positions")).max() * 1e3)
+        out["phantom"] = {"baseline_no_shift": base, "shifted": shifted,
+                          "ratio_baseline_over_shifted_wall": base["wall_s"] / shifted["wall_s"],
+                          "max_position_difference_mm": same}
+    if "niftysim" in cases and niftysim:
+        out["niftysim"] = benchmark_niftysim(progress=progress)
+    if "explicit" in cases:
+        out["explicit"] = benchmark_explicit(progress=progress)
+    return {**out,
             "notes": ("Quarter hemisphere R = 50 mm (hexahedra, Q1/P0), C1 = 1 kPa, squeezed to 50 % of its "
                       "height between frictionless plates (CN = 100 MPa/m, smooth onset 0.01 mm, no augmentation); "
                       "contact_search_s is the wall time inside contact evaluation (search + forces + "
@@ -748,8 +772,9 @@ def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int =
                       "mesh, fixed chest wall, gravity, frictionless AP plates closing 30 %, Newton rtol 1e-5, "
                       "6 initial load steps; baseline without the Levenberg-Marquardt shift of indefinite "
                       "tangents, medians over the repeats. niftysim: NiftySim's breast model (volmesh3, linear "
-                      "tetrahedra, frictionless plates, CN = 20 MPa/m, augmented Lagrangian to 0.1 mm), 20 initial "
-                      "load steps, Newton rtol 1e-8; newton_iterations count failed tries too. explicit: "
+                      "tetrahedra, frictionless plates, CN = 20 MPa/m, plain penalty), 20 initial "
+                      "load steps, Newton rtol 1e-8; newton_iterations count failed tries too; float32_replica "
+                      "adds the springs of NiftySim's float32 update coefficients and drops the x supports. explicit: "
                       "central-difference steps of a shuffled 83k-tetrahedron block: element forces gathered per "
                       "node in the input order and in reverse Cuthill-McKee order, and summed into the nodes "
                       "colour by colour in RCM order; medians over 3 runs of 300 steps.")}
@@ -762,8 +787,9 @@ def format_contact_benchmark(result: dict) -> str:
         lines.append(f"{c['master']:<8} {c['dofs']:>7} {c['wall_s']:>8.1f} {c['load_steps']:>5} "
                      f"{c['newton_iterations']:>6} {c['assembly_s']:>10.1f} {c['linear_solve_s']:>8.1f} "
                      f"{c['contact_search_s']:>9.2f} {c['max_penetration_over_travel']:>10.2e}")
-    lines.append(f"surface / plate: wall x{result['ratio_surface_over_plate_wall']:.2f}, "
-                 f"contact time x{result['ratio_surface_over_plate_contact_s']:.1f}")
+    if result["cases"]:
+        lines.append(f"surface / plate: wall x{result['ratio_surface_over_plate_wall']:.2f}, "
+                     f"contact time x{result['ratio_surface_over_plate_contact_s']:.1f}")
     ph = result.get("phantom")
     if ph:
         for key in ("baseline_no_shift", "shifted"):
@@ -782,7 +808,9 @@ def format_contact_benchmark(result: dict) -> str:
                         if "rcm_colored_ms_per_step" in ex else ""))
     ns = result.get("niftysim")
     if ns:
-        for key in ("baseline_defaults", "validation_settings"):
+        for key in ("baseline_defaults", "validation_settings", "float32_replica"):
+            if key not in ns:
+                continue                  # a result file from before the replica row
             c = ns[key]
             lines.append(f"NiftySim {key:<19} {ns['dofs']:>6} DOF: wall {c['wall_s']:.0f} s, {c['load_steps']} "
                          f"steps ({c['failed_steps']} failed), Newton {c['newton_iterations']}, solve "

@@ -122,6 +122,9 @@ def _emit(args, out, formatter) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.case and args.suite != "contact":
+        print(f"error: --case picks cases of the contact suite, not of {args.suite!r}", file=sys.stderr)
+        return 2
     if args.suite == "blockmatching":
         from .bench_blockmatching import format_blockmatching_benchmark, run_blockmatching_benchmark
         return _emit(args, run_blockmatching_benchmark(quick=args.quick, progress=_progress),
@@ -134,10 +137,11 @@ def cmd_bench(args) -> int:
         return _emit(args, run_transforms_benchmark(quick=args.quick, progress=_progress),
                      format_transforms_benchmark)
     if args.suite == "contact":
-        from .bench import format_contact_benchmark, run_contact_benchmark
+        from .bench import CONTACT_CASES, format_contact_benchmark, run_contact_benchmark
         return _emit(args, run_contact_benchmark(n=16 if args.quick else 32, progress=_progress,
                                                  phantom_repeats=1 if args.quick else 3,
-                                                 niftysim=not args.quick),
+                                                 niftysim=not args.quick,
+                                                 cases=tuple(args.case) if args.case else CONTACT_CASES),
                      format_contact_benchmark)
     from .bench import run_mechanics_benchmark
     kwargs = {}
@@ -325,6 +329,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="small sizes only")
     b.add_argument("--no-baseline", action="store_true", help="skip the slow scipy SuperLU baseline")
     b.add_argument("--out", help="also write the JSON to this file")
+    b.add_argument("--case", action="append", choices=("plates", "phantom", "niftysim", "explicit"),
+                   help="contact suite only: run only this case (repeatable; default all). niftysim needs the "
+                        "shared data and is skipped with --quick")
     b.set_defaults(func=cmd_bench)
     return p
 

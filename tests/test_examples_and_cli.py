@@ -59,6 +59,16 @@ def test_unknown_case_is_an_error():
         cli.main(["verify", "mechanics", "--case", "nope"])
 
 
+def test_bench_case_selection_is_checked(capsys):
+    from itkbiomech.bench import run_contact_benchmark
+    from itkbiomech.errors import InputError
+
+    assert cli.main(["bench", "drr", "--case", "plates"]) == 2
+    assert "contact suite" in capsys.readouterr().err
+    with pytest.raises(InputError, match="cases must be"):
+        run_contact_benchmark(cases=("hertz",))
+
+
 def test_verify_contact_json(capsys):
     rc = cli.main(["verify", "contact", "--json", "--case", "tied_limits"])
     out = json.loads(capsys.readouterr().out)
