@@ -47,6 +47,30 @@ def test_generator_rejects_bad_requests(tmp_path):
         generate_phantom(tmp_path, size="huge")
 
 
+def test_soft_chest_wall_truths_stay_below_the_supine_limit_point(tmp_path):
+    """The chest-wall kind's prior is 300 Pa; a truth softer than about x0.6
+    sags 80 mm in the supine scan and its load meets a limit point (measured
+    on seed 1's anatomy: x0.46 failed at 81 % of gravity, x0.556 at 97.5 %).
+    Softer draws there are x1/1.6-1/1.4; stiffer ones, and both directions
+    of the compression kind, x1.6-2.2. Seed 1 drew x0.46 before and failed;
+    now its truth solves."""
+    from itkbiomech.diagnosis.model import baseline_spec
+    from itkbiomech.studies.phantoms import _truth_spec, generate_phantom, recorded_setup
+
+    for kind, soft in (("compression", (1 / 2.2, 1 / 1.6)), ("chest-wall", (1 / 1.6, 1 / 1.4))):
+        study = recorded_setup(kind=kind, seed=0)[0]
+        factors = [_truth_spec(("global_stiffness",), np.random.default_rng(s), study, kind)[1]["c1_factor"]
+                   for s in range(40)]
+        lo = [f for f in factors if f < 1]
+        hi = [f for f in factors if f > 1]
+        assert lo and hi, kind
+        assert soft[0] <= min(lo) and max(lo) <= soft[1], (kind, lo)
+        assert 1.6 <= min(hi) and max(hi) <= 2.2, (kind, hi)
+        assert baseline_spec(study).c1_of(1) == pytest.approx(300.0 if kind == "chest-wall" else 1000.0)
+    _, truth = generate_phantom(tmp_path / "cw", kind="chest-wall", effect="global_stiffness", seed=1)
+    assert 1 / 1.6 <= truth.parameters["c1_factor"] <= 1 / 1.4
+
+
 def test_independent_blocks_do_not_overlap():
     from itkbiomech.diagnosis.evidence import independent_blocks
 

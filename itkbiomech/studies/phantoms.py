@@ -31,6 +31,7 @@ Effects (the names of the diagnosis' causes):
 ==========================  ===========================================================
 ``none``                    the recorded model is right (up to noise and discretisation)
 ``global_stiffness``        bulk C1 differs from the recorded prior by a factor 1.6-2.2
+                            (chest-wall kind, softer: 1/1.4-1/1.6, see ``_truth_spec``)
 ``inclusion_stiffness``     stiff inclusions x4-8, soft x0.15-0.3, dense region x3-6
 ``plate_friction``          frictional plates, mu 0.6-1.0 (recorded frictionless)
 ``plate_pose``              the first plate of each target is yawed 4-8 deg (and tilted)
@@ -277,7 +278,7 @@ def _targets(size, body_extent_mm, kind="compression"):
     return tuple(out)
 
 
-def _truth_spec(effects, rng, study):
+def _truth_spec(effects, rng, study, kind="compression"):
     """The truth model: the recorded one with the hidden effects, sizes drawn from ``rng``."""
     from ..diagnosis.model import baseline_spec
 
@@ -285,7 +286,15 @@ def _truth_spec(effects, rng, study):
     params = {}
     for e in effects:
         if e == "global_stiffness":
-            f = float(np.exp(rng.choice([-1.0, 1.0]) * rng.uniform(np.log(1.6), np.log(2.2))))
+            sign = rng.choice([-1.0, 1.0])
+            lo, hi = (1.6, 2.2)
+            if sign < 0 and kind == "chest-wall":
+                # the chest-wall kind (prior 300 Pa): softer than x0.6 its
+                # supine sag (80 mm on a 100 mm breast) meets a limit point of
+                # the load (measured, seed 1's anatomy: x0.46 fails at 81 % of
+                # gravity, x0.556 at 97.5 %, x0.625 converges)
+                lo, hi = (1.4, 1.6)
+            f = float(np.exp(sign * rng.uniform(np.log(lo), np.log(hi))))
             spec = spec.scaled_c1(f)
             params["c1_factor"] = f
             params["c1_bulk_pa"] = spec.c1_of(1)
@@ -448,7 +457,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     study, anat, lab_fine, fine = _recorded_setup(rng, size, out, f"phantom-{'+'.join(effects)}-{seed}", kind, wall)
     source = study.source
     intensity_fine = _mr_intensity(lab_fine, fine, rng).astype(np.float32)
-    spec, params = _truth_spec(effects, rng, study)
+    spec, params = _truth_spec(effects, rng, study, kind)
 
     # Truth physics on a fine mesh of the analytic anatomy (the truth reference).
     from ..diagnosis.model import model_mesh, resolve_chest_wall
