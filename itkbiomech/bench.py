@@ -781,8 +781,10 @@ def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int =
 
 
 def format_contact_benchmark(result: dict) -> str:
-    lines = [f"{'master':<8} {'dofs':>7} {'wall s':>8} {'steps':>5} {'newton':>6} {'assembly s':>10} "
-             f"{'solve s':>8} {'contact s':>9} {'pen/travel':>10}"]
+    lines = []
+    if result["cases"]:
+        lines.append(f"{'master':<8} {'dofs':>7} {'wall s':>8} {'steps':>5} {'newton':>6} {'assembly s':>10} "
+                     f"{'solve s':>8} {'contact s':>9} {'pen/travel':>10}")
     for c in result["cases"]:
         lines.append(f"{c['master']:<8} {c['dofs']:>7} {c['wall_s']:>8.1f} {c['load_steps']:>5} "
                      f"{c['newton_iterations']:>6} {c['assembly_s']:>10.1f} {c['linear_solve_s']:>8.1f} "

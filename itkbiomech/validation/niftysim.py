@@ -471,11 +471,13 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyse
         mesh, loads and plates ramped over the load steps (the full
         comparison). ``"niftysim"``: NiftySim's final state (interpolated at
         the nodes of another mesh), full load in one step: Newton finds the
-        equilibrium of the model nearest NiftySim's state, a check of a
-        minute instead of a quarter of an hour (tet4, float32: 8 Newton
-        iterations, RMS 0.53 mm to NiftySim as from rest). Constrained
-        DOFs keep their initial displacement (the x supports of an exact
-        run stay where NiftySim put them). Static runs only.
+        equilibrium of the model nearest NiftySim's state (tet4, float32:
+        8 Newton iterations and 20 s, against 113 and 317 s from rest, RMS
+        0.53 mm to NiftySim either way). Nodes that end behind a plate are
+        put on it. Constrained DOFs keep their initial displacement (the x
+        supports of an exact run stay where NiftySim put them). The exact
+        tet4 run and the hex8 runs did not converge from there (README).
+        Static runs only.
     progress : callable(str), optional
         Receives a line per stage.
     solve_progress : bool
