@@ -231,7 +231,7 @@ def test_hex_mesh_of_the_label_image_matches_niftysims_breast():
     # points of NiftySim's own mesh come back exactly (linear interpolation)
     u_t, out_t = _niftysim_displacement_at(model, u_ref, model.mesh.nodes[::50])
     assert out_t == 0 and np.abs(u_t - u_ref[::50]).max() < 1e-9
-    x_on = _on_the_plates(model, x)
+    x_on = _on_the_plates(prob, x)
     for plate in model.plates:
         n = np.asarray(plate.normal)
         P = np.asarray(plate.point) + np.asarray(plate.displacement)

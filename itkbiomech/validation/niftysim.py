@@ -146,8 +146,8 @@ def _plates(model, cn, penetration_tolerance):
     return contacts
 
 
-def _on_the_plates(model, x):
-    """``x`` (m) with the points behind a plate at its final position put on it.
+def _on_the_plates(problem, x):
+    """``x`` (m) with the points behind a plate of ``problem`` at its final pose put on it.
 
     NiftySim's nodes end on the plates; points of another mesh interpolated
     or extrapolated from them can end behind one (hex8 at 3.3 mm: up to 1.5
@@ -155,11 +155,10 @@ def _on_the_plates(model, x):
     Newton's first iterations far off.
     """
     x = np.array(x, dtype=float)
-    for plate in model.plates:
-        n = np.asarray(plate.normal, dtype=float)
-        gap = (x - (np.asarray(plate.point) + np.asarray(plate.displacement))) @ n
-        behind = gap < 0
-        x[behind] -= gap[behind, None] * n
+    for contact in problem.contacts:
+        closest, _, gap, over = contact.master.project(x, 1.0)
+        behind = (gap < 0) & over
+        x[behind] = closest[behind]
     return x
 
 
@@ -602,16 +601,15 @@ def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, s
     else:
         prob = niftysim_problem(model, element=element)
     outside = 0
-    if element == "tet4":
-        u_n = u_ref
-    else:
+    u_n = u_ref
+    if element == "hex8" or (element == "tet10" and start == "niftysim"):
         # hex8 nodes (and the tet10 edge nodes) lie between NiftySim's nodes
         u_n, outside = _niftysim_displacement_at(model, u_ref, prob.mesh.nodes)
     build_s = time.perf_counter() - t_build
     initial = None
     if start == "niftysim":
         # full load in one step from NiftySim's state: its nearest equilibrium
-        initial, n_steps = _on_the_plates(model, prob.mesh.nodes + u_n), 1
+        initial, n_steps = _on_the_plates(prob, prob.mesh.nodes + u_n), 1
     say(f"{element}: {prob.mesh.n_elements} elements, {3 * prob.mesh.n_nodes} DOF; solving "
         f"the plate compression statically from {'NiftySim' if initial is not None else 'rest'} ...")
     t0 = time.perf_counter()
