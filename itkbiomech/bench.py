@@ -336,7 +336,7 @@ def benchmark_case(target_dofs: int, *, baseline: bool = True, repeats: int = 3,
 
     # ---- assembly on the solved state
     c1, kappa, rho = problem.gauss_point_properties()
-    asm = Assembler(mesh, c1, kappa, mean_dilatation=problem.formulation == "mean_dilatation")
+    asm = Assembler(mesh, c1, kappa, formulation=problem.formulation)
     x = sol.positions.ravel()
     asm.assemble(x, tangent=True)  # warm-up (already compiled by the solve)
     progress(f"  assembly x{repeats} ...")

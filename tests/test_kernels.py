@@ -75,3 +75,67 @@ def test_rigid_rotation_gives_no_stress():
     R = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]])
     r, _, W, _ = asm.assemble(mesh.nodes @ R.T + 0.3)
     assert np.abs(r).max() < 1e-10 and abs(W) < 1e-10
+
+
+@pytest.mark.parametrize("fibres", [False, True])
+def test_average_nodal_pressure_tangent_and_residual_are_consistent(fibres):
+    """ANP tetrahedra: residual = energy gradient, tangent = residual Jacobian,
+    and the tangent really reaches beyond the element graph (two-ring)."""
+    mesh = tetrahedralize(box_mesh((3, 2, 2), (1.0, 0.7, 0.6)))
+    rng = np.random.default_rng(2)
+    shape = (mesh.n_elements, 1)
+    c1 = rng.uniform(0.5, 2.0, shape)
+    kappa = rng.uniform(20.0, 60.0, shape)                  # heterogeneous: nodal kappa is a volume mean
+    c2 = fibre = None
+    if fibres:
+        c2 = rng.uniform(0.5, 3.0, shape)
+        fibre = rng.standard_normal(shape + (3,))
+        fibre /= np.linalg.norm(fibre, axis=2, keepdims=True)
+    asm = Assembler(mesh, c1, kappa, formulation="average_nodal_pressure", c2=c2, fibre=fibre)
+    F = np.array([[1.3, 0.2, 0.0], [-0.1, 0.8, 0.15], [0.05, 0.0, 1.1]])
+    x = (mesh.nodes @ F.T + 0.02 * rng.standard_normal(mesh.nodes.shape)).ravel()
+    r, K, W, bad = asm.assemble(x)
+    assert bad.size == 0
+    h = 1e-6
+    Kfd = np.empty((asm.n_dof, asm.n_dof))
+    grad = np.empty(asm.n_dof)
+    for j in range(asm.n_dof):
+        xp, xm = x.copy(), x.copy()
+        xp[j] += h
+        xm[j] -= h
+        rp, _, Wp, _ = asm.assemble(xp, tangent=False)
+        rm, _, Wm, _ = asm.assemble(xm, tangent=False)
+        Kfd[:, j] = (rp - rm) / (2 * h)
+        grad[j] = (Wp - Wm) / (2 * h)
+    Kd = K.toarray()
+    assert np.abs(grad - r).max() < 1e-7 * np.abs(r).max()
+    assert np.abs(Kd - Kfd).max() < 1e-6 * np.abs(Kfd).max()
+    assert np.abs(Kd - Kd.T).max() < 1e-12 * np.abs(Kd).max()
+    # node pairs that share no element but a neighbour carry stiffness
+    one_ring = Assembler(mesh, c1, kappa, formulation="standard")
+    ring = np.zeros((mesh.n_nodes, mesh.n_nodes), dtype=bool)
+    for a in range(mesh.n_nodes):
+        ring[a, one_ring.node_cols[one_ring.node_rowptr[a]:one_ring.node_rowptr[a + 1]]] = True
+    blocks = np.abs(Kfd).reshape(mesh.n_nodes, 3, mesh.n_nodes, 3).max(axis=(1, 3))
+    assert blocks[~ring].max() > 1e-3 * blocks.max()
+
+
+def test_average_nodal_pressure_matches_the_standard_element_for_uniform_strain():
+    """Under a homogeneous deformation every nodal J equals the element J, so
+    ANP and the standard tetrahedron give the same forces and energy."""
+    mesh = tetrahedralize(box_mesh((2, 2, 2), (1.0, 1.0, 1.0)))
+    c1 = np.ones((mesh.n_elements, 1))
+    kappa = np.full((mesh.n_elements, 1), 50.0)
+    F = np.array([[1.2, 0.1, 0.0], [0.0, 0.9, 0.1], [0.05, 0.0, 1.05]])
+    x = (mesh.nodes @ F.T).ravel()
+    r_std, _, W_std, _ = Assembler(mesh, c1, kappa, formulation="standard").assemble(x)
+    r_anp, _, W_anp, _ = Assembler(mesh, c1, kappa, formulation="average_nodal_pressure").assemble(x)
+    assert np.abs(r_anp - r_std).max() < 1e-12 * np.abs(r_std).max()
+    assert W_anp == pytest.approx(W_std, rel=1e-12)
+
+
+def test_average_nodal_pressure_is_refused_for_hexahedra():
+    from itkbiomech.errors import InputError
+    mesh = box_mesh((1, 1, 1), (1.0, 1.0, 1.0))
+    with pytest.raises(InputError, match="linear tetrahedra"):
+        Assembler(mesh, np.ones((1, 8)), np.ones((1, 8)), formulation="average_nodal_pressure")

@@ -84,3 +84,14 @@ def test_cook_membrane_converges_monotonically():
     # error to the reference roughly quarters per refinement (O(h^2) in displacement)
     e = [abs(vm.COOK_REFERENCE_MM - t) for t in tips]
     assert e[1] < 0.5 * e[0] and e[2] < 0.5 * e[1]
+
+
+def test_cook_membrane_locking_free_tetrahedron():
+    """Average nodal pressure removes most of the linear tetrahedron's locking:
+    32 x 32 x 6 tetrahedra give 6.67 mm (reference 6.9), the plain element 3.37."""
+    anp, _ = vm.cook_membrane_tip(32, formulation="average_nodal_pressure", cell="tetra")
+    locked, _ = vm.cook_membrane_tip(32, formulation="standard", cell="tetra")
+    assert abs(anp - vm.COOK_REFERENCE_MM) / vm.COOK_REFERENCE_MM < 0.04
+    assert locked < 3.6
+    r = vm.patch_test(formulation="average_nodal_pressure", cell="tetra", name="patch_test_tet4_anp")
+    assert r.passed, r

@@ -5,9 +5,13 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from ..errors import MeshError
+from ..errors import InputError, MeshError
 from ..mesh.core import Mesh
 from . import kernels
+
+#: Element formulations: ``"mean_dilatation"`` (Q1/P0), ``"standard"``
+#: displacement elements, ``"average_nodal_pressure"`` (ANP linear tetrahedra).
+FORMULATIONS = ("mean_dilatation", "standard", "average_nodal_pressure")
 
 
 class Assembler:
@@ -26,12 +30,31 @@ class Assembler:
         Fibre stiffness (Pa) of the transversely isotropic term; default 0.
     fibre : ndarray, shape (n_elements, n_gauss, 3), optional
         Unit fibre direction per Gauss point (reference configuration).
+    formulation : {"mean_dilatation", "standard", "average_nodal_pressure"}, optional
+        Overrides ``mean_dilatation`` when given. ``"average_nodal_pressure"``
+        (linear tetrahedra only; Bonet & Burton 1998, NiftySim's T4ANP) keeps
+        the isochoric part per element and carries the volumetric energy by
+        the nodes, ``kappa_a/2 (J_a - 1)^2`` with ``J_a`` the ratio of the
+        current to the reference volume of the elements around node a
+        (each counted 1/4): one volume constraint per node instead of about
+        five, which removes the locking of linear tetrahedra. Its tangent
+        couples the nodes of neighbouring elements' neighbours, so the
+        pattern is the node graph's two-ring (about 4x the non-zeros).
     """
 
     def __init__(self, mesh: Mesh, c1: np.ndarray, kappa: np.ndarray, *, mean_dilatation: bool = True,
-                 c2: np.ndarray | None = None, fibre: np.ndarray | None = None):
+                 c2: np.ndarray | None = None, fibre: np.ndarray | None = None,
+                 formulation: str | None = None):
         self.mesh = mesh
         ct = mesh.cell_type
+        if formulation is not None:
+            if formulation not in FORMULATIONS:
+                raise InputError(f"formulation {formulation!r} is not known; expected one of {FORMULATIONS}")
+            mean_dilatation = formulation == "mean_dilatation"
+        self.nodal_pressure = formulation == "average_nodal_pressure"
+        if self.nodal_pressure and (mesh.cell != "tetra" or mesh.elements.shape[1] != 4):
+            raise InputError(f"formulation 'average_nodal_pressure' is for linear tetrahedra (tet4); "
+                             f"this mesh has {mesh.cell!r} cells with {mesh.elements.shape[1]} nodes")
         self.mean_dilatation = bool(mean_dilatation)
         conn = mesh.elements
         X = mesh.nodes
@@ -76,6 +99,8 @@ class Assembler:
                           shape=(mesh.n_nodes, mesh.n_nodes))
         g.sum_duplicates()
         g.sort_indices()
+        if self.nodal_pressure:
+            g = self._setup_nodal_pressure(g)                         # the two-ring pattern
         self.node_rowptr = g.indptr.astype(np.int64)
         self.node_cols = g.indices.astype(np.int64)
         self.blk = kernels.block_indices(conn, self.node_rowptr, self.node_cols)
@@ -85,6 +110,65 @@ class Assembler:
         self.n_dof = 3 * mesh.n_nodes
         self.nnz = int(indptr[-1])
         self._diag = None
+
+    def _setup_nodal_pressure(self, ring: sp.csr_matrix) -> sp.csr_matrix:
+        """Node patches, incidences, nodal volumes and bulk moduli of the ANP part.
+
+        Returns the two-ring node graph, the pattern of the ANP tangent.
+        """
+        mesh = self.mesh
+        conn = mesh.elements
+        nn = conn.shape[1]
+        n = mesh.n_nodes
+        self.ring_ptr = ring.indptr.astype(np.int64)
+        self.ring_cols = ring.indices.astype(np.int64)
+        # node -> element incidences, and where each element node sits in the node's patch
+        flat = conn.ravel()
+        inc = np.argsort(flat, kind="stable")
+        self.ne_el = (inc // nn).astype(np.int64)
+        local = inc % nn
+        self.ne_ptr = np.concatenate([[0], np.cumsum(np.bincount(flat, minlength=n))]).astype(np.int64)
+        blk1 = kernels.block_indices(conn, self.ring_ptr, self.ring_cols)
+        node_of_inc = flat[inc]
+        self.ne_pos = np.ascontiguousarray(
+            (blk1[self.ne_el, local, :] - self.ring_ptr[node_of_inc][:, None]).astype(np.int64))
+        v_e = self.w0.sum(axis=1)
+        kappa_e = (self.kappa * self.w0).sum(axis=1) / v_e
+        self.node_volume = np.bincount(flat, weights=np.repeat(v_e / nn, nn), minlength=n)
+        if np.any(self.node_volume <= 0):
+            raise MeshError(f"{int(np.sum(self.node_volume <= 0))} nodes belong to no element; "
+                            f"the average nodal pressure needs every node in an element")
+        # volume-weighted bulk modulus of the elements around each node, Pa
+        self.node_kappa = np.bincount(flat, weights=np.repeat(kappa_e * v_e / nn, nn), minlength=n) \
+            / self.node_volume
+        two_ring = (ring.astype(np.int32) @ ring.astype(np.int32)).tocsr()
+        two_ring.sort_indices()
+        colors = kernels.color_graph(two_ring.indptr.astype(np.int64), two_ring.indices.astype(np.int64))
+        self.node_order = np.argsort(colors, kind="stable").astype(np.int64)
+        self.node_color_ptr = np.concatenate([[0], np.cumsum(np.bincount(colors))]).astype(np.int64)
+        self._kappa_zero = np.zeros_like(self.kappa)
+        return two_ring
+
+    def _assemble_nodal_pressure(self, x, tangent, rint, kdata) -> float:
+        """Add the ANP volumetric forces and tangent; return its strain energy (J)."""
+        conn = self.mesh.elements
+        ne, nn = conn.shape
+        ng = self.w0.shape[1]
+        vol = np.empty(ne)
+        Gv = np.empty((ne, nn, 3))
+        g = np.empty((ne, ng, nn, 3))
+        jw = np.empty((ne, ng))
+        kernels.element_volumes(x, conn, self.dNdX, self.w0, vol, Gv, g, jw)
+        J = np.bincount(conn.ravel(), weights=np.repeat(vol / nn, nn),
+                        minlength=self.mesh.n_nodes) / self.node_volume
+        p = self.node_kappa * (J - 1.0)
+        kernels.nodal_pressure_elements(conn, Gv, g, jw, p, self.order, self.color_ptr, self.blk,
+                                        self.node_rowptr, tangent, rint, kdata)
+        if tangent:
+            kernels.nodal_pressure_rank_one(Gv, self.node_kappa / self.node_volume, self.ne_ptr, self.ne_el,
+                                            self.ne_pos, self.ring_ptr, self.ring_cols, self.node_order,
+                                            self.node_color_ptr, self.node_rowptr, self.node_cols, kdata)
+        return float(np.sum(0.5 * self.node_kappa * self.node_volume * (J - 1.0) ** 2))
 
     def diagonal_block_positions(self) -> np.ndarray:
         """CSR data positions of each node's 3x3 diagonal block, shape (n_nodes, 3, 3)."""
@@ -141,11 +225,15 @@ class Assembler:
         kdata = np.zeros(self.nnz if tangent else 1)
         energy = np.zeros(self.mesh.n_elements)
         inverted = np.zeros(self.mesh.n_elements, dtype=np.int8)
+        # ANP: the element kernel gives the isochoric (and fibre) part only
         kernels.assemble_neo_hookean(
-            x, self.mesh.elements, self.dNdX, self.w0, self.c1, self.kappa, self.c2, self.fibre,
+            x, self.mesh.elements, self.dNdX, self.w0, self.c1,
+            self._kappa_zero if self.nodal_pressure else self.kappa, self.c2, self.fibre,
             self.mean_dilatation, self.order, self.color_ptr, self.blk, self.node_rowptr,
             tangent, rint, kdata, energy, inverted)
         bad = np.flatnonzero(inverted)
+        if self.nodal_pressure and bad.size == 0:
+            energy[0] += self._assemble_nodal_pressure(x, tangent, rint, kdata)
         K = None
         if tangent and bad.size == 0:
             K = sp.csr_matrix((kdata, self.indices, self.indptr), shape=(self.n_dof, self.n_dof))

@@ -422,6 +422,10 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
         check that passed and ``error.time`` its time, s.
     """
     mesh = problem.mesh
+    if problem.formulation == "average_nodal_pressure":
+        # its forces are cheap, but the explicit kernels below are per element
+        raise InputError("explicit dynamics supports the 'standard' and 'mean_dilatation' formulations, "
+                         "not 'average_nodal_pressure' (use the static solve)")
     for c in problem.contacts:
         if not isinstance(c.master, RigidPlate) or not isinstance(c.law, Frictionless):
             raise InputError(f"contact {c.name!r}: explicit dynamics supports frictionless rigid plates "
@@ -436,7 +440,7 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
                          f"stability limit {dt_crit:.3g} s of this mesh (smallest element height over the "
                          f"dilatational wave speed); take a smaller step")
     tet4 = mesh.cell_type.name == "tetra" and mesh.elements.shape[1] == 4
-    asm = Assembler(mesh, c1, kappa, mean_dilatation=problem.formulation == "mean_dilatation")
+    asm = Assembler(mesh, c1, kappa, formulation=problem.formulation)
     if problem.formulation == "mean_dilatation" and tet4:
         tet4 = False           # a linear tet's mean dilatation is its own J: same forces, general path
     M = asm.lumped_mass(rho)

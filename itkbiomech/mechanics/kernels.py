@@ -324,3 +324,174 @@ def dof_csr_from_node_csr(rowptr, cols):
                 for k in range(3):
                     indices[base + 3 * j + k] = 3 * c + k
     return indptr, indices
+
+
+# --------------------------------------------------------------------------
+# Average nodal pressure (ANP) volumetric part of linear tetrahedra
+# (Bonet & Burton 1998; NiftySim's T4ANP element). The volumetric energy is
+# carried by the nodes instead of the elements:
+#
+#     W_vol = sum_a V_a kappa_a/2 (J_a - 1)^2,   J_a = v_a / V_a,
+#     v_a = sum_{e at a} v_e / nn,  V_a = sum_{e at a} V_e / nn,
+#
+# so there is one volume constraint per node instead of about five per node
+# (one per tetrahedron), which is what locks linear tetrahedra. Forces:
+# f = sum_e pbar_e dv_e/dx with pbar_e the mean of the nodal pressures
+# p_a = kappa_a (J_a - 1) of its nodes. Tangent:
+#
+#     K = sum_a kappa_a / V_a (dv_a/dx)(x)(dv_a/dx) + sum_e pbar_e d2v_e/dx2,
+#
+# the first term couples all nodes of the elements around a node, so the
+# tangent pattern is the graph's two-ring.
+# --------------------------------------------------------------------------
+
+
+@njit(cache=True, parallel=True)
+def element_volumes(x, conn, dNdX, w0, vol, Gv, g, jw):
+    """Current element volume v_e and its gradient (pass 1 of the ANP part).
+
+    Parameters
+    ----------
+    x, conn, dNdX, w0 : as for :func:`assemble_neo_hookean`.
+    vol : (n_el,) out, current volume v_e, m^3 (0 where det F <= 0).
+    Gv : (n_el, nn, 3) out, dv_e/dx_a, m^2.
+    g : (n_el, ng, nn, 3) out, spatial shape-function gradients, 1/m.
+    jw : (n_el, ng) out, J w0 (current quadrature volume), m^3.
+    """
+    n_el = conn.shape[0]
+    ng = dNdX.shape[1]
+    nn = dNdX.shape[2]
+    for e in prange(n_el):
+        F = np.empty((3, 3))
+        Finv = np.empty((3, 3))
+        v = 0.0
+        for a in range(nn):
+            for i in range(3):
+                Gv[e, a, i] = 0.0
+        for gp in range(ng):
+            for i in range(3):
+                for j in range(3):
+                    s = 0.0
+                    for a in range(nn):
+                        s += x[conn[e, a], i] * dNdX[e, gp, a, j]
+                    F[i, j] = s
+            J = _inv3(F, Finv)
+            if not (J > 0.0):
+                J = 0.0
+            dv = J * w0[e, gp]
+            jw[e, gp] = dv
+            v += dv
+            for a in range(nn):
+                for i in range(3):
+                    s = 0.0
+                    for j in range(3):
+                        s += Finv[j, i] * dNdX[e, gp, a, j]
+                    g[e, gp, a, i] = s
+                    Gv[e, a, i] += s * dv
+        vol[e] = v
+
+
+@njit(cache=True, parallel=True)
+def nodal_pressure_elements(conn, Gv, g, jw, p_node, order, color_ptr, blk, node_rowptr,
+                            want_tangent, rint, kdata):
+    """Forces pbar_e dv_e/dx and the pressure part pbar_e d2v_e/dx2 of the tangent (pass 2)."""
+    ng = g.shape[1]
+    nn = conn.shape[1]
+    n_colors = color_ptr.shape[0] - 1
+    for col in range(n_colors):
+        for q in prange(color_ptr[col], color_ptr[col + 1]):
+            e = order[q]
+            pbar = 0.0
+            for a in range(nn):
+                pbar += p_node[conn[e, a]]
+            pbar /= nn
+            for a in range(nn):
+                r = conn[e, a]
+                for i in range(3):
+                    rint[3 * r + i] += pbar * Gv[e, a, i]
+            if not want_tangent:
+                continue
+            # d2v/dx_ai dx_bk = sum_gp J w0 (g_ai g_bk - g_ak g_bi)
+            for a in range(nn):
+                r = conn[e, a]
+                start = node_rowptr[r]
+                deg = node_rowptr[r + 1] - start
+                for bb in range(nn):
+                    base = 9 * start + 3 * (blk[e, a, bb] - start)
+                    for i in range(3):
+                        row = base + 3 * i * deg
+                        for k in range(3):
+                            s = 0.0
+                            for gp in range(ng):
+                                s += jw[e, gp] * (g[e, gp, a, i] * g[e, gp, bb, k]
+                                                  - g[e, gp, a, k] * g[e, gp, bb, i])
+                            kdata[row + k] += pbar * s
+
+
+@njit(cache=True, parallel=True)
+def nodal_pressure_rank_one(Gv, coef, ne_ptr, ne_el, ne_pos, ring_ptr, ring_cols,
+                            node_order, node_color_ptr, node_rowptr, node_cols, kdata):
+    """The nodal terms kappa_a / V_a (dv_a/dx)(x)(dv_a/dx) of the tangent (pass 3).
+
+    Parameters
+    ----------
+    Gv : (n_el, nn, 3) dv_e/dx_a from :func:`element_volumes`, m^2.
+    coef : (n_nodes,) kappa_a / V_a, Pa/m^3.
+    ne_ptr, ne_el : node -> element incidence CSR.
+    ne_pos : (n_incidences, nn) position of each node of the element in the
+        node's patch (its one-ring row ``ring_cols[ring_ptr[a]:ring_ptr[a+1]]``).
+    node_order, node_color_ptr : nodes grouped by colours of the two-ring
+        graph; nodes of one colour have disjoint patches (no write races).
+    node_rowptr, node_cols : the tangent's (two-ring) node-graph CSR.
+    kdata : (9 nnz_nodes,) in/out tangent values, N/m.
+    """
+    nn = Gv.shape[1]
+    n_colors = node_color_ptr.shape[0] - 1
+    for col in range(n_colors):
+        for q in prange(node_color_ptr[col], node_color_ptr[col + 1]):
+            a = node_order[q]
+            p0 = ring_ptr[a]
+            npatch = ring_ptr[a + 1] - p0
+            D = np.zeros((npatch, 3))
+            for t in range(ne_ptr[a], ne_ptr[a + 1]):
+                e = ne_el[t]
+                for m in range(nn):
+                    for i in range(3):
+                        D[ne_pos[t, m], i] += Gv[e, m, i] / nn
+            c = coef[a]
+            for ib in range(npatch):
+                b = ring_cols[p0 + ib]
+                start = node_rowptr[b]
+                deg = node_rowptr[b + 1] - start
+                j = start
+                for ic in range(npatch):
+                    cc = ring_cols[p0 + ic]
+                    while node_cols[j] < cc:      # both rows sorted: merge
+                        j += 1
+                    base = 9 * start + 3 * (j - start)
+                    for i in range(3):
+                        row = base + 3 * i * deg
+                        di = c * D[ib, i]
+                        for k in range(3):
+                            kdata[row + k] += di * D[ic, k]
+
+
+@njit(cache=True)
+def color_graph(rowptr, cols):
+    """Greedy colouring of a graph given as CSR: neighbours get different colours."""
+    n = rowptr.shape[0] - 1
+    colors = np.full(n, -1, dtype=np.int64)
+    maxdeg = 0
+    for a in range(n):
+        maxdeg = max(maxdeg, rowptr[a + 1] - rowptr[a])
+    used = np.full(maxdeg + 1, -1, dtype=np.int64)
+    for a in range(n):
+        for t in range(rowptr[a], rowptr[a + 1]):
+            cb = colors[cols[t]]
+            if cb >= 0:
+                used[cb] = a
+        c = 0
+        while used[c] == a:
+            c += 1
+        colors[a] = c
+    return colors

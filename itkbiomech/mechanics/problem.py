@@ -182,11 +182,13 @@ class Problem:
     loads : sequence of Gravity, NodalForce, SurfaceTraction
     contacts : sequence of Contact
         Penalty contact pairs with rigid plates (see :mod:`.contact`).
-    formulation : {"mean_dilatation", "standard"}
+    formulation : {"mean_dilatation", "standard", "average_nodal_pressure"}
         ``"mean_dilatation"`` (Q1/P0 three-field, locking-free hexahedra;
-        default) or ``"standard"`` displacement elements (locks for nearly
+        default), ``"standard"`` displacement elements (locks for nearly
         incompressible hexahedra and linear tetrahedra; kept to show it and
-        for like-for-like comparisons with explicit codes such as NiftySim).
+        for like-for-like comparisons with explicit codes such as NiftySim)
+        or ``"average_nodal_pressure"`` (locking-free linear tetrahedra,
+        static solves only; see :class:`.assembly.Assembler`).
     """
 
     mesh: Mesh
@@ -197,9 +199,10 @@ class Problem:
     contacts: Sequence[object] = ()
 
     def __post_init__(self):
-        if self.formulation not in ("mean_dilatation", "standard"):
+        from .assembly import FORMULATIONS
+        if self.formulation not in FORMULATIONS:
             raise InputError(
-                f"formulation {self.formulation!r} is not known; expected 'mean_dilatation' or 'standard'")
+                f"formulation {self.formulation!r} is not known; expected one of {FORMULATIONS}")
         object.__setattr__(self, "constraints", tuple(self.constraints))
         object.__setattr__(self, "loads", tuple(self.loads))
         object.__setattr__(self, "contacts", tuple(self.contacts))

@@ -283,7 +283,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     mesh = problem.mesh
     c1, kappa, rho = problem.gauss_point_properties()
     c2, fibre = problem.gauss_point_fibres()
-    asm = Assembler(mesh, c1, kappa, mean_dilatation=problem.formulation == "mean_dilatation",
+    asm = Assembler(mesh, c1, kappa, formulation=problem.formulation,
                     c2=c2, fibre=fibre)
     fext = problem.external_force_history(asm, rho)
     cdofs, cvals = problem.dirichlet_history()

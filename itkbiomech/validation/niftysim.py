@@ -354,7 +354,7 @@ def equilibrium_check(problem, positions, plates=(), *, block: float = 0.04) -> 
     if x.shape != mesh.nodes.shape or not np.all(np.isfinite(x)):
         raise InputError(f"positions must be a finite array of shape {mesh.nodes.shape}, got {x.shape}")
     c1, kappa, rho = problem.gauss_point_properties()
-    asm = Assembler(mesh, c1, kappa, mean_dilatation=problem.formulation == "mean_dilatation")
+    asm = Assembler(mesh, c1, kappa, formulation=problem.formulation)
     f = problem.external_force_history(asm, rho).at(1.0).reshape(-1, 3)
     r = asm.assemble(x.ravel(), tangent=False)[0].reshape(-1, 3) - f
     dofs, k = problem.nodal_springs()            # springs act as internal forces

@@ -14,7 +14,7 @@ import numpy as np
 from scipy import integrate, optimize
 
 from ..mechanics import (Gravity, NeoHookean, Problem, SurfaceTraction, fixed, prescribed, solve)
-from ..mesh.generators import box_mesh, quad_slab_mesh, sphere_octant_shell_mesh
+from ..mesh.generators import box_mesh, quad_slab_mesh, sphere_octant_shell_mesh, tetrahedralize
 from .common import CaseResult, run_cases
 
 #: kappa / C1 used where the reference is the *incompressible* closed form,
@@ -100,11 +100,20 @@ COOK_CORNERS_MM = np.array([[0.0, 0.0], [48.0, 44.0], [48.0, 60.0], [0.0, 44.0]]
 COOK_REFERENCE_MM = 6.9
 
 
-def cook_membrane_tip(n: int = 32, *, formulation: str = "mean_dilatation", n_steps: int = 4):
-    """Tip (48, 60) vertical displacement (mm) of the nearly incompressible Cook's membrane."""
+def cook_membrane_tip(n: int = 32, *, formulation: str = "mean_dilatation", n_steps: int = 4,
+                      cell: str = "hexahedron"):
+    """Tip (48, 60) vertical displacement (mm) of the nearly incompressible Cook's membrane.
+
+    ``cell="tetra"`` splits each of the n x n hexahedra into six linear
+    tetrahedra (one layer, plane strain as for the hexahedra).
+    """
     mm = 1e-3
     thickness = 1.0 * mm
     mesh = quad_slab_mesh(COOK_CORNERS_MM * mm, (n, n), thickness)
+    if cell == "tetra":
+        mesh = tetrahedralize(mesh)
+    elif cell != "hexahedron":
+        raise ValueError(f"cell must be 'hexahedron' or 'tetra', got {cell!r}")
     x = mesh.nodes
     left = np.flatnonzero(np.abs(x[:, 0]) < 1e-9)
     right_faces = mesh.select_faces(lambda c: np.abs(c[:, 0] - 48 * mm) < 1e-9)
@@ -130,6 +139,20 @@ def cook_membrane(n: int = 32) -> CaseResult:
     tip, dofs = cook_membrane_tip(n)
     return CaseResult.compare("cook_membrane", COOK_REFERENCE_MM, tip, tolerance=0.02, dofs=dofs,
                               unit="mm", description=cook_membrane.__doc__.split("\n")[0])
+
+
+@_timed
+def cook_membrane_tet4_anp(n: int = 48) -> CaseResult:
+    """Cook's membrane on linear tetrahedra with average nodal pressure (ANP).
+
+    Same problem and reference (6.9 mm) as :func:`cook_membrane`, on n x n
+    hexahedra split into six tetrahedra each. Measured: 4.98 / 6.21 / 6.67 /
+    6.79 / 6.83 mm at n = 8 / 16 / 32 / 48 / 64, against 2.28 / 2.59 / 3.37 /
+    4.12 / 4.73 mm for the standard (locking) tetrahedron. Tolerance 2 %.
+    """
+    tip, dofs = cook_membrane_tip(n, formulation="average_nodal_pressure", cell="tetra")
+    return CaseResult.compare("cook_membrane_tet4_anp", COOK_REFERENCE_MM, tip, tolerance=0.02, dofs=dofs,
+                              unit="mm", description=cook_membrane_tet4_anp.__doc__.split("\n")[0])
 
 
 def thick_sphere_pressure_ratio(inner_stretch=1.5, ratio=0.5):
@@ -218,13 +241,17 @@ def distorted_cube(n=3, amplitude=0.25, seed=0):
 
 
 @_timed
-def patch_test(*, n: int = 3, formulation: str = "mean_dilatation") -> CaseResult:
+def patch_test(*, n: int = 3, formulation: str = "mean_dilatation", cell: str = "hexahedron",
+               name: str = "patch_test") -> CaseResult:
     """Distorted-mesh patch test: boundary nodes follow x = F0 X (det F0 != 1).
 
     Every interior node must land on F0 X to round-off; the reported value is
     the largest interior position error over the largest displacement.
+    ``cell="tetra"`` splits the distorted hexahedra into six tetrahedra each.
     """
     mesh, interior = distorted_cube(n)
+    if cell == "tetra":
+        mesh = tetrahedralize(mesh)
     bnd = mesh.boundary_nodes()
     X = mesh.nodes
     u = X[bnd] @ PATCH_F.T - X[bnd]
@@ -233,7 +260,7 @@ def patch_test(*, n: int = 3, formulation: str = "mean_dilatation") -> CaseResul
     sol = solve(prob, n_steps=3)
     exact = X @ PATCH_F.T
     err = np.abs(sol.positions[interior] - exact[interior]).max() / np.abs(exact - X).max()
-    return CaseResult.compare("patch_test", 0.0, err, tolerance=1e-10, dofs=3 * mesh.n_nodes,
+    return CaseResult.compare(name, 0.0, err, tolerance=1e-10, dofs=3 * mesh.n_nodes,
                               description=patch_test.__doc__.split("\n")[0])
 
 
@@ -242,9 +269,12 @@ CASES = {
     "equibiaxial_1.5": lambda: equibiaxial_stretch(1.5),
     "simple_shear_0.5": lambda: simple_shear(0.5),
     "cook_membrane": lambda: cook_membrane(32),
+    "cook_membrane_tet4_anp": lambda: cook_membrane_tet4_anp(48),
     "thick_sphere_1.5": lambda: thick_sphere(1.5),
     "hanging_bar": lambda: hanging_bar(),
     "patch_test": lambda: patch_test(),
+    "patch_test_tet4_anp": lambda: patch_test(formulation="average_nodal_pressure", cell="tetra",
+                                              name="patch_test_tet4_anp"),
 }
 
 
