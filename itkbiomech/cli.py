@@ -299,8 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
     va.add_argument("case", choices=("niftysim",))
     va.add_argument("--data", help="the breast_ct_compression folder (default ../shared/data/breast_ct_compression "
                                    "beside the checkout, or $ITKBIOMECH_SHARED_DATA/breast_ct_compression)")
-    va.add_argument("--element", action="append", choices=("tet4", "hex8", "tet10"),
-                    help="tet4: NiftySim's mesh and element (like for like); hex8: locking-free Q1/P0 mesh of the "
+    va.add_argument("--element", action="append", choices=("tet4", "tet4-anp", "hex8", "tet10"),
+                    help="tet4: NiftySim's mesh and element (like for like); tet4-anp: NiftySim's mesh with the "
+                         "locking-free average-nodal-pressure tetrahedron; hex8: locking-free Q1/P0 mesh of the "
                          "label image; tet10: P2/P0 on NiftySim's mesh (about 400k DOF). Repeatable; default "
                          "tet4 and hex8")
     va.add_argument("--analysis", action="append", choices=("static", "explicit"),

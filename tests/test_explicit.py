@@ -158,6 +158,9 @@ def test_bad_input_is_refused_with_the_reason():
     fr = prob.with_contact(Contact(plate, Frictional(cn=1e7, ct=1e5, mu=0.5), slave="ymin", name="p"))
     with pytest.raises(InputError, match="frictionless rigid plates"):
         solve_explicit(fr, ExplicitSettings(time_step=0.5 * dt, total_time=10 * dt))
+    anp = Problem(prob.mesh, MAT, prob.constraints, prob.loads, formulation="average_nodal_pressure")
+    with pytest.raises(InputError, match="average_nodal_pressure"):
+        solve_explicit(anp, ExplicitSettings(time_step=0.5 * dt, total_time=10 * dt))
 
 
 def test_a_blow_up_raises_and_keeps_the_last_good_state():

@@ -77,10 +77,11 @@ def test_rigid_rotation_gives_no_stress():
     assert np.abs(r).max() < 1e-10 and abs(W) < 1e-10
 
 
-@pytest.mark.parametrize("fibres", [False, True])
-def test_average_nodal_pressure_tangent_and_residual_are_consistent(fibres):
+@pytest.mark.parametrize("fibres,weight", [(False, 1.0), (True, 1.0), (False, 0.4)])
+def test_average_nodal_pressure_tangent_and_residual_are_consistent(fibres, weight):
     """ANP tetrahedra: residual = energy gradient, tangent = residual Jacobian,
-    and the tangent really reaches beyond the element graph (two-ring)."""
+    and the tangent really reaches beyond the element graph (two-ring); also
+    for a blend with the standard element (``nodal_weight`` < 1)."""
     mesh = tetrahedralize(box_mesh((3, 2, 2), (1.0, 0.7, 0.6)))
     rng = np.random.default_rng(2)
     shape = (mesh.n_elements, 1)
@@ -91,7 +92,8 @@ def test_average_nodal_pressure_tangent_and_residual_are_consistent(fibres):
         c2 = rng.uniform(0.5, 3.0, shape)
         fibre = rng.standard_normal(shape + (3,))
         fibre /= np.linalg.norm(fibre, axis=2, keepdims=True)
-    asm = Assembler(mesh, c1, kappa, formulation="average_nodal_pressure", c2=c2, fibre=fibre)
+    asm = Assembler(mesh, c1, kappa, formulation="average_nodal_pressure", c2=c2, fibre=fibre,
+                    nodal_weight=weight)
     F = np.array([[1.3, 0.2, 0.0], [-0.1, 0.8, 0.15], [0.05, 0.0, 1.1]])
     x = (mesh.nodes @ F.T + 0.02 * rng.standard_normal(mesh.nodes.shape)).ravel()
     r, K, W, bad = asm.assemble(x)
@@ -129,9 +131,11 @@ def test_average_nodal_pressure_matches_the_standard_element_for_uniform_strain(
     F = np.array([[1.2, 0.1, 0.0], [0.0, 0.9, 0.1], [0.05, 0.0, 1.05]])
     x = (mesh.nodes @ F.T).ravel()
     r_std, _, W_std, _ = Assembler(mesh, c1, kappa, formulation="standard").assemble(x)
-    r_anp, _, W_anp, _ = Assembler(mesh, c1, kappa, formulation="average_nodal_pressure").assemble(x)
-    assert np.abs(r_anp - r_std).max() < 1e-12 * np.abs(r_std).max()
-    assert W_anp == pytest.approx(W_std, rel=1e-12)
+    for w in (1.0, 0.3):
+        r_anp, _, W_anp, _ = Assembler(mesh, c1, kappa, formulation="average_nodal_pressure",
+                                       nodal_weight=w).assemble(x)
+        assert np.abs(r_anp - r_std).max() < 1e-12 * np.abs(r_std).max()
+        assert W_anp == pytest.approx(W_std, rel=1e-12)
 
 
 def test_average_nodal_pressure_is_refused_for_hexahedra():

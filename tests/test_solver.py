@@ -346,3 +346,29 @@ def test_nodal_springs_hold_a_free_body_against_gravity():
         solve(Problem(mesh, mat, [], [NodalSpring([0, 1], [1.0, np.nan])]))
     with pytest.raises(InputError, match="NodalSpring"):
         solve_explicit(prob, ExplicitSettings(time_step=1e-7, total_time=1e-6))
+
+
+def test_nodal_pressure_continuation_reaches_the_direct_anp_equilibrium():
+    """A bent, nearly incompressible tetrahedral cantilever: raising the nodal
+    share of the volumetric energy from the standard element's equilibrium
+    ends where the direct ANP solve does, and the ANP bar bends more (the
+    standard tetrahedron locks)."""
+    from itkbiomech.mechanics import solve_by_nodal_pressure_continuation
+
+    mesh = tetrahedralize(box_mesh((8, 2, 2), (0.08, 0.02, 0.02)))
+    mat = NeoHookean(c1=3e4, kappa_ratio=500.0, density=1000.0)     # tip sag about a tenth of the length
+    prob = Problem(mesh, mat, [fixed("xmin")], [Gravity((0.0, -9.81, 0.0))],
+                   formulation="average_nodal_pressure")
+    direct = solve(prob, n_steps=4)
+    lines = []
+    cont = solve_by_nodal_pressure_continuation(prob, n_steps=4, progress=lines.append)
+    scale = np.abs(direct.displacement).max()
+    assert np.abs(cont.positions - direct.positions).max() < 1e-6 * scale
+    assert lines[0].startswith("standard element") and lines[-1].startswith("nodal weight 1")
+    std = solve(Problem(mesh, mat, [fixed("xmin")], [Gravity((0.0, -9.81, 0.0))], formulation="standard"),
+                n_steps=4)
+    assert -direct.displacement[:, 1].min() > 1.2 * -std.displacement[:, 1].min()
+    with pytest.raises(InputError, match="average_nodal_pressure"):
+        solve_by_nodal_pressure_continuation(Problem(mesh, mat, [fixed("xmin")], formulation="standard"))
+    with pytest.raises(InputError, match="nodal_pressure_weight"):
+        Problem(mesh, mat, [fixed("xmin")], formulation="average_nodal_pressure", nodal_pressure_weight=1.5)

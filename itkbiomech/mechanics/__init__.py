@@ -3,10 +3,10 @@
 from .materials import NeoHookean, TransverselyIsotropic
 from .problem import (Displacement, Gravity, NodalForce, NodalSpring, Problem, SurfaceTraction,
                       fixed, prescribed)
-from .solver import NewtonSettings, Solution, StepRecord, solve
+from .solver import NewtonSettings, Solution, StepRecord, solve, solve_by_nodal_pressure_continuation
 from .linear import make_linear_solver
 from .contact import Contact, Frictional, Frictionless, RigidPlate, Tied
 
 __all__ = ["NeoHookean", "TransverselyIsotropic", "Problem", "Displacement", "fixed", "prescribed", "Gravity",
            "NodalForce", "NodalSpring", "SurfaceTraction", "NewtonSettings", "Solution", "StepRecord",
-           "solve", "make_linear_solver", "Contact", "RigidPlate", "Frictionless", "Frictional", "Tied"]
+           "solve", "solve_by_nodal_pressure_continuation", "make_linear_solver", "Contact", "RigidPlate", "Frictionless", "Frictional", "Tied"]

@@ -40,11 +40,16 @@ class Assembler:
         five, which removes the locking of linear tetrahedra. Its tangent
         couples the nodes of neighbouring elements' neighbours, so the
         pattern is the node graph's two-ring (about 4x the non-zeros).
+    nodal_weight : float
+        ANP only: the fraction w of the volumetric energy carried by the
+        nodes, the rest, (1 - w) kappa/2 (J_e - 1)^2, by the elements as in
+        the standard tetrahedron. 1 (default) is ANP; values in between give
+        a continuation path from an equilibrium of the standard element.
     """
 
     def __init__(self, mesh: Mesh, c1: np.ndarray, kappa: np.ndarray, *, mean_dilatation: bool = True,
                  c2: np.ndarray | None = None, fibre: np.ndarray | None = None,
-                 formulation: str | None = None):
+                 formulation: str | None = None, nodal_weight: float = 1.0):
         self.mesh = mesh
         ct = mesh.cell_type
         if formulation is not None:
@@ -56,6 +61,9 @@ class Assembler:
             raise InputError(f"formulation 'average_nodal_pressure' is for linear tetrahedra (tet4); "
                              f"this mesh has {mesh.cell!r} cells with {mesh.elements.shape[1]} nodes")
         self.mean_dilatation = bool(mean_dilatation)
+        self.nodal_weight = float(nodal_weight)
+        if not 0.0 <= self.nodal_weight <= 1.0:
+            raise InputError(f"nodal_weight must lie in [0, 1], got {nodal_weight!r}")
         conn = mesh.elements
         X = mesh.nodes
         N = ct.shape(ct.gauss_points)                         # (g, n)
@@ -139,14 +147,14 @@ class Assembler:
             raise MeshError(f"{int(np.sum(self.node_volume <= 0))} nodes belong to no element; "
                             f"the average nodal pressure needs every node in an element")
         # volume-weighted bulk modulus of the elements around each node, Pa
-        self.node_kappa = np.bincount(flat, weights=np.repeat(kappa_e * v_e / nn, nn), minlength=n) \
-            / self.node_volume
+        self.node_kappa = self.nodal_weight * np.bincount(
+            flat, weights=np.repeat(kappa_e * v_e / nn, nn), minlength=n) / self.node_volume
         two_ring = (ring.astype(np.int32) @ ring.astype(np.int32)).tocsr()
         two_ring.sort_indices()
         colors = kernels.color_graph(two_ring.indptr.astype(np.int64), two_ring.indices.astype(np.int64))
         self.node_order = np.argsort(colors, kind="stable").astype(np.int64)
         self.node_color_ptr = np.concatenate([[0], np.cumsum(np.bincount(colors))]).astype(np.int64)
-        self._kappa_zero = np.zeros_like(self.kappa)
+        self._kappa_elements = (1.0 - self.nodal_weight) * self.kappa   # the standard element's share
         return two_ring
 
     def _assemble_nodal_pressure(self, x, tangent, rint, kdata) -> float:
@@ -225,10 +233,11 @@ class Assembler:
         kdata = np.zeros(self.nnz if tangent else 1)
         energy = np.zeros(self.mesh.n_elements)
         inverted = np.zeros(self.mesh.n_elements, dtype=np.int8)
-        # ANP: the element kernel gives the isochoric (and fibre) part only
+        # ANP: the element kernel gives the isochoric (and fibre) part, and
+        # the elements' share 1 - nodal_weight of the volumetric energy
         kernels.assemble_neo_hookean(
             x, self.mesh.elements, self.dNdX, self.w0, self.c1,
-            self._kappa_zero if self.nodal_pressure else self.kappa, self.c2, self.fibre,
+            self._kappa_elements if self.nodal_pressure else self.kappa, self.c2, self.fibre,
             self.mean_dilatation, self.order, self.color_ptr, self.blk, self.node_rowptr,
             tangent, rint, kdata, energy, inverted)
         bad = np.flatnonzero(inverted)

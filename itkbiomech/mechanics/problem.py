@@ -189,6 +189,10 @@ class Problem:
         for like-for-like comparisons with explicit codes such as NiftySim)
         or ``"average_nodal_pressure"`` (locking-free linear tetrahedra,
         static solves only; see :class:`.assembly.Assembler`).
+    nodal_pressure_weight : float
+        ``"average_nodal_pressure"`` only: the fraction of the volumetric
+        energy carried by the nodes (1, the default, is ANP; in between, a
+        blend with the standard tetrahedron, for continuation).
     """
 
     mesh: Mesh
@@ -197,12 +201,15 @@ class Problem:
     loads: Sequence[object] = ()
     formulation: str = "mean_dilatation"
     contacts: Sequence[object] = ()
+    nodal_pressure_weight: float = 1.0
 
     def __post_init__(self):
         from .assembly import FORMULATIONS
         if self.formulation not in FORMULATIONS:
             raise InputError(
                 f"formulation {self.formulation!r} is not known; expected one of {FORMULATIONS}")
+        if not 0.0 <= float(self.nodal_pressure_weight) <= 1.0:
+            raise InputError(f"nodal_pressure_weight must lie in [0, 1], got {self.nodal_pressure_weight!r}")
         object.__setattr__(self, "constraints", tuple(self.constraints))
         object.__setattr__(self, "loads", tuple(self.loads))
         object.__setattr__(self, "contacts", tuple(self.contacts))

@@ -284,6 +284,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     c1, kappa, rho = problem.gauss_point_properties()
     c2, fibre = problem.gauss_point_fibres()
     asm = Assembler(mesh, c1, kappa, formulation=problem.formulation,
+                    nodal_weight=problem.nodal_pressure_weight,
                     c2=c2, fibre=fibre)
     fext = problem.external_force_history(asm, rho)
     cdofs, cvals = problem.dirichlet_history()
@@ -710,3 +711,77 @@ def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, r
         first = False
     rec.reason = "iteration limit"
     return None
+
+
+def solve_by_nodal_pressure_continuation(problem: Problem, *, n_steps: int = 10,
+                                         settings: NewtonSettings | None = None,
+                                         initial_positions: np.ndarray | None = None,
+                                         first_increment: float = 0.25, min_increment: float = 1.0 / 64,
+                                         linear_solver: str | LinearSolver = "auto",
+                                         progress=None) -> Solution:
+    """Solve an average-nodal-pressure problem through its standard-element equilibrium.
+
+    The full load is first solved with the standard tetrahedron (its tangent
+    has the one-ring pattern: about 5x cheaper to factorise than the ANP
+    two-ring), then the share of the volumetric energy carried by the nodes
+    (``Problem.nodal_pressure_weight``) is raised from 0 to 1 at the full
+    load, each increment solved by Newton from the last equilibrium. A
+    failed increment is halved. Started from a distant state at once, ANP's
+    Newton wandered (relative residual 0.3-0.9 over nine iterations on
+    NiftySim's breast compression, 20-70 s each).
+
+    Parameters
+    ----------
+    problem : Problem
+        With ``formulation="average_nodal_pressure"``; its
+        ``nodal_pressure_weight`` is the end of the path (normally 1).
+    n_steps, settings, initial_positions, linear_solver
+        As for :func:`solve`, for the standard-element solve.
+    first_increment, min_increment : float
+        Increments of the nodal weight: the first one tried, and the
+        smallest before giving up.
+    progress : callable(str), optional
+        Receives a line per increment.
+
+    Returns
+    -------
+    Solution
+        At the full load and weight; ``steps`` holds every Newton step of
+        the whole path (standard solve first).
+
+    Raises
+    ------
+    SolverError
+        When an increment below ``min_increment`` fails;
+        ``last_converged`` is the equilibrium at the last weight reached.
+    """
+    if problem.formulation != "average_nodal_pressure":
+        raise InputError(f"nodal-pressure continuation needs formulation 'average_nodal_pressure', "
+                         f"got {problem.formulation!r}")
+    say = progress or (lambda msg: None)
+    st = settings or NewtonSettings()
+    target = float(problem.nodal_pressure_weight)
+    sol = solve(replace(problem, formulation="standard"), n_steps=n_steps, settings=st,
+                linear_solver=linear_solver, initial_positions=initial_positions)
+    steps = list(sol.steps)
+    say(f"standard element: {sum(s.iterations for s in sol.steps)} Newton iterations")
+    # each increment starts from an equilibrium: no load cut-back, only a smaller increment
+    inc_st = replace(st, max_cutbacks=0)
+    w, dw = 0.0, float(first_increment)
+    while w < target - 1e-12:
+        w_try = min(target, w + dw)
+        try:
+            nxt = solve(replace(problem, nodal_pressure_weight=w_try), n_steps=1, settings=inc_st,
+                        linear_solver=linear_solver, initial_positions=sol.positions)
+        except SolverError as err:
+            say(f"nodal weight {w_try:.4g}: failed ({err}); halving the increment")
+            dw *= 0.5
+            if dw < min_increment:
+                raise SolverError(f"nodal-pressure continuation stalled at weight {w:.4g} (increments below "
+                                  f"{min_increment:g} fail)", last_converged=sol) from err
+            continue
+        steps += list(nxt.steps)
+        say(f"nodal weight {w_try:.4g}: {sum(s.iterations for s in nxt.steps)} Newton iterations")
+        sol, w = nxt, w_try
+        dw = min(2.0 * dw, 1.0)
+    return replace(sol, steps=tuple(steps))

@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..mechanics import NeoHookean, NewtonSettings, Problem, fixed, solve
+from ..mechanics import NeoHookean, NewtonSettings, Problem, fixed, solve, solve_by_nodal_pressure_continuation
 from ..mechanics.contact import Contact, Frictionless, RigidPlate
 from ..mechanics.problem import Gravity
 from ..errors import InputError, SolverError
@@ -62,7 +62,7 @@ __all__ = ["ANALYSES", "COEFFICIENTS", "ELEMENTS", "STARTS", "default_data_dir",
 MODEL_FILE = "volmesh3-model.xml"
 RESULT_FILE = "volmesh3_niftysim.vtk"
 LABEL_FILE = "UncompressedBreast3_resampled.nrrd"
-ELEMENTS = ("tet4", "hex8", "tet10")
+ELEMENTS = ("tet4", "tet4-anp", "hex8", "tet10")
 ANALYSES = ("static", "explicit")
 COEFFICIENTS = ("exact", "float32")
 STARTS = ("rest", "niftysim")
@@ -89,9 +89,11 @@ def niftysim_problem(model, *, element: str = "tet4", cn: float = 2.0e7,
     ----------
     model : NiftySimModel
         From :func:`itkbiomech.mesh.io.read_niftysim_model`.
-    element : {"tet4", "tet10"}
+    element : {"tet4", "tet4-anp", "tet10"}
         ``"tet4"``: NiftySim's own element (linear tetrahedron, standard
-        displacement formulation: like for like). ``"tet10"``: the same
+        displacement formulation: like for like). ``"tet4-anp"``: NiftySim's
+        mesh with the locking-free average-nodal-pressure tetrahedron
+        (NiftySim's T4ANP; same nodes, so no interpolation). ``"tet10"``: the same
         tetrahedra made quadratic with a constant element pressure (P2/P0,
         locking-free).
     cn : float
@@ -112,8 +114,10 @@ def niftysim_problem(model, *, element: str = "tet4", cn: float = 2.0e7,
     if element == "tet10":
         mesh = quadratic_tetrahedra(mesh)
         formulation = "mean_dilatation"
+    elif element == "tet4-anp":
+        formulation = "average_nodal_pressure"
     elif element != "tet4":
-        raise InputError(f"element must be 'tet4' or 'tet10', got {element!r}")
+        raise InputError(f"element must be 'tet4', 'tet4-anp' or 'tet10', got {element!r}")
     mats = {i + 1: NeoHookean.from_niftysim(m.mu, m.kappa, density=model.density)
             for i, m in enumerate(model.materials)}
     cons = []
@@ -354,7 +358,8 @@ def equilibrium_check(problem, positions, plates=(), *, block: float = 0.04) -> 
     if x.shape != mesh.nodes.shape or not np.all(np.isfinite(x)):
         raise InputError(f"positions must be a finite array of shape {mesh.nodes.shape}, got {x.shape}")
     c1, kappa, rho = problem.gauss_point_properties()
-    asm = Assembler(mesh, c1, kappa, formulation=problem.formulation)
+    asm = Assembler(mesh, c1, kappa, formulation=problem.formulation,
+                    nodal_weight=problem.nodal_pressure_weight)
     f = problem.external_force_history(asm, rho).at(1.0).reshape(-1, 3)
     r = asm.assemble(x.ravel(), tangent=False)[0].reshape(-1, 3) - f
     dofs, k = problem.nodal_springs()            # springs act as internal forces
@@ -613,7 +618,15 @@ def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, s
     say(f"{element}: {prob.mesh.n_elements} elements, {3 * prob.mesh.n_nodes} DOF; solving "
         f"the plate compression statically from {'NiftySim' if initial is not None else 'rest'} ...")
     t0 = time.perf_counter()
-    sol = solve(prob, n_steps=n_steps, settings=SETTINGS, progress=solve_progress, initial_positions=initial)
+    if prob.formulation == "average_nodal_pressure":
+        # through the standard element's equilibrium (its one-ring tangent is
+        # 5x cheaper to factorise), then the nodal share of the volumetric
+        # energy raised to 1 at the full load
+        sol = solve_by_nodal_pressure_continuation(prob, n_steps=n_steps, settings=SETTINGS,
+                                                   initial_positions=initial, progress=say)
+    else:
+        sol = solve(prob, n_steps=n_steps, settings=SETTINGS, progress=solve_progress,
+                    initial_positions=initial)
     wall = time.perf_counter() - t0
     if element == "hex8":
         x_n = prob.mesh.nodes + u_n
