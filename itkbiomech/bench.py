@@ -633,13 +633,20 @@ def benchmark_phantom_compression(element_mm: float = 10.0, *, indefinite_shift:
             **med, "wall_s_all": [r["wall_s"] for r in runs], "positions": sol.positions}
 
 
-def benchmark_niftysim(*, progress=print) -> dict | None:
+NIFTYSIM_ROWS = ("baseline_defaults", "validation_settings", "float32_replica", "float32_replica_single")
+
+
+def benchmark_niftysim(*, progress=print, rows=NIFTYSIM_ROWS) -> dict | None:
     """NiftySim's breast compression (tet4, 52,785 DOF) solved statically from
     rest: the stated model with the solver defaults (the baseline, same
     process) and with the validation's settings (secant predictor, loose
     intermediate steps), and the like-for-like replica (the springs of
     NiftySim's float32 update coefficients, no x supports) with the
-    validation's settings: the run that reproduces NiftySim's result.
+    validation's settings: the run that reproduces NiftySim's result, with
+    double-precision PARDISO factors (``float32_replica``, the baseline of
+    the last row) and with float32 factors refined to double accuracy
+    (``float32_replica_single``, what ``validate niftysim`` uses). ``rows``
+    picks a subset.
 
     None when the shared data folder is absent.
     """
@@ -649,6 +656,9 @@ def benchmark_niftysim(*, progress=print) -> dict | None:
     from .mesh.io import read_niftysim_model
     from .validation import niftysim as nsim
 
+    bad = [r for r in rows if r not in NIFTYSIM_ROWS]
+    if bad or not rows:
+        raise InputError(f"rows must be a non-empty selection of {NIFTYSIM_ROWS}, got {list(rows)}")
     d = nsim.default_data_dir()
     if not (d / nsim.MODEL_FILE).is_file():
         progress(f"contact: NiftySim case skipped ({d / nsim.MODEL_FILE} not found)")
@@ -657,27 +667,38 @@ def benchmark_niftysim(*, progress=print) -> dict | None:
     prob = nsim.niftysim_problem(model)
     replica = nsim.niftysim_problem(model, x_supports=False)
     replica = replica.with_loads(nsim.niftysim_roundoff_springs(model, replica)[0])
+    plan = {"baseline_defaults": (prob, dataclasses.replace(NewtonSettings(), max_iterations=30), "auto"),
+            "validation_settings": (prob, nsim.SETTINGS, "auto"),
+            "float32_replica": (replica, nsim.SETTINGS, "auto"),
+            "float32_replica_single": (replica, nsim.SETTINGS, "pardiso-single")}
     runs = {}
-    for name, pr, st in (("baseline_defaults", prob, dataclasses.replace(NewtonSettings(), max_iterations=30)),
-                         ("validation_settings", prob, nsim.SETTINGS),
-                         ("float32_replica", replica, nsim.SETTINGS)):
+    for name in rows:
+        pr, st, linear = plan[name]
         progress(f"contact: NiftySim breast compression, {3 * pr.mesh.n_nodes} DOF, {name} ...")
         t0 = time.perf_counter()
-        sol = solve(pr, n_steps=20, settings=st)
+        sol = solve(pr, n_steps=20, settings=st, linear_solver=linear)
         wall = time.perf_counter() - t0
         runs[name] = {"wall_s": wall, "load_steps": int(sum(s.converged for s in sol.steps)),
                       "failed_steps": int(sum(not s.converged for s in sol.steps)),
                       "newton_iterations": int(sum(len(s.residual_norms) for s in sol.steps)),
+                      "factorisations": int(sum(s.factorizations for s in sol.steps)),
                       "factorisations_shifted": int(sum(s.shifted_iterations for s in sol.steps)),
                       "assembly_s": float(sum(s.assembly_s for s in sol.steps)),
                       "linear_solve_s": float(sum(s.solve_s for s in sol.steps)),
+                      "linear_solver": sol.linear_solver,
                       "contact_search_s": float(sol.contact_seconds), "positions": sol.positions}
-    a, b = runs["baseline_defaults"], runs["validation_settings"]
-    same = float(np.abs(a.pop("positions") - b.pop("positions")).max() * 1e3)
-    runs["float32_replica"].pop("positions")
-    return {"case": "niftysim_breast_compression_tet4", "dofs": 3 * prob.mesh.n_nodes, **runs,
-            "ratio_baseline_over_validation_wall": a["wall_s"] / b["wall_s"],
-            "max_position_difference_mm": same}
+    out = {"case": "niftysim_breast_compression_tet4", "dofs": 3 * prob.mesh.n_nodes}
+    for base, new, key in (("baseline_defaults", "validation_settings", "baseline_over_validation"),
+                           ("float32_replica", "float32_replica_single", "double_over_single_factors")):
+        if base in runs and new in runs:
+            a, b = runs[base], runs[new]
+            out[f"ratio_{key}_wall"] = a["wall_s"] / b["wall_s"]
+            out[f"max_position_difference_{key}_mm"] = float(np.abs(a["positions"] - b["positions"]).max() * 1e3)
+    if "ratio_baseline_over_validation_wall" in out:     # the key of the earlier result files
+        out["max_position_difference_mm"] = out["max_position_difference_baseline_over_validation_mm"]
+    for r in runs.values():
+        r.pop("positions")
+    return {**out, **runs}
 
 
 def benchmark_explicit(mesh=None, *, steps: int = 300, repeats: int = 3, progress=print) -> dict:
@@ -729,7 +750,7 @@ def benchmark_explicit(mesh=None, *, steps: int = 300, repeats: int = 3, progres
     return out
 
 
-CONTACT_CASES = ("plates", "phantom", "niftysim", "explicit")
+CONTACT_CASES = ("plates", "phantom", "niftysim", "niftysim-replica", "explicit")
 
 
 def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int = 3,
@@ -740,8 +761,10 @@ def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int =
     the shift of indefinite tangents, side by side (``"phantom"``);
     NiftySim's breast compression (``"niftysim"``, when the shared data is
     there and ``niftysim``) with the solver defaults, with the validation's
-    settings and as the float32 replica; and the explicit kernels
-    (``"explicit"``). ``cases`` picks a subset; the others are null."""
+    settings and as the float32 replica with double and single-precision
+    factors (``"niftysim-replica"``: the two replica rows only); and the
+    explicit kernels (``"explicit"``). ``cases`` picks a subset; the others
+    are null."""
     bad = [c for c in cases if c not in CONTACT_CASES]
     if bad or not cases:
         raise InputError(f"cases must be a non-empty selection of {CONTACT_CASES}, got {list(cases)}")
@@ -762,6 +785,9 @@ def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int =
                           "max_position_difference_mm": same}
     if "niftysim" in cases and niftysim:
         out["niftysim"] = benchmark_niftysim(progress=progress)
+    elif "niftysim-replica" in cases and niftysim:
+        # the float32 replica only, double factors (baseline) and float32 factors
+        out["niftysim"] = benchmark_niftysim(progress=progress, rows=("float32_replica", "float32_replica_single"))
     if "explicit" in cases:
         out["explicit"] = benchmark_explicit(progress=progress)
     return {**out,
@@ -774,7 +800,9 @@ def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int =
                       "tangents, medians over the repeats. niftysim: NiftySim's breast model (volmesh3, linear "
                       "tetrahedra, frictionless plates, CN = 20 MPa/m, plain penalty), 20 initial "
                       "load steps, Newton rtol 1e-8; newton_iterations count failed tries too; float32_replica "
-                      "adds the springs of NiftySim's float32 update coefficients and drops the x supports. explicit: "
+                      "adds the springs of NiftySim's float32 update coefficients and drops the x supports; "
+                      "float32_replica_single factorises in float32 (PARDISO iparm[27] = 1) and refines each "
+                      "solve in double to 1e-10. explicit: "
                       "central-difference steps of a shuffled 83k-tetrahedron block: element forces gathered per "
                       "node in the input order and in reverse Cuthill-McKee order, and summed into the nodes "
                       "colour by colour in RCM order; medians over 3 runs of 300 steps.")}
@@ -810,13 +838,18 @@ def format_contact_benchmark(result: dict) -> str:
                         if "rcm_colored_ms_per_step" in ex else ""))
     ns = result.get("niftysim")
     if ns:
-        for key in ("baseline_defaults", "validation_settings", "float32_replica"):
+        for key in NIFTYSIM_ROWS:
             if key not in ns:
-                continue                  # a result file from before the replica row
+                continue                  # not run, or a result file from before that row
             c = ns[key]
-            lines.append(f"NiftySim {key:<19} {ns['dofs']:>6} DOF: wall {c['wall_s']:.0f} s, {c['load_steps']} "
+            lines.append(f"NiftySim {key:<22} {ns['dofs']:>6} DOF: wall {c['wall_s']:.0f} s, {c['load_steps']} "
                          f"steps ({c['failed_steps']} failed), Newton {c['newton_iterations']}, solve "
                          f"{c['linear_solve_s']:.0f} s, contact {c['contact_search_s']:.1f} s")
-        lines.append(f"NiftySim: defaults / validation wall x{ns['ratio_baseline_over_validation_wall']:.2f}; "
-                     f"largest position difference {ns['max_position_difference_mm']:.2e} mm")
+        if "ratio_baseline_over_validation_wall" in ns:
+            lines.append(f"NiftySim: defaults / validation wall x{ns['ratio_baseline_over_validation_wall']:.2f}; "
+                         f"largest position difference {ns['max_position_difference_mm']:.2e} mm")
+        if "ratio_double_over_single_factors_wall" in ns:
+            lines.append(f"NiftySim replica: double / single-precision factors wall "
+                         f"x{ns['ratio_double_over_single_factors_wall']:.2f}; largest position difference "
+                         f"{ns['max_position_difference_double_over_single_factors_mm']:.2e} mm")
     return "\n".join(lines)

@@ -330,9 +330,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="small sizes only")
     b.add_argument("--no-baseline", action="store_true", help="skip the slow scipy SuperLU baseline")
     b.add_argument("--out", help="also write the JSON to this file")
-    b.add_argument("--case", action="append", choices=("plates", "phantom", "niftysim", "explicit"),
+    b.add_argument("--case", action="append",
+                   choices=("plates", "phantom", "niftysim", "niftysim-replica", "explicit"),
                    help="contact suite only: run only this case (repeatable; default all). niftysim needs the "
-                        "shared data and is skipped with --quick")
+                        "shared data and is skipped with --quick; niftysim-replica runs only its float32 "
+                        "replica, with double and with single-precision factors")
     b.set_defaults(func=cmd_bench)
     return p
 

@@ -67,6 +67,10 @@ def test_bench_case_selection_is_checked(capsys):
     assert "contact suite" in capsys.readouterr().err
     with pytest.raises(InputError, match="cases must be"):
         run_contact_benchmark(cases=("hertz",))
+    from itkbiomech.bench import benchmark_niftysim
+
+    with pytest.raises(InputError, match="rows must be"):
+        benchmark_niftysim(rows=("float16_replica",))
 
 
 def test_verify_contact_json(capsys):

@@ -282,6 +282,45 @@ def test_indefinite_shift_follows_the_negative_eigenvalue_down():
     assert rec.shifted_iterations == 9
 
 
+def test_single_precision_pardiso_is_refined_to_double_accuracy():
+    """float32 factors, refined in double: the solution of a badly scaled
+    SPD system (eigenvalues 1e-6..1, the soft modes of a squeezed body) and
+    of an indefinite one agree with the double-precision solve to 1e-9, and
+    the inertia the shift relies on is the same."""
+    import scipy.sparse as sp
+
+    from itkbiomech.mechanics.linear import make_linear_solver
+
+    try:
+        single = make_linear_solver("pardiso-single")
+    except Exception as exc:          # no MKL here
+        pytest.skip(f"PARDISO unavailable ({exc})")
+    double = make_linear_solver("pardiso")
+    assert single.name == "pardiso-sym-single"
+    rng = np.random.default_rng(3)
+    n = 60
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    b = rng.standard_normal(n)
+    for lam in (np.logspace(-6, 0, n), np.concatenate([[-1e-3, -0.5], np.linspace(0.01, 1.0, n - 2)])):
+        A = sp.csr_matrix(Q @ np.diag(lam) @ Q.T)
+        x = np.linalg.solve(A.toarray(), b)
+        for ls in (single, double):
+            ls.factorize(A)
+            y = ls.solve(b)
+            assert np.linalg.norm(y - x) < 1e-9 * np.linalg.norm(x)
+            assert ls.info()["negative_eigenvalues"] == int(np.sum(lam < 0))
+        assert single.refinements >= 1          # the float32 solve alone is not that accurate
+    assert single.fallbacks == 0
+    # beyond float32's reach (cond 3e7) the refinement stalls and the solve is redone in double
+    A = sp.csr_matrix(Q @ np.diag(np.logspace(-7.5, 0, n)) @ Q.T)
+    single.factorize(A)
+    y = single.solve(b)
+    assert single.fallbacks == 1
+    assert np.linalg.norm(A @ y - b) < 1e-9 * np.linalg.norm(b)
+    with pytest.raises(ValueError, match="precision"):
+        type(double)(precision="half")
+
+
 def test_intermediate_tolerance_changes_the_path_not_the_final_equilibrium():
     """The hemisphere squeezed by frictionless plates, with the load steps
     before the last converged only to 1e-4: the final state is the one of

@@ -50,15 +50,41 @@ class PardisoSolver(LinearSolver):
     symmetric : bool
         Use the symmetric indefinite mode (mtype -2, upper triangle only).
         Set False for unsymmetric tangents (frictional contact).
+    precision : {"double", "single"}
+        ``"single"`` factorises in float32 (PARDISO's ``iparm[27] = 1``):
+        half the time of the double factorisation on NiftySim's breast
+        tangent (1.16 s against 2.3-2.5 s, 52,785 DOF, 2 cores), whose
+        solution alone is accurate to about 1e-5. :meth:`solve` then
+        refines it in double precision (residual ``b - A x`` in float64,
+        corrected with the float32 factors) to ``refine_rtol``; where the
+        refinement stalls (condition number above about 1e7) that system
+        is factorised and solved in double precision (``fallbacks``).
+    refine_rtol : float
+        Relative residual the single-precision solve is refined to.
     """
 
-    def __init__(self, symmetric: bool = True):
+    def __init__(self, symmetric: bool = True, *, precision: str = "double", refine_rtol: float = 1e-10):
         import pypardiso  # noqa: F401  (fails early if MKL is missing)
         from pypardiso.pardiso_wrapper import PyPardisoSolver
 
+        if precision not in ("double", "single"):
+            raise ValueError(f"precision must be 'double' or 'single', got {precision!r}")
         self.symmetric = bool(symmetric)
-        self.name = "pardiso" + ("-sym" if symmetric else "")
+        self.single = precision == "single"
+        self.refine_rtol = float(refine_rtol)
+        self.refinements = 0          # refinement solves of the last solve()
+        self.fallbacks = 0            # solves redone in double precision (refinement stalled)
+        self._double = None
+        self.name = "pardiso" + ("-sym" if symmetric else "") + ("-single" if self.single else "")
         self._ps = PyPardisoSolver(mtype=-2 if symmetric else 11)
+        if self.single:
+            # explicit parameters: MKL's defaults for this matrix type, then single precision
+            import ctypes
+
+            self._ps.libmkl.pardisoinit(self._ps.pt.ctypes.data_as(ctypes.POINTER(self._ps._pt_type[0])),
+                                        ctypes.byref(ctypes.c_int32(self._ps.mtype)),
+                                        self._ps.iparm.ctypes.data_as(ctypes.POINTER(ctypes.c_int32)))
+            self._ps.iparm[27] = 1
         # pypardiso finds MKL by walking sys.prefix with glob (~2 s each time
         # here); its own environment variable skips the walk for the next
         # solver of this process and of the worker processes it starts.
@@ -68,6 +94,7 @@ class PardisoSolver(LinearSolver):
         self._pattern = None
         self._upper = None
         self._A = None
+        self._full = None
 
     def _same_pattern(self, A):
         p = self._pattern
@@ -92,22 +119,60 @@ class PardisoSolver(LinearSolver):
                 U = A
             self._pattern = (A.indptr, A.indices, A.shape, A.indptr.copy(), A.indices.copy())
             self._A = U
+            if self.single:
+                U = sp.csr_matrix((U.data.astype(np.float32), U.indices, U.indptr), shape=U.shape)
+            self._A = U
             self._ps.set_phase(11)
-            self._ps._call_pardiso(U, np.zeros(A.shape[0]))
+            self._ps._call_pardiso(U, self._zeros(A.shape[0]))
         if self.symmetric:
             self._A.data[:] = A.data[self._upper]
+        elif self.single:
+            self._A = sp.csr_matrix((A.data.astype(np.float32), A.indices, A.indptr), shape=A.shape)
         else:
             self._A = A
+        self._full = A
         self._ps.set_phase(22)
         try:
-            self._ps._call_pardiso(self._A, np.zeros(A.shape[0]))
+            self._ps._call_pardiso(self._A, self._zeros(A.shape[0]))
         except Exception as exc:  # PyPardisoError carries MKL's code
             raise SingularSystemError(f"PARDISO factorisation failed: {exc}") from exc
 
-    def solve(self, b):
+    def _zeros(self, n):
+        return np.zeros(n, dtype=np.float32 if self.single else np.float64)
+
+    def _solve_once(self, b):
         self._ps.set_phase(33)
-        x = self._ps._call_pardiso(self._A, np.asfortranarray(b, dtype=np.float64))
-        return x
+        return self._ps._call_pardiso(self._A, np.asfortranarray(b, dtype=np.float32 if self.single
+                                                                 else np.float64)).astype(np.float64)
+
+    def solve(self, b):
+        x = self._solve_once(b)
+        self.refinements = 0
+        if not self.single:
+            return x
+        # iterative refinement in double precision with the float32 factors;
+        # it contracts by about cond(A) * 6e-8 per step, so an ill-conditioned
+        # matrix (cond > ~1e7) stalls: then factorise in double once
+        b = np.asarray(b, dtype=np.float64)
+        nb = np.linalg.norm(b)
+        rn_prev = np.inf
+        for _ in range(10):
+            r = b - self._full @ x
+            rn = np.linalg.norm(r)
+            if not rn > self.refine_rtol * nb:
+                return x
+            if not rn < 0.5 * rn_prev:
+                break
+            rn_prev = rn
+            x += self._solve_once(r)
+            self.refinements += 1
+        self.fallbacks += 1
+        log.info("single-precision PARDISO: refinement stalled at %.1e relative residual; "
+                 "solving in double precision", rn / max(nb, 1e-300))
+        if self._double is None:
+            self._double = PardisoSolver(self.symmetric)
+        self._double.factorize(self._full)
+        return self._double.solve(b)
 
     def info(self):
         ip = self._ps.iparm
@@ -190,11 +255,15 @@ def make_linear_solver(name: str = "auto", *, symmetric: bool = True) -> LinearS
 
     Parameters
     ----------
-    name : {"auto", "pardiso", "superlu-metis", "superlu"}
+    name : {"auto", "pardiso", "pardiso-single", "superlu-metis", "superlu"}
         ``"auto"`` takes PARDISO when MKL loads, otherwise SuperLU with METIS.
+        ``"pardiso-single"``: float32 factors refined to double accuracy
+        (:class:`PardisoSolver`, ``precision="single"``).
     symmetric : bool
         Whether the tangent is symmetric (frictionless problems).
     """
+    if name == "pardiso-single":
+        return PardisoSolver(symmetric=symmetric, precision="single")
     if name in ("auto", "pardiso"):
         try:
             return PardisoSolver(symmetric=symmetric)
@@ -207,4 +276,5 @@ def make_linear_solver(name: str = "auto", *, symmetric: bool = True) -> LinearS
         return SuperLUSolver("metis", symmetric=symmetric)
     if name == "superlu":
         return SuperLUSolver("colamd", symmetric=symmetric)
-    raise ValueError(f"linear solver {name!r} is not known; expected auto, pardiso, superlu-metis or superlu")
+    raise ValueError(f"linear solver {name!r} is not known; expected auto, pardiso, pardiso-single, "
+                     f"superlu-metis or superlu")

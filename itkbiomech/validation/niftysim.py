@@ -74,6 +74,20 @@ STARTS = ("rest", "niftysim")
 SETTINGS = NewtonSettings(max_iterations=20, extrapolate=True, intermediate_rtol=1e-4)
 
 
+def linear_solver_name() -> str:
+    """The static runs' linear solver: PARDISO with float32 factors refined to
+    double accuracy where MKL loads (the float32 replica from rest: 247 s
+    against 400 s with double factors, the same 113 Newton iterations, states
+    7e-13 mm apart), else the default."""
+    from ..mechanics.linear import make_linear_solver
+
+    try:
+        make_linear_solver("pardiso-single")
+    except Exception:                       # MKL missing: SuperLU
+        return "auto"
+    return "pardiso-single"
+
+
 def default_data_dir() -> Path:
     """``$ITKBIOMECH_SHARED_DATA/breast_ct_compression`` or ``../shared/data/...`` beside the checkout."""
     env = os.environ.get("ITKBIOMECH_SHARED_DATA")
@@ -623,10 +637,11 @@ def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, s
         # 5x cheaper to factorise), then the nodal share of the volumetric
         # energy raised to 1 at the full load
         sol = solve_by_nodal_pressure_continuation(prob, n_steps=n_steps, settings=SETTINGS,
-                                                   initial_positions=initial, progress=say)
+                                                   initial_positions=initial, progress=say,
+                                                   linear_solver=linear_solver_name())
     else:
         sol = solve(prob, n_steps=n_steps, settings=SETTINGS, progress=solve_progress,
-                    initial_positions=initial)
+                    initial_positions=initial, linear_solver=linear_solver_name())
     wall = time.perf_counter() - t0
     if element == "hex8":
         x_n = prob.mesh.nodes + u_n
