@@ -94,7 +94,7 @@ def format_niftysim_validation(out) -> str:
 def cmd_validate(args) -> int:
     from .validation.niftysim import run_niftysim_comparison
 
-    elements = tuple(args.element) if args.element else ("tet4", "hex8")
+    elements = tuple(args.element) if args.element else ("tet4", "tet4-anp")
     # the explicit run always starts from rest: a start from NiftySim's state
     # is static only
     analyses = (tuple(args.analysis) if args.analysis
@@ -303,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="tet4: NiftySim's mesh and element (like for like); tet4-anp: NiftySim's mesh with the "
                          "locking-free average-nodal-pressure tetrahedron; hex8: locking-free Q1/P0 mesh of the "
                          "label image; tet10: P2/P0 on NiftySim's mesh (about 400k DOF). Repeatable; default "
-                         "tet4 and hex8")
+                         "tet4 and tet4-anp")
     va.add_argument("--analysis", action="append", choices=("static", "explicit"),
                     help="static: Newton's method on each --element; explicit: NiftySim's own scheme (central "
                          "differences with its time step, damping and load curves, kinematic plates) on its "

@@ -5,7 +5,6 @@ wrong stress fails (a locking hexahedron gives Cook's tip 3.5 mm at 16 x 16,
 50 % off).
 """
 
-import numpy as np
 import pytest
 from scipy import optimize
 

@@ -218,8 +218,8 @@ def test_labels_default_to_one(tmp_path):
 def niftysim_xml(nodes_mm, tets, *, sets=None, num_nodes=None, extra=""):
     sets = sets if sets is not None else [list(range(len(tets)))]
     n = len(nodes_mm) if num_nodes is None else num_nodes
-    body = [f'<Model><SystemParams><TimeStep>0.0001</TimeStep><TotalTime>2</TotalTime>'
-            f'<DampingCoeff>0.5</DampingCoeff><Density>0.00000104</Density></SystemParams>',
+    body = ['<Model><SystemParams><TimeStep>0.0001</TimeStep><TotalTime>2</TotalTime>'
+            '<DampingCoeff>0.5</DampingCoeff><Density>0.00000104</Density></SystemParams>',
             f'<Nodes DOF="3" NumNodes="{n}">{" ".join(map(str, np.ravel(nodes_mm)))}</Nodes>',
             f'<Elements Type="T4" NumEls="{len(tets)}">{" ".join(map(str, np.ravel(tets)))}</Elements>']
     for k, s in enumerate(sets):

@@ -142,7 +142,7 @@ def test_niftysim_compression_like_for_like(heavy_full, capsys, tmp_path):
         pytest.skip("the like-for-like runs from rest take about 40 minutes on 2 cores: "
                     "ITKBIOMECH_HEAVY=full runs them (CI runs the check from NiftySim's state)")
     data = niftysim_data()
-    elements = ["tet4", "hex8"]
+    elements = ["tet4", "tet4-anp", "hex8"]
     argv = ["validate", "niftysim", "--json", "--data", str(data), "--out", str(tmp_path / "niftysim.json")]
     for e in elements:
         argv += ["--element", e]
@@ -152,8 +152,11 @@ def test_niftysim_compression_like_for_like(heavy_full, capsys, tmp_path):
     failed = {k for k, r in runs.items() if r["status"] == "failed"}
     # the hex8 runs are reported, not required: measured 2026-12-17, the
     # stated model meets a limit point at 57.5 % of the travel, the run with
-    # round-off springs stalls at 90 %
-    assert failed <= {("hex8", "static", "exact"), ("hex8", "static", "float32")}, failed
+    # round-off springs stalls at 90 %. The locking-free tet4-anp run of the
+    # stated model has not been tried (its standard-element stage is the
+    # exact tet4 run, 594 s; then the continuation)
+    assert failed <= {("hex8", "static", "exact"), ("hex8", "static", "float32"),
+                      ("tet4-anp", "static", "exact")}, failed
     assert rc == (1 if failed else 0)
     expected = ([(e, "static", c) for e in elements for c in ("exact", "float32")]
                 + [("tet4", "explicit", c) for c in ("exact", "float32")])
@@ -163,7 +166,7 @@ def test_niftysim_compression_like_for_like(heavy_full, capsys, tmp_path):
     for key, r in runs.items():
         if key in failed:
             continue               # a hex8 run (above): reported, not required
-        if key[0] != "tet4":
+        if key[0] not in ("tet4", "tet4-anp"):
             continue
         assert r["compared_nodes"] == ns["nodes"] and r["nodes_outside_niftysim_mesh"] == 0
         if key[1] == "static":
@@ -182,6 +185,12 @@ def test_niftysim_compression_like_for_like(heavy_full, capsys, tmp_path):
     # issue 3's bound, met by the replica of NiftySim's arithmetic
     for analysis in ("static", "explicit"):
         assert runs[("tet4", analysis, "float32")]["rms_mm"] < 2.0, analysis
+    # the locking-free element on the same mesh, with the same springs:
+    # farther from NiftySim than the like-for-like element (measured 1.58 mm
+    # RMS against 0.53 mm)
+    anp = runs[("tet4-anp", "static", "float32")]
+    assert anp["status"] == "converged"
+    assert runs[("tet4", "static", "float32")]["rms_mm"] < anp["rms_mm"] < 2.0
     # the stated model is farther from NiftySim's state than the replica
     for analysis in ("static", "explicit"):
         assert runs[("tet4", analysis, "exact")]["rms_mm"] > 2 * runs[("tet4", analysis, "float32")]["rms_mm"]

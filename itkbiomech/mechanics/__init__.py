@@ -3,7 +3,8 @@
 from .materials import NeoHookean, TransverselyIsotropic
 from .problem import (Displacement, Gravity, NodalForce, NodalSpring, Problem, SurfaceTraction,
                       fixed, prescribed)
-from .solver import NewtonSettings, Solution, StepRecord, solve, solve_by_nodal_pressure_continuation
+from .solver import (NewtonSettings, Solution, StepRecord, solve,
+                     solve_by_nodal_pressure_continuation)
 from .linear import make_linear_solver
 from .contact import Contact, Frictional, Frictionless, RigidPlate, Tied
 

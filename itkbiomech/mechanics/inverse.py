@@ -98,6 +98,7 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
     r_prev = None
     history = []
     best = None
+    best_r = None            # the residual of the best state (set with it)
     bar = None
     if progress:
         from tqdm.auto import tqdm

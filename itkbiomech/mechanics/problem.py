@@ -10,7 +10,7 @@ Problems are immutable; ``with_*`` methods return new problems.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import numpy as np

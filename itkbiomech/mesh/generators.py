@@ -208,7 +208,6 @@ def hemisphere_mesh(radius: float, n: int, *, dome: str = "down", quadrant: bool
             "x0": mesh.select_nodes_on_plane([0, 0, 0], [1, 0, 0]),
             "y0": mesh.select_nodes_on_plane([0, 0, 0], [0, 1, 0])}
     bnd = mesh.boundary_faces()
-    cent = mesh.nodes[bnd].mean(axis=1)
     on_sym = np.zeros(len(bnd), dtype=bool)
     for d in range(3):
         on_sym |= np.all(np.abs(mesh.nodes[bnd][:, :, d]) < 1e-9 * radius, axis=1)

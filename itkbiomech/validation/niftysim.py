@@ -8,10 +8,16 @@ was solved by NiftySim with explicit dynamics. Here the same mesh, materials,
 constraints, gravity and plate travel are solved as a static problem by
 Newton's method and the nodal positions are compared with NiftySim's.
 
-Two elements are compared:
+Three elements are compared:
 
 - ``tet4``, like for like: NiftySim's own mesh and element (linear
   tetrahedra, standard displacement formulation), node by node;
+- ``tet4-anp``, locking-free on the same mesh: linear tetrahedra with
+  average nodal pressure (NiftySim's T4ANP option), node by node. Solved by
+  :func:`~itkbiomech.mechanics.solver.solve_by_nodal_pressure_continuation`
+  (the standard element's equilibrium, then the nodal share of the
+  volumetric energy raised to 1): its two-ring tangent costs 5x a tet4
+  factorisation, and Newton from a distant state wandered;
 - ``hex8``, locking-free: a Q1/P0 (mean dilatation) hexahedral mesh of the
   same breast made from the label image (``UncompressedBreast3_resampled.nrrd``)
   by :func:`itkbiomech.diagnosis.model.model_mesh`, with the same
@@ -20,7 +26,8 @@ Two elements are compared:
   NiftySim's mesh (``tet10``) would be about 400k DOF, too many for 2 cores.
 
 Linear tetrahedra lock in near incompressibility (kappa / mu = 500 here),
-so the hex8 run is expected to differ more from NiftySim than the tet4 run;
+so the locking-free runs are expected to differ more from NiftySim than the
+tet4 run (tet4-anp, float32: 1.58 mm RMS against 0.53 mm);
 the difference is reported, not tuned away.
 
 NiftySim's round-off. NiftySim evaluates the coefficients of its
@@ -457,7 +464,7 @@ def _distances(x, x_n, offset_x=True):
                  "rms_without_offset_removal_mm": float(np.sqrt(np.mean(raw ** 2))), "compared_nodes": int(len(err))}
 
 
-def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyses=("static", "explicit"),
+def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "tet4-anp"), analyses=("static", "explicit"),
                             coefficients=COEFFICIENTS, n_steps: int = 20, hex_element_mm: float = 3.3,
                             start: str = "rest", progress=None, solve_progress: bool = False,
                             mesh_dir=None) -> dict:
@@ -467,7 +474,7 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "hex8"), analyse
     ----------
     data_dir : path, optional
         The ``breast_ct_compression`` folder (default :func:`default_data_dir`).
-    elements : sequence of {"tet4", "hex8", "tet10"}
+    elements : sequence of {"tet4", "tet4-anp", "hex8", "tet10"}
         The static runs (see the module docstring).
     analyses : sequence of {"static", "explicit"}
         ``"static"``: Newton's method on each element of ``elements``;

@@ -44,7 +44,7 @@ def hertz_sphere(indentation_ratio: float = 0.02, *, n: int = 32, c1: float = 1.
                    contacts=[Contact(plate, law, slave="dome", augmented_tolerance=1e-4 * d)])
     sol = solve(prob, n_steps=3)
     F = 4.0 * sol.contact_forces[:, 2].sum()           # four quadrants
-    return CaseResult.compare(f"hertz_sphere", hertz_force(c1, radius, d), F, tolerance=0.05,
+    return CaseResult.compare("hertz_sphere", hertz_force(c1, radius, d), F, tolerance=0.05,
                               dofs=3 * mesh.n_nodes, unit="N", description=hertz_sphere.__doc__.split("\n")[0])
 
 
