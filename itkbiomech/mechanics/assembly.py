@@ -39,7 +39,7 @@ class Assembler:
         (each counted 1/4): one volume constraint per node instead of about
         five, which removes the locking of linear tetrahedra. Its tangent
         couples the nodes of neighbouring elements' neighbours, so the
-        pattern is the node graph's two-ring (about 4x the non-zeros).
+        pattern is the node graph's two-ring (4.5x the non-zeros on NiftySim's breast mesh).
     nodal_weight : float
         ANP only: the fraction w of the volumetric energy carried by the
         nodes, the rest, (1 - w) kappa/2 (J_e - 1)^2, by the elements as in
