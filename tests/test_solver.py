@@ -407,6 +407,12 @@ def test_nodal_pressure_continuation_reaches_the_direct_anp_equilibrium():
     std = solve(Problem(mesh, mat, [fixed("xmin")], [Gravity((0.0, -9.81, 0.0))], formulation="standard"),
                 n_steps=4)
     assert -direct.displacement[:, 1].min() > 1.2 * -std.displacement[:, 1].min()
+    # a prescribed stretch is held where the standard solve put it, not applied twice
+    pull = Problem(mesh, mat, [fixed("xmin"), prescribed("xmax", 0.01, "x")], [Gravity((0.0, -9.81, 0.0))],
+                   formulation="average_nodal_pressure")
+    cont = solve_by_nodal_pressure_continuation(pull, n_steps=4)
+    assert np.abs(cont.positions - solve(pull, n_steps=4).positions).max() < 1e-6 * scale
+    assert cont.problem is pull
     with pytest.raises(InputError, match="average_nodal_pressure"):
         solve_by_nodal_pressure_continuation(Problem(mesh, mat, [fixed("xmin")], formulation="standard"))
     with pytest.raises(InputError, match="nodal_pressure_weight"):

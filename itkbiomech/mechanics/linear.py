@@ -118,7 +118,6 @@ class PardisoSolver(LinearSolver):
             else:
                 U = A
             self._pattern = (A.indptr, A.indices, A.shape, A.indptr.copy(), A.indices.copy())
-            self._A = U
             if self.single:
                 U = sp.csr_matrix((U.data.astype(np.float32), U.indices, U.indptr), shape=U.shape)
             self._A = U

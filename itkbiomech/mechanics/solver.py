@@ -767,11 +767,14 @@ def solve_by_nodal_pressure_continuation(problem: Problem, *, n_steps: int = 10,
     say(f"standard element: {sum(s.iterations for s in sol.steps)} Newton iterations")
     # each increment starts from an equilibrium: no load cut-back, only a smaller increment
     inc_st = replace(st, max_cutbacks=0)
+    # prescribed displacements are reached: hold them where they are (solve()
+    # adds the prescribed values to the initial displacement)
+    held = replace(problem, constraints=tuple(replace(c, values=0.0) for c in problem.constraints))
     w, dw = 0.0, float(first_increment)
     while w < target - 1e-12:
         w_try = min(target, w + dw)
         try:
-            nxt = solve(replace(problem, nodal_pressure_weight=w_try), n_steps=1, settings=inc_st,
+            nxt = solve(replace(held, nodal_pressure_weight=w_try), n_steps=1, settings=inc_st,
                         linear_solver=linear_solver, initial_positions=sol.positions)
         except SolverError as err:
             say(f"nodal weight {w_try:.4g}: failed ({err}); halving the increment")
@@ -784,4 +787,4 @@ def solve_by_nodal_pressure_continuation(problem: Problem, *, n_steps: int = 10,
         say(f"nodal weight {w_try:.4g}: {sum(s.iterations for s in nxt.steps)} Newton iterations")
         sol, w = nxt, w_try
         dw = min(2.0 * dw, 1.0)
-    return replace(sol, steps=tuple(steps))
+    return replace(sol, problem=problem, steps=tuple(steps))
