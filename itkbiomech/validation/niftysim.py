@@ -83,9 +83,11 @@ SETTINGS = NewtonSettings(max_iterations=20, extrapolate=True, intermediate_rtol
 
 def linear_solver_name() -> str:
     """The static runs' linear solver: PARDISO with float32 factors refined to
-    double accuracy where MKL loads (the float32 replica from rest: 247 s
-    against 400 s with double factors, the same 113 Newton iterations, states
-    7e-13 mm apart), else the default."""
+    double accuracy where MKL loads, else the default. The float32 replica
+    from rest took 203 s against 393 s with double factors (same process,
+    ``bench contact --case niftysim-replica``), with the same 113 Newton
+    iterations and states 1.2e-12 mm apart; tet4-anp from NiftySim's state
+    404 s against 770 s, the same state."""
     from ..mechanics.linear import make_linear_solver
 
     try:
