@@ -463,7 +463,8 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
     ``warm`` (target positions of a nearby model) starts Newton at the
     full load from there: a parameter change of a few percent converges in
     a few iterations. Path-dependent laws (frictional plates) and the
-    unloaded state always solve with load steps.
+    unloaded state always solve with load steps, and so does a tied chest
+    wall (its springs are tied where the solve starts).
     """
     from ..mechanics.inverse import unloaded_reference
 
@@ -483,7 +484,11 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         ref = state.mesh
         warm = None
     prob = build_problem(ref, spec, target, study.chest_wall)
-    if spec.plate_law == "frictional":
+    if spec.plate_law == "frictional" or spec.chest_wall == "tied":
+        # frictional plates: the path matters. A tied wall ties each node
+        # where the solve starts (mechanics.contact.ContactState), so a warm
+        # start would tie the body in its deformed state: another model
+        # (round 2 of a compression diagnosis gave C1 x1.0 a 5.4 mm loss)
         warm = None
     sol = _solve(prob, n_steps=n_steps, warm=warm)
     return np.asarray(sol.positions)
