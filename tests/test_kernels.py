@@ -15,22 +15,10 @@ def _meshes():
             "tetra10": quadratic_tetrahedra(tetrahedralize(hexm))}
 
 
-@pytest.mark.parametrize("cell", ["hexahedron", "tetra", "tetra10"])
-@pytest.mark.parametrize("mean_dilatation", [True, False])
-@pytest.mark.parametrize("fibres", [False, True])
-def test_tangent_and_residual_are_consistent(cell, mean_dilatation, fibres):
-    mesh = _meshes()[cell]
-    ng = mesh.cell_type.n_gauss
-    rng = np.random.default_rng(1)
-    shape = (mesh.n_elements, ng)
-    c1 = rng.uniform(0.5, 2.0, shape)                        # heterogeneous per Gauss point
-    kappa = rng.uniform(20.0, 60.0, shape)
-    c2 = fibre = None
-    if fibres:                                               # transversely isotropic points
-        c2 = rng.uniform(0.5, 3.0, shape)
-        fibre = rng.standard_normal(shape + (3,))
-        fibre /= np.linalg.norm(fibre, axis=2, keepdims=True)
-    asm = Assembler(mesh, c1, kappa, mean_dilatation=mean_dilatation, c2=c2, fibre=fibre)
+def _check_against_finite_differences(asm, mesh, rng):
+    """At a random strained state: residual = energy gradient, tangent =
+    residual Jacobian (central differences), tangent symmetric. Returns the
+    finite-difference tangent."""
     F = np.array([[1.3, 0.2, 0.0], [-0.1, 0.8, 0.15], [0.05, 0.0, 1.1]])
     x = (mesh.nodes @ F.T + 0.02 * rng.standard_normal(mesh.nodes.shape)).ravel()
     r, K, W, bad = asm.assemble(x)
@@ -50,6 +38,26 @@ def test_tangent_and_residual_are_consistent(cell, mean_dilatation, fibres):
     assert np.abs(grad - r).max() < 1e-7 * np.abs(r).max()
     assert np.abs(Kd - Kfd).max() < 1e-6 * np.abs(Kfd).max()
     assert np.abs(Kd - Kd.T).max() < 1e-12 * np.abs(Kd).max()
+    return Kfd
+
+
+@pytest.mark.parametrize("cell", ["hexahedron", "tetra", "tetra10"])
+@pytest.mark.parametrize("mean_dilatation", [True, False])
+@pytest.mark.parametrize("fibres", [False, True])
+def test_tangent_and_residual_are_consistent(cell, mean_dilatation, fibres):
+    mesh = _meshes()[cell]
+    ng = mesh.cell_type.n_gauss
+    rng = np.random.default_rng(1)
+    shape = (mesh.n_elements, ng)
+    c1 = rng.uniform(0.5, 2.0, shape)                        # heterogeneous per Gauss point
+    kappa = rng.uniform(20.0, 60.0, shape)
+    c2 = fibre = None
+    if fibres:                                               # transversely isotropic points
+        c2 = rng.uniform(0.5, 3.0, shape)
+        fibre = rng.standard_normal(shape + (3,))
+        fibre /= np.linalg.norm(fibre, axis=2, keepdims=True)
+    asm = Assembler(mesh, c1, kappa, mean_dilatation=mean_dilatation, c2=c2, fibre=fibre)
+    _check_against_finite_differences(asm, mesh, rng)
 
 
 def test_reference_state_is_stress_free():
@@ -94,25 +102,7 @@ def test_average_nodal_pressure_tangent_and_residual_are_consistent(fibres, weig
         fibre /= np.linalg.norm(fibre, axis=2, keepdims=True)
     asm = Assembler(mesh, c1, kappa, formulation="average_nodal_pressure", c2=c2, fibre=fibre,
                     nodal_weight=weight)
-    F = np.array([[1.3, 0.2, 0.0], [-0.1, 0.8, 0.15], [0.05, 0.0, 1.1]])
-    x = (mesh.nodes @ F.T + 0.02 * rng.standard_normal(mesh.nodes.shape)).ravel()
-    r, K, W, bad = asm.assemble(x)
-    assert bad.size == 0
-    h = 1e-6
-    Kfd = np.empty((asm.n_dof, asm.n_dof))
-    grad = np.empty(asm.n_dof)
-    for j in range(asm.n_dof):
-        xp, xm = x.copy(), x.copy()
-        xp[j] += h
-        xm[j] -= h
-        rp, _, Wp, _ = asm.assemble(xp, tangent=False)
-        rm, _, Wm, _ = asm.assemble(xm, tangent=False)
-        Kfd[:, j] = (rp - rm) / (2 * h)
-        grad[j] = (Wp - Wm) / (2 * h)
-    Kd = K.toarray()
-    assert np.abs(grad - r).max() < 1e-7 * np.abs(r).max()
-    assert np.abs(Kd - Kfd).max() < 1e-6 * np.abs(Kfd).max()
-    assert np.abs(Kd - Kd.T).max() < 1e-12 * np.abs(Kd).max()
+    Kfd = _check_against_finite_differences(asm, mesh, rng)
     # node pairs that share no element but a neighbour carry stiffness
     one_ring = Assembler(mesh, c1, kappa, formulation="standard")
     ring = np.zeros((mesh.n_nodes, mesh.n_nodes), dtype=bool)

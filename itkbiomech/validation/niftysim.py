@@ -50,6 +50,7 @@ stated model.
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from pathlib import Path
@@ -81,6 +82,7 @@ STARTS = ("rest", "niftysim")
 SETTINGS = NewtonSettings(max_iterations=20, extrapolate=True, intermediate_rtol=1e-4)
 
 
+@functools.lru_cache(maxsize=1)
 def linear_solver_name() -> str:
     """The static runs' linear solver: PARDISO with float32 factors refined to
     double accuracy where MKL loads, else the default. The float32 replica
