@@ -193,7 +193,8 @@ def _objective_rows(corr, region):
     return [np.ones(len(c), bool) for c in corr]
 
 
-def screen_candidate(task, spec, mesh, study, corr, warm: dict, *, f_scale: float = 1.0) -> CandidateFit:
+def screen_candidate(task, spec, mesh, study, corr, warm: dict, *, f_scale: float = 1.0,
+                     max_nfev: int = 6) -> CandidateFit:
     """One screening task: ``(candidate, theta)`` evaluates one sweep point; ``(candidate, None)`` fits.
 
     Sweep points of the candidates whose re-solves cannot start from the
@@ -203,12 +204,12 @@ def screen_candidate(task, spec, mesh, study, corr, warm: dict, *, f_scale: floa
     """
     candidate, theta = task
     if theta is None:
-        return fit_candidate(candidate, spec, mesh, study, corr, warm, f_scale=f_scale)
+        return fit_candidate(candidate, spec, mesh, study, corr, warm, f_scale=f_scale, max_nfev=max_nfev)
     return fit_candidate(candidate, spec, mesh, study, corr, warm, f_scale=f_scale, x0=theta, max_nfev=0)
 
 
 def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, f_scale: float = 1.0,
-                  max_nfev: int | None = None, x0=None) -> CandidateFit:
+                  max_nfev: int = 6, x0=None) -> CandidateFit:
     """Fit one candidate by bounded least squares; a failed FE solve is reported, not raised.
 
     Parameters
@@ -225,6 +226,12 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
         Target name -> nodal target positions (m) of the current model.
     f_scale : float
         Soft-L1 scale (mm): residuals beyond it count linearly.
+    max_nfev : int
+        Objective evaluations allowed to :func:`scipy.optimize.least_squares`
+        (each costs one FE solve per target, and each Jacobian one more per
+        parameter); 0 evaluates ``x0`` only.
+    x0 : array-like, optional
+        Start (default the candidate's).
     """
     from scipy import optimize
 
@@ -282,7 +289,7 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
             r = optimize.least_squares(fun, start, jac=jac,
                                        bounds=(np.asarray(candidate.lower), np.asarray(candidate.upper)),
                                        loss="soft_l1", f_scale=float(f_scale), x_scale=np.asarray(candidate.step),
-                                       max_nfev=max_nfev or 3, xtol=1e-3, ftol=1e-4)
+                                       max_nfev=int(max_nfev), xtol=1e-3, ftol=1e-3)
             theta = r.x
             # least_squares may stop at a point it never evaluated exactly as returned
             fun(theta)

@@ -72,6 +72,10 @@ class DiagnosisSettings:
         and not significantly worse, makes the pair "not separable".
     max_causes : int
         Rungs of the model ladder.
+    fit_evaluations : int
+        Objective evaluations of each least-squares fit (screening fits and
+        the refinement of the leader). Three were too few: with a truth of
+        C1 x0.46 the fit stopped at x0.67 after probing x0.33.
     mesh_check : bool
         Run the NCC mesh convergence check of the final model (one solve on
         a 0.7x finer mesh).
@@ -84,6 +88,7 @@ class DiagnosisSettings:
     min_gain_mm: float = 0.15
     separable_fraction: float = 0.8
     max_causes: int = 3
+    fit_evaluations: int = 6
     mesh_check: bool = True
 
 
@@ -315,7 +320,8 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
             say(f"round {rung + 1}: screening {len(cands)} candidate extensions ({len(tasks)} tasks) on "
                 f"{executor.description}")
             t0 = time.perf_counter()
-            fits = executor.map(screen_candidate, tasks, spec, mesh, study, corr, pos, f_scale=f_scale)
+            fits = executor.map(screen_candidate, tasks, spec, mesh, study, corr, pos, f_scale=f_scale,
+                                max_nfev=s.fit_evaluations)
             say(f"round {rung + 1}: {sum(f.n_solves for f in fits)} FE solves in {time.perf_counter() - t0:.1f} s")
             cur = _mags(res, corr)
             near = np.concatenate([c.wall_distance_mm for c in corr]) <= WALL_LAYER_MM
@@ -353,7 +359,7 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
                 t0 = time.perf_counter()
                 f0 = lead["_fit"]
                 ref = fit_candidate(f0.candidate, spec, mesh, study, corr, f0.positions, f_scale=f_scale,
-                                    x0=f0.theta, max_nfev=3)
+                                    x0=f0.theta, max_nfev=s.fit_evaluations)
                 if ref.error is None:
                     e = score(ref)
                     e["landscape"] = lead["landscape"] + ref.evaluations
