@@ -84,6 +84,45 @@ def test_independent_blocks_do_not_overlap():
     assert d.min() >= 10.0          # no two kept blocks share a voxel
 
 
+def test_standard_errors_match_ordinary_least_squares():
+    """On a linear model the fit's standard errors are the textbook OLS ones, inflated for overlapping blocks."""
+    from types import SimpleNamespace
+
+    from scipy import optimize
+
+    from itkbiomech.diagnosis.candidates import _standard_errors
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(300, 2))
+    y = X @ np.array([1.5, -0.7]) + rng.normal(scale=0.3, size=300)
+    r = optimize.least_squares(lambda b: X @ b - y, np.zeros(2), jac=lambda b: X)
+    resid = X @ r.x - y
+    ols = np.sqrt(np.diag(resid @ resid / (300 - 2) * np.linalg.inv(X.T @ X)))
+    # 100 correspondences (3 rows each); all independent, then one in four
+    every = [SimpleNamespace(independent=np.ones(100, bool))]
+    quarter = [SimpleNamespace(independent=np.arange(100) % 4 == 0)]
+    rows = [np.ones(100, bool)]
+    np.testing.assert_allclose(_standard_errors(r, every, rows), ols, rtol=1e-10)
+    np.testing.assert_allclose(_standard_errors(r, quarter, rows), 2.0 * ols, rtol=1e-10)
+
+
+def test_parameter_intervals_widen_to_the_discretisation_floor():
+    """An insensitive parameter (mu of sticking plates) is reported as not identifiable, however small its SE."""
+    from itkbiomech.diagnosis.candidates import Candidate
+
+    c = Candidate("plate_friction", ("mu", "log10_ct"), (0.8, 5.0), (0.0, 3.5), (1.5, 6.7), (0.15, 0.2))
+    # mu moves the predictions 0.06 mm per unit, CT 1.2 mm per decade; floor 0.3 mm
+    u = c.uncertainty([0.86, 6.0], se=[0.066, 0.05], sensitivity=[0.06, 1.2], resolution_mm=0.3)
+    assert u["mu"]["interval"] == [0.0, 1.5] and not u["mu"]["identifiable"]
+    np.testing.assert_allclose(u["ct_pa_per_m"]["interval"], [10 ** 5.75, 10 ** 6.25])
+    assert u["ct_pa_per_m"]["identifiable"]
+    # a well-resolved stiffness: the statistical interval wins (1.96 x 0.05 > 0.3 / 10)
+    g = Candidate("global_stiffness", ("log_c1_factor",), (0.0,), (np.log(0.2),), (np.log(5.0),), (0.1,))
+    v = g.uncertainty([np.log(0.5)], se=[0.05], sensitivity=[10.0], resolution_mm=0.3)["c1_factor"]
+    np.testing.assert_allclose(v["interval"], 0.5 * np.exp([-0.098, 0.098]))
+    assert v["identifiable"]
+
+
 def test_model_spec_extensions_return_new_models():
     from itkbiomech.diagnosis.model import ModelSpec
 
@@ -133,14 +172,22 @@ FULL_CASES = ([("compression", e, s) for e in EFFECTS for s in (1, 2)]
               + [("chest-wall", "chest_wall_sliding+inclusion_stiffness", 4)])
 
 
-def _near_truth(effect, params, truth):
-    """The re-estimated parameter of ``effect`` against the generator's truth."""
+def _near_truth(effect, params, truth, uncertainty=None):
+    """The re-estimated parameter of ``effect`` against the generator's truth.
+
+    A parameter the diagnosis itself calls not identifiable (mu of plates
+    that mostly stick) must instead hold the truth inside its interval."""
     if effect == "global_stiffness":
         return abs(np.log(params["c1_factor"] / truth["c1_factor"])) < np.log(1.3)
     if effect == "chest_wall_sliding":
         return abs(np.log10(params["ct_pa_per_m"] / truth["chest_wall_ct_pa_per_m"])) < 0.5
     if effect == "plate_friction":
-        return abs(params["mu"] - truth["plate_mu"]) < 0.3
+        mu = uncertainty.get("mu") if uncertainty else None
+        if mu is not None and not mu["identifiable"]:
+            mu_ok = mu["interval"][0] <= truth["plate_mu"] <= mu["interval"][1]
+        else:
+            mu_ok = abs(params["mu"] - truth["plate_mu"]) < 0.3
+        return mu_ok and abs(np.log10(params["ct_pa_per_m"] / truth["plate_ct_pa_per_m"])) < 0.5
     if effect == "plate_pose":
         yaw = [v for k, v in params.items() if "rot_z" in k][0]
         return abs(yaw - truth["plate_rotation_deg"]["ap"][2]) < 2.5
@@ -164,7 +211,7 @@ def _check(summary, truth_params, hidden):
     assert summary["gain"]["block_matching"]["model_mean_mm"] < summary["gain"]["block_matching"]["baseline_mean_mm"]
     for c in summary["causes"]:
         if c["claimed"] and c["effect"] in hidden:
-            assert _near_truth(c["effect"], c["parameters"], truth_params), (c, truth_params)
+            assert _near_truth(c["effect"], c["parameters"], truth_params, c.get("uncertainty")), (c, truth_params)
 
 
 @pytest.mark.heavy

@@ -60,7 +60,7 @@ class Candidate:
             bulk = spec.c1_of(opts["bulk"])
             return spec.with_c1({int(n.split("_")[-1]): bulk * float(np.exp(v)) for n, v in zip(self.names, t)})
         if e == "plate_friction":
-            return spec.with_friction(float(t[0]))
+            return spec.with_friction(float(t[0]), float(10.0 ** t[1]))
         if e == "plate_pose":
             s = spec
             for target, axes in opts["plates"]:
@@ -87,7 +87,7 @@ class Candidate:
         if e == "inclusion_stiffness":
             return {n.replace("log_c1_factor", "c1_factor"): float(np.exp(v)) for n, v in zip(self.names, t)}
         if e == "plate_friction":
-            return {"mu": float(t[0])}
+            return {"mu": float(t[0]), "ct_pa_per_m": float(10 ** t[1])}
         if e == "plate_pose":
             return {f"{n} (deg)": float(v) for n, v in zip(self.names, t)}
         if e == "chest_wall_sliding":
@@ -95,6 +95,45 @@ class Candidate:
         if e == "anisotropy":
             return {"fibre_axis": "xyz"[dict(self.options)["axis"]], "fibre_ratio": float(np.exp(t[0]))}
         return {}
+
+    def uncertainty(self, theta, se, sensitivity, resolution_mm: float) -> dict:
+        """Intervals of the physical parameters at ``theta``.
+
+        The half-width of each is the larger of ``1.96 se`` (``se``: the
+        statistical standard errors, which see only image noise) and
+        ``resolution_mm / sensitivity``: the parameter change that moves
+        the predicted correspondences by the model's own discretisation
+        error (``sensitivity``: RMS prediction change, mm per unit
+        parameter). Below that, the mesh's bias and the parameter cannot be
+        told apart, however many blocks there are; with 1700 blocks the
+        standard error alone gave mu of sticking plates +- 0.13, while mu
+        0.6 and 1.0 move the model nodes by 0.02 mm. The interval is clipped
+        to the bounds and mapped to physical units (each map is monotone in
+        its parameter). A parameter is *identifiable* when the interval
+        spans less than a quarter of its bounded range.
+        """
+        t = np.asarray(theta, float)
+        se = np.asarray(se, float)
+        sens = np.asarray(sensitivity, float)
+        with np.errstate(divide="ignore"):
+            half = np.maximum(1.96 * se, np.where(sens > 0, float(resolution_mm) / sens, np.inf))
+        base = self.physical(t)
+        out = {}
+        for k, name in enumerate(self.names):
+            # the physical quantity that moves with parameter k
+            probe = t.copy()
+            probe[k] += 1e-3
+            moved = [q for q, v in self.physical(probe).items() if isinstance(v, float) and v != base[q]]
+            if len(moved) != 1:
+                continue
+            lo_t, hi_t = t.copy(), t.copy()
+            lo_t[k] = max(self.lower[k], t[k] - half[k])
+            hi_t[k] = min(self.upper[k], t[k] + half[k])
+            lo, hi = sorted((self.physical(lo_t)[moved[0]], self.physical(hi_t)[moved[0]]))
+            out[moved[0]] = {"parameter": name, "se": float(se[k]), "sensitivity_mm": float(sens[k]),
+                             "interval": [lo, hi],
+                             "identifiable": bool(hi_t[k] - lo_t[k] < 0.25 * (self.upper[k] - self.lower[k]))}
+        return out
 
 
 def candidates_for(study, spec, mesh) -> list:
@@ -119,9 +158,9 @@ def candidates_for(study, spec, mesh) -> list:
                              description="C1 per tissue label from the segmentation", warm=True))
     plated = [t for t in study.targets if t.plates]
     if plated and spec.plate_law == "frictionless":
-        out.append(Candidate("plate_friction", ("mu",), (0.5,), (0.0,), (1.5,), (0.15,),
-                             description="Coulomb friction at the plates (CT 29 kPa/m)",
-                             sweep=((0.8,),)))
+        out.append(Candidate("plate_friction", ("mu", "log10_ct"), (0.8, 5.0), (0.0, 3.5), (1.5, 6.7), (0.15, 0.2),
+                             description="Coulomb friction at the plates, mu and the stick stiffness CT",
+                             sweep=((0.8, 5.5),)))
     if plated:
         names, plates = [], []
         for t in plated:
@@ -181,6 +220,7 @@ class CandidateFit:
     n_solves: int
     seconds: float
     error: str | None = None
+    uncertainty: dict = dataclasses.field(default_factory=dict)
 
     @property
     def parameters(self) -> dict:
@@ -194,7 +234,7 @@ def _objective_rows(corr, region):
 
 
 def screen_candidate(task, spec, mesh, study, corr, warm: dict, *, f_scale: float = 1.0,
-                     max_nfev: int = 6) -> CandidateFit:
+                     max_nfev: int = 6, resolution_mm: float = 0.0) -> CandidateFit:
     """One screening task: ``(candidate, theta)`` evaluates one sweep point; ``(candidate, None)`` fits.
 
     Sweep points of the candidates whose re-solves cannot start from the
@@ -204,12 +244,13 @@ def screen_candidate(task, spec, mesh, study, corr, warm: dict, *, f_scale: floa
     """
     candidate, theta = task
     if theta is None:
-        return fit_candidate(candidate, spec, mesh, study, corr, warm, f_scale=f_scale, max_nfev=max_nfev)
+        return fit_candidate(candidate, spec, mesh, study, corr, warm, f_scale=f_scale, max_nfev=max_nfev,
+                             resolution_mm=resolution_mm)
     return fit_candidate(candidate, spec, mesh, study, corr, warm, f_scale=f_scale, x0=theta, max_nfev=0)
 
 
 def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, f_scale: float = 1.0,
-                  max_nfev: int = 6, x0=None) -> CandidateFit:
+                  max_nfev: int = 6, x0=None, resolution_mm: float = 0.0) -> CandidateFit:
     """Fit one candidate by bounded least squares; a failed FE solve is reported, not raised.
 
     Parameters
@@ -232,6 +273,10 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
         parameter); 0 evaluates ``x0`` only.
     x0 : array-like, optional
         Start (default the candidate's).
+    resolution_mm : float
+        The model's discretisation error (mm): parameter changes that move
+        the predictions by less are reported as unresolved
+        (:meth:`Candidate.uncertainty`).
     """
     from scipy import optimize
 
@@ -269,6 +314,8 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
                             "mean_error_mm": float(np.linalg.norm(vec.reshape(-1, 3), axis=1).mean())})
         return vec
 
+    jacobians = {}
+
     def jac(theta):
         f0 = evaluate(theta)[0]
         J = np.empty((f0.size, len(theta)))
@@ -278,10 +325,12 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
             hk = h if th[k] + h <= candidate.upper[k] else -h
             th[k] += hk
             J[:, k] = (evaluate(th)[0] - f0) / hk
+        jacobians[tuple(np.round(np.asarray(theta, float), 9))] = J
         return J
 
     start = np.asarray(candidate.x0 if x0 is None else x0, float)
     try:
+        unc = {}
         if not candidate.names or max_nfev == 0:
             theta = start
             fun(theta)
@@ -293,10 +342,32 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
             theta = r.x
             # least_squares may stop at a point it never evaluated exactly as returned
             fun(theta)
+            # the raw (not loss-weighted) Jacobian nearest the solution gives the sensitivities
+            near = min(jacobians, key=lambda k: float(np.linalg.norm(np.asarray(k) - theta)))
+            sens = np.sqrt((jacobians[near] ** 2).sum(axis=0) / (jacobians[near].shape[0] / 3))
+            unc = candidate.uncertainty(theta, _standard_errors(r, corr, rows), sens, resolution_mm)
         vec, res, pos, s = evaluate(theta)
         return CandidateFit(candidate.effect, candidate, np.asarray(theta), s, res, pos, evaluations, n_solves[0],
-                            time.perf_counter() - t0)
+                            time.perf_counter() - t0, uncertainty=unc if candidate.names and max_nfev else {})
     except (SolverError, InputError) as exc:
         log.warning("candidate %s failed: %s", candidate.effect, exc)
         return CandidateFit(candidate.effect, candidate, start, None, {}, {}, evaluations,
                             n_solves[0], time.perf_counter() - t0, error=str(exc))
+
+
+def _standard_errors(result, corr, rows) -> np.ndarray:
+    """Standard errors of the fitted parameters from the Jacobian at the solution.
+
+    ``cov = s^2 (J^T J)^-1`` with ``s^2`` the robust cost per degree of
+    freedom, inflated by the ratio of all correspondences to those of
+    non-overlapping blocks: overlapping blocks share image content, so the
+    information is that of the independent ones.
+    """
+    J = np.asarray(result.jac, float)
+    m, n = J.shape
+    m_ind = 3 * int(sum(np.count_nonzero(c.independent & r) for c, r in zip(corr, rows)))
+    if m <= n or m_ind <= n:
+        return np.full(n, np.inf)
+    s2 = 2.0 * float(result.cost) / (m - n)
+    cov = s2 * np.linalg.pinv(J.T @ J) * (m / m_ind)
+    return np.sqrt(np.clip(np.diag(cov), 0.0, None))

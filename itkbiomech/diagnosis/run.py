@@ -321,7 +321,7 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
                 f"{executor.description}")
             t0 = time.perf_counter()
             fits = executor.map(screen_candidate, tasks, spec, mesh, study, corr, pos, f_scale=f_scale,
-                                max_nfev=s.fit_evaluations)
+                                max_nfev=s.fit_evaluations, resolution_mm=discretisation["mean_mm"])
             say(f"round {rung + 1}: {sum(f.n_solves for f in fits)} FE solves in {time.perf_counter() - t0:.1f} s")
             cur = _mags(res, corr)
             near = np.concatenate([c.wall_distance_mm for c in corr]) <= WALL_LAYER_MM
@@ -332,7 +332,8 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
             def score(f):
                 entry = {"effect": f.effect, "description": f.candidate.description, "parameters": f.parameters,
                          "n_solves": f.n_solves, "seconds": round(f.seconds, 1),
-                         "landscape": landscapes.get(f.candidate, f.evaluations), "error": f.error}
+                         "landscape": landscapes.get(f.candidate, f.evaluations), "error": f.error,
+                         "uncertainty": f.uncertainty}
                 if f.error is None:
                     m = _mags(f.residuals, corr)
                     entry.update(mean_mm=float(m.mean()), gain_mm=float(cur.mean() - m.mean()),
@@ -359,13 +360,17 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
                 t0 = time.perf_counter()
                 f0 = lead["_fit"]
                 ref = fit_candidate(f0.candidate, spec, mesh, study, corr, f0.positions, f_scale=f_scale,
-                                    x0=f0.theta, max_nfev=s.fit_evaluations)
+                                    x0=f0.theta, max_nfev=s.fit_evaluations,
+                                    resolution_mm=discretisation["mean_mm"])
                 if ref.error is None:
                     e = score(ref)
                     e["landscape"] = lead["landscape"] + ref.evaluations
                     e["n_solves"] = lead["n_solves"] + ref.n_solves
                     if e["gain_mm"] >= lead["gain_mm"]:
                         scored[lead["effect"]] = e
+                    elif not lead["uncertainty"]:
+                        # the screened point has no Jacobian; the refinement's, close by, is the estimate
+                        lead["uncertainty"] = ref.uncertainty
                 say(f"round {rung + 1}: refined {lead['effect']} by least squares ({ref.n_solves} solves, "
                     f"{time.perf_counter() - t0:.1f} s)")
             ranked = sorted(scored.values(), key=lambda e: -e["gain_mm"])
@@ -394,7 +399,8 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
                 evidence += (f"; estimated on the {WALL_LAYER_MM:g} mm chest-wall layer, where it removes "
                              f"{top['region_gain_mm']:.2f} mm")
             causes.append({"effect": top["effect"], "evidence": evidence, "p_value": top["p_value"],
-                           "gain_mm": top["gain_mm"], "parameters": top["parameters"], "round": rung + 1,
+                           "gain_mm": top["gain_mm"], "parameters": top["parameters"],
+                           "uncertainty": top["uncertainty"], "round": rung + 1,
                            "claimed": True, "not_separable_from": ambiguous})
             say(f"round {rung + 1}: cause {top['effect']} ({top['gain_mm']:.2f} mm, p = {top['p_value']:.2g}, "
                 f"{top['parameters']})" + (f"; not separable from {[a['effect'] for a in ambiguous]}"
@@ -409,6 +415,7 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
                 if e["effect"] not in adopted:
                     causes.append({"effect": e["effect"], "evidence": _unclaimed_evidence(e), "p_value": e["p_value"],
                                    "gain_mm": e["gain_mm"], "parameters": e["parameters"],
+                                   "uncertainty": e["uncertainty"],
                                    "round": rounds[-1]["round"], "claimed": False, "not_separable_from": []})
 
         # 5. the gain measured on images

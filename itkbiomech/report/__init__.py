@@ -21,6 +21,17 @@ __all__ = ["write_report"]
 log = logging.getLogger(__name__)
 
 
+def _with_intervals(cause) -> str:
+    """``name = value [lo, hi]`` for each parameter of a cause (the interval where the fit gave one)."""
+    unc = cause.get("uncertainty") or {}
+    parts = []
+    for k, v in cause["parameters"].items():
+        u = unc.get(k)
+        iv = f" [{_fmt(u['interval'][0], 3)} - {_fmt(u['interval'][1], 3)}]" if u else ""
+        parts.append(f"{k} = {_fmt(v, 3)}{iv}")
+    return ", ".join(parts)
+
+
 def _fmt(x, nd=2):
     if x is None:
         return "-"
@@ -141,9 +152,15 @@ def _markdown(diag, figs) -> str:
     if not claimed:
         L += ["**No cause is claimed**: no candidate extension removes a significant and material part of the "
               "error; the recorded model explains the data up to the noise and discretisation floor.", ""]
+    if any(c.get("uncertainty") for c in claimed):
+        L += ["Intervals in brackets: the wider of the 95 % statistical interval and the parameter change that "
+              "moves the predictions by the discretisation floor.", ""]
     for i, c in enumerate(claimed, 1):
-        L.append(f"{i}. **{c['effect']}** ({', '.join(f'{k} = {_fmt(v, 3)}' for k, v in c['parameters'].items())}): "
-                 f"{c['evidence']}.")
+        L.append(f"{i}. **{c['effect']}** ({_with_intervals(c)}): {c['evidence']}.")
+        vague = [k for k, u in (c.get("uncertainty") or {}).items() if not u["identifiable"]]
+        if vague:
+            L.append(f"   - *Not identifiable* from these data: {', '.join(vague)} (an interval wider than a quarter of "
+                     "the bounds); the value is where the fit stopped, not an estimate.")
         for a in c["not_separable_from"]:
             L.append(f"   - *Not separable from* **{a['effect']}** on these data: it removes {a['gain_mm']:.2f} mm and "
                      f"is not significantly worse (p = {_p(a['p_worse_than_top'])}).")

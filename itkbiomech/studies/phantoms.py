@@ -33,7 +33,8 @@ Effects (the names of the diagnosis' causes):
 ``global_stiffness``        bulk C1 differs from the recorded prior by a factor 1.6-2.2
                             (chest-wall kind, softer: 1/1.4-1/1.6, see ``_truth_spec``)
 ``inclusion_stiffness``     stiff inclusions x4-8, soft x0.15-0.3, dense region x3-6
-``plate_friction``          frictional plates, mu 0.6-1.0 (recorded frictionless)
+``plate_friction``          frictional plates, mu 0.6-1.0, stick stiffness CT 100 kPa/m - 1 MPa/m
+                            (recorded frictionless)
 ``plate_pose``              the first plate of each target is yawed 4-8 deg (and tilted)
 ``chest_wall_sliding``      the back slides on the wall: tied, CT 20-100 kPa/m
 ``unloaded_reference``      the source shape is loaded by its gravity (recorded unloaded)
@@ -305,9 +306,16 @@ def _truth_spec(effects, rng, study, kind="compression"):
             params["c1_pa"] = {str(k): bulk * v for k, v in f.items()}
             params["c1_factor_per_label"] = {str(k): float(v) for k, v in f.items()}
         elif e == "plate_friction":
+            # CT sets how much of the slip the plates resist. At the thesis'
+            # fitted 29 kPa/m the stick spring, not mu, decides: on the small
+            # phantom mu 0.8 and 1.5 move the model nodes by the same 0.57 mm
+            # (mean) from frictionless, and the whole effect stays under the
+            # discretisation floor. 100 kPa/m - 1 MPa/m grips (1.2-2.2 mm).
             mu = float(rng.uniform(0.6, 1.0))
-            spec = spec.with_friction(mu, 2.9e4)
+            ct = float(10 ** rng.uniform(5.0, 6.0))
+            spec = spec.with_friction(mu, ct)
             params["plate_mu"] = mu
+            params["plate_ct_pa_per_m"] = ct
         elif e == "plate_pose":
             for t in study.targets:
                 yaw = float(rng.choice([-1.0, 1.0]) * rng.uniform(4, 8))
