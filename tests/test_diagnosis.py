@@ -123,6 +123,26 @@ def test_parameter_intervals_widen_to_the_discretisation_floor():
     assert v["identifiable"]
 
 
+def test_a_gain_taken_over_by_a_later_cause_is_reported():
+    """A candidate claimable in round 1 but not after the claimed cause joined is 'explained by' that cause."""
+    from itkbiomech.diagnosis.run import _absorbed
+
+    rounds = [{"round": 1, "candidates": [{"effect": "global_stiffness", "gain_mm": 7.1, "p_value": 0.0,
+                                           "claimable": True},
+                                          {"effect": "plate_friction", "gain_mm": 1.6, "p_value": 0.0,
+                                           "claimable": True},
+                                          {"effect": "plate_pose", "gain_mm": 0.02, "p_value": 0.3,
+                                           "claimable": False}]},
+              {"round": 2, "candidates": [{"effect": "plate_friction", "gain_mm": -0.16, "p_value": 1.0,
+                                           "claimable": False},
+                                          {"effect": "plate_pose", "gain_mm": 0.01, "p_value": 0.4,
+                                           "claimable": False}]}]
+    causes = [{"effect": "global_stiffness", "claimed": True, "round": 1}]
+    by, text = _absorbed(rounds[1]["candidates"][0], rounds, causes)
+    assert by == ["global_stiffness"] and "1.60 mm in round 1" in text and "-0.16 mm" in text
+    assert _absorbed(rounds[1]["candidates"][1], rounds, causes) == ([], None)
+
+
 def test_model_spec_extensions_return_new_models():
     from itkbiomech.diagnosis.model import ModelSpec
 
@@ -166,10 +186,17 @@ def test_diagnose_refuses_a_broken_study(tmp_path, capsys):
 
 
 FULL_CASES = ([("compression", e, s) for e in EFFECTS for s in (1, 2)]
-              + [("compression", "global_stiffness+plate_friction", 4)]
+              + [("compression", "global_stiffness+plate_friction", 4),
+                 ("compression", "global_stiffness+inclusion_stiffness", 4)]
               + [("chest-wall", e, s) for e in EFFECTS if e not in PLATE_EFFECTS + ("unloaded_reference",)
                  for s in (1, 2)]
               + [("chest-wall", "chest_wall_sliding+inclusion_stiffness", 4)])
+
+
+# Pairs the small phantom cannot separate, and the diagnosis must say so: one AP
+# compression; the fitted C1 (x2.24 against the truth's x2.07) leaves the
+# frictional plates -0.16 mm to gain, though friction alone removed 1.61 mm.
+CONFOUNDED = {("compression", "global_stiffness+plate_friction", 4): ("global_stiffness", "plate_friction")}
 
 
 def _near_truth(effect, params, truth, uncertainty=None):
@@ -261,6 +288,13 @@ def test_hidden_effect_is_found(tmp_path, kind, effect, seed, request):
     summary = json.loads((tmp_path / "diag" / "summary.json").read_text())
     assert (tmp_path / "diag" / "report.md").is_file() and (tmp_path / "diag" / "report.html").is_file()
     assert summary["noise_floor_mm"] > 0
+    if (kind, effect, seed) in CONFOUNDED:
+        found, hidden_too = CONFOUNDED[(kind, effect, seed)]
+        _check(summary, truth.parameters, (found,))
+        other = next(c for c in summary["causes"] if c["effect"] == hidden_too)
+        assert not other["claimed"] and other["absorbed_by"] == [found], other
+        assert f"Explained by a claimed cause*: **{hidden_too}**" in (tmp_path / "diag" / "report.md").read_text()
+        return
     _check(summary, truth.parameters, parse_effects(effect))
 
 

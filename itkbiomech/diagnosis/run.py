@@ -413,10 +413,13 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
         if rounds:
             for e in rounds[-1]["candidates"]:
                 if e["effect"] not in adopted:
-                    causes.append({"effect": e["effect"], "evidence": _unclaimed_evidence(e), "p_value": e["p_value"],
-                                   "gain_mm": e["gain_mm"], "parameters": e["parameters"],
-                                   "uncertainty": e["uncertainty"],
-                                   "round": rounds[-1]["round"], "claimed": False, "not_separable_from": []})
+                    absorbed, evidence = _absorbed(e, rounds, causes)
+                    causes.append({"effect": e["effect"], "evidence": evidence or _unclaimed_evidence(e),
+                                   "p_value": e["p_value"], "gain_mm": e["gain_mm"], "parameters": e["parameters"],
+                                   "uncertainty": e["uncertainty"], "round": rounds[-1]["round"], "claimed": False,
+                                   "not_separable_from": [], "absorbed_by": absorbed})
+                    if absorbed:
+                        say(f"{e['effect']}: {evidence}")
 
         # 5. the gain measured on images
         say("measuring every model of the ladder by block matching and landmarks")
@@ -487,6 +490,28 @@ def _discretisation_floor(spec, study, corr, residuals, fine, element_mm, fine_m
     m = np.concatenate(moved)
     return {"element_mm": element_mm, "fine_element_mm": fine_mm, "fine_dofs": int(3 * fine.n_nodes),
             "mean_mm": float(m.mean()), "n": int(m.size)}
+
+
+def _absorbed(e, rounds, causes):
+    """The claimed causes that took over an unclaimed candidate's gain, and the evidence, or ``([], None)``.
+
+    A candidate that was claimable in an earlier round (significant and
+    material) but no longer is after later causes joined the model
+    explained part of the same error as they do. Where the hidden truth
+    has both, the data cannot tell them apart at this resolution: a C1
+    x2.24 left frictional plates (CT 234 kPa/m) -0.16 mm to gain on one
+    AP compression, though friction alone had removed 1.61 mm.
+    """
+    first = next((r for r in rounds[:-1] for c in r["candidates"]
+                  if c["effect"] == e["effect"] and c.get("claimable")), None)
+    if first is None:
+        return [], None
+    before = next(c for c in first["candidates"] if c["effect"] == e["effect"])
+    later = [c["effect"] for c in causes if c.get("claimed") and c["round"] >= first["round"]]
+    text = (f"removed {before['gain_mm']:.2f} mm in round {first['round']} (p = {before['p_value']:.2g}, claimable) "
+            f"but only {e['gain_mm']:.2f} mm once the model had {' and '.join(later)}: its earlier gain is explained "
+            f"by {'that cause' if len(later) == 1 else 'those causes'}")
+    return later, text
 
 
 def _unclaimed_evidence(e):

@@ -164,6 +164,9 @@ def _markdown(diag, figs) -> str:
         for a in c["not_separable_from"]:
             L.append(f"   - *Not separable from* **{a['effect']}** on these data: it removes {a['gain_mm']:.2f} mm and "
                      f"is not significantly worse (p = {_p(a['p_worse_than_top'])}).")
+    for c in s["causes"]:
+        if not c["claimed"] and c.get("absorbed_by"):
+            L.append(f"- *Explained by a claimed cause*: **{c['effect']}** {c['evidence']}.")
     L.append("")
     L += ["## Candidate extensions, round by round", ""]
     for rnd in s["rounds"]:

@@ -35,7 +35,7 @@ Effects (the names of the diagnosis' causes):
 ``inclusion_stiffness``     stiff inclusions x4-8, soft x0.15-0.3, dense region x3-6
 ``plate_friction``          frictional plates, mu 0.6-1.0, stick stiffness CT 100 kPa/m - 1 MPa/m
                             (recorded frictionless)
-``plate_pose``              the first plate of each target is yawed 4-8 deg (and tilted)
+``plate_pose``              the first plate of each target is yawed 6-10 deg (and tilted)
 ``chest_wall_sliding``      the back slides on the wall: tied, CT 20-100 kPa/m
 ``unloaded_reference``      the source shape is loaded by its gravity (recorded unloaded)
 ``anisotropy``              transversely isotropic, stiffer along x (AP), c2/C1 = 2-5
@@ -318,7 +318,10 @@ def _truth_spec(effects, rng, study, kind="compression"):
             params["plate_ct_pa_per_m"] = ct
         elif e == "plate_pose":
             for t in study.targets:
-                yaw = float(rng.choice([-1.0, 1.0]) * rng.uniform(4, 8))
+                # 6-10 deg: on the small phantom a 4.5 deg yaw (seed 2 of the
+                # old 4-8 deg range) removes 0.26 mm when fitted, under the
+                # 0.29 mm discretisation floor of the 10 mm model
+                yaw = float(rng.choice([-1.0, 1.0]) * rng.uniform(6, 10))
                 tilt = float(rng.uniform(-2, 2))
                 ax = int(np.argmax(np.abs(t.plates[0].normal)))
                 # yaw about the axis that is neither the plate normal nor x
