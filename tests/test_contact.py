@@ -63,6 +63,23 @@ def test_tied_limits():
     assert r.passed and r.computed < 0.01
 
 
+def test_tied_contact_ties_the_reference_not_the_start():
+    """A warm start (from the solution, or from a perturbed one) finds the cold solve's equilibrium:
+    the springs hold the nodes where the reference has them, wherever Newton starts."""
+    mesh = box_mesh((3, 3, 2), (0.04, 0.04, 0.02))
+    wall = RigidPlate((0, 0, 0), (0, 0, 1))
+    prob = Problem(mesh, NeoHookean(c1=500.0), [], [Gravity((6.0, 2.0, -9.81))],
+                   contacts=[Contact(wall, Tied(1e7, 3e4), slave="zmin")])
+    cold = solve(prob, n_steps=2)
+    u = np.linalg.norm(cold.displacement, axis=1).max()
+    assert u > 1e-3                                    # the base slides on its springs, the body sags
+    base = mesh.node_set("zmin")
+    assert np.abs(cold.displacement[base, :2]).max() > 1e-4
+    for start in (cold.positions, cold.positions + 0.1 * cold.displacement):
+        warm = solve(prob, n_steps=1, initial_positions=start, check_initial_contact=False)
+        assert np.abs(warm.positions - cold.positions).max() < 1e-3 * u
+
+
 @pytest.mark.parametrize("law", [Frictionless(cn=1e7, onset=1e-5),
                                  Frictional(cn=1e7, ct=1e6, mu=0.95, onset=1e-5)])
 def test_plate_compression_50(law):

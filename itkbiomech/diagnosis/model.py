@@ -463,8 +463,7 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
     ``warm`` (target positions of a nearby model) starts Newton at the
     full load from there: a parameter change of a few percent converges in
     a few iterations. Path-dependent laws (frictional plates) and the
-    unloaded state always solve with load steps, and so does a tied chest
-    wall (its springs are tied where the solve starts).
+    unloaded state always solve with load steps.
     """
     from ..mechanics.inverse import unloaded_reference
 
@@ -484,11 +483,9 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         ref = state.mesh
         warm = None
     prob = build_problem(ref, spec, target, study.chest_wall)
-    if spec.plate_law == "frictional" or spec.chest_wall == "tied":
-        # frictional plates: the path matters. A tied wall ties each node
-        # where the solve starts (mechanics.contact.ContactState), so a warm
-        # start would tie the body in its deformed state: another model
-        # (round 2 of a compression diagnosis gave C1 x1.0 a 5.4 mm loss)
+    if spec.plate_law == "frictional":
+        # frictional plates: the path matters (a tied wall does not: its
+        # springs hold the reference, wherever Newton starts)
         warm = None
     sol = _solve(prob, n_steps=n_steps, warm=warm)
     return np.asarray(sol.positions)

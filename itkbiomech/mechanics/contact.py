@@ -14,8 +14,9 @@ Contact laws (``CN``, ``CT`` in Pa/m; penetration ``d = -gN >= 0``):
   mapping onto the cone, history per slave node (updated at converged steps),
   unsymmetric tangent while slipping;
 * :class:`Tied`: bilateral normal ``tN = -CN (gN - gN0)`` and tangential
-  spring ``tT = -CT gT`` from the starting point on the plate (recoverable
-  sliding; the starting configuration carries no contact force):
+  spring ``tT = -CT gT`` from the reference point on the plate (recoverable
+  sliding; the reference configuration carries no contact force, and a
+  solve started elsewhere finds the same equilibrium):
   ``CT -> infinity`` reproduces a fixed boundary, ``CT -> 0`` frictionless sliding.
 """
 
@@ -297,10 +298,17 @@ class ContactState:
         # the last converged state
         cp, _, g0, _ = self._local(x0.reshape(-1, 3)[self.nodes], 0.0)
         self.anchor = cp.copy()
-        # tied nodes are attached where they start: normal springs act on the
-        # gap change, so the starting configuration is free of contact force
-        self.gap0 = g0.copy() if self.tied else np.zeros(len(self.nodes))
+        self.gap0 = np.zeros(len(self.nodes))
         if self.tied:
+            # Tied nodes are attached where they are in the reference (the
+            # mesh's nodes): the springs act on the gap change and the
+            # tangential motion since then, so the reference is free of
+            # contact force. Tying them at the start ``x0`` instead made a
+            # warm start (x0 a deformed state) tie the body in that state:
+            # another model, 5.4 mm off in a diagnosis.
+            cp_ref, _, g_ref, _ = self._local(np.asarray(mesh.nodes, float)[self.nodes], 0.0)
+            self.anchor = cp_ref.copy()
+            self.gap0 = g_ref.copy()
             # Within a load step each tied node sees the master's tangent plane
             # at its closest point of the last converged state (point and normal
             # in the master's load-factor-0 frame, so they ride on its motion).
