@@ -155,6 +155,7 @@ def cmd_bench(args) -> int:
 
 def _settings(args):
     from .diagnosis import DiagnosisSettings
+    from .errors import InputError
 
     kw = {}
     if getattr(args, "element_mm", None):
@@ -163,6 +164,10 @@ def _settings(args):
         kw["mesh_check"] = False
     if getattr(args, "max_causes", None):
         kw["max_causes"] = args.max_causes
+    if getattr(args, "fit_evaluations", None) is not None:
+        if args.fit_evaluations < 1:
+            raise InputError(f"--fit-evaluations must be at least 1, got {args.fit_evaluations}")
+        kw["fit_evaluations"] = args.fit_evaluations
     return DiagnosisSettings(**kw)
 
 
@@ -261,6 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--element-mm", type=float, help="model element edge (default 5 voxels)")
         q.add_argument("--no-mesh-check", action="store_true", help="skip the NCC mesh convergence check")
         q.add_argument("--max-causes", type=int, help="rungs of the model ladder (default 3; the small demo 1)")
+        q.add_argument("--fit-evaluations", type=int,
+                       help="objective evaluations of each least-squares fit (default 6)")
 
     from .studies.phantoms import EFFECTS, SIZES
 

@@ -183,6 +183,8 @@ def test_diagnose_refuses_a_broken_study(tmp_path, capsys):
         '[tissues.bulk]\nlabel = 1\nc1 = 100.0\n[[targets]]\nname = "t"\nimage = "t.nii.gz"\n')
     assert main(["diagnose", str(tmp_path / "s"), "--out", str(tmp_path / "d")]) == 2
     assert "missing file" in capsys.readouterr().err
+    assert main(["diagnose", str(tmp_path / "s"), "--out", str(tmp_path / "d"), "--fit-evaluations", "0"]) == 2
+    assert "--fit-evaluations must be at least 1, got 0" in capsys.readouterr().err
 
 
 FULL_CASES = ([("compression", e, s) for e in EFFECTS for s in (1, 2)]
