@@ -156,6 +156,24 @@ def test_model_spec_extensions_return_new_models():
         s.with_c1({1: -1.0})
 
 
+def test_joint_c1_refit_scales_the_bulk_before_the_inclusions():
+    """The joint candidate's last parameter scales every C1; the inclusions are set relative to the new bulk."""
+    from itkbiomech.diagnosis.candidates import Candidate, with_joint_c1
+    from itkbiomech.diagnosis.model import ModelSpec
+
+    s = ModelSpec(c1=((1, 1000.0), (2, 1000.0), (3, 1000.0)), density=((1, 1e3), (2, 1e3), (3, 1e3)))
+    inc = Candidate("inclusion_stiffness", ("log_c1_factor_2", "log_c1_factor_3"), (0.0, 0.0), (-3.0, -3.0),
+                    (3.0, 3.0), (0.15, 0.15), options=(("bulk", 1),), warm=True)
+    j = with_joint_c1(inc)
+    assert j.names[-1] == "log_c1_rescale" and len(j.x0) == len(j.lower) == len(j.upper) == len(j.step) == 3
+    t = j.apply(s, [np.log(4.0), np.log(0.25), np.log(0.8)])
+    assert [t.c1_of(k) for k in (1, 2, 3)] == pytest.approx([800.0, 3200.0, 200.0])
+    assert j.physical([np.log(4.0), np.log(0.25), np.log(0.8)]) == pytest.approx(
+        {"c1_factor_2": 4.0, "c1_factor_3": 0.25, "c1_rescale": 0.8})
+    assert set(j.uncertainty([0.0, 0.0, 0.0], [0.1] * 3, [5.0] * 3, 0.3)) == {"c1_factor_2", "c1_factor_3",
+                                                                              "c1_rescale"}
+
+
 def test_model_mesh_puts_the_back_face_on_the_chest_wall():
     from itkbiomech.diagnosis.model import chest_wall_nodes, model_mesh
     from itkbiomech.itk_adapters import ImageGrid

@@ -48,10 +48,13 @@ class Candidate:
     description: str = ""
     sweep: tuple | None = None      # screening points; None: screen by a least-squares fit
     warm: bool = False              # re-solves may start from the current solution (no contact change)
+    rescale: bool = False           # the last parameter re-scales every C1 of the current model (joint fit)
 
     def apply(self, spec, theta):
         """The extended spec at parameters ``theta``."""
         t = np.asarray(theta, dtype=float)
+        if self.rescale:
+            spec, t = spec.scaled_c1(float(np.exp(t[-1]))), t[:-1]
         e = self.effect
         opts = dict(self.options)
         if e == "global_stiffness":
@@ -81,6 +84,11 @@ class Candidate:
     def physical(self, theta) -> dict:
         """Parameters in physical units for reports."""
         t = np.asarray(theta, dtype=float)
+        if self.rescale:
+            return {**self._physical(t[:-1]), "c1_rescale": float(np.exp(t[-1]))}
+        return self._physical(t)
+
+    def _physical(self, t) -> dict:
         e = self.effect
         if e == "global_stiffness":
             return {"c1_factor": float(np.exp(t[0]))}
@@ -136,13 +144,36 @@ class Candidate:
         return out
 
 
-def candidates_for(study, spec, mesh) -> list:
+def with_joint_c1(c: Candidate) -> Candidate:
+    """``c`` with one more parameter: a factor on every C1 of the current model, fitted jointly.
+
+    Staged estimation biases the stage fitted first: a homogeneous C1 fitted
+    to a phantom with stiff inclusions absorbs them (x2.33 against the
+    truth's bulk x2.07), and the inclusions fitted on top of that bulk then
+    gain 0.15 mm only. Re-estimating the bulk with them undoes that.
+    """
+    return dataclasses.replace(c, names=c.names + ("log_c1_rescale",), x0=c.x0 + (0.0,),
+                               lower=c.lower + (np.log(0.5),), upper=c.upper + (np.log(2.0),),
+                               step=c.step + (0.1,), rescale=True,
+                               description=c.description + ", with every C1 re-estimated")
+
+
+def candidates_for(study, spec, mesh, adopted=()) -> list:
     """The candidate extensions that make sense for a study and a current model.
 
     A candidate already in the model (frictional plates, a tied wall, the
     unloaded state, fibres) is not offered again; the plate candidates need
-    plates, the chest-wall candidate a fixed chest wall.
+    plates, the chest-wall candidate a fixed chest wall. Once
+    ``global_stiffness`` is among the ``adopted`` effects, the warm-startable
+    candidates re-estimate C1 with their own parameters (:func:`with_joint_c1`).
     """
+    out = _candidates(study, spec, mesh)
+    if "global_stiffness" in adopted:
+        out = [with_joint_c1(c) if c.warm and c.effect != "global_stiffness" else c for c in out]
+    return out
+
+
+def _candidates(study, spec, mesh) -> list:
     out = []
     out.append(Candidate("global_stiffness", ("log_c1_factor",), (0.0,), (np.log(0.2),), (np.log(5.0),), (0.1,),
                          description="scale C1 of every tissue", warm=True))

@@ -312,7 +312,7 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
     f_scale = max(floor_mm, 0.5)
     try:
         for rung in range(s.max_causes):
-            cands = [c for c in candidates_for(study, spec, mesh) if c.effect not in adopted]
+            cands = [c for c in candidates_for(study, spec, mesh, adopted) if c.effect not in adopted]
             if not cands:
                 break
             tasks = [(c, None) for c in cands if c.sweep is None] + \
@@ -405,6 +405,14 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
             say(f"round {rung + 1}: cause {top['effect']} ({top['gain_mm']:.2f} mm, p = {top['p_value']:.2g}, "
                 f"{top['parameters']})" + (f"; not separable from {[a['effect'] for a in ambiguous]}"
                                            if ambiguous else ""))
+            if fit.candidate.rescale:
+                # the C1 of the earlier global_stiffness cause, re-estimated in this joint fit
+                r = top["parameters"]["c1_rescale"]
+                for c in causes:
+                    if c["effect"] == "global_stiffness" and c["claimed"]:
+                        c["parameters"] = {**c["parameters"], "c1_factor": c["parameters"]["c1_factor"] * r}
+                        c["evidence"] += f"; C1 re-estimated x{r:.3g} in round {rung + 1}, with {top['effect']}"
+                        c["uncertainty"] = {}
             adopted.append(top["effect"])
             spec, pos, res = fit.spec, fit.positions, fit.residuals
             ladder.append({"name": " + ".join(["baseline"] + adopted), "spec": spec, "positions": pos,
@@ -502,6 +510,8 @@ def _absorbed(e, rounds, causes):
     x2.24 left frictional plates (CT 234 kPa/m) -0.16 mm to gain on one
     AP compression, though friction alone had removed 1.61 mm.
     """
+    if e.get("error"):
+        return [], None
     first = next((r for r in rounds[:-1] for c in r["candidates"]
                   if c["effect"] == e["effect"] and c.get("claimable")), None)
     if first is None:
