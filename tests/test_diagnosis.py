@@ -18,7 +18,7 @@ import os
 import numpy as np
 import pytest
 
-from itkbiomech.errors import InputError
+from itkbiomech.errors import InputError, SolverError
 from itkbiomech.studies.phantoms import EFFECTS, PLATE_EFFECTS, parse_effects
 
 FULL = os.environ.get("ITKBIOMECH_HEAVY", "") == "full"
@@ -104,6 +104,43 @@ def test_standard_errors_match_ordinary_least_squares():
     rows = [np.ones(100, bool)]
     np.testing.assert_allclose(_standard_errors(r, every, rows), ols, rtol=1e-10)
     np.testing.assert_allclose(_standard_errors(r, quarter, rows), 2.0 * ols, rtol=1e-10)
+
+
+def test_a_trial_point_without_solution_is_a_rejected_step(monkeypatch):
+    """The fit survives FE solves that fail at trial points (too soft to solve here) and ends at the truth."""
+    from types import SimpleNamespace
+
+    import itkbiomech.diagnosis.model as model
+    from itkbiomech.diagnosis.candidates import Candidate, fit_candidate
+    from itkbiomech.diagnosis.model import ModelSpec
+
+    def simulate(mesh, spec, study, target, *, warm=None, n_steps=6):
+        c = spec.c1_of(1) / 1000.0
+        if c < 0.45:
+            raise SolverError(f"no equilibrium at C1 x{c:.3f}")
+        return np.full((4, 3), 1.0 / c ** 2)     # strongly nonlinear: Gauss-Newton overshoots
+
+    class Corr:
+        target = "t"
+        independent = np.ones(4, bool)
+
+        def __len__(self):
+            return 4
+
+        def residuals(self, mesh, x):
+            return x - 4.0                        # the truth: C1 x0.5
+
+    monkeypatch.setattr(model, "simulate", simulate)
+    spec = ModelSpec(c1=((1, 1000.0),), density=((1, 1000.0),))
+    c = Candidate("global_stiffness", ("log_c1_factor",), (0.0,), (np.log(0.2),), (np.log(5.0),), (0.1,))
+    study = SimpleNamespace(targets=[SimpleNamespace(name="t")])
+    fit = fit_candidate(c, spec, None, study, [Corr()], {}, max_nfev=12)
+    assert fit.error is None, fit.error
+    assert any(e["failed"] for e in fit.evaluations), fit.evaluations       # it did step into the gap
+    assert fit.parameters["c1_factor"] == pytest.approx(0.5, rel=0.02)
+    # a start without solution is still a failed fit, with its message
+    bad = fit_candidate(c, spec, None, study, [Corr()], {}, x0=[np.log(0.3)])
+    assert bad.error is not None and "no equilibrium" in bad.error
 
 
 def test_parameter_intervals_widen_to_the_discretisation_floor():
@@ -252,7 +289,7 @@ def _check(summary, truth_params, hidden):
         return
     assert claimed, f"nothing claimed; candidates {summary['rounds'][0]['candidates']}"
     assert claimed[0] in hidden, f"top cause {claimed[0]} is not the hidden {hidden}"
-    assert set(hidden) <= set(claimed), f"claimed {claimed}, hidden {hidden}"
+    assert set(claimed) == set(hidden), f"claimed {claimed}, hidden {hidden}"      # every one, and no other
     assert summary["causes"][0]["p_value"] < 0.01
     assert summary["gain"]["block_matching"]["p"] < 0.01
     assert summary["gain"]["block_matching"]["model_mean_mm"] < summary["gain"]["block_matching"]["baseline_mean_mm"]

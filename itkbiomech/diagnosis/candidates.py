@@ -320,20 +320,39 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
     last = {"pos": dict(warm)}
     n_solves = [0]
 
+    failed = set()
+    worst = {}
+
     def evaluate(theta):
         key = tuple(np.round(np.asarray(theta, float), 9))
         if key in cache:
             return cache[key]
         s = candidate.apply(spec, theta)
         pos, res = {}, {}
-        for c in corr:
-            x = simulate(mesh, s, study, targets[c.target],
-                         warm=last["pos"].get(c.target) if candidate.warm else None)
+        try:
+            for c in corr:
+                x = simulate(mesh, s, study, targets[c.target],
+                             warm=last["pos"].get(c.target) if candidate.warm else None)
+                n_solves[0] += 1
+                pos[c.target] = x
+                res[c.target] = c.residuals(mesh, x)
+        except SolverError as exc:
             n_solves[0] += 1
-            pos[c.target] = x
-            res[c.target] = c.residuals(mesh, x)
+            if "vec" not in worst:
+                raise                       # the start itself has no solution: the fit fails
+            # A trial point without equilibrium (a wall so loose the body
+            # slides off) counts as a step that made things worse: twice the
+            # worst residual seen, so least_squares shrinks its trust region
+            # instead of the whole fit failing.
+            log.info("candidate %s: no solution at %s (%s); step rejected", candidate.effect,
+                     np.round(theta, 4).tolist(), exc)
+            failed.add(key)
+            cache[key] = (2.0 * worst["vec"], None, None, s)
+            return cache[key]
         last["pos"] = pos
         vec = np.concatenate([res[c.target][r].ravel() for c, r in zip(corr, rows)])
+        if "vec" not in worst or vec @ vec > worst["vec"] @ worst["vec"]:
+            worst["vec"] = vec
         cache[key] = (vec, res, pos, s)
         return cache[key]
 
@@ -341,8 +360,10 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
 
     def fun(theta):
         vec = evaluate(theta)[0]
-        evaluations.append({"theta": [float(v) for v in theta],
-                            "mean_error_mm": float(np.linalg.norm(vec.reshape(-1, 3), axis=1).mean())})
+        key = tuple(np.round(np.asarray(theta, float), 9))
+        evaluations.append({"theta": [float(v) for v in theta], "failed": key in failed,
+                            "mean_error_mm": None if key in failed else
+                            float(np.linalg.norm(vec.reshape(-1, 3), axis=1).mean())})
         return vec
 
     jacobians = {}
@@ -351,11 +372,20 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
         f0 = evaluate(theta)[0]
         J = np.empty((f0.size, len(theta)))
         for k, h in enumerate(candidate.step):
-            th = np.array(theta, dtype=float)
-            # step inward at an upper bound so the probe stays feasible
-            hk = h if th[k] + h <= candidate.upper[k] else -h
-            th[k] += hk
-            J[:, k] = (evaluate(th)[0] - f0) / hk
+            # step inward at an upper bound so the probe stays feasible, and
+            # the other way where the first probe has no solution
+            first = h if theta[k] + h <= candidate.upper[k] else -h
+            for hk in (first, -first):
+                th = np.array(theta, dtype=float)
+                th[k] += hk
+                if tuple(np.round(th, 9)) not in failed:
+                    f1 = evaluate(th)[0]
+                    if tuple(np.round(th, 9)) not in failed:
+                        break
+            else:
+                raise SolverError(f"candidate {candidate.effect}: no solution on either side of "
+                                  f"{np.round(theta, 4).tolist()} for the Jacobian of {candidate.names[k]}")
+            J[:, k] = (f1 - f0) / hk
         jacobians[tuple(np.round(np.asarray(theta, float), 9))] = J
         return J
 
@@ -366,20 +396,27 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
             theta = start
             fun(theta)
         else:
-            r = optimize.least_squares(fun, start, jac=jac,
-                                       bounds=(np.asarray(candidate.lower), np.asarray(candidate.upper)),
-                                       loss="soft_l1", f_scale=float(f_scale), x_scale=np.asarray(candidate.step),
-                                       max_nfev=int(max_nfev), xtol=1e-3, ftol=1e-3)
-            theta = r.x
+            # Solved for the change from the start: least_squares' first trust
+            # radius is |x0 / x_scale|, so a start of log10 CT = 4.7 allowed a
+            # first step of 4.7 decades (to a wall too loose to solve).
+            lo, hi = np.asarray(candidate.lower) - start, np.asarray(candidate.upper) - start
+            r = optimize.least_squares(lambda d: fun(start + d), np.zeros_like(start), jac=lambda d: jac(start + d),
+                                       bounds=(lo, hi), loss="soft_l1", f_scale=float(f_scale),
+                                       x_scale=np.asarray(candidate.step), max_nfev=int(max_nfev),
+                                       xtol=1e-3, ftol=1e-3)
+            theta = start + r.x
             # least_squares may stop at a point it never evaluated exactly as returned
             fun(theta)
+            if tuple(np.round(theta, 9)) in failed:
+                raise SolverError(f"candidate {candidate.effect}: the fit ended at a point without a solution")
             # the raw (not loss-weighted) Jacobian nearest the solution gives the sensitivities
-            near = min(jacobians, key=lambda k: float(np.linalg.norm(np.asarray(k) - theta)))
-            sens = np.sqrt((jacobians[near] ** 2).sum(axis=0) / (jacobians[near].shape[0] / 3))
-            unc = candidate.uncertainty(theta, _standard_errors(r, corr, rows), sens, resolution_mm)
+            if jacobians:
+                near = min(jacobians, key=lambda k: float(np.linalg.norm(np.asarray(k) - theta)))
+                sens = np.sqrt((jacobians[near] ** 2).sum(axis=0) / (jacobians[near].shape[0] / 3))
+                unc = candidate.uncertainty(theta, _standard_errors(r, corr, rows), sens, resolution_mm)
         vec, res, pos, s = evaluate(theta)
         return CandidateFit(candidate.effect, candidate, np.asarray(theta), s, res, pos, evaluations, n_solves[0],
-                            time.perf_counter() - t0, uncertainty=unc if candidate.names and max_nfev else {})
+                            time.perf_counter() - t0, uncertainty=unc)
     except (SolverError, InputError) as exc:
         log.warning("candidate %s failed: %s", candidate.effect, exc)
         return CandidateFit(candidate.effect, candidate, start, None, {}, {}, evaluations,

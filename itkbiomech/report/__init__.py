@@ -88,7 +88,9 @@ def _figures(diag, fields, targets, mesh, ladder) -> dict:
         for c in claimed:
             rnd = rounds[c["round"] - 1]
             e = next(e for e in rnd["candidates"] if e["effect"] == c["effect"])
-            pts = [(q["theta"], q["mean_error_mm"]) for q in e["landscape"] if len(q["theta"]) >= 1]
+            # failed trial solves have no error to plot
+            pts = [(q["theta"], q["mean_error_mm"]) for q in e["landscape"]
+                   if len(q["theta"]) >= 1 and q.get("mean_error_mm") is not None]
             if pts:
                 land.append((c["effect"], pts))
         if land:
