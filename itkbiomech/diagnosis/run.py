@@ -13,8 +13,8 @@
    they remove, with a one-sided paired t-test on non-overlapping blocks;
    a cause is claimed only if p < ``alpha`` and the gain is material (at
    least ``min_gain_fraction`` of the current error, ``min_gain_mm``, and
-   the discretisation floor: how far the predictions move when the mesh
-   is refined);
+   the discretisation floor: how far the current model's predictions move
+   when the mesh is refined, re-measured for each rung);
    a runner-up that removes nearly as much (and is not significantly worse)
    is reported as not separable from the top cause;
 4. the top cause is added to the model and the remaining candidates are
@@ -311,17 +311,29 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
                    causes=causes)
     f_scale = max(floor_mm, 0.5)
     try:
+        disc_mm = discretisation["mean_mm"]
         for rung in range(s.max_causes):
             cands = [c for c in candidates_for(study, spec, mesh, adopted) if c.effect not in adopted]
             if not cands:
                 break
+            if rung > 0:
+                # The floor of the model that the candidates now extend: a tied
+                # wall that lets the body slide 27 mm moves the coarse mesh's
+                # error, and with the baseline's 0.28 mm floor a 2.9 deg plate
+                # yaw was claimed on top of it (no pose was hidden).
+                t0 = time.perf_counter()
+                floor = _discretisation_floor(spec, study, corr, res, fine_mesh, element_mm, fine_mm)
+                disc_mm = max(discretisation["mean_mm"], floor["mean_mm"])
+                discretisation.setdefault("per_round_mm", {})[rung + 1] = floor["mean_mm"]
+                say(f"round {rung + 1}: discretisation floor of the current model {floor['mean_mm']:.2f} mm "
+                    f"({time.perf_counter() - t0:.1f} s)")
             tasks = [(c, None) for c in cands if c.sweep is None] + \
                 [(c, th) for c in cands if c.sweep is not None for th in c.sweep]
             say(f"round {rung + 1}: screening {len(cands)} candidate extensions ({len(tasks)} tasks) on "
                 f"{executor.description}")
             t0 = time.perf_counter()
             fits = executor.map(screen_candidate, tasks, spec, mesh, study, corr, pos, f_scale=f_scale,
-                                max_nfev=s.fit_evaluations, resolution_mm=discretisation["mean_mm"])
+                                max_nfev=s.fit_evaluations, resolution_mm=disc_mm)
             say(f"round {rung + 1}: {sum(f.n_solves for f in fits)} FE solves in {time.perf_counter() - t0:.1f} s")
             cur = _mags(res, corr)
             near = np.concatenate([c.wall_distance_mm for c in corr]) <= WALL_LAYER_MM
@@ -361,7 +373,7 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
                 f0 = lead["_fit"]
                 ref = fit_candidate(f0.candidate, spec, mesh, study, corr, f0.positions, f_scale=f_scale,
                                     x0=f0.theta, max_nfev=s.fit_evaluations,
-                                    resolution_mm=discretisation["mean_mm"])
+                                    resolution_mm=disc_mm)
                 if ref.error is None:
                     e = score(ref)
                     e["landscape"] = lead["landscape"] + ref.evaluations
@@ -374,7 +386,7 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
                 say(f"round {rung + 1}: refined {lead['effect']} by least squares ({ref.n_solves} solves, "
                     f"{time.perf_counter() - t0:.1f} s)")
             ranked = sorted(scored.values(), key=lambda e: -e["gain_mm"])
-            threshold = max(s.min_gain_mm, s.min_gain_fraction * float(cur.mean()), discretisation["mean_mm"])
+            threshold = max(s.min_gain_mm, s.min_gain_fraction * float(cur.mean()), disc_mm)
             for e in ranked:
                 e["claimable"] = bool(e["error"] is None and e["p_value"] < s.alpha and e["gain_mm"] >= threshold)
             top = ranked[0]
