@@ -47,6 +47,21 @@ def test_generator_rejects_bad_requests(tmp_path):
         generate_phantom(tmp_path, size="huge")
 
 
+def test_a_truth_without_solution_is_the_generators_error(tmp_path, monkeypatch):
+    """A hidden truth the FE solve cannot reach names the seed and writes no study."""
+    import itkbiomech.diagnosis.model as model
+    from itkbiomech.studies.phantoms import generate_phantom
+
+    def no_equilibrium(*args, **kwargs):
+        raise SolverError("Newton failed at load step 9 (load factor 0.9757)")
+
+    monkeypatch.setattr(model, "simulate", no_equilibrium)
+    with pytest.raises(SolverError, match=r"compression anisotropy seed 2: the truth has no solution for target "
+                                          r"'ap' on the 7.0 mm truth mesh \(Newton failed"):
+        generate_phantom(tmp_path / "s", effect="anisotropy", seed=2)
+    assert not (tmp_path / "s" / "study.toml").exists()
+
+
 def test_soft_chest_wall_truths_stay_below_the_supine_limit_point(tmp_path):
     """The chest-wall kind's prior is 300 Pa; a truth softer than about x0.6
     sags 80 mm in the supine scan and its load meets a limit point (measured

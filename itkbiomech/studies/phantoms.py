@@ -55,7 +55,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from ..errors import InputError
+from ..errors import InputError, SolverError
 
 __all__ = ["EFFECTS", "KINDS", "SIZES", "PhantomTruth", "generate_phantom", "parse_effects", "recorded_setup"]
 
@@ -494,7 +494,15 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     scans = {"source": (fine_src, src_centres)}
     for t in study.targets:
         say(f"truth: target {t.name!r} ({len(t.plates)} plates, gravity {t.gravity})")
-        x_t = simulate(mesh, dataclasses.replace(spec, loaded=False), rstudy, t)
+        try:
+            x_t = simulate(mesh, dataclasses.replace(spec, loaded=False), rstudy, t)
+        except SolverError as exc:
+            # a truth without equilibrium (compression/anisotropy seed 2 stops
+            # at 97.6 % of the load) is the generator's failure, not the study's
+            raise SolverError(f"phantom {kind} {'+'.join(effects)} seed {seed}: the truth has no solution for "
+                              f"target {t.name!r} on the {cfg['truth_element_mm']} mm truth mesh ({exc}); "
+                              f"no study was written: choose another seed",
+                              last_converged=exc.last_converged, failed_step=exc.failed_step) from exc
         scans[t.name] = (_warp_fine(mesh, x_t, ref_img, ref_lab, fine), map_points(mesh, x_t, centres,
                                                                                     outside="nearest"))
 
