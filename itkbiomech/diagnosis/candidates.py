@@ -324,7 +324,7 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
     worst = {}
 
     def evaluate(theta):
-        key = tuple(np.round(np.asarray(theta, float), 9))
+        key = _key(theta)
         if key in cache:
             return cache[key]
         s = candidate.apply(spec, theta)
@@ -360,7 +360,7 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
 
     def fun(theta):
         vec = evaluate(theta)[0]
-        key = tuple(np.round(np.asarray(theta, float), 9))
+        key = _key(theta)
         evaluations.append({"theta": [float(v) for v in theta], "failed": key in failed,
                             "mean_error_mm": None if key in failed else
                             float(np.linalg.norm(vec.reshape(-1, 3), axis=1).mean())})
@@ -378,15 +378,15 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
             for hk in (first, -first):
                 th = np.array(theta, dtype=float)
                 th[k] += hk
-                if tuple(np.round(th, 9)) not in failed:
+                if _key(th) not in failed:
                     f1 = evaluate(th)[0]
-                    if tuple(np.round(th, 9)) not in failed:
+                    if _key(th) not in failed:
                         break
             else:
                 raise SolverError(f"candidate {candidate.effect}: no solution on either side of "
                                   f"{np.round(theta, 4).tolist()} for the Jacobian of {candidate.names[k]}")
             J[:, k] = (f1 - f0) / hk
-        jacobians[tuple(np.round(np.asarray(theta, float), 9))] = J
+        jacobians[_key(theta)] = J
         return J
 
     start = np.asarray(candidate.x0 if x0 is None else x0, float)
@@ -407,7 +407,7 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
             theta = start + r.x
             # least_squares may stop at a point it never evaluated exactly as returned
             fun(theta)
-            if tuple(np.round(theta, 9)) in failed:
+            if _key(theta) in failed:
                 raise SolverError(f"candidate {candidate.effect}: the fit ended at a point without a solution")
             # the raw (not loss-weighted) Jacobian nearest the solution gives the sensitivities
             if jacobians:
@@ -421,6 +421,11 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
         log.warning("candidate %s failed: %s", candidate.effect, exc)
         return CandidateFit(candidate.effect, candidate, start, None, {}, {}, evaluations,
                             n_solves[0], time.perf_counter() - t0, error=str(exc))
+
+
+def _key(theta) -> tuple:
+    """Cache key of a parameter vector (rounded, so that start + 0 and start meet)."""
+    return tuple(np.round(np.asarray(theta, float), 9))
 
 
 def _standard_errors(result, corr, rows) -> np.ndarray:

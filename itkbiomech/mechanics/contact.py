@@ -296,7 +296,7 @@ class ContactState:
         self.multiplier = np.zeros(len(self.nodes))        # augmented-Lagrangian normal force, N
         # stick anchors: points on the master, in its load-factor-0 frame, from
         # the last converged state
-        cp, _, g0, _ = self._local(x0.reshape(-1, 3)[self.nodes], 0.0)
+        cp, n0, _, _ = self._local(x0.reshape(-1, 3)[self.nodes], 0.0)
         self.anchor = cp.copy()
         self.gap0 = np.zeros(len(self.nodes))
         if self.tied:
@@ -317,7 +317,6 @@ class ContactState:
             # plane held during Newton, force and tangent stay smooth, and
             # :meth:`commit` moves the plane along with the node over a curved
             # wall. For a plane master nothing changes.
-            _, n0, _, _ = self._local(x0.reshape(-1, 3)[self.nodes], 0.0)
             self.plane_point = cp.copy()
             self.plane_normal = n0.copy()
         self.slip_total = np.zeros(len(self.nodes))      # accumulated slip (m), frictional
