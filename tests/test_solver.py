@@ -157,18 +157,27 @@ def _uniaxial_nominal_stress(mesh, mat, stretch, axis):
 
 
 def test_transversely_isotropic_along_and_across_fibres():
-    """Incompressible closed forms: along the fibre P = 2 C1 (l - l^-2) + 2 c2 l (l^2 - 1);
-    across it the lateral stretches differ, found by minimising the 1-D energy
-    W(l, m) = C1 (l^2 + m^2 + 1/(l m)^2 - 3) + c2/2 (m^2 - 1)^2 over the fibre stretch m."""
+    """Incompressible closed forms. Along the fibre, stretched: P = 2 C1 (l - l^-2)
+    + 2 c2 l (l^2 - 1); compressed, the cross-section term c2/2 (Kbar - 1)^2 with
+    Kbar = l^-2 gives P = 2 C1 (l - l^-2) - 2 c2 l^-3 (l^-2 - 1). Across it the lateral
+    stretches differ, found by minimising the 1-D energy W(l, m) over the fibre stretch m."""
     from itkbiomech import TransverselyIsotropic
     c1, c2, l = 1000.0, 3000.0, 1.4
     mesh = box_mesh((2, 2, 2), (1.0, 1.0, 1.0))
     mat = TransverselyIsotropic(c1=c1, c2=c2, fibre=(0, 0, 1), kappa_ratio=1e5)
     P_along, _ = _uniaxial_nominal_stress(mesh, mat, l, axis=2)
     assert P_along == pytest.approx(2 * c1 * (l - l ** -2) + 2 * c2 * l * (l * l - 1), rel=5e-4)
+    # compressed along the fibre to 0.7, past 0.82 where the one-energy form
+    # c2/2 (I4bar - 1)^2 would lose strong ellipticity (this coarse block itself
+    # bifurcates near 0.67: its tangent has a negative eigenvalue at 0.65)
+    lc = 0.7
+    P_comp, _ = _uniaxial_nominal_stress(mesh, mat, lc, axis=2)
+    assert P_comp == pytest.approx(2 * c1 * (lc - lc ** -2) - 2 * c2 * lc ** -3 * (lc ** -2 - 1), rel=5e-4)
 
     def W(l, m):
-        return c1 * (l * l + m * m + 1 / (l * m) ** 2 - 3) + 0.5 * c2 * (m * m - 1) ** 2
+        # the fibre (z) stretch m: I4bar = m^2 in tension, Kbar = m^-2 in compression
+        fib = (m * m - 1) ** 2 if m >= 1 else (1 / (m * m) - 1) ** 2
+        return c1 * (l * l + m * m + 1 / (l * m) ** 2 - 3) + 0.5 * c2 * fib
 
     m_opt = optimize.minimize_scalar(lambda m: W(l, m), bounds=(0.3, 1.5), method="bounded",
                                      options={"xatol": 1e-12}).x
@@ -180,6 +189,41 @@ def test_transversely_isotropic_along_and_across_fibres():
     top_z = sol.positions[mesh.node_set("zmax"), 2].mean()
     assert top_z == pytest.approx(m_opt, rel=1e-3)
     assert P_along > 2 * P_across
+
+
+def test_transversely_isotropic_stays_strongly_elliptic_under_fibre_compression():
+    """The acoustic tensor Q(n) = d2W/dF dF [n, n] of the assembled energy (finite
+    differences of the element's internal forces under homogeneous F) stays positive
+    definite compressed along the fibre, where c2/2 (I4bar - 1)^2 alone gives a negative
+    eigenvalue (for c2 = 2.37 C1 below a fibre stretch of about 0.76, the anisotropy-2
+    phantom's truth stalled there)."""
+    from itkbiomech.mechanics.assembly import Assembler
+    mesh = box_mesh((1, 1, 1), (1.0, 1.0, 1.0))
+    ng = mesh.cell_type.n_gauss
+    c1, c2 = 1.0, 2.37
+    asm = Assembler(mesh, np.full((1, ng), c1), np.zeros((1, ng)), c2=np.full((1, ng), c2),
+                    fibre=np.tile([1.0, 0.0, 0.0], (1, ng, 1)))
+    X = mesh.nodes
+
+    def energy(F):
+        return asm.assemble(X @ F.T, tangent=False)[2]
+
+    rng = np.random.default_rng(3)
+    normals = rng.standard_normal((200, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    h = 1e-4
+    for lam in (0.9, 0.72, 0.6):
+        F = np.diag([lam, lam ** -0.5, lam ** -0.5])
+        A = np.zeros((3, 3, 3, 3))
+        for i, J, k, L in np.ndindex(3, 3, 3, 3):
+            def w(s, t):
+                G = F.copy()
+                G[i, J] += s
+                G[k, L] += t
+                return energy(G)
+            A[i, J, k, L] = (w(h, h) - w(h, -h) - w(-h, h) + w(-h, -h)) / (4 * h * h)
+        q = min(np.linalg.eigvalsh(np.einsum("iJkL,J,L->ik", A, n, n)).min() for n in normals)
+        assert q > 1.0 * c1, (lam, q)      # at least the matrix's 2 C1 over most directions
 
 
 def test_staged_loading_with_ramps():

@@ -4,10 +4,18 @@ Notation (spatial form, Bonet & Wood): for each Gauss point, ``F`` the
 deformation gradient, ``J = det F``, ``b = F F^T``, ``g_a = F^{-T} dN_a/dX``
 the spatial shape-function gradient. Strain energy per unit reference volume
 
-    W = C1 (J^{-2/3} I1 - 3) + kappa/2 (theta - 1)^2 [+ c2/2 (I4bar - 1)^2]
+    W = C1 (J^{-2/3} I1 - 3) + kappa/2 (theta - 1)^2
+        [+ c2/2 <I4bar - 1>^2 + c2/2 <Kbar - 1>^2]
 
-(the bracket: optional transversely isotropic term, ``I4bar = J^{-2/3} a0.C a0``
-for the reference fibre direction ``a0``), with ``theta = J`` (standard displacement element) or ``theta = v_e / V_e``
+(the bracket: optional transversely isotropic term for the reference fibre
+direction ``a0``, ``<.>`` the positive part; ``I4bar = J^{-2/3} a0.C a0`` is the
+squared fibre stretch and ``Kbar = J^{2/3} a0.C^{-1} a0`` the squared area
+stretch of the fibre's cross-section, so the first part resists stretching
+the fibre and the second compressing it. Both are convex, non-decreasing
+functions of the polyconvex invariants |F a0|^2 and |cof F a0|^2; to second order
+at the reference they equal c2/2 (I4bar - 1)^2, whose compression side loses
+strong ellipticity below I4bar = 1 - C1/c2), with ``theta = J`` (standard
+displacement element) or ``theta = v_e / V_e``
 (Q1/P0 mean dilatation: one dilatation and pressure per element, which
 removes volumetric locking of trilinear hexahedra). Cauchy stress
 
@@ -70,8 +78,8 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
     dNdX : (n_el, ng, nn, 3) reference shape-function gradients, 1/m.
     w0 : (n_el, ng) reference quadrature weights times det(dX/dxi), m^3.
     c1, kappa : (n_el, ng) material constants per Gauss point, Pa.
-    c2 : (n_el, ng) fibre stiffness of the transversely isotropic term
-        c2/2 (I4bar - 1)^2, Pa (0 for isotropic points).
+    c2 : (n_el, ng) fibre stiffness of the transversely isotropic terms
+        c2/2 <I4bar - 1>^2 + c2/2 <Kbar - 1>^2, Pa (0 for isotropic points).
     fibre : (n_el, ng, 3) unit fibre direction in the reference configuration.
     mean_dilatation : bool, one pressure per element (Q1/P0) if True.
     order, color_ptr : elements grouped by colour; elements of one colour
@@ -155,25 +163,48 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
                     for j in range(3):
                         sig[i, j] = mu * b[i, j]
                     sig[i, i] += -mu * I1 / 3.0 + p
-                # transversely isotropic term c2/2 (I4bar - 1)^2, abar = J^-1/3 F a0
+                # fibre terms (see the module docstring): c2/2 (I4bar - 1)^2 while the
+                # fibre is stretched (abar = J^-1/3 F a0), c2/2 (Kbar - 1)^2 while its
+                # cross-section is stretched (nbar = J^1/3 F^-T a0, Kbar = |nbar|^2).
+                # One energy for both signs, c2/2 (I4bar - 1)^2, loses strong ellipticity
+                # under fibre compression (I4bar < 1 - C1/c2) and the solve stalls there.
                 cf = c2[e, gp]
                 abar = np.zeros(3)
+                nbar = np.zeros(3)
                 I4b = 1.0
-                dpsi = 0.0
+                Kb = 1.0
+                dpsi = 0.0        # dW/dI4bar
+                dphi = 0.0        # dW/dKbar
+                ddpsi = 0.0
+                ddphi = 0.0
                 if cf > 0.0:
                     Fg = Fs[gp]
+                    _inv3(Fg, Finv)
                     Jm13 = J ** (-1.0 / 3.0)
+                    J13 = 1.0 / Jm13
                     for i in range(3):
                         abar[i] = Jm13 * (Fg[i, 0] * fibre[e, gp, 0] + Fg[i, 1] * fibre[e, gp, 1]
                                           + Fg[i, 2] * fibre[e, gp, 2])
+                        nbar[i] = J13 * (Finv[0, i] * fibre[e, gp, 0] + Finv[1, i] * fibre[e, gp, 1]
+                                         + Finv[2, i] * fibre[e, gp, 2])
                     I4b = abar[0] * abar[0] + abar[1] * abar[1] + abar[2] * abar[2]
-                    dpsi = cf * (I4b - 1.0)
-                    en += 0.5 * cf * (I4b - 1.0) ** 2 * w0[e, gp]
+                    Kb = nbar[0] * nbar[0] + nbar[1] * nbar[1] + nbar[2] * nbar[2]
+                    # >= : at the reference state the tension branch carries the
+                    # small-strain fibre stiffness (both branches agree there)
+                    if I4b >= 1.0:
+                        dpsi = cf * (I4b - 1.0)
+                        ddpsi = cf
+                        en += 0.5 * cf * (I4b - 1.0) ** 2 * w0[e, gp]
+                    if Kb > 1.0:
+                        dphi = cf * (Kb - 1.0)
+                        ddphi = cf
+                        en += 0.5 * cf * (Kb - 1.0) ** 2 * w0[e, gp]
                     t = 2.0 * dpsi / J
+                    u = 2.0 * dphi / J
                     for i in range(3):
                         for j in range(3):
-                            sig[i, j] += t * abar[i] * abar[j]
-                        sig[i, i] -= t * I4b / 3.0
+                            sig[i, j] += t * abar[i] * abar[j] - u * nbar[i] * nbar[j]
+                        sig[i, i] -= (t * I4b - u * Kb) / 3.0
                 dv = J * w0[e, gp]
                 for a in range(nn):
                     for i in range(3):
@@ -188,23 +219,36 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
                     cA += J * kappa[e, gp]
                 cB = 0.5 * (s4 * I1 / 3.0 - 2.0 * p)
                 cC = s4 / 3.0
-                # Fibre tangent (Cauchy): 4 c2/J devA(x)devA + (4/3) psi' I4bar/J P
-                # - (4/3) psi'/J (devA(x)I + I(x)devA), A = abar(x)abar. The P part goes
-                # into cA, cB; the devA(x)I part shares the b-term structure.
-                alpha = 4.0 * cf / J
+                # Fibre tangents (Cauchy), A = abar(x)abar, N = nbar(x)nbar:
+                #   4 psi''/J devA(x)devA - (4/3) psi'/J (devA(x)I + I(x)devA)
+                #     - (4/9) psi' I4bar/J I(x)I + (4/3) psi' I4bar/J II
+                #   4 phi''/J devN(x)devN - (4/3) phi'/J (devN(x)I + I(x)devN)
+                #     - (4/9) phi' Kbar/J I(x)I - (4/3) phi' Kbar/J II + 2 phi'/J T,
+                # T:d = 2 (d nbar (x) nbar + nbar (x) d nbar) (nbar is convected as a
+                # covector, hence T). The I(x)I and II parts go into cA, cB; the
+                # dev(x)I parts share the b-term structure.
+                alpha = 4.0 * ddpsi / J
+                alphaK = 4.0 * ddphi / J
                 gam = 4.0 / 3.0 * dpsi / J
-                cA += -4.0 / 9.0 * dpsi * I4b / J
-                cB += 2.0 / 3.0 * dpsi * I4b / J
-                bg = np.empty((nn, 3))          # cC b g_a + gam devA g_a
+                gamK = 4.0 / 3.0 * dphi / J
+                eK = 2.0 * dphi / J
+                cA += -4.0 / 9.0 * (dpsi * I4b + dphi * Kb) / J
+                cB += 2.0 / 3.0 * (dpsi * I4b - dphi * Kb) / J
+                bg = np.empty((nn, 3))          # cC b g_a + gam devA g_a + gamK devN g_a
                 dg = np.zeros((nn, 3))          # devA g_a
+                dn = np.zeros((nn, 3))          # devN g_a
+                ng_ = np.zeros(nn)              # nbar . g_a
                 sg = np.empty((nn, 3))
                 for a in range(nn):
                     ag = abar[0] * g[gp, a, 0] + abar[1] * g[gp, a, 1] + abar[2] * g[gp, a, 2]
+                    na = nbar[0] * g[gp, a, 0] + nbar[1] * g[gp, a, 1] + nbar[2] * g[gp, a, 2]
+                    ng_[a] = na
                     for i in range(3):
                         if cf > 0.0:
                             dg[a, i] = ag * abar[i] - I4b / 3.0 * g[gp, a, i]
+                            dn[a, i] = na * nbar[i] - Kb / 3.0 * g[gp, a, i]
                         bg[a, i] = cC * (b[i, 0] * g[gp, a, 0] + b[i, 1] * g[gp, a, 1]
-                                         + b[i, 2] * g[gp, a, 2]) + gam * dg[a, i]
+                                         + b[i, 2] * g[gp, a, 2]) + gam * dg[a, i] + gamK * dn[a, i]
                         sg[a, i] = sig[i, 0] * g[gp, a, 0] + sig[i, 1] * g[gp, a, 1] + sig[i, 2] * g[gp, a, 2]
                 for a in range(nn):
                     ga0, ga1, ga2 = g[gp, a, 0], g[gp, a, 1], g[gp, a, 2]
@@ -212,16 +256,20 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
                         gb0, gb1, gb2 = g[gp, bb, 0], g[gp, bb, 1], g[gp, bb, 2]
                         dot = ga0 * gb0 + ga1 * gb1 + ga2 * gb2
                         geo = ga0 * sg[bb, 0] + ga1 * sg[bb, 1] + ga2 * sg[bb, 2]
-                        diag = (cB * dot + geo) * dv
+                        nab = ng_[a] * ng_[bb]
+                        diag = (cB * dot + geo + eK * nab) * dv
                         for i in range(3):
                             gai = g[gp, a, i]
                             bgai = bg[a, i]
                             gbi = g[gp, bb, i]
                             dgai = alpha * dg[a, i]
+                            dnai = alphaK * dn[a, i]
                             for k in range(3):
                                 val = (cA * gai * g[gp, bb, k] + cB * gbi * g[gp, a, k]
                                        - (bgai * g[gp, bb, k] + gai * bg[bb, k])
-                                       + dgai * dg[bb, k]) * dv
+                                       + dgai * dg[bb, k] + dnai * dn[bb, k]
+                                       + eK * (ng_[a] * gbi * nbar[k] + ng_[bb] * nbar[i] * g[gp, a, k]
+                                               + dot * nbar[i] * nbar[k])) * dv
                                 Ke[3 * a + i, 3 * bb + k] += val
                             Ke[3 * a + i, 3 * bb + i] += diag
             if mean_dilatation:

@@ -93,14 +93,28 @@ class NeoHookean:
 class TransverselyIsotropic(NeoHookean):
     """Neo-Hookean matrix reinforced along one direction (stiffer fibre direction).
 
-    .. math:: W = C_1 (\\bar I_1 - 3) + \\frac{c_2}{2} (\\bar I_4 - 1)^2
+    .. math:: W = C_1 (\\bar I_1 - 3)
+              + \\frac{c_2}{2} \\langle \\bar I_4 - 1 \\rangle^2
+              + \\frac{c_2}{2} \\langle \\bar K - 1 \\rangle^2
               + \\frac{\\kappa}{2} (J - 1)^2,
-              \\quad \\bar I_4 = J^{-2/3}\\, a_0 \\cdot C a_0
+              \\quad \\bar I_4 = J^{-2/3}\\, a_0 \\cdot C a_0,
+              \\quad \\bar K = J^{2/3}\\, a_0 \\cdot C^{-1} a_0
 
-    The fibre term acts in tension and compression (a transversely isotropic
-    solid, not tension-only fibres). Small-strain moduli: shear mu = 2 C1
-    across the fibres; for incompressible uniaxial stretch along the fibres
-    the nominal stress is 2 C1 (l - l^-2) + 2 c2 l (l^2 - 1).
+    (``<.>`` the positive part). The fibre resists both stretching (the
+    squared fibre stretch I4) and compression (K, the squared area stretch of
+    the fibre's cross-section, the cofactor invariant |cof F a0|^2): a
+    transversely isotropic solid, not tension-only fibres. Both terms are
+    convex, non-decreasing functions of the polyconvex invariants |F a0|^2
+    and |cof F a0|^2 (here their isochoric forms), and the material stays
+    strongly elliptic under fibre compression (test_solver checks the
+    acoustic tensor); the single term c2/2 (I4 - 1)^2 does not below
+    I4 = 1 - C1/c2 (a fibre stretch of 0.76 for c2 = 2.37 C1), where Newton
+    stalls. To second order at the reference both forms agree, so the
+    small-strain moduli are those of c2/2 (I4 - 1)^2: shear mu = 2 C1 across
+    the fibres, Young's modulus 6 C1 + 4 c2 along them. For incompressible
+    uniaxial stretch l along the fibres the nominal stress is
+    2 C1 (l - l^-2) + 2 c2 l (l^2 - 1) in tension and
+    2 C1 (l - l^-2) - 2 c2 l^-3 (l^-2 - 1) in compression.
 
     Parameters
     ----------
