@@ -191,7 +191,7 @@ def cmd_phantom(args) -> int:
 
     def run():
         study, truth = generate_phantom(args.out, kind=args.kind, effect=args.effect, seed=args.seed, size=args.size,
-                                        progress=_progress)
+                                        wall=args.wall, progress=_progress)
         print(f"study folder written to {args.out} (truth in {args.out}/truth/truth.json)")
         return 0
     return _report_errors(run)
@@ -287,6 +287,9 @@ def build_parser() -> argparse.ArgumentParser:
     ph.add_argument("--effect", default="none", help=f"one of {', '.join(EFFECTS)}, or several joined by '+'")
     ph.add_argument("--seed", type=int, default=0, help="picks the anatomy and the effect's size and location")
     ph.add_argument("--size", choices=sorted(SIZES), default="small")
+    ph.add_argument("--wall", default="plane",
+                    help="chest-wall kind: the plane x = 0 (default) or 'ribs', a curved rib surface "
+                         "written as chest_wall.vtk")
     ph.add_argument("--out", required=True)
     ph.set_defaults(func=cmd_phantom)
 

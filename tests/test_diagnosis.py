@@ -255,6 +255,9 @@ def test_diagnose_refuses_a_broken_study(tmp_path, capsys):
     assert "missing file" in capsys.readouterr().err
     assert main(["diagnose", str(tmp_path / "s"), "--out", str(tmp_path / "d"), "--fit-evaluations", "0"]) == 2
     assert "--fit-evaluations must be at least 1, got 0" in capsys.readouterr().err
+    assert main(["phantom", "--kind", "compression", "--wall", "ribs", "--out", str(tmp_path / "p")]) == 2
+    assert "'ribs' for the chest-wall kind" in capsys.readouterr().err
+    assert not (tmp_path / "p").exists()
 
 
 FULL_CASES = ([("compression", e, s) for e in EFFECTS for s in (1, 2)]

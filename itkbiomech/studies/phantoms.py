@@ -497,8 +497,9 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
         try:
             x_t = simulate(mesh, dataclasses.replace(spec, loaded=False), rstudy, t)
         except SolverError as exc:
-            # a truth without equilibrium (compression/anisotropy seed 2 stops
-            # at 97.6 % of the load) is the generator's failure, not the study's
+            # a truth without equilibrium is the generator's failure, not the
+            # study's (compression/anisotropy seed 2 stalled at 97.6 % of the load
+            # until the fibre term was made strongly elliptic in compression)
             raise SolverError(f"phantom {kind} {'+'.join(effects)} seed {seed}: the truth has no solution for "
                               f"target {t.name!r} on the {cfg['truth_element_mm']} mm truth mesh ({exc}); "
                               f"no study was written: choose another seed",
