@@ -303,6 +303,40 @@ def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, smoothing_it
         from ..mesh.smoothing import snap_to_surface
 
         mesh = snap_to_surface(mesh, body_signed_distance(labels, grid), fixed_nodes=fixed_nodes)
+    if chest_wall is not None and chest_wall.surface is not None:
+        mesh = _close_to_wall_onto_it(mesh, chest_wall, fixed_nodes, block * float(h.min()))
+    return mesh
+
+
+def _close_to_wall_onto_it(mesh, chest_wall, wall_nodes, block_mm, fraction=0.3):
+    """Move boundary nodes that the smoothing and snapping left near a curved wall onto it.
+
+    Where the skin meets a curved wall, the snapping onto the labels' surface
+    can leave nodes of the back rim a millimetre in front of the wall (or
+    behind it) without making them wall nodes: they are neither held nor in
+    contact. The unloaded state then moves them behind the wall, where the
+    first element layer is a sliver: on the chest-wall phantom's rib surface
+    (7 mm mesh, tied wall) the fixed-point iteration stalled at 0.9 mm, with
+    the worst nodes 3.4 mm behind the wall. Boundary nodes closer than
+    ``fraction`` of a block move onto the wall (and so become wall nodes)
+    unless that inverts an element.
+    """
+    d = wall_signed_distance_mm(chest_wall, mesh.nodes * 1e3)
+    b = np.unique(mesh.boundary_faces())
+    near = b[(d[b] <= fraction * block_mm) & (np.abs(d[b]) > 1e-6) & ~np.isin(b, wall_nodes)]
+    if near.size == 0:
+        return mesh
+    cp, _, _, _ = wall_master(chest_wall).project(mesh.nodes[near], 0.0)
+    keep = np.ones(near.size, bool)
+    for _ in range(5):
+        x = mesh.nodes.copy()
+        x[near[keep]] = cp[keep]
+        bad = mesh.inverted_elements(x)
+        if bad.size == 0:
+            log.info("model mesh: %d boundary nodes within %.1f mm of the chest-wall surface moved onto it",
+                     int(keep.sum()), fraction * block_mm)
+            return mesh.with_nodes(x)
+        keep &= ~np.isin(near, mesh.elements[bad])
     return mesh
 
 
