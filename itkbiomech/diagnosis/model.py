@@ -327,17 +327,30 @@ def _close_to_wall_onto_it(mesh, chest_wall, wall_nodes, block_mm, fraction=0.3)
     if near.size == 0:
         return mesh
     cp, _, _, _ = wall_master(chest_wall).project(mesh.nodes[near], 0.0)
-    keep = np.ones(near.size, bool)
-    for _ in range(5):
+    x, keep, ok = _move_unless_inverting(mesh, near, cp)
+    if not ok:
+        return mesh
+    log.info("model mesh: %d boundary nodes within %.1f mm of the chest-wall surface moved onto it",
+             int(keep.sum()), fraction * block_mm)
+    return mesh.with_nodes(x)
+
+
+def _move_unless_inverting(mesh, nodes, targets, tries=5):
+    """Move ``nodes`` to ``targets`` (m), leaving out those whose move inverts an element.
+
+    Returns ``(x, keep, ok)``: the new nodal positions, which of ``nodes``
+    moved, and whether the result inverts nothing (after ``tries`` rounds of
+    leaving out the nodes of inverted elements).
+    """
+    keep = np.ones(len(nodes), bool)
+    for _ in range(tries):
         x = mesh.nodes.copy()
-        x[near[keep]] = cp[keep]
+        x[nodes[keep]] = targets[keep]
         bad = mesh.inverted_elements(x)
         if bad.size == 0:
-            log.info("model mesh: %d boundary nodes within %.1f mm of the chest-wall surface moved onto it",
-                     int(keep.sum()), fraction * block_mm)
-            return mesh.with_nodes(x)
-        keep &= ~np.isin(near, mesh.elements[bad])
-    return mesh
+            return x, keep, True
+        keep &= ~np.isin(nodes, mesh.elements[bad])
+    return x, keep, False
 
 
 def _onto_wall_surface(mesh, chest_wall, block_mm):
@@ -361,16 +374,11 @@ def _onto_wall_surface(mesh, chest_wall, block_mm):
         raise InputError(f"the chest-wall surface {chest_wall.surface} is not within {0.75 * block_mm:g} mm of "
                          f"the body's surface (closest boundary node {d[b].min():.1f} mm away)")
     cp, _, _, _ = wall_master(chest_wall).project(mesh.nodes[wall], 0.0)
-    keep = np.ones(wall.size, bool)
-    for _ in range(5):
-        x = mesh.nodes.copy()
-        x[wall[keep]] = cp[keep]
-        bad = mesh.inverted_elements(x)
-        if bad.size == 0:
-            return mesh.with_nodes(x), wall[keep]
-        # a back node whose move would invert an element stays where it is
-        # (and off the wall): a block corner the curved surface cuts through
-        keep &= ~np.isin(wall, mesh.elements[bad])
+    # a back node whose move would invert an element stays where it is (and
+    # off the wall): a block corner the curved surface cuts through
+    x, keep, ok = _move_unless_inverting(mesh, wall, cp)
+    if ok:
+        return mesh.with_nodes(x), wall[keep]
     try:
         mesh.check_elements(x, what="mesh with its back on the chest-wall surface")
     except MeshError as exc:
