@@ -265,7 +265,9 @@ FULL_CASES = ([("compression", e, s) for e in EFFECTS for s in (1, 2)]
                  ("compression", "global_stiffness+inclusion_stiffness", 4)]
               + [("chest-wall", e, s) for e in EFFECTS if e not in PLATE_EFFECTS + ("unloaded_reference",)
                  for s in (1, 2)]
-              + [("chest-wall", "chest_wall_sliding+inclusion_stiffness", 4)])
+              + [("chest-wall", "chest_wall_sliding+inclusion_stiffness", 4)]
+              # the chest-wall phantom on its curved rib surface ("kind/wall")
+              + [("chest-wall/ribs", "none", 1), ("chest-wall/ribs", "chest_wall_sliding", 1)])
 
 
 # Pairs the small phantom cannot separate, and the diagnosis must say so: one AP
@@ -350,14 +352,17 @@ CI_CASES = [("compression", "none", 1), ("chest-wall", "chest_wall_sliding", 1)]
 @pytest.mark.parametrize("kind,effect,seed", FULL_CASES if FULL else CI_CASES)
 def test_hidden_effect_is_found(tmp_path, kind, effect, seed, request):
     """CI: the no-effect case (nothing may be claimed) and prone-to-supine sliding on the chest wall;
-    ITKBIOMECH_HEAVY=full: every effect of both phantom kinds, two seeds, and a pair each."""
+    ITKBIOMECH_HEAVY=full: every effect of both phantom kinds, two seeds, and a pair each; and
+    the chest-wall phantom on its rib surface, without an effect and with sliding."""
     from itkbiomech.diagnosis import DiagnosisSettings, diagnose
     from itkbiomech.studies.phantoms import generate_phantom
 
     if (kind, effect, seed) == ("compression", "none", 1):
         study, truth = request.getfixturevalue("none_study")
     else:
-        study, truth = generate_phantom(tmp_path / "study", kind=kind, effect=effect, seed=seed)
+        phantom, _, wall = kind.partition("/")
+        study, truth = generate_phantom(tmp_path / "study", kind=phantom, effect=effect, seed=seed,
+                                        wall=wall or "plane")
     # one rung in CI (the claim rule decides on the first); the full run climbs the ladder
     diagnose(study, tmp_path / "diag", settings=DiagnosisSettings(mesh_check=False, max_causes=3 if FULL else 1))
     summary = json.loads((tmp_path / "diag" / "summary.json").read_text())

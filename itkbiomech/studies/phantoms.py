@@ -14,8 +14,7 @@ pectoral muscle layer on the wall (label 5, C1 three times the bulk's,
 recorded in study.toml); its one target is supine, rolled 20 deg to one
 side (a wedge, as in surgery): gravity towards the wall and along -y, no
 plates. Its chest wall is the plane x = 0 by default; ``wall="ribs"``
-writes a curved rib surface instead (its prone unloaded state does not
-converge yet, see :func:`generate_phantom`).
+writes a curved rib surface instead (see :func:`generate_phantom`).
 
 The "measured" images come from a truth configuration the diagnosis never
 sees: an analytic anatomy rendered at twice the image resolution (partial
@@ -425,10 +424,11 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     wall : {"plane", "ribs"}
         The chest wall: the plane x = 0, or (chest-wall kind only) a curved
         rib surface written as ``chest_wall.vtk``, convex towards the breast
-        (radii :data:`RIB_RADII_MM`). With "ribs" the unloaded state of the
-        prone source does not yet converge near the curved wall at the small
-        size (best 4.3 mm on a 7 mm mesh): the diagnosis' discretisation floor
-        is then meaningless. Not used by the CLI or the tests.
+        (radii :data:`RIB_RADII_MM`; ``itkbiomech phantom --wall ribs``).
+        On the ribs the 10 mm model's predictions depend more on the mesh than
+        on the plane: the diagnosis' discretisation floor is 1.7-4.4 mm
+        (0.4 mm on the plane), so only large effects are claimed there
+        (chest-wall sliding seed 1, 11.8 mm, is; README).
     effect : str
         One of :data:`EFFECTS`, or several joined by ``+``.
     seed : int
