@@ -256,22 +256,31 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
                         gb0, gb1, gb2 = g[gp, bb, 0], g[gp, bb, 1], g[gp, bb, 2]
                         dot = ga0 * gb0 + ga1 * gb1 + ga2 * gb2
                         geo = ga0 * sg[bb, 0] + ga1 * sg[bb, 1] + ga2 * sg[bb, 2]
-                        nab = ng_[a] * ng_[bb]
-                        diag = (cB * dot + geo + eK * nab) * dv
+                        diag = (cB * dot + geo) * dv
                         for i in range(3):
                             gai = g[gp, a, i]
                             bgai = bg[a, i]
                             gbi = g[gp, bb, i]
                             dgai = alpha * dg[a, i]
-                            dnai = alphaK * dn[a, i]
                             for k in range(3):
                                 val = (cA * gai * g[gp, bb, k] + cB * gbi * g[gp, a, k]
                                        - (bgai * g[gp, bb, k] + gai * bg[bb, k])
-                                       + dgai * dg[bb, k] + dnai * dn[bb, k]
-                                       + eK * (ng_[a] * gbi * nbar[k] + ng_[bb] * nbar[i] * g[gp, a, k]
-                                               + dot * nbar[i] * nbar[k])) * dv
+                                       + dgai * dg[bb, k]) * dv
                                 Ke[3 * a + i, 3 * bb + k] += val
                             Ke[3 * a + i, 3 * bb + i] += diag
+                        if dphi > 0.0:
+                            # the fibre-compression terms (only there: isotropic
+                            # points keep the cost of the neo-Hookean tangent)
+                            tdiag = eK * ng_[a] * ng_[bb] * dv
+                            for i in range(3):
+                                gbi = g[gp, bb, i]
+                                dnai = alphaK * dn[a, i]
+                                for k in range(3):
+                                    Ke[3 * a + i, 3 * bb + k] += (
+                                        dnai * dn[bb, k]
+                                        + eK * (ng_[a] * gbi * nbar[k] + ng_[bb] * nbar[i] * g[gp, a, k]
+                                                + dot * nbar[i] * nbar[k])) * dv
+                                Ke[3 * a + i, 3 * bb + i] += tdiag
             if mean_dilatation:
                 en += 0.5 * kap_e * (theta - 1.0) ** 2 * vol0
             energy[e] = en
