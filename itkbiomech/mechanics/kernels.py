@@ -269,8 +269,9 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
                                 Ke[3 * a + i, 3 * bb + k] += val
                             Ke[3 * a + i, 3 * bb + i] += diag
                         if dphi > 0.0:
-                            # the fibre-compression terms (only there: isotropic
-                            # points keep the cost of the neo-Hookean tangent)
+                            # the fibre-compression terms, only where active (the
+                            # per-point fibre arrays still cost isotropic assembly
+                            # about 10 %: 8000 hexahedra, 60 -> 66 ms)
                             tdiag = eK * ng_[a] * ng_[bb] * dv
                             for i in range(3):
                                 gbi = g[gp, bb, i]
