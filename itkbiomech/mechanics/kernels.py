@@ -142,6 +142,15 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
             theta = vol / vol0
             p_el = kap_e * (theta - 1.0)
             Ke = np.zeros((3 * nn, 3 * nn))
+            # per-Gauss-point work arrays, allocated once per element (hot loop)
+            sig = np.empty((3, 3))
+            abar = np.empty(3)
+            nbar = np.empty(3)
+            bg = np.empty((nn, 3))          # cC b g_a + gam devA g_a + gamK devN g_a
+            dg = np.empty((nn, 3))          # devA g_a
+            dn = np.empty((nn, 3))          # devN g_a
+            ng_ = np.empty(nn)              # nbar . g_a
+            sg = np.empty((nn, 3))
             Gv = np.zeros((nn, 3))
             en = 0.0
             fe = np.zeros((nn, 3))
@@ -158,7 +167,6 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
                     p = kappa[e, gp] * (J - 1.0)
                     en += 0.5 * kappa[e, gp] * (J - 1.0) ** 2 * w0[e, gp]
                 mu = 2.0 * c1[e, gp] * Jm53
-                sig = np.empty((3, 3))
                 for i in range(3):
                     for j in range(3):
                         sig[i, j] = mu * b[i, j]
@@ -169,8 +177,9 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
                 # One energy for both signs, c2/2 (I4bar - 1)^2, loses strong ellipticity
                 # under fibre compression (I4bar < 1 - C1/c2) and the solve stalls there.
                 cf = c2[e, gp]
-                abar = np.zeros(3)
-                nbar = np.zeros(3)
+                for i in range(3):
+                    abar[i] = 0.0
+                    nbar[i] = 0.0
                 I4b = 1.0
                 Kb = 1.0
                 dpsi = 0.0        # dW/dI4bar
@@ -234,11 +243,6 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
                 eK = 2.0 * dphi / J
                 cA += -4.0 / 9.0 * (dpsi * I4b + dphi * Kb) / J
                 cB += 2.0 / 3.0 * (dpsi * I4b - dphi * Kb) / J
-                bg = np.empty((nn, 3))          # cC b g_a + gam devA g_a + gamK devN g_a
-                dg = np.zeros((nn, 3))          # devA g_a
-                dn = np.zeros((nn, 3))          # devN g_a
-                ng_ = np.zeros(nn)              # nbar . g_a
-                sg = np.empty((nn, 3))
                 for a in range(nn):
                     ag = abar[0] * g[gp, a, 0] + abar[1] * g[gp, a, 1] + abar[2] * g[gp, a, 2]
                     na = nbar[0] * g[gp, a, 0] + nbar[1] * g[gp, a, 1] + nbar[2] * g[gp, a, 2]
@@ -247,6 +251,9 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
                         if cf > 0.0:
                             dg[a, i] = ag * abar[i] - I4b / 3.0 * g[gp, a, i]
                             dn[a, i] = na * nbar[i] - Kb / 3.0 * g[gp, a, i]
+                        else:
+                            dg[a, i] = 0.0
+                            dn[a, i] = 0.0
                         bg[a, i] = cC * (b[i, 0] * g[gp, a, 0] + b[i, 1] * g[gp, a, 1]
                                          + b[i, 2] * g[gp, a, 2]) + gam * dg[a, i] + gamK * dn[a, i]
                         sg[a, i] = sig[i, 0] * g[gp, a, 0] + sig[i, 1] * g[gp, a, 1] + sig[i, 2] * g[gp, a, 2]
@@ -269,9 +276,7 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
                                 Ke[3 * a + i, 3 * bb + k] += val
                             Ke[3 * a + i, 3 * bb + i] += diag
                         if dphi > 0.0:
-                            # the fibre-compression terms, only where active (the
-                            # per-point fibre arrays still cost isotropic assembly
-                            # about 10 %: 8000 hexahedra, 60 -> 66 ms)
+                            # the fibre-compression terms, only where active
                             tdiag = eK * ng_[a] * ng_[bb] * dv
                             for i in range(3):
                                 gbi = g[gp, bb, i]
