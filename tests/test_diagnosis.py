@@ -244,6 +244,75 @@ def test_model_mesh_puts_the_back_face_on_the_chest_wall():
         model_mesh(lab, grid, 4.0, wall)
 
 
+def test_plates_that_pass_held_chest_wall_nodes_are_reported():
+    """The compression phantom's recorded set-up holds its whole back face on
+    the wall, and its AP plates end inside the back face's rim: the rim is
+    60 mm from the midline (the half-ellipsoid's half width) and the plates
+    stop at 60 + 8 - 26 = 42 mm (30 % of 120 mm plus the 8 mm clearance), so
+    held nodes lie up to 18 mm beyond each plate. A tied wall holds nothing."""
+    from itkbiomech.diagnosis.model import baseline_spec, chest_wall_nodes, model_mesh, supports_beyond_plates
+    from itkbiomech.studies.phantoms import SEMI_AXES_MM, recorded_setup
+
+    study, lab, grid = recorded_setup(kind="compression", seed=3)
+    mesh = model_mesh(lab, grid, 10.0, study.chest_wall)
+    spec = baseline_spec(study)
+    found = supports_beyond_plates(mesh, spec, study)
+    assert [(b["target"], b["plate"]) for b in found] == [("ap", 0), ("ap", 1)]
+    stop_mm = SEMI_AXES_MM[1] + 8.0 - (0.5 * 0.30 * 2 * SEMI_AXES_MM[1] + 8.0)
+    y = mesh.nodes[chest_wall_nodes(mesh, study.chest_wall), 1] * 1e3
+    for b, side in zip(found, (1.0, -1.0)):
+        assert b["max_depth_mm"] == pytest.approx(SEMI_AXES_MM[1] - stop_mm, abs=0.5)
+        assert b["nodes"] == int(np.count_nonzero(side * y > stop_mm + 1.0))
+    assert supports_beyond_plates(mesh, spec.with_tied_chest_wall(30e3), study) == []
+
+
+def test_discretisation_floor_falls_back_to_a_coarser_mesh(monkeypatch):
+    """A refined mesh whose solve fails does not end the diagnosis: the floor
+    is measured on the coarsened mesh (here a synthetic prediction 0.5 mm off
+    the model's, which linear interpolation reproduces exactly), and where no
+    mesh converges it is reported as not measured, with the failures kept."""
+    from types import SimpleNamespace
+
+    import itkbiomech.diagnosis.model as model
+    from itkbiomech.diagnosis.run import _ComparisonMeshes, _discretisation_floor
+    from itkbiomech.itk_adapters import ImageGrid
+    from itkbiomech.mesh.generators import box_mesh
+    from itkbiomech.report import _floor_sentence
+
+    refined = box_mesh((4, 4, 4), (0.04, 0.04, 0.04))
+    coarsened = box_mesh((2, 2, 2), (0.04, 0.04, 0.04))
+    src = np.random.default_rng(0).uniform(5.0, 35.0, (50, 3))
+    d_model, d_other = np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.3, 0.4])     # mm
+    corr = [SimpleNamespace(target="ap", source_mm=src, target_mm=src + 2.0)]
+    residuals = {"ap": src + d_model - (src + 2.0)}
+    study = SimpleNamespace(target=lambda name: name)
+    failing = {id(refined)}
+
+    def fake_simulate(mesh, spec, study, target, **kw):
+        if id(mesh) in failing:
+            raise SolverError("Newton failed at load factor 0.89")
+        return mesh.nodes + (d_other * 1e-3)[None, :]
+
+    monkeypatch.setattr(model, "simulate", fake_simulate)
+    checks = [("refined", 3.5, refined), ("coarsened", 7.0, coarsened)]
+    warnings = []
+    floor = _discretisation_floor(None, study, corr, residuals, checks, 5.0, warnings)
+    assert floor["comparison"] == "coarsened" and floor["compared_element_mm"] == 7.0
+    assert floor["mean_mm"] == pytest.approx(0.5, abs=1e-9) and floor["n"] == 50
+    assert [f["comparison"] for f in floor["failed"]] == ["refined"] and "0.89" in floor["failed"][0]["error"]
+    assert len(warnings) == 1 and "refined 3.5 mm mesh failed" in warnings[0]
+    assert "coarsened" in _floor_sentence(floor)
+
+    failing.add(id(coarsened))
+    floor = _discretisation_floor(None, study, corr, residuals, checks, 5.0, warnings)
+    assert floor["mean_mm"] is None and len(floor["failed"]) == 2 and len(warnings) == 3
+    assert "not measured" in _floor_sentence(floor)
+
+    # the comparison edges are whole voxel blocks: 2 mm voxels, 10 mm elements -> 8 mm and 14 mm
+    grid = ImageGrid((10, 10, 10), np.full(3, 2.0), np.zeros(3), np.eye(3))
+    assert _ComparisonMeshes(None, grid, None, 10.0)._edges == {"refined": 8.0, "coarsened": 14.0}
+
+
 def test_diagnose_refuses_a_broken_study(tmp_path, capsys):
     from itkbiomech.cli import main
 

@@ -25,7 +25,7 @@ from ..errors import InputError, SolverError
 
 __all__ = ["ModelSpec", "baseline_spec", "model_mesh", "chest_wall_nodes", "chest_wall_faces", "build_problem", "simulate",
            "solver_settings", "PLATE_CN", "resolve_chest_wall", "wall_master", "wall_signed_distance_mm",
-           "body_signed_distance"]
+           "body_signed_distance", "supports_beyond_plates"]
 
 log = logging.getLogger(__name__)
 
@@ -473,6 +473,43 @@ def build_problem(mesh, spec: ModelSpec, scan, chest_wall):
                                 law, slave="boundary", name=f"{scan.name} plate {i}"))
     loads = [Gravity(tuple(scan.gravity))] if any(g != 0 for g in scan.gravity) else []
     return Problem(mesh, _materials(spec), cons, loads, contacts=contacts)
+
+
+def supports_beyond_plates(mesh, spec: ModelSpec, study, *, tolerance_mm: float = 1.0) -> list:
+    """Fixed chest-wall nodes that a target's plates pass by full load: a set-up with no continuum solution.
+
+    A node held in place beyond a plate's final position cannot be pushed
+    back by it (its contact force is a support reaction), so the body has to
+    cross from the held node to the plate surface within one element: the
+    elements there shear without bound as the mesh is refined, and a finer
+    mesh stalls where a coarser one converges (the full-size phantom's 4 mm
+    refinement: load 0.89 of 46 % compression, with 72 wall nodes up to
+    27.6 mm beyond each AP plate). Only a ``fixed`` wall can do this; a tied
+    or frictionless wall lets the nodes move.
+
+    Returns
+    -------
+    list of dict
+        One entry per target plate that passes held nodes: ``target``,
+        ``plate`` (index in the scan), ``nodes`` (how many) and
+        ``max_depth_mm`` (the deepest one's distance beyond the plate).
+    """
+    from ..mechanics import RigidPlate
+
+    if study.chest_wall is None or spec.chest_wall != "fixed":
+        return []
+    held = mesh.nodes[chest_wall_nodes(mesh, study.chest_wall)]
+    out = []
+    for scan in study.targets:
+        plates = [c.master for c in build_problem(mesh, spec, scan, study.chest_wall).contacts
+                  if isinstance(c.master, RigidPlate)]
+        for i, plate in enumerate(plates):
+            _, _, gap, over = plate.project(held, 1.0)
+            beyond = over & (gap < -tolerance_mm * 1e-3)
+            if beyond.any():
+                out.append({"target": scan.name, "plate": i, "nodes": int(beyond.sum()),
+                            "max_depth_mm": float(-gap[beyond].min() * 1e3)})
+    return out
 
 
 def _solve(problem, *, n_steps, warm=None):

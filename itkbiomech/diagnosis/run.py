@@ -257,7 +257,7 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
     from ..itk_adapters import image_grid
     from .candidates import WALL_LAYER_MM, candidates_for, fit_candidate, screen_candidate
     from .evidence import block_errors, measure_correspondences, noise_floor, regional_statistics, warp_source
-    from .model import baseline_spec, model_mesh, simulate
+    from .model import baseline_spec, model_mesh, simulate, supports_beyond_plates
 
     source = study.read_image(study.source.image)
     source = itk.cast_image_filter(source, ttype=(type(source), itk.Image[itk.F, 3]))
@@ -271,6 +271,15 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
     partial["mesh"] = {"element_mm": element_mm, "elements": int(mesh.n_elements), "dofs": int(3 * mesh.n_nodes)}
     say(f"study {study.name!r}: model mesh {mesh.n_elements} hexahedra ({element_mm:g} mm, {3 * mesh.n_nodes} DOFs), "
         f"{len(targets)} target(s), blocks {block_mm:g} mm")
+    warnings = []
+    partial["warnings"] = warnings
+    for b in supports_beyond_plates(mesh, spec0, study):
+        warnings.append(f"the recorded set-up holds {b['nodes']} fixed chest-wall nodes up to "
+                        f"{b['max_depth_mm']:.1f} mm beyond plate {b['plate']} of target {b['target']!r} at full "
+                        "compression: no continuum solution exists there (the elements between the held nodes and "
+                        "the plate shear without bound as the mesh is refined), so the predictions near the wall's "
+                        "rim depend on the element size and a refined mesh may not converge")
+        say(f"warning: {warnings[-1]}")
 
     # 1. baseline
     t0 = time.perf_counter()
@@ -291,13 +300,15 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
                    baseline_block_matching={k: f.summary() for k, f in fields0.items()})
     ind = _indep(corr)
     t0 = time.perf_counter()
-    fine_mm = max(float(np.min(g.spacing)), FINE_FACTOR * element_mm)
-    fine_mesh = model_mesh(itk.array_from_image(src_labels), g, fine_mm, study.chest_wall)
+    checks = _ComparisonMeshes(itk.array_from_image(src_labels), g, study.chest_wall, element_mm)
     res = {c.target: c.residuals(mesh, base_pos[c.target]) for c in corr}
-    discretisation = _discretisation_floor(spec0, study, corr, res, fine_mesh, element_mm, fine_mm)
-    say(f"discretisation floor: refining the mesh {element_mm:g} -> {discretisation['fine_element_mm']:g} mm moves "
-        f"the predicted correspondences by {discretisation['mean_mm']:.2f} mm "
-        f"({time.perf_counter() - t0:.1f} s)")
+    discretisation = _discretisation_floor(spec0, study, corr, res, checks, element_mm, warnings)
+    if discretisation["mean_mm"] is None:
+        say(f"discretisation floor: not measured, no comparison mesh converged ({time.perf_counter() - t0:.1f} s)")
+    else:
+        say(f"discretisation floor: the mesh {discretisation['comparison']} {element_mm:g} -> "
+            f"{discretisation['compared_element_mm']:g} mm moves the predicted correspondences by "
+            f"{discretisation['mean_mm']:.2f} mm ({time.perf_counter() - t0:.1f} s)")
 
     # 2.-4. the ladder
     executor = Executor(scheduler, n_workers=n_workers)
@@ -311,7 +322,7 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
                    causes=causes)
     f_scale = max(floor_mm, 0.5)
     try:
-        disc_mm = discretisation["mean_mm"]
+        disc_mm = discretisation["mean_mm"] or 0.0
         for rung in range(s.max_causes):
             cands = [c for c in candidates_for(study, spec, mesh, adopted) if c.effect not in adopted]
             if not cands:
@@ -322,10 +333,12 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
                 # error, and with the baseline's 0.28 mm floor a 2.9 deg plate
                 # yaw was claimed on top of it (no pose was hidden).
                 t0 = time.perf_counter()
-                floor = _discretisation_floor(spec, study, corr, res, fine_mesh, element_mm, fine_mm)
-                disc_mm = max(discretisation["mean_mm"], floor["mean_mm"])
+                floor = _discretisation_floor(spec, study, corr, res, checks, element_mm, warnings)
+                disc_mm = max(discretisation["mean_mm"] or 0.0, floor["mean_mm"] or 0.0)
                 discretisation.setdefault("per_round_mm", {})[rung + 1] = floor["mean_mm"]
-                say(f"round {rung + 1}: discretisation floor of the current model {floor['mean_mm']:.2f} mm "
+                said = "not measured" if floor["mean_mm"] is None else \
+                    f"{floor['mean_mm']:.2f} mm (mesh {floor['comparison']} to {floor['compared_element_mm']:g} mm)"
+                say(f"round {rung + 1}: discretisation floor of the current model {said} "
                     f"({time.perf_counter() - t0:.1f} s)")
             tasks = [(c, None) for c in cands if c.sweep is None] + \
                 [(c, th) for c in cands if c.sweep is not None for th in c.sweep]
@@ -457,7 +470,7 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
         convergence = None
         if s.mesh_check:
             say("mesh convergence: the final model on a finer mesh (NCC of the warped images)")
-            convergence = _mesh_convergence(ladder[-1], study, source, targets, mesh, fine_mesh, element_mm, fine_mm)
+            convergence = _mesh_convergence(ladder[-1], study, source, targets, mesh, checks, element_mm, warnings)
     finally:
         executor.close()
 
@@ -470,8 +483,8 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
         "causes": [_public(c) for c in causes],
         "models": [_public(m) for m in models],
         "gain": gain, "rounds": rounds, "baseline_regional": baseline_regional,
-        "mesh_convergence": convergence, "scheduler": str(scheduler) if not hasattr(scheduler, "scheduler") else
-        "client",
+        "mesh_convergence": convergence, "warnings": warnings,
+        "scheduler": str(scheduler) if not hasattr(scheduler, "scheduler") else "client",
     }
     (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
     partial.clear()
@@ -486,30 +499,79 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
     return diag
 
 
-def _discretisation_floor(spec, study, corr, residuals, fine, element_mm, fine_mm):
-    """How far the baseline's predictions move when the mesh is refined (mm, mean over correspondences).
+class _ComparisonMeshes:
+    """The meshes that the discretisation floor and the mesh check compare the model mesh with.
+
+    First the refined mesh (``FINE_FACTOR`` times the model's element edge).
+    Where a solve on it fails, a coarsened one (the edge divided by
+    ``FINE_FACTOR``), built when first needed. A coarsening moves the
+    predictions further than a refinement by the same factor (about twice,
+    for an error that falls with the square of the element edge), so a floor
+    measured on it errs on the side of claiming less.
+    """
+
+    def __init__(self, labels, grid, chest_wall, element_mm):
+        from .model import model_mesh
+
+        self._make = lambda mm: model_mesh(labels, grid, mm, chest_wall)
+        h = float(np.min(grid.spacing))
+
+        def edge(mm):                       # the block edge that model_mesh builds for ``mm``
+            return max(1, int(round(mm / h))) * h
+
+        self._edges = {"refined": edge(max(h, FINE_FACTOR * element_mm)), "coarsened": edge(element_mm / FINE_FACTOR)}
+        model_edge = edge(element_mm)
+        self._meshes = {k: None for k, mm in self._edges.items() if mm != model_edge}
+
+    def __iter__(self):
+        """``(comparison, element_mm, mesh)``: the refined mesh first, then the coarsened one."""
+        for kind in list(self._meshes):
+            if self._meshes[kind] is None:
+                self._meshes[kind] = self._make(self._edges[kind])
+            yield kind, self._edges[kind], self._meshes[kind]
+
+
+def _discretisation_floor(spec, study, corr, residuals, checks, element_mm, warnings):
+    """How far the model's predictions move on another mesh (mm, mean over correspondences).
 
     An error smaller than this is not attributable to the physics: any free
     parameter can trade with the discretisation error (with no hidden
     effect, a 5 deg plate yaw removed 0.49 mm of a 1.26 mm error of 10 mm
     elements against the phantom's 7 mm truth). A claimed cause must remove
     more than it.
+
+    The refined mesh of ``checks`` is tried first, the coarsened one where
+    its solve fails. Each failure is appended to ``warnings``; where no
+    comparison mesh converges, ``mean_mm`` is None (the floor is not known)
+    and the diagnosis goes on without it.
     """
+    from ..errors import SolverError
     from ..mesh.locate import PointLocator
     from .model import simulate
 
-    loc = PointLocator(fine, fine.nodes * 1e3)
-    moved = []
-    for c in corr:
-        x = simulate(fine, spec, study, study.target(c.target))
-        elem, xi = loc.locate(c.source_mm)
-        ok = elem >= 0
-        pf = loc.interpolate(x * 1e3, elem, xi)
-        pc = residuals[c.target] + c.target_mm              # the model mesh's predictions
-        moved.append(np.linalg.norm(pf[ok] - pc[ok], axis=1))
-    m = np.concatenate(moved)
-    return {"element_mm": element_mm, "fine_element_mm": fine_mm, "fine_dofs": int(3 * fine.n_nodes),
-            "mean_mm": float(m.mean()), "n": int(m.size)}
+    failed = []
+    for kind, mm, other in checks:
+        loc = PointLocator(other, other.nodes * 1e3)
+        moved = []
+        try:
+            for c in corr:
+                x = simulate(other, spec, study, study.target(c.target))
+                elem, xi = loc.locate(c.source_mm)
+                ok = elem >= 0
+                pf = loc.interpolate(x * 1e3, elem, xi)
+                pc = residuals[c.target] + c.target_mm              # the model mesh's predictions
+                moved.append(np.linalg.norm(pf[ok] - pc[ok], axis=1))
+        except SolverError as exc:
+            failed.append({"comparison": kind, "compared_element_mm": mm, "error": str(exc)})
+            warnings.append(f"discretisation floor: the solve on the {kind} {mm:g} mm mesh failed ({exc})")
+            log.warning(warnings[-1])
+            continue
+        m = np.concatenate(moved)
+        return {"element_mm": element_mm, "comparison": kind, "compared_element_mm": mm,
+                "compared_dofs": int(3 * other.n_nodes), "mean_mm": float(m.mean()), "n": int(m.size),
+                "failed": failed}
+    return {"element_mm": element_mm, "comparison": None, "compared_element_mm": None, "compared_dofs": None,
+            "mean_mm": None, "n": 0, "failed": failed}
 
 
 def _absorbed(e, rounds, causes):
@@ -676,22 +738,34 @@ def _paired_blocks(base: dict, model: dict) -> dict:
             "p": float(r.pvalue), "n": int(x.size)}
 
 
-def _mesh_convergence(final, study, source, targets, mesh, fine, element_mm, fine_mm):
-    """Thesis appendix A: NCC between the source warped by the final model on its mesh and on a finer one."""
+def _mesh_convergence(final, study, source, targets, mesh, checks, element_mm, warnings):
+    """Thesis appendix A: NCC between the source warped by the final model on its mesh and on another one.
+
+    The refined mesh of ``checks`` first; the coarsened one where a solve on
+    it fails (noted in ``warnings``). Returns None where neither converges.
+    """
     import itk
 
+    from ..errors import SolverError
     from ..metrics.similarity import ncc
     from .evidence import warp_source
     from .model import simulate
 
-    out = []
-    for td in targets:
-        coarse_img, _ = warp_source(mesh, final["positions"][td.name], source, td.image)
-        x = simulate(fine, final["spec"], study, study.target(td.name))
-        fine_img, _ = warp_source(fine, x, source, td.image)
-        a = itk.array_from_image(coarse_img)
-        b = itk.array_from_image(fine_img)
-        out.append({"target": td.name, "element_mm": element_mm, "fine_element_mm": fine_mm,
-                    "dofs": int(3 * mesh.n_nodes), "fine_dofs": int(3 * fine.n_nodes),
-                    "ncc": float(ncc(a[td.mask], b[td.mask]))})
-    return out
+    for kind, mm, other in checks:
+        out = []
+        try:
+            for td in targets:
+                coarse_img, _ = warp_source(mesh, final["positions"][td.name], source, td.image)
+                x = simulate(other, final["spec"], study, study.target(td.name))
+                other_img, _ = warp_source(other, x, source, td.image)
+                a = itk.array_from_image(coarse_img)
+                b = itk.array_from_image(other_img)
+                out.append({"target": td.name, "element_mm": element_mm, "comparison": kind,
+                            "compared_element_mm": mm, "dofs": int(3 * mesh.n_nodes),
+                            "compared_dofs": int(3 * other.n_nodes), "ncc": float(ncc(a[td.mask], b[td.mask]))})
+        except SolverError as exc:
+            warnings.append(f"mesh convergence: the final model's solve on the {kind} {mm:g} mm mesh failed ({exc})")
+            log.warning(warnings[-1])
+            continue
+        return out
+    return None

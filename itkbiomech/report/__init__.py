@@ -140,15 +140,27 @@ def _render_3d(diag, mesh, fields, ladder) -> dict:
     return {f"render_baseline_{name}": p.name}
 
 
+def _floor_sentence(d) -> str:
+    """The report's sentence on the discretisation floor (measured on a refined or a coarsened mesh, or not)."""
+    if d.get("mean_mm") is None:
+        return ("**Discretisation floor: not measured** (no comparison mesh converged; see the warnings). Claims "
+                "are held only to the noise floor and the minimum gain, so a cause that removes little more than "
+                "them may be the discretisation error.")
+    how = ("refined" if d["comparison"] == "refined" else
+           "coarsened (the refinement failed; a coarsening moves the predictions further, so this errs high)")
+    return (f"**Discretisation floor** (how far the baseline's predictions move when the mesh is {how} to "
+            f"{d['compared_element_mm']:g} mm): {d['mean_mm']:.2f} mm. A claimed cause must remove more than both.")
+
+
 def _markdown(diag, figs) -> str:
     s = diag.summary
     L = [f"# Diagnosis of study `{s['study']}`", ""]
     L += [f"Model mesh: {s['mesh']['elements']} hexahedra of {s['mesh']['element_mm']:g} mm ({s['mesh']['dofs']} "
           f"DOFs); blocks of {s['block_mm']:g} mm; significance level {s['alpha']}; run time {s['seconds']:.0f} s.",
           "", f"**Noise floor** (target block-matched against a re-noised copy of itself): "
-          f"{s['noise_floor_mm']:.2f} mm. **Discretisation floor** (how far the baseline's predictions move when "
-          f"the mesh is refined to {s['discretisation_floor']['fine_element_mm']:g} mm): "
-          f"{s['discretisation_floor']['mean_mm']:.2f} mm. A claimed cause must remove more than both.", ""]
+          f"{s['noise_floor_mm']:.2f} mm. " + _floor_sentence(s['discretisation_floor']), ""]
+    if s.get("warnings"):
+        L += ["## Warnings", ""] + [f"- {w}" for w in s["warnings"]] + [""]
     claimed = [c for c in s["causes"] if c["claimed"]]
     L += ["## Causes", ""]
     if not claimed:
@@ -234,8 +246,8 @@ def _markdown(diag, figs) -> str:
         L += ["## Mesh convergence (thesis appendix A)", ""]
         for r in s["mesh_convergence"]:
             L.append(f"- Target {r['target']}: NCC between the warped images of the final model on "
-                     f"{r['element_mm']:g} mm ({r['dofs']} DOFs) and {r['fine_element_mm']:g} mm "
-                     f"({r['fine_dofs']} DOFs) elements: {r['ncc']:.4f}")
+                     f"{r['element_mm']:g} mm ({r['dofs']} DOFs) and {r['comparison']} {r['compared_element_mm']:g} mm "
+                     f"({r['compared_dofs']} DOFs) elements: {r['ncc']:.4f}")
         L.append("")
     return "\n".join(L) + "\n"
 
