@@ -476,16 +476,18 @@ def build_problem(mesh, spec: ModelSpec, scan, chest_wall):
 
 
 def supports_beyond_plates(mesh, spec: ModelSpec, study, *, tolerance_mm: float = 1.0) -> list:
-    """Fixed chest-wall nodes that a target's plates pass by full load: a set-up with no continuum solution.
+    """Fixed chest-wall nodes that a target's plates pass by full load: a set-up without an exact solution.
 
-    A node held in place beyond a plate's final position cannot be pushed
-    back by it (its contact force is a support reaction), so the body has to
-    cross from the held node to the plate surface within one element: the
-    elements there shear without bound as the mesh is refined, and a finer
-    mesh stalls where a coarser one converges (the full-size phantom's 4 mm
-    refinement: load 0.89 of 46 % compression, with 72 wall nodes up to
-    27.6 mm beyond each AP plate). Only a ``fixed`` wall can do this; a tied
-    or frictionless wall lets the nodes move.
+    A node held in place beyond a plate's final position contradicts the
+    contact: with exact contact no displacement field satisfies both. The
+    penalty contact lets the held node stay beyond the plate (its contact
+    force is a support reaction), and the elements next to it shear from
+    the held node to the plate surface within one element, so the
+    predictions near the wall's rim depend on the element size. The
+    phantom in the compression device does this: its whole back is held on
+    the wall, and its plates close to 42 mm (small) and 32.4 mm (full) from
+    the midline, and its back reaches 60 mm from it. Only a ``fixed`` wall holds
+    nodes; a tied or frictionless wall lets them move.
 
     Returns
     -------

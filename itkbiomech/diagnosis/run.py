@@ -276,9 +276,9 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
     for b in supports_beyond_plates(mesh, spec0, study):
         warnings.append(f"the recorded set-up holds {b['nodes']} fixed chest-wall nodes up to "
                         f"{b['max_depth_mm']:.1f} mm beyond plate {b['plate']} of target {b['target']!r} at full "
-                        "compression: no continuum solution exists there (the elements between the held nodes and "
-                        "the plate shear without bound as the mesh is refined), so the predictions near the wall's "
-                        "rim depend on the element size and a refined mesh may not converge")
+                        "compression: with exact contact the set-up has no solution; the penalty contact leaves the "
+                        "held nodes beyond the plate and shears the elements between them and the plate surface, so "
+                        "the predictions near the wall's rim depend on the element size")
         say(f"warning: {warnings[-1]}")
 
     # 1. baseline
