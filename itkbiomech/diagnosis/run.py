@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, SolverError
 
 __all__ = ["DiagnosisSettings", "Diagnosis", "diagnose", "Executor"]
 
@@ -524,11 +524,19 @@ class _ComparisonMeshes:
         self._meshes = {k: None for k, mm in self._edges.items() if mm != model_edge}
 
     def __iter__(self):
-        """``(comparison, element_mm, mesh)``: the refined mesh first, then the coarsened one."""
+        """``(comparison, element_mm, mesh)``: the refined mesh first, then the coarsened one.
+
+        ``mesh`` is a callable that builds the mesh once (it may raise
+        :class:`~itkbiomech.errors.InputError`: a rib surface that cuts
+        the back elements of a coarse mesh).
+        """
         for kind in list(self._meshes):
-            if self._meshes[kind] is None:
-                self._meshes[kind] = self._make(self._edges[kind])
-            yield kind, self._edges[kind], self._meshes[kind]
+            yield kind, self._edges[kind], lambda kind=kind: self._mesh(kind)
+
+    def _mesh(self, kind):
+        if self._meshes[kind] is None:
+            self._meshes[kind] = self._make(self._edges[kind])
+        return self._meshes[kind]
 
 
 def _discretisation_floor(spec, study, corr, residuals, checks, element_mm, warnings):
@@ -545,15 +553,15 @@ def _discretisation_floor(spec, study, corr, residuals, checks, element_mm, warn
     comparison mesh converges, ``mean_mm`` is None (the floor is not known)
     and the diagnosis goes on without it.
     """
-    from ..errors import SolverError
     from ..mesh.locate import PointLocator
     from .model import simulate
 
     failed = []
-    for kind, mm, other in checks:
-        loc = PointLocator(other, other.nodes * 1e3)
+    for kind, mm, make in checks:
         moved = []
         try:
+            other = make()
+            loc = PointLocator(other, other.nodes * 1e3)
             for c in corr:
                 x = simulate(other, spec, study, study.target(c.target))
                 elem, xi = loc.locate(c.source_mm)
@@ -561,9 +569,9 @@ def _discretisation_floor(spec, study, corr, residuals, checks, element_mm, warn
                 pf = loc.interpolate(x * 1e3, elem, xi)
                 pc = residuals[c.target] + c.target_mm              # the model mesh's predictions
                 moved.append(np.linalg.norm(pf[ok] - pc[ok], axis=1))
-        except SolverError as exc:
+        except (SolverError, InputError) as exc:
             failed.append({"comparison": kind, "compared_element_mm": mm, "error": str(exc)})
-            warnings.append(f"discretisation floor: the solve on the {kind} {mm:g} mm mesh failed ({exc})")
+            warnings.append(f"discretisation floor: the {kind} {mm:g} mm mesh failed ({exc})")
             log.warning(warnings[-1])
             continue
         m = np.concatenate(moved)
@@ -746,14 +754,14 @@ def _mesh_convergence(final, study, source, targets, mesh, checks, element_mm, w
     """
     import itk
 
-    from ..errors import SolverError
     from ..metrics.similarity import ncc
     from .evidence import warp_source
     from .model import simulate
 
-    for kind, mm, other in checks:
+    for kind, mm, make in checks:
         out = []
         try:
+            other = make()
             for td in targets:
                 coarse_img, _ = warp_source(mesh, final["positions"][td.name], source, td.image)
                 x = simulate(other, final["spec"], study, study.target(td.name))
@@ -763,8 +771,8 @@ def _mesh_convergence(final, study, source, targets, mesh, checks, element_mm, w
                 out.append({"target": td.name, "element_mm": element_mm, "comparison": kind,
                             "compared_element_mm": mm, "dofs": int(3 * mesh.n_nodes),
                             "compared_dofs": int(3 * other.n_nodes), "ncc": float(ncc(a[td.mask], b[td.mask]))})
-        except SolverError as exc:
-            warnings.append(f"mesh convergence: the final model's solve on the {kind} {mm:g} mm mesh failed ({exc})")
+        except (SolverError, InputError) as exc:
+            warnings.append(f"mesh convergence: the final model on the {kind} {mm:g} mm mesh failed ({exc})")
             log.warning(warnings[-1])
             continue
         return out
