@@ -524,9 +524,9 @@ class _ComparisonMeshes:
         self._meshes = {k: None for k, mm in self._edges.items() if mm != model_edge}
 
     def __iter__(self):
-        """``(comparison, element_mm, mesh)``: the refined mesh first, then the coarsened one.
+        """``(comparison, element_mm, make_mesh)``: the refined mesh first, then the coarsened one.
 
-        ``mesh`` is a callable that builds the mesh once (it may raise
+        ``make_mesh()`` builds the mesh on its first call (it may raise
         :class:`~itkbiomech.errors.InputError`: a rib surface that cuts
         the back elements of a coarse mesh).
         """
