@@ -146,10 +146,11 @@ def _floor_sentence(d) -> str:
         return ("**Discretisation floor: not measured** (no comparison mesh converged; see the warnings). Claims "
                 "are held only to the noise floor and the minimum gain, so a cause that removes little more than "
                 "them may be the discretisation error.")
-    how = ("refined" if d["comparison"] == "refined" else
-           "coarsened (the refinement failed; a coarsening moves the predictions further, so this errs high)")
-    return (f"**Discretisation floor** (how far the baseline's predictions move when the mesh is {how} to "
-            f"{d['compared_element_mm']:g} mm): {d['mean_mm']:.2f} mm. A claimed cause must remove more than both.")
+    why = ("" if d["comparison"] == "refined" else
+           ", because the refined mesh failed; a coarsening moves the predictions further, so this errs high")
+    return (f"**Discretisation floor** (how far the baseline's predictions move when the mesh is {d['comparison']} "
+            f"to {d['compared_element_mm']:g} mm{why}): {d['mean_mm']:.2f} mm. A claimed cause must remove more "
+            "than both.")
 
 
 def _markdown(diag, figs) -> str:
