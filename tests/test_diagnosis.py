@@ -301,12 +301,14 @@ def test_discretisation_floor_falls_back_to_a_coarser_mesh(monkeypatch):
     assert floor["mean_mm"] == pytest.approx(0.5, abs=1e-9) and floor["n"] == 50
     assert [f["comparison"] for f in floor["failed"]] == ["refined"] and "0.89" in floor["failed"][0]["error"]
     assert len(warnings) == 1 and "refined 3.5 mm mesh failed" in warnings[0]
+
     # a comparison mesh that cannot be built (a rib surface cutting coarse elements) is skipped the same way
     def cannot_build():
         raise InputError("the surface cuts the back elements")
 
     cut = [("coarsened", 14.0, cannot_build)]
-    assert _discretisation_floor(None, study, corr, residuals, checks[1:2] + cut, 5.0, [])["comparison"] == "coarsened"
+    after_cut = _discretisation_floor(None, study, corr, residuals, cut + checks[1:2], 5.0, [])
+    assert after_cut["compared_element_mm"] == 7.0 and after_cut["failed"][0]["compared_element_mm"] == 14.0
     assert _discretisation_floor(None, study, corr, residuals, cut, 5.0, [])["failed"][0]["error"] == \
         "the surface cuts the back elements"
     assert "coarsened" in _floor_sentence(floor)
