@@ -25,7 +25,7 @@ from ..errors import InputError, SolverError
 
 __all__ = ["ModelSpec", "baseline_spec", "model_mesh", "chest_wall_nodes", "chest_wall_faces", "build_problem", "simulate",
            "solver_settings", "PLATE_CN", "resolve_chest_wall", "wall_master", "wall_signed_distance_mm",
-           "body_signed_distance", "supports_beyond_plates"]
+           "body_signed_distance", "supports_beyond_plates", "block_edge_mm"]
 
 log = logging.getLogger(__name__)
 
@@ -243,6 +243,16 @@ def body_signed_distance(labels, grid, *, smoothing_voxels: float = 1.0):
     return evaluate
 
 
+def _block_voxels(element_mm, spacing):
+    """Voxels per block edge (along the finest axis) of a mesh with element edge about ``element_mm``."""
+    return max(1, int(round(element_mm / float(np.min(spacing)))))
+
+
+def block_edge_mm(element_mm, grid) -> float:
+    """The element edge (mm, along the finest image axis) that :func:`model_mesh` builds for ``element_mm``."""
+    return _block_voxels(element_mm, grid.spacing) * float(np.min(grid.spacing))
+
+
 def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, smoothing_iterations: int = 5,
                snap: bool = True):
     """Hexahedral FE mesh (m) of a label array on ``grid`` with element edge about ``element_mm``.
@@ -267,7 +277,7 @@ def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, smoothing_it
 
     lab = np.asarray(labels)
     h = np.asarray(grid.spacing, float)
-    block = max(1, int(round(element_mm / float(h.min()))))
+    block = _block_voxels(element_mm, h)
     origin = np.asarray(grid.origin, float).copy()
     wall = None
     if chest_wall is not None and chest_wall.point_mm is not None:

@@ -511,16 +511,13 @@ class _ComparisonMeshes:
     """
 
     def __init__(self, labels, grid, chest_wall, element_mm):
-        from .model import model_mesh
+        from .model import block_edge_mm, model_mesh
 
         self._make = lambda mm: model_mesh(labels, grid, mm, chest_wall)
         h = float(np.min(grid.spacing))
-
-        def edge(mm):                       # the block edge that model_mesh builds for ``mm``
-            return max(1, int(round(mm / h))) * h
-
-        self._edges = {"refined": edge(max(h, FINE_FACTOR * element_mm)), "coarsened": edge(element_mm / FINE_FACTOR)}
-        model_edge = edge(element_mm)
+        self._edges = {"refined": block_edge_mm(max(h, FINE_FACTOR * element_mm), grid),
+                       "coarsened": block_edge_mm(element_mm / FINE_FACTOR, grid)}
+        model_edge = block_edge_mm(element_mm, grid)
         self._meshes = {k: None for k, mm in self._edges.items() if mm != model_edge}
 
     def __iter__(self):
@@ -556,30 +553,42 @@ def _discretisation_floor(spec, study, corr, residuals, checks, element_mm, warn
     from ..mesh.locate import PointLocator
     from .model import simulate
 
+    def moved(kind, mm, other):
+        loc = PointLocator(other, other.nodes * 1e3)
+        out = []
+        for c in corr:
+            x = simulate(other, spec, study, study.target(c.target))
+            elem, xi = loc.locate(c.source_mm)
+            ok = elem >= 0
+            pf = loc.interpolate(x * 1e3, elem, xi)
+            pc = residuals[c.target] + c.target_mm              # the model mesh's predictions
+            out.append(np.linalg.norm(pf[ok] - pc[ok], axis=1))
+        m = np.concatenate(out)
+        return {"comparison": kind, "compared_element_mm": mm, "compared_dofs": int(3 * other.n_nodes),
+                "mean_mm": float(m.mean()), "n": int(m.size)}
+
+    found, failed = _first_that_works(checks, "discretisation floor", warnings, moved)
+    found = found or {"comparison": None, "compared_element_mm": None, "compared_dofs": None, "mean_mm": None,
+                      "n": 0}
+    return {"element_mm": element_mm, **found, "failed": failed}
+
+
+def _first_that_works(checks, what, warnings, compare):
+    """``compare(comparison, element_mm, mesh)`` on the first mesh of ``checks`` on which it succeeds.
+
+    A mesh whose solve fails (SolverError) or that cannot be built
+    (InputError) is noted in ``warnings`` and the next one is tried.
+    Returns ``(result or None, failures)``.
+    """
     failed = []
     for kind, mm, make in checks:
-        moved = []
         try:
-            other = make()
-            loc = PointLocator(other, other.nodes * 1e3)
-            for c in corr:
-                x = simulate(other, spec, study, study.target(c.target))
-                elem, xi = loc.locate(c.source_mm)
-                ok = elem >= 0
-                pf = loc.interpolate(x * 1e3, elem, xi)
-                pc = residuals[c.target] + c.target_mm              # the model mesh's predictions
-                moved.append(np.linalg.norm(pf[ok] - pc[ok], axis=1))
+            return compare(kind, mm, make()), failed
         except (SolverError, InputError) as exc:
             failed.append({"comparison": kind, "compared_element_mm": mm, "error": str(exc)})
-            warnings.append(f"discretisation floor: the {kind} {mm:g} mm mesh failed ({exc})")
+            warnings.append(f"{what}: the {kind} {mm:g} mm mesh failed ({exc})")
             log.warning(warnings[-1])
-            continue
-        m = np.concatenate(moved)
-        return {"element_mm": element_mm, "comparison": kind, "compared_element_mm": mm,
-                "compared_dofs": int(3 * other.n_nodes), "mean_mm": float(m.mean()), "n": int(m.size),
-                "failed": failed}
-    return {"element_mm": element_mm, "comparison": None, "compared_element_mm": None, "compared_dofs": None,
-            "mean_mm": None, "n": 0, "failed": failed}
+    return None, failed
 
 
 def _absorbed(e, rounds, causes):
@@ -758,22 +767,17 @@ def _mesh_convergence(final, study, source, targets, mesh, checks, element_mm, w
     from .evidence import warp_source
     from .model import simulate
 
-    for kind, mm, make in checks:
+    own = {td.name: itk.array_from_image(warp_source(mesh, final["positions"][td.name], source, td.image)[0])
+           for td in targets}
+
+    def compare(kind, mm, other):
         out = []
-        try:
-            other = make()
-            for td in targets:
-                coarse_img, _ = warp_source(mesh, final["positions"][td.name], source, td.image)
-                x = simulate(other, final["spec"], study, study.target(td.name))
-                other_img, _ = warp_source(other, x, source, td.image)
-                a = itk.array_from_image(coarse_img)
-                b = itk.array_from_image(other_img)
-                out.append({"target": td.name, "element_mm": element_mm, "comparison": kind,
-                            "compared_element_mm": mm, "dofs": int(3 * mesh.n_nodes),
-                            "compared_dofs": int(3 * other.n_nodes), "ncc": float(ncc(a[td.mask], b[td.mask]))})
-        except (SolverError, InputError) as exc:
-            warnings.append(f"mesh convergence: the final model on the {kind} {mm:g} mm mesh failed ({exc})")
-            log.warning(warnings[-1])
-            continue
+        for td in targets:
+            x = simulate(other, final["spec"], study, study.target(td.name))
+            b = itk.array_from_image(warp_source(other, x, source, td.image)[0])
+            out.append({"target": td.name, "element_mm": element_mm, "comparison": kind,
+                        "compared_element_mm": mm, "dofs": int(3 * mesh.n_nodes),
+                        "compared_dofs": int(3 * other.n_nodes), "ncc": float(ncc(own[td.name][td.mask], b[td.mask]))})
         return out
-    return None
+
+    return _first_that_works(checks, "mesh convergence", warnings, compare)[0]
