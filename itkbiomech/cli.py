@@ -191,7 +191,7 @@ def cmd_phantom(args) -> int:
 
     def run():
         study, truth = generate_phantom(args.out, kind=args.kind, effect=args.effect, seed=args.seed, size=args.size,
-                                        wall=args.wall, progress=_progress)
+                                        wall=args.wall, anatomy=args.anatomy, data_dir=args.data, progress=_progress)
         print(f"study folder written to {args.out} (truth in {args.out}/truth/truth.json)")
         return 0
     return _report_errors(run)
@@ -269,7 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--fit-evaluations", type=int,
                        help="objective evaluations of each least-squares fit (default 6)")
 
-    from .studies.phantoms import EFFECTS, SIZES
+    from .studies.phantoms import ANATOMIES, EFFECTS, SIZES
 
     d = sub.add_parser("demo", help="the main job: generate a phantom study with a hidden effect, diagnose it, "
                                     "write the report")
@@ -290,6 +290,12 @@ def build_parser() -> argparse.ArgumentParser:
     ph.add_argument("--wall", default="plane",
                     help="chest-wall kind: the plane x = 0 (default) or 'ribs', a curved rib surface "
                          "written as chest_wall.vtk")
+    ph.add_argument("--anatomy", choices=ANATOMIES, default="parametric",
+                    help="the breast: the analytic half-ellipsoid (default) or, for the chest-wall kind, the real "
+                         "prone breast CT of shared/data/breast_ct_compression")
+    ph.add_argument("--data", help="the breast_ct_compression folder for --anatomy breast-ct (default "
+                                   "../shared/data/breast_ct_compression beside the checkout, or "
+                                   "$ITKBIOMECH_SHARED_DATA/breast_ct_compression)")
     ph.add_argument("--out", required=True)
     ph.set_defaults(func=cmd_phantom)
 

@@ -346,7 +346,10 @@ FULL_CASES = ([("compression", e, s) for e in EFFECTS for s in (1, 2)]
                  for s in (1, 2)]
               + [("chest-wall", "chest_wall_sliding+inclusion_stiffness", 4)]
               # the chest-wall phantom on its curved rib surface ("kind/wall")
-              + [("chest-wall/ribs", "none", 1), ("chest-wall/ribs", "chest_wall_sliding", 1)])
+              + [("chest-wall/ribs", "none", 1), ("chest-wall/ribs", "chest_wall_sliding", 1)]
+              # the real breast CT on its chest wall ("kind/anatomy"; skipped without shared/data)
+              + [("chest-wall/breast-ct", e, s) for e in ("none", "chest_wall_sliding") for s in (1, 2)]
+              + [("chest-wall/breast-ct", e, 1) for e in ("global_stiffness", "inclusion_stiffness", "anisotropy")])
 
 
 # Pairs the small phantom cannot separate, and the diagnosis must say so: one AP
@@ -424,24 +427,30 @@ def none_study(tmp_path_factory):
     return generate_phantom(tmp_path_factory.mktemp("none") / "study", effect="none", seed=1)
 
 
-CI_CASES = [("compression", "none", 1), ("chest-wall", "chest_wall_sliding", 1)]
+CI_CASES = [("compression", "none", 1), ("chest-wall", "chest_wall_sliding", 1),
+            ("chest-wall/breast-ct", "chest_wall_sliding", 1)]
 
 
 @pytest.mark.heavy
 @pytest.mark.parametrize("kind,effect,seed", FULL_CASES if FULL else CI_CASES)
 def test_hidden_effect_is_found(tmp_path, kind, effect, seed, request):
-    """CI: the no-effect case (nothing may be claimed) and prone-to-supine sliding on the chest wall;
-    ITKBIOMECH_HEAVY=full: every effect of both phantom kinds, two seeds, and a pair each; and
-    the chest-wall phantom on its rib surface, without an effect and with sliding."""
+    """CI: the no-effect case (nothing may be claimed) and prone-to-supine sliding on the chest wall,
+    of the parametric breast and of the real breast CT (where shared/data has it);
+    ITKBIOMECH_HEAVY=full: every effect of both phantom kinds, two seeds, and a pair each;
+    the chest-wall phantom on its rib surface, without an effect and with sliding; and the
+    breast-CT chest-wall phantom's effects."""
     from itkbiomech.diagnosis import DiagnosisSettings, diagnose
     from itkbiomech.studies.phantoms import generate_phantom
 
     if (kind, effect, seed) == ("compression", "none", 1):
         study, truth = request.getfixturevalue("none_study")
     else:
-        phantom, _, wall = kind.partition("/")
+        phantom, _, variant = kind.partition("/")
+        anatomy = variant if variant == "breast-ct" else "parametric"
+        if anatomy == "breast-ct":
+            _breast_ct_or_skip()
         study, truth = generate_phantom(tmp_path / "study", kind=phantom, effect=effect, seed=seed,
-                                        wall=wall or "plane")
+                                        wall="ribs" if variant == "ribs" else "plane", anatomy=anatomy)
     # one rung in CI (the claim rule decides on the first); the full run climbs the ladder
     diagnose(study, tmp_path / "diag", settings=DiagnosisSettings(mesh_check=False, max_causes=3 if FULL else 1))
     summary = json.loads((tmp_path / "diag" / "summary.json").read_text())
@@ -481,6 +490,52 @@ def test_a_failed_diagnosis_keeps_what_it_computed(none_study, tmp_path, monkeyp
     assert bm["n"] > 100 and bm["mean"] > partial["noise_floor_mm"]
     assert partial["discretisation_floor"]["mean_mm"] > 0
     assert partial["rounds"] == [] and partial["causes"] == []
+
+
+def _breast_ct_or_skip():
+    from conftest import shared_data_dir
+
+    f = shared_data_dir() / "breast_ct_compression" / "UncompressedBreast3_resampled.nrrd"
+    if not f.is_file():
+        pytest.skip(f"the breast CT is not here ({f})")
+    return f
+
+
+def test_breast_ct_anatomy_keeps_the_breast(tmp_path):
+    """The breast-CT anatomy against the CT's own label image: the tissue volume,
+    the fibroglandular (dense) volume, the depth from the wall and the extents
+    (CT x -> y, CT y -> z), the muscle layer as the CT's footprint on the wall
+    times its 8 mm, and lesions inside the tissue; the anatomy is refused where
+    it does not fit, and a missing CT is named."""
+    from itkbiomech.itk_adapters import read_image_array
+    from itkbiomech.studies.phantoms import MUSCLE_MM, recorded_setup
+
+    ct, g = read_image_array(_breast_ct_or_skip())
+    h = float(g.spacing[0])
+    body_ct = ct > 0
+    v_ct = h ** 3 * 1e-3                                           # cm^3 per CT voxel
+    study, lab, grid = recorded_setup(kind="chest-wall", anatomy="breast-ct", seed=2)
+    v = float(np.prod(grid.spacing)) * 1e-3
+    assert study.source.loaded and study.chest_wall.condition == "fixed"
+    muscle = (lab == 5).sum() * v
+    breast = ((lab > 0) & (lab != 5)).sum() * v
+    assert breast == pytest.approx(body_ct.sum() * v_ct, rel=0.01)
+    assert muscle == pytest.approx(body_ct[0].sum() * h ** 2 * MUSCLE_MM * 1e-3, rel=0.02)
+    lesions = ((lab == 2) | (lab == 3)).sum() * v
+    assert (lab == 4).sum() * v == pytest.approx((ct == 2).sum() * v_ct - lesions, rel=0.05)
+    for lbl in (2, 3):
+        assert (lab == lbl).sum() * v > 0.4            # two lesions each of radius 5-7 mm, partly overlapping
+    ext = [np.flatnonzero((ct > 0).any(axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)]
+    depth, cc, lateral = [(e.max() - e.min() + 1) * h for e in ext]          # CT z, y, x
+    X = [grid.origin[i] + grid.spacing[i] * np.arange(grid.size[i]) for i in range(3)]
+    ours = [X[i][(lab > 0).any(axis=tuple(a for a in range(3) if a != 2 - i))] for i in range(3)]
+    assert ours[0].min() == pytest.approx(0.5 * grid.spacing[0])              # against the wall
+    for got, want in zip(ours, (depth + MUSCLE_MM, lateral, cc)):
+        assert got.max() - got.min() + grid.spacing[0] == pytest.approx(want, abs=1.5)
+    with pytest.raises(InputError, match="chest-wall kind on its plane wall"):
+        recorded_setup(kind="compression", anatomy="breast-ct")
+    with pytest.raises(InputError, match="UncompressedBreast3_resampled.nrrd"):
+        recorded_setup(kind="chest-wall", anatomy="breast-ct", data_dir=tmp_path)
 
 
 def test_model_mesh_on_a_curved_chest_wall_surface(tmp_path):

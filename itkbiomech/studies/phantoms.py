@@ -14,7 +14,11 @@ pectoral muscle layer on the wall (label 5, C1 three times the bulk's,
 recorded in study.toml); its one target is supine, rolled 20 deg to one
 side (a wedge, as in surgery): gravity towards the wall and along -y, no
 plates. Its chest wall is the plane x = 0 by default; ``wall="ribs"``
-writes a curved rib surface instead (see :func:`generate_phantom`).
+writes a curved rib surface instead (see :func:`generate_phantom`). With
+``anatomy="breast-ct"`` the chest-wall kind takes a real breast instead of
+the half-ellipsoid: the prone breast CT in ``shared/data/breast_ct_compression``
+(adipose, fibroglandular tissue and skin, 0.273 mm voxels), behind the same
+muscle layer, with synthetic stiff and soft lesions as landmarks.
 
 The "measured" images come from a truth configuration the diagnosis never
 sees: an analytic anatomy rendered at twice the image resolution (partial
@@ -47,6 +51,7 @@ picks the anatomy (inclusion places and sizes) and the effect's size.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 from pathlib import Path
@@ -56,7 +61,7 @@ from scipy import ndimage
 
 from ..errors import InputError, SolverError
 
-__all__ = ["EFFECTS", "KINDS", "SIZES", "PhantomTruth", "generate_phantom", "parse_effects", "recorded_setup"]
+__all__ = ["ANATOMIES", "EFFECTS", "KINDS", "SIZES", "PhantomTruth", "generate_phantom", "parse_effects", "recorded_setup"]
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +102,19 @@ SUPINE_ROLL_DEG = 20.0
 SUPINE_GRAVITY = (-9.81 * float(np.cos(np.deg2rad(SUPINE_ROLL_DEG))),
                   -9.81 * float(np.sin(np.deg2rad(SUPINE_ROLL_DEG))), 0.0)
 PLATE_CLEARANCE_MM = 8.0
+#: Where the breast comes from: the analytic half-ellipsoid, or the real
+#: prone breast CT of ``shared/data/breast_ct_compression`` (chest-wall kind).
+ANATOMIES = ("parametric", "breast-ct")
+#: The breast CT's label image (0 background, 1 adipose, 2 fibroglandular,
+#: 3 skin; 0.273 mm voxels; its first slice z = 0 on the chest wall).
+BREAST_CT_FILE = "UncompressedBreast3_resampled.nrrd"
+#: Breast-CT class -> phantom label. Skin joins the bulk: its layer (1.5-1.8 mm
+#: deep) is thinner than the small size's 2 mm voxel, and no 5-10 mm model
+#: element resolves it. Fibroglandular tissue is the dense label (unknown C1).
+CT_CLASSES = {1: 1, 2: 4, 3: 1}
+#: Breast-CT anatomy: the field of view around the real breast (93 mm deep
+#: behind the 8 mm muscle layer, 123 mm wide, 128 mm high) and its supine spread.
+FOV_CT_MM = ((-10.0, 150.0), (-110.0, 110.0), (-100.0, 100.0))
 NOISE_SIGMA = 0.03                      # Rician noise sigma relative to the bulk intensity
 
 
@@ -125,42 +143,55 @@ class PhantomTruth:
     size: str
     parameters: dict
     inclusions: list
+    anatomy: str = "parametric"
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
 
 
 # ---------------------------------------------------------------- anatomy
+def _place_spheres(rng, n, r_range, centre, what, max_tries):
+    """``n`` spheres, stiff and soft by turns, 4 mm apart: ``centre(r)`` proposes a centre (mm) for a
+    radius ``r`` drawn from ``r_range``, or None to draw again."""
+    incl = []
+    tries = 0
+    while len(incl) < n:
+        tries += 1
+        if tries > max_tries:
+            raise RuntimeError(f"could not place the {what}")
+        r = rng.uniform(*r_range)
+        c = centre(r)
+        if c is None or any(np.linalg.norm(c - q["centre_mm"]) < r + q["radius_mm"] + 4 for q in incl):
+            continue
+        label = 2 if len(incl) % 2 == 0 else 3
+        incl.append({"name": f"{TISSUES[label][0]}{len(incl) // 2 + 1}", "label": label,
+                     "centre_mm": c, "radius_mm": float(r)})
+    return incl
+
+
 def _draw_anatomy(rng, n_incl, r_range):
     """Inclusion spheres and the dense ellipsoid, inside the body, not overlapping, away from the wall."""
     a = np.array(SEMI_AXES_MM)
     dense_c = np.array([rng.uniform(30, 50), rng.uniform(-15, 15), rng.uniform(-10, 10)])
     dense_r = np.array([rng.uniform(22, 30), rng.uniform(18, 25), rng.uniform(13, 18)])
-    incl = []
-    tries = 0
-    while len(incl) < 2 * n_incl:
-        tries += 1
-        if tries > 10000:
-            raise RuntimeError("could not place the inclusions")
-        r = rng.uniform(*r_range)
-        c = (rng.uniform(-1, 1, 3) * a * np.array([1, 1, 1]))
+
+    def centre(r):
+        c = rng.uniform(-1, 1, 3) * a
         c[0] = abs(c[0])
         if c[0] < 15 + r or np.sum((c / (a - r - 6)) ** 2) > 1:
-            continue
-        if any(np.linalg.norm(c - q["centre_mm"]) < r + q["radius_mm"] + 4 for q in incl):
-            continue
+            return None
         if np.sum(((c - dense_c) / (dense_r + r + 2)) ** 2) <= 1:     # keep inclusions out of the dense region
-            continue
-        label = 2 if len(incl) % 2 == 0 else 3
-        incl.append({"name": f"{TISSUES[label][0]}{len(incl) // 2 + 1}", "label": label,
-                     "centre_mm": c, "radius_mm": float(r)})
+            return None
+        return c
+
+    incl = _place_spheres(rng, 2 * n_incl, r_range, centre, "inclusions", 10000)
     return {"dense_centre_mm": dense_c, "dense_semi_axes_mm": dense_r, "inclusions": incl}
 
 
-def _grid(voxel_mm, wall="plane"):
+def _grid(voxel_mm, wall="plane", anatomy="parametric"):
     from ..itk_adapters import ImageGrid
 
-    fov = FOV_RIBS_MM if wall == "ribs" else FOV_MM
+    fov = FOV_CT_MM if anatomy == "breast-ct" else FOV_RIBS_MM if wall == "ribs" else FOV_MM
     lo = np.array([f[0] for f in fov])
     hi = np.array([f[1] for f in fov])
     n = np.round((hi - lo) / voxel_mm).astype(int)
@@ -207,6 +238,106 @@ def _render_labels(anat, grid, muscle_mm=0.0, curved_wall=False):
         c = q["centre_mm"]
         lab[((X - c[0]) ** 2 + (Y - c[1]) ** 2 + (Z - c[2]) ** 2 <= q["radius_mm"] ** 2) & (lab > 0)] = q["label"]
     return lab
+
+
+def breast_ct_file(data_dir=None) -> Path:
+    """The breast CT's label image: ``data_dir`` (the ``breast_ct_compression``
+    folder; default ``$ITKBIOMECH_SHARED_DATA/breast_ct_compression`` or
+    ``../shared/data/breast_ct_compression`` beside the checkout), checked to exist."""
+    from ..validation.niftysim import default_data_dir
+
+    d = Path(data_dir) if data_dir is not None else default_data_dir()
+    f = d / BREAST_CT_FILE
+    if not f.is_file():
+        raise InputError(f"the breast-CT anatomy needs {BREAST_CT_FILE} (the prone breast CT of "
+                         f"shared/data/breast_ct_compression); not found in {d}. Pass its folder (--data) or set "
+                         f"$ITKBIOMECH_SHARED_DATA to the folder holding breast_ct_compression/")
+    return f
+
+
+@functools.lru_cache(maxsize=1)
+def _breast_ct(path: str):
+    """The breast CT's labels cropped to the breast: ``(labels [z, y, x], spacing mm, origin mm of the crop,
+    centre mm of the breast in CT x and y)``, checked (integer classes 0-3, identity direction, first
+    slice on the chest wall z = 0)."""
+    from ..itk_adapters import read_image_array
+
+    lab, grid = read_image_array(path)
+    if lab.ndim != 3 or not np.issubdtype(lab.dtype, np.integer):
+        raise InputError(f"{path}: expected a 3-D integer label image, got {lab.dtype} {lab.shape}")
+    bad = set(np.unique(lab).tolist()) - {0, *CT_CLASSES}
+    if bad:
+        raise InputError(f"{path}: expected the classes 0 (background), 1 adipose, 2 fibroglandular, 3 skin; "
+                         f"found {sorted(bad)} too")
+    h = np.asarray(grid.spacing, float)
+    if not np.allclose(grid.direction, np.eye(3)) or not np.allclose(h, h[0]):
+        raise InputError(f"{path}: expected identity direction and isotropic voxels, got {grid}")
+    if abs(grid.origin[2]) > 0.5 * h[2]:
+        raise InputError(f"{path}: its first slice should lie on the chest wall z = 0, it lies at "
+                         f"z = {grid.origin[2]:.3g} mm")
+    body = lab > 0
+    if not body[0].any():
+        raise InputError(f"{path}: no tissue on the first slice (the chest wall z = 0)")
+    lo = [int(np.flatnonzero(body.any(axis=tuple(a for a in range(3) if a != ax))).min()) for ax in range(3)]
+    hi = [int(np.flatnonzero(body.any(axis=tuple(a for a in range(3) if a != ax))).max()) for ax in range(3)]
+    lo[0] = 0                               # keep the wall slice
+    crop = np.ascontiguousarray(lab[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1, lo[2]:hi[2] + 1]).astype(np.uint8)
+    origin = np.asarray(grid.origin, float) + h * np.array(lo[::-1])          # (x, y, z) mm of crop voxel 0
+    centre = origin[:2] + 0.5 * h[:2] * (np.array(crop.shape[::-1][:2]) - 1)
+    return crop, float(h[0]), origin, centre
+
+
+def _render_breast_ct(ct_file, grid, muscle_mm):
+    """The breast CT's labels on ``grid``: phantom x = CT z + ``muscle_mm`` (away from the wall), y = CT x,
+    z = CT y (CT y is craniocaudal: NiftySim's CC plates are normal to it), centred on the breast in y and z.
+
+    A grid voxel is tissue where at least half of the CT voxels around its
+    centre (a box one grid voxel wide) are, and dense where at least half of
+    that tissue is fibroglandular. The ``muscle_mm`` layer behind the breast
+    is the breast's footprint on the wall (its first CT slice), extruded.
+    Returns the labels (z, y, x).
+    """
+    lab_ct, h, origin, centre = _breast_ct(str(ct_file))
+    k = max(1, int(round(float(grid.spacing[0]) / h)))
+    X, Y, Z = _coords(grid)
+    # fractional CT indices (z, y, x) of every grid voxel's centre
+    idx = np.stack([(X - muscle_mm - origin[2]) / h, (Z + centre[1] - origin[1]) / h,
+                    (Y + centre[0] - origin[0]) / h])
+    # a CT slab half a voxel beyond the wall reads as tissue only inside the body
+    idx[0] = np.where(X - muscle_mm < -0.5 * h, -10.0, np.maximum(idx[0], 0.0))
+    frac = {}
+    for name, ind in (("body", lab_ct > 0), ("dense", lab_ct == 2)):
+        f = ndimage.uniform_filter(ind.astype(np.float32), k, mode="constant")
+        frac[name] = ndimage.map_coordinates(f, idx.reshape(3, -1), order=1, cval=0.0).reshape(X.shape)
+    foot = ndimage.uniform_filter((lab_ct[0] > 0).astype(np.float32), k, mode="constant")
+    foot = ndimage.map_coordinates(foot, idx[1:].reshape(2, -1), order=1, cval=0.0).reshape(X.shape)
+    body = ndimage.binary_fill_holes(frac["body"] >= 0.5)
+    lab = np.zeros(X.shape, np.uint8)
+    lab[body] = CT_CLASSES[1]
+    lab[body & (frac["dense"] >= 0.5 * np.maximum(frac["body"], 1e-6))] = CT_CLASSES[2]
+    lab[(X >= 0) & (X < muscle_mm) & (foot >= 0.5)] = 5
+    return lab
+
+
+def _place_lesions(rng, lab, grid, n_incl, r_range):
+    """Stiff and soft spherical lesions (alternating) inside real anatomy: at least r + 6 mm inside the
+    skin, r + 10 mm in front of the muscle layer, 4 mm apart; written into ``lab`` (in place)."""
+    body = lab > 0
+    dist = ndimage.distance_transform_edt(body, sampling=grid.spacing[::-1])
+    X, Y, Z = _coords(grid)
+
+    def centre(r):
+        cand = np.flatnonzero((dist > r + 6.0) & (X > MUSCLE_MM + 10.0 + r))
+        if cand.size == 0:
+            return None
+        i = cand[rng.integers(cand.size)]
+        return np.array([X.flat[i], Y.flat[i], Z.flat[i]])
+
+    incl = _place_spheres(rng, 2 * n_incl, r_range, centre, "lesions in the breast", 1000)
+    for q in incl:
+        c = q["centre_mm"]
+        lab[((X - c[0]) ** 2 + (Y - c[1]) ** 2 + (Z - c[2]) ** 2 <= q["radius_mm"] ** 2) & body] = q["label"]
+    return {"inclusions": incl, "anatomy": "breast-ct"}
 
 
 def _mr_intensity(lab, grid, rng):
@@ -343,18 +474,22 @@ def _truth_spec(effects, rng, study, kind="compression"):
     return spec, params
 
 
-def _recorded_setup(rng, size, out, name, kind="compression", wall="plane"):
+def _recorded_setup(rng, size, out, name, kind="compression", wall="plane", anatomy="parametric", data_dir=None):
     """The anatomy (drawn from ``rng``) on the fine render grid and the recorded set-up
     (what study.toml says, independent of any hidden effect)."""
     from .folder import ChestWall, Scan, Study, Tissue
 
     cfg = SIZES[size]
     h, f = cfg["voxel_mm"], cfg["render_factor"]
-    fine = _grid(h / f, wall)
-    anat = _draw_anatomy(rng, cfg["inclusions"], cfg["inclusion_radius_mm"])
+    fine = _grid(h / f, wall, anatomy)
     cw = kind == "chest-wall"
     ribs = cw and wall == "ribs"
-    lab_fine = _render_labels(anat, fine, MUSCLE_MM if cw else 0.0, curved_wall=ribs)
+    if anatomy == "breast-ct":
+        lab_fine = _render_breast_ct(breast_ct_file(data_dir), fine, MUSCLE_MM)
+        anat = _place_lesions(rng, lab_fine, fine, cfg["inclusions"], cfg["inclusion_radius_mm"])
+    else:
+        anat = _draw_anatomy(rng, cfg["inclusions"], cfg["inclusion_radius_mm"])
+        lab_fine = _render_labels(anat, fine, MUSCLE_MM if cw else 0.0, curved_wall=ribs)
     body = lab_fine > 0
     X, Y, Z = _coords(fine)
     ext = (np.array([X[body].min(), Y[body].min(), Z[body].min()]) - 0.5 * h / f,
@@ -377,16 +512,23 @@ def _recorded_setup(rng, size, out, name, kind="compression", wall="plane"):
     return study, anat, lab_fine, fine
 
 
-def _check_kind_size(kind, size, wall="plane"):
+def _check_kind_size(kind, size, wall="plane", anatomy="parametric"):
     if kind not in KINDS:
         raise InputError(f"phantom kind must be one of {sorted(KINDS)}, got {kind!r}")
     if size not in SIZES:
         raise InputError(f"size must be one of {sorted(SIZES)}, got {size!r}")
     if wall not in ("plane", "ribs") or (wall == "ribs" and kind != "chest-wall"):
         raise InputError(f"wall must be 'plane', or 'ribs' for the chest-wall kind; got {wall!r} for {kind!r}")
+    if anatomy not in ANATOMIES:
+        raise InputError(f"anatomy must be one of {ANATOMIES}, got {anatomy!r}")
+    if anatomy == "breast-ct" and (kind != "chest-wall" or wall != "plane"):
+        # the CT breast was imaged with its base on a flat chest wall (z = 0)
+        raise InputError(f"the breast-ct anatomy is for the chest-wall kind on its plane wall (the CT's chest "
+                         f"wall is the plane z = 0); got kind {kind!r}, wall {wall!r}")
 
 
-def recorded_setup(*, seed: int = 0, size: str = "small", kind: str = "compression", wall: str = "plane"):
+def recorded_setup(*, seed: int = 0, size: str = "small", kind: str = "compression", wall: str = "plane",
+                   anatomy: str = "parametric", data_dir=None):
     """A phantom's recorded set-up without rendering or solving anything.
 
     Returns ``(study, labels, grid)``: the :class:`~itkbiomech.studies.folder.Study`
@@ -400,15 +542,15 @@ def recorded_setup(*, seed: int = 0, size: str = "small", kind: str = "compressi
 
     from ..diagnosis.model import resolve_chest_wall
 
-    _check_kind_size(kind, size, wall)
+    _check_kind_size(kind, size, wall, anatomy)
     root = tempfile.mkdtemp(prefix="itkbiomech-setup-") if wall == "ribs" else "."
     study, _, lab_fine, fine = _recorded_setup(np.random.default_rng(int(seed)), size, root, f"phantom-setup-{seed}",
-                                               kind, wall)
+                                               kind, wall, anatomy, data_dir)
     return resolve_chest_wall(study), lab_fine, fine
 
 
 def generate_phantom(out, *, kind: str = "compression", effect: str = "none", seed: int = 0, size: str = "small",
-                     wall: str = "plane", progress=None):
+                     wall: str = "plane", anatomy: str = "parametric", data_dir=None, progress=None):
     """Write a phantom study folder with a hidden effect; returns ``(Study, PhantomTruth)``.
 
     Parameters
@@ -429,6 +571,18 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
         on the plane: the diagnosis' discretisation floor is 1.7-4.4 mm
         (0.4 mm on the plane), so only large effects are claimed there
         (chest-wall sliding seed 1, 11.8 mm, is; README).
+    anatomy : {"parametric", "breast-ct"}
+        The breast: the analytic half-ellipsoid with its dense region and
+        inclusions, or (chest-wall kind, plane wall) the real prone breast
+        CT of ``shared/data/breast_ct_compression``: adipose and skin as
+        the bulk, fibroglandular tissue as the dense label, its footprint
+        extruded into the muscle layer, and synthetic stiff and soft
+        lesions (as many as the size's inclusions; the landmarks) placed by
+        the seed. Its field of view is :data:`FOV_CT_MM`.
+    data_dir : path, optional
+        The ``breast_ct_compression`` folder for ``anatomy="breast-ct"``
+        (default: ``$ITKBIOMECH_SHARED_DATA/breast_ct_compression`` or
+        ``../shared/data/breast_ct_compression`` beside the checkout).
     effect : str
         One of :data:`EFFECTS`, or several joined by ``+``.
     seed : int
@@ -446,7 +600,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     from ..transform import map_points
     from .folder import write_landmarks, write_study
 
-    _check_kind_size(kind, size, wall)
+    _check_kind_size(kind, size, wall, anatomy)
     effects = parse_effects(effect)
     if kind == "chest-wall" and set(effects) & set(PLATE_EFFECTS):
         raise InputError(f"effect {'+'.join(sorted(set(effects) & set(PLATE_EFFECTS)))!r} needs plates; the "
@@ -462,10 +616,11 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
 
     h = cfg["voxel_mm"]
     f = cfg["render_factor"]
-    grid = _grid(h, wall)
-    say(f"phantom: {size} ({grid.size[0]}x{grid.size[1]}x{grid.size[2]} voxels of {h} mm), effect "
+    grid = _grid(h, wall, anatomy)
+    say(f"phantom: {size} {anatomy} ({grid.size[0]}x{grid.size[1]}x{grid.size[2]} voxels of {h} mm), effect "
         f"{'+'.join(effects)}, seed {seed}")
-    study, anat, lab_fine, fine = _recorded_setup(rng, size, out, f"phantom-{'+'.join(effects)}-{seed}", kind, wall)
+    name = f"phantom-{'breast-ct-' if anatomy == 'breast-ct' else ''}{'+'.join(effects)}-{seed}"
+    study, anat, lab_fine, fine = _recorded_setup(rng, size, out, name, kind, wall, anatomy, data_dir)
     source = study.source
     intensity_fine = _mr_intensity(lab_fine, fine, rng).astype(np.float32)
     spec, params = _truth_spec(effects, rng, study, kind)
@@ -517,7 +672,8 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
         write_landmarks(out / s.landmarks, {q["name"]: p for q, p in zip(anat["inclusions"], pts)})
     write_study(study)
     truth = PhantomTruth(kind, effects, int(seed), size, params,
-                         [{**q, "centre_mm": list(map(float, q["centre_mm"]))} for q in anat["inclusions"]])
+                         [{**q, "centre_mm": list(map(float, q["centre_mm"]))} for q in anat["inclusions"]],
+                         anatomy)
     (out / "truth" / "truth.json").write_text(json.dumps({**truth.to_json(), "truth_spec": spec.describe(),
                                                           "truth_mesh_elements": mesh.n_elements}, indent=2))
     say(f"wrote {out / 'study.toml'}")
