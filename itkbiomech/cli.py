@@ -232,7 +232,10 @@ def cmd_demo(args) -> int:
 
     out = Path(args.out)
     study_dir = out / "study"
-    print(f"itkbiomech demo: a {args.size} compression phantom with a hidden effect (seed {args.seed}); the "
+    what = {"compression": "compression phantom", "chest-wall": "prone-to-supine phantom"}.get(args.kind, args.kind)
+    if args.anatomy == "breast-ct":
+        what += " of the real breast CT"
+    print(f"itkbiomech demo: a {args.size} {what} with a hidden effect (seed {args.seed}); the "
           "diagnosis does not know which. Study in", study_dir, flush=True)
 
     if args.size == "small" and not args.max_causes:
@@ -241,7 +244,8 @@ def cmd_demo(args) -> int:
         args.max_causes = 1
 
     def run():
-        generate_phantom(study_dir, effect=args.effect, seed=args.seed, size=args.size, progress=_progress)
+        generate_phantom(study_dir, kind=args.kind, effect=args.effect, seed=args.seed, size=args.size,
+                         anatomy=args.anatomy, data_dir=args.data, progress=_progress)
         d = diagnose(study_dir, out / "diagnosis", settings=_settings(args), scheduler=args.scheduler or "local",
                      progress=_progress, n_workers=args.workers)
         _print_outcome(d)
@@ -271,6 +275,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .studies.phantoms import ANATOMIES, EFFECTS, SIZES
 
+    def phantom_options(q):
+        q.add_argument("--kind", default="compression",
+                       help="compression (the phantom in the compression device) or chest-wall (prone to supine)")
+        q.add_argument("--anatomy", choices=ANATOMIES, default="parametric",
+                       help="the breast: the analytic half-ellipsoid (default) or, for the chest-wall kind, the "
+                            "real prone breast CT of shared/data/breast_ct_compression")
+        q.add_argument("--data", help="the breast_ct_compression folder for --anatomy breast-ct (default "
+                                      "../shared/data/breast_ct_compression beside the checkout, or "
+                                      "$ITKBIOMECH_SHARED_DATA/breast_ct_compression)")
+
     d = sub.add_parser("demo", help="the main job: generate a phantom study with a hidden effect, diagnose it, "
                                     "write the report")
     d.add_argument("--out", default="itkbiomech-demo", help="output folder (default ./itkbiomech-demo)")
@@ -278,24 +292,18 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--effect", default="chest_wall_sliding",
                    help=f"the hidden effect: one of {', '.join(EFFECTS)} or several joined by '+'")
     d.add_argument("--seed", type=int, default=3, help="picks the anatomy and the effect size (default 3)")
+    phantom_options(d)
     diag_options(d)
     d.set_defaults(func=cmd_demo)
 
     ph = sub.add_parser("phantom", help="write a digital-phantom study folder with a hidden effect")
-    ph.add_argument("--kind", default="compression",
-                    help="compression (the phantom in the compression device) or chest-wall (prone to supine)")
+    phantom_options(ph)
     ph.add_argument("--effect", default="none", help=f"one of {', '.join(EFFECTS)}, or several joined by '+'")
     ph.add_argument("--seed", type=int, default=0, help="picks the anatomy and the effect's size and location")
     ph.add_argument("--size", choices=sorted(SIZES), default="small")
     ph.add_argument("--wall", default="plane",
                     help="chest-wall kind: the plane x = 0 (default) or 'ribs', a curved rib surface "
                          "written as chest_wall.vtk")
-    ph.add_argument("--anatomy", choices=ANATOMIES, default="parametric",
-                    help="the breast: the analytic half-ellipsoid (default) or, for the chest-wall kind, the real "
-                         "prone breast CT of shared/data/breast_ct_compression")
-    ph.add_argument("--data", help="the breast_ct_compression folder for --anatomy breast-ct (default "
-                                   "../shared/data/breast_ct_compression beside the checkout, or "
-                                   "$ITKBIOMECH_SHARED_DATA/breast_ct_compression)")
     ph.add_argument("--out", required=True)
     ph.set_defaults(func=cmd_phantom)
 

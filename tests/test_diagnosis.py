@@ -336,6 +336,11 @@ def test_diagnose_refuses_a_broken_study(tmp_path, capsys):
     assert "--fit-evaluations must be at least 1, got 0" in capsys.readouterr().err
     assert main(["phantom", "--kind", "compression", "--wall", "ribs", "--out", str(tmp_path / "p")]) == 2
     assert "'ribs' for the chest-wall kind" in capsys.readouterr().err
+    assert main(["phantom", "--anatomy", "breast-ct", "--out", str(tmp_path / "p")]) == 2
+    assert "breast-ct anatomy is for the chest-wall kind" in capsys.readouterr().err
+    assert main(["phantom", "--kind", "chest-wall", "--anatomy", "breast-ct", "--data", str(tmp_path),
+                 "--out", str(tmp_path / "p")]) == 2
+    assert "needs UncompressedBreast3_resampled.nrrd" in capsys.readouterr().err
     assert not (tmp_path / "p").exists()
 
 

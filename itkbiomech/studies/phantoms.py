@@ -601,6 +601,8 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     from .folder import write_landmarks, write_study
 
     _check_kind_size(kind, size, wall, anatomy)
+    if anatomy == "breast-ct":
+        breast_ct_file(data_dir)                # a missing CT is named before anything is written
     effects = parse_effects(effect)
     if kind == "chest-wall" and set(effects) & set(PLATE_EFFECTS):
         raise InputError(f"effect {'+'.join(sorted(set(effects) & set(PLATE_EFFECTS)))!r} needs plates; the "
