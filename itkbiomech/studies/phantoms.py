@@ -303,7 +303,7 @@ def _render_breast_ct(ct_file, grid, muscle_mm):
     # fractional CT indices (z, y, x) of every grid voxel's centre
     idx = np.stack([(X - muscle_mm - origin[2]) / h, (Z + centre[1] - origin[1]) / h,
                     (Y + centre[0] - origin[0]) / h])
-    # a CT slab half a voxel beyond the wall reads as tissue only inside the body
+    # up to half a CT voxel behind the CT's first slice reads that slice; further back (the muscle layer) nothing
     idx[0] = np.where(X - muscle_mm < -0.5 * h, -10.0, np.maximum(idx[0], 0.0))
     frac = {}
     for name, ind in (("body", lab_ct > 0), ("dense", lab_ct == 2)):
