@@ -543,6 +543,29 @@ def test_breast_ct_anatomy_keeps_the_breast(tmp_path):
         recorded_setup(kind="chest-wall", anatomy="breast-ct", data_dir=tmp_path)
 
 
+def test_breast_ct_anatomy_refuses_a_foreign_label_image(tmp_path):
+    """Another label image passed as the breast CT: classes it does not know, and a breast
+    larger than the field of view (which would be cut off), are named."""
+    import itk
+
+    from itkbiomech.itk_adapters import ImageGrid, image_from_array
+    from itkbiomech.studies.phantoms import BREAST_CT_FILE, recorded_setup
+
+    lab = np.zeros((20, 50, 50), np.uint8)                 # 5 mm voxels: 250 x 250 x 100 mm
+    lab[:12, 15:35, 15:35] = 1                             # a 100 mm wide and high, 60 mm deep breast
+    grid = ImageGrid((50, 50, 20), np.full(3, 5.0), np.zeros(3), np.eye(3))
+    for name, edit, match in (("classes", lambda a: a.__setitem__((3, 10, 10), 7), r"found \[7\] too"),
+                              ("big", lambda a: a.__setitem__((slice(0, 12), slice(0, 50), slice(15, 35)), 1),    # 250 mm high
+                               "does not fit the phantom's field of view")):
+        d = tmp_path / name
+        d.mkdir()
+        a = lab.copy()
+        edit(a)
+        itk.imwrite(image_from_array(a, grid), str(d / BREAST_CT_FILE))
+        with pytest.raises(InputError, match=match):
+            recorded_setup(kind="chest-wall", anatomy="breast-ct", data_dir=d)
+
+
 def test_model_mesh_on_a_curved_chest_wall_surface(tmp_path):
     """A chest wall given as a surface file (the chest-wall phantom's rib surface):
     the mesh's back nodes lie on the surface, nothing inverts, and the tied wall

@@ -312,6 +312,12 @@ def _render_breast_ct(ct_file, grid, muscle_mm):
     foot = ndimage.uniform_filter((lab_ct[0] > 0).astype(np.float32), k, mode="constant")
     foot = ndimage.map_coordinates(foot, idx[1:].reshape(2, -1), order=1, cval=0.0).reshape(X.shape)
     body = ndimage.binary_fill_holes(frac["body"] >= 0.5)
+    edge = np.zeros_like(body)
+    edge[[0, -1]] = edge[:, [0, -1]] = edge[:, :, [0, -1]] = True
+    if (body & edge).any():
+        # a larger breast would be cut off silently by the field of view
+        raise InputError(f"{ct_file}: the breast does not fit the phantom's field of view {FOV_CT_MM} mm "
+                         f"(x from the wall, y and z about the breast's centre)")
     lab = np.zeros(X.shape, np.uint8)
     lab[body] = CT_CLASSES[1]
     lab[body & (frac["dense"] >= 0.5 * np.maximum(frac["body"], 1e-6))] = CT_CLASSES[2]
