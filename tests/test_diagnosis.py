@@ -554,9 +554,9 @@ def test_breast_ct_anatomy_refuses_a_foreign_label_image(tmp_path):
     lab = np.zeros((20, 50, 50), np.uint8)                 # 5 mm voxels: 250 x 250 x 100 mm
     lab[:12, 15:35, 15:35] = 1                             # a 100 mm wide and high, 60 mm deep breast
     grid = ImageGrid((50, 50, 20), np.full(3, 5.0), np.zeros(3), np.eye(3))
+    too_high = (slice(0, 12), slice(0, 50), slice(15, 35))          # 250 mm high: CT y is the phantom's z
     for name, edit, match in (("classes", lambda a: a.__setitem__((3, 10, 10), 7), r"found \[7\] too"),
-                              ("big", lambda a: a.__setitem__((slice(0, 12), slice(0, 50), slice(15, 35)), 1),    # 250 mm high
-                               "does not fit the phantom's field of view")):
+                              ("big", lambda a: a.__setitem__(too_high, 1), "does not fit the phantom's field")):
         d = tmp_path / name
         d.mkdir()
         a = lab.copy()

@@ -61,7 +61,8 @@ from scipy import ndimage
 
 from ..errors import InputError, SolverError
 
-__all__ = ["ANATOMIES", "EFFECTS", "KINDS", "SIZES", "PhantomTruth", "generate_phantom", "parse_effects", "recorded_setup"]
+__all__ = ["ANATOMIES", "EFFECTS", "KINDS", "SIZES", "PhantomTruth", "breast_ct_file", "generate_phantom",
+           "parse_effects", "recorded_setup"]
 
 log = logging.getLogger(__name__)
 
