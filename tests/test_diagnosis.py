@@ -529,7 +529,7 @@ def test_breast_ct_anatomy_keeps_the_breast(tmp_path):
     lesions = ((lab == 2) | (lab == 3)).sum() * v
     assert (lab == 4).sum() * v == pytest.approx((ct == 2).sum() * v_ct - lesions, rel=0.05)
     for lbl in (2, 3):
-        assert (lab == lbl).sum() * v > 0.4            # two lesions each of radius 5-7 mm, partly overlapping
+        assert (lab == lbl).sum() * v > 0.9            # two whole spheres of radius >= 5 mm: >= 1.05 cm^3
     ext = [np.flatnonzero((ct > 0).any(axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)]
     depth, cc, lateral = [(e.max() - e.min() + 1) * h for e in ext]          # CT z, y, x
     X = [grid.origin[i] + grid.spacing[i] * np.arange(grid.size[i]) for i in range(3)]
