@@ -279,9 +279,9 @@ def _breast_ct(path: str):
     body = lab > 0
     if not body[0].any():
         raise InputError(f"{path}: no tissue on the first slice (the chest wall z = 0)")
-    lo = [int(np.flatnonzero(body.any(axis=tuple(a for a in range(3) if a != ax))).min()) for ax in range(3)]
-    hi = [int(np.flatnonzero(body.any(axis=tuple(a for a in range(3) if a != ax))).max()) for ax in range(3)]
-    lo[0] = 0                               # keep the wall slice
+    occupied = [np.flatnonzero(body.any(axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)]
+    lo = [0] + [int(o.min()) for o in occupied[1:]]           # z from 0: keep the wall slice
+    hi = [int(o.max()) for o in occupied]
     crop = np.ascontiguousarray(lab[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1, lo[2]:hi[2] + 1]).astype(np.uint8)
     origin = np.asarray(grid.origin, float) + h * np.array(lo[::-1])          # (x, y, z) mm of crop voxel 0
     centre = origin[:2] + 0.5 * h[:2] * (np.array(crop.shape[::-1][:2]) - 1)
