@@ -365,6 +365,75 @@ def test_single_precision_pardiso_is_refined_to_double_accuracy():
         type(double)(precision="half")
 
 
+def test_pardiso_releases_its_factors():
+    """MKL holds PARDISO's factors outside Python: dropped solvers must free
+    them (phase -1). Ten factorised and dropped solvers grow the process by
+    less than two solvers' factors as PARDISO itself reports them (iparm 16,
+    17); without the release each kept its own (75 MB per 64k-DOF
+    Laplacian, which grew a full-size diagnosis' workers to 10 GB). And
+    ``solve`` closes the solver it made itself."""
+    import gc
+
+    import psutil
+    import scipy.sparse as sp
+
+    from itkbiomech.mechanics import linear
+
+    try:
+        linear.PardisoSolver()
+    except Exception as exc:          # no MKL here
+        pytest.skip(f"PARDISO unavailable ({exc})")
+    n = 30
+    L = sp.diags([-1.0, 2.1, -1.0], [-1, 0, 1], shape=(n, n))
+    I1 = sp.identity(n)
+    A = (sp.kron(sp.kron(L, I1), I1) + sp.kron(sp.kron(I1, L), I1) + sp.kron(sp.kron(I1, I1), L)).tocsr()
+    b = np.ones(A.shape[0])
+    proc = psutil.Process()
+
+    def factor_and_drop():
+        ls = linear.PardisoSolver()
+        ls.factorize(A)
+        x = ls.solve(b)
+        assert np.linalg.norm(A @ x - b) < 1e-10 * np.linalg.norm(b)
+        kib = max(int(ls._ps.iparm[15]), int(ls._ps.iparm[16]))   # peak analysis / factor memory
+        del ls
+        gc.collect()
+        return kib
+
+    factor_and_drop()                  # MKL's own start-up allocations
+    rss0 = proc.memory_info().rss
+    kib = [factor_and_drop() for _ in range(10)]
+    grown = proc.memory_info().rss - rss0
+    assert min(kib) > 5_000                              # the check can see a leak: 10 x 5 MB at least
+    assert grown < 2 * 1024 * max(kib), (grown, kib)
+    # close() frees now, and the solver factorises again afterwards
+    ls = linear.PardisoSolver()
+    ls.factorize(A)
+    ls.close()
+    ls.factorize(A)
+    assert np.linalg.norm(A @ ls.solve(b) - b) < 1e-10 * np.linalg.norm(b)
+
+    made = []
+    real = linear.make_linear_solver
+
+    def recording(*args, **kwargs):
+        made.append(real(*args, **kwargs))
+        made[-1].close = lambda: made.append("closed")
+        return made[-1]
+
+    import itkbiomech.mechanics.solver as solver_module
+
+    mesh = box_mesh((2, 2, 2), (0.02, 0.02, 0.02))
+    prob = Problem(mesh, NeoHookean(c1=1e3), [fixed("zmin")], [Gravity((0.0, 0.0, -9.81))])
+    orig = solver_module.make_linear_solver
+    solver_module.make_linear_solver = recording
+    try:
+        solve(prob, n_steps=1)
+    finally:
+        solver_module.make_linear_solver = orig
+    assert made[-1] == "closed"
+
+
 def test_intermediate_tolerance_changes_the_path_not_the_final_equilibrium():
     """The hemisphere squeezed by frictionless plates, with the load steps
     before the last converged only to 1e-4: the final state is the one of

@@ -14,8 +14,8 @@ pattern; the symbolic analysis is also done once per pattern.
 from __future__ import annotations
 
 import logging
-
 import os
+import weakref
 
 import numpy as np
 import scipy.sparse as sp
@@ -37,9 +37,20 @@ class LinearSolver:
     def solve(self, b: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
+    def close(self) -> None:
+        """Release the factors now; the solver stays usable (the next factorisation starts afresh)."""
+
     def info(self) -> dict:
         """Diagnostics of the last factorisation (solver specific)."""
         return {}
+
+
+def _free_mkl(ps) -> None:
+    """Release all of PARDISO's internal memory of one pypardiso solver (phase -1)."""
+    try:
+        ps.free_memory(everything=True)
+    except Exception as exc:  # at interpreter exit MKL may be gone already
+        log.debug("PARDISO memory release failed: %s", exc)
 
 
 class PardisoSolver(LinearSolver):
@@ -95,6 +106,19 @@ class PardisoSolver(LinearSolver):
         self._upper = None
         self._A = None
         self._full = None
+        # MKL keeps the factors in memory of its own, out of Python's sight:
+        # a solver dropped without phase -1 leaks them (75 MB for each
+        # factorised 64k-DOF Laplacian here), and a diagnosis that makes one
+        # solver per FE solve grew its workers to 10 GB
+        self._release = weakref.finalize(self, _free_mkl, self._ps)
+
+    def close(self):
+        if self._double is not None:
+            self._double.close()
+        if self._pattern is not None:
+            self._release()
+            self._release = weakref.finalize(self, _free_mkl, self._ps)
+        self._pattern = self._upper = self._A = self._full = None
 
     def _same_pattern(self, A):
         p = self._pattern
@@ -247,6 +271,9 @@ class SuperLUSolver(LinearSolver):
             x[p] = y
             return x
         return self._lu.solve(np.asarray(b))
+
+    def close(self):
+        self._lu = None
 
 
 def make_linear_solver(name: str = "auto", *, symmetric: bool = True) -> LinearSolver:

@@ -311,8 +311,8 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
                              f"{settings.intermediate_rtol}")
         if not unsymmetric:            # friction: the path is part of the answer
             step_settings = replace(settings, rtol=max(settings.rtol, settings.intermediate_rtol))
-    ls = (make_linear_solver(linear_solver, symmetric=not unsymmetric)
-          if isinstance(linear_solver, str) else linear_solver)
+    own_solver = isinstance(linear_solver, str)
+    ls = make_linear_solver(linear_solver, symmetric=not unsymmetric) if own_solver else linear_solver
 
     X = mesh.nodes.ravel().copy()
     x = X.copy() if initial_positions is None else np.asarray(initial_positions, dtype=float).ravel().copy()
@@ -410,6 +410,8 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     finally:
         if bar is not None:
             bar.close()
+        if own_solver:
+            ls.close()      # the factors are not needed after the solve (and MKL would keep them)
     for st in system.contacts:
         if not st.ever_active:
             warnings.warn(f"contact {st.contact.name!r} never touched the body: its plate or "
