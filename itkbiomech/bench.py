@@ -154,15 +154,6 @@ def _peak_memory_mb() -> float:
     return round(r / (1024.0 ** 2) if sys.platform == "darwin" else r / 1024.0, 1)
 
 
-def _free_pardiso(solver) -> None:
-    ps = getattr(solver, "_ps", None)
-    if ps is not None:
-        try:
-            ps.free_memory(everything=True)
-        except Exception:
-            pass
-
-
 def _time_solver(make, A, b, repeats: int, progress, label: str, once: bool = False) -> dict:
     """First factor+solve (with symbolic analysis) and median of the following ones."""
     out = {"name": None, "first_s": None, "median_s": None, "times_s": [],
@@ -196,7 +187,9 @@ def _time_solver(make, A, b, repeats: int, progress, label: str, once: bool = Fa
         out["error"] = f"{type(exc).__name__}: {exc}"
         progress(f"    {label}: FAILED ({out['error']})")
     finally:
-        _free_pardiso(solver)
+        close = getattr(solver, "close", None)      # MKL's factors are freed now, not at collection
+        if callable(close):
+            close()
         del solver
         gc.collect()
     return out
