@@ -178,8 +178,7 @@ def _time_solver(make, A, b, repeats: int, progress, label: str, once: bool = Fa
             out["median_s"] = out["first_s"]
         rr = _rel_residual(A, np.asarray(x).ravel(), b)
         out["relative_residual"] = rr
-        info = getattr(solver, "info", None)
-        out["info"] = info() if callable(info) else {}
+        out["info"] = solver.info()
         out["ok"] = bool(np.isfinite(rr) and rr < RESIDUAL_TOL)
         progress(f"    {label}: {out['median_s']:.3f} s (first {out['first_s']:.3f} s), "
                  f"relative residual {rr:.2e}{'' if out['ok'] else '  FAILED'}")
@@ -187,9 +186,8 @@ def _time_solver(make, A, b, repeats: int, progress, label: str, once: bool = Fa
         out["error"] = f"{type(exc).__name__}: {exc}"
         progress(f"    {label}: FAILED ({out['error']})")
     finally:
-        close = getattr(solver, "close", None)      # MKL's factors are freed now, not at collection
-        if callable(close):
-            close()
+        if solver is not None:
+            solver.close()          # MKL's factors are freed now, not at collection
         del solver
         gc.collect()
     return out
@@ -306,7 +304,7 @@ def benchmark_case(target_dofs: int, *, baseline: bool = True, repeats: int = 3,
 
     from .mechanics import Gravity, NeoHookean, Problem, fixed, solve
     from .mechanics.assembly import Assembler
-    from .mechanics.linear import PardisoSolver, make_linear_solver
+    from .mechanics.linear import LinearSolver, PardisoSolver, make_linear_solver
     from .mesh.generators import box_mesh
 
     shape = box_shape_for_dofs(target_dofs)
@@ -358,7 +356,7 @@ def benchmark_case(target_dofs: int, *, baseline: bool = True, repeats: int = 3,
         metis = _time_solver(lambda: make_linear_solver("superlu-metis"), A, b, repeats, progress,
                              "superlu-metis (once)", once=True)
 
-        class _SpSolve:  # scipy's default: spsolve -> SuperLU with COLAMD
+        class _SpSolve(LinearSolver):  # scipy's default: spsolve -> SuperLU with COLAMD
             name = "scipy spsolve (SuperLU, COLAMD)"
 
             def factorize(self, M):

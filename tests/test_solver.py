@@ -365,7 +365,7 @@ def test_single_precision_pardiso_is_refined_to_double_accuracy():
         type(double)(precision="half")
 
 
-def test_pardiso_releases_its_factors():
+def test_pardiso_releases_its_factors(monkeypatch):
     """MKL holds PARDISO's factors outside Python: dropped solvers must free
     them (phase -1). Ten factorised and dropped solvers grow the process by
     less than two solvers' factors as PARDISO itself reports them (iparm 16,
@@ -421,16 +421,9 @@ def test_pardiso_releases_its_factors():
         made[-1].close = lambda: made.append("closed")
         return made[-1]
 
-    import itkbiomech.mechanics.solver as solver_module
-
+    monkeypatch.setattr("itkbiomech.mechanics.solver.make_linear_solver", recording)
     mesh = box_mesh((2, 2, 2), (0.02, 0.02, 0.02))
-    prob = Problem(mesh, NeoHookean(c1=1e3), [fixed("zmin")], [Gravity((0.0, 0.0, -9.81))])
-    orig = solver_module.make_linear_solver
-    solver_module.make_linear_solver = recording
-    try:
-        solve(prob, n_steps=1)
-    finally:
-        solver_module.make_linear_solver = orig
+    solve(Problem(mesh, NeoHookean(c1=1e3), [fixed("zmin")], [Gravity((0.0, 0.0, -9.81))]), n_steps=1)
     assert made[-1] == "closed"
 
 
