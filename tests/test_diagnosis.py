@@ -418,6 +418,8 @@ def test_demo_finds_the_hidden_chest_wall_sliding(tmp_path, capsys):
     for f in ("report.md", "report.html", "candidate_gains.png"):
         assert (out / "diagnosis" / f).is_file(), f
     assert summary["noise_floor_mm"] > 0
+    # a stable equilibrium (PARDISO's inertia at convergence)
+    assert summary["baseline_negative_eigenvalues"] == {"ap": 0}
     _check(summary, truth["parameters"], ("chest_wall_sliding",))
     lm = summary["gain"]["landmarks"]
     assert lm["cent_mm"]["final"] < lm["cent_mm"]["baseline"]
@@ -494,6 +496,7 @@ def test_a_failed_diagnosis_keeps_what_it_computed(none_study, tmp_path, monkeyp
     bm = partial["baseline_block_matching"]["ap"]
     assert bm["n"] > 100 and bm["mean"] > partial["noise_floor_mm"]
     assert partial["discretisation_floor"]["mean_mm"] > 0
+    assert partial["baseline_negative_eigenvalues"] == {"ap": 0}
     assert partial["rounds"] == [] and partial["causes"] == []
 
 

@@ -365,6 +365,35 @@ def test_single_precision_pardiso_is_refined_to_double_accuracy():
         type(double)(precision="half")
 
 
+def test_negative_eigenvalues_mark_a_column_past_euler_buckling():
+    """The inertia at convergence against Euler's clamped-clamped column.
+
+    A square column (h/L = 0.1) compressed straight by its end displacement
+    stays straight (the symmetric problem gives Newton no push sideways),
+    so beyond the critical strain it converges to an unstable equilibrium.
+    Euler: eps_cr = 4 pi^2 I / (A L^2) = pi^2 h^2 / (3 L^2), with both
+    bending planes at once (two negative eigenvalues); the second,
+    antisymmetric mode at 2.046 eps_cr adds two more. Linear hexahedra
+    are a little stiff in bending (here both thresholds lie ~7 % high),
+    hence the margins.
+    """
+    L, h = 0.1, 0.01
+    mesh = box_mesh((2, 2, 20), (h, h, L))
+    eps_cr = np.pi ** 2 * h ** 2 / (3 * L ** 2)
+
+    def negative(factor, **kw):
+        prob = Problem(mesh, NeoHookean(c1=1e3), [fixed("zmin"), prescribed("zmax", (0.0, 0.0, -factor * eps_cr * L))])
+        sol = solve(prob, n_steps=4, **kw)
+        assert np.abs(sol.displacement[:, :2]).max() < 0.05 * h      # it stayed straight
+        return sol.negative_eigenvalues
+
+    assert negative(0.9) == 0
+    assert negative(1.25) == 2
+    assert negative(2.5) == 4
+    assert negative(2.5, settings=NewtonSettings(check_stability=False)) is None
+    assert negative(2.5, linear_solver="superlu") is None       # SuperLU reports no inertia
+
+
 def test_pardiso_releases_its_factors(monkeypatch):
     """MKL holds PARDISO's factors outside Python: dropped solvers must free
     them (phase -1). Ten factorised and dropped solvers grow the process by

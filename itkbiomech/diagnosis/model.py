@@ -526,12 +526,18 @@ def supports_beyond_plates(mesh, spec: ModelSpec, study, *, tolerance_mm: float 
 
 def _solve(problem, *, n_steps, warm=None):
     """Newton solve; from ``warm`` positions in one step when given, cold with load steps if that fails."""
+    from dataclasses import replace
+
     from ..mechanics import solve
 
     settings = solver_settings()
     if warm is not None:
         try:
-            return solve(problem, n_steps=1, initial_positions=warm, settings=settings,
+            # No cut-backs: a smaller load factor from the full-load shape is
+            # no nearer its equilibrium (the plates would be half-way back).
+            # On the full compression phantom ten such cut-backs cost 146 s
+            # before every fall-back to load steps.
+            return solve(problem, n_steps=1, initial_positions=warm, settings=replace(settings, max_cutbacks=0),
                          check_initial_contact=False)
         except SolverError:
             log.info("warm start failed; solving with load steps")
@@ -543,7 +549,8 @@ def _solve(problem, *, n_steps, warm=None):
         return solve(problem, n_steps=3 * n_steps, settings=settings)
 
 
-def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 6) -> np.ndarray:
+def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 6,
+             details: dict | None = None) -> np.ndarray:
     """Target positions (m) of the mesh nodes; ``mesh`` is the source (imaged) configuration.
 
     With ``spec.loaded`` the unloaded state under the source gravity comes
@@ -555,6 +562,10 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
     full load from there: a parameter change of a few percent converges in
     a few iterations. Path-dependent laws (frictional plates) and the
     unloaded state always solve with load steps.
+
+    ``details``, when given, receives ``negative_eigenvalues`` of the
+    converged state (:attr:`Solution.negative_eigenvalues`: more than 0
+    is an unstable equilibrium).
     """
     from ..mechanics.inverse import unloaded_reference
 
@@ -579,4 +590,6 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         # springs hold the reference, wherever Newton starts)
         warm = None
     sol = _solve(prob, n_steps=n_steps, warm=warm)
+    if details is not None:
+        details["negative_eigenvalues"] = sol.negative_eigenvalues
     return np.asarray(sol.positions)

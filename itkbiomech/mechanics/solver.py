@@ -66,6 +66,14 @@ class NewtonSettings:
         equilibria are the same. Off by default: it saved a quarter of the
         Newton iterations of NiftySim's breast compression (a large plate
         travel), but cost a third more on the compression phantom.
+    check_stability : bool
+        After the last load step, factorise the tangent at the converged
+        state once more and count its negative eigenvalues (the inertia
+        that PARDISO reports for symmetric tangents; other solvers and
+        frictional, unsymmetric tangents cannot tell). More than zero means
+        the state is a saddle point of the potential energy: an unstable
+        equilibrium, which a real body would leave, and near which a
+        perturbed problem need not converge. Costs one factorisation.
     intermediate_rtol : float, optional
         Looser tolerance for the load steps before the last one (the last
         step, load factor 1, always converges to ``rtol``). For a
@@ -89,6 +97,7 @@ class NewtonSettings:
     indefinite_shift: float = 1e-3
     extrapolate: bool = False
     intermediate_rtol: float | None = None
+    check_stability: bool = True
 
 
 @dataclass
@@ -143,6 +152,10 @@ class Solution:
         Forces of the rigid bodies on the body's nodes, N.
     contact_seconds : float
         Wall time spent in contact search and contact forces, s.
+    negative_eigenvalues : int or None
+        Negative eigenvalues of the tangent at the converged state (see
+        ``NewtonSettings.check_stability``); 0 for a stable equilibrium,
+        None where the linear solver cannot tell or the solve stopped short.
     """
 
     problem: Problem
@@ -156,6 +169,7 @@ class Solution:
     contact: dict = field(default_factory=dict)
     contact_forces: np.ndarray | None = None
     contact_seconds: float = 0.0
+    negative_eigenvalues: int | None = None
 
     @property
     def reference_positions(self) -> np.ndarray:
@@ -336,7 +350,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     if bad.size:
         raise SolverError(f"initial configuration has {bad.size} inverted elements, e.g. {bad[:10].tolist()}")
 
-    def make_solution(xs, lam_s, r_s, W_s):
+    def make_solution(xs, lam_s, r_s, W_s, negative=None):
         # r_s = f_int - f_contact; the supports carry what is left of f_ext
         react = np.zeros(asm.n_dof)
         react[cdofs] = (r_s - fext.at(lam_s))[cdofs]
@@ -344,7 +358,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
         return Solution(problem, xs.reshape(-1, 3).copy(), lam_s, (r_s + fc).reshape(-1, 3),
                         react.reshape(-1, 3), W_s, tuple(records), ls.name,
                         {st.contact.name: st.result_fields() for st in system.contacts},
-                        fc.reshape(-1, 3), system.contact_s)
+                        fc.reshape(-1, 3), system.contact_s, negative)
 
     bar = None
     if progress:
@@ -353,6 +367,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     cutbacks = 0
     step = 0
     x_prev, lam_prev = None, None        # the converged state before x (secant predictor)
+    K_conv, negative = None, None
     try:
         while lam < 1.0 - 1e-12:
             lam_new = min(1.0, lam + dlam)
@@ -383,7 +398,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
                     warnings.warn(f"load step {step}: {rec.reason}", stacklevel=2)
             if out is not None:
                 x_prev, lam_prev = x, lam
-                x, r_conv, W_conv, reducer = out
+                x, r_conv, W_conv, reducer, K_conv = out
                 system.commit()
                 rec.converged = True
                 log.info("step %d: load %.4g converged in %d iterations (relative residuals %s)",
@@ -407,6 +422,14 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
                         f"Newton failed at load step {step} (load factor {lam_new:.4g}, last converged "
                         f"{lam:.4g}) after {cutbacks} cut-backs: {rec.reason}. The last converged state "
                         f"is kept in error.last_converged.", last_converged=last, failed_step=step)
+        if settings.check_stability and K_conv is not None and getattr(ls, "symmetric", False):
+            # the last factorisation was of the iterate before x (and maybe shifted)
+            ls.factorize(reducer(K_conv))
+            negative = ls.info().get("negative_eigenvalues")
+            if negative:
+                log.warning("the converged state is unstable: its tangent has %d negative eigenvalue(s), a "
+                            "saddle point of the potential energy (a perturbed problem may not converge near it)",
+                            negative)
     finally:
         if bar is not None:
             bar.close()
@@ -416,7 +439,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
         if not st.ever_active:
             warnings.warn(f"contact {st.contact.name!r} never touched the body: its plate or "
                           f"surface stays clear of the slave surface over the whole load", stacklevel=2)
-    return make_solution(x, lam, r_conv, W_conv)
+    return make_solution(x, lam, r_conv, W_conv, negative)
 
 
 class _System:
@@ -588,7 +611,7 @@ def _factorize_descent(ls, A, st, rec, memory):
 
 def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, reducer):
     # ``asm`` is the _System (elasticity + contact) evaluated at load factor ``lam``
-    """One load increment; returns (x, r, W, reducer) or None on failure."""
+    """One load increment; returns (x, r, W, reducer, K) or None on failure (K: the tangent at x)."""
     x = x0.copy()
     fl = fext.at(lam)
     for cs in asm.contacts:
@@ -641,7 +664,7 @@ def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, r
                         rec.contact_refreezes += 1
                         continue
                 rec.iterations += it          # summed over augmented-Lagrangian passes
-                return x, r, W, reducer
+                return x, r, W, reducer, K
             if asm.contacts and it >= st.freeze_contact_after and not asm.frozen() \
                     and rec.contact_refreezes < 5:
                 asm.freeze()
