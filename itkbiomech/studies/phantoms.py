@@ -656,10 +656,12 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     fine_src = _warp_fine(mesh, x_source, ref_img, ref_lab, fine)
     src_centres = map_points(mesh, x_source, centres, outside="nearest")
     scans = {"source": (fine_src, src_centres)}
+    stability = {}
     for t in study.targets:
         say(f"truth: target {t.name!r} ({len(t.plates)} plates, gravity {t.gravity})")
+        details = {}
         try:
-            x_t = simulate(mesh, dataclasses.replace(spec, loaded=False), rstudy, t)
+            x_t = simulate(mesh, dataclasses.replace(spec, loaded=False), rstudy, t, details=details)
         except SolverError as exc:
             # a truth without equilibrium is the generator's failure, not the
             # study's (compression/anisotropy seed 2 stalled at 97.6 % of the load
@@ -668,6 +670,11 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
                               f"target {t.name!r} on the {cfg['truth_element_mm']} mm truth mesh ({exc}); "
                               f"no study was written: choose another seed",
                               last_converged=exc.last_converged, failed_step=exc.failed_step) from exc
+        stability[t.name] = details.get("negative_eigenvalues")
+        if stability[t.name]:
+            say(f"warning: the truth's equilibrium for target {t.name!r} is unstable: its tangent has "
+                f"{stability[t.name]} negative eigenvalue(s) (a saddle point), so the 'measured' shape is one "
+                "that a real body would leave")
         scans[t.name] = (_warp_fine(mesh, x_t, ref_img, ref_lab, fine), map_points(mesh, x_t, centres,
                                                                                     outside="nearest"))
 
@@ -684,7 +691,8 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
                          [{**q, "centre_mm": list(map(float, q["centre_mm"]))} for q in anat["inclusions"]],
                          anatomy)
     (out / "truth" / "truth.json").write_text(json.dumps({**truth.to_json(), "truth_spec": spec.describe(),
-                                                          "truth_mesh_elements": mesh.n_elements}, indent=2))
+                                                          "truth_mesh_elements": mesh.n_elements,
+                                                          "truth_negative_eigenvalues": stability}, indent=2))
     say(f"wrote {out / 'study.toml'}")
     from .folder import read_study
 
