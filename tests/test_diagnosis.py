@@ -418,7 +418,8 @@ def test_demo_finds_the_hidden_chest_wall_sliding(tmp_path, capsys):
     for f in ("report.md", "report.html", "candidate_gains.png"):
         assert (out / "diagnosis" / f).is_file(), f
     assert summary["noise_floor_mm"] > 0
-    # a stable equilibrium (PARDISO's inertia at convergence)
+    # stable equilibria, of the truth and of the baseline (PARDISO's inertia at convergence)
+    assert truth["truth_negative_eigenvalues"] == {"ap": 0}
     assert summary["baseline_negative_eigenvalues"] == {"ap": 0}
     _check(summary, truth["parameters"], ("chest_wall_sliding",))
     lm = summary["gain"]["landmarks"]

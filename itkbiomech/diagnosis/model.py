@@ -535,7 +535,7 @@ def _solve(problem, *, n_steps, warm=None):
         try:
             # No cut-backs: a smaller load factor from the full-load shape is
             # no nearer its equilibrium (the plates would be half-way back).
-            # On the full compression phantom ten such cut-backs cost 146 s
+            # On the full compression phantom ten such cut-backs cost 134 s
             # before every fall-back to load steps.
             return solve(problem, n_steps=1, initial_positions=warm, settings=replace(settings, max_cutbacks=0),
                          check_initial_contact=False)

@@ -70,12 +70,20 @@ EFFECTS = ("none", "global_stiffness", "inclusion_stiffness", "plate_friction", 
            "chest_wall_sliding", "unloaded_reference", "anisotropy")
 
 #: Size presets: image voxel (mm), fine render voxel, truth element edge (mm),
-#: inclusions per kind and their radius range (mm), targets.
+#: inclusions per kind and their radius range (mm), targets and their
+#: compression (fraction of the body's width along the plate normal).
+#: Full size: the thesis' top CC level (49 %) and its fourth AP level (37 %).
+#: At its top AP level, 46 %, this phantom's equilibrium is unstable: the
+#: held back is 120 mm wide and the plates close to 65 mm, and the 5 mm
+#: model's AP baseline converged to a saddle point (2 negative eigenvalues,
+#: modes in the node layer in front of the held rim), its 4 mm truth mesh
+#: stalled at 41 %, and the tied-wall truth had 1 negative eigenvalue. At
+#: 37 % both meshes converge to stable states (README, "--size full").
 SIZES = {
     "small": {"voxel_mm": 2.0, "render_factor": 2, "truth_element_mm": 7.0, "inclusions": 2,
-              "inclusion_radius_mm": (5.0, 7.0), "targets": ("ap",), "compression": 0.30},
+              "inclusion_radius_mm": (5.0, 7.0), "targets": ("ap",), "compression": {"ap": 0.30}},
     "full": {"voxel_mm": 1.0, "render_factor": 2, "truth_element_mm": 4.0, "inclusions": 6,
-             "inclusion_radius_mm": (1.5, 5.0), "targets": ("ap", "cc"), "compression": 0.46},
+             "inclusion_radius_mm": (1.5, 5.0), "targets": ("ap", "cc"), "compression": {"ap": 0.37, "cc": 0.49}},
 }
 
 SEMI_AXES_MM = (100.0, 60.0, 45.0)      # depth from the wall (x), half width (y), half height (z)
@@ -398,9 +406,9 @@ def _targets(size, body_extent_mm, kind="compression"):
         return (Scan("supine", "supine.nii.gz", SUPINE_GRAVITY, "supine_labels.nii.gz",
                      landmarks="landmarks_supine.csv"),)
     lo, hi = body_extent_mm
-    comp = SIZES[size]["compression"]
     out = []
     for name in SIZES[size]["targets"]:
+        comp = SIZES[size]["compression"][name]
         ax = 1 if name == "ap" else 2
         e = np.eye(3)[ax]
         width = hi[ax] - lo[ax]
