@@ -191,7 +191,8 @@ def cmd_phantom(args) -> int:
 
     def run():
         study, truth = generate_phantom(args.out, kind=args.kind, effect=args.effect, seed=args.seed, size=args.size,
-                                        wall=args.wall, anatomy=args.anatomy, data_dir=args.data, progress=_progress)
+                                        wall=args.wall, anatomy=args.anatomy, data_dir=args.data, progress=_progress,
+                                        level=args.level)
         print(f"study folder written to {args.out} (truth in {args.out}/truth/truth.json)")
         return 0
     return _report_errors(run)
@@ -245,7 +246,7 @@ def cmd_demo(args) -> int:
 
     def run():
         generate_phantom(study_dir, kind=args.kind, effect=args.effect, seed=args.seed, size=args.size,
-                         anatomy=args.anatomy, data_dir=args.data, progress=_progress)
+                         anatomy=args.anatomy, data_dir=args.data, progress=_progress, level=args.level)
         d = diagnose(study_dir, out / "diagnosis", settings=_settings(args), scheduler=args.scheduler or "local",
                      progress=_progress, n_workers=args.workers)
         _print_outcome(d)
@@ -281,6 +282,10 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--anatomy", choices=ANATOMIES, default="parametric",
                        help="the breast: the analytic half-ellipsoid (default) or, for the chest-wall kind, the "
                             "real prone breast CT of shared/data/breast_ct_compression")
+        q.add_argument("--level", type=int, choices=range(1, 6), metavar="1-5",
+                       help="compression kind: every target at the thesis' compression level 1-5 (AP 24, 29, 34, "
+                            "37, 46 %%; CC 27, 32, 37, 39, 49 %%) instead of the size's default (small: AP 30 %%; "
+                            "full: AP 37 %%, CC 49 %%)")
         q.add_argument("--data", help="the breast_ct_compression folder for --anatomy breast-ct (default "
                                       "../shared/data/breast_ct_compression beside the checkout, or "
                                       "$ITKBIOMECH_SHARED_DATA/breast_ct_compression)")

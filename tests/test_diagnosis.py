@@ -45,6 +45,36 @@ def test_generator_rejects_bad_requests(tmp_path):
         generate_phantom(tmp_path, kind="chest-wall", effect="unloaded_reference")
     with pytest.raises(InputError, match="size"):
         generate_phantom(tmp_path, size="huge")
+    for level in (0, 6, 2.5):
+        with pytest.raises(InputError, match="compression levels 1-5"):
+            generate_phantom(tmp_path, level=level)
+    with pytest.raises(InputError, match="for kind 'chest-wall'"):
+        generate_phantom(tmp_path, kind="chest-wall", level=2)
+
+
+def test_compression_levels_are_the_thesis_ones():
+    """The plates close the body's width w to w (1 - c), with c the thesis' AP
+    levels 24, 29, 34, 37, 46 % and CC levels 27, 32, 37, 39, 49 % (or the
+    size's default: small AP 30 %, full AP 37 % and CC 49 %)."""
+    from itkbiomech.studies.phantoms import _targets, recorded_setup
+
+    def final_gap(plates):
+        ends = [np.asarray(p.point_mm) + np.asarray(p.travel_mm) for p in plates]
+        return float(np.abs(ends[0] - ends[1]).max())
+
+    lo, hi = np.array([0.0, -60.0, -45.0]), np.array([100.0, 60.0, 45.0])
+    thesis = {"ap": (24, 29, 34, 37, 46), "cc": (27, 32, 37, 39, 49)}
+    width = {"ap": 120.0, "cc": 90.0}
+    for level in range(1, 6):
+        for t in _targets("full", (lo, hi), level=level):
+            assert final_gap(t.plates) == pytest.approx(width[t.name] * (1 - thesis[t.name][level - 1] / 100))
+    defaults = {t.name: 1 - final_gap(t.plates) / width[t.name] for t in _targets("full", (lo, hi))}
+    assert defaults == pytest.approx({"ap": 0.37, "cc": 0.49})
+    # on the small phantom's own body (its rendered labels)
+    study, labels, grid = recorded_setup(size="small", level=2)
+    ys = np.flatnonzero((labels > 0).any(axis=(0, 2)))          # labels are (z, y, x)
+    body_w = (ys.max() - ys.min() + 1) * grid.spacing[1]
+    assert final_gap(study.target("ap").plates) == pytest.approx(body_w * (1 - 0.29), abs=0.5)
 
 
 def test_a_truth_without_solution_is_the_generators_error(tmp_path, monkeypatch):

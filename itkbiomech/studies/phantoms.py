@@ -86,6 +86,10 @@ SIZES = {
              "inclusion_radius_mm": (1.5, 5.0), "targets": ("ap", "cc"), "compression": {"ap": 0.37, "cc": 0.49}},
 }
 
+#: The thesis' compression levels (fraction of the width along the plate
+#: normal), levels 1-5: AP 24-46 %, CC 27-49 % (THESIS_NOTES, chapter 3).
+THESIS_LEVELS = {"ap": (0.24, 0.29, 0.34, 0.37, 0.46), "cc": (0.27, 0.32, 0.37, 0.39, 0.49)}
+
 SEMI_AXES_MM = (100.0, 60.0, 45.0)      # depth from the wall (x), half width (y), half height (z)
 FOV_MM = ((-10.0, 150.0), (-100.0, 100.0), (-90.0, 70.0))
 #: Chest-wall kind: the rib surface x = -(y^2 / 2 Ry + z^2 / 2 Rz) (mm), convex towards
@@ -392,7 +396,14 @@ def _majority_labels(fine_lab, f):
 
 
 # ---------------------------------------------------------------- physics
-def _targets(size, body_extent_mm, kind="compression"):
+def _compression(size, name, level):
+    """Compression fraction of target ``name``: the size's default, or the thesis' ``level`` (1-5)."""
+    if level is None:
+        return SIZES[size]["compression"][name]
+    return THESIS_LEVELS[name][int(level) - 1]
+
+
+def _targets(size, body_extent_mm, kind="compression", level=None):
     """Target scans (mm): plates clear of the body, closing symmetrically to the compression.
 
     The plates start ``PLATE_CLEARANCE_MM`` outside the analytic body so
@@ -408,7 +419,7 @@ def _targets(size, body_extent_mm, kind="compression"):
     lo, hi = body_extent_mm
     out = []
     for name in SIZES[size]["targets"]:
-        comp = SIZES[size]["compression"][name]
+        comp = _compression(size, name, level)
         ax = 1 if name == "ap" else 2
         e = np.eye(3)[ax]
         width = hi[ax] - lo[ax]
@@ -489,7 +500,8 @@ def _truth_spec(effects, rng, study, kind="compression"):
     return spec, params
 
 
-def _recorded_setup(rng, size, out, name, kind="compression", wall="plane", anatomy="parametric", data_dir=None):
+def _recorded_setup(rng, size, out, name, kind="compression", wall="plane", anatomy="parametric", data_dir=None,
+                    level=None):
     """The anatomy (drawn from ``rng``) on the fine render grid and the recorded set-up
     (what study.toml says, independent of any hidden effect)."""
     from .folder import ChestWall, Scan, Study, Tissue
@@ -520,14 +532,20 @@ def _recorded_setup(rng, size, out, name, kind="compression", wall="plane", anat
                   loaded=kind == "chest-wall")
     recorded = (ChestWall("fixed", surface=RIB_SURFACE_FILE) if ribs
                 else ChestWall("fixed", (0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
-    study = Study(Path(out), name, KINDS[kind], source, _targets(size, ext, kind), tissues, recorded)
+    study = Study(Path(out), name, KINDS[kind], source, _targets(size, ext, kind, level), tissues, recorded)
     if ribs:
         Path(out).mkdir(parents=True, exist_ok=True)
         _write_rib_surface(Path(out) / RIB_SURFACE_FILE)
     return study, anat, lab_fine, fine
 
 
-def _check_kind_size(kind, size, wall="plane", anatomy="parametric"):
+def _check_kind_size(kind, size, wall="plane", anatomy="parametric", level=None):
+    if level is not None and (kind != "compression" or not isinstance(level, (int, np.integer))
+                              or not 1 <= level <= 5):
+        raise InputError(f"level must be one of the thesis' compression levels 1-5 (AP "
+                         f"{', '.join(f'{100 * v:g}' for v in THESIS_LEVELS['ap'])} %, CC "
+                         f"{', '.join(f'{100 * v:g}' for v in THESIS_LEVELS['cc'])} %) of the compression kind; "
+                         f"got {level!r} for kind {kind!r}")
     if kind not in KINDS:
         raise InputError(f"phantom kind must be one of {sorted(KINDS)}, got {kind!r}")
     if size not in SIZES:
@@ -543,7 +561,7 @@ def _check_kind_size(kind, size, wall="plane", anatomy="parametric"):
 
 
 def recorded_setup(*, seed: int = 0, size: str = "small", kind: str = "compression", wall: str = "plane",
-                   anatomy: str = "parametric", data_dir=None):
+                   anatomy: str = "parametric", data_dir=None, level: int | None = None):
     """A phantom's recorded set-up without rendering or solving anything.
 
     Returns ``(study, labels, grid)``: the :class:`~itkbiomech.studies.folder.Study`
@@ -557,15 +575,16 @@ def recorded_setup(*, seed: int = 0, size: str = "small", kind: str = "compressi
 
     from ..diagnosis.model import resolve_chest_wall
 
-    _check_kind_size(kind, size, wall, anatomy)
+    _check_kind_size(kind, size, wall, anatomy, level)
     root = tempfile.mkdtemp(prefix="itkbiomech-setup-") if wall == "ribs" else "."
     study, _, lab_fine, fine = _recorded_setup(np.random.default_rng(int(seed)), size, root, f"phantom-setup-{seed}",
-                                               kind, wall, anatomy, data_dir)
+                                               kind, wall, anatomy, data_dir, level)
     return resolve_chest_wall(study), lab_fine, fine
 
 
 def generate_phantom(out, *, kind: str = "compression", effect: str = "none", seed: int = 0, size: str = "small",
-                     wall: str = "plane", anatomy: str = "parametric", data_dir=None, progress=None):
+                     wall: str = "plane", anatomy: str = "parametric", data_dir=None, progress=None,
+                     level: int | None = None):
     """Write a phantom study folder with a hidden effect; returns ``(Study, PhantomTruth)``.
 
     Parameters
@@ -605,6 +624,12 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     size : {"small", "full"}
         See :data:`SIZES`; "small" takes about 1.5 minutes on 2 cores (most
         of it the truth FE solve).
+    level : int, optional
+        Compression kind: compress every target at the thesis' level 1-5
+        (:data:`THESIS_LEVELS`) instead of the size's default (small: AP
+        30 %; full: AP 37 %, CC 49 %). At level 5 (AP 46 %) the full size's
+        AP equilibrium is unstable (see :data:`SIZES`): the generator then
+        warns of an unstable truth.
     progress : callable(str), optional
         Receives one line per stage.
     """
@@ -615,7 +640,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     from ..transform import map_points
     from .folder import write_landmarks, write_study
 
-    _check_kind_size(kind, size, wall, anatomy)
+    _check_kind_size(kind, size, wall, anatomy, level)
     if anatomy == "breast-ct":
         breast_ct_file(data_dir)                # a missing CT is named before anything is written
     effects = parse_effects(effect)
@@ -637,7 +662,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     say(f"phantom: {size} {anatomy} ({grid.size[0]}x{grid.size[1]}x{grid.size[2]} voxels of {h} mm), effect "
         f"{'+'.join(effects)}, seed {seed}")
     name = f"phantom-{'breast-ct-' if anatomy == 'breast-ct' else ''}{'+'.join(effects)}-{seed}"
-    study, anat, lab_fine, fine = _recorded_setup(rng, size, out, name, kind, wall, anatomy, data_dir)
+    study, anat, lab_fine, fine = _recorded_setup(rng, size, out, name, kind, wall, anatomy, data_dir, level)
     source = study.source
     intensity_fine = _mr_intensity(lab_fine, fine, rng).astype(np.float32)
     spec, params = _truth_spec(effects, rng, study, kind)
