@@ -33,13 +33,16 @@ log = logging.getLogger(__name__)
 PLATE_CN = 5.0e7
 
 
-def solver_settings():
+def solver_settings(*, check_stability: bool = False):
     from ..mechanics import NewtonSettings
 
     # Image-level accuracy: 1e-5 of the force scale moves nodes by far less
     # than the 2 mm voxels here; tighter tolerances stall on contact and
     # stick/slip sets (a 4.6e-6 plateau was seen with fibres and plates).
-    return NewtonSettings(rtol=1e-5)
+    # The stability check costs a factorisation per solve: only the solves
+    # whose caller reads it (the baseline, the truth) ask for it, not the
+    # many re-solves of the candidate fits.
+    return NewtonSettings(rtol=1e-5, check_stability=check_stability)
 
 
 def _rotate(v, rot_deg):
@@ -524,13 +527,13 @@ def supports_beyond_plates(mesh, spec: ModelSpec, study, *, tolerance_mm: float 
     return out
 
 
-def _solve(problem, *, n_steps, warm=None):
+def _solve(problem, *, n_steps, warm=None, check_stability=False):
     """Newton solve; from ``warm`` positions in one step when given, cold with load steps if that fails."""
     from dataclasses import replace
 
     from ..mechanics import solve
 
-    settings = solver_settings()
+    settings = solver_settings(check_stability=check_stability)
     if warm is not None:
         try:
             # No cut-backs: a smaller load factor from the full-load shape is
@@ -589,7 +592,7 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         # frictional plates: the path matters (a tied wall does not: its
         # springs hold the reference, wherever Newton starts)
         warm = None
-    sol = _solve(prob, n_steps=n_steps, warm=warm)
+    sol = _solve(prob, n_steps=n_steps, warm=warm, check_stability=details is not None)
     if details is not None:
         details["negative_eigenvalues"] = sol.negative_eigenvalues
     return np.asarray(sol.positions)

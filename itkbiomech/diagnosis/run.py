@@ -283,13 +283,14 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
 
     # 1. baseline
     t0 = time.perf_counter()
-    base_pos, stability = {}, {}
+    base_pos, negative = {}, {}
     for t in targets:
-        stability[t.name] = {}
-        base_pos[t.name] = simulate(mesh, spec0, study, study.target(t.name), details=stability[t.name])
+        details = {}
+        base_pos[t.name] = simulate(mesh, spec0, study, study.target(t.name), details=details)
+        negative[t.name] = details["negative_eigenvalues"]
     say(f"baseline model solved in {time.perf_counter() - t0:.1f} s")
-    partial["baseline_negative_eigenvalues"] = {k: v.get("negative_eigenvalues") for k, v in stability.items()}
-    for name, n_neg in partial["baseline_negative_eigenvalues"].items():
+    partial["baseline_negative_eigenvalues"] = negative
+    for name, n_neg in negative.items():
         if n_neg:
             warnings.append(f"the baseline's equilibrium for target {name!r} is unstable: its tangent has {n_neg} "
                             "negative eigenvalue(s), a saddle point of the potential energy that a real body would "
@@ -495,7 +496,7 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
         "models": [_public(m) for m in models],
         "gain": gain, "rounds": rounds, "baseline_regional": baseline_regional,
         "mesh_convergence": convergence, "warnings": warnings,
-        "baseline_negative_eigenvalues": partial["baseline_negative_eigenvalues"],
+        "baseline_negative_eigenvalues": negative,
         "scheduler": str(scheduler) if not hasattr(scheduler, "scheduler") else "client",
     }
     (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))

@@ -703,7 +703,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
                               f"target {t.name!r} on the {cfg['truth_element_mm']} mm truth mesh ({exc}); "
                               f"no study was written: choose another seed",
                               last_converged=exc.last_converged, failed_step=exc.failed_step) from exc
-        stability[t.name] = details.get("negative_eigenvalues")
+        stability[t.name] = details["negative_eigenvalues"]
         if stability[t.name]:
             say(f"warning: the truth's equilibrium for target {t.name!r} is unstable: its tangent has "
                 f"{stability[t.name]} negative eigenvalue(s) (a saddle point), so the 'measured' shape is one "
