@@ -596,7 +596,7 @@ def benchmark_phantom_compression(element_mm: float = 10.0, *, indefinite_shift:
     """
     import dataclasses
 
-    from .diagnosis.model import baseline_spec, build_problem, model_mesh, solver_settings
+    from .model import baseline_spec, build_problem, model_mesh, solver_settings
     from .mechanics import solve
     from .studies.phantoms import recorded_setup
 

@@ -58,13 +58,13 @@ def run_blockmatching_benchmark(*, size: int = 256, quick: bool = False, repeats
     """
     from .metrics import block_matching
     from .metrics.blockmatching import itk_block_matching, itk_safe_points
-    from .verification.blockmatching import _interior_mask, smooth_field_pair
+    from .verification.blockmatching import interior_mask, smooth_field_pair
 
     if quick:
         size, repeats, itk_points = 96, 1, min(itk_points, 500)
     progress(f"block-matching bench: building a {size}^3 pair (smooth field up to 8 mm)")
     grid, fixed, moving, d = smooth_field_pair(shape=(size,) * 3, spacing_mm=1.0, amplitude_mm=8.0, seed=4)
-    mask = _interior_mask(grid, 12.0)
+    mask = interior_mask(grid, 12.0)
     # Warm-up (numba compilation) on a small pair.
     g2, f2, m2, _ = smooth_field_pair(shape=(40, 40, 40), spacing_mm=1.0, amplitude_mm=3.0, seed=1)
     block_matching(f2, m2)

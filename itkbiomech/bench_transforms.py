@@ -31,10 +31,10 @@ __all__ = ["run_transforms_benchmark", "format_transforms_benchmark"]
 
 def _bench_mesh(n):
     from .mesh.generators import box_mesh
-    from .verification.transforms import _bent_configuration
+    from .verification.transforms import bent_configuration
 
     mesh = box_mesh((n, n, n), (0.12, 0.12, 0.12))
-    return mesh, _bent_configuration(mesh, amplitude=0.08)
+    return mesh, bent_configuration(mesh, amplitude=0.08)
 
 
 def run_transforms_benchmark(*, quick: bool = False, repeats: int = 3, progress=print) -> dict:

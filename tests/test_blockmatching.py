@@ -32,9 +32,9 @@ def texture_pair():
 
 
 def _interior(grid, margin_mm):
-    from itkbiomech.verification.blockmatching import _interior_mask
+    from itkbiomech.verification.blockmatching import interior_mask
 
-    return _interior_mask(grid, margin_mm)
+    return interior_mask(grid, margin_mm)
 
 
 def test_subvoxel_translation_recovered(texture_pair):

@@ -79,7 +79,7 @@ def test_compression_levels_are_the_thesis_ones():
 
 def test_a_truth_without_solution_is_the_generators_error(tmp_path, monkeypatch):
     """A hidden truth the FE solve cannot reach names the seed and writes no study."""
-    import itkbiomech.diagnosis.model as model
+    import itkbiomech.model as model
     from itkbiomech.studies.phantoms import generate_phantom
 
     def no_equilibrium(*args, **kwargs):
@@ -99,7 +99,7 @@ def test_soft_chest_wall_truths_stay_below_the_supine_limit_point(tmp_path):
     Softer draws there are x1/1.6-1/1.4; stiffer ones, and both directions
     of the compression kind, x1.6-2.2. Seed 1 drew x0.46 before and failed;
     now its truth solves."""
-    from itkbiomech.diagnosis.model import baseline_spec
+    from itkbiomech.model import baseline_spec
     from itkbiomech.studies.phantoms import _truth_spec, generate_phantom, recorded_setup
 
     for kind, soft in (("compression", (1 / 2.2, 1 / 1.6)), ("chest-wall", (1 / 1.6, 1 / 1.4))):
@@ -155,9 +155,9 @@ def test_a_trial_point_without_solution_is_a_rejected_step(monkeypatch):
     """The fit survives FE solves that fail at trial points (too soft to solve here) and ends at the truth."""
     from types import SimpleNamespace
 
-    import itkbiomech.diagnosis.model as model
+    import itkbiomech.model as model
     from itkbiomech.diagnosis.candidates import Candidate, fit_candidate
-    from itkbiomech.diagnosis.model import ModelSpec
+    from itkbiomech.model import ModelSpec
 
     def simulate(mesh, spec, study, target, *, warm=None, n_steps=6):
         c = spec.c1_of(1) / 1000.0
@@ -226,7 +226,7 @@ def test_a_gain_taken_over_by_a_later_cause_is_reported():
 
 
 def test_model_spec_extensions_return_new_models():
-    from itkbiomech.diagnosis.model import ModelSpec
+    from itkbiomech.model import ModelSpec
 
     s = ModelSpec(c1=((1, 1000.0), (2, 1000.0)), density=((1, 1000.0), (2, 1000.0)))
     t = s.scaled_c1(2.0).with_friction(0.7).with_tied_chest_wall(3e4).with_unloading()
@@ -241,7 +241,7 @@ def test_model_spec_extensions_return_new_models():
 def test_joint_c1_refit_scales_the_bulk_before_the_inclusions():
     """The joint candidate's last parameter scales every C1; the inclusions are set relative to the new bulk."""
     from itkbiomech.diagnosis.candidates import Candidate, with_joint_c1
-    from itkbiomech.diagnosis.model import ModelSpec
+    from itkbiomech.model import ModelSpec
 
     s = ModelSpec(c1=((1, 1000.0), (2, 1000.0), (3, 1000.0)), density=((1, 1e3), (2, 1e3), (3, 1e3)))
     inc = Candidate("inclusion_stiffness", ("log_c1_factor_2", "log_c1_factor_3"), (0.0, 0.0), (-3.0, -3.0),
@@ -257,7 +257,7 @@ def test_joint_c1_refit_scales_the_bulk_before_the_inclusions():
 
 
 def test_model_mesh_puts_the_back_face_on_the_chest_wall():
-    from itkbiomech.diagnosis.model import chest_wall_nodes, model_mesh
+    from itkbiomech.model import chest_wall_nodes, model_mesh
     from itkbiomech.itk_adapters import ImageGrid
     from itkbiomech.studies.folder import ChestWall
 
@@ -280,7 +280,7 @@ def test_plates_that_pass_held_chest_wall_nodes_are_reported():
     60 mm from the midline (the half-ellipsoid's half width) and the plates
     stop at 60 + 8 - 26 = 42 mm (30 % of 120 mm plus the 8 mm clearance), so
     held nodes lie up to 18 mm beyond each plate. A tied wall holds nothing."""
-    from itkbiomech.diagnosis.model import baseline_spec, chest_wall_nodes, model_mesh, supports_beyond_plates
+    from itkbiomech.model import baseline_spec, chest_wall_nodes, model_mesh, supports_beyond_plates
     from itkbiomech.studies.phantoms import SEMI_AXES_MM, recorded_setup
 
     study, lab, grid = recorded_setup(kind="compression", seed=3)
@@ -303,7 +303,7 @@ def test_discretisation_floor_falls_back_to_a_coarser_mesh(monkeypatch):
     mesh converges it is reported as not measured, with the failures kept."""
     from types import SimpleNamespace
 
-    import itkbiomech.diagnosis.model as model
+    import itkbiomech.model as model
     from itkbiomech.diagnosis.run import _ComparisonMeshes, _discretisation_floor
     from itkbiomech.itk_adapters import ImageGrid
     from itkbiomech.mesh.generators import box_mesh
@@ -607,7 +607,7 @@ def test_model_mesh_on_a_curved_chest_wall_surface(tmp_path):
     along the wall; a surface whose normals face away from the body is refused."""
     import meshio
 
-    from itkbiomech.diagnosis.model import (baseline_spec, build_problem, chest_wall_nodes, model_mesh,
+    from itkbiomech.model import (baseline_spec, build_problem, chest_wall_nodes, model_mesh,
                                             solver_settings, wall_signed_distance_mm)
     from itkbiomech.mechanics import solve
     from itkbiomech.studies.folder import ChestWall

@@ -155,7 +155,7 @@ def test_projection_bad_input():
 def test_rigid_2d_recovers_a_known_motion_and_the_pose_loop_converges():
     from scipy import ndimage
 
-    from itkbiomech.drr.align import _resample, rigid_2d
+    from itkbiomech.drr.align import resample_on_detector, rigid_2d
     from itkbiomech.verification.drr import pose_recovery
 
     g = ProjectionGeometry(700.0, 600.0, (90, 80), (1.0, 1.0))
@@ -163,7 +163,7 @@ def test_rigid_2d_recovers_a_known_motion_and_the_pose_loop_converges():
     img = ndimage.gaussian_filter(rng.random((80, 90)), 3.0)
     yy, xx = np.mgrid[:80, :90]
     img *= np.exp(-((xx - 45) ** 2 / 900 + (yy - 40) ** 2 / 700))
-    moved = _resample(img, g, (2.5, -1.5, 3.0))          # moved(x) = img(T x)
+    moved = resample_on_detector(img, g, (2.5, -1.5, 3.0))          # moved(x) = img(T x)
     T = rigid_2d(moved, img, g)
     assert T.tu_mm == pytest.approx(2.5, abs=0.1) and T.tv_mm == pytest.approx(-1.5, abs=0.1)
     assert T.angle_deg == pytest.approx(3.0, abs=0.1)

@@ -417,7 +417,7 @@ def test_snapping_puts_a_block_mesh_of_an_ellipsoid_on_its_surface():
     on the analytic ellipsoid within a third of a voxel (RMS of the radial error),
     nodes on the flat back (held fixed) do not move, and no element inverts. The
     signed distance itself matches the analytic one within a voxel."""
-    from itkbiomech.diagnosis.model import body_signed_distance
+    from itkbiomech.model import body_signed_distance
     from itkbiomech.itk_adapters import ImageGrid
     from itkbiomech.mesh.smoothing import snap_to_surface
 

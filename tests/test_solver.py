@@ -229,7 +229,7 @@ def test_transversely_isotropic_stays_strongly_elliptic_under_fibre_compression(
 def test_staged_loading_with_ramps():
     """Load curves: gravity over (0, 0.5), then a stretch over (0.5, 1). Hyperelasticity
     without contact is path independent, so the end state equals the one-stage solve."""
-    from itkbiomech.mechanics.problem import ramp_factor
+    from itkbiomech.mechanics.loading import ramp_factor
     assert [ramp_factor((0.2, 0.6), t) for t in (0.0, 0.2, 0.4, 0.6, 1.0)] == pytest.approx([0, 0, 0.5, 1, 1])
     mesh = box_mesh((2, 2, 4), (0.02, 0.02, 0.04))
     mat = NeoHookean(c1=500.0)

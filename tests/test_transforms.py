@@ -59,7 +59,7 @@ def test_field_transform_itk_and_simpleitk_agree_with_exact_point_map():
     from itkbiomech.transform import fe_displacement_field, map_points
 
     mesh = quadratic_tetrahedra(tetrahedralize(box_mesh((3, 3, 2), (0.03, 0.03, 0.02))))
-    x = vt._bent_configuration(mesh)
+    x = vt.bent_configuration(mesh)
     x_mm = x / MM
     grid = vt.grid_around(x_mm.min(axis=0), x_mm.max(axis=0), 1.0, margin_mm=2.0)
     fe = fe_displacement_field(mesh, x, grid)

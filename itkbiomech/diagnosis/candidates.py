@@ -2,7 +2,7 @@
 
 Each candidate names the effect it explains (the names of
 :data:`~itkbiomech.studies.phantoms.EFFECTS`), the parameters it adds to a
-:class:`~.model.ModelSpec`, their bounds, and the blocks its estimation
+:class:`~itkbiomech.model.ModelSpec`, their bounds, and the blocks its estimation
 uses (the chest-wall candidate is estimated on the boundary layer only:
 the thesis' staged estimation that separates CT from C1, figure 4.7). The
 objective is the measured correspondences' residual ``phi(X) - c``
@@ -311,7 +311,7 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
     """
     from scipy import optimize
 
-    from .model import simulate
+    from ..model import simulate
 
     t0 = time.perf_counter()
     targets = {t.name: t for t in study.targets}

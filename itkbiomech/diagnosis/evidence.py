@@ -123,7 +123,7 @@ def measure_correspondences(mesh, x_target_m, field, target: TargetData, *, sour
                             chest_wall=None) -> Correspondences:
     """Correspondences from the valid blocks of ``field`` (baseline model ``x_target_m``)."""
     from ..mesh.locate import PointLocator
-    from ..metrics.blockmatching import _sample_image
+    from ..metrics.blockmatching import sample_image
     from ..transform import map_points
 
     ok = np.asarray(field.valid, bool)
@@ -138,12 +138,12 @@ def measure_correspondences(mesh, x_target_m, field, target: TargetData, *, sour
     inside = elem >= 0
     indep = independent_blocks(field.centres, field.block_mm)[ok]
     if chest_wall is not None:
-        from .model import wall_signed_distance_mm
+        from ..model import wall_signed_distance_mm
 
         wall = np.abs(wall_signed_distance_mm(chest_wall, X))
     else:
         wall = np.full(len(X), np.inf)
-    lab = (np.rint(_sample_image(source_labels, X)).astype(int) if source_labels is not None
+    lab = (np.rint(sample_image(source_labels, X)).astype(int) if source_labels is not None
            else np.zeros(len(X), int))
     keep = inside
     return Correspondences(target.name, X[keep], c[keep], elem[keep], xi[keep], indep[keep], wall[keep], lab[keep])

@@ -223,7 +223,7 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
         Receives one line per stage.
     """
     from ..studies.folder import Study, read_study
-    from .model import resolve_chest_wall
+    from ..model import resolve_chest_wall
 
     t_start = time.perf_counter()
     say = progress or (lambda m: log.info(m))
@@ -257,7 +257,7 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
     from ..itk_adapters import image_grid
     from .candidates import WALL_LAYER_MM, candidates_for, fit_candidate, screen_candidate
     from .evidence import block_errors, measure_correspondences, noise_floor, regional_statistics, warp_source
-    from .model import baseline_spec, model_mesh, simulate, supports_beyond_plates
+    from ..model import baseline_spec, model_mesh, simulate, supports_beyond_plates
 
     source = study.read_image(study.source.image)
     source = itk.cast_image_filter(source, ttype=(type(source), itk.Image[itk.F, 3]))
@@ -524,7 +524,7 @@ class _ComparisonMeshes:
     """
 
     def __init__(self, labels, grid, chest_wall, element_mm):
-        from .model import block_edge_mm, model_mesh
+        from ..model import block_edge_mm, model_mesh
 
         self._make = lambda mm: model_mesh(labels, grid, mm, chest_wall)
         h = float(np.min(grid.spacing))
@@ -564,7 +564,7 @@ def _discretisation_floor(spec, study, corr, residuals, checks, element_mm, warn
     and the diagnosis goes on without it.
     """
     from ..mesh.locate import PointLocator
-    from .model import simulate
+    from ..model import simulate
 
     def moved(kind, mm, other):
         loc = PointLocator(other, other.nodes * 1e3)
@@ -778,7 +778,7 @@ def _mesh_convergence(final, study, source, targets, mesh, checks, element_mm, w
 
     from ..metrics.similarity import ncc
     from .evidence import warp_source
-    from .model import simulate
+    from ..model import simulate
 
     own = {td.name: itk.array_from_image(warp_source(mesh, final["positions"][td.name], source, td.image)[0])
            for td in targets}

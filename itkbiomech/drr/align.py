@@ -21,7 +21,7 @@ from scipy import ndimage, optimize
 from ..errors import InputError
 from .geometry import ProjectionGeometry, VolumePose, rotation_matrix
 
-__all__ = ["Rigid2D", "rigid_2d", "align_pose", "PoseAlignment"]
+__all__ = ["Rigid2D", "rigid_2d", "align_pose", "PoseAlignment", "resample_on_detector", "masked_ncc"]
 
 log = logging.getLogger(__name__)
 
@@ -41,8 +41,13 @@ class Rigid2D:
         return np.asarray(uv, dtype=float) @ R.T + np.array([self.tu_mm, self.tv_mm])
 
 
-def _resample(img, geometry, params):
-    """img(T(x)) on the detector pixels: (nv, nu) with linear interpolation, 0 outside."""
+def resample_on_detector(img, geometry, params):
+    """img(T(x)) on the detector pixels: (nv, nu) with linear interpolation, 0 outside.
+
+    ``params = (tu, tv, angle)``: the in-plane translation (mm) and rotation
+    (deg) of :class:`Rigid2D`; ``img`` is an array on ``geometry``'s
+    detector pixels.
+    """
     tu, tv, ang = params
     nu, nv = geometry.detector_pixels
     du, dv = geometry.pixel_spacing_mm
@@ -54,7 +59,8 @@ def _resample(img, geometry, params):
     return ndimage.map_coordinates(img, [(y - v0) / dv, (x - u0) / du], order=1, mode="constant", cval=0.0)
 
 
-def _ncc(a, b, m):
+def masked_ncc(a, b, m) -> float:
+    """Normalised cross-correlation of arrays ``a`` and ``b`` over the boolean mask ``m`` (0 where either is flat)."""
     x, y = a[m] - a[m].mean(), b[m] - b[m].mean()
     den = np.sqrt((x * x).sum() * (y * y).sum())
     return float((x * y).sum() / den) if den > 0 else 0.0
@@ -102,7 +108,7 @@ def rigid_2d(fixed, moving, geometry: ProjectionGeometry, *, metric: str = "ncc"
     m = np.ones(F.shape, bool) if mask is None else np.asarray(mask, dtype=bool)
     if m.shape != F.shape or not m.any():
         raise InputError("mask must be a non-empty boolean image of the detector's shape")
-    score = _ncc if metric == "ncc" else _nmi
+    score = masked_ncc if metric == "ncc" else _nmi
     x = np.zeros(3) if initial is None else np.array([initial.tu_mm, initial.tv_mm, initial.angle_deg])
     pitch = float(np.mean(geometry.pixel_spacing_mm))
     best = -np.inf
@@ -116,7 +122,7 @@ def rigid_2d(fixed, moving, geometry: ProjectionGeometry, *, metric: str = "ncc"
             p = x0 + z * scale
             if max_shift_mm is not None and np.hypot(p[0], p[1]) > max_shift_mm:
                 return 1.0 + np.hypot(p[0], p[1])
-            return -score(Fs, _resample(Ms, geometry, p), m)
+            return -score(Fs, resample_on_detector(Ms, geometry, p), m)
 
         x0 = x.copy()
         res = optimize.minimize(cost, np.zeros(3), method="Powell",

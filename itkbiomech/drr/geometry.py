@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..errors import InputError
+from ..rotations import rotation_about_axis
 
 __all__ = ["ProjectionGeometry", "VolumePose", "rotation_matrix"]
 
@@ -149,9 +150,7 @@ class ProjectionGeometry:
 
 def rotation_matrix(axis, angle_deg: float) -> np.ndarray:
     """Rotation by ``angle_deg`` about ``axis`` (right hand, Rodrigues)."""
-    from ..mechanics.contact import _rotation
-
-    return _rotation(_unit(axis, "axis"), np.deg2rad(float(angle_deg)))
+    return rotation_about_axis(_unit(axis, "axis"), np.deg2rad(float(angle_deg)))
 
 
 @dataclass(frozen=True)

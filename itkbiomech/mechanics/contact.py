@@ -28,6 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError, MaterialError
+from ..rotations import rotation_about_axis
+from .loading import check_ramp, ramp_factor
+from .surface import RigidSurface
 
 
 def _unit(v, name):
@@ -36,13 +39,6 @@ def _unit(v, name):
     if v.shape != (3,) or not np.isfinite(n) or n == 0:
         raise InputError(f"{name} must be a finite non-zero 3-vector, got {v!r}")
     return v / n
-
-
-def _rotation(axis, angle):
-    """Rotation matrix about a unit ``axis`` by ``angle`` (rad), Rodrigues."""
-    k = np.asarray(axis, dtype=float)
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(angle) * Kx + (1 - math.cos(angle)) * Kx @ Kx
 
 
 @dataclass(frozen=True)
@@ -72,7 +68,7 @@ class RigidPlate:
         First in-plane axis of the plate (default: any perpendicular).
     ramp : (float, float)
         Load-factor interval over which the motion happens (staged loading;
-        see :func:`~itkbiomech.mechanics.problem.ramp_factor`).
+        see :func:`~itkbiomech.mechanics.loading.ramp_factor`).
     """
 
     point: tuple
@@ -104,8 +100,7 @@ class RigidPlate:
             if self.pivot is None or self.axis is None:
                 raise InputError("RigidPlate.rotation needs a pivot and an axis")
             _unit(self.axis, "RigidPlate.axis")
-        from .problem import _check_ramp
-        _check_ramp(self.ramp, "RigidPlate")
+        check_ramp(self.ramp, "RigidPlate")
         if self.half_size is not None:
             hs = tuple(float(h) for h in self.half_size)
             if len(hs) != 2 or min(hs) <= 0:
@@ -118,12 +113,11 @@ class RigidPlate:
 
     def pose(self, lam: float):
         """Plate frame at load factor ``lam``: (point, normal, u, v, R) with R the rotation."""
-        from .problem import ramp_factor
         lam = ramp_factor(self.ramp, lam)
         p = np.asarray(self.point)
         R = np.eye(3)
         if self.rotation != 0.0:
-            R = _rotation(_unit(self.axis, "axis"), lam * self.rotation)
+            R = rotation_about_axis(_unit(self.axis, "axis"), lam * self.rotation)
             c = np.asarray(self.pivot, dtype=float)
             p = c + R @ (p - c)
         p = p + lam * np.asarray(self.translation)
@@ -247,7 +241,6 @@ class Contact:
     name: str = "contact"
 
     def __post_init__(self):
-        from .surface import RigidSurface
         if not isinstance(self.master, (RigidPlate, RigidSurface)):
             raise InputError(f"Contact.master must be a RigidPlate or RigidSurface, got {self.master!r}")
         if not isinstance(self.law, (Frictionless, Frictional, Tied)):

@@ -43,7 +43,8 @@ from ..errors import InputError, SolverError
 from .assembly import Assembler
 from .contact import ContactState, Frictionless, RigidPlate
 from .kernels import color_elements
-from .problem import LoadHistory, Problem
+from .loading import LoadHistory
+from .problem import Problem
 
 __all__ = ["ExplicitSettings", "ExplicitSolution", "load_curve", "solve_explicit",
            "critical_time_step"]

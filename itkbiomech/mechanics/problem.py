@@ -17,6 +17,9 @@ import numpy as np
 
 from ..errors import InputError, MaterialError
 from ..mesh.core import Mesh
+from .assembly import FORMULATIONS
+from .contact import Contact
+from .loading import LoadHistory, check_ramp
 from .materials import NeoHookean
 
 _COMPONENTS = {"x": 0, "y": 1, "z": 2}
@@ -54,47 +57,6 @@ class Displacement:
     components: object = "xyz"
     values: object = 0.0
     ramp: tuple = (0.0, 1.0)
-
-
-def ramp_factor(ramp, lam: float) -> float:
-    """Load-curve value at global load factor ``lam`` for ``ramp = (start, end)``.
-
-    0 before ``start``, 1 after ``end``, linear in between: staged loading
-    (gravity over (0, 0.3), then the plates over (0.3, 1)) is a set of ramps
-    on one load-factor axis, like FEBio's load curves.
-    """
-    a, b = float(ramp[0]), float(ramp[1])
-    if b <= a:
-        return 1.0 if lam >= b else 0.0
-    return min(1.0, max(0.0, (lam - a) / (b - a)))
-
-
-def _check_ramp(ramp, what):
-    try:
-        a, b = (float(v) for v in ramp)
-    except (TypeError, ValueError):
-        raise InputError(f"{what}.ramp must be (start, end) load factors, got {ramp!r}") from None
-    if not (0.0 <= a <= b <= 1.0):
-        raise InputError(f"{what}.ramp must satisfy 0 <= start <= end <= 1, got {ramp!r}")
-
-
-class LoadHistory:
-    """Vectors scaled by their ramps: ``at(lam) = sum_i ramp_i(lam) v_i``."""
-
-    def __init__(self, n: int):
-        self.parts = []
-        self.n = n
-
-    def add(self, vector, ramp=(0.0, 1.0)):
-        self.parts.append((np.asarray(vector, dtype=float), tuple(ramp)))
-
-    def at(self, lam: float) -> np.ndarray:
-        out = np.zeros(self.n)
-        for v, r in self.parts:
-            f = ramp_factor(r, lam)
-            if f:
-                out = out + f * v
-        return out
 
 
 def fixed(nodes, components="xyz") -> Displacement:
@@ -204,7 +166,6 @@ class Problem:
     nodal_pressure_weight: float = 1.0
 
     def __post_init__(self):
-        from .assembly import FORMULATIONS
         if self.formulation not in FORMULATIONS:
             raise InputError(
                 f"formulation {self.formulation!r} is not known; expected one of {FORMULATIONS}")
@@ -213,7 +174,6 @@ class Problem:
         object.__setattr__(self, "constraints", tuple(self.constraints))
         object.__setattr__(self, "loads", tuple(self.loads))
         object.__setattr__(self, "contacts", tuple(self.contacts))
-        from .contact import Contact
         for c in self.contacts:
             if not isinstance(c, Contact):
                 raise InputError(f"contacts must be Contact objects, got {c!r}")
@@ -325,7 +285,7 @@ class Problem:
         vals = {}
         ramps = {}
         for c in self.constraints:
-            _check_ramp(c.ramp, "Displacement")
+            check_ramp(c.ramp, "Displacement")
             nodes = self.node_indices(c.nodes)
             comps = _parse_components(c.components)
             v = np.asarray(c.values, dtype=float)
@@ -358,7 +318,7 @@ class Problem:
         for ld in self.loads:
             if isinstance(ld, NodalSpring):
                 continue                # not a dead load: see nodal_springs
-            _check_ramp(ld.ramp, type(ld).__name__)
+            check_ramp(ld.ramp, type(ld).__name__)
             f = np.zeros(3 * self.mesh.n_nodes)
             if isinstance(ld, Gravity):
                 g = np.asarray(ld.acceleration, dtype=float)

@@ -16,6 +16,8 @@ from numba import njit
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
+from ..units import length_scale
+from .loading import ramp_factor
 
 
 @njit(cache=True)
@@ -126,7 +128,6 @@ class RigidSurface:
         """Read a triangulated surface (any format meshio reads), converting to m."""
         import meshio
 
-        from ..units import length_scale
 
         try:
             m = meshio.read(path)
@@ -139,7 +140,6 @@ class RigidSurface:
         return cls(np.asarray(m.points, dtype=float) * length_scale(length_unit), np.concatenate(tris), **kwargs)
 
     def _offset(self, lam):
-        from .problem import ramp_factor
         return ramp_factor(self.ramp, lam) * np.asarray(self.translation)
 
     def project(self, xs, lam):

@@ -46,7 +46,7 @@ from ..errors import InputError
 from .similarity import as_array
 
 __all__ = ["BlockMatchingSettings", "block_matching", "global_translation", "BlockMatchingMetric",
-           "match_blocks"]
+           "match_blocks", "sample_image"]
 
 log = logging.getLogger(__name__)
 
@@ -171,11 +171,11 @@ class ErrorField:
 
     def in_mask(self, mask) -> "ErrorField":
         """Blocks whose centre lies in the non-zero voxels of ``mask`` (an itk image)."""
-        return self.subset(_sample_image(mask, self.centres, order=0) != 0)
+        return self.subset(sample_image(mask, self.centres, order=0) != 0)
 
     def in_label(self, label_image, label: int) -> "ErrorField":
         """Blocks whose centre lies in voxels of ``label``."""
-        return self.subset(np.rint(_sample_image(label_image, self.centres, order=0)) == int(label))
+        return self.subset(np.rint(sample_image(label_image, self.centres, order=0)) == int(label))
 
     def near_surface(self, points_mm, within_mm: float) -> "ErrorField":
         """Blocks within ``within_mm`` of a surface given by points (n, 3) mm (e.g. mesh surface nodes)."""
@@ -287,7 +287,8 @@ def _show_slice(ax, image, normal, at_mm, axes2):
     ax.imshow(img, cmap="gray", origin="lower", extent=(lo[a], hi[a], lo[b], hi[b]), aspect="auto")
 
 
-def _sample_image(image, points_mm, order=0):
+def sample_image(image, points_mm, order: int = 0) -> np.ndarray:
+    """Values of an ITK image at physical points (k, 3) in mm: spline ``order`` (0 nearest), 0 outside."""
     from ..itk_adapters import image_grid
 
     grid = image_grid(image)

@@ -227,7 +227,7 @@ def _align_yaw(target, model, geom, nipple_target_uv, nipple_model_uv, max_yaw_d
     nipple mapped onto the target nipple: ``T(x) = R(-yaw) (x - n_t) + n_m``.
     Returns (yaw_deg, params of T about (0, 0), NCC).
     """
-    from ..drr.align import _ncc, _resample
+    from ..drr.align import masked_ncc, resample_on_detector
 
     nt, nm = np.asarray(nipple_target_uv), np.asarray(nipple_model_uv)
     m = np.ones(target.shape, bool)
@@ -237,7 +237,7 @@ def _align_yaw(target, model, geom, nipple_target_uv, nipple_model_uv, max_yaw_d
         return _rigid_about(nt, -yaw, nm - nt)
 
     def cost(yaw):
-        return -_ncc(target, _resample(model, geom, params(yaw)), m)
+        return -masked_ncc(target, resample_on_detector(model, geom, params(yaw)), m)
 
     grid = np.arange(-max_yaw_deg, max_yaw_deg + 1e-9, 5.0)
     vals = [cost(y) for y in grid]
@@ -253,12 +253,12 @@ def _detector_uv(geom, point_mm):
 
 def _tumour_smad(model_view, params, target_mask, geom):
     """SMAD (mm) of the model's projected tumour, moved by the 2-D map, against the target's."""
-    from ..drr.align import _resample
+    from ..drr.align import resample_on_detector
     from ..drr.project import projected_mask
     from ..metrics.landmarks import mask_measures
 
     mm = projected_mask(model_view["labels"], geom, 3).astype(float)
-    moved = _resample(mm, geom, params) > 0.5
+    moved = resample_on_detector(mm, geom, params) > 0.5
     if not moved.any():
         return float("nan")
     return mask_measures(moved, target_mask, geom.pixel_spacing_mm[::-1])["smad_mm"]
@@ -300,10 +300,10 @@ def estimate_pose(phantom: BreastPhantom, target: dict, *, rolls=(-40, -30, -20,
         if with_yaw:
             yaw, params, ncc = _align_yaw(T, sim["image"], geom, target["nipple_uv"], nm)
         else:
-            from ..drr.align import _ncc, _resample
+            from ..drr.align import masked_ncc, resample_on_detector
 
             yaw, params = 0.0, _rigid_about(target["nipple_uv"], 0.0, nm - np.asarray(target["nipple_uv"]))
-            ncc = _ncc(T, _resample(sim["image"], geom, params), np.ones(T.shape, bool))
+            ncc = masked_ncc(T, resample_on_detector(sim["image"], geom, params), np.ones(T.shape, bool))
         smad = _tumour_smad(sim, params, mask, geom) if mask is not None else float("nan")
         return {"yaw_deg": yaw, "ncc": ncc, "smad_mm": smad}
 

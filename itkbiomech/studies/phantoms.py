@@ -437,7 +437,7 @@ def _targets(size, body_extent_mm, kind="compression", level=None):
 
 def _truth_spec(effects, rng, study, kind="compression"):
     """The truth model: the recorded one with the hidden effects, sizes drawn from ``rng``."""
-    from ..diagnosis.model import baseline_spec
+    from ..model import baseline_spec
 
     spec = baseline_spec(study)
     params = {}
@@ -573,7 +573,7 @@ def recorded_setup(*, seed: int = 0, size: str = "small", kind: str = "compressi
     """
     import tempfile
 
-    from ..diagnosis.model import resolve_chest_wall
+    from ..model import resolve_chest_wall
 
     _check_kind_size(kind, size, wall, anatomy, level)
     root = tempfile.mkdtemp(prefix="itkbiomech-setup-") if wall == "ribs" else "."
@@ -635,7 +635,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     """
     import itk
 
-    from ..diagnosis.model import simulate
+    from ..model import simulate
     from ..itk_adapters import image_from_array
     from ..transform import map_points
     from .folder import write_landmarks, write_study
@@ -668,7 +668,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     spec, params = _truth_spec(effects, rng, study, kind)
 
     # Truth physics on a fine mesh of the analytic anatomy (the truth reference).
-    from ..diagnosis.model import model_mesh, resolve_chest_wall
+    from ..model import model_mesh, resolve_chest_wall
 
     rstudy = resolve_chest_wall(study)          # the surface file's full path, for the model functions
     mesh = model_mesh(lab_fine, fine, cfg["truth_element_mm"], rstudy.chest_wall)
@@ -679,7 +679,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     if "unloaded_reference" in effects or study.source.loaded:
         from ..mechanics import solve
 
-        from ..diagnosis.model import build_problem, solver_settings
+        from ..model import build_problem, solver_settings
 
         say("truth: the source shape carries the source gravity")
         sol = solve(build_problem(mesh, spec, source, rstudy.chest_wall), n_steps=4, settings=solver_settings())

@@ -20,7 +20,7 @@ Three elements are compared:
   factorisation, and Newton from a distant state wandered;
 - ``hex8``, locking-free: a Q1/P0 (mean dilatation) hexahedral mesh of the
   same breast made from the label image (``UncompressedBreast3_resampled.nrrd``)
-  by :func:`itkbiomech.diagnosis.model.model_mesh`, with the same
+  by :func:`itkbiomech.model.model_mesh`, with the same
   materials per label, chest wall, gravity and plates. NiftySim's
   displacement is interpolated at its nodes. The P2/P0 tetrahedra on
   NiftySim's mesh (``tet10``) would be about 400k DOF, too many for 2 cores.
@@ -225,7 +225,7 @@ def niftysim_hex_problem(model, labels, grid, *, element_mm: float = 3.3, cn: fl
     beyond the plates, which touch NiftySim's mesh at the start; such nodes
     are put on the plate planes.
     """
-    from ..diagnosis.model import model_mesh
+    from ..model import model_mesh
     from ..itk_adapters import ImageGrid
     from ..studies.folder import ChestWall
 

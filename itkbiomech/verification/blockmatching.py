@@ -18,7 +18,8 @@ from .common import CaseResult, run_flat, timed
 __all__ = ["run_blockmatching_verification", "CASES"]
 
 
-def _interior_mask(grid: ImageGrid, margin_mm: float):
+def interior_mask(grid: ImageGrid, margin_mm: float):
+    """A uint8 mask image on ``grid``: 1 farther than ``margin_mm`` (mm) from every face of the grid."""
     from ..itk_adapters import image_from_array
 
     m = np.zeros(grid.shape, dtype=np.uint8)
@@ -41,7 +42,7 @@ def known_translation(shift_mm=(0.3, -1.7, 2.45)):
     t = itk.TranslationTransform[itk.D, 3].New()
     t.SetOffset([float(v) for v in shift_mm])
     fixed = warp_image(moving, t, interpolator="bspline")       # fixed(x) = moving(x + shift)
-    field = block_matching(fixed, moving, fixed_mask=_interior_mask(grid, 6.0))
+    field = block_matching(fixed, moving, fixed_mask=interior_mask(grid, 6.0))
     err_vox = np.abs(field.vectors[field.valid] - np.asarray(shift_mm)) / grid.spacing
     worst = float(err_vox.max()) if len(field) else float("inf")
     considered = len(field.valid) - field.reasons["outside_image"] - field.reasons["foreground"]
@@ -90,7 +91,7 @@ def known_smooth_field():
     from ..metrics import block_matching
 
     grid, fixed, moving, d = smooth_field_pair()
-    field = block_matching(fixed, moving, fixed_mask=_interior_mask(grid, 12.0))
+    field = block_matching(fixed, moving, fixed_mask=interior_mask(grid, 12.0))
     c = field.centres[field.valid]
     idx = grid.physical_to_index(c)[:, ::-1].T
     truth = np.stack([ndimage.map_coordinates(d[..., k], idx, order=1) for k in range(3)], axis=1)
@@ -125,7 +126,7 @@ def itk_agreement(shifts=((1, -2, 3), (-3, 1, 0))):
         # wrapped-around faces are outside the mask.
         fixed = image_from_array(np.roll(M, (sz, sy, sx), axis=(0, 1, 2)), grid)
         truth = -np.array([sx, sy, sz]) * grid.spacing
-        field = block_matching(fixed, moving, fixed_mask=_interior_mask(grid, 5.0))
+        field = block_matching(fixed, moving, fixed_mask=interior_mask(grid, 5.0))
         radius = int(np.abs([sx, sy, sz]).max()) + 1
         keep = field.valid & itk_safe_points(fixed, field.centres, 2, radius)
         pts = field.centres[keep]

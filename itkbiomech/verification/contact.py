@@ -18,7 +18,7 @@ from ..mechanics.contact import Contact, Frictional, Frictionless, RigidPlate, T
 from ..mechanics.inverse import unloaded_reference
 from ..mesh.generators import box_mesh, hemisphere_mesh
 from .common import CaseResult, run_cases
-from .mechanics import _timed
+from .common import timed
 
 
 def hertz_force(c1, radius, indentation):
@@ -26,7 +26,7 @@ def hertz_force(c1, radius, indentation):
     return 32.0 / 3.0 * c1 * math.sqrt(radius) * indentation ** 1.5
 
 
-@_timed
+@timed
 def hertz_sphere(indentation_ratio: float = 0.02, *, n: int = 32, c1: float = 1.0e3,
                  radius: float = 0.05) -> CaseResult:
     """Neo-Hookean sphere pressed on a rigid plane, delta/R = 0.02.
@@ -72,7 +72,7 @@ def block_sticks(theta_deg: float, *, mu: float = 0.95, c1: float = 1.0e3, size:
         return False
 
 
-@_timed
+@timed
 def incline_slip(mu: float = 0.95, *, resolution_deg: float = 0.05) -> CaseResult:
     """Block on a plane tilted step by step under gravity, friction mu = 0.95.
 
@@ -106,7 +106,7 @@ def _tied_block(bottom, *, law=None):
     return solve(prob, n_steps=2).displacement
 
 
-@_timed
+@timed
 def tied_limits() -> CaseResult:
     """Tied contact limits: CT = 1e9 Pa/m equals the fixed boundary, CT = 1 Pa/m frictionless sliding.
 
@@ -149,7 +149,7 @@ def plate_compression(law, *, n: int = 12, radius: float = 0.05, c1: float = 1.0
     return pen / travel, sol
 
 
-@_timed
+@timed
 def plate_compression_50_frictionless() -> CaseResult:
     """Hemisphere compressed to 50 % of its height by frictionless plates: converges,
     largest penetration below 1 % of the plate travel."""
@@ -159,7 +159,7 @@ def plate_compression_50_frictionless() -> CaseResult:
                               description="50 % plate compression, frictionless (penetration / travel)")
 
 
-@_timed
+@timed
 def plate_compression_50_frictional() -> CaseResult:
     """Hemisphere compressed to 50 % of its height by frictional plates (mu = 0.95)."""
     frac, sol = plate_compression(Frictional(cn=1e7, ct=1e6, mu=0.95, onset=1e-5))
@@ -196,7 +196,7 @@ def _tied_chest_wall_problem(c1=300.0, n=8, ct=2e4):
     return Problem(mesh, NeoHookean(c1=c1), [], [Gravity((0.0, 0.0, -9.81))], contacts=[c])
 
 
-@_timed
+@timed
 def inverse_roundtrip() -> CaseResult:
     """Unloaded state from a gravity-loaded shape recovers the known reference within 0.1 mm.
 
@@ -211,7 +211,7 @@ def inverse_roundtrip() -> CaseResult:
                               description=inverse_roundtrip.__doc__.split("\n")[0])
 
 
-@_timed
+@timed
 def tied_inverse() -> CaseResult:
     """Unloaded state with a tied chest wall (CT = 20 kPa/m, sliding) recovers the reference within 0.1 mm."""
     prob = _tied_chest_wall_problem()

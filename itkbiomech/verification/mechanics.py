@@ -8,29 +8,16 @@ displacements are reported in mm.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 from scipy import integrate, optimize
 
 from ..mechanics import (Gravity, NeoHookean, Problem, SurfaceTraction, fixed, prescribed, solve)
 from ..mesh.generators import box_mesh, quad_slab_mesh, sphere_octant_shell_mesh, tetrahedralize
-from .common import CaseResult, run_cases
+from .common import CaseResult, run_cases, timed
 
 #: kappa / C1 used where the reference is the *incompressible* closed form,
 #: so that the comparison measures the discretisation, not the penalty.
 INCOMPRESSIBLE_RATIO = 1.0e5
-
-
-def _timed(fn):
-    def wrapper(*args, **kwargs):
-        t0 = time.perf_counter()
-        res = fn(*args, **kwargs)
-        res.seconds = time.perf_counter() - t0
-        return res
-    wrapper.__name__ = fn.__name__
-    wrapper.__doc__ = fn.__doc__
-    return wrapper
 
 
 def _cube_with_symmetry(n=2, size=1.0):
@@ -39,7 +26,7 @@ def _cube_with_symmetry(n=2, size=1.0):
     return mesh, sym
 
 
-@_timed
+@timed
 def uniaxial_stretch(stretch: float = 2.0, *, n: int = 2, c1: float = 1.0e3,
                      kappa_ratio: float = INCOMPRESSIBLE_RATIO, formulation="mean_dilatation") -> CaseResult:
     """Uniaxial tension of a unit cube to stretch ``l`` (traction-free sides).
@@ -58,7 +45,7 @@ def uniaxial_stretch(stretch: float = 2.0, *, n: int = 2, c1: float = 1.0e3,
                               dofs=3 * mesh.n_nodes, description=uniaxial_stretch.__doc__.split("\n")[0])
 
 
-@_timed
+@timed
 def equibiaxial_stretch(stretch: float = 1.5, *, n: int = 2, c1: float = 1.0e3,
                         kappa_ratio: float = INCOMPRESSIBLE_RATIO) -> CaseResult:
     """Equibiaxial tension (x and y) of a unit cube, free in z.
@@ -76,7 +63,7 @@ def equibiaxial_stretch(stretch: float = 1.5, *, n: int = 2, c1: float = 1.0e3,
                               dofs=3 * mesh.n_nodes, description=equibiaxial_stretch.__doc__.split("\n")[0])
 
 
-@_timed
+@timed
 def simple_shear(gamma: float = 0.5, *, n: int = 2, c1: float = 1.0e3,
                  kappa_ratio: float = 1.0e3) -> CaseResult:
     """Homogeneous simple shear x += gamma y of a unit cube (all faces prescribed).
@@ -129,7 +116,7 @@ def cook_membrane_tip(n: int = 32, *, formulation: str = "mean_dilatation", n_st
     return float(sol.displacement[tip, 1].mean() / mm), 3 * mesh.n_nodes
 
 
-@_timed
+@timed
 def cook_membrane(n: int = 32) -> CaseResult:
     """Cook's membrane, plane strain, G = 80.1938 MPa, nu = 0.499, 100 N/mm shear.
 
@@ -141,7 +128,7 @@ def cook_membrane(n: int = 32) -> CaseResult:
                               unit="mm", description=cook_membrane.__doc__.split("\n")[0])
 
 
-@_timed
+@timed
 def cook_membrane_tet4_anp(n: int = 48) -> CaseResult:
     """Cook's membrane on linear tetrahedra with average nodal pressure (ANP).
 
@@ -162,7 +149,7 @@ def thick_sphere_pressure_ratio(inner_stretch=1.5, ratio=0.5):
     return 2.0 * ((2.0 / lb + 1.0 / (2.0 * lb ** 4)) - (2.0 / la + 1.0 / (2.0 * la ** 4)))
 
 
-@_timed
+@timed
 def thick_sphere(inner_stretch: float = 1.5, *, n_tangential: int = 10, n_radial: int = 8,
                  c1: float = 1.0e3, kappa_ratio: float = INCOMPRESSIBLE_RATIO) -> CaseResult:
     """Inflation of a thick sphere, A/B = 0.5, to inner stretch 1.5.
@@ -203,7 +190,7 @@ def hanging_bar_elongation_exact(length=0.1, c1=1.0e3, density=1000.0, g=9.81):
     return val
 
 
-@_timed
+@timed
 def hanging_bar(*, n_width: int = 2, n_length: int = 40, width: float = 0.01) -> CaseResult:
     """A slender bar (L = 0.1 m, 10 mm square) hanging under its own weight.
 
@@ -240,7 +227,7 @@ def distorted_cube(n=3, amplitude=0.25, seed=0):
     return mesh, interior
 
 
-@_timed
+@timed
 def patch_test(*, n: int = 3, formulation: str = "mean_dilatation", cell: str = "hexahedron",
                name: str = "patch_test") -> CaseResult:
     """Distorted-mesh patch test: boundary nodes follow x = F0 X (det F0 != 1).

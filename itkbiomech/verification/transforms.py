@@ -117,7 +117,7 @@ def homogeneous_fe_warp(stretch: float = 0.7, *, n: int = 4, edge_mm: float = 40
     ]
 
 
-def _bent_configuration(mesh, amplitude=0.12):
+def bent_configuration(mesh, amplitude=0.12):
     """A smooth non-affine map of the nodes (bend + twist + bulge), in the mesh unit."""
     X = mesh.nodes
     c = X.mean(axis=0)
@@ -152,7 +152,7 @@ def pullback_inverse(*, n_points: int = 2000, seed: int = 0):
         mesh = box_mesh((6, 5, 4), (L, 0.8 * L, 0.6 * L))
         if kind == "tetra10":
             mesh = quadratic_tetrahedra(tetrahedralize(box_mesh((4, 3, 3), (L, 0.8 * L, 0.6 * L))))
-        x = _bent_configuration(mesh)
+        x = bent_configuration(mesh)
         X_mm = mesh.nodes / MM
         lo, hi = X_mm.min(axis=0), X_mm.max(axis=0)
         pts = lo + (hi - lo) * rng.uniform(0.02, 0.98, (n_points, 3))
@@ -199,7 +199,7 @@ def roundtrip_files(*, tmpdir=None):
                              write_displacement_field, write_transform)
 
     mesh = quadratic_tetrahedra(tetrahedralize(box_mesh((3, 3, 2), (0.03, 0.03, 0.02))))
-    x = _bent_configuration(mesh)
+    x = bent_configuration(mesh)
     x_mm = x / MM
     grid = grid_around(x_mm.min(axis=0), x_mm.max(axis=0), (1.0, 1.2, 1.5),
                        direction=rotation((1, 0, 1), -0.4), margin_mm=2.0)

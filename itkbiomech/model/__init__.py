@@ -1,0 +1,31 @@
+"""The study-to-model layer: a study's recorded set-up (or an extension of it) as an FE problem, solved.
+
+Layers, bottom up (each imports only those before it):
+
+- :mod:`~itkbiomech.model.spec`: :class:`ModelSpec`, the frozen parameters
+  of a model (C1 per label, fibres, chest-wall condition, plate law and
+  pose, unloading), and :func:`baseline_spec`, the set-up a study records;
+- :mod:`~itkbiomech.model.chest_wall`: the chest wall as a rigid master and
+  its mesh nodes;
+- :mod:`~itkbiomech.model.mesh`: :func:`model_mesh`, the hexahedral mesh of
+  the source labels with its back on the chest wall;
+- :mod:`~itkbiomech.model.problem`: :func:`build_problem`, one scan's FE
+  problem, and :func:`supports_beyond_plates`, a check of the set-up;
+- :mod:`~itkbiomech.model.simulate`: :func:`simulate`, the target positions
+  of the mesh nodes (unloaded state first where the source is loaded).
+
+The diagnosis, the digital phantoms, the validations and the benchmarks all
+build their models here; this package imports the mechanics and mesh layers
+and nothing above them. Units: the study in mm, the mesh and the mechanics in
+SI (m).
+"""
+
+from .chest_wall import chest_wall_faces, chest_wall_nodes, wall_master, wall_signed_distance_mm
+from .mesh import block_edge_mm, body_signed_distance, model_mesh
+from .problem import PLATE_CN, build_problem, supports_beyond_plates
+from .simulate import simulate, solver_settings
+from .spec import ModelSpec, baseline_spec, resolve_chest_wall
+
+__all__ = ["ModelSpec", "baseline_spec", "resolve_chest_wall", "wall_master", "wall_signed_distance_mm",
+           "chest_wall_nodes", "chest_wall_faces", "model_mesh", "body_signed_distance", "block_edge_mm",
+           "PLATE_CN", "build_problem", "supports_beyond_plates", "simulate", "solver_settings"]

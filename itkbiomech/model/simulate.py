@@ -1,0 +1,94 @@
+"""Solving a model: the target positions of the mesh nodes, with the unloaded state first where needed."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+
+from ..errors import SolverError
+from ..mechanics import NewtonSettings, solve
+from ..mechanics.inverse import unloaded_reference
+from .problem import build_problem
+from .spec import ModelSpec
+
+__all__ = ["solver_settings", "simulate"]
+
+log = logging.getLogger(__name__)
+
+
+def solver_settings(*, check_stability: bool = False):
+    # Image-level accuracy: 1e-5 of the force scale moves nodes by far less
+    # than the 2 mm voxels here; tighter tolerances stall on contact and
+    # stick/slip sets (a 4.6e-6 plateau was seen with fibres and plates).
+    # The stability check costs a factorisation per solve: only the solves
+    # whose caller reads it (the baseline, the truth) ask for it, not the
+    # many re-solves of the candidate fits.
+    return NewtonSettings(rtol=1e-5, check_stability=check_stability)
+
+
+def _solve(problem, *, n_steps, warm=None, check_stability=False):
+    """Newton solve; from ``warm`` positions in one step when given, cold with load steps if that fails."""
+    settings = solver_settings(check_stability=check_stability)
+    if warm is not None:
+        try:
+            # No cut-backs: a smaller load factor from the full-load shape is
+            # no nearer its equilibrium (the plates would be half-way back).
+            # On the full compression phantom ten such cut-backs cost 134 s
+            # before every fall-back to load steps.
+            return solve(problem, n_steps=1, initial_positions=warm,
+                         settings=dataclasses.replace(settings, max_cutbacks=0), check_initial_contact=False)
+        except SolverError:
+            log.info("warm start failed; solving with load steps")
+    try:
+        return solve(problem, n_steps=n_steps, settings=settings)
+    except SolverError as exc:
+        # Contact sets that cycle at a large increment settle at smaller ones.
+        log.info("solve failed with %d load steps (%s); retrying with %d", n_steps, exc, 3 * n_steps)
+        return solve(problem, n_steps=3 * n_steps, settings=settings)
+
+
+def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 6,
+             details: dict | None = None) -> np.ndarray:
+    """Target positions (m) of the mesh nodes; ``mesh`` is the source (imaged) configuration.
+
+    With ``spec.loaded`` the unloaded state under the source gravity comes
+    first and the target load acts on it; either way the returned nodal
+    positions pair with ``mesh.nodes`` as reference, so source points map
+    to the target by interpolation on ``mesh``.
+
+    ``warm`` (target positions of a nearby model) starts Newton at the
+    full load from there: a parameter change of a few percent converges in
+    a few iterations. Path-dependent laws (frictional plates) and the
+    unloaded state always solve with load steps.
+
+    ``details``, when given, receives ``negative_eigenvalues`` of the
+    converged state (:attr:`Solution.negative_eigenvalues`: more than 0
+    is an unstable equilibrium).
+    """
+    ref = mesh
+    if spec.loaded:
+        src = build_problem(mesh, spec, study.source, study.chest_wall)
+        try:
+            state = unloaded_reference(src, tolerance=2e-5, max_iterations=30, n_steps=3,
+                                       settings=solver_settings())
+        except SolverError as exc:
+            best = exc.last_converged
+            if best is None:
+                raise
+            log.warning("unloaded state not fully converged (best max error %.3g mm); using it",
+                        best.max_error * 1e3)
+            state = best
+        ref = state.mesh
+        warm = None
+    prob = build_problem(ref, spec, target, study.chest_wall)
+    if spec.plate_law == "frictional":
+        # frictional plates: the path matters (a tied wall does not: its
+        # springs hold the reference, wherever Newton starts)
+        warm = None
+    sol = _solve(prob, n_steps=n_steps, warm=warm, check_stability=details is not None)
+    if details is not None:
+        details["negative_eigenvalues"] = sol.negative_eigenvalues
+    return np.asarray(sol.positions)
+
