@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Mechanics benchmark: assembly and sparse direct solver timings.
 
-Thin wrapper around :func:`itkbiomech.bench.run_mechanics_benchmark` (the
+Thin wrapper around :func:`itkbiomech.benchmarks.mechanics.run_mechanics_benchmark` (the
 same function behind ``itkbiomech bench mechanics``). Progress goes to
 stderr; ``--json`` prints only the JSON result on stdout.
 
@@ -18,10 +18,10 @@ import os
 import sys
 
 try:
-    from itkbiomech.bench import format_table, run_mechanics_benchmark
+    from itkbiomech.benchmarks.mechanics import format_table, run_mechanics_benchmark
 except ImportError:  # run from a source checkout without installing
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    from itkbiomech.bench import format_table, run_mechanics_benchmark
+    from itkbiomech.benchmarks.mechanics import format_table, run_mechanics_benchmark
 
 
 def main(argv=None) -> int:

@@ -60,14 +60,14 @@ def test_unknown_case_is_an_error():
 
 
 def test_bench_case_selection_is_checked(capsys):
-    from itkbiomech.bench import run_contact_benchmark
+    from itkbiomech.benchmarks.contact import run_contact_benchmark
     from itkbiomech.errors import InputError
 
     assert cli.main(["bench", "drr", "--case", "plates"]) == 2
     assert "contact suite" in capsys.readouterr().err
     with pytest.raises(InputError, match="cases must be"):
         run_contact_benchmark(cases=("hertz",))
-    from itkbiomech.bench import benchmark_niftysim
+    from itkbiomech.benchmarks.contact import benchmark_niftysim
 
     with pytest.raises(InputError, match="rows must be"):
         benchmark_niftysim(rows=("float16_replica",))

@@ -108,7 +108,7 @@ def test_niftysim_state_is_near_an_equilibrium_of_the_float32_replica(capsys):
     for ours, theirs in zip(r["plate_forces_N"], ns["state_check"]["plate_forces_N"]):
         assert ours == pytest.approx(theirs, rel=0.25)
     # the text table names the start and carries the numbers
-    from itkbiomech.cli import format_niftysim_validation
+    from itkbiomech.validation.niftysim import format_niftysim_validation
 
     row = format_niftysim_validation(out).splitlines()[-1].split()
     assert row[:4] == ["tet4", "static", "float32", "niftysim"]

@@ -65,7 +65,7 @@ from ..mesh.generators import quadratic_tetrahedra
 
 __all__ = ["ANALYSES", "COEFFICIENTS", "ELEMENTS", "STARTS", "default_data_dir", "niftysim_problem",
            "niftysim_hex_problem", "niftysim_roundoff_springs",
-           "niftysim_state_check", "equilibrium_check", "run_niftysim_comparison"]
+           "niftysim_state_check", "equilibrium_check", "run_niftysim_comparison", "format_niftysim_validation"]
 
 MODEL_FILE = "volmesh3-model.xml"
 RESULT_FILE = "volmesh3_niftysim.vtk"
@@ -715,3 +715,35 @@ def _explicit_run(model, x_ref, say, solve_progress, coefficients="exact"):
             "kinetic_energy_end_J": float(ke[-1]), "kinetic_energy_max_J": float(ke.max()),
             "plate_forces_N": [float(f) for f in sol.plate_forces], "dofs": 3 * prob.mesh.n_nodes,
             "nodes_outside_niftysim_mesh": 0}, x, x_ref, model.mesh
+
+
+def format_niftysim_validation(out) -> str:
+    """The runs of ``validate niftysim`` as a table (distances to NiftySim's nodal positions)."""
+    ns = out["niftysim"]
+    ck = ns["state_check"]
+    lines = [f"NiftySim: {ns['nodes']} nodes, mean displacement {ns['mean_displacement_mm']:.1f} mm, "
+             f"max {ns['max_displacement_mm']:.1f} mm, thickness {ns['thickness_mm']:.1f} mm",
+             f"NiftySim's final state under its own model: interior nodes out of balance by "
+             f"{ck['residual_to_load_median']:.0f}x their weight (median), 40 mm regions by "
+             f"{ck['residual_to_load_block']:.1f}x; plates carry "
+             + " and ".join(f"{f:.1f}" for f in ck["plate_forces_N"]) + f" N, the weight is {ck['load_N']:.2f} N"]
+    sc = ck.get("with_roundoff_springs")
+    if sc:
+        lines.append(f"with the springs of NiftySim's float32 update coefficients "
+                     f"({sc['spring_force_to_load_median']:.1f}x the weight, median): 40 mm regions out of "
+                     f"balance by {sc['residual_to_load_block']:.1f}x")
+    lines.append(f"{'element':8s} {'analysis':8s} {'coef':7s} {'from':8s} {'DOF':>7s} {'RMS mm':>7s} {'p95 mm':>7s} {'max mm':>7s} "
+                 f"{'thick mm':>8s} {'pen mm':>7s} {'wall s':>7s} {'Newton':>6s} {'plates N':>12s}")
+    for r in out["runs"]:
+        coef = r.get("coefficients", "exact")
+        if r.get("status") == "failed":
+            lines.append(f"{r['element']:8s} {r['analysis']:8s} {coef:7s} {r.get('start', 'rest'):8s} "
+                         f"failed: {r['error']}")
+            continue
+        plates = "/".join(f"{f:.1f}" for f in r.get("plate_forces_N", []))
+        lines.append(f"{r['element']:8s} {r['analysis']:8s} {coef:7s} {r.get('start', 'rest'):8s} "
+                     f"{r['dofs']:7d} {r['rms_mm']:7.2f} "
+                     f"{r['p95_mm']:7.2f} "
+                     f"{r['max_mm']:7.2f} {r['thickness_mm']:8.1f} {r['max_penetration_mm']:7.3f} "
+                     f"{r['wall_s']:7.0f} {r['newton_iterations']:6d} {plates:>12s}")
+    return "\n".join(lines)

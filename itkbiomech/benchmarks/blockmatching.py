@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from .bench import machine_info
+from .common import machine_info
 
 __all__ = ["run_blockmatching_benchmark", "format_blockmatching_benchmark"]
 
@@ -56,9 +56,9 @@ def run_blockmatching_benchmark(*, size: int = 256, quick: bool = False, repeats
         JSON-ready: ``ours_s``, ``itk_s``, ``ratio``, ``blocks``,
         ``mean_error_voxels`` and details.
     """
-    from .metrics import block_matching
-    from .metrics.blockmatching import itk_block_matching, itk_safe_points
-    from .verification.blockmatching import interior_mask, smooth_field_pair
+    from ..metrics import block_matching
+    from ..metrics.blockmatching import itk_block_matching, itk_safe_points
+    from ..verification.blockmatching import interior_mask, smooth_field_pair
 
     if quick:
         size, repeats, itk_points = 96, 1, min(itk_points, 500)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .bench import machine_info, median_time
+from .common import machine_info, median_time
 
 __all__ = ["run_drr_benchmark", "format_drr_benchmark"]
 
@@ -36,9 +36,9 @@ def run_drr_benchmark(*, size: int = 256, detector: int = 1024, quick: bool = Fa
     """
     from scipy import ndimage
 
-    from .drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
-    from .drr.project import itk_ray_cast_drr, project_intensity, project_labels
-    from .itk_adapters import ImageGrid, image_from_array
+    from ..drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
+    from ..drr.project import itk_ray_cast_drr, project_intensity, project_labels
+    from ..itk_adapters import ImageGrid, image_from_array
 
     if quick:
         size, detector, repeats = 96, 256, 1

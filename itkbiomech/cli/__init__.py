@@ -1,0 +1,44 @@
+"""Command line: ``itkbiomech {demo,phantom,diagnose,verify,validate,bench} ...`` (also ``python -m itkbiomech``).
+
+One module per command, each with ``NAME``, ``HELP``, ``add_arguments(parser)``
+and ``run(args) -> int`` (the exit status); :data:`COMMANDS` is the registry
+the parser is built from. Exit status: 0 success, 1 a failed simulation or
+check, 2 bad input (with its message, never a traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from . import bench, demo, diagnose, phantom, validate, verify
+
+__all__ = ["COMMANDS", "build_parser", "main"]
+
+#: The commands, in the order ``--help`` lists them.
+COMMANDS = (demo, phantom, diagnose, verify, validate, bench)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="itkbiomech", description=__doc__.split("\n\n")[0])
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="log each load step (-v) or every Newton iteration with its residual (-vv)")
+    sub = p.add_subparsers(dest="command", required=True)
+    for command in COMMANDS:
+        q = sub.add_parser(command.NAME, help=command.HELP)
+        command.add_arguments(q)
+        q.set_defaults(func=command.run)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    level = {0: logging.WARNING, 1: logging.INFO}.get(args.verbose, logging.DEBUG)
+    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s", stream=sys.stderr)
+    logging.getLogger("itkbiomech").setLevel(level)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

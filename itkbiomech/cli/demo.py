@@ -1,0 +1,53 @@
+"""``itkbiomech demo``, the main job: a phantom study with a hidden effect, its diagnosis and the report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..studies.phantoms import EFFECTS, SIZES
+from .common import add_diagnosis_options, diagnosis_settings, print_outcome, progress, report_errors
+from .phantom import add_phantom_options
+
+NAME = "demo"
+HELP = "the main job: generate a phantom study with a hidden effect, diagnose it, write the report"
+
+
+def add_arguments(d) -> None:
+    d.add_argument("--out", default="itkbiomech-demo", help="output folder (default ./itkbiomech-demo)")
+    d.add_argument("--size", choices=sorted(SIZES), default="small")
+    d.add_argument("--effect", default="chest_wall_sliding",
+                   help=f"the hidden effect: one of {', '.join(EFFECTS)} or several joined by '+'")
+    d.add_argument("--seed", type=int, default=3, help="picks the anatomy and the effect size (default 3)")
+    add_phantom_options(d)
+    add_diagnosis_options(d)
+
+
+def run(args) -> int:
+    from ..diagnosis import diagnose
+    from ..studies.phantoms import generate_phantom
+
+    out = Path(args.out)
+    study_dir = out / "study"
+    what = {"compression": "compression phantom", "chest-wall": "prone-to-supine phantom"}.get(args.kind, args.kind)
+    if args.anatomy == "breast-ct":
+        what += " of the real breast CT"
+    print(f"itkbiomech demo: a {args.size} {what} with a hidden effect (seed {args.seed}); the "
+          "diagnosis does not know which. Study in", study_dir, flush=True)
+
+    if args.size == "small" and not args.max_causes:
+        # one rung keeps the default demo inside 10 minutes on 2 cores; the
+        # full size (and `diagnose`) climb the ladder while the gain holds
+        args.max_causes = 1
+
+    def demonstrate():
+        generate_phantom(study_dir, kind=args.kind, effect=args.effect, seed=args.seed, size=args.size,
+                         anatomy=args.anatomy, data_dir=args.data, progress=progress, level=args.level)
+        d = diagnose(study_dir, out / "diagnosis", settings=diagnosis_settings(args),
+                     scheduler=args.scheduler or "local", progress=progress, n_workers=args.workers)
+        print_outcome(d)
+        truth = json.loads((study_dir / "truth" / "truth.json").read_text())
+        print(f"hidden effect (from {study_dir / 'truth' / 'truth.json'}): {'+'.join(truth['effects'])} "
+              f"{truth['parameters']}")
+        return 0
+    return report_errors(demonstrate)

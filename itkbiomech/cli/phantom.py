@@ -1,0 +1,48 @@
+"""``itkbiomech phantom``: write a digital-phantom study folder with a hidden effect."""
+
+from __future__ import annotations
+
+from ..studies.phantoms import ANATOMIES, EFFECTS, SIZES
+from .common import progress, report_errors
+
+NAME = "phantom"
+HELP = "write a digital-phantom study folder with a hidden effect"
+
+
+def add_phantom_options(q) -> None:
+    """The options that pick a phantom (``phantom`` and ``demo``)."""
+    q.add_argument("--kind", default="compression",
+                   help="compression (the phantom in the compression device) or chest-wall (prone to supine)")
+    q.add_argument("--anatomy", choices=ANATOMIES, default="parametric",
+                   help="the breast: the analytic half-ellipsoid (default) or, for the chest-wall kind, the "
+                        "real prone breast CT of shared/data/breast_ct_compression")
+    q.add_argument("--level", type=int, choices=range(1, 6), metavar="1-5",
+                   help="compression kind: every target at the thesis' compression level 1-5 (AP 24, 29, 34, "
+                        "37, 46 %%; CC 27, 32, 37, 39, 49 %%) instead of the size's default (small: AP 30 %%; "
+                        "full: AP 37 %%, CC 49 %%)")
+    q.add_argument("--data", help="the breast_ct_compression folder for --anatomy breast-ct (default "
+                                  "../shared/data/breast_ct_compression beside the checkout, or "
+                                  "$ITKBIOMECH_SHARED_DATA/breast_ct_compression)")
+
+
+def add_arguments(ph) -> None:
+    add_phantom_options(ph)
+    ph.add_argument("--effect", default="none", help=f"one of {', '.join(EFFECTS)}, or several joined by '+'")
+    ph.add_argument("--seed", type=int, default=0, help="picks the anatomy and the effect's size and location")
+    ph.add_argument("--size", choices=sorted(SIZES), default="small")
+    ph.add_argument("--wall", default="plane",
+                    help="chest-wall kind: the plane x = 0 (default) or 'ribs', a curved rib surface "
+                         "written as chest_wall.vtk")
+    ph.add_argument("--out", required=True)
+
+
+def run(args) -> int:
+    from ..studies.phantoms import generate_phantom
+
+    def write():
+        generate_phantom(args.out, kind=args.kind, effect=args.effect, seed=args.seed, size=args.size,
+                         wall=args.wall, anatomy=args.anatomy, data_dir=args.data, progress=progress,
+                         level=args.level)
+        print(f"study folder written to {args.out} (truth in {args.out}/truth/truth.json)")
+        return 0
+    return report_errors(write)

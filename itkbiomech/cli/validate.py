@@ -1,0 +1,58 @@
+"""``itkbiomech validate CASE``: cross-solver validation on real data (NiftySim's breast compression)."""
+
+from __future__ import annotations
+
+from .common import emit, progress, report_errors
+
+NAME = "validate"
+HELP = "cross-solver validation on real data (NiftySim's breast compression)"
+
+
+def add_arguments(va) -> None:
+    va.add_argument("case", choices=("niftysim",))
+    va.add_argument("--data", help="the breast_ct_compression folder (default ../shared/data/breast_ct_compression "
+                                   "beside the checkout, or $ITKBIOMECH_SHARED_DATA/breast_ct_compression)")
+    va.add_argument("--element", action="append", choices=("tet4", "tet4-anp", "hex8", "tet10"),
+                    help="tet4: NiftySim's mesh and element (like for like); tet4-anp: NiftySim's mesh with the "
+                         "locking-free average-nodal-pressure tetrahedron; hex8: locking-free Q1/P0 mesh of the "
+                         "label image; tet10: P2/P0 on NiftySim's mesh (about 400k DOF). Repeatable; default "
+                         "tet4 and tet4-anp")
+    va.add_argument("--analysis", action="append", choices=("static", "explicit"),
+                    help="static: Newton's method on each --element; explicit: NiftySim's own scheme (central "
+                         "differences with its time step, damping and load curves, kinematic plates) on its "
+                         "tet4 mesh. Repeatable; default both")
+    va.add_argument("--coefficients", action="append", choices=("exact", "float32"),
+                    help="exact: the stated model; float32: with the springs that NiftySim's single-precision "
+                         "update coefficients add (B + C - 1 != 0), statically on each --element and "
+                         "explicitly on its tet4 mesh. Repeatable; default both")
+    va.add_argument("--start", choices=("rest", "niftysim"), default="rest",
+                    help="rest: the static runs ramp the loads and plates from the unloaded mesh (default); "
+                         "niftysim: they start at NiftySim's final state with the full load, and Newton finds "
+                         "the model's equilibrium nearest it (a check of a minute; static runs only, the "
+                         "default --analysis becomes static)")
+    va.add_argument("--hex-mm", type=float, default=3.3, help="element edge of the hex8 mesh, mm (default 3.3)")
+    va.add_argument("--meshes", help="write niftysim_<element>[_explicit][_float32].vtu (displacements and the "
+                                     "difference, mm) to this folder")
+    va.add_argument("--json", action="store_true", help="print only JSON")
+    va.add_argument("--out", help="also write the JSON to this file")
+
+
+def run(args) -> int:
+    from ..validation.niftysim import format_niftysim_validation, run_niftysim_comparison
+
+    elements = tuple(args.element) if args.element else ("tet4", "tet4-anp")
+    # the explicit run always starts from rest: a start from NiftySim's state
+    # is static only
+    analyses = (tuple(args.analysis) if args.analysis
+                else ("static",) if args.start == "niftysim" else ("static", "explicit"))
+    coefficients = tuple(args.coefficients) if args.coefficients else ("exact", "float32")
+
+    def validate():
+        out = run_niftysim_comparison(args.data, elements=elements, analyses=analyses,
+                                      coefficients=coefficients, hex_element_mm=args.hex_mm, start=args.start,
+                                      progress=progress, solve_progress=not args.json, mesh_dir=args.meshes)
+        emit(args, out, format_niftysim_validation)
+        # every run is reported; a failed one makes the exit status 1
+        return 1 if any(r.get("status") == "failed" for r in out["runs"]) else 0
+
+    return report_errors(validate)
