@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from itkbiomech.registration import ffd_registration, fem_registration, hybrid_registration
+from itkbiomech.registration import fem_registration, ffd_registration, hybrid_registration
 from itkbiomech.transform import write_transform
 from itkbiomech.verification.transforms import hybrid_pair, registration_errors
 from itkbiomech.warp import jacobian_determinant

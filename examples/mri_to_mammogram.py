@@ -26,8 +26,14 @@ from pathlib import Path
 
 import numpy as np
 
-from itkbiomech.studies.mammography import (BreastPhantom, CompressionView, clinical_target, estimate_pose,
-                                            sensitivity_figure, simulate_view)
+from itkbiomech.studies.mammography import (
+    BreastPhantom,
+    CompressionView,
+    clinical_target,
+    estimate_pose,
+    sensitivity_figure,
+    simulate_view,
+)
 
 TRUE_ROLL_DEG = -20.0
 TRUE_YAW_DEG = 12.0

@@ -22,8 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from itkbiomech import (Contact, Frictional, Frictionless, Gravity, NeoHookean, Problem,
-                        RigidPlate, fixed, solve)
+from itkbiomech import Contact, Frictional, Frictionless, Gravity, NeoHookean, Problem, RigidPlate, fixed
 from itkbiomech.mechanics.inverse import reload, unloaded_reference
 from itkbiomech.mesh import hemisphere_mesh, write_mesh
 from itkbiomech.results import to_pyvista

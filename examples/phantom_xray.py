@@ -22,8 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
-from itkbiomech.drr import (ProjectionGeometry, VolumePose, align_pose, attenuation_from_tissues, for_presentation,
-                            pseudo_xray, rotation_matrix)
+from itkbiomech.drr import (
+    ProjectionGeometry,
+    VolumePose,
+    align_pose,
+    attenuation_from_tissues,
+    for_presentation,
+    pseudo_xray,
+    rotation_matrix,
+)
 from itkbiomech.drr.project import projected_mask
 from itkbiomech.metrics.landmarks import mask_measures
 from itkbiomech.verification.drr import phantom_labels

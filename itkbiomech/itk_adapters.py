@@ -8,6 +8,7 @@ mesh and mechanics layers run without ITK.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -185,7 +186,6 @@ def read_image_array(path):
     The pixels keep their stored type (labels stay integers).
     """
     import itk
-    from pathlib import Path
 
     p = Path(path)
     if not p.is_file():
@@ -249,8 +249,8 @@ def vector_array(image) -> np.ndarray:
 
 def to_simpleitk_image(image):
     """Copy an itk image (scalar or vector) to SimpleITK, geometry included."""
-    import SimpleITK as sitk
     import itk
+    import SimpleITK as sitk
 
     grid = image_grid(image)
     arr = itk.array_from_image(image)

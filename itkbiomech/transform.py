@@ -33,10 +33,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from .errors import InputError, MeshError
-from .itk_adapters import (ImageGrid, image_from_array, image_grid, vector_array,
-                           vector_image_from_array)
+from .itk_adapters import (
+    ImageGrid,
+    from_simpleitk_image,
+    image_from_array,
+    image_grid,
+    to_simpleitk_image,
+    vector_array,
+    vector_image_from_array,
+)
 from .mesh.core import Mesh
 from .mesh.locate import PointLocator, rasterize_nodal_field
 from .units import MM, length_scale
@@ -175,8 +184,6 @@ def fe_displacement_field(mesh: Mesh, deformed, reference_image, *, direction: s
         raise InputError("no grid point of the reference image lies inside the mesh: the image grid is "
                          "coarser than the body or does not cover it")
     if outside == "nearest" and not inside.all():
-        from scipy import ndimage
-
         nearest = ndimage.distance_transform_edt(~inside, sampling=grid.spacing[::-1],
                                                  return_distances=False, return_indices=True)
         disp = disp[nearest[0], nearest[1], nearest[2]]
@@ -195,8 +202,6 @@ def displacement_field_transform(field):
     import itk
 
     if type(field).__module__.split(".")[0] == "SimpleITK":
-        from .itk_adapters import from_simpleitk_image
-
         field = from_simpleitk_image(field)
     expected = itk.Image[itk.Vector[itk.D, 3], 3]
     if not isinstance(field, expected):
@@ -257,8 +262,6 @@ def map_points(mesh: Mesh, deformed, points, *, direction: str = "forward", outs
                 f"{missing[:10].tolist()} at {np.round(pts[missing[:3]], 3).tolist()} mm; pass "
                 "outside='nearest' or 'keep' to map them anyway")
         if outside == "nearest":
-            from scipy.spatial import cKDTree
-
             _, node = cKDTree(search).query(pts[missing])
             out[missing] = pts[missing] + (target - search)[node]
     return out[0] if single else out
@@ -266,10 +269,8 @@ def map_points(mesh: Mesh, deformed, points, *, direction: str = "forward", outs
 
 def to_simpleitk_transform(transform):
     """Convert an ``itk.DisplacementFieldTransform`` (float64) to a SimpleITK one."""
-    import SimpleITK as sitk
     import itk
-
-    from .itk_adapters import to_simpleitk_image
+    import SimpleITK as sitk
 
     name = transform.GetNameOfClass()
     if name != "DisplacementFieldTransform":

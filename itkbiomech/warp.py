@@ -13,6 +13,7 @@ import numpy as np
 
 from .errors import InputError
 from .itk_adapters import ImageGrid, image_from_array, image_grid, vector_array
+from .transform import displacement_field_transform
 
 __all__ = ["warp_image", "warp_labels", "warp_mask", "jacobian_determinant", "transform_to_field"]
 
@@ -275,8 +276,6 @@ def jacobian_determinant(transform, reference_image=None):
         d = vector_array(disp_image)
     else:
         if transform is None:
-            from .transform import displacement_field_transform
-
             transform = displacement_field_transform(disp_image)
         d = transform_to_field(transform, grid)
     return image_from_array(jacobian_determinant_array(d, grid), grid)

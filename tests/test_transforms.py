@@ -2,12 +2,24 @@
 
 import numpy as np
 import pytest
+from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from itkbiomech.errors import InputError, MeshError
 from itkbiomech.itk_adapters import ImageGrid, image_from_array, vector_image_from_array
 from itkbiomech.mesh import box_mesh, quadratic_tetrahedra, tetrahedralize
+from itkbiomech.transform import (
+    displacement_field_transform,
+    fe_displacement_field,
+    map_points,
+    read_displacement_field,
+    read_transform,
+    write_displacement_field,
+    write_transform,
+)
 from itkbiomech.units import MM
 from itkbiomech.verification import transforms as vt
+from itkbiomech.warp import jacobian_determinant, warp_image, warp_labels, warp_mask
 
 itk = pytest.importorskip("itk")
 
@@ -30,8 +42,6 @@ def test_transform_verification_cases(case):
 
 
 def test_pullback_and_pushforward_of_an_affine_map():
-    from itkbiomech.transform import fe_displacement_field
-
     mesh, x, A, c, grid = _affine_case()
     fe = fe_displacement_field(mesh, x, grid)
     P = grid.physical_points()
@@ -48,7 +58,6 @@ def test_pullback_and_pushforward_of_an_affine_map():
     assert np.abs(push.array()[ins] - (Q @ A.T + c - Q)[ins]).max() < 1e-9
     # "nearest": an outside voxel carries the displacement of the nearest inside
     # voxel (a KD-tree in physical space; equidistant ties may pick another)
-    from scipy.spatial import cKDTree
 
     _, nearest = cKDTree(Q[ins]).query(Q[~ins])
     match = np.all(np.abs(push.array()[~ins] - push.array()[ins][nearest]) < 1e-12, axis=1)
@@ -56,8 +65,6 @@ def test_pullback_and_pushforward_of_an_affine_map():
 
 
 def test_field_transform_itk_and_simpleitk_agree_with_exact_point_map():
-    from itkbiomech.transform import fe_displacement_field, map_points
-
     mesh = quadratic_tetrahedra(tetrahedralize(box_mesh((3, 3, 2), (0.03, 0.03, 0.02))))
     x = vt.bent_configuration(mesh)
     x_mm = x / MM
@@ -76,8 +83,6 @@ def test_field_transform_itk_and_simpleitk_agree_with_exact_point_map():
 
 
 def test_map_points_outside_policies():
-    from itkbiomech.transform import map_points
-
     mesh, x, A, c, _ = _affine_case()
     pts = np.array([[10.0, 10.0, 10.0], [500.0, 0.0, 0.0]])
     with pytest.raises(InputError, match=r"1 of 2 points lie outside the reference body"):
@@ -90,8 +95,6 @@ def test_map_points_outside_policies():
 
 
 def test_fe_field_bad_input():
-    from itkbiomech.transform import displacement_field_transform, fe_displacement_field
-
     mesh, x, A, c, grid = _affine_case()
     far = ImageGrid((10, 10, 10), np.ones(3), np.array([1000.0, 0, 0]), np.eye(3))
     with pytest.raises(InputError, match="do not overlap"):
@@ -121,9 +124,6 @@ def test_fe_field_bad_input():
 
 
 def test_jacobian_determinant_affine_and_itk_reference():
-    from itkbiomech.transform import displacement_field_transform, fe_displacement_field
-    from itkbiomech.warp import jacobian_determinant
-
     # Analytic: an affine displacement field on an oblique grid, det(A) everywhere.
     grid = ImageGrid((20, 18, 16), np.array([1.0, 1.5, 2.0]), np.array([5.0, -3.0, 2.0]),
                      vt.rotation((1, 2, 0), 0.6))
@@ -159,7 +159,6 @@ def test_jacobian_determinant_affine_and_itk_reference():
     # FE pull-back of the affine test case: 1 / det(A) inside the body
     mesh, x, A2, c, grid2 = _affine_case()
     fe = fe_displacement_field(mesh, x, grid2)
-    from scipy import ndimage
 
     core = ndimage.binary_erosion(fe.mask_array(), iterations=2)
     Jfe = itk.array_from_image(jacobian_determinant(fe))
@@ -167,9 +166,6 @@ def test_jacobian_determinant_affine_and_itk_reference():
 
 
 def test_warp_labels_preserve_labels_and_masks():
-    from itkbiomech.transform import fe_displacement_field
-    from itkbiomech.warp import warp_image, warp_labels, warp_mask
-
     mesh, x, A, c, grid = _affine_case()
     fe = fe_displacement_field(mesh, x, grid)
     src = vt.grid_around(np.zeros(3), [40, 40, 30], 1.0, margin_mm=3.0)
@@ -211,11 +207,7 @@ def test_warp_labels_preserve_labels_and_masks():
 
 
 def test_transform_files_bad_input(tmp_path):
-    from itkbiomech.transform import (read_displacement_field, read_transform, write_displacement_field,
-                                      write_transform)
-
     mesh, x, A, c, grid = _affine_case()
-    from itkbiomech.transform import fe_displacement_field
 
     fe = fe_displacement_field(mesh, x, grid)
     with pytest.raises(InputError, match="transform files end in"):

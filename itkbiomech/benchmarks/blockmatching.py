@@ -24,15 +24,17 @@ import statistics
 import time
 
 import numpy as np
+from scipy import ndimage
 
+from ..metrics import block_matching
+from ..metrics.blockmatching import itk_block_matching, itk_safe_points
+from ..verification.blockmatching import interior_mask, smooth_field_pair
 from .common import machine_info
 
 __all__ = ["run_blockmatching_benchmark", "format_blockmatching_benchmark"]
 
 
 def _truth_at(grid, d, points_mm):
-    from scipy import ndimage
-
     idx = grid.physical_to_index(points_mm)[:, ::-1].T
     return np.stack([ndimage.map_coordinates(d[..., k], idx, order=1) for k in range(3)], axis=1)
 
@@ -56,10 +58,6 @@ def run_blockmatching_benchmark(*, size: int = 256, quick: bool = False, repeats
         JSON-ready: ``ours_s``, ``itk_s``, ``ratio``, ``blocks``,
         ``mean_error_voxels`` and details.
     """
-    from ..metrics import block_matching
-    from ..metrics.blockmatching import itk_block_matching, itk_safe_points
-    from ..verification.blockmatching import interior_mask, smooth_field_pair
-
     if quick:
         size, repeats, itk_points = 96, 1, min(itk_points, 500)
     progress(f"block-matching bench: building a {size}^3 pair (smooth field up to 8 mm)")

@@ -9,7 +9,9 @@ import statistics
 import sys
 import time
 
+import numba
 import numpy as np
+import scipy
 
 __all__ = ["machine_info", "median", "median_time", "peak_memory_mb"]
 
@@ -50,9 +52,6 @@ def _memory_gib():
 
 def machine_info() -> dict:
     """CPU, memory, library versions and thread settings of this process."""
-    import numba
-    import scipy
-
     try:
         affinity = len(os.sched_getaffinity(0))
     except AttributeError:

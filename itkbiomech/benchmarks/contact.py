@@ -10,11 +10,22 @@ scattering explicit kernel).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 
 from ..errors import InputError
+from ..mechanics import Gravity, NeoHookean, NewtonSettings, Problem, fixed, solve
+from ..mechanics.contact import Contact, Frictionless, RigidPlate
+from ..mechanics.explicit import ExplicitSettings, critical_time_step, solve_explicit
+from ..mechanics.surface import RigidSurface
+from ..mesh.generators import box_mesh, hemisphere_mesh, tetrahedralize
+from ..mesh.io import read_niftysim_model
+from ..model import baseline_spec, build_problem, model_mesh, solver_settings
+from ..studies.data import breast_ct_data_dir
+from ..studies.phantoms import recorded_setup
+from ..validation import niftysim as nsim
 from .common import machine_info, median, peak_memory_mb
 
 __all__ = ["CONTACT_CASES", "NIFTYSIM_ROWS", "run_contact_benchmark", "format_contact_benchmark",
@@ -24,7 +35,6 @@ __all__ = ["CONTACT_CASES", "NIFTYSIM_ROWS", "run_contact_benchmark", "format_co
 # ----------------------------------------------------------------------------- contact
 def _plate_as_surface(z, normal_z, half, translation):
     """A square plate as two triangles (a RigidSurface), for the search-overhead comparison."""
-    from ..mechanics.surface import RigidSurface
     v = np.array([[-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]])
     t = np.array([[0, 1, 2], [0, 2, 3]]) if normal_z > 0 else np.array([[0, 2, 1], [0, 3, 2]])
     return RigidSurface(v, t, translation=translation)
@@ -32,10 +42,6 @@ def _plate_as_surface(z, normal_z, half, translation):
 
 def benchmark_plate_compression(n: int, *, master: str = "plate", progress=print) -> dict:
     """50 % compression of a quarter hemisphere (R = 50 mm) between frictionless plates."""
-    from ..mechanics import NeoHookean, NewtonSettings, Problem, fixed, solve
-    from ..mechanics.contact import Contact, Frictionless, RigidPlate
-    from ..mesh.generators import hemisphere_mesh
-
     R = 0.05
     travel = 0.5 * R
     mesh = hemisphere_mesh(R, n, dome="up", quadrant=True)
@@ -81,12 +87,6 @@ def benchmark_phantom_compression(element_mm: float = 10.0, *, indefinite_shift:
     ``repeats`` solves (the first, which compiles nothing new but warms
     caches, is included).
     """
-    import dataclasses
-
-    from ..model import baseline_spec, build_problem, model_mesh, solver_settings
-    from ..mechanics import solve
-    from ..studies.phantoms import recorded_setup
-
     study, labels, grid = recorded_setup(seed=0, size="small")
     mesh = model_mesh(labels, grid, element_mm, study.chest_wall)
     prob = build_problem(mesh, baseline_spec(study), study.targets[0], study.chest_wall)
@@ -128,16 +128,10 @@ def benchmark_niftysim(*, progress=print, rows=NIFTYSIM_ROWS) -> dict | None:
 
     None when the shared data folder is absent.
     """
-    import dataclasses
-
-    from ..mechanics import NewtonSettings, solve
-    from ..mesh.io import read_niftysim_model
-    from ..validation import niftysim as nsim
-
     bad = [r for r in rows if r not in NIFTYSIM_ROWS]
     if bad or not rows:
         raise InputError(f"rows must be a non-empty selection of {NIFTYSIM_ROWS}, got {list(rows)}")
-    d = nsim.default_data_dir()
+    d = breast_ct_data_dir()
     if not (d / nsim.MODEL_FILE).is_file():
         progress(f"contact: NiftySim case skipped ({d / nsim.MODEL_FILE} not found)")
         return None
@@ -191,10 +185,6 @@ def benchmark_explicit(mesh=None, *, steps: int = 300, repeats: int = 3, progres
     (the order of a mesh generator that does not sort them, like NiftySim's
     breast mesh); gravity, fixed base, C1 = 750 Pa, kappa = 743 kPa.
     """
-    from ..mechanics import Gravity, NeoHookean, Problem, fixed
-    from ..mechanics.explicit import ExplicitSettings, critical_time_step, solve_explicit
-    from ..mesh.generators import box_mesh, tetrahedralize
-
     if mesh is None:
         m = tetrahedralize(box_mesh((24, 24, 24), (0.05, 0.05, 0.05)))
         order = np.random.default_rng(0).permutation(m.n_nodes)

@@ -19,9 +19,12 @@ Medians over ``repeats`` (ITK: ``itk_repeats``, default 1); a first call of each
 
 from __future__ import annotations
 
-
 import numpy as np
+from scipy import ndimage
 
+from ..drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
+from ..drr.project import itk_ray_cast_drr, project_intensity, project_labels
+from ..itk_adapters import ImageGrid, image_from_array
 from .common import machine_info, median_time
 
 __all__ = ["run_drr_benchmark", "format_drr_benchmark"]
@@ -34,12 +37,6 @@ def run_drr_benchmark(*, size: int = 256, detector: int = 1024, quick: bool = Fa
     ITK's ray caster runs ``itk_repeats`` times (default once: minutes at
     full size, so its own noise is small against its length).
     """
-    from scipy import ndimage
-
-    from ..drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
-    from ..drr.project import itk_ray_cast_drr, project_intensity, project_labels
-    from ..itk_adapters import ImageGrid, image_from_array
-
     if quick:
         size, detector, repeats = 96, 256, 1
     h = 256.0 / size                                   # the same physical volume at every size

@@ -24,7 +24,12 @@ from datetime import datetime, timezone
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
+from ..mechanics import Gravity, NeoHookean, Problem, fixed, kernels, solve
+from ..mechanics.assembly import Assembler
+from ..mechanics.linear import LinearSolver, PardisoSolver, make_linear_solver
+from ..mesh.generators import box_mesh
 from .common import machine_info, median, peak_memory_mb
 
 __all__ = ["run_mechanics_benchmark", "format_mechanics_benchmark", "benchmark_assembly", "benchmark_case",
@@ -85,7 +90,7 @@ def _time_solver(make, A, b, repeats: int, progress, label: str, once: bool = Fa
         x = solver.solve(b)
         out["first_s"] = time.perf_counter() - t0
         if not once:
-            for i in range(repeats):
+            for _ in range(repeats):
                 t0 = time.perf_counter()
                 solver.factorize(A)
                 x = solver.solve(b)
@@ -125,10 +130,6 @@ def _mild_deformation(X: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------- sections
 def jit_warmup(progress=print) -> dict:
     """First assembly call of the process, on a tiny mesh: numba JIT compilation or cache load."""
-    from ..mechanics import kernels
-    from ..mechanics.assembly import Assembler
-    from ..mesh.generators import box_mesh
-
     disp = kernels.assemble_neo_hookean
     compiled_before = bool(getattr(disp, "signatures", []))
     mesh = box_mesh((2, 2, 2), (0.01, 0.01, 0.01))
@@ -158,9 +159,6 @@ def benchmark_assembly(n_elements: int = 100_000, *, repeats: int = 3, progress=
     arrays); ``jit`` (from :func:`jit_warmup`) holds the process's very first
     call, which includes numba compilation or cache loading.
     """
-    from ..mechanics.assembly import Assembler
-    from ..mesh.generators import box_mesh
-
     if jit is None:
         jit = jit_warmup(progress)
     n = max(1, round(n_elements ** (1 / 3)))
@@ -187,7 +185,7 @@ def benchmark_assembly(n_elements: int = 100_000, *, repeats: int = 3, progress=
     nnz = int(K.nnz)
     del r, K
     t_tan, t_res = [], []
-    for i in range(repeats):
+    for _ in range(repeats):
         t0 = time.perf_counter()
         asm.assemble(x, tangent=True)
         t_tan.append(time.perf_counter() - t0)
@@ -217,13 +215,6 @@ def benchmark_assembly(n_elements: int = 100_000, *, repeats: int = 3, progress=
 
 def benchmark_case(target_dofs: int, *, baseline: bool = True, repeats: int = 3, progress=print) -> dict:
     """Solve the gravity-loaded block at ~``target_dofs`` DOFs and time its parts."""
-    import scipy.sparse.linalg as spla
-
-    from ..mechanics import Gravity, NeoHookean, Problem, fixed, solve
-    from ..mechanics.assembly import Assembler
-    from ..mechanics.linear import LinearSolver, PardisoSolver, make_linear_solver
-    from ..mesh.generators import box_mesh
-
     shape = box_shape_for_dofs(target_dofs)
     mesh = box_mesh(shape, BLOCK_SIZE)
     problem = Problem(mesh, NeoHookean(c1=C1, density=DENSITY), [fixed("zmin")], [Gravity(GRAVITY)])

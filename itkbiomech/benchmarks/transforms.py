@@ -23,16 +23,23 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from scipy.interpolate import griddata
 
+from ..itk_adapters import ImageGrid
+from ..mesh.generators import box_mesh
+from ..mesh.locate import PointLocator
+from ..registration import ffd_registration, hybrid_registration
+from ..studies.texture import textured_image
+from ..transform import fe_displacement_field
+from ..units import MM
+from ..verification.transforms import bent_configuration, grid_around, hybrid_pair
+from ..warp import warp_image
 from .common import machine_info, median_time
 
 __all__ = ["run_transforms_benchmark", "format_transforms_benchmark"]
 
 
 def _bench_mesh(n):
-    from ..mesh.generators import box_mesh
-    from ..verification.transforms import bent_configuration
-
     mesh = box_mesh((n, n, n), (0.12, 0.12, 0.12))
     return mesh, bent_configuration(mesh, amplitude=0.08)
 
@@ -40,13 +47,6 @@ def _bench_mesh(n):
 def run_transforms_benchmark(*, quick: bool = False, repeats: int = 3, progress=print) -> dict:
     """Run the transform benchmark; returns a JSON-able dict."""
     import itk
-
-    from ..itk_adapters import ImageGrid
-    from ..mesh.locate import PointLocator
-    from ..transform import fe_displacement_field
-    from ..units import MM
-    from ..verification.transforms import grid_around
-    from ..warp import warp_image
 
     n_el = 30 if quick else 46
     size = 128 if quick else 256
@@ -73,8 +73,6 @@ def run_transforms_benchmark(*, quick: bool = False, repeats: int = 3, progress=
     t_loc = time.perf_counter() - t0
     progress(f"  point-locator baseline: {t_loc:.2f} s")
 
-    from scipy.interpolate import griddata
-
     t0 = time.perf_counter()
     X_mm = mesh.nodes / MM
     sel = np.flatnonzero(inside.ravel())
@@ -84,8 +82,6 @@ def run_transforms_benchmark(*, quick: bool = False, repeats: int = 3, progress=
     err = err[np.isfinite(err)]
     progress(f"  scipy griddata baseline (inside voxels only): {t_griddata:.2f} s, "
              f"error vs FE field mean {err.mean():.3g} mm, max {err.max():.3g} mm")
-
-    from ..studies.texture import textured_image
 
     image = textured_image(grid, correlation_mm=3 * spacing, seed=0)
     warp_image(image, fe.transform)
@@ -110,9 +106,6 @@ def run_transforms_benchmark(*, quick: bool = False, repeats: int = 3, progress=
 
 
 def _bench_ffd(*, quick, progress):
-    from ..registration import ffd_registration, hybrid_registration
-    from ..verification.transforms import hybrid_pair
-
     # The verification pair (60 x 50 x 40 mm block) sampled so that the grid is ~128^3.
     spacing = 1.5 if quick else 84.0 / 128
     pair = hybrid_pair(spacing_mm=spacing)

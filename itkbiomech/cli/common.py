@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import sys
 
+from ..diagnosis import DiagnosisSettings
 from ..errors import InputError, SolverError
 
 __all__ = ["to_json", "progress", "report_errors", "emit", "add_diagnosis_options", "diagnosis_settings",
@@ -65,8 +66,6 @@ def add_diagnosis_options(q) -> None:
 
 def diagnosis_settings(args):
     """:class:`~itkbiomech.diagnosis.DiagnosisSettings` from the diagnosis options (defaults where not given)."""
-    from ..diagnosis import DiagnosisSettings
-
     kw = {}
     if getattr(args, "element_mm", None):
         kw["element_mm"] = args.element_mm

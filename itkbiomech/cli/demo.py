@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..studies.phantoms import EFFECTS, SIZES
+from ..diagnosis import diagnose
+from ..studies.phantoms import EFFECTS, SIZES, generate_phantom
 from .common import add_diagnosis_options, diagnosis_settings, print_outcome, progress, report_errors
 from .phantom import add_phantom_options
 
@@ -24,9 +25,6 @@ def add_arguments(d) -> None:
 
 
 def run(args) -> int:
-    from ..diagnosis import diagnose
-    from ..studies.phantoms import generate_phantom
-
     out = Path(args.out)
     study_dir = out / "study"
     what = {"compression": "compression phantom", "chest-wall": "prone-to-supine phantom"}.get(args.kind, args.kind)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from ..diagnosis import diagnose
 from .common import add_diagnosis_options, diagnosis_settings, print_outcome, progress, report_errors
 
 NAME = "diagnose"
@@ -15,8 +16,6 @@ def add_arguments(dg) -> None:
 
 
 def run(args) -> int:
-    from ..diagnosis import diagnose
-
     def diagnose_study():
         d = diagnose(args.study, args.out, settings=diagnosis_settings(args), scheduler=args.scheduler or "local",
                      progress=progress, n_workers=args.workers)

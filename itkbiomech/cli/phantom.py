@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..studies.phantoms import ANATOMIES, EFFECTS, SIZES
+from ..studies.phantoms import ANATOMIES, EFFECTS, SIZES, generate_phantom
 from .common import progress, report_errors
 
 NAME = "phantom"
@@ -37,8 +37,6 @@ def add_arguments(ph) -> None:
 
 
 def run(args) -> int:
-    from ..studies.phantoms import generate_phantom
-
     def write():
         generate_phantom(args.out, kind=args.kind, effect=args.effect, seed=args.seed, size=args.size,
                          wall=args.wall, anatomy=args.anatomy, data_dir=args.data, progress=progress,

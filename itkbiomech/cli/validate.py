@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from ..validation.niftysim import format_niftysim_validation, run_niftysim_comparison
 from .common import emit, progress, report_errors
 
 NAME = "validate"
@@ -38,8 +39,6 @@ def add_arguments(va) -> None:
 
 
 def run(args) -> int:
-    from ..validation.niftysim import format_niftysim_validation, run_niftysim_comparison
-
     elements = tuple(args.element) if args.element else ("tet4", "tet4-anp")
     # the explicit run always starts from rest: a start from NiftySim's state
     # is static only

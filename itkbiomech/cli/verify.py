@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 
+from ..verification import format_table
 from .common import progress, to_json
 
 NAME = "verify"
@@ -27,8 +28,6 @@ def add_arguments(v) -> None:
 
 def run_suite(suite: str, as_json: bool, cases=None) -> int:
     """Run one suite's cases (all, or the named ones); exit status 0 when every case passed."""
-    from ..verification import format_table
-
     module, runner = SUITES[suite]
     results = getattr(importlib.import_module(module), runner)(cases, progress=None if as_json else progress)
     if as_json:

@@ -22,8 +22,10 @@ import logging
 import time
 
 import numpy as np
+from scipy import optimize
 
 from ..errors import InputError, SolverError
+from ..model import simulate
 
 __all__ = ["Candidate", "CandidateFit", "candidates_for", "fit_candidate", "screen_candidate", "WALL_LAYER_MM"]
 
@@ -309,10 +311,6 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
         the predictions by less are reported as unresolved
         (:meth:`Candidate.uncertainty`).
     """
-    from scipy import optimize
-
-    from ..model import simulate
-
     t0 = time.perf_counter()
     targets = {t.name: t for t in study.targets}
     rows = _objective_rows(corr, candidate.region)

@@ -21,8 +21,16 @@ import dataclasses
 import logging
 
 import numpy as np
+from scipy import ndimage, stats
 
 from ..errors import InputError
+from ..itk_adapters import image_from_array, image_grid
+from ..mesh.locate import PointLocator, interpolate_at
+from ..metrics.blockmatching import block_matching, sample_image
+from ..metrics.statistics import describe
+from ..model import wall_signed_distance_mm
+from ..transform import fe_displacement_field, map_points
+from ..warp import warp_image, warp_labels
 
 __all__ = ["Correspondences", "TargetData", "block_errors", "measure_correspondences", "independent_blocks",
            "noise_floor", "regional_statistics", "warp_source"]
@@ -76,8 +84,6 @@ class Correspondences:
 
     def residuals(self, mesh, x_target_m) -> np.ndarray:
         """Predicted minus measured target positions (n, 3) mm for nodal target positions (m)."""
-        from ..mesh.locate import interpolate_at
-
         # the points were located once; each model only interpolates its nodal positions
         return interpolate_at(mesh, np.asarray(x_target_m) * 1e3, self.element, self.xi) - self.target_mm
 
@@ -85,10 +91,6 @@ class Correspondences:
 def warp_source(mesh, x_target_m, source_image, target_image, *, labels=False):
     """The source image (or labels) pulled back through a model onto the target grid, with the body mask."""
     import itk
-
-    from ..itk_adapters import image_grid
-    from ..transform import fe_displacement_field
-    from ..warp import warp_image, warp_labels
 
     fe = fe_displacement_field(mesh, x_target_m, image_grid(target_image))
     if labels:
@@ -100,9 +102,6 @@ def warp_source(mesh, x_target_m, source_image, target_image, *, labels=False):
 
 def block_errors(target: TargetData, warped, warped_mask, *, block_mm: float):
     """Block matching of the target (fixed) against a warped model image (moving)."""
-    from ..itk_adapters import image_from_array, image_grid
-    from ..metrics.blockmatching import block_matching
-
     g = image_grid(target.image)
     fm = image_from_array(target.mask.astype(np.uint8), g)
     mm = image_from_array(warped_mask.astype(np.uint8), g)
@@ -122,10 +121,6 @@ def independent_blocks(centres, block_mm) -> np.ndarray:
 def measure_correspondences(mesh, x_target_m, field, target: TargetData, *, source_labels=None,
                             chest_wall=None) -> Correspondences:
     """Correspondences from the valid blocks of ``field`` (baseline model ``x_target_m``)."""
-    from ..mesh.locate import PointLocator
-    from ..metrics.blockmatching import sample_image
-    from ..transform import map_points
-
     ok = np.asarray(field.valid, bool)
     if ok.sum() < 10:
         raise InputError(f"target {target.name!r}: only {int(ok.sum())} valid blocks; the warped model and the "
@@ -138,8 +133,6 @@ def measure_correspondences(mesh, x_target_m, field, target: TargetData, *, sour
     inside = elem >= 0
     indep = independent_blocks(field.centres, field.block_mm)[ok]
     if chest_wall is not None:
-        from ..model import wall_signed_distance_mm
-
         wall = np.abs(wall_signed_distance_mm(chest_wall, X))
     else:
         wall = np.full(len(X), np.inf)
@@ -159,9 +152,6 @@ def noise_floor(target: TargetData, *, block_mm: float, seed: int = 0) -> dict:
     upper estimate).
     """
     import itk
-    from scipy import ndimage
-
-    from ..itk_adapters import image_from_array, image_grid
 
     a = itk.array_from_image(target.image).astype(np.float64)
     far = ~ndimage.binary_dilation(target.mask, iterations=3)
@@ -187,8 +177,6 @@ def regional_statistics(corr_list, residuals: dict, model_displacement: dict | N
     target's correspondences; ``model_displacement`` the model's own
     displacement magnitude at the same points (optional).
     """
-    from scipy import stats
-
     mags = np.concatenate([np.linalg.norm(residuals[c.target], axis=1) for c in corr_list])
     wall = np.concatenate([c.wall_distance_mm for c in corr_list])
     lab = np.concatenate([c.label for c in corr_list])
@@ -210,7 +198,5 @@ def regional_statistics(corr_list, residuals: dict, model_displacement: dict | N
 
 
 def _desc(x):
-    from ..metrics.statistics import describe
-
     d = describe(x)
     return {"mean_mm": d["mean"], "se_mm": d["se"], "n": d["n"]}

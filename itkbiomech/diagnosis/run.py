@@ -37,8 +37,27 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage, stats
 
 from ..errors import InputError, SolverError
+from ..itk_adapters import image_grid
+from ..mesh.locate import PointLocator
+from ..metrics.landmarks import mask_measures
+from ..metrics.similarity import ncc
+from ..metrics.statistics import describe
+from ..model import baseline_spec, block_edge_mm, model_mesh, resolve_chest_wall, simulate, supports_beyond_plates
+from ..report import write_report
+from ..studies.folder import Study, read_study
+from .candidates import WALL_LAYER_MM, candidates_for, fit_candidate, screen_candidate
+from .evidence import (
+    TargetData,
+    block_errors,
+    independent_blocks,
+    measure_correspondences,
+    noise_floor,
+    regional_statistics,
+    warp_source,
+)
 
 __all__ = ["DiagnosisSettings", "Diagnosis", "diagnose", "Executor"]
 
@@ -170,8 +189,6 @@ class Diagnosis:
 def _target_data(study, scan):
     import itk
 
-    from .evidence import TargetData
-
     img = study.read_image(scan.image)
     img = itk.cast_image_filter(img, ttype=(type(img), itk.Image[itk.F, 3]))
     labels = None
@@ -188,8 +205,6 @@ def _target_data(study, scan):
 
 def _one_sided_paired(before, after):
     """p of the one-sided paired t-test 'after < before' (nan for fewer than 3 pairs)."""
-    from scipy import stats
-
     if len(before) < 3:
         return float("nan")
     d = np.asarray(before) - np.asarray(after)
@@ -222,9 +237,6 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
     progress : callable(str), optional
         Receives one line per stage.
     """
-    from ..studies.folder import Study, read_study
-    from ..model import resolve_chest_wall
-
     t_start = time.perf_counter()
     say = progress or (lambda m: log.info(m))
     if not isinstance(study, Study):
@@ -250,14 +262,9 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
         raise
 
 
-def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
+def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):  # noqa: C901 (to be split into stages)
     """The stages of :func:`diagnose`; records its results in ``partial`` as they come."""
     import itk
-
-    from ..itk_adapters import image_grid
-    from .candidates import WALL_LAYER_MM, candidates_for, fit_candidate, screen_candidate
-    from .evidence import block_errors, measure_correspondences, noise_floor, regional_statistics, warp_source
-    from ..model import baseline_spec, model_mesh, simulate, supports_beyond_plates
 
     source = study.read_image(study.source.image)
     source = itk.cast_image_filter(source, ttype=(type(source), itk.Image[itk.F, 3]))
@@ -503,7 +510,6 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
     partial.clear()
     partial.update(summary, failed_stage="report")      # a failing report keeps the whole summary
     diag = Diagnosis(summary, out)
-    from ..report import write_report
 
     diag.figures = write_report(diag, fields={"baseline": fields0, "final": models[-1]["_bm"]},
                                 targets=targets, mesh=mesh, ladder=ladder)
@@ -524,8 +530,6 @@ class _ComparisonMeshes:
     """
 
     def __init__(self, labels, grid, chest_wall, element_mm):
-        from ..model import block_edge_mm, model_mesh
-
         self._make = lambda mm: model_mesh(labels, grid, mm, chest_wall)
         h = float(np.min(grid.spacing))
         self._edges = {"refined": block_edge_mm(max(h, FINE_FACTOR * element_mm), grid),
@@ -563,9 +567,6 @@ def _discretisation_floor(spec, study, corr, residuals, checks, element_mm, warn
     comparison mesh converges, ``mean_mm`` is None (the floor is not known)
     and the diagnosis goes on without it.
     """
-    from ..mesh.locate import PointLocator
-    from ..model import simulate
-
     def moved(kind, mm, other):
         loc = PointLocator(other, other.nodes * 1e3)
         out = []
@@ -657,9 +658,6 @@ def _jsonable(x):
 
 def _measure_model(step, mesh, study, source, src_labels, targets, block_mm):
     """Block matching and per-inclusion landmarks of one model on every target."""
-    from ..metrics.statistics import describe
-    from .evidence import block_errors, warp_source
-
     bm, lm = {}, []
     for td in targets:
         warped, wmask = warp_source(mesh, step["positions"][td.name], source, td.image)
@@ -680,10 +678,6 @@ def _measure_model(step, mesh, study, source, src_labels, targets, block_mm):
 def _inclusion_measures(warped_labels, td, study):
     """CENT, SMAD, DICE of each landmarked inclusion: the label component nearest its landmark."""
     import itk
-    from scipy import ndimage
-
-    from ..itk_adapters import image_grid
-    from ..metrics.landmarks import mask_measures
 
     if not td.landmarks:
         return []
@@ -718,8 +712,6 @@ def _inclusion_measures(warped_labels, td, study):
 
 
 def _landmark_summary(lm):
-    from ..metrics.statistics import describe
-
     if not lm:
         return None
     out = {}
@@ -730,8 +722,6 @@ def _landmark_summary(lm):
 
 
 def _landmark_test(base, final):
-    from scipy import stats
-
     a = {(r["target"], r["inclusion"]): r for r in base["landmarks_per_inclusion"]}
     b = {(r["target"], r["inclusion"]): r for r in final["landmarks_per_inclusion"]}
     keys = sorted(set(a) & set(b))
@@ -749,10 +739,6 @@ def _landmark_test(base, final):
 
 def _paired_blocks(base: dict, model: dict) -> dict:
     """Paired test of block-matching error magnitudes on non-overlapping blocks valid in both."""
-    from scipy import stats
-
-    from .evidence import independent_blocks
-
     xs, ys = [], []
     for name, fb in base.items():
         fm = model[name]
@@ -775,10 +761,6 @@ def _mesh_convergence(final, study, source, targets, mesh, checks, element_mm, w
     it fails (noted in ``warnings``). Returns None where neither converges.
     """
     import itk
-
-    from ..metrics.similarity import ncc
-    from .evidence import warp_source
-    from ..model import simulate
 
     own = {td.name: itk.array_from_image(warp_source(mesh, final["positions"][td.name], source, td.image)[0])
            for td in targets}

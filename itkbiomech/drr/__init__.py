@@ -8,10 +8,15 @@ Layers: :mod:`.geometry` (source, detector, pose; numpy), :mod:`.raycast`
 
 from .align import PoseAlignment, Rigid2D, align_pose, rigid_2d
 from .geometry import ProjectionGeometry, VolumePose, rotation_matrix
-from .project import (detector_image, itk_ray_cast_drr, project_intensity, project_labels, projected_mask,
-                      pseudo_xray)
-from .xray import (BREAST_MU_PER_M, PHANTOM_MU_PER_M, attenuation_from_tissues, beer_lambert, effective_mu,
-                   for_presentation)
+from .project import detector_image, itk_ray_cast_drr, project_intensity, project_labels, projected_mask, pseudo_xray
+from .xray import (
+                      BREAST_MU_PER_M,
+                      PHANTOM_MU_PER_M,
+                      attenuation_from_tissues,
+                      beer_lambert,
+                      effective_mu,
+                      for_presentation,
+)
 
 __all__ = ["ProjectionGeometry", "VolumePose", "rotation_matrix", "project_labels", "project_intensity",
            "projected_mask", "pseudo_xray", "detector_image", "itk_ray_cast_drr", "Rigid2D", "rigid_2d",

@@ -13,8 +13,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
+from ..itk_adapters import ImageGrid, image_from_array, image_grid
+from ..metrics.similarity import as_array
 from .geometry import ProjectionGeometry, VolumePose
-from .raycast import detector_line_integrals, label_path_lengths, line_integrals
+from .raycast import detector_line_integrals, label_path_lengths, line_integrals, resample_to_frame
 from .xray import beer_lambert
 
 __all__ = ["project_labels", "project_intensity", "pseudo_xray", "detector_image", "itk_ray_cast_drr",
@@ -22,16 +24,11 @@ __all__ = ["project_labels", "project_intensity", "pseudo_xray", "detector_image
 
 
 def _volume(image, name):
-    from ..itk_adapters import image_grid
-    from ..metrics.similarity import as_array
-
     return image_grid(image), as_array(image, name)
 
 
 def _native_array(image):
     """Pixels as float32 when the image is float32 (no float64 copy), else float64."""
-    from ..metrics.similarity import as_array
-
     if isinstance(image, np.ndarray):
         return image if image.dtype == np.float32 else image.astype(np.float64)
     if type(image).__module__.split(".")[0] == "itk":
@@ -102,9 +99,6 @@ def project_labels(label_image, geometry: ProjectionGeometry, *, pose: VolumePos
 
 def _beam_frame_volume(vol, grid, geometry: ProjectionGeometry, pose: VolumePose):
     """The volume resampled onto a grid aligned with (u, v, w), at its smallest spacing."""
-    from ..itk_adapters import ImageGrid
-    from .raycast import resample_to_frame
-
     D = np.column_stack([geometry.u, geometry.v, geometry.w])
     c = pose.apply(_box_corners(grid)) @ D                             # (u, v, w) coordinates
     h = float(np.min(grid.spacing))
@@ -136,8 +130,6 @@ def project_intensity(image, geometry: ProjectionGeometry, *, pose: VolumePose |
         faster for rotated poses (the pose loop), at the price of a second
         interpolation (no longer ITK's samples exactly).
     """
-    from ..itk_adapters import image_grid
-
     if method not in ("auto", "rays", "resample"):
         raise InputError(f"method must be 'auto', 'rays' or 'resample', got {method!r}")
     grid = image_grid(image)
@@ -228,7 +220,6 @@ def itk_ray_cast_drr(image, geometry: ProjectionGeometry, *, pose: VolumePose | 
     grid, vol = _volume(image, "image")
     pose = VolumePose() if pose is None else pose
     _rays(grid, geometry, pose)                       # the same input checks
-    from ..itk_adapters import image_from_array
 
     img = image_from_array(vol.astype(np.float32), grid)
     IT = type(img)

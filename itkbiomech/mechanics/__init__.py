@@ -1,12 +1,10 @@
 """Large-deformation finite elasticity (numpy/numba, SI units; never imports ITK)."""
 
-from .materials import NeoHookean, TransverselyIsotropic
-from .problem import (Displacement, Gravity, NodalForce, NodalSpring, Problem, SurfaceTraction,
-                      fixed, prescribed)
-from .solver import (NewtonSettings, Solution, StepRecord, solve,
-                     solve_by_nodal_pressure_continuation)
-from .linear import make_linear_solver
 from .contact import Contact, Frictional, Frictionless, RigidPlate, Tied
+from .linear import make_linear_solver
+from .materials import NeoHookean, TransverselyIsotropic
+from .problem import Displacement, Gravity, NodalForce, NodalSpring, Problem, SurfaceTraction, fixed, prescribed
+from .solver import NewtonSettings, Solution, StepRecord, solve, solve_by_nodal_pressure_continuation
 
 __all__ = ["NeoHookean", "TransverselyIsotropic", "Problem", "Displacement", "fixed", "prescribed", "Gravity",
            "NodalForce", "NodalSpring", "SurfaceTraction", "NewtonSettings", "Solution", "StepRecord",

@@ -35,9 +35,13 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from itertools import combinations
 
 import numpy as np
+import scipy.sparse as sp
 from numba import njit, prange
+from scipy.sparse.csgraph import reverse_cuthill_mckee
+from tqdm.auto import tqdm
 
 from ..errors import InputError, SolverError
 from .assembly import Assembler
@@ -317,9 +321,6 @@ def _node_map(conn, n_nodes):
 
 def _bandwidth_order(asm) -> np.ndarray:
     """Reverse Cuthill-McKee order of the mesh's node graph (new -> old node numbers)."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import reverse_cuthill_mckee
-
     n = asm.mesh.n_nodes
     g = sp.csr_matrix((np.ones(len(asm.node_cols), dtype=np.int8), asm.node_cols, asm.node_rowptr), shape=(n, n))
     return np.asarray(reverse_cuthill_mckee(g, symmetric_mode=True), dtype=np.int64)
@@ -366,7 +367,6 @@ def critical_time_step(mesh, c1, kappa, rho) -> float:
             amax = np.maximum(amax, 0.5 * np.linalg.norm(np.cross(P[:, b] - P[:, a], P[:, c] - P[:, a]), axis=1))
         h = 3.0 * vol / amax
     else:
-        from itertools import combinations
         P = X[conn]
         h = np.full(len(conn), np.inf)
         for a, b in combinations(range(conn.shape[1]), 2):
@@ -375,7 +375,8 @@ def critical_time_step(mesh, c1, kappa, rho) -> float:
     return float(np.min(h / cp))
 
 
-def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bool = False,
+# complexity: the time loop and its records in one place
+def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bool = False,  # noqa: C901
                    check_every: int = 1000, stop_time: float | None = None,
                    watch=None, node_order: str = "rcm", tet4_kernel: str = "gather") -> ExplicitSolution:
     """Integrate the equations of motion from rest by central differences.
@@ -523,7 +524,6 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
     pf = np.zeros(len(plates))
     bar = None
     if progress:
-        from tqdm.auto import tqdm
         bar = tqdm(total=steps, desc="explicit", unit="step", mininterval=1.0)
     last_good, last_t = u.copy(), 0.0
     t0 = time.perf_counter()

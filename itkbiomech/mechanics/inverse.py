@@ -14,14 +14,18 @@ thesis could only fix the contact nodes; THESIS_NOTES "Open problems" 2).
 
 from __future__ import annotations
 
+import dataclasses
+import dataclasses as _dc
 import logging
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from ..errors import InputError, MeshError, SolverError
-from .problem import Problem
+from .contact import ContactState, RigidPlate, Tied
+from .problem import Gravity, Problem
 from .solver import NewtonSettings, Solution, solve
 
 log = logging.getLogger("itkbiomech.mechanics.inverse")
@@ -101,7 +105,6 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
     best_r = None            # the residual of the best state (set with it)
     bar = None
     if progress:
-        from tqdm.auto import tqdm
         bar = tqdm(total=max_iterations, desc="unloaded state")
     try:
         for k in range(max_iterations):
@@ -188,8 +191,6 @@ def _settle_on_supports(problem: Problem, X: np.ndarray) -> np.ndarray:
     reference is moved along the plate normal until its nearest slave node
     touches, wherever no Dirichlet constraint fixes that direction.
     """
-    from .contact import ContactState, RigidPlate, Tied
-
     cdofs, _ = problem.dirichlet()
     comp = np.zeros((len(X), 3), dtype=bool)
     comp.reshape(-1)[cdofs] = True
@@ -217,7 +218,6 @@ def reload(unloaded: UnloadedState, constraints=None, loads=None, contacts=None,
     (e.g. compression plates).
     """
     p = unloaded.problem
-    import dataclasses
     new = dataclasses.replace(
         p,
         constraints=p.constraints if constraints is None else tuple(constraints),
@@ -243,7 +243,6 @@ def prone_to_supine(prone: Problem, supine_gravity, *, constraints=None, contact
     -------
     (UnloadedState, Solution)
     """
-    from .problem import Gravity
     state = unloaded_reference(prone, tolerance=tolerance, progress=progress)
     other = [ld for ld in prone.loads if not isinstance(ld, Gravity)]
     sol = reload(state, constraints=constraints, loads=other + [Gravity(tuple(supine_gravity))],
@@ -260,9 +259,6 @@ def unload_and_compress(imaged: Problem, plates, *, gravity_ramp=(0.0, 0.3), pla
     re-applied over ``gravity_ramp`` and the imaged problem's own contacts
     (the plate it rested on) are kept. Returns (UnloadedState, Solution).
     """
-    import dataclasses as _dc
-
-    from .problem import Gravity
     state = unloaded_reference(imaged, tolerance=tolerance, progress=progress)
     loads = [(_dc.replace(ld, ramp=gravity_ramp) if isinstance(ld, Gravity) else ld) for ld in imaged.loads]
     moved = [_dc.replace(c, master=_dc.replace(c.master, ramp=plate_ramp)) for c in plates]

@@ -13,6 +13,7 @@ pattern; the symbolic analysis is also done once per pattern.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import weakref
@@ -90,7 +91,6 @@ class PardisoSolver(LinearSolver):
         self._ps = PyPardisoSolver(mtype=-2 if symmetric else 11)
         if self.single:
             # explicit parameters: MKL's defaults for this matrix type, then single precision
-            import ctypes
 
             self._ps.libmkl.pardisoinit(self._ps.pt.ctypes.data_as(ctypes.POINTER(self._ps._pt_type[0])),
                                         ctypes.byref(ctypes.c_int32(self._ps.mtype)),

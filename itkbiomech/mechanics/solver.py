@@ -9,6 +9,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
+from tqdm.auto import tqdm
 
 from ..errors import InputError, SingularSystemError, SolverError
 from .assembly import Assembler
@@ -249,7 +250,8 @@ class _Reducer:
         return A
 
 
-def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | None = None,
+# complexity: load stepping with cut-backs, warm starts and the stability check
+def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | None = None,  # noqa: C901
           linear_solver: str | LinearSolver = "auto", initial_positions: np.ndarray | None = None,
           progress: bool = False, check_supports: bool = True,
           check_initial_contact: bool = True) -> Solution:
@@ -362,7 +364,6 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
 
     bar = None
     if progress:
-        from tqdm.auto import tqdm
         bar = tqdm(total=1.0, desc="load", unit="", bar_format="{l_bar}{bar}| {n:.3f}/1 [{elapsed}]")
     cutbacks = 0
     step = 0
@@ -609,7 +610,7 @@ def _factorize_descent(ls, A, st, rec, memory):
     return As
 
 
-def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, reducer):
+def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, reducer):  # noqa: C901 (Newton with line search, shifts and contact updates)
     # ``asm`` is the _System (elasticity + contact) evaluated at load factor ``lam``
     """One load increment; returns (x, r, W, reducer, K) or None on failure (K: the tangent at x)."""
     x = x0.copy()

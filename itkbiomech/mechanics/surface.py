@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import meshio
 import numpy as np
 from numba import njit
 from scipy.spatial import cKDTree
@@ -126,8 +127,6 @@ class RigidSurface:
     @classmethod
     def from_file(cls, path, *, length_unit: str = "mm", **kwargs) -> "RigidSurface":
         """Read a triangulated surface (any format meshio reads), converting to m."""
-        import meshio
-
 
         try:
             m = meshio.read(path)

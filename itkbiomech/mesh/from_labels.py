@@ -22,6 +22,7 @@ from ..errors import InputError, MeshError
 from ..units import MM
 from .cells import HEX8
 from .core import Mesh
+from .smoothing import smooth_surface
 
 __all__ = ["hex_mesh_from_labels", "image_geometry"]
 
@@ -266,7 +267,7 @@ def hex_mesh_from_labels(labels, spacing, origin=(0.0, 0.0, 0.0), direction=None
     # ---- outer surface: faces whose neighbouring block is not an element
     kp = np.pad(keep, 1, constant_values=False)
     face_list = []
-    for f, local in enumerate(HEX8.faces):
+    for local in HEX8.faces:
         off = offsets[local]
         axis = int(np.flatnonzero((off == off[0]).all(axis=0))[0])
         step = 1 if off[0, axis] == 1 else -1
@@ -283,6 +284,5 @@ def hex_mesh_from_labels(labels, spacing, origin=(0.0, 0.0, 0.0), direction=None
                 element_labels=element_labels, tissue_labels=tuple(int(t) for t in tissue),
                 gauss_fractions=fractions, node_sets=node_sets, surfaces={"boundary": faces})
     if smoothing_iterations:
-        from .smoothing import smooth_surface
         mesh = smooth_surface(mesh, iterations=int(smoothing_iterations))
     return mesh

@@ -485,7 +485,7 @@ _NIFTYSIM_IGNORED = {"Output", "SystemParams", "Nodes", "Elements", "ElementSet"
                      "Constraint", "ContactPlate"}
 
 
-def read_niftysim_model(path) -> NiftySimModel:
+def read_niftysim_model(path) -> NiftySimModel:  # noqa: C901 (one branch per XML section of the format)
     """Read a NiftySim XML model (mm, kg, s) into SI units.
 
     Supported content: ``SystemParams`` (TimeStep, TotalTime, DampingCoeff,

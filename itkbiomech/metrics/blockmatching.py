@@ -34,16 +34,20 @@ returned as zero.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 
+import meshio
 import numpy as np
 from scipy import ndimage
-
-from . import _bmkernels
+from scipy.spatial import cKDTree
 
 from ..errors import InputError
+from ..itk_adapters import image_from_array, image_grid
+from . import _bmkernels
 from .similarity import as_array
+from .statistics import describe
 
 __all__ = ["BlockMatchingSettings", "block_matching", "global_translation", "BlockMatchingMetric",
            "match_blocks", "sample_image"]
@@ -153,8 +157,6 @@ class ErrorField:
 
     def summary(self) -> dict:
         """Mean +- standard error of the magnitudes with n, median and 95th percentile (mm)."""
-        from .statistics import describe
-
         m = self.magnitudes
         out = describe(m)
         out["dropped"] = dict(self.reasons)
@@ -179,8 +181,6 @@ class ErrorField:
 
     def near_surface(self, points_mm, within_mm: float) -> "ErrorField":
         """Blocks within ``within_mm`` of a surface given by points (n, 3) mm (e.g. mesh surface nodes)."""
-        from scipy.spatial import cKDTree
-
         d, _ = cKDTree(np.asarray(points_mm, dtype=float)).query(self.centres)
         return self.subset(d <= within_mm)
 
@@ -191,8 +191,6 @@ class ErrorField:
         ``(normal, tangential)``: signed normal component (mm, along the
         given normals) and tangential magnitude (mm).
         """
-        from scipy.spatial import cKDTree
-
         pts = np.asarray(points_mm, dtype=float)
         nrm = np.asarray(normals, dtype=float)
         if nrm.shape != pts.shape:
@@ -213,8 +211,6 @@ class ErrorField:
 
     def to_vtk(self, path) -> None:
         """Valid blocks as VTK points with the vectors (for ParaView's Glyph filter)."""
-        import meshio
-
         c = self.centres[self.valid]
         v = self.vectors[self.valid]
         cells = [("vertex", np.arange(len(c))[:, None])]
@@ -270,8 +266,6 @@ class ErrorField:
 
 
 def _show_slice(ax, image, normal, at_mm, axes2):
-    from ..itk_adapters import image_grid
-
     grid = image_grid(image)
     arr = as_array(image)
     if not np.allclose(grid.direction, np.eye(3), atol=1e-6):
@@ -289,8 +283,6 @@ def _show_slice(ax, image, normal, at_mm, axes2):
 
 def sample_image(image, points_mm, order: int = 0) -> np.ndarray:
     """Values of an ITK image at physical points (k, 3) in mm: spline ``order`` (0 nearest), 0 outside."""
-    from ..itk_adapters import image_grid
-
     grid = image_grid(image)
     arr = as_array(image)
     idx = grid.physical_to_index(points_mm)[:, ::-1].T     # (k, j, i) rows
@@ -550,8 +542,6 @@ REASONS = {1: "outside_image", 2: "foreground", 3: "texture", 4: "search_edge", 
 
 
 def _check_pair(fixed, moving, fixed_mask, moving_mask):
-    from ..itk_adapters import image_grid
-
     gf, gm = image_grid(fixed), image_grid(moving)
     if not gf.same_as(gm):
         raise InputError("fixed and moving images must lie on the same grid (size, spacing, origin, "
@@ -593,8 +583,6 @@ def block_matching(fixed, moving, *, fixed_mask=None, moving_mask=None,
     -------
     ErrorField
     """
-    import dataclasses
-
     if overrides:
         try:
             settings = dataclasses.replace(settings, **overrides)
@@ -752,8 +740,6 @@ def itk_safe_points(image, points_mm, block_radius, search_radius) -> np.ndarray
     -------
     ndarray of bool (n,)
     """
-    from ..itk_adapters import image_grid
-
     grid = image_grid(image)
     idx = np.rint(grid.physical_to_index(np.asarray(points_mm, dtype=float))).astype(np.int64)
     margin = np.broadcast_to(np.asarray(block_radius), 3) + np.broadcast_to(np.asarray(search_radius), 3)
@@ -790,8 +776,6 @@ def itk_block_matching(fixed, moving, points_mm, *, block_radius=2, search_radiu
         are centred and from where ``displacement`` is measured.
     """
     import itk
-
-    from ..itk_adapters import image_from_array
 
     grid, F, M, _, _ = _check_pair(fixed, moving, None, None)
     pts = np.asarray(points_mm, dtype=float)

@@ -17,6 +17,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import InputError
+from ..itk_adapters import image_grid
 from .similarity import as_array
 
 __all__ = ["centroid_distance", "surface_distance", "dice", "landmark_measures", "mask_measures",
@@ -24,8 +25,6 @@ __all__ = ["centroid_distance", "surface_distance", "dice", "landmark_measures",
 
 
 def _labels(a, b):
-    from ..itk_adapters import image_grid
-
     ga, gb = image_grid(a), image_grid(b)
     if not ga.same_as(gb):
         raise InputError("label images must lie on the same grid; resample one onto the other "

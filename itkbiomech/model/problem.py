@@ -8,8 +8,18 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-from ..mechanics import (Contact, Frictional, Frictionless, Gravity, NeoHookean, Problem, RigidPlate, Tied,
-                         TransverselyIsotropic, fixed)
+from ..mechanics import (
+    Contact,
+    Frictional,
+    Frictionless,
+    Gravity,
+    NeoHookean,
+    Problem,
+    RigidPlate,
+    Tied,
+    TransverselyIsotropic,
+    fixed,
+)
 from ..rotations import rotation_about_axis
 from ..units import M_TO_MM, MM
 from .chest_wall import chest_wall_faces, chest_wall_nodes, wall_master

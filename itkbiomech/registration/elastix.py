@@ -29,7 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, RegistrationError
+from ..itk_adapters import image_from_array, image_grid
 from ..transform import downcast_transform
+from ..warp import warp_image
 from .parameters import load_parameter_map
 
 __all__ = ["RegistrationResult", "ffd_registration", "fem_registration", "hybrid_registration",
@@ -134,7 +136,6 @@ def _mask_image(mask, name):
     target = itk.Image[itk.UC, 3]
     if isinstance(mask, target):
         return mask
-    from ..itk_adapters import image_from_array, image_grid
 
     return image_from_array((arr != 0).astype(np.uint8), image_grid(mask))
 
@@ -296,8 +297,6 @@ def fem_registration(fixed, moving, fe_transform, *, interpolator: str = "linear
     interpolator : str
         As in :func:`itkbiomech.warp.warp_image` (linear, like elastix here).
     """
-    from ..warp import warp_image
-
     t = _check_transform(fe_transform)
     t0 = time.perf_counter()
     warped = warp_image(_float_image(moving, "moving"), t, reference_image=_float_image(fixed, "fixed"),

@@ -12,9 +12,12 @@ from __future__ import annotations
 
 import html
 import logging
+import os
+import re
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 __all__ = ["write_report"]
 
@@ -115,11 +118,8 @@ def _figures(diag, fields, targets, mesh, ladder) -> dict:
 
 
 def _render_3d(diag, mesh, fields, ladder) -> dict:
-    import os
-
     os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
     import pyvista as pv
-    from scipy.spatial import cKDTree
 
     pv.OFF_SCREEN = True
     name, f = next(iter(fields.items()))
@@ -153,7 +153,7 @@ def _floor_sentence(d) -> str:
             "than both.")
 
 
-def _markdown(diag, figs) -> str:
+def _markdown(diag, figs) -> str:  # noqa: C901 (one branch per report section)
     s = diag.summary
     L = [f"# Diagnosis of study `{s['study']}`", ""]
     L += [f"Model mesh: {s['mesh']['elements']} hexahedra of {s['mesh']['element_mm']:g} mm ({s['mesh']['dofs']} "
@@ -255,8 +255,6 @@ def _markdown(diag, figs) -> str:
 
 def _html(md: str, title: str) -> str:
     """A small, dependency-free Markdown-to-HTML conversion for the report's own constructs."""
-    import re
-
     def inline(t):
         t = html.escape(t)
         t = re.sub(r"!\[([^\]]*)\]\(([^)]+)\)", r'<img alt="\1" src="\2" style="max-width:100%">', t)

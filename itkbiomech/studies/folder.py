@@ -20,11 +20,14 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
+from ..itk_adapters import image_grid
+from ..metrics.similarity import as_array
 
 __all__ = ["StudyError", "Tissue", "Plate", "ChestWall", "Scan", "Study", "read_study", "write_study",
            "read_landmarks", "write_landmarks"]
@@ -163,9 +166,6 @@ class Study:
 
         Returns the study itself so that ``read_study(d).validate()`` chains.
         """
-        from ..itk_adapters import image_grid
-        from ..metrics.similarity import as_array
-
         scans = (self.source,) + tuple(self.targets)
         for s in scans:
             for rel in (s.image, s.labels, s.xray, s.landmarks):
@@ -243,8 +243,6 @@ def _scan(table: dict, where: str, *, source: bool) -> Scan:
 
 def read_study(folder) -> Study:
     """Read ``folder/study.toml``; structural errors raise :class:`StudyError` naming the key."""
-    import sys
-
     if sys.version_info >= (3, 11):
         import tomllib
     else:                                   # pragma: no cover - Python 3.10

@@ -25,7 +25,17 @@ import logging
 import numpy as np
 from scipy import optimize
 
+from ..drr.align import masked_ncc, resample_on_detector
+from ..drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
+from ..drr.project import projected_mask, pseudo_xray
+from ..drr.xray import attenuation_from_tissues, for_presentation
 from ..errors import InputError
+from ..itk_adapters import ImageGrid, image_from_array
+from ..mechanics import Contact, Frictionless, Gravity, NeoHookean, Problem, RigidPlate, fixed, solve
+from ..mesh import hemisphere_mesh
+from ..metrics.landmarks import mask_measures
+from ..transform import fe_displacement_field
+from ..warp import warp_labels
 
 __all__ = ["BreastPhantom", "CompressionView", "simulate_view", "view_geometry", "estimate_pose",
            "sensitivity_figure", "clinical_target"]
@@ -77,8 +87,6 @@ class BreastPhantom:
 
     def mesh(self):
         """Hexahedral half-ellipsoid (m): node set ``base`` on the chest wall, surface ``dome``."""
-        from ..mesh import hemisphere_mesh
-
         m = hemisphere_mesh(1.0, self.mesh_n, dome="up")
         # hemisphere: base z = 0, dome +z  ->  breast: base x = 0, dome +x
         return m.with_nodes(m.nodes[:, [2, 0, 1]] * self.semi_axes_mm() * 1e-3)
@@ -111,8 +119,6 @@ class CompressionView:
 
 
 def _rotation_x(deg):
-    from ..drr.geometry import rotation_matrix
-
     return rotation_matrix((1.0, 0.0, 0.0), deg)
 
 
@@ -132,13 +138,6 @@ def simulate_view(phantom: BreastPhantom, view: CompressionView, *, pose=None, n
         ``labels`` (deformed label image on the beam-aligned grid),
         ``nipple_mm`` (deformed nipple, world mm), ``solution``.
     """
-    from .. import Contact, Frictionless, Gravity, NeoHookean, Problem, RigidPlate, fixed, solve
-    from ..drr.project import pseudo_xray
-    from ..drr.xray import attenuation_from_tissues, for_presentation
-    from ..itk_adapters import ImageGrid, image_from_array
-    from ..transform import fe_displacement_field
-    from ..warp import warp_labels
-
     if not 0.2 <= view.compression < 1.0:
         raise InputError(f"compression must be a fraction in [0.2, 1), got {view.compression!r}")
     R = _rotation_x(view.roll_deg)
@@ -198,8 +197,6 @@ def view_geometry(phantom: BreastPhantom, view: CompressionView):
     plate and the deformed grid; columns along x (towards the nipple), rows
     along -y.
     """
-    from ..drr.geometry import ProjectionGeometry
-
     half_gap = 0.5 * view.compression * phantom.height_mm
     sod = 600.0
     margin = 3.0 * phantom.voxel_mm + 1.0
@@ -227,8 +224,6 @@ def _align_yaw(target, model, geom, nipple_target_uv, nipple_model_uv, max_yaw_d
     nipple mapped onto the target nipple: ``T(x) = R(-yaw) (x - n_t) + n_m``.
     Returns (yaw_deg, params of T about (0, 0), NCC).
     """
-    from ..drr.align import masked_ncc, resample_on_detector
-
     nt, nm = np.asarray(nipple_target_uv), np.asarray(nipple_model_uv)
     m = np.ones(target.shape, bool)
 
@@ -253,10 +248,6 @@ def _detector_uv(geom, point_mm):
 
 def _tumour_smad(model_view, params, target_mask, geom):
     """SMAD (mm) of the model's projected tumour, moved by the 2-D map, against the target's."""
-    from ..drr.align import resample_on_detector
-    from ..drr.project import projected_mask
-    from ..metrics.landmarks import mask_measures
-
     mm = projected_mask(model_view["labels"], geom, 3).astype(float)
     moved = resample_on_detector(mm, geom, params) > 0.5
     if not moved.any():
@@ -300,8 +291,6 @@ def estimate_pose(phantom: BreastPhantom, target: dict, *, rolls=(-40, -30, -20,
         if with_yaw:
             yaw, params, ncc = _align_yaw(T, sim["image"], geom, target["nipple_uv"], nm)
         else:
-            from ..drr.align import masked_ncc, resample_on_detector
-
             yaw, params = 0.0, _rigid_about(target["nipple_uv"], 0.0, nm - np.asarray(target["nipple_uv"]))
             ncc = masked_ncc(T, resample_on_detector(sim["image"], geom, params), np.ones(T.shape, bool))
         smad = _tumour_smad(sim, params, mask, geom) if mask is not None else float("nan")
@@ -358,10 +347,6 @@ def clinical_target(phantom: BreastPhantom, view: CompressionView, *, yaw_deg: f
     Returns the dict :func:`estimate_pose` takes (``image``, ``nipple_uv``,
     ``tumour_mask``) plus the truth (``roll_deg``, ``yaw_deg``).
     """
-    from ..drr.geometry import VolumePose, rotation_matrix
-    from ..drr.project import projected_mask, pseudo_xray
-    from ..drr.xray import attenuation_from_tissues, for_presentation
-
     plain = simulate_view(phantom, view, progress=progress)
     geom = plain["geometry"]
     t = float(offset_mm[0]) * geom.u + float(offset_mm[1]) * geom.v

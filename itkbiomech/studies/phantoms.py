@@ -54,12 +54,21 @@ import dataclasses
 import functools
 import json
 import logging
+import tempfile
 from pathlib import Path
 
+import meshio
 import numpy as np
 from scipy import ndimage
 
 from ..errors import InputError, SolverError
+from ..itk_adapters import ImageGrid, image_from_array, read_image_array
+from ..mechanics import solve
+from ..model import baseline_spec, build_problem, model_mesh, resolve_chest_wall, simulate, solver_settings
+from ..transform import fe_displacement_field, map_points
+from ..warp import warp_image, warp_labels
+from .data import breast_ct_data_dir
+from .folder import ChestWall, Plate, Scan, Study, Tissue, read_study, write_landmarks, write_study
 
 __all__ = ["ANATOMIES", "EFFECTS", "KINDS", "SIZES", "PhantomTruth", "breast_ct_file", "generate_phantom",
            "parse_effects", "recorded_setup"]
@@ -202,8 +211,6 @@ def _draw_anatomy(rng, n_incl, r_range):
 
 
 def _grid(voxel_mm, wall="plane", anatomy="parametric"):
-    from ..itk_adapters import ImageGrid
-
     fov = FOV_CT_MM if anatomy == "breast-ct" else FOV_RIBS_MM if wall == "ribs" else FOV_MM
     lo = np.array([f[0] for f in fov])
     hi = np.array([f[1] for f in fov])
@@ -224,8 +231,6 @@ def _rib_x(Y, Z):
 
 def _write_rib_surface(path):
     """The rib surface as triangles (mm), normals towards the breast (+x)."""
-    import meshio
-
     y = np.arange(-120.0, 120.1, 5.0)
     z = np.arange(-110.0, 110.1, 5.0)
     Y, Z = np.meshgrid(y, z, indexing="ij")
@@ -257,9 +262,7 @@ def breast_ct_file(data_dir=None) -> Path:
     """The breast CT's label image: ``data_dir`` (the ``breast_ct_compression``
     folder; default ``$ITKBIOMECH_SHARED_DATA/breast_ct_compression`` or
     ``../shared/data/breast_ct_compression`` beside the checkout), checked to exist."""
-    from ..validation.niftysim import default_data_dir
-
-    d = Path(data_dir) if data_dir is not None else default_data_dir()
+    d = Path(data_dir) if data_dir is not None else breast_ct_data_dir()
     f = d / BREAST_CT_FILE
     if not f.is_file():
         raise InputError(f"the breast-CT anatomy needs {BREAST_CT_FILE} (the prone breast CT of "
@@ -273,8 +276,6 @@ def _breast_ct(path: str):
     """The breast CT's labels cropped to the breast: ``(labels [z, y, x], spacing mm, origin mm of the crop,
     centre mm of the breast in CT x and y)``, checked (integer classes 0-3, identity direction, first
     slice on the chest wall z = 0)."""
-    from ..itk_adapters import read_image_array
-
     lab, grid = read_image_array(path)
     if lab.ndim != 3 or not np.issubdtype(lab.dtype, np.integer):
         raise InputError(f"{path}: expected a 3-D integer label image, got {lab.dtype} {lab.shape}")
@@ -411,8 +412,6 @@ def _targets(size, body_extent_mm, kind="compression", level=None):
     element) starts in contact, and travel that much further. The
     chest-wall kind has one target: supine, gravity towards the wall, no plates.
     """
-    from .folder import Plate, Scan
-
     if kind == "chest-wall":
         return (Scan("supine", "supine.nii.gz", SUPINE_GRAVITY, "supine_labels.nii.gz",
                      landmarks="landmarks_supine.csv"),)
@@ -437,8 +436,6 @@ def _targets(size, body_extent_mm, kind="compression", level=None):
 
 def _truth_spec(effects, rng, study, kind="compression"):
     """The truth model: the recorded one with the hidden effects, sizes drawn from ``rng``."""
-    from ..model import baseline_spec
-
     spec = baseline_spec(study)
     params = {}
     for e in effects:
@@ -504,8 +501,6 @@ def _recorded_setup(rng, size, out, name, kind="compression", wall="plane", anat
                     level=None):
     """The anatomy (drawn from ``rng``) on the fine render grid and the recorded set-up
     (what study.toml says, independent of any hidden effect)."""
-    from .folder import ChestWall, Scan, Study, Tissue
-
     cfg = SIZES[size]
     h, f = cfg["voxel_mm"], cfg["render_factor"]
     fine = _grid(h / f, wall, anatomy)
@@ -571,10 +566,6 @@ def recorded_setup(*, seed: int = 0, size: str = "small", kind: str = "compressi
     for this ``seed``. Meant for benchmarks and solver studies on the
     phantom's geometry, chest wall and plates.
     """
-    import tempfile
-
-    from ..model import resolve_chest_wall
-
     _check_kind_size(kind, size, wall, anatomy, level)
     root = tempfile.mkdtemp(prefix="itkbiomech-setup-") if wall == "ribs" else "."
     study, _, lab_fine, fine = _recorded_setup(np.random.default_rng(int(seed)), size, root, f"phantom-setup-{seed}",
@@ -635,11 +626,6 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     """
     import itk
 
-    from ..model import simulate
-    from ..itk_adapters import image_from_array
-    from ..transform import map_points
-    from .folder import write_landmarks, write_study
-
     _check_kind_size(kind, size, wall, anatomy, level)
     if anatomy == "breast-ct":
         breast_ct_file(data_dir)                # a missing CT is named before anything is written
@@ -668,7 +654,6 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     spec, params = _truth_spec(effects, rng, study, kind)
 
     # Truth physics on a fine mesh of the analytic anatomy (the truth reference).
-    from ..model import model_mesh, resolve_chest_wall
 
     rstudy = resolve_chest_wall(study)          # the surface file's full path, for the model functions
     mesh = model_mesh(lab_fine, fine, cfg["truth_element_mm"], rstudy.chest_wall)
@@ -677,10 +662,6 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     ref_lab = image_from_array(lab_fine, fine)
     centres = np.array([q["centre_mm"] for q in anat["inclusions"]])
     if "unloaded_reference" in effects or study.source.loaded:
-        from ..mechanics import solve
-
-        from ..model import build_problem, solver_settings
-
         say("truth: the source shape carries the source gravity")
         sol = solve(build_problem(mesh, spec, source, rstudy.chest_wall), n_steps=4, settings=solver_settings())
         x_source = sol.positions
@@ -727,7 +708,6 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
                                                           "truth_mesh_elements": mesh.n_elements,
                                                           "truth_negative_eigenvalues": stability}, indent=2))
     say(f"wrote {out / 'study.toml'}")
-    from .folder import read_study
 
     return read_study(out).validate(), truth
 
@@ -735,10 +715,6 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
 def _warp_fine(mesh, x_def, ref_img, ref_lab, fine):
     """The analytic anatomy carried to the deformed positions, on the fine grid (pull-back, body only)."""
     import itk
-
-    from ..itk_adapters import image_from_array
-    from ..transform import fe_displacement_field
-    from ..warp import warp_image, warp_labels
 
     fe = fe_displacement_field(mesh, x_def, fine)
     blank = image_from_array(np.zeros(fine.shape, np.float32), fine)

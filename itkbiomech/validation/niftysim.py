@@ -51,19 +51,37 @@ stated model.
 from __future__ import annotations
 
 import functools
-import os
 import time
 from pathlib import Path
 
+import meshio
 import numpy as np
+from scipy.spatial import cKDTree
 
-from ..mechanics import NeoHookean, NewtonSettings, Problem, fixed, solve, solve_by_nodal_pressure_continuation
-from ..mechanics.contact import Contact, Frictionless, RigidPlate
-from ..mechanics.problem import Gravity
 from ..errors import InputError, SolverError
+from ..itk_adapters import ImageGrid, read_image_array
+from ..mechanics import (
+    NeoHookean,
+    NewtonSettings,
+    NodalSpring,
+    Problem,
+    fixed,
+    solve,
+    solve_by_nodal_pressure_continuation,
+)
+from ..mechanics.assembly import Assembler
+from ..mechanics.contact import Contact, Frictionless, RigidPlate
+from ..mechanics.explicit import ExplicitSettings, solve_explicit, update_coefficients
+from ..mechanics.linear import make_linear_solver
+from ..mechanics.problem import Gravity
 from ..mesh.generators import quadratic_tetrahedra
+from ..mesh.io import read_niftysim_model, write_mesh
+from ..mesh.locate import PointLocator
+from ..model import model_mesh
+from ..studies.data import breast_ct_data_dir
+from ..studies.folder import ChestWall
 
-__all__ = ["ANALYSES", "COEFFICIENTS", "ELEMENTS", "STARTS", "default_data_dir", "niftysim_problem",
+__all__ = ["ANALYSES", "COEFFICIENTS", "ELEMENTS", "STARTS", "niftysim_problem",
            "niftysim_hex_problem", "niftysim_roundoff_springs",
            "niftysim_state_check", "equilibrium_check", "run_niftysim_comparison", "format_niftysim_validation"]
 
@@ -90,20 +108,11 @@ def linear_solver_name() -> str:
     ``bench contact --case niftysim-replica``), with the same 113 Newton
     iterations and states 1.2e-12 mm apart; tet4-anp from NiftySim's state
     404 s against 770 s, the same state."""
-    from ..mechanics.linear import make_linear_solver
-
     try:
         make_linear_solver("pardiso-single")
     except Exception:                       # MKL missing: SuperLU
         return "auto"
     return "pardiso-single"
-
-
-def default_data_dir() -> Path:
-    """``$ITKBIOMECH_SHARED_DATA/breast_ct_compression`` or ``../shared/data/...`` beside the checkout."""
-    env = os.environ.get("ITKBIOMECH_SHARED_DATA")
-    base = Path(env) if env else Path(__file__).resolve().parents[3] / "shared" / "data"
-    return base / "breast_ct_compression"
 
 
 def niftysim_problem(model, *, element: str = "tet4", cn: float = 2.0e7,
@@ -225,10 +234,6 @@ def niftysim_hex_problem(model, labels, grid, *, element_mm: float = 3.3, cn: fl
     beyond the plates, which touch NiftySim's mesh at the start; such nodes
     are put on the plate planes.
     """
-    from ..model import model_mesh
-    from ..itk_adapters import ImageGrid
-    from ..studies.folder import ChestWall
-
     lab = np.asarray(labels)
     if lab.ndim != 3 or not np.issubdtype(lab.dtype, np.integer):
         raise InputError(f"labels must be a 3-D integer array (nz, ny, nx), got {lab.dtype} {lab.shape}")
@@ -291,10 +296,6 @@ def niftysim_roundoff_springs(model, problem, masses=None):
     are given; ``model`` the time step and damping.
     Returns ``(NodalSpring, eps)``.
     """
-    from ..mechanics import NodalSpring
-    from ..mechanics.assembly import Assembler
-    from ..mechanics.explicit import update_coefficients
-
     M = masses
     if M is None:
         c1, kappa, rho = problem.gauss_point_properties()
@@ -317,10 +318,6 @@ def _niftysim_displacement_at(model, u_ref, points):
     elements inverted in NiftySim's state). Returns the displacements and
     the number of points outside.
     """
-    from scipy.spatial import cKDTree
-
-    from ..mesh.locate import PointLocator
-
     mesh = model.mesh
     loc = PointLocator(mesh, tol=1e-6)
     elem, xi = loc.locate(points)
@@ -376,8 +373,6 @@ def equilibrium_check(problem, positions, plates=(), *, block: float = 0.04) -> 
         ``acceleration_median_m_s2``: median |f_int - f_ext| / m over
         interior nodes; ``plate_forces_N``; ``load_N``: |sum f_ext|.
     """
-    from ..mechanics.assembly import Assembler
-
     mesh = problem.mesh
     x = np.asarray(positions, dtype=float)
     if x.shape != mesh.nodes.shape or not np.all(np.isfinite(x)):
@@ -442,7 +437,6 @@ def niftysim_state_check(model, u_ref) -> dict:
     g = float(np.linalg.norm(model.gravity))
     out["float32_acceleration_resolution_median_m_s2"] = float(np.median(a_min))
     out["nodes_below_float32_gravity_resolution"] = float(np.mean(a_min > g))
-    from ..mechanics.assembly import Assembler
 
     c1, kappa, rho = prob.gauss_point_properties()
     asm = Assembler(prob.mesh, c1, kappa)      # one assembler for the masses and the weights
@@ -477,7 +471,7 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "tet4-anp"), ana
     Parameters
     ----------
     data_dir : path, optional
-        The ``breast_ct_compression`` folder (default :func:`default_data_dir`).
+        The ``breast_ct_compression`` folder (default :func:`~itkbiomech.studies.data.breast_ct_data_dir`).
     elements : sequence of {"tet4", "tet4-anp", "hex8", "tet10"}
         The static runs (see the module docstring).
     analyses : sequence of {"static", "explicit"}
@@ -528,10 +522,6 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "tet4-anp"), ana
         plate normal (y). A run that fails has ``status = "failed"`` and
         ``error``; the others are still made.
     """
-    import meshio
-
-    from ..mesh.io import read_niftysim_model
-
     bad = [e for e in elements if e not in ELEMENTS]
     if bad or (not elements and "static" in analyses):
         raise InputError(f"elements must be a non-empty selection of {ELEMENTS}, got {list(elements)}")
@@ -547,7 +537,7 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "tet4-anp"), ana
     if start == "niftysim" and "explicit" in analyses:
         raise InputError("start='niftysim' applies to static runs only: the explicit run integrates "
                          "NiftySim's load history from rest (analyses=('static',))")
-    d = Path(data_dir) if data_dir is not None else default_data_dir()
+    d = Path(data_dir) if data_dir is not None else breast_ct_data_dir()
     need = [MODEL_FILE, RESULT_FILE] + ([LABEL_FILE] if "hex8" in elements and "static" in analyses else [])
     missing = [f for f in need if not (d / f).is_file()]
     if missing:
@@ -592,8 +582,6 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "tet4-anp"), ana
             continue
         run["niftysim_thickness_mm"] = out["niftysim"]["thickness_mm"]
         if mesh_dir is not None:
-            from ..mesh.io import write_mesh
-
             Path(mesh_dir).mkdir(parents=True, exist_ok=True)
             n = len(x)
             name = (f"niftysim_{element}" + ("_explicit" if analysis == "explicit" else "")
@@ -613,8 +601,6 @@ def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, s
                 coefficients="exact", start="rest"):
     t_build = time.perf_counter()
     if element == "hex8":
-        from ..itk_adapters import read_image_array
-
         say(f"hex8: meshing {LABEL_FILE} at {hex_element_mm:g} mm ...")
         labels, grid = read_image_array(d / LABEL_FILE)
         prob = niftysim_hex_problem(model, labels, grid, element_mm=hex_element_mm,
@@ -685,8 +671,6 @@ def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, s
 
 def _explicit_run(model, x_ref, say, solve_progress, coefficients="exact"):
     """NiftySim's scheme on its mesh: central differences from rest to TotalTime."""
-    from ..mechanics.explicit import ExplicitSettings, solve_explicit
-
     prob = niftysim_problem(model, x_supports=False)
     shape = {"RAMP": "ramp", "POLY345": "smooth", "STEP": "step"}.get(model.gravity_load_shape.upper())
     if shape is None:

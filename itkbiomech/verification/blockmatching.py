@@ -8,11 +8,16 @@ published reference outputs (R's ``t.test`` on the sleep data, ``aov`` and
 
 from __future__ import annotations
 
-
 import numpy as np
-from scipy import integrate
+from scipy import integrate, ndimage
 
-from ..itk_adapters import ImageGrid
+from ..itk_adapters import ImageGrid, image_from_array, vector_image_from_array
+from ..metrics import block_matching, landmark_measures, ncc2
+from ..metrics import statistics as st
+from ..metrics.blockmatching import itk_block_matching, itk_safe_points
+from ..studies.texture import textured_image
+from ..transform import displacement_field_transform
+from ..warp import warp_image
 from .common import CaseResult, run_flat, timed
 
 __all__ = ["run_blockmatching_verification", "CASES"]
@@ -20,8 +25,6 @@ __all__ = ["run_blockmatching_verification", "CASES"]
 
 def interior_mask(grid: ImageGrid, margin_mm: float):
     """A uint8 mask image on ``grid``: 1 farther than ``margin_mm`` (mm) from every face of the grid."""
-    from ..itk_adapters import image_from_array
-
     m = np.zeros(grid.shape, dtype=np.uint8)
     b = np.ceil(margin_mm / grid.spacing[::-1]).astype(int)
     m[b[0]:-b[0], b[1]:-b[1], b[2]:-b[2]] = 1
@@ -32,10 +35,6 @@ def interior_mask(grid: ImageGrid, margin_mm: float):
 def known_translation(shift_mm=(0.3, -1.7, 2.45)):
     """A textured volume (1 x 1 x 1.5 mm voxels) and its sub-voxel shift: every valid block within 0.1 voxel."""
     import itk
-
-    from ..metrics import block_matching
-    from ..studies.texture import textured_image
-    from ..warp import warp_image
 
     grid = ImageGrid((56, 56, 40), np.array([1.0, 1.0, 1.5]), np.zeros(3), np.eye(3))
     moving = textured_image(grid, correlation_mm=2.0, seed=1)
@@ -66,12 +65,6 @@ def smooth_field_pair(*, shape=(80, 80, 64), spacing_mm: float = 1.5, amplitude_
     grid, fixed, moving, d
         ``d`` is (nz, ny, nx, 3) in mm (x, y, z components).
     """
-    from ..itk_adapters import vector_image_from_array
-    from ..studies.texture import textured_image
-    from ..transform import displacement_field_transform
-    from ..warp import warp_image
-    from scipy import ndimage
-
     grid = ImageGrid(tuple(int(v) for v in shape), np.full(3, float(spacing_mm)), np.zeros(3), np.eye(3))
     rng = np.random.default_rng(seed)
     raw = np.stack([ndimage.gaussian_filter(rng.standard_normal(grid.shape), 21.0 / spacing_mm, mode="wrap")
@@ -86,10 +79,6 @@ def smooth_field_pair(*, shape=(80, 80, 64), spacing_mm: float = 1.5, amplitude_
 @timed
 def known_smooth_field():
     """A smooth random displacement field (up to 8 mm): mean vector error < 0.3 voxel, bias < 0.05 voxel."""
-    from scipy import ndimage
-
-    from ..metrics import block_matching
-
     grid, fixed, moving, d = smooth_field_pair()
     field = block_matching(fixed, moving, fixed_mask=interior_mask(grid, 12.0))
     c = field.centres[field.valid]
@@ -111,11 +100,6 @@ def known_smooth_field():
 def itk_agreement(shifts=((1, -2, 3), (-3, 1, 0))):
     """At integer shifts (anisotropic voxels), the same displacements as itk.BlockMatchingImageFilter."""
     import itk
-
-    from ..itk_adapters import image_from_array
-    from ..metrics import block_matching
-    from ..metrics.blockmatching import itk_block_matching, itk_safe_points
-    from ..studies.texture import textured_image
 
     grid = ImageGrid((48, 44, 40), np.array([1.0, 1.2, 1.5]), np.array([3.0, -2.0, 1.0]), np.eye(3))
     moving = textured_image(grid, correlation_mm=2.0, seed=3)
@@ -148,9 +132,6 @@ def itk_agreement(shifts=((1, -2, 3), (-3, 1, 0))):
 @timed
 def ncc2_meaning():
     """NCC^2 of an image with itself is 1; with independent noise about 0 (< 0.005)."""
-    from ..metrics import ncc2
-    from ..studies.texture import textured_image
-
     grid = ImageGrid((64, 64, 64), np.ones(3), np.zeros(3), np.eye(3))
     img = textured_image(grid, correlation_mm=2.0, seed=2)
     noise = np.random.default_rng(9).standard_normal(grid.shape)
@@ -169,9 +150,6 @@ def _sphere_smad(R, d):
 @timed
 def landmarks_analytic(R=10.0, shift=(3.0, 1.5, -2.0)):
     """CENT, SMAD and DICE of two shifted spheres against closed forms (half a voxel / 2 %)."""
-    from ..itk_adapters import image_from_array
-    from ..metrics import landmark_measures
-
     sp = np.array([0.5, 0.5, 0.75])
     grid = ImageGrid((80, 80, 56), sp, np.array([-20.0, -20.0, -20.0]), np.eye(3))
     P = grid.physical_points()
@@ -205,8 +183,6 @@ PLANT = {
 @timed
 def stats_reference():
     """The statistics wrappers against R's published outputs (sleep, PlantGrowth)."""
-    from ..metrics import statistics as st
-
     t = st.paired_t(SLEEP_1, SLEEP_2)
     a = st.one_way_anova(*PLANT.values())
     tk = st.tukey_hsd(PLANT)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import math
+import time
 from dataclasses import asdict, dataclass, field
 
 
@@ -88,9 +90,6 @@ def run_cases(cases: dict, names=None, *, suite: str, progress=None):
 
 def timed(fn):
     """Decorator: set ``seconds`` on the CaseResult (or each of a list) a case returns."""
-    import functools
-    import time
-
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         t0 = time.perf_counter()

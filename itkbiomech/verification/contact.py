@@ -17,8 +17,7 @@ from ..mechanics import Gravity, NeoHookean, NewtonSettings, Problem, fixed, pre
 from ..mechanics.contact import Contact, Frictional, Frictionless, RigidPlate, Tied
 from ..mechanics.inverse import unloaded_reference
 from ..mesh.generators import box_mesh, hemisphere_mesh
-from .common import CaseResult, run_cases
-from .common import timed
+from .common import CaseResult, run_cases, timed
 
 
 def hertz_force(c1, radius, indentation):

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
-
 import numpy as np
+from scipy import ndimage
 
-from ..itk_adapters import ImageGrid
+from ..drr.align import align_pose
+from ..drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
+from ..drr.project import itk_ray_cast_drr, project_intensity, project_labels, pseudo_xray
+from ..drr.xray import attenuation_from_tissues, for_presentation
+from ..itk_adapters import ImageGrid, image_from_array
 from .common import CaseResult, run_flat, timed
 
 __all__ = ["run_drr_verification", "CASES", "phantom_labels"]
@@ -41,10 +45,6 @@ def analytic_ellipsoid():
     silhouette) must stay below 0.5 % and the RMS error must halve with the
     voxel size (first-order convergence to the closed form).
     """
-    from ..drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
-    from ..drr.project import project_labels
-    from ..itk_adapters import image_from_array
-
     geom = ProjectionGeometry(650.0, 500.0, (100, 90), (0.9, 0.9), beam_axis=(0.15, -0.1, 1.0))
     pose = VolumePose(rotation_matrix((1.0, 2.0, 0.5), 15.0), np.array([1.0, 2.0, 0.0]), np.zeros(3))
     centre, axes = np.array([1.0, -2.0, 0.5]), np.array([25.0, 20.0, 15.0])
@@ -84,8 +84,6 @@ def analytic_ellipsoid():
 
 
 def _smooth_volume(grid, seed=0):
-    from scipy import ndimage
-
     rng = np.random.default_rng(seed)
     P = grid.physical_points()
     half = 0.5 * np.asarray(grid.size) * grid.spacing
@@ -97,10 +95,6 @@ def _smooth_volume(grid, seed=0):
 @timed
 def itk_agreement():
     """The intensity DRR against ITK's RayCastInterpolateImageFunction: relative RMS < 0.5 %."""
-    from ..drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
-    from ..drr.project import itk_ray_cast_drr, project_intensity
-    from ..itk_adapters import image_from_array
-
     grid = ImageGrid((64, 60, 50), np.array([1.0, 1.1, 1.2]), np.array([-32.0, -33.0, -30.0]), np.eye(3))
     img = image_from_array(_smooth_volume(grid).astype(np.float32), grid)
     geom = ProjectionGeometry(700.0, 500.0, (96, 80), (1.0, 1.0), isocentre_mm=(0.0, -3.0, 0.0))
@@ -121,10 +115,6 @@ def itk_agreement():
 @timed
 def beer_lambert():
     """Two tissue slabs: I / I0 = exp(-(mu1 L1 + mu2 L2)) with L = thickness / cos(angle) on every ray."""
-    from ..drr.geometry import ProjectionGeometry
-    from ..drr.project import pseudo_xray
-    from ..itk_adapters import image_from_array
-
     grid = ImageGrid((120, 120, 40), np.array([1.0, 1.0, 0.5]), np.array([-59.5, -59.5, -9.75]), np.eye(3))
     P = grid.physical_points()
     lab = np.where(P[..., 2] < 0.0, 1, 2).astype(np.uint8)       # 10 mm of each, z in (-10, 0) and (0, 10)
@@ -142,8 +132,6 @@ def beer_lambert():
 
 def phantom_labels(spacing_mm: float = 1.0):
     """The thesis' phantom in miniature: an ellipsoidal bulk (1) with a solid (2) and a cystic (3) inclusion."""
-    from ..itk_adapters import image_from_array
-
     h = float(spacing_mm)
     n = (int(round(100 / h)), int(round(90 / h)), int(round(50 / h)))
     grid = ImageGrid(n, np.full(3, h), np.array([-50.0, -45.0, -25.0]) + 0.5 * h, np.eye(3))
@@ -158,11 +146,6 @@ def phantom_labels(spacing_mm: float = 1.0):
 @timed
 def pose_recovery(offset_mm=(3.0, -2.0), angle_deg=4.0):
     """A pseudo X-ray at a known pose (in-plane offset, rotation about the beam) registered back: 0.5 mm, 0.5 deg."""
-    from ..drr.align import align_pose
-    from ..drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
-    from ..drr.project import pseudo_xray
-    from ..drr.xray import attenuation_from_tissues, for_presentation
-
     labels = phantom_labels()
     mu = attenuation_from_tissues({1: "bulk", 2: "solid", 3: "cyst"})
     geom = ProjectionGeometry(660.0, 600.0, (120, 110), (1.0, 1.0))

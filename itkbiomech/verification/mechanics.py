@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import integrate, optimize
 
-from ..mechanics import (Gravity, NeoHookean, Problem, SurfaceTraction, fixed, prescribed, solve)
+from ..mechanics import Gravity, NeoHookean, Problem, SurfaceTraction, fixed, prescribed, solve
 from ..mesh.generators import box_mesh, quad_slab_mesh, sphere_octant_shell_mesh, tetrahedralize
 from .common import CaseResult, run_cases, timed
 

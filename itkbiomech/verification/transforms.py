@@ -9,14 +9,30 @@ or a known synthetic truth.
 
 from __future__ import annotations
 
+import tempfile
+from pathlib import Path
 
 import numpy as np
 from scipy import ndimage, optimize
 
-from ..itk_adapters import ImageGrid
+from ..itk_adapters import ImageGrid, image_from_array, image_grid, vector_image_from_array
 from ..mechanics import NeoHookean, Problem, fixed, prescribed, solve
 from ..mesh.generators import box_mesh, quadratic_tetrahedra, tetrahedralize
+from ..mesh.locate import PointLocator
+from ..metrics import ncc
+from ..registration import fem_registration, ffd_registration, hybrid_registration
+from ..studies.texture import textured_image
+from ..transform import (
+    displacement_field_transform,
+    fe_displacement_field,
+    map_points,
+    read_displacement_field,
+    read_transform,
+    write_displacement_field,
+    write_transform,
+)
 from ..units import MM
+from ..warp import transform_to_field, warp_image
 from .common import CaseResult, run_flat, timed
 
 __all__ = ["run_transforms_verification", "CASES", "grid_around"]
@@ -73,11 +89,6 @@ def homogeneous_fe_warp(stretch: float = 0.7, *, n: int = 4, edge_mm: float = 40
     resampled one (an ``itk.AffineTransform``), which must exceed 0.999.
     """
     import itk
-
-    from ..metrics import ncc
-    from ..studies.texture import textured_image
-    from ..transform import fe_displacement_field
-    from ..warp import warp_image
 
     c1, ratio = 1.0e3, 1.0e3
     L = edge_mm * MM
@@ -141,9 +152,6 @@ def pullback_inverse(*, n_points: int = 2000, seed: int = 0):
     ways, and the dense pull-back field (element-wise rasterisation) at grid
     points pushed forward again. Largest error (mm) over both meshes.
     """
-    from ..mesh.locate import PointLocator
-    from ..transform import fe_displacement_field, map_points
-
     rng = np.random.default_rng(seed)
     L = 0.05
     worst_points = worst_grid = 0.0
@@ -188,15 +196,8 @@ def roundtrip_files(*, tmpdir=None):
     Read back by ITK and by SimpleITK; largest difference of the vectors,
     the geometry and ``TransformPoint`` at interior points (mm).
     """
-    import tempfile
-    from pathlib import Path
-
     import itk
     import SimpleITK as sitk
-
-    from ..itk_adapters import image_grid
-    from ..transform import (fe_displacement_field, read_displacement_field, read_transform,
-                             write_displacement_field, write_transform)
 
     mesh = quadratic_tetrahedra(tetrahedralize(box_mesh((3, 3, 2), (0.03, 0.03, 0.02))))
     x = bent_configuration(mesh)
@@ -277,10 +278,6 @@ def ffd_recovers_bspline(*, size: int = 48, spacing_mm: float = 2.0, amplitude_m
     Mean vector error (mm) over the volume away from the border, must be
     below half a voxel.
     """
-    from ..registration import ffd_registration
-    from ..studies.texture import textured_image
-    from ..warp import transform_to_field, warp_image
-
     grid = ImageGrid((size,) * 3, np.full(3, spacing_mm), np.full(3, -0.5 * (size - 1) * spacing_mm),
                      rotation((0, 0, 1), 0.2))
     truth = _random_bspline(grid, control_mm=40.0, amplitude_mm=amplitude_mm, seed=seed)
@@ -319,11 +316,6 @@ def hybrid_pair(*, spacing_mm: float = 1.5, bump_mm: float = 3.0, push_mm=(8.0, 
         the fixed grid), ``grid``, ``dofs``.
     """
     import itk
-
-    from ..itk_adapters import image_from_array, vector_image_from_array
-    from ..studies.texture import textured_image
-    from ..transform import displacement_field_transform, fe_displacement_field, map_points
-    from ..warp import warp_image
 
     size = np.array([60.0, 50.0, 40.0])
     L = size * MM
@@ -372,9 +364,6 @@ def registration_errors(result, pair, metric_mask=None) -> dict:
     ``ncc_body`` is over the deformed body, ``ncc_mask`` over
     ``metric_mask`` (the region the registration optimised), when given.
     """
-    from ..metrics import ncc
-    from ..warp import transform_to_field
-
     est = transform_to_field(result.transform, pair["grid"])
     err = np.linalg.norm(est - pair["truth"], axis=-1)[pair["body"]]
     out = {"mean_mm": float(err.mean()), "p95_mm": float(np.percentile(err, 95)),
@@ -393,9 +382,6 @@ def hybrid_beats_both(*, spacing_mm: float = 1.5):
     deformed body; passes when hybrid < min(FEM, FFD). NCC over the body
     and over the registration mask are reported beside it.
     """
-    from ..itk_adapters import image_from_array
-    from ..registration import ffd_registration, fem_registration, hybrid_registration
-
     pair = hybrid_pair(spacing_mm=spacing_mm)
     region = ndimage.binary_dilation(pair["body"], iterations=3)
     mask = image_from_array(region.astype(np.uint8), pair["grid"])

@@ -4,10 +4,19 @@ import numpy as np
 import pytest
 
 from itkbiomech.errors import InputError, RegistrationError
-from itkbiomech.registration import (available_parameter_files, ffd_registration, hybrid_registration,
-                                     load_parameter_map, parameter_object)
+from itkbiomech.itk_adapters import image_from_array
+from itkbiomech.registration import (
+    available_parameter_files,
+    ffd_registration,
+    hybrid_registration,
+    load_parameter_map,
+    parameter_object,
+)
 from itkbiomech.registration.parameters import parameter_files_folder
+from itkbiomech.studies import textured_image
+from itkbiomech.transform import read_transform, write_transform
 from itkbiomech.verification import transforms as vt
+from itkbiomech.warp import warp_image
 
 itk = pytest.importorskip("itk")
 
@@ -66,9 +75,6 @@ def test_hybrid_beats_fem_and_ffd(hybrid_case):
 
 
 def test_hybrid_transform_is_fe_then_bspline_and_reproduces_elastix(tmp_path):
-    from itkbiomech.transform import read_transform, write_transform
-    from itkbiomech.warp import warp_image
-
     pair = vt.hybrid_pair(spacing_mm=3.0)
     res = hybrid_registration(pair["fixed"], pair["moving"], pair["fe_model"],
                               overrides={"MaximumNumberOfIterations": 40})
@@ -95,10 +101,7 @@ def test_hybrid_transform_is_fe_then_bspline_and_reproduces_elastix(tmp_path):
 
 
 def test_registration_bad_input():
-    from itkbiomech.itk_adapters import image_from_array
-
     pair_grid = vt.grid_around(np.zeros(3), [20, 20, 20], 2.0, margin_mm=0.0)
-    from itkbiomech.studies import textured_image
 
     fixed = textured_image(pair_grid, seed=1)
     moving = textured_image(pair_grid, seed=2)

@@ -1,23 +1,24 @@
 """Contact: tangent consistency, the verification cases, and bad input."""
 
+import math
 import warnings
 
+import meshio
 import numpy as np
 import pytest
 
 from itkbiomech import Gravity, InputError, MaterialError, NeoHookean, Problem, SolverError, fixed, solve
-from itkbiomech.mechanics.contact import (Contact, ContactState, Frictional, Frictionless,
-                                          RigidPlate, Tied)
+from itkbiomech.mechanics.contact import Contact, ContactState, Frictional, Frictionless, RigidPlate, Tied
 from itkbiomech.mesh.generators import box_mesh
+from itkbiomech.mesh.generators import box_mesh as bm
+from itkbiomech.results import write_solution
 from itkbiomech.verification import contact as vc
-
-from contact_checks import assert_contact_tangent
 
 
 @pytest.mark.parametrize("law", [Frictionless(10.0), Frictionless(10.0, onset=0.01),
                                  Frictional(10.0, 7.0, 0.3), Frictional(10.0, 7.0, 5.0),
                                  Tied(10.0, 7.0)])
-def test_contact_tangent_matches_finite_differences(law):
+def test_contact_tangent_matches_finite_differences(assert_contact_tangent, law):
     """The 3x3 blocks are -d(contact force)/dx, stick, slip and tied alike, on a
     moving (translated and rotated) plate."""
     mesh = box_mesh((2, 2, 1), (1.0, 1.0, 0.5))
@@ -130,8 +131,6 @@ def test_lost_support_is_a_solver_error_with_state_kept():
 def test_partial_slip_fields_report_accumulated_slip():
     """Near the friction angle some nodes slip: they carry status 2 and a
     positive accumulated slip; open nodes carry no pressure."""
-    import math
-    from itkbiomech.mesh.generators import box_mesh as bm
     th = math.radians(43.0)
     mesh = bm((3, 3, 3), (0.02, 0.02, 0.01))
     law = Frictional(cn=1e7, ct=1e6, mu=0.95, onset=1e-6)
@@ -144,8 +143,6 @@ def test_partial_slip_fields_report_accumulated_slip():
 
 
 def test_contact_state_is_written_to_the_result_file(tmp_path):
-    import meshio
-    from itkbiomech.results import write_solution
     L = 0.02
     mesh = box_mesh((2, 2, 2), (L, L, L))
     c = Contact(RigidPlate((0, 0, L), (0, 0, -1), translation=(0, 0, -0.2 * L)), Frictionless(1e8),

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from itkbiomech import cli
+from itkbiomech.benchmarks.contact import benchmark_niftysim, run_contact_benchmark
+from itkbiomech.errors import InputError
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _load_example(name):
@@ -60,14 +62,10 @@ def test_unknown_case_is_an_error():
 
 
 def test_bench_case_selection_is_checked(capsys):
-    from itkbiomech.benchmarks.contact import run_contact_benchmark
-    from itkbiomech.errors import InputError
-
     assert cli.main(["bench", "drr", "--case", "plates"]) == 2
     assert "contact suite" in capsys.readouterr().err
     with pytest.raises(InputError, match="cases must be"):
         run_contact_benchmark(cases=("hertz",))
-    from itkbiomech.benchmarks.contact import benchmark_niftysim
 
     with pytest.raises(InputError, match="rows must be"):
         benchmark_niftysim(rows=("float16_replica",))

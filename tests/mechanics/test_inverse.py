@@ -6,8 +6,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from itkbiomech import Gravity, SolverError, solve
-from itkbiomech.mechanics.inverse import prone_to_supine, unloaded_reference
+from itkbiomech import Contact, Frictionless, Gravity, RigidPlate, SolverError, solve
+from itkbiomech.mechanics.inverse import (
+    _update_without_inversion,
+    prone_to_supine,
+    unload_and_compress,
+    unloaded_reference,
+)
+from itkbiomech.mesh.generators import box_mesh
 from itkbiomech.verification import contact as vc
 
 
@@ -48,8 +54,6 @@ def test_non_convergence_keeps_best_state():
 def test_unload_and_compress_matches_compression_from_the_true_reference():
     """Imaged on its plate -> unloaded -> gravity then a top plate: equals the
     same staged compression solved from the true reference (within 0.1 mm)."""
-    from itkbiomech import Contact, Frictionless, RigidPlate
-    from itkbiomech.mechanics.inverse import unload_and_compress
     truth = vc._resting_on_plate_problem(c1=300.0, n=6)
     imaged_pos = solve(truth, n_steps=4).positions
     imaged = truth.with_mesh(truth.mesh.with_nodes(imaged_pos))
@@ -69,9 +73,6 @@ def test_unload_and_compress_matches_compression_from_the_true_reference():
 def test_fixed_point_update_is_damped_only_where_it_would_fold_elements():
     """An update that folds the elements next to one corner is halved at their
     nodes until no element inverts; every other node takes the full step."""
-    from itkbiomech.mechanics.inverse import _update_without_inversion
-    from itkbiomech.mesh.generators import box_mesh
-
     mesh = box_mesh((4, 4, 4), (0.04, 0.04, 0.04))
     X = mesh.nodes
     step = np.tile([0.001, 0.0, 0.0], (len(X), 1))            # a uniform shift: never folds

@@ -11,20 +11,26 @@ runs the same check from NiftySim's state, about a minute.
 
 import json
 
+import meshio
 import numpy as np
 import pytest
 
-from conftest import shared_data_dir
+from itkbiomech.cli import main
 from itkbiomech.errors import InputError
-from itkbiomech.validation.niftysim import MODEL_FILE, SETTINGS, run_niftysim_comparison
-
-
-def niftysim_data():
-    folder = shared_data_dir() / "breast_ct_compression"
-    if not (folder / MODEL_FILE).is_file():
-        pytest.skip(f"breast CT compression data not found in {folder} "
-                    f"(set ITKBIOMECH_SHARED_DATA to the folder holding breast_ct_compression/)")
-    return folder
+from itkbiomech.itk_adapters import read_image_array
+from itkbiomech.mesh.io import read_niftysim_model
+from itkbiomech.validation.niftysim import (
+    LABEL_FILE,
+    MODEL_FILE,
+    RESULT_FILE,
+    SETTINGS,
+    _niftysim_displacement_at,
+    _on_the_plates,
+    format_niftysim_validation,
+    niftysim_hex_problem,
+    niftysim_state_check,
+    run_niftysim_comparison,
+)
 
 
 def test_missing_data_folder_is_named(tmp_path):
@@ -45,7 +51,7 @@ def test_unknown_element_or_analysis_is_refused(tmp_path):
         run_niftysim_comparison(tmp_path, start="niftysim", analyses=("static", "explicit"))
 
 
-def test_niftysim_final_state_is_not_a_static_equilibrium():
+def test_niftysim_final_state_is_not_a_static_equilibrium(niftysim_data):
     """NiftySim's result, under its own model (tet4, its materials, gravity):
     the interior nodes are out of balance by tens of times their weight, and
     whole 40 mm regions by more than their weight, while the plates carry
@@ -53,12 +59,7 @@ def test_niftysim_final_state_is_not_a_static_equilibrium():
     zero (``test_equilibrium_check_is_zero_at_a_static_solution...``). Half
     of the regions' imbalance is the springs that NiftySim's float32 update
     coefficients put on every node (``niftysim_roundoff_springs``)."""
-    import meshio
-
-    from itkbiomech.mesh.io import read_niftysim_model
-    from itkbiomech.validation.niftysim import RESULT_FILE, niftysim_state_check
-
-    data = niftysim_data()
+    data = niftysim_data
     model = read_niftysim_model(data / MODEL_FILE)
     u = np.asarray(meshio.read(data / RESULT_FILE).point_data["displacements"], float) * 1e-3
     ck = niftysim_state_check(model, u)
@@ -80,7 +81,7 @@ def test_niftysim_final_state_is_not_a_static_equilibrium():
     assert sc["residual_to_load_block"] < 0.6 * ck["residual_to_load_block"]
 
 
-def test_niftysim_state_is_near_an_equilibrium_of_the_float32_replica(capsys):
+def test_niftysim_state_is_near_an_equilibrium_of_the_float32_replica(niftysim_data, capsys):
     """The one-minute form of the like-for-like check (CI runs it; the full
     one, from rest, is the heavy test below). From NiftySim's final state
     with the full load, Newton finds the nearest equilibrium of NiftySim's
@@ -90,9 +91,7 @@ def test_niftysim_state_is_near_an_equilibrium_of_the_float32_replica(capsys):
     solve from rest reaches (0.53 mm). It must also close the plates to
     NiftySim's gap up to the penalty's penetration, and the plates must carry
     what NiftySim's state says its plates carry."""
-    from itkbiomech.cli import main
-
-    data = niftysim_data()
+    data = niftysim_data
     rc = main(["validate", "niftysim", "--json", "--data", str(data), "--element", "tet4",
                "--coefficients", "float32", "--start", "niftysim"])
     out = json.loads(capsys.readouterr().out)
@@ -108,7 +107,6 @@ def test_niftysim_state_is_near_an_equilibrium_of_the_float32_replica(capsys):
     for ours, theirs in zip(r["plate_forces_N"], ns["state_check"]["plate_forces_N"]):
         assert ours == pytest.approx(theirs, rel=0.25)
     # the text table names the start and carries the numbers
-    from itkbiomech.validation.niftysim import format_niftysim_validation
 
     row = format_niftysim_validation(out).splitlines()[-1].split()
     assert row[:4] == ["tet4", "static", "float32", "niftysim"]
@@ -116,7 +114,7 @@ def test_niftysim_state_is_near_an_equilibrium_of_the_float32_replica(capsys):
 
 
 @pytest.mark.heavy
-def test_niftysim_compression_like_for_like(heavy_full, capsys, tmp_path):
+def test_niftysim_compression_like_for_like(niftysim_data, heavy_full, capsys, tmp_path):
     """NiftySim's model on its mesh and element (tet4), statically (Newton)
     and with NiftySim's own explicit scheme (central differences, its time
     step, damping, load curves and kinematic plates), each with exact update
@@ -136,12 +134,10 @@ def test_niftysim_compression_like_for_like(heavy_full, capsys, tmp_path):
     penetration beyond the penalty's, supports that carry next to nothing,
     and plate forces near those NiftySim's state implies.
     """
-    from itkbiomech.cli import main
-
     if not heavy_full:
         pytest.skip("the like-for-like runs from rest take about 40 minutes on 2 cores: "
                     "ITKBIOMECH_HEAVY=full runs them (CI runs the check from NiftySim's state)")
-    data = niftysim_data()
+    data = niftysim_data
     elements = ["tet4", "tet4-anp", "hex8"]
     argv = ["validate", "niftysim", "--json", "--data", str(data), "--out", str(tmp_path / "niftysim.json")]
     for e in elements:
@@ -200,16 +196,12 @@ def test_niftysim_compression_like_for_like(heavy_full, capsys, tmp_path):
             assert hx["thickness_mm"] == pytest.approx(ns["thickness_mm"] + 2 * hx["max_penetration_mm"], abs=2.0)
 
 
-def test_hex_mesh_of_the_label_image_matches_niftysims_breast():
+def test_hex_mesh_of_the_label_image_matches_niftysims_breast(niftysim_data):
     """The locking-free run's mesh: the label image meshed at 3.3 mm has
     the tetrahedral mesh's volume (within 0.5 %), its chest-wall nodes on
     z = 0 (to the image's half voxel) held in z, no node beyond a plate, and
     every label takes its NiftySim material."""
-    from itkbiomech.itk_adapters import read_image_array
-    from itkbiomech.mesh.io import read_niftysim_model
-    from itkbiomech.validation.niftysim import LABEL_FILE, niftysim_hex_problem
-
-    data = niftysim_data()
+    data = niftysim_data
     model = read_niftysim_model(data / MODEL_FILE)
     labels, grid = read_image_array(data / LABEL_FILE)
     prob = niftysim_hex_problem(model, labels, grid, element_mm=3.3)
@@ -228,9 +220,6 @@ def test_hex_mesh_of_the_label_image_matches_niftysims_breast():
     # ``--start niftysim``): interpolated inside its mesh, extrapolated
     # linearly outside (nearest-node values inverted 73 elements), then put
     # on the plates where it ends behind them
-    import meshio
-
-    from itkbiomech.validation.niftysim import RESULT_FILE, _niftysim_displacement_at, _on_the_plates
 
     u_ref = np.asarray(meshio.read(data / RESULT_FILE).point_data["displacements"], float) * 1e-3
     u, outside = _niftysim_displacement_at(model, u_ref, mesh.nodes)

@@ -1,13 +1,46 @@
 """Newton solver: heterogeneity, element families, quadratic convergence,
 cut-back, and the errors on bad input."""
 
+import gc
+
 import numpy as np
+import psutil
 import pytest
+import scipy.sparse as sp
 from scipy import optimize
 
-from itkbiomech import (Gravity, InputError, MaterialError, Mesh, MeshError, NeoHookean,
-                        NewtonSettings, Problem, SingularSystemError, SolverError,
-                        SurfaceTraction, fixed, prescribed, solve)
+from itkbiomech import (
+    Displacement,
+    Gravity,
+    InputError,
+    MaterialError,
+    Mesh,
+    MeshError,
+    NeoHookean,
+    NewtonSettings,
+    NodalSpring,
+    Problem,
+    SingularSystemError,
+    SolverError,
+    SurfaceTraction,
+    TransverselyIsotropic,
+    fixed,
+    prescribed,
+    solve,
+)
+from itkbiomech.mechanics import (
+    Contact,
+    Frictional,
+    Frictionless,
+    RigidPlate,
+    linear,
+    solve_by_nodal_pressure_continuation,
+)
+from itkbiomech.mechanics.assembly import Assembler
+from itkbiomech.mechanics.explicit import ExplicitSettings, solve_explicit
+from itkbiomech.mechanics.linear import make_linear_solver
+from itkbiomech.mechanics.loading import ramp_factor
+from itkbiomech.mechanics.solver import StepRecord, _factorize_descent, _negative_pivots
 from itkbiomech.mesh.generators import box_mesh, hemisphere_mesh, quadratic_tetrahedra, tetrahedralize
 
 
@@ -161,7 +194,6 @@ def test_transversely_isotropic_along_and_across_fibres():
     + 2 c2 l (l^2 - 1); compressed, the cross-section term c2/2 (Kbar - 1)^2 with
     Kbar = l^-2 gives P = 2 C1 (l - l^-2) - 2 c2 l^-3 (l^-2 - 1). Across it the lateral
     stretches differ, found by minimising the 1-D energy W(l, m) over the fibre stretch m."""
-    from itkbiomech import TransverselyIsotropic
     c1, c2, l = 1000.0, 3000.0, 1.4
     mesh = box_mesh((2, 2, 2), (1.0, 1.0, 1.0))
     mat = TransverselyIsotropic(c1=c1, c2=c2, fibre=(0, 0, 1), kappa_ratio=1e5)
@@ -197,7 +229,6 @@ def test_transversely_isotropic_stays_strongly_elliptic_under_fibre_compression(
     definite compressed along the fibre, where c2/2 (I4bar - 1)^2 alone gives a negative
     eigenvalue (for c2 = 2.37 C1 below a fibre stretch of about 0.76, the anisotropy-2
     phantom's truth stalled there)."""
-    from itkbiomech.mechanics.assembly import Assembler
     mesh = box_mesh((1, 1, 1), (1.0, 1.0, 1.0))
     ng = mesh.cell_type.n_gauss
     c1, c2 = 1.0, 2.37
@@ -229,11 +260,9 @@ def test_transversely_isotropic_stays_strongly_elliptic_under_fibre_compression(
 def test_staged_loading_with_ramps():
     """Load curves: gravity over (0, 0.5), then a stretch over (0.5, 1). Hyperelasticity
     without contact is path independent, so the end state equals the one-stage solve."""
-    from itkbiomech.mechanics.loading import ramp_factor
     assert [ramp_factor((0.2, 0.6), t) for t in (0.0, 0.2, 0.4, 0.6, 1.0)] == pytest.approx([0, 0, 0.5, 1, 1])
     mesh = box_mesh((2, 2, 4), (0.02, 0.02, 0.04))
     mat = NeoHookean(c1=500.0)
-    from itkbiomech import Displacement
     staged = Problem(mesh, mat, [fixed("zmin"), Displacement("zmax", "z", 0.01, ramp=(0.5, 1.0))],
                      [Gravity((0.0, -9.81, 0.0), ramp=(0.0, 0.5))])
     simple = Problem(mesh, mat, [fixed("zmin"), prescribed("zmax", 0.01, "z")], [Gravity((0.0, -9.81, 0.0))])
@@ -250,7 +279,6 @@ def test_staged_loading_with_ramps():
 def test_step_with_no_load_yet_converges():
     """Before a ramp starts nothing acts: such steps converge at once instead of
     chasing a relative residual of round-off."""
-    from itkbiomech import Displacement
     mesh = box_mesh((2, 2, 2), (0.02, 0.02, 0.02))
     prob = Problem(mesh, NeoHookean(c1=1e3), [fixed("zmin"), Displacement("zmax", "z", 0.004, ramp=(0.5, 1.0))])
     sol = solve(prob, n_steps=4)
@@ -265,8 +293,6 @@ def test_indefinite_tangent_shift_changes_the_path_not_the_equilibrium():
     plain Newton reach the same equilibrium (to the Newton tolerance), and
     the force balance holds: the two plates push with equal and opposite
     total force."""
-    from itkbiomech.mechanics import Contact, Frictionless, RigidPlate
-
     R, travel = 0.05, 0.025
     mesh = hemisphere_mesh(R, 8, dome="up", quadrant=True)
     law = Frictionless(cn=1e7, onset=1e-5)
@@ -295,11 +321,6 @@ def test_indefinite_shift_follows_the_negative_eigenvalue_down():
     shift that worked and settle at the smallest rung that makes the matrix
     positive definite (1e-5), not below the floor of 1e-3 of the first try;
     every factorised matrix is positive definite."""
-    import scipy.sparse as sp
-
-    from itkbiomech.mechanics.linear import make_linear_solver
-    from itkbiomech.mechanics.solver import StepRecord, _factorize_descent, _negative_pivots
-
     ls = make_linear_solver("auto", symmetric=True)
     if not getattr(ls, "symmetric", False) or "negative_eigenvalues" not in ls.info():
         pytest.skip("the linear solver reports no inertia (no PARDISO)")
@@ -331,10 +352,6 @@ def test_single_precision_pardiso_is_refined_to_double_accuracy():
     SPD system (eigenvalues 1e-6..1, the soft modes of a squeezed body) and
     of an indefinite one agree with the double-precision solve to 1e-9, and
     the inertia the shift relies on is the same."""
-    import scipy.sparse as sp
-
-    from itkbiomech.mechanics.linear import make_linear_solver
-
     try:
         single = make_linear_solver("pardiso-single")
     except Exception as exc:          # no MKL here
@@ -401,13 +418,6 @@ def test_pardiso_releases_its_factors(monkeypatch):
     17); without the release each kept its own (75 MB per 64k-DOF
     Laplacian, which grew a full-size diagnosis' workers to 10 GB). And
     ``solve`` closes the solver it made itself."""
-    import gc
-
-    import psutil
-    import scipy.sparse as sp
-
-    from itkbiomech.mechanics import linear
-
     try:
         linear.PardisoSolver()
     except Exception as exc:          # no MKL here
@@ -463,8 +473,6 @@ def test_intermediate_tolerance_changes_the_path_not_the_final_equilibrium():
     records the tolerance it met, and the loose steps take fewer iterations.
     With friction the option is ignored (the slip history makes the path
     part of the answer)."""
-    from itkbiomech.mechanics import Contact, Frictional, Frictionless, RigidPlate
-
     R, travel = 0.05, 0.02
     mesh = hemisphere_mesh(R, 8, dome="up", quadrant=True)
     law = Frictionless(cn=1e7, onset=1e-5)
@@ -501,9 +509,6 @@ def test_nodal_springs_hold_a_free_body_against_gravity():
     the weight equally; the block barely deforms), Newton converges
     quadratically (the springs' tangent is consistent), and bad
     stiffnesses and explicit dynamics are refused."""
-    from itkbiomech import NodalSpring
-    from itkbiomech.mechanics.explicit import ExplicitSettings, solve_explicit
-
     mesh = box_mesh((2, 2, 2), (0.02, 0.02, 0.02))
     mat = NeoHookean(c1=1e6, kappa=1e8, density=1000.0)
     n = mesh.n_nodes
@@ -527,8 +532,6 @@ def test_nodal_pressure_continuation_reaches_the_direct_anp_equilibrium():
     share of the volumetric energy from the standard element's equilibrium
     ends where the direct ANP solve does, and the ANP bar bends more (the
     standard tetrahedron locks)."""
-    from itkbiomech.mechanics import solve_by_nodal_pressure_continuation
-
     mesh = tetrahedralize(box_mesh((8, 2, 2), (0.08, 0.02, 0.02)))
     mat = NeoHookean(c1=3e4, kappa_ratio=500.0, density=1000.0)     # tip sag about a tenth of the length
     prob = Problem(mesh, mat, [fixed("xmin")], [Gravity((0.0, -9.81, 0.0))],

@@ -7,9 +7,6 @@ legacy VTK export of the same breast mesh.
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import meshio
 import numpy as np
 import pytest
@@ -298,24 +295,14 @@ def test_niftysim_missing_file(tmp_path):
 
 
 # --------------------------------------------------------------- NiftySim, breast CT data
-def breast_data() -> Path:
-    root = os.environ.get("ITKBIOMECH_SHARED_DATA")
-    base = Path(root) if root else Path(__file__).resolve().parents[2] / "shared" / "data"
-    folder = base / "breast_ct_compression"
-    if not (folder / "volmesh3-model.xml").is_file():
-        pytest.skip(f"breast CT compression data not found in {folder} "
-                    f"(set ITKBIOMECH_SHARED_DATA to the folder holding breast_ct_compression/)")
-    return folder
+@pytest.fixture(scope="module")
+def breast_model(niftysim_data):
+    return read_niftysim_model(niftysim_data / "volmesh3-model.xml")
 
 
 @pytest.fixture(scope="module")
-def breast_model():
-    return read_niftysim_model(breast_data() / "volmesh3-model.xml")
-
-
-@pytest.fixture(scope="module")
-def breast_vtk():
-    path = breast_data() / "volmesh3.vtk"
+def breast_vtk(niftysim_data):
+    path = niftysim_data / "volmesh3.vtk"
     return read_mesh(path), meshio.read(path)
 
 
@@ -355,7 +342,7 @@ def test_breast_model_plates_bracket_the_breast_in_y(breast_model):
     # Normals point from each plate into the breast, the way each plate moves.
     np.testing.assert_allclose(top.normal, [0, -1, 0], atol=1e-15)
     np.testing.assert_allclose(bottom.normal, [0, 1, 0], atol=1e-15)
-    for k, plate in enumerate(m.plates):
+    for k in range(len(m.plates)):
         np.testing.assert_array_equal(m.mesh.node_set(f"plate{k}_slave"), np.arange(17595))
 
 

@@ -14,12 +14,49 @@ every effect of both phantom kinds over two seeds and a combined case each.
 
 import json
 import os
+from types import SimpleNamespace
 
+import meshio
 import numpy as np
 import pytest
+from scipy import optimize
 
+import itkbiomech.diagnosis.candidates as candidates
+import itkbiomech.diagnosis.run as run
+import itkbiomech.studies.phantoms as phantoms
+from itkbiomech.cli import main
+from itkbiomech.diagnosis import DiagnosisSettings, diagnose
+from itkbiomech.diagnosis.candidates import Candidate, _standard_errors, fit_candidate, with_joint_c1
+from itkbiomech.diagnosis.evidence import independent_blocks
+from itkbiomech.diagnosis.run import _absorbed, _ComparisonMeshes, _discretisation_floor
 from itkbiomech.errors import InputError, SolverError
-from itkbiomech.studies.phantoms import EFFECTS, PLATE_EFFECTS, parse_effects
+from itkbiomech.itk_adapters import ImageGrid, image_from_array, read_image_array
+from itkbiomech.mechanics import solve
+from itkbiomech.mesh.generators import box_mesh
+from itkbiomech.model import (
+    ModelSpec,
+    baseline_spec,
+    build_problem,
+    chest_wall_nodes,
+    model_mesh,
+    solver_settings,
+    supports_beyond_plates,
+    wall_signed_distance_mm,
+)
+from itkbiomech.report import _floor_sentence
+from itkbiomech.studies.folder import ChestWall
+from itkbiomech.studies.phantoms import (
+    BREAST_CT_FILE,
+    EFFECTS,
+    MUSCLE_MM,
+    PLATE_EFFECTS,
+    SEMI_AXES_MM,
+    _targets,
+    _truth_spec,
+    generate_phantom,
+    parse_effects,
+    recorded_setup,
+)
 
 FULL = os.environ.get("ITKBIOMECH_HEAVY", "") == "full"
 
@@ -35,8 +72,6 @@ def test_parse_effects():
 
 
 def test_generator_rejects_bad_requests(tmp_path):
-    from itkbiomech.studies.phantoms import generate_phantom
-
     with pytest.raises(InputError, match="kind must be one of"):
         generate_phantom(tmp_path, kind="ribcage")
     with pytest.raises(InputError, match="'plate_pose' needs plates"):
@@ -56,8 +91,6 @@ def test_compression_levels_are_the_thesis_ones():
     """The plates close the body's width w to w (1 - c), with c the thesis' AP
     levels 24, 29, 34, 37, 46 % and CC levels 27, 32, 37, 39, 49 % (or the
     size's default: small AP 30 %, full AP 37 % and CC 49 %)."""
-    from itkbiomech.studies.phantoms import _targets, recorded_setup
-
     def final_gap(plates):
         ends = [np.asarray(p.point_mm) + np.asarray(p.travel_mm) for p in plates]
         return float(np.abs(ends[0] - ends[1]).max())
@@ -79,13 +112,10 @@ def test_compression_levels_are_the_thesis_ones():
 
 def test_a_truth_without_solution_is_the_generators_error(tmp_path, monkeypatch):
     """A hidden truth the FE solve cannot reach names the seed and writes no study."""
-    import itkbiomech.model as model
-    from itkbiomech.studies.phantoms import generate_phantom
-
     def no_equilibrium(*args, **kwargs):
         raise SolverError("Newton failed at load step 9 (load factor 0.9757)")
 
-    monkeypatch.setattr(model, "simulate", no_equilibrium)
+    monkeypatch.setattr(phantoms, "simulate", no_equilibrium)
     with pytest.raises(SolverError, match=r"compression anisotropy seed 2: the truth has no solution for target "
                                           r"'ap' on the 7.0 mm truth mesh \(Newton failed"):
         generate_phantom(tmp_path / "s", effect="anisotropy", seed=2)
@@ -99,9 +129,6 @@ def test_soft_chest_wall_truths_stay_below_the_supine_limit_point(tmp_path):
     Softer draws there are x1/1.6-1/1.4; stiffer ones, and both directions
     of the compression kind, x1.6-2.2. Seed 1 drew x0.46 before and failed;
     now its truth solves."""
-    from itkbiomech.model import baseline_spec
-    from itkbiomech.studies.phantoms import _truth_spec, generate_phantom, recorded_setup
-
     for kind, soft in (("compression", (1 / 2.2, 1 / 1.6)), ("chest-wall", (1 / 1.6, 1 / 1.4))):
         study = recorded_setup(kind=kind, seed=0)[0]
         factors = [_truth_spec(("global_stiffness",), np.random.default_rng(s), study, kind)[1]["c1_factor"]
@@ -117,8 +144,6 @@ def test_soft_chest_wall_truths_stay_below_the_supine_limit_point(tmp_path):
 
 
 def test_independent_blocks_do_not_overlap():
-    from itkbiomech.diagnosis.evidence import independent_blocks
-
     block = np.array([10.0, 10.0, 10.0])
     g = np.stack(np.meshgrid(*[np.arange(6) * 5.0] * 3, indexing="ij"), -1).reshape(-1, 3) + 3.0
     keep = independent_blocks(g, block)
@@ -131,12 +156,6 @@ def test_independent_blocks_do_not_overlap():
 
 def test_standard_errors_match_ordinary_least_squares():
     """On a linear model the fit's standard errors are the textbook OLS ones, inflated for overlapping blocks."""
-    from types import SimpleNamespace
-
-    from scipy import optimize
-
-    from itkbiomech.diagnosis.candidates import _standard_errors
-
     rng = np.random.default_rng(0)
     X = rng.normal(size=(300, 2))
     y = X @ np.array([1.5, -0.7]) + rng.normal(scale=0.3, size=300)
@@ -153,12 +172,6 @@ def test_standard_errors_match_ordinary_least_squares():
 
 def test_a_trial_point_without_solution_is_a_rejected_step(monkeypatch):
     """The fit survives FE solves that fail at trial points (too soft to solve here) and ends at the truth."""
-    from types import SimpleNamespace
-
-    import itkbiomech.model as model
-    from itkbiomech.diagnosis.candidates import Candidate, fit_candidate
-    from itkbiomech.model import ModelSpec
-
     def simulate(mesh, spec, study, target, *, warm=None, n_steps=6):
         c = spec.c1_of(1) / 1000.0
         if c < 0.45:
@@ -175,7 +188,7 @@ def test_a_trial_point_without_solution_is_a_rejected_step(monkeypatch):
         def residuals(self, mesh, x):
             return x - 4.0                        # the truth: C1 x0.5
 
-    monkeypatch.setattr(model, "simulate", simulate)
+    monkeypatch.setattr(candidates, "simulate", simulate)
     spec = ModelSpec(c1=((1, 1000.0),), density=((1, 1000.0),))
     c = Candidate("global_stiffness", ("log_c1_factor",), (0.0,), (np.log(0.2),), (np.log(5.0),), (0.1,))
     study = SimpleNamespace(targets=[SimpleNamespace(name="t")])
@@ -190,8 +203,6 @@ def test_a_trial_point_without_solution_is_a_rejected_step(monkeypatch):
 
 def test_parameter_intervals_widen_to_the_discretisation_floor():
     """An insensitive parameter (mu of sticking plates) is reported as not identifiable, however small its SE."""
-    from itkbiomech.diagnosis.candidates import Candidate
-
     c = Candidate("plate_friction", ("mu", "log10_ct"), (0.8, 5.0), (0.0, 3.5), (1.5, 6.7), (0.15, 0.2))
     # mu moves the predictions 0.06 mm per unit, CT 1.2 mm per decade; floor 0.3 mm
     u = c.uncertainty([0.86, 6.0], se=[0.066, 0.05], sensitivity=[0.06, 1.2], resolution_mm=0.3)
@@ -207,8 +218,6 @@ def test_parameter_intervals_widen_to_the_discretisation_floor():
 
 def test_a_gain_taken_over_by_a_later_cause_is_reported():
     """A candidate claimable in round 1 but not after the claimed cause joined is 'explained by' that cause."""
-    from itkbiomech.diagnosis.run import _absorbed
-
     rounds = [{"round": 1, "candidates": [{"effect": "global_stiffness", "gain_mm": 7.1, "p_value": 0.0,
                                            "claimable": True},
                                           {"effect": "plate_friction", "gain_mm": 1.6, "p_value": 0.0,
@@ -226,8 +235,6 @@ def test_a_gain_taken_over_by_a_later_cause_is_reported():
 
 
 def test_model_spec_extensions_return_new_models():
-    from itkbiomech.model import ModelSpec
-
     s = ModelSpec(c1=((1, 1000.0), (2, 1000.0)), density=((1, 1000.0), (2, 1000.0)))
     t = s.scaled_c1(2.0).with_friction(0.7).with_tied_chest_wall(3e4).with_unloading()
     assert s.c1_of(1) == 1000.0 and s.plate_law == "frictionless" and not s.loaded
@@ -240,9 +247,6 @@ def test_model_spec_extensions_return_new_models():
 
 def test_joint_c1_refit_scales_the_bulk_before_the_inclusions():
     """The joint candidate's last parameter scales every C1; the inclusions are set relative to the new bulk."""
-    from itkbiomech.diagnosis.candidates import Candidate, with_joint_c1
-    from itkbiomech.model import ModelSpec
-
     s = ModelSpec(c1=((1, 1000.0), (2, 1000.0), (3, 1000.0)), density=((1, 1e3), (2, 1e3), (3, 1e3)))
     inc = Candidate("inclusion_stiffness", ("log_c1_factor_2", "log_c1_factor_3"), (0.0, 0.0), (-3.0, -3.0),
                     (3.0, 3.0), (0.15, 0.15), options=(("bulk", 1),), warm=True)
@@ -257,10 +261,6 @@ def test_joint_c1_refit_scales_the_bulk_before_the_inclusions():
 
 
 def test_model_mesh_puts_the_back_face_on_the_chest_wall():
-    from itkbiomech.model import chest_wall_nodes, model_mesh
-    from itkbiomech.itk_adapters import ImageGrid
-    from itkbiomech.studies.folder import ChestWall
-
     grid = ImageGrid((20, 10, 10), np.full(3, 2.0), np.array([-9.0, -9.0, -9.0]), np.eye(3))
     lab = np.zeros((10, 10, 20), np.uint8)
     lab[2:8, 2:8, 5:15] = 1                          # x from 0 to 20 mm
@@ -280,9 +280,6 @@ def test_plates_that_pass_held_chest_wall_nodes_are_reported():
     60 mm from the midline (the half-ellipsoid's half width) and the plates
     stop at 60 + 8 - 26 = 42 mm (30 % of 120 mm plus the 8 mm clearance), so
     held nodes lie up to 18 mm beyond each plate. A tied wall holds nothing."""
-    from itkbiomech.model import baseline_spec, chest_wall_nodes, model_mesh, supports_beyond_plates
-    from itkbiomech.studies.phantoms import SEMI_AXES_MM, recorded_setup
-
     study, lab, grid = recorded_setup(kind="compression", seed=3)
     mesh = model_mesh(lab, grid, 10.0, study.chest_wall)
     spec = baseline_spec(study)
@@ -301,14 +298,6 @@ def test_discretisation_floor_falls_back_to_a_coarser_mesh(monkeypatch):
     is measured on the coarsened mesh (here a synthetic prediction 0.5 mm off
     the model's, which linear interpolation reproduces exactly), and where no
     mesh converges it is reported as not measured, with the failures kept."""
-    from types import SimpleNamespace
-
-    import itkbiomech.model as model
-    from itkbiomech.diagnosis.run import _ComparisonMeshes, _discretisation_floor
-    from itkbiomech.itk_adapters import ImageGrid
-    from itkbiomech.mesh.generators import box_mesh
-    from itkbiomech.report import _floor_sentence
-
     refined = box_mesh((4, 4, 4), (0.04, 0.04, 0.04))
     coarsened = box_mesh((2, 2, 2), (0.04, 0.04, 0.04))
     src = np.random.default_rng(0).uniform(5.0, 35.0, (50, 3))
@@ -323,7 +312,7 @@ def test_discretisation_floor_falls_back_to_a_coarser_mesh(monkeypatch):
             raise SolverError("Newton failed at load factor 0.89")
         return mesh.nodes + (d_other * 1e-3)[None, :]
 
-    monkeypatch.setattr(model, "simulate", fake_simulate)
+    monkeypatch.setattr(run, "simulate", fake_simulate)
     checks = [("refined", 3.5, lambda: refined), ("coarsened", 7.0, lambda: coarsened)]
     warnings = []
     floor = _discretisation_floor(None, study, corr, residuals, checks, 5.0, warnings)
@@ -354,8 +343,6 @@ def test_discretisation_floor_falls_back_to_a_coarser_mesh(monkeypatch):
 
 
 def test_diagnose_refuses_a_broken_study(tmp_path, capsys):
-    from itkbiomech.cli import main
-
     (tmp_path / "s").mkdir()
     (tmp_path / "s" / "study.toml").write_text(
         '[study]\nname = "x"\n[source]\nimage = "missing.nii.gz"\nlabels = "l.nii.gz"\n'
@@ -438,8 +425,6 @@ def _check(summary, truth_params, hidden):
 @pytest.mark.heavy
 def test_demo_finds_the_hidden_chest_wall_sliding(tmp_path, capsys):
     """The README's main job, as CI runs it: the hidden effect must be named, fitted and shown to help."""
-    from itkbiomech.cli import main
-
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--effect", "chest_wall_sliding", "--seed", "3",
                  "--no-mesh-check"]) == 0
@@ -460,8 +445,6 @@ def test_demo_finds_the_hidden_chest_wall_sliding(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def none_study(tmp_path_factory):
     """The no-effect phantom (seed 1), generated once for the tests that share it."""
-    from itkbiomech.studies.phantoms import generate_phantom
-
     return generate_phantom(tmp_path_factory.mktemp("none") / "study", effect="none", seed=1)
 
 
@@ -477,16 +460,13 @@ def test_hidden_effect_is_found(tmp_path, kind, effect, seed, request):
     ITKBIOMECH_HEAVY=full: every effect of both phantom kinds, two seeds, and a pair each;
     the chest-wall phantom on its rib surface, without an effect and with sliding; and the
     breast-CT chest-wall phantom's effects."""
-    from itkbiomech.diagnosis import DiagnosisSettings, diagnose
-    from itkbiomech.studies.phantoms import generate_phantom
-
     if (kind, effect, seed) == ("compression", "none", 1):
         study, truth = request.getfixturevalue("none_study")
     else:
         phantom, _, variant = kind.partition("/")
         anatomy = variant if variant == "breast-ct" else "parametric"
         if anatomy == "breast-ct":
-            _breast_ct_or_skip()
+            request.getfixturevalue("breast_ct_image")
         study, truth = generate_phantom(tmp_path / "study", kind=phantom, effect=effect, seed=seed,
                                         wall="ribs" if variant == "ribs" else "plane", anatomy=anatomy)
     # one rung in CI (the claim rule decides on the first); the full run climbs the ladder
@@ -509,13 +489,10 @@ def test_a_failed_diagnosis_keeps_what_it_computed(none_study, tmp_path, monkeyp
     """An error in the candidate rounds (after the baseline, the noise floor and the
     discretisation floor are known) re-raises, and summary.json keeps those
     results with the error (a coarse 20 mm model keeps this test short)."""
-    import itkbiomech.diagnosis.candidates as candidates
-    from itkbiomech.diagnosis import DiagnosisSettings, diagnose
-
     def broken(*args, **kwargs):
         raise RuntimeError("candidate generation broke")
 
-    monkeypatch.setattr(candidates, "candidates_for", broken)
+    monkeypatch.setattr(run, "candidates_for", broken)
     study, _ = none_study
     with pytest.raises(RuntimeError, match="candidate generation broke"):
         diagnose(study, tmp_path / "diag", scheduler="sync",
@@ -531,25 +508,13 @@ def test_a_failed_diagnosis_keeps_what_it_computed(none_study, tmp_path, monkeyp
     assert partial["rounds"] == [] and partial["causes"] == []
 
 
-def _breast_ct_or_skip():
-    from conftest import shared_data_dir
-
-    f = shared_data_dir() / "breast_ct_compression" / "UncompressedBreast3_resampled.nrrd"
-    if not f.is_file():
-        pytest.skip(f"the breast CT is not here ({f})")
-    return f
-
-
-def test_breast_ct_anatomy_keeps_the_breast(tmp_path):
+def test_breast_ct_anatomy_keeps_the_breast(breast_ct_image, tmp_path):
     """The breast-CT anatomy against the CT's own label image: the tissue volume,
     the fibroglandular (dense) volume, the depth from the wall and the extents
     (CT x -> y, CT y -> z), the muscle layer as the CT's footprint on the wall
     times its 8 mm, and lesions inside the tissue; the anatomy is refused where
     it does not fit, and a missing CT is named."""
-    from itkbiomech.itk_adapters import read_image_array
-    from itkbiomech.studies.phantoms import MUSCLE_MM, recorded_setup
-
-    ct, g = read_image_array(_breast_ct_or_skip())
+    ct, g = read_image_array(breast_ct_image)
     h = float(g.spacing[0])
     body_ct = ct > 0
     v_ct = h ** 3 * 1e-3                                           # cm^3 per CT voxel
@@ -582,9 +547,6 @@ def test_breast_ct_anatomy_refuses_a_foreign_label_image(tmp_path):
     larger than the field of view (which would be cut off), are named."""
     import itk
 
-    from itkbiomech.itk_adapters import ImageGrid, image_from_array
-    from itkbiomech.studies.phantoms import BREAST_CT_FILE, recorded_setup
-
     lab = np.zeros((20, 50, 50), np.uint8)                 # 5 mm voxels: 250 x 250 x 100 mm
     lab[:12, 15:35, 15:35] = 1                             # a 100 mm wide and high, 60 mm deep breast
     grid = ImageGrid((50, 50, 20), np.full(3, 5.0), np.zeros(3), np.eye(3))
@@ -605,14 +567,6 @@ def test_model_mesh_on_a_curved_chest_wall_surface(tmp_path):
     the mesh's back nodes lie on the surface, nothing inverts, and the tied wall
     (CT 30 kPa/m) holds the supine breast in a converged solve in which it slides
     along the wall; a surface whose normals face away from the body is refused."""
-    import meshio
-
-    from itkbiomech.model import (baseline_spec, build_problem, chest_wall_nodes, model_mesh,
-                                            solver_settings, wall_signed_distance_mm)
-    from itkbiomech.mechanics import solve
-    from itkbiomech.studies.folder import ChestWall
-    from itkbiomech.studies.phantoms import recorded_setup
-
     study, lab, grid = recorded_setup(kind="chest-wall", wall="ribs", seed=1)
     mesh = model_mesh(lab, grid, 10.0, study.chest_wall)
     mesh.check_elements()

@@ -4,13 +4,22 @@ analytic plane, orientation checks."""
 import numpy as np
 import pytest
 
-from itkbiomech import (Contact, Frictionless, InputError, NeoHookean, Problem, RigidPlate, Tied, fixed,
-                        prescribed, solve)
+from itkbiomech import (
+    Contact,
+    Frictionless,
+    Gravity,
+    InputError,
+    NeoHookean,
+    Problem,
+    RigidPlate,
+    Tied,
+    fixed,
+    prescribed,
+    solve,
+)
 from itkbiomech.mechanics.contact import ContactState
-from itkbiomech.mechanics.surface import RigidSurface
+from itkbiomech.mechanics.surface import RigidSurface, closest_points
 from itkbiomech.mesh.generators import box_mesh
-
-from contact_checks import assert_contact_tangent
 
 
 def _sphere_surface(radius=0.05, n=12):
@@ -33,7 +42,6 @@ def _sphere_surface(radius=0.05, n=12):
 
 
 def _brute_force(surface, p):
-    from itkbiomech.mechanics.surface import closest_points
     t = len(surface.triangles)
     ptr = np.arange(len(p) + 1) * t
     cand = np.tile(np.arange(t), len(p))
@@ -84,7 +92,7 @@ def test_triangulated_plane_equals_rigid_plate(law):
     assert np.abs(results[0] - results[1]).max() < 1e-10
 
 
-def test_surface_tangent_matches_finite_differences():
+def test_surface_tangent_matches_finite_differences(assert_contact_tangent):
     mesh = box_mesh((2, 2, 1), (0.1, 0.1, 0.05), origin=(-0.05, -0.05, 0.0))
     v, t = _sphere_surface(radius=0.2, n=10)
     surf = RigidSurface(v + np.array([0.0, 0.0, -0.2 + 0.002]), t, translation=(0.01, 0.0, 0.003))
@@ -99,7 +107,6 @@ def test_flipped_surface_is_reported_as_penetration():
     L = 0.02
     mesh = box_mesh((2, 2, 2), (L, L, L), origin=(-L / 2, -L / 2, 0.001))
     c = Contact(_square(flip=True), Frictionless(1e7), slave="zmin")
-    from itkbiomech import Gravity
     with pytest.raises(InputError, match="penetrates"):
         solve(Problem(mesh, NeoHookean(c1=1e3), [fixed("zmax")], [Gravity((0, 0, -9.81))], contacts=[c]))
 
@@ -111,8 +118,6 @@ def test_tied_to_a_curved_triangulation_matches_the_fixed_base():
     under a sideways gravity it matches the block with its base fixed, within
     1 % of the largest displacement (the tied_limits criterion). The springs
     keep each node's starting normal, so facet switches do not stall Newton."""
-    from itkbiomech import Gravity
-
     L, n, R = 0.02, 4, 0.05
     mesh = box_mesh((n, n, 3), (L, L, L), origin=(-L / 2, -L / 2, 0.0))
     X = mesh.nodes.copy()

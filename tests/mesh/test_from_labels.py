@@ -15,9 +15,11 @@ import numpy as np
 import pytest
 
 from itkbiomech.errors import InputError, MeshError
+from itkbiomech.itk_adapters import ImageGrid, label_geometry, mesh_from_label_image
 from itkbiomech.mesh.cells import HEX8
 from itkbiomech.mesh.from_labels import hex_mesh_from_labels
-from itkbiomech.mesh.smoothing import smooth_surface
+from itkbiomech.mesh.smoothing import smooth_surface, snap_to_surface
+from itkbiomech.model import body_signed_distance
 from itkbiomech.units import MM
 
 # ITK's SWIG wrappers warn about their own types on import (Python >= 3.11).
@@ -371,8 +373,6 @@ def assert_same_mesh(a, b):
 
 @pytest.mark.parametrize("block", [1, 2])
 def test_itk_adapter_matches_numpy_and_itk_geometry(itk_image, label_array, block):
-    from itkbiomech.itk_adapters import label_geometry, mesh_from_label_image
-
     mesh = mesh_from_label_image(itk_image, block=block)
     expected = hex_mesh_from_labels(label_array, SPACING, ORIGIN, DIRECTION, block=block)
     assert_same_mesh(mesh, expected)
@@ -388,8 +388,6 @@ def test_itk_adapter_matches_numpy_and_itk_geometry(itk_image, label_array, bloc
 
 
 def test_simpleitk_adapter_matches_numpy_and_sitk_geometry(sitk_image, label_array):
-    from itkbiomech.itk_adapters import mesh_from_label_image
-
     mesh = mesh_from_label_image(sitk_image, smoothing_iterations=3)
     expected = hex_mesh_from_labels(label_array, SPACING, ORIGIN, DIRECTION, smoothing_iterations=3)
     assert_same_mesh(mesh, expected)
@@ -400,8 +398,6 @@ def test_simpleitk_adapter_matches_numpy_and_sitk_geometry(sitk_image, label_arr
 
 def test_adapter_errors(itk_image):
     import itk
-
-    from itkbiomech.itk_adapters import mesh_from_label_image
 
     with pytest.raises(InputError, match="itk.Image or a SimpleITK.Image"):
         mesh_from_label_image(np.ones((2, 2, 2), np.uint8))
@@ -417,10 +413,6 @@ def test_snapping_puts_a_block_mesh_of_an_ellipsoid_on_its_surface():
     on the analytic ellipsoid within a third of a voxel (RMS of the radial error),
     nodes on the flat back (held fixed) do not move, and no element inverts. The
     signed distance itself matches the analytic one within a voxel."""
-    from itkbiomech.model import body_signed_distance
-    from itkbiomech.itk_adapters import ImageGrid
-    from itkbiomech.mesh.smoothing import snap_to_surface
-
     h, n = 2.0, (40, 40, 30)                        # mm, voxels (x, y, z)
     a = np.array([30.0, 26.0, 18.0])                # semi-axes, mm; the back is the plane x = 0
     origin = np.array([0.5 * h, -(n[1] - 1) / 2 * h, -(n[2] - 1) / 2 * h])

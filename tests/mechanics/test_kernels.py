@@ -5,6 +5,7 @@ Jacobian of the residual (consistent linearisation: quadratic Newton)."""
 import numpy as np
 import pytest
 
+from itkbiomech.errors import InputError
 from itkbiomech.mechanics.assembly import Assembler
 from itkbiomech.mesh.generators import box_mesh, quadratic_tetrahedra, tetrahedralize
 
@@ -129,7 +130,6 @@ def test_average_nodal_pressure_matches_the_standard_element_for_uniform_strain(
 
 
 def test_average_nodal_pressure_is_refused_for_hexahedra():
-    from itkbiomech.errors import InputError
     mesh = box_mesh((1, 1, 1), (1.0, 1.0, 1.0))
     with pytest.raises(InputError, match="linear tetrahedra"):
         Assembler(mesh, np.ones((1, 8)), np.ones((1, 8)), formulation="average_nodal_pressure")

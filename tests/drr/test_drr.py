@@ -2,15 +2,27 @@
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
+from itkbiomech.drr.align import resample_on_detector, rigid_2d
 from itkbiomech.drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
+from itkbiomech.drr.project import (
+    _rays,
+    detector_image,
+    itk_ray_cast_drr,
+    project_intensity,
+    project_labels,
+    pseudo_xray,
+)
+from itkbiomech.drr.raycast import line_integrals
 from itkbiomech.errors import InputError
-from itkbiomech.itk_adapters import ImageGrid
+from itkbiomech.itk_adapters import ImageGrid, image_from_array
+from itkbiomech.metrics.landmarks import mask_measures
+from itkbiomech.studies.mammography import BreastPhantom, CompressionView, estimate_pose, simulate_view
+from itkbiomech.verification.drr import _smooth_volume, analytic_ellipsoid, beer_lambert, itk_agreement, pose_recovery
 
 
 def _box_labels(h=0.5):
-    from itkbiomech.itk_adapters import image_from_array
-
     n = (int(40 / h), int(36 / h), int(20 / h))
     grid = ImageGrid(n, np.full(3, h), np.array([-20.0, -18.0, -10.0]) + 0.5 * h, np.eye(3))
     P = grid.physical_points()
@@ -53,8 +65,6 @@ def test_bad_geometry_is_named(kwargs, match):
 
 
 def test_siddon_path_lengths_are_exact_for_a_box():
-    from itkbiomech.drr.project import project_labels
-
     labels, lo, hi = _box_labels()
     g = ProjectionGeometry(700.0, 500.0, (40, 36), (1.2, 1.2), beam_axis=(0.1, 0.05, 1.0))
     pose = VolumePose(rotation_matrix((1.0, -1.0, 0.3), 10.0), np.array([1.0, -0.5, 2.0]), np.zeros(3))
@@ -72,16 +82,12 @@ def test_siddon_path_lengths_are_exact_for_a_box():
 
 
 def test_intensity_drr_matches_itk_ray_caster():
-    from itkbiomech.verification.drr import itk_agreement
-
     results = itk_agreement()
     assert all(r.passed for r in results), [(r.name, r.computed) for r in results]
     assert max(r.computed for r in results) < 1e-6        # the same sampling: agreement to float32
 
 
 def test_beer_lambert_slabs_and_analytic_ellipsoid():
-    from itkbiomech.verification.drr import analytic_ellipsoid, beer_lambert
-
     r = beer_lambert()
     assert r.passed and r.computed < 1e-9
     res = analytic_ellipsoid()
@@ -90,8 +96,6 @@ def test_beer_lambert_slabs_and_analytic_ellipsoid():
 
 def test_plane_sum_and_fine_midpoint_rule_agree():
     """Two quadratures of the same interpolant: one sample per voxel plane, and a 0.02 mm midpoint rule."""
-    from itkbiomech.drr.raycast import line_integrals
-
     grid = ImageGrid((30, 32, 24), np.array([1.0, 1.0, 1.5]), np.zeros(3), np.eye(3))
     P = grid.physical_points()
     vol = np.exp(-(((P - [15.0, 16.0, 17.0]) / [7.0, 8.0, 9.0]) ** 2).sum(-1))     # smooth, ~0 at the border
@@ -133,8 +137,6 @@ def test_effective_mu_and_presentation():
 
 
 def test_projection_bad_input():
-    from itkbiomech.drr.project import project_labels, pseudo_xray
-
     labels, _, _ = _box_labels(1.0)
     with pytest.raises(InputError, match="outside the beam"):
         project_labels(labels, ProjectionGeometry(700.0, 500.0, (8, 8), (1.0, 1.0), isocentre_mm=(300.0, 0, 0)))
@@ -142,7 +144,6 @@ def test_projection_bad_input():
         project_labels(labels, ProjectionGeometry(700.0, 5.0, (8, 8), (1.0, 1.0)))
     with pytest.raises(InputError, match="detector plane cuts the volume"):
         project_labels(labels, ProjectionGeometry(505.0, 500.0, (8, 8), (1.0, 1.0)))
-    from itkbiomech.drr.project import project_intensity
 
     far = ProjectionGeometry(700.0, 500.0, (8, 8), (1.0, 1.0), isocentre_mm=(300.0, 0, 0))
     for method in ("auto", "rays"):
@@ -153,11 +154,6 @@ def test_projection_bad_input():
 
 
 def test_rigid_2d_recovers_a_known_motion_and_the_pose_loop_converges():
-    from scipy import ndimage
-
-    from itkbiomech.drr.align import resample_on_detector, rigid_2d
-    from itkbiomech.verification.drr import pose_recovery
-
     g = ProjectionGeometry(700.0, 600.0, (90, 80), (1.0, 1.0))
     rng = np.random.default_rng(4)
     img = ndimage.gaussian_filter(rng.random((80, 90)), 3.0)
@@ -172,8 +168,6 @@ def test_rigid_2d_recovers_a_known_motion_and_the_pose_loop_converges():
 
 
 def test_mask_measures_of_two_discs():
-    from itkbiomech.metrics.landmarks import mask_measures
-
     sp = (0.1, 0.1)
     yy, xx = np.mgrid[:400, :400] * 0.1
     R, d = 8.0, 3.0
@@ -187,8 +181,6 @@ def test_mask_measures_of_two_discs():
 
 
 def test_detector_image_has_detector_spacing_and_origin():
-    from itkbiomech.drr.project import detector_image
-
     g = ProjectionGeometry(700.0, 600.0, (6, 4), (0.5, 0.25), detector_offset_mm=(1.0, 2.0))
     img = detector_image(np.arange(24.0).reshape(4, 6), g)
     assert tuple(img.GetSpacing()) == (0.5, 0.25)
@@ -199,11 +191,6 @@ def test_detector_image_has_detector_spacing_and_origin():
 
 def test_separable_plane_sums_equal_the_ray_kernel():
     """Two implementations of the same plane sums: separable (aligned detector) and per ray."""
-    from itkbiomech.drr.project import _rays, project_intensity
-    from itkbiomech.drr.raycast import line_integrals
-    from itkbiomech.itk_adapters import image_from_array
-    from itkbiomech.verification.drr import _smooth_volume
-
     grid = ImageGrid((40, 36, 30), np.array([1.0, 1.1, 1.2]), np.array([-20.0, -20.0, -18.0]), np.eye(3))
     vol = _smooth_volume(grid).astype(np.float32)
     img = image_from_array(vol, grid)
@@ -221,8 +208,6 @@ def test_separable_plane_sums_equal_the_ray_kernel():
 
 
 def test_mammography_study_bad_input():
-    from itkbiomech.studies.mammography import BreastPhantom, CompressionView, estimate_pose, simulate_view
-
     with pytest.raises(InputError, match="compression"):
         simulate_view(BreastPhantom(), CompressionView(compression=1.2))
     ph = BreastPhantom(voxel_mm=3.0, mesh_n=4)
@@ -232,10 +217,6 @@ def test_mammography_study_bad_input():
 
 
 def test_resample_method_is_close_to_itk_for_a_rotated_volume():
-    from itkbiomech.drr.project import itk_ray_cast_drr, project_intensity
-    from itkbiomech.itk_adapters import image_from_array
-    from itkbiomech.verification.drr import _smooth_volume
-
     grid = ImageGrid((48, 44, 40), np.array([1.0, 1.1, 1.2]), np.array([-24.0, -24.0, -24.0]), np.eye(3))
     img = image_from_array(_smooth_volume(grid).astype(np.float32), grid)
     g = ProjectionGeometry(700.0, 500.0, (60, 56), (1.0, 1.0))

@@ -9,9 +9,15 @@ import scipy.sparse.linalg as spla
 from itkbiomech import Gravity, InputError, NeoHookean, Problem, SolverError, fixed, solve
 from itkbiomech.mechanics import Contact, Frictional, Frictionless, RigidPlate
 from itkbiomech.mechanics.assembly import Assembler
-from itkbiomech.mechanics.explicit import (ExplicitSettings, critical_time_step, load_curve,
-                                           solve_explicit)
+from itkbiomech.mechanics.explicit import (
+    ExplicitSettings,
+    critical_time_step,
+    load_curve,
+    solve_explicit,
+    update_coefficients,
+)
 from itkbiomech.mesh.generators import box_mesh, tetrahedralize
+from itkbiomech.validation.niftysim import equilibrium_check
 
 # a compressible soft solid (Poisson 0.3) keeps the time step large
 MAT = NeoHookean(c1=5000.0, kappa=2.0 * 10000.0 * 1.3 / (3 * 0.4), density=1000.0)
@@ -192,8 +198,6 @@ def test_equilibrium_check_is_zero_at_a_static_solution_and_the_weight_in_free_f
     """The static-balance measure used on NiftySim's result: a Newton
     solution balances (to its tolerance); a freely falling body is out of
     balance by exactly its weight (f_int = 0)."""
-    from itkbiomech.validation.niftysim import equilibrium_check
-
     mesh = tetrahedralize(box_mesh((8, 4, 4), (0.08, 0.04, 0.04)))
     prob = Problem(mesh, MAT, [fixed("xmin")], [Gravity((0.0, -9.81, 0.0))], formulation="standard")
     static = solve(prob, n_steps=2)
@@ -215,8 +219,6 @@ def test_float32_update_coefficients_carry_a_spurious_spring():
     eps = B + C - 1 != 0, and with no force a node displaced by u0 then
     oscillates about its reference position with the angular frequency
     sqrt(-eps)/dt of a spring (eps < 0), as the recurrence shows."""
-    from itkbiomech.mechanics.explicit import update_coefficients
-
     dt, alpha = 1e-5, 0.065            # NiftySim's breast model
     M = np.geomspace(1.7e-6, 7.8e-5, 400)          # its range of lumped masses, kg
     A, B, C = update_coefficients(M, dt, alpha)

@@ -1,17 +1,27 @@
 """Study folders: write, read back, validate; every malformed input named."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from itkbiomech.itk_adapters import ImageGrid
-from itkbiomech.studies.folder import (ChestWall, Plate, Scan, Study, StudyError, Tissue, read_landmarks, read_study,
-                                       write_landmarks, write_study)
+from itkbiomech.itk_adapters import ImageGrid, image_from_array
+from itkbiomech.studies.folder import (
+    ChestWall,
+    Plate,
+    Scan,
+    Study,
+    StudyError,
+    Tissue,
+    read_landmarks,
+    read_study,
+    write_landmarks,
+    write_study,
+)
 
 
 def _write_images(root, *, target_origin=(0.0, 0.0, 0.0), labels_values=(1, 2), label_grid=None):
     import itk
-
-    from itkbiomech.itk_adapters import image_from_array
 
     grid = ImageGrid((20, 18, 16), np.array([1.0, 1.2, 1.5]), np.zeros(3), np.eye(3))
     rng = np.random.default_rng(0)
@@ -115,9 +125,7 @@ def test_landmark_files(tmp_path):
 
 def test_readme_study_toml_parses(tmp_path):
     """The README's study.toml is read as written."""
-    from pathlib import Path
-
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    text = (Path(__file__).resolve().parents[2] / "README.md").read_text()
     block = text.split("## Study folders")[1].split("```toml")[1].split("```")[0]
     (tmp_path / "study.toml").write_text(block)
     s = read_study(tmp_path)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from itkbiomech.errors import InputError
-from itkbiomech.mesh import box_mesh, quadratic_tetrahedra, tetrahedralize
+from itkbiomech.mesh import Mesh, box_mesh, quadratic_tetrahedra, tetrahedralize
 from itkbiomech.mesh.locate import PointLocator, rasterize_nodal_field
 
 
@@ -74,7 +74,6 @@ def test_curved_tetra10_bulging_past_its_nodes_is_found():
     # One quadratic tet with the three mid-edge nodes of its face z = 0 pushed
     # down by d: the face centre bulges to z = -4/3 d, past every node (the
     # lowest node is at -d), so a box of the nodes would miss it.
-    from itkbiomech.mesh import Mesh
 
     corners = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
     edges = [(0, 1), (1, 2), (0, 2), (0, 3), (1, 3), (2, 3)]

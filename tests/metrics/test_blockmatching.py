@@ -6,21 +6,35 @@ implementation of the NCC surfaces, numpy/scipy formulas and published R
 outputs (through the verification cases).
 """
 
+import meshio
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from itkbiomech.errors import InputError
-from itkbiomech.itk_adapters import ImageGrid
-
+from itkbiomech.itk_adapters import ImageGrid, image_from_array
+from itkbiomech.metrics import (
+    BlockMatchingMetric,
+    block_matching,
+    compare_models,
+    format_comparison,
+    ncc,
+    ncc2,
+    nmi,
+    ssd,
+)
+from itkbiomech.metrics import _bmkernels as K
+from itkbiomech.metrics._bmkernels import _eig_ratio3, _solve3
+from itkbiomech.metrics.blockmatching import _ncc_surfaces, itk_block_matching, itk_safe_points
+from itkbiomech.studies.texture import textured_image
+from itkbiomech.verification.blockmatching import interior_mask, landmarks_analytic, ncc2_meaning, stats_reference
+from itkbiomech.warp import warp_image
 
 
 @pytest.fixture(scope="module")
 def texture_pair():
     """A textured volume on an anisotropic grid and its exact sub-voxel translation."""
     import itk
-
-    from itkbiomech.studies.texture import textured_image
-    from itkbiomech.warp import warp_image
 
     grid = ImageGrid((40, 36, 30), np.array([1.0, 1.1, 1.5]), np.array([-5.0, 2.0, 7.0]), np.eye(3))
     moving = textured_image(grid, correlation_mm=2.0, seed=11)
@@ -32,14 +46,10 @@ def texture_pair():
 
 
 def _interior(grid, margin_mm):
-    from itkbiomech.verification.blockmatching import interior_mask
-
     return interior_mask(grid, margin_mm)
 
 
 def test_subvoxel_translation_recovered(texture_pair):
-    from itkbiomech.metrics import block_matching
-
     grid, fixed, moving, shift = texture_pair
     field = block_matching(fixed, moving, fixed_mask=_interior(grid, 5.0))
     assert len(field) > 500
@@ -55,11 +65,6 @@ def test_subvoxel_translation_recovered(texture_pair):
 
 def test_direct_ncc_surfaces_match_fft():
     """The compiled direct correlation and the batched FFT one are independent implementations."""
-    from scipy import ndimage
-
-    from itkbiomech.metrics import _bmkernels as K
-    from itkbiomech.metrics.blockmatching import _ncc_surfaces
-
     rng = np.random.default_rng(0)
     M = ndimage.gaussian_filter(rng.standard_normal((30, 32, 34)), 1.5)
     F = ndimage.shift(M, (0.3, -0.7, 1.2), order=3)
@@ -76,8 +81,6 @@ def test_direct_ncc_surfaces_match_fft():
 
 
 def test_closed_form_3x3_helpers():
-    from itkbiomech.metrics._bmkernels import _eig_ratio3, _solve3
-
     rng = np.random.default_rng(3)
     for _ in range(20):
         A = rng.standard_normal((3, 3))
@@ -94,11 +97,6 @@ def test_closed_form_3x3_helpers():
 
 def test_agrees_with_itk_filter_at_integer_shift():
     import itk
-
-    from itkbiomech.itk_adapters import image_from_array
-    from itkbiomech.metrics import block_matching
-    from itkbiomech.metrics.blockmatching import itk_block_matching, itk_safe_points
-    from itkbiomech.studies.texture import textured_image
 
     grid = ImageGrid((36, 34, 30), np.array([1.0, 1.2, 1.5]), np.array([3.0, -2.0, 1.0]), np.eye(3))
     moving = textured_image(grid, correlation_mm=2.0, seed=3)
@@ -117,9 +115,6 @@ def test_agrees_with_itk_filter_at_integer_shift():
 
 
 def test_bad_input_is_named():
-    from itkbiomech.itk_adapters import image_from_array
-    from itkbiomech.metrics import block_matching
-
     grid = ImageGrid((20, 20, 20), np.ones(3), np.zeros(3), np.eye(3))
     rng = np.random.default_rng(0)
     a = image_from_array(rng.standard_normal(grid.shape), grid)
@@ -142,11 +137,6 @@ def test_bad_input_is_named():
 
 
 def test_error_field_summaries_regions_and_exports(texture_pair, tmp_path):
-    import meshio
-
-    from itkbiomech.itk_adapters import image_from_array
-    from itkbiomech.metrics import BlockMatchingMetric, block_matching
-
     grid, fixed, moving, shift = texture_pair
     field = block_matching(fixed, moving, fixed_mask=_interior(grid, 5.0))
     m = field.magnitudes
@@ -193,8 +183,6 @@ def test_error_field_summaries_regions_and_exports(texture_pair, tmp_path):
 
 
 def test_similarity_measures_against_formulas():
-    from itkbiomech.metrics import ncc, ncc2, nmi, ssd
-
     rng = np.random.default_rng(5)
     a = rng.standard_normal((12, 13, 14))
     b = 0.5 * a + rng.standard_normal(a.shape)
@@ -215,16 +203,12 @@ def test_similarity_measures_against_formulas():
 
 
 def test_landmarks_and_statistics_verification_cases():
-    from itkbiomech.verification.blockmatching import landmarks_analytic, ncc2_meaning, stats_reference
-
     for case in (landmarks_analytic, ncc2_meaning, stats_reference):
         results = case()
         assert results and all(r.passed for r in results), [(r.name, r.computed) for r in results]
 
 
 def test_compare_models_chooses_and_reports_the_test():
-    from itkbiomech.metrics import compare_models, format_comparison
-
     rng = np.random.default_rng(2)
     fem = rng.normal(3.0, 1.0, 60)
     hybrid = fem - rng.normal(0.8, 0.3, 60)
