@@ -24,7 +24,8 @@ from ..mesh.generators import box_mesh, hemisphere_mesh, tetrahedralize
 from ..mesh.io import read_niftysim_model
 from ..model import baseline_spec, build_problem, model_mesh, solver_settings
 from ..studies.data import breast_ct_data_dir
-from ..studies.phantoms import recorded_setup
+from ..studies.phantoms import PhantomSpec, recorded_setup
+from ..units import M_TO_MM
 from ..validation import niftysim as nsim
 from .common import machine_info, median, peak_memory_mb
 
@@ -87,7 +88,7 @@ def benchmark_phantom_compression(element_mm: float = 10.0, *, indefinite_shift:
     ``repeats`` solves (the first, which compiles nothing new but warms
     caches, is included).
     """
-    study, labels, grid = recorded_setup(seed=0, size="small")
+    study, labels, grid = recorded_setup(PhantomSpec(seed=0, size="small"))
     mesh = model_mesh(labels, grid, element_mm, study.chest_wall)
     prob = build_problem(mesh, baseline_spec(study), study.targets[0], study.chest_wall)
     settings = solver_settings()
@@ -165,7 +166,7 @@ def benchmark_niftysim(*, progress=print, rows=NIFTYSIM_ROWS) -> dict | None:
         if base in runs and new in runs:
             a, b = runs[base], runs[new]
             out[f"ratio_{key}_wall"] = a["wall_s"] / b["wall_s"]
-            out[f"max_position_difference_{key}_mm"] = float(np.abs(a["positions"] - b["positions"]).max() * 1e3)
+            out[f"max_position_difference_{key}_mm"] = float(np.abs(a["positions"] - b["positions"]).max() * M_TO_MM)
     if "ratio_baseline_over_validation_wall" in out:     # the key of the earlier result files
         out["max_position_difference_mm"] = out["max_position_difference_baseline_over_validation_mm"]
     for r in runs.values():
@@ -247,7 +248,7 @@ def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int =
         base = benchmark_phantom_compression(indefinite_shift=0.0, repeats=phantom_repeats, progress=progress)
         shifted = benchmark_phantom_compression(repeats=phantom_repeats, progress=progress)
         # the shift changes the path, not the equilibrium
-        same = float(np.abs(base.pop("positions") - shifted.pop("positions")).max() * 1e3)
+        same = float(np.abs(base.pop("positions") - shifted.pop("positions")).max() * M_TO_MM)
         out["phantom"] = {"baseline_no_shift": base, "shifted": shifted,
                           "ratio_baseline_over_shifted_wall": base["wall_s"] / shifted["wall_s"],
                           "max_position_difference_mm": same}

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from ..diagnosis import diagnose
-from ..studies.phantoms import EFFECTS, SIZES, generate_phantom
+from ..studies.phantoms import EFFECTS, SIZES, PhantomSpec, generate_phantom
 from .common import add_diagnosis_options, diagnosis_settings, print_outcome, progress, report_errors
 from .phantom import add_phantom_options
 
@@ -39,8 +39,9 @@ def run(args) -> int:
         args.max_causes = 1
 
     def demonstrate():
-        generate_phantom(study_dir, kind=args.kind, effect=args.effect, seed=args.seed, size=args.size,
-                         anatomy=args.anatomy, data_dir=args.data, progress=progress, level=args.level)
+        spec = PhantomSpec(kind=args.kind, effect=args.effect, seed=args.seed, size=args.size, anatomy=args.anatomy,
+                           level=args.level, data_dir=args.data)
+        generate_phantom(study_dir, spec, progress=progress)
         d = diagnose(study_dir, out / "diagnosis", settings=diagnosis_settings(args),
                      scheduler=args.scheduler or "local", progress=progress, n_workers=args.workers)
         print_outcome(d)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..studies.phantoms import ANATOMIES, EFFECTS, SIZES, generate_phantom
+from ..studies.phantoms import ANATOMIES, EFFECTS, SIZES, PhantomSpec, generate_phantom
 from .common import progress, report_errors
 
 NAME = "phantom"
@@ -38,9 +38,9 @@ def add_arguments(ph) -> None:
 
 def run(args) -> int:
     def write():
-        generate_phantom(args.out, kind=args.kind, effect=args.effect, seed=args.seed, size=args.size,
-                         wall=args.wall, anatomy=args.anatomy, data_dir=args.data, progress=progress,
-                         level=args.level)
+        spec = PhantomSpec(kind=args.kind, effect=args.effect, seed=args.seed, size=args.size, wall=args.wall,
+                           anatomy=args.anatomy, level=args.level, data_dir=args.data)
+        generate_phantom(args.out, spec, progress=progress)
         print(f"study folder written to {args.out} (truth in {args.out}/truth/truth.json)")
         return 0
     return report_errors(write)

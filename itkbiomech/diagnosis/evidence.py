@@ -30,6 +30,7 @@ from ..metrics.blockmatching import block_matching, sample_image
 from ..metrics.statistics import describe
 from ..model import wall_signed_distance_mm
 from ..transform import fe_displacement_field, map_points
+from ..units import M_TO_MM
 from ..warp import warp_image, warp_labels
 
 __all__ = ["Correspondences", "TargetData", "block_errors", "measure_correspondences", "independent_blocks",
@@ -85,7 +86,7 @@ class Correspondences:
     def residuals(self, mesh, x_target_m) -> np.ndarray:
         """Predicted minus measured target positions (n, 3) mm for nodal target positions (m)."""
         # the points were located once; each model only interpolates its nodal positions
-        return interpolate_at(mesh, np.asarray(x_target_m) * 1e3, self.element, self.xi) - self.target_mm
+        return interpolate_at(mesh, np.asarray(x_target_m) * M_TO_MM, self.element, self.xi) - self.target_mm
 
 
 def warp_source(mesh, x_target_m, source_image, target_image, *, labels=False):
@@ -128,7 +129,7 @@ def measure_correspondences(mesh, x_target_m, field, target: TargetData, *, sour
     c = field.centres[ok]
     v = field.vectors[ok]
     X = map_points(mesh, x_target_m, c + v, direction="inverse", outside="nearest")
-    loc = PointLocator(mesh, mesh.nodes * 1e3)          # mm, like the points
+    loc = PointLocator(mesh, mesh.nodes * M_TO_MM)          # mm, like the points
     elem, xi = loc.locate(X)
     inside = elem >= 0
     indep = independent_blocks(field.centres, field.block_mm)[ok]

@@ -26,6 +26,14 @@
 
 The result is written as ``summary.json``, ``report.md``, ``report.html``
 and figures by :func:`itkbiomech.report.write_report`.
+
+Each stage is a function that returns a frozen record with ``to_json()``
+(what it adds to ``summary.json``): :func:`_set_up` a :class:`Setup` (the
+images, the model mesh, the recorded model), :func:`_solve_baseline` a
+:class:`Baseline` (step 1-2), :func:`_climb_ladder` a :class:`Ladder`
+(steps 3-4; one :func:`_screen_round` and one :func:`_claim` per rung) and
+:func:`_measure_ladder` a :class:`Measurement` (step 5). A stage's results
+join the partial summary as soon as it ends, so a failure later keeps them.
 """
 
 from __future__ import annotations
@@ -48,6 +56,7 @@ from ..metrics.statistics import describe
 from ..model import baseline_spec, block_edge_mm, model_mesh, resolve_chest_wall, simulate, supports_beyond_plates
 from ..report import write_report
 from ..studies.folder import Study, read_study
+from ..units import M_TO_MM
 from .candidates import WALL_LAYER_MM, candidates_for, fit_candidate, screen_candidate
 from .evidence import (
     TargetData,
@@ -59,7 +68,7 @@ from .evidence import (
     warp_source,
 )
 
-__all__ = ["DiagnosisSettings", "Diagnosis", "diagnose", "Executor"]
+__all__ = ["DiagnosisSettings", "Diagnosis", "diagnose", "Executor", "Setup", "Baseline", "Ladder", "Measurement"]
 
 log = logging.getLogger(__name__)
 
@@ -262,8 +271,130 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
         raise
 
 
-def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):  # noqa: C901 (to be split into stages)
-    """The stages of :func:`diagnose`; records its results in ``partial`` as they come."""
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """Stage 0, what the study gives before any solve: images, the model mesh, the targets, the recorded model.
+
+    ``warnings`` is the one list every later stage appends its warnings to.
+    """
+
+    source: object
+    source_labels: object
+    grid: object
+    element_mm: float
+    mesh: object
+    targets: list
+    block_mm: float
+    spec: object
+    warnings: list
+
+    def to_json(self) -> dict:
+        return {"mesh": {"element_mm": self.element_mm, "elements": int(self.mesh.n_elements),
+                         "dofs": int(3 * self.mesh.n_nodes)},
+                "warnings": self.warnings}
+
+
+@dataclasses.dataclass(frozen=True)
+class Baseline:
+    """Stage 1, the recorded model: its target positions, error fields, correspondences and floors."""
+
+    positions: dict
+    negative_eigenvalues: dict
+    fields: dict
+    correspondences: list
+    noise: dict
+    noise_floor_mm: float
+    independent: np.ndarray
+    residuals: dict
+    checks: object
+    discretisation: dict
+    regional: dict
+
+    def to_json(self) -> dict:
+        return {"baseline_negative_eigenvalues": self.negative_eigenvalues, "noise_floor_mm": self.noise_floor_mm,
+                "noise": self.noise, "baseline_block_matching": {k: f.summary() for k, f in self.fields.items()},
+                "discretisation_floor": self.discretisation, "baseline_regional": self.regional}
+
+
+@dataclasses.dataclass(frozen=True)
+class Ladder:
+    """Stages 2-4, the model ladder: every round's ranked candidates, the causes, the models that joined.
+
+    ``steps`` holds each model of the ladder (the baseline first) with its
+    spec, target positions and correspondence residuals;
+    ``floor_per_round_mm`` the discretisation floor re-measured for the
+    model each later round extended.
+    """
+
+    steps: list
+    rounds: list
+    causes: list
+    adopted: list
+    floor_per_round_mm: dict
+
+    def discretisation(self, baseline: Baseline) -> dict:
+        """The baseline's discretisation floor with the later rounds' floors (``per_round_mm``)."""
+        if not self.floor_per_round_mm:
+            return baseline.discretisation
+        return {**baseline.discretisation, "per_round_mm": dict(self.floor_per_round_mm)}
+
+    def to_json(self, baseline: Baseline) -> dict:
+        return {"discretisation_floor": self.discretisation(baseline), "rounds": self.rounds,
+                "causes": [_public(c) for c in self.causes]}
+
+
+@dataclasses.dataclass(frozen=True)
+class Measurement:
+    """Stage 5, the gain measured on images: every model of the ladder block-matched and landmarked again."""
+
+    models: list
+    gain: dict
+    convergence: list | None
+
+    def to_json(self) -> dict:
+        return {"models": [_public(m) for m in self.models], "gain": self.gain,
+                "mesh_convergence": self.convergence}
+
+
+def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
+    """The stages of :func:`diagnose`; records each stage's results in ``partial`` as it ends."""
+    setup = _set_up(study, s, say, partial)
+    base = _solve_baseline(study, setup, say, partial)
+    partial.update(base.to_json())
+    executor = Executor(scheduler, n_workers=n_workers)
+    try:
+        ladder = _climb_ladder(study, s, setup, base, executor, say, partial)
+        measured = _measure_ladder(study, s, setup, base, ladder, say, partial)
+    finally:
+        executor.close()
+
+    summary = {
+        "study": study.name, "root": str(study.root), "status": "complete",
+        "seconds": round(time.perf_counter() - t_start, 1),
+        "mesh": setup.to_json()["mesh"], "block_mm": setup.block_mm, "alpha": s.alpha,
+        "noise_floor_mm": base.noise_floor_mm, "noise": base.noise,
+        "discretisation_floor": ladder.discretisation(base),
+        "causes": [_public(c) for c in ladder.causes],
+        "models": [_public(m) for m in measured.models],
+        "gain": measured.gain, "rounds": ladder.rounds, "baseline_regional": base.regional,
+        "mesh_convergence": measured.convergence, "warnings": setup.warnings,
+        "baseline_negative_eigenvalues": base.negative_eigenvalues,
+        "scheduler": str(scheduler) if not hasattr(scheduler, "scheduler") else "client",
+    }
+    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    partial.clear()
+    partial.update(summary, failed_stage="report")      # a failing report keeps the whole summary
+    diag = Diagnosis(summary, out)
+
+    diag.figures = write_report(diag, fields={"baseline": base.fields, "final": measured.models[-1]["_bm"]},
+                                targets=setup.targets, mesh=setup.mesh, ladder=ladder.steps)
+    say(f"diagnosis written to {out} in {summary['seconds']:.0f} s: "
+        f"{diag.claimed or 'no cause claimed'}")
+    return diag
+
+
+def _set_up(study, s, say, partial) -> Setup:
+    """Stage 0: the source and target images, the model mesh of the source labels, the recorded model."""
     import itk
 
     source = study.read_image(study.source.image)
@@ -287,11 +418,17 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):  # no
                         "held nodes beyond the plate and shears the elements between them and the plate surface, so "
                         "the predictions near the wall's rim depend on the element size")
         say(f"warning: {warnings[-1]}")
+    return Setup(source, src_labels, g, element_mm, mesh, targets, block_mm, spec0, warnings)
 
-    # 1. baseline
+
+def _solve_baseline(study, setup: Setup, say, partial) -> Baseline:
+    """Stage 1: the recorded model solved, its error fields, correspondences, noise and discretisation floors."""
+    import itk
+
+    mesh, spec0, warnings = setup.mesh, setup.spec, setup.warnings
     t0 = time.perf_counter()
     base_pos, negative = {}, {}
-    for t in targets:
+    for t in setup.targets:
         details = {}
         base_pos[t.name] = simulate(mesh, spec0, study, study.target(t.name), details=details)
         negative[t.name] = details["negative_eigenvalues"]
@@ -305,217 +442,230 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):  # no
                             "steps, and their predictions are as fragile as the baseline's")
             say(f"warning: {warnings[-1]}")
     corr, fields0, floors = [], {}, {}
-    for td in targets:
-        warped, wmask = warp_source(mesh, base_pos[td.name], source, td.image)
-        f = block_errors(td, warped, wmask, block_mm=block_mm)
+    for td in setup.targets:
+        warped, wmask = warp_source(mesh, base_pos[td.name], setup.source, td.image)
+        f = block_errors(td, warped, wmask, block_mm=setup.block_mm)
         fields0[td.name] = f
-        corr.append(measure_correspondences(mesh, base_pos[td.name], f, td, source_labels=src_labels,
+        corr.append(measure_correspondences(mesh, base_pos[td.name], f, td, source_labels=setup.source_labels,
                                             chest_wall=study.chest_wall))
-        floors[td.name] = noise_floor(td, block_mm=block_mm)
+        floors[td.name] = noise_floor(td, block_mm=setup.block_mm)
         say(f"target {td.name!r}: baseline block-matching error {f.summary()['mean']:.2f} mm "
             f"(n = {f.summary()['n']}), noise floor {floors[td.name]['mean_mm']:.2f} mm")
     floor_mm = float(np.mean([v["mean_mm"] for v in floors.values()]))
     partial.update(noise_floor_mm=floor_mm, noise=floors,
                    baseline_block_matching={k: f.summary() for k, f in fields0.items()})
-    ind = _indep(corr)
     t0 = time.perf_counter()
-    checks = _ComparisonMeshes(itk.array_from_image(src_labels), g, study.chest_wall, element_mm)
+    checks = _ComparisonMeshes(itk.array_from_image(setup.source_labels), setup.grid, study.chest_wall,
+                               setup.element_mm)
     res = {c.target: c.residuals(mesh, base_pos[c.target]) for c in corr}
-    discretisation = _discretisation_floor(spec0, study, corr, res, checks, element_mm, warnings)
+    discretisation = _discretisation_floor(spec0, study, corr, res, checks, setup.element_mm, warnings)
     if discretisation["mean_mm"] is None:
         say(f"discretisation floor: not measured, no comparison mesh converged ({time.perf_counter() - t0:.1f} s)")
     else:
-        say(f"discretisation floor: the mesh {discretisation['comparison']} {element_mm:g} -> "
+        say(f"discretisation floor: the mesh {discretisation['comparison']} {setup.element_mm:g} -> "
             f"{discretisation['compared_element_mm']:g} mm moves the predicted correspondences by "
             f"{discretisation['mean_mm']:.2f} mm ({time.perf_counter() - t0:.1f} s)")
-
-    # 2.-4. the ladder
-    executor = Executor(scheduler, n_workers=n_workers)
-    spec, pos = spec0, base_pos
-    baseline_regional = regional_statistics(corr, res, {c.target: np.linalg.norm(
+    regional = regional_statistics(corr, res, {c.target: np.linalg.norm(
         res[c.target] + c.target_mm - c.source_mm, axis=1) for c in corr})
-    ladder = [{"name": "baseline", "spec": spec0, "positions": base_pos, "residuals": res, "adds": None,
-               "parameters": {}}]
-    rounds, causes, adopted = [], [], []
-    partial.update(discretisation_floor=discretisation, baseline_regional=baseline_regional, rounds=rounds,
-                   causes=causes)
-    f_scale = max(floor_mm, 0.5)
-    try:
-        disc_mm = discretisation["mean_mm"] or 0.0
-        for rung in range(s.max_causes):
-            cands = [c for c in candidates_for(study, spec, mesh, adopted) if c.effect not in adopted]
-            if not cands:
-                break
-            if rung > 0:
-                # The floor of the model that the candidates now extend: a tied
-                # wall that lets the body slide 27 mm moves the coarse mesh's
-                # error, and with the baseline's 0.28 mm floor a 2.9 deg plate
-                # yaw was claimed on top of it (no pose was hidden).
-                t0 = time.perf_counter()
-                floor = _discretisation_floor(spec, study, corr, res, checks, element_mm, warnings)
-                disc_mm = max(discretisation["mean_mm"] or 0.0, floor["mean_mm"] or 0.0)
-                discretisation.setdefault("per_round_mm", {})[rung + 1] = floor["mean_mm"]
-                said = "not measured" if floor["mean_mm"] is None else \
-                    f"{floor['mean_mm']:.2f} mm (mesh {floor['comparison']} to {floor['compared_element_mm']:g} mm)"
-                say(f"round {rung + 1}: discretisation floor of the current model {said} "
-                    f"({time.perf_counter() - t0:.1f} s)")
-            tasks = [(c, None) for c in cands if c.sweep is None] + \
-                [(c, th) for c in cands if c.sweep is not None for th in c.sweep]
-            say(f"round {rung + 1}: screening {len(cands)} candidate extensions ({len(tasks)} tasks) on "
-                f"{executor.description}")
-            t0 = time.perf_counter()
-            fits = executor.map(screen_candidate, tasks, spec, mesh, study, corr, pos, f_scale=f_scale,
-                                max_nfev=s.fit_evaluations, resolution_mm=disc_mm)
-            say(f"round {rung + 1}: {sum(f.n_solves for f in fits)} FE solves in {time.perf_counter() - t0:.1f} s")
-            cur = _mags(res, corr)
-            near = np.concatenate([c.wall_distance_mm for c in corr]) <= WALL_LAYER_MM
-            landscapes = {}
-            for f in fits:
-                landscapes.setdefault(f.candidate, []).extend(f.evaluations)
+    return Baseline(base_pos, negative, fields0, corr, floors, floor_mm, _indep(corr), res, checks,
+                    discretisation, regional)
 
-            def score(f):
-                entry = {"effect": f.effect, "description": f.candidate.description, "parameters": f.parameters,
-                         "n_solves": f.n_solves, "seconds": round(f.seconds, 1),
-                         "landscape": landscapes.get(f.candidate, f.evaluations), "error": f.error,
-                         "uncertainty": f.uncertainty}
-                if f.error is None:
-                    m = _mags(f.residuals, corr)
-                    entry.update(mean_mm=float(m.mean()), gain_mm=float(cur.mean() - m.mean()),
-                                 p_value=_one_sided_paired(cur[ind], m[ind]), n=int(ind.sum()), _fit=f, _mags=m)
-                    if f.candidate.region == "chest_wall" and near.any():
-                        entry["region_gain_mm"] = float(cur[near].mean() - m[near].mean())
-                else:
-                    entry.update(mean_mm=None, gain_mm=float("-inf"), p_value=float("nan"), n=0)
-                return entry
 
-            scored = {}
-            solves = {}
-            for f in fits:
-                entry = score(f)
-                solves[f.effect] = solves.get(f.effect, 0) + f.n_solves
-                # one entry per effect: the best of its sweep points and variants (the fibre axes)
-                if f.effect not in scored or entry["gain_mm"] > scored[f.effect]["gain_mm"]:
-                    scored[f.effect] = entry
-            for k, e in scored.items():
-                e["n_solves"] = solves[k]
-            # refine the best screened point of the leading candidate by bounded least squares
-            lead = max(scored.values(), key=lambda e: e["gain_mm"])
-            if lead["error"] is None and lead["_fit"].candidate.names:
-                t0 = time.perf_counter()
-                f0 = lead["_fit"]
-                ref = fit_candidate(f0.candidate, spec, mesh, study, corr, f0.positions, f_scale=f_scale,
-                                    x0=f0.theta, max_nfev=s.fit_evaluations,
-                                    resolution_mm=disc_mm)
-                if ref.error is None:
-                    e = score(ref)
-                    e["landscape"] = lead["landscape"] + ref.evaluations
-                    e["n_solves"] = lead["n_solves"] + ref.n_solves
-                    if e["gain_mm"] >= lead["gain_mm"]:
-                        scored[lead["effect"]] = e
-                    elif not lead["uncertainty"]:
-                        # the screened point has no Jacobian; the refinement's, close by, is the estimate
-                        lead["uncertainty"] = ref.uncertainty
-                say(f"round {rung + 1}: refined {lead['effect']} by least squares ({ref.n_solves} solves, "
-                    f"{time.perf_counter() - t0:.1f} s)")
-            ranked = sorted(scored.values(), key=lambda e: -e["gain_mm"])
-            threshold = max(s.min_gain_mm, s.min_gain_fraction * float(cur.mean()), disc_mm)
-            for e in ranked:
-                e["claimable"] = bool(e["error"] is None and e["p_value"] < s.alpha and e["gain_mm"] >= threshold)
-            top = ranked[0]
-            rnd = {"round": rung + 1, "current_mean_mm": float(cur.mean()), "threshold_mm": threshold,
-                   "candidates": [_public(e) for e in ranked]}
-            rounds.append(rnd)
-            if not top["claimable"]:
-                say(f"round {rung + 1}: no candidate removes a significant, material error "
-                    f"(best {top['effect']}: {top['gain_mm']:.2f} mm, p = {top['p_value']:.2g}); stopping")
-                break
-            ambiguous = []
-            for e in ranked[1:]:
-                if e["claimable"] and e["gain_mm"] >= s.separable_fraction * top["gain_mm"]:
-                    p_pair = _one_sided_paired(e["_mags"][ind], top["_mags"][ind])
-                    if not p_pair < s.alpha:
-                        ambiguous.append({"effect": e["effect"], "gain_mm": e["gain_mm"], "p_worse_than_top": p_pair})
-            fit = top["_fit"]
-            evidence = (f"extending the model with: {top['description']}, removes {top['gain_mm']:.2f} mm of the "
-                        f"{cur.mean():.2f} mm mean correspondence error (one-sided paired t-test on "
-                        f"{top['n']} non-overlapping blocks, p = {top['p_value']:.2g})")
-            if top.get("region_gain_mm") is not None:
-                evidence += (f"; estimated on the {WALL_LAYER_MM:g} mm chest-wall layer, where it removes "
-                             f"{top['region_gain_mm']:.2f} mm")
-            causes.append({"effect": top["effect"], "evidence": evidence, "p_value": top["p_value"],
-                           "gain_mm": top["gain_mm"], "parameters": top["parameters"],
-                           "uncertainty": top["uncertainty"], "round": rung + 1,
-                           "claimed": True, "not_separable_from": ambiguous})
-            say(f"round {rung + 1}: cause {top['effect']} ({top['gain_mm']:.2f} mm, p = {top['p_value']:.2g}, "
-                f"{top['parameters']})" + (f"; not separable from {[a['effect'] for a in ambiguous]}"
-                                           if ambiguous else ""))
-            if fit.candidate.rescale:
-                # the C1 of the earlier global_stiffness cause, re-estimated in this joint fit
-                r = top["parameters"]["c1_rescale"]
-                for c in causes:
-                    if c["effect"] == "global_stiffness" and c["claimed"]:
-                        c["parameters"] = {**c["parameters"], "c1_factor": c["parameters"]["c1_factor"] * r}
-                        c["evidence"] += f"; C1 re-estimated x{r:.3g} in round {rung + 1}, with {top['effect']}"
-                        c["uncertainty"] = {}
-            adopted.append(top["effect"])
-            spec, pos, res = fit.spec, fit.positions, fit.residuals
-            ladder.append({"name": " + ".join(["baseline"] + adopted), "spec": spec, "positions": pos,
-                           "residuals": res, "adds": top["effect"], "parameters": top["parameters"]})
-        # the unclaimed candidates of the last round, for the record
-        if rounds:
-            for e in rounds[-1]["candidates"]:
-                if e["effect"] not in adopted:
-                    absorbed, evidence = _absorbed(e, rounds, causes)
-                    causes.append({"effect": e["effect"], "evidence": evidence or _unclaimed_evidence(e),
-                                   "p_value": e["p_value"], "gain_mm": e["gain_mm"], "parameters": e["parameters"],
-                                   "uncertainty": e["uncertainty"], "round": rounds[-1]["round"], "claimed": False,
-                                   "not_separable_from": [], "absorbed_by": absorbed})
-                    if absorbed:
-                        say(f"{e['effect']}: {evidence}")
+def _climb_ladder(study, s, setup: Setup, base: Baseline, executor, say, partial) -> Ladder:
+    """Stages 2-4: screen the candidates, claim the top one while the claim rule holds, extend, repeat.
 
-        # 5. the gain measured on images
-        say("measuring every model of the ladder by block matching and landmarks")
-        models = []
-        for step in ladder:
-            models.append(_measure_model(step, mesh, study, source, src_labels, targets, block_mm))
-        base_bm = models[0]["_bm"]
-        for m in models[1:]:
-            m["vs_baseline"] = _paired_blocks(base_bm, m["_bm"])
-        final = models[-1]
-        partial["models"] = [_public(m) for m in models]
-        gain = {"baseline": models[0]["name"], "final": final["name"],
-                "block_matching": final.get("vs_baseline"),
-                "landmarks": _landmark_test(models[0], final) if len(models) > 1 else None}
-        convergence = None
-        if s.mesh_check:
-            say("mesh convergence: the final model on a finer mesh (NCC of the warped images)")
-            convergence = _mesh_convergence(ladder[-1], study, source, targets, mesh, checks, element_mm, warnings)
-    finally:
-        executor.close()
+    ``rounds`` and ``causes`` are in ``partial`` from the start and grow
+    round by round, so a failure keeps the rounds that finished.
+    """
+    mesh = setup.mesh
+    spec, pos, res = setup.spec, base.positions, base.residuals
+    steps = [{"name": "baseline", "spec": setup.spec, "positions": base.positions, "residuals": base.residuals,
+              "adds": None, "parameters": {}}]
+    ladder = Ladder(steps, [], [], [], {})
+    partial.update(ladder.to_json(base), causes=ladder.causes)
+    f_scale = max(base.noise_floor_mm, 0.5)
+    disc_mm = base.discretisation["mean_mm"] or 0.0
+    for rung in range(s.max_causes):
+        cands = [c for c in candidates_for(study, spec, mesh, ladder.adopted) if c.effect not in ladder.adopted]
+        if not cands:
+            break
+        if rung > 0:
+            disc_mm = _rung_floor(study, setup, base, ladder, spec, res, rung, say)
+            partial["discretisation_floor"] = ladder.discretisation(base)
+        ranked, rnd = _screen_round(study, s, setup, base, executor, cands, spec, pos, res, rung, disc_mm,
+                                    f_scale, say)
+        ladder.rounds.append(rnd)
+        top = ranked[0]
+        if not top["claimable"]:
+            say(f"round {rung + 1}: no candidate removes a significant, material error "
+                f"(best {top['effect']}: {top['gain_mm']:.2f} mm, p = {top['p_value']:.2g}); stopping")
+            break
+        _claim(s, base, ladder, ranked, rnd, say)
+        fit = top["_fit"]
+        spec, pos, res = fit.spec, fit.positions, fit.residuals
+        steps.append({"name": " + ".join(["baseline"] + ladder.adopted), "spec": spec, "positions": pos,
+                      "residuals": res, "adds": top["effect"], "parameters": top["parameters"]})
+    # the unclaimed candidates of the last round, for the record
+    if ladder.rounds:
+        last = ladder.rounds[-1]
+        for e in last["candidates"]:
+            if e["effect"] not in ladder.adopted:
+                absorbed, evidence = _absorbed(e, ladder.rounds, ladder.causes)
+                ladder.causes.append({"effect": e["effect"], "evidence": evidence or _unclaimed_evidence(e),
+                                      "p_value": e["p_value"], "gain_mm": e["gain_mm"],
+                                      "parameters": e["parameters"], "uncertainty": e["uncertainty"],
+                                      "round": last["round"], "claimed": False, "not_separable_from": [],
+                                      "absorbed_by": absorbed})
+                if absorbed:
+                    say(f"{e['effect']}: {evidence}")
+    return ladder
 
-    summary = {
-        "study": study.name, "root": str(study.root), "status": "complete",
-        "seconds": round(time.perf_counter() - t_start, 1),
-        "mesh": {"element_mm": element_mm, "elements": int(mesh.n_elements), "dofs": int(3 * mesh.n_nodes)},
-        "block_mm": block_mm, "alpha": s.alpha,
-        "noise_floor_mm": floor_mm, "noise": floors, "discretisation_floor": discretisation,
-        "causes": [_public(c) for c in causes],
-        "models": [_public(m) for m in models],
-        "gain": gain, "rounds": rounds, "baseline_regional": baseline_regional,
-        "mesh_convergence": convergence, "warnings": warnings,
-        "baseline_negative_eigenvalues": negative,
-        "scheduler": str(scheduler) if not hasattr(scheduler, "scheduler") else "client",
-    }
-    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
-    partial.clear()
-    partial.update(summary, failed_stage="report")      # a failing report keeps the whole summary
-    diag = Diagnosis(summary, out)
 
-    diag.figures = write_report(diag, fields={"baseline": fields0, "final": models[-1]["_bm"]},
-                                targets=targets, mesh=mesh, ladder=ladder)
-    say(f"diagnosis written to {out} in {summary['seconds']:.0f} s: "
-        f"{diag.claimed or 'no cause claimed'}")
-    return diag
+def _rung_floor(study, setup: Setup, base: Baseline, ladder: Ladder, spec, res, rung: int, say) -> float:
+    """The discretisation floor of the model that a later round extends (mm): the larger of it and the baseline's.
+
+    A tied wall that lets the body slide 27 mm moves the coarse mesh's
+    error, and with the baseline's 0.28 mm floor a 2.9 deg plate yaw was
+    claimed on top of it (no pose was hidden).
+    """
+    t0 = time.perf_counter()
+    floor = _discretisation_floor(spec, study, base.correspondences, res, base.checks, setup.element_mm,
+                                  setup.warnings)
+    ladder.floor_per_round_mm[rung + 1] = floor["mean_mm"]
+    said = "not measured" if floor["mean_mm"] is None else \
+        f"{floor['mean_mm']:.2f} mm (mesh {floor['comparison']} to {floor['compared_element_mm']:g} mm)"
+    say(f"round {rung + 1}: discretisation floor of the current model {said} ({time.perf_counter() - t0:.1f} s)")
+    return max(base.discretisation["mean_mm"] or 0.0, floor["mean_mm"] or 0.0)
+
+
+def _score(f, landscapes, cur, ind, near, corr) -> dict:
+    """One candidate fit as a ranked entry: its gain over the current model, the paired test, its landscape."""
+    entry = {"effect": f.effect, "description": f.candidate.description, "parameters": f.parameters,
+             "n_solves": f.n_solves, "seconds": round(f.seconds, 1),
+             "landscape": landscapes.get(f.candidate, f.evaluations), "error": f.error,
+             "uncertainty": f.uncertainty}
+    if f.error is None:
+        m = _mags(f.residuals, corr)
+        entry.update(mean_mm=float(m.mean()), gain_mm=float(cur.mean() - m.mean()),
+                     p_value=_one_sided_paired(cur[ind], m[ind]), n=int(ind.sum()), _fit=f, _mags=m)
+        if f.candidate.region == "chest_wall" and near.any():
+            entry["region_gain_mm"] = float(cur[near].mean() - m[near].mean())
+    else:
+        entry.update(mean_mm=None, gain_mm=float("-inf"), p_value=float("nan"), n=0)
+    return entry
+
+
+def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec, pos, res, rung: int,
+                  disc_mm: float, f_scale: float, say):
+    """One round: every candidate screened in parallel, the leader refined by least squares, all ranked by gain.
+
+    Returns the ranked entries (each with ``claimable``) and the round's
+    record for ``summary.json``.
+    """
+    mesh, corr, ind = setup.mesh, base.correspondences, base.independent
+    tasks = [(c, None) for c in cands if c.sweep is None] + \
+        [(c, th) for c in cands if c.sweep is not None for th in c.sweep]
+    say(f"round {rung + 1}: screening {len(cands)} candidate extensions ({len(tasks)} tasks) on "
+        f"{executor.description}")
+    t0 = time.perf_counter()
+    fits = executor.map(screen_candidate, tasks, spec, mesh, study, corr, pos, f_scale=f_scale,
+                        max_nfev=s.fit_evaluations, resolution_mm=disc_mm)
+    say(f"round {rung + 1}: {sum(f.n_solves for f in fits)} FE solves in {time.perf_counter() - t0:.1f} s")
+    cur = _mags(res, corr)
+    near = np.concatenate([c.wall_distance_mm for c in corr]) <= WALL_LAYER_MM
+    landscapes = {}
+    for f in fits:
+        landscapes.setdefault(f.candidate, []).extend(f.evaluations)
+    scored, solves = {}, {}
+    for f in fits:
+        entry = _score(f, landscapes, cur, ind, near, corr)
+        solves[f.effect] = solves.get(f.effect, 0) + f.n_solves
+        # one entry per effect: the best of its sweep points and variants (the fibre axes)
+        if f.effect not in scored or entry["gain_mm"] > scored[f.effect]["gain_mm"]:
+            scored[f.effect] = entry
+    for k, e in scored.items():
+        e["n_solves"] = solves[k]
+    # refine the best screened point of the leading candidate by bounded least squares
+    lead = max(scored.values(), key=lambda e: e["gain_mm"])
+    if lead["error"] is None and lead["_fit"].candidate.names:
+        t0 = time.perf_counter()
+        f0 = lead["_fit"]
+        ref = fit_candidate(f0.candidate, spec, mesh, study, corr, f0.positions, f_scale=f_scale,
+                            x0=f0.theta, max_nfev=s.fit_evaluations, resolution_mm=disc_mm)
+        if ref.error is None:
+            e = _score(ref, landscapes, cur, ind, near, corr)
+            e["landscape"] = lead["landscape"] + ref.evaluations
+            e["n_solves"] = lead["n_solves"] + ref.n_solves
+            if e["gain_mm"] >= lead["gain_mm"]:
+                scored[lead["effect"]] = e
+            elif not lead["uncertainty"]:
+                # the screened point has no Jacobian; the refinement's, close by, is the estimate
+                lead["uncertainty"] = ref.uncertainty
+        say(f"round {rung + 1}: refined {lead['effect']} by least squares ({ref.n_solves} solves, "
+            f"{time.perf_counter() - t0:.1f} s)")
+    ranked = sorted(scored.values(), key=lambda e: -e["gain_mm"])
+    threshold = max(s.min_gain_mm, s.min_gain_fraction * float(cur.mean()), disc_mm)
+    for e in ranked:
+        e["claimable"] = bool(e["error"] is None and e["p_value"] < s.alpha and e["gain_mm"] >= threshold)
+    rnd = {"round": rung + 1, "current_mean_mm": float(cur.mean()), "threshold_mm": threshold,
+           "candidates": [_public(e) for e in ranked]}
+    return ranked, rnd
+
+
+def _claim(s, base: Baseline, ladder: Ladder, ranked: list, rnd: dict, say) -> None:
+    """Claim the round's top entry: its evidence, the runners-up not separable from it, the C1 it re-estimates."""
+    ind, rung, top = base.independent, rnd["round"] - 1, ranked[0]
+    cur_mean = rnd["current_mean_mm"]
+    ambiguous = []
+    for e in ranked[1:]:
+        if e["claimable"] and e["gain_mm"] >= s.separable_fraction * top["gain_mm"]:
+            p_pair = _one_sided_paired(e["_mags"][ind], top["_mags"][ind])
+            if not p_pair < s.alpha:
+                ambiguous.append({"effect": e["effect"], "gain_mm": e["gain_mm"], "p_worse_than_top": p_pair})
+    evidence = (f"extending the model with: {top['description']}, removes {top['gain_mm']:.2f} mm of the "
+                f"{cur_mean:.2f} mm mean correspondence error (one-sided paired t-test on "
+                f"{top['n']} non-overlapping blocks, p = {top['p_value']:.2g})")
+    if top.get("region_gain_mm") is not None:
+        evidence += (f"; estimated on the {WALL_LAYER_MM:g} mm chest-wall layer, where it removes "
+                     f"{top['region_gain_mm']:.2f} mm")
+    causes = ladder.causes
+    causes.append({"effect": top["effect"], "evidence": evidence, "p_value": top["p_value"],
+                   "gain_mm": top["gain_mm"], "parameters": top["parameters"],
+                   "uncertainty": top["uncertainty"], "round": rung + 1,
+                   "claimed": True, "not_separable_from": ambiguous})
+    say(f"round {rung + 1}: cause {top['effect']} ({top['gain_mm']:.2f} mm, p = {top['p_value']:.2g}, "
+        f"{top['parameters']})" + (f"; not separable from {[a['effect'] for a in ambiguous]}"
+                                   if ambiguous else ""))
+    if top["_fit"].candidate.rescale:
+        # the C1 of the earlier global_stiffness cause, re-estimated in this joint fit
+        r = top["parameters"]["c1_rescale"]
+        for c in causes:
+            if c["effect"] == "global_stiffness" and c["claimed"]:
+                c["parameters"] = {**c["parameters"], "c1_factor": c["parameters"]["c1_factor"] * r}
+                c["evidence"] += f"; C1 re-estimated x{r:.3g} in round {rung + 1}, with {top['effect']}"
+                c["uncertainty"] = {}
+    ladder.adopted.append(top["effect"])
+
+
+def _measure_ladder(study, s, setup: Setup, base: Baseline, ladder: Ladder, say, partial) -> Measurement:
+    """Stage 5: every model of the ladder warped and block-matched again, landmarks, the mesh check."""
+    say("measuring every model of the ladder by block matching and landmarks")
+    models = [_measure_model(step, setup.mesh, study, setup.source, setup.source_labels, setup.targets,
+                             setup.block_mm) for step in ladder.steps]
+    base_bm = models[0]["_bm"]
+    for m in models[1:]:
+        m["vs_baseline"] = _paired_blocks(base_bm, m["_bm"])
+    final = models[-1]
+    partial["models"] = [_public(m) for m in models]
+    gain = {"baseline": models[0]["name"], "final": final["name"],
+            "block_matching": final.get("vs_baseline"),
+            "landmarks": _landmark_test(models[0], final) if len(models) > 1 else None}
+    convergence = None
+    if s.mesh_check:
+        say("mesh convergence: the final model on a finer mesh (NCC of the warped images)")
+        convergence = _mesh_convergence(ladder.steps[-1], study, setup.source, setup.targets, setup.mesh,
+                                        base.checks, setup.element_mm, setup.warnings)
+    return Measurement(models, gain, convergence)
 
 
 class _ComparisonMeshes:
@@ -568,13 +718,13 @@ def _discretisation_floor(spec, study, corr, residuals, checks, element_mm, warn
     and the diagnosis goes on without it.
     """
     def moved(kind, mm, other):
-        loc = PointLocator(other, other.nodes * 1e3)
+        loc = PointLocator(other, other.nodes * M_TO_MM)
         out = []
         for c in corr:
             x = simulate(other, spec, study, study.target(c.target))
             elem, xi = loc.locate(c.source_mm)
             ok = elem >= 0
-            pf = loc.interpolate(x * 1e3, elem, xi)
+            pf = loc.interpolate(x * M_TO_MM, elem, xi)
             pc = residuals[c.target] + c.target_mm              # the model mesh's predictions
             out.append(np.linalg.norm(pf[ok] - pc[ok], axis=1))
         m = np.concatenate(out)

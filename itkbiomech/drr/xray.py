@@ -10,6 +10,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import InputError
+from ..units import MM
 
 __all__ = ["PHANTOM_MU_PER_M", "BREAST_MU_PER_M", "attenuation_from_tissues", "beer_lambert",
            "effective_mu", "for_presentation"]
@@ -55,7 +56,7 @@ def beer_lambert(path_lengths_mm: np.ndarray, labels, mu_per_m: dict, *, i0: flo
     mu = np.array([float({int(k): v for k, v in mu_per_m.items()}[v]) for v in labels])
     if not np.all(np.isfinite(mu)) or np.any(mu < 0):
         raise InputError(f"attenuation values must be finite and non-negative, got {mu.tolist()}")
-    return float(i0) * np.exp(-(L * 1e-3) @ mu)
+    return float(i0) * np.exp(-(L * MM) @ mu)
 
 
 def effective_mu(counts, mass_attenuation_cm2_g, density_g_cm3: float, thickness_m: float) -> float:

@@ -24,6 +24,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..errors import InputError, MeshError, SolverError
+from ..units import M_TO_MM
 from .contact import ContactState, RigidPlate, Tied
 from .problem import Gravity, Problem
 from .solver import NewtonSettings, Solution, solve
@@ -135,7 +136,7 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
                      rec["rms_error"], w)
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(max_mm=f"{rec['max_error'] * 1e3:.4f}")
+                bar.set_postfix(max_mm=f"{rec['max_error'] * M_TO_MM:.4f}")
             if best is None or rec["max_error"] < best.max_error:
                 best = UnloadedState(prob, sol, list(history), False)
                 best_r = r
@@ -155,8 +156,8 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
         if bar is not None:
             bar.close()
     raise SolverError(
-        f"unloaded_reference did not reach {tolerance * 1e3:.3g} mm in {max_iterations} iterations "
-        f"(best max error {best.max_error * 1e3:.3g} mm); the best state is kept in error.last_converged",
+        f"unloaded_reference did not reach {tolerance * M_TO_MM:.3g} mm in {max_iterations} iterations "
+        f"(best max error {best.max_error * M_TO_MM:.3g} mm); the best state is kept in error.last_converged",
         last_converged=best, failed_step=max_iterations)
 
 

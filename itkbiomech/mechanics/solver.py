@@ -12,6 +12,7 @@ import scipy.sparse as sp
 from tqdm.auto import tqdm
 
 from ..errors import InputError, SingularSystemError, SolverError
+from ..units import M_TO_MM
 from .assembly import Assembler
 from .contact import ContactState, Frictional
 from .linear import LinearSolver, make_linear_solver
@@ -470,7 +471,7 @@ class _System:
             pen = st.penetration()
             if pen > 1e-3 * scale:
                 raise InputError(
-                    f"contact {st.contact.name!r}: the body penetrates the rigid plate by {pen * 1e3:.3g} mm "
+                    f"contact {st.contact.name!r}: the body penetrates the rigid plate by {pen * M_TO_MM:.3g} mm "
                     f"at the start (load factor 0); move the plate or the body apart (or, for a "
                     f"RigidSurface, check that its normals face the body: flip=True)")
 

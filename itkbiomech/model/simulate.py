@@ -10,6 +10,7 @@ import numpy as np
 from ..errors import SolverError
 from ..mechanics import NewtonSettings, solve
 from ..mechanics.inverse import unloaded_reference
+from ..units import M_TO_MM
 from .problem import build_problem
 from .spec import ModelSpec
 
@@ -78,7 +79,7 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
             if best is None:
                 raise
             log.warning("unloaded state not fully converged (best max error %.3g mm); using it",
-                        best.max_error * 1e3)
+                        best.max_error * M_TO_MM)
             state = best
         ref = state.mesh
         warm = None

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..units import M_TO_MM
+
 __all__ = ["write_report"]
 
 log = logging.getLogger(__name__)
@@ -123,7 +125,7 @@ def _render_3d(diag, mesh, fields, ladder) -> dict:
 
     pv.OFF_SCREEN = True
     name, f = next(iter(fields.items()))
-    pos = ladder[0]["positions"][name] * 1e3
+    pos = ladder[0]["positions"][name] * M_TO_MM
     c = f.centres[f.valid]
     mag = np.linalg.norm(f.vectors[f.valid], axis=1)
     _, idx = cKDTree(c).query(pos)

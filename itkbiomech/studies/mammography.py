@@ -35,6 +35,7 @@ from ..mechanics import Contact, Frictionless, Gravity, NeoHookean, Problem, Rig
 from ..mesh import hemisphere_mesh
 from ..metrics.landmarks import mask_measures
 from ..transform import fe_displacement_field
+from ..units import M_TO_MM, MM
 from ..warp import warp_labels
 
 __all__ = ["BreastPhantom", "CompressionView", "simulate_view", "view_geometry", "estimate_pose",
@@ -89,7 +90,7 @@ class BreastPhantom:
         """Hexahedral half-ellipsoid (m): node set ``base`` on the chest wall, surface ``dome``."""
         m = hemisphere_mesh(1.0, self.mesh_n, dome="up")
         # hemisphere: base z = 0, dome +z  ->  breast: base x = 0, dome +x
-        return m.with_nodes(m.nodes[:, [2, 0, 1]] * self.semi_axes_mm() * 1e-3)
+        return m.with_nodes(m.nodes[:, [2, 0, 1]] * self.semi_axes_mm() * MM)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,7 +169,7 @@ def simulate_view(phantom: BreastPhantom, view: CompressionView, *, pose=None, n
     # a beam-aligned grid around the compressed breast.
     lab, origin, spacing = phantom.label_array()
     labels_ref = image_from_array(lab, ImageGrid(lab.shape[::-1], spacing, R @ origin, R))
-    x_mm = sol.positions * 1e3
+    x_mm = sol.positions * M_TO_MM
     h = float(phantom.voxel_mm)
     lo = x_mm.min(axis=0) - 2 * h
     hi = x_mm.max(axis=0) + 2 * h

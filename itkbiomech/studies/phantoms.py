@@ -70,7 +70,7 @@ from ..warp import warp_image, warp_labels
 from .data import breast_ct_data_dir
 from .folder import ChestWall, Plate, Scan, Study, Tissue, read_study, write_landmarks, write_study
 
-__all__ = ["ANATOMIES", "EFFECTS", "KINDS", "SIZES", "PhantomTruth", "breast_ct_file", "generate_phantom",
+__all__ = ["ANATOMIES", "EFFECTS", "KINDS", "SIZES", "PhantomSpec", "PhantomTruth", "breast_ct_file", "generate_phantom",
            "parse_effects", "recorded_setup"]
 
 log = logging.getLogger(__name__)
@@ -555,8 +555,82 @@ def _check_kind_size(kind, size, wall="plane", anatomy="parametric", level=None)
                          f"wall is the plane z = 0); got kind {kind!r}, wall {wall!r}")
 
 
-def recorded_setup(*, seed: int = 0, size: str = "small", kind: str = "compression", wall: str = "plane",
-                   anatomy: str = "parametric", data_dir=None, level: int | None = None):
+@dataclasses.dataclass(frozen=True)
+class PhantomSpec:
+    """Which digital phantom to generate: the set-up, the anatomy and the hidden effect.
+
+    Checked when made: a bad combination is refused with an
+    :class:`~itkbiomech.errors.InputError` before anything is drawn or written.
+
+    Attributes
+    ----------
+    kind : {"compression", "chest-wall"}
+        The breast phantom in the compression device, or the same breast on
+        its chest wall imaged prone (source) and supine (target; study kind
+        "reorientation"), with an 8 mm pectoral muscle layer of known C1 on
+        the wall. The plate effects need plates and are refused for the
+        chest-wall kind.
+    effect : str
+        One of :data:`EFFECTS`, or several joined by ``+``.
+    seed : int
+        Picks the anatomy and the effect's size and location.
+    size : {"small", "full"}
+        See :data:`SIZES`; "small" takes about 1.5 minutes on 2 cores (most
+        of it the truth FE solve).
+    wall : {"plane", "ribs"}
+        The chest wall: the plane x = 0, or (chest-wall kind only) a curved
+        rib surface written as ``chest_wall.vtk``, convex towards the breast
+        (radii :data:`RIB_RADII_MM`; ``itkbiomech phantom --wall ribs``).
+        On the ribs the 10 mm model's predictions depend more on the mesh than
+        on the plane: the diagnosis' discretisation floor is 1.7-4.4 mm
+        (0.4 mm on the plane), so only large effects are claimed there
+        (docs/chest-wall-phantom.md).
+    anatomy : {"parametric", "breast-ct"}
+        The breast: the analytic half-ellipsoid with its dense region and
+        inclusions, or (chest-wall kind, plane wall) the real prone breast
+        CT of ``shared/data/breast_ct_compression``: adipose and skin as
+        the bulk, fibroglandular tissue as the dense label, its footprint
+        extruded into the muscle layer, and synthetic stiff and soft
+        lesions (as many as the size's inclusions; the landmarks) placed by
+        the seed. Its field of view is :data:`FOV_CT_MM`.
+    level : int, optional
+        Compression kind: compress every target at the thesis' level 1-5
+        (:data:`THESIS_LEVELS`) instead of the size's default (small: AP
+        30 %; full: AP 37 %, CC 49 %). At level 5 (AP 46 %) the full size's
+        AP equilibrium is unstable (see :data:`SIZES`): the generator then
+        warns of an unstable truth.
+    data_dir : path, optional
+        The ``breast_ct_compression`` folder for ``anatomy="breast-ct"``
+        (default: ``$ITKBIOMECH_SHARED_DATA/breast_ct_compression`` or
+        ``../shared/data/breast_ct_compression`` beside the checkout).
+    """
+
+    kind: str = "compression"
+    effect: str = "none"
+    seed: int = 0
+    size: str = "small"
+    wall: str = "plane"
+    anatomy: str = "parametric"
+    level: int | None = None
+    data_dir: str | Path | None = None
+
+    def __post_init__(self):
+        _check_kind_size(self.kind, self.size, self.wall, self.anatomy, self.level)
+        effects = self.effects
+        if self.kind == "chest-wall" and set(effects) & set(PLATE_EFFECTS):
+            raise InputError(f"effect {'+'.join(sorted(set(effects) & set(PLATE_EFFECTS)))!r} needs plates; the "
+                             "chest-wall phantom (prone to supine) has none. Use --kind compression")
+        if self.kind == "chest-wall" and "unloaded_reference" in effects:
+            raise InputError("effect 'unloaded_reference' cannot be hidden in the chest-wall phantom: its prone "
+                             "source is recorded as loaded, so the baseline already computes the unloaded state")
+
+    @property
+    def effects(self) -> tuple:
+        """The hidden effects, parsed from ``effect``."""
+        return parse_effects(self.effect)
+
+
+def recorded_setup(spec: PhantomSpec = PhantomSpec()):
     """A phantom's recorded set-up without rendering or solving anything.
 
     Returns ``(study, labels, grid)``: the :class:`~itkbiomech.studies.folder.Study`
@@ -566,76 +640,35 @@ def recorded_setup(*, seed: int = 0, size: str = "small", kind: str = "compressi
     for this ``seed``. Meant for benchmarks and solver studies on the
     phantom's geometry, chest wall and plates.
     """
-    _check_kind_size(kind, size, wall, anatomy, level)
-    root = tempfile.mkdtemp(prefix="itkbiomech-setup-") if wall == "ribs" else "."
-    study, _, lab_fine, fine = _recorded_setup(np.random.default_rng(int(seed)), size, root, f"phantom-setup-{seed}",
-                                               kind, wall, anatomy, data_dir, level)
+    root = tempfile.mkdtemp(prefix="itkbiomech-setup-") if spec.wall == "ribs" else "."
+    study, _, lab_fine, fine = _recorded_setup(np.random.default_rng(int(spec.seed)), spec.size, root,
+                                               f"phantom-setup-{spec.seed}", spec.kind, spec.wall, spec.anatomy,
+                                               spec.data_dir, spec.level)
     return resolve_chest_wall(study), lab_fine, fine
 
 
-def generate_phantom(out, *, kind: str = "compression", effect: str = "none", seed: int = 0, size: str = "small",
-                     wall: str = "plane", anatomy: str = "parametric", data_dir=None, progress=None,
-                     level: int | None = None):
+def generate_phantom(out, spec: PhantomSpec = PhantomSpec(), *, progress=None):
     """Write a phantom study folder with a hidden effect; returns ``(Study, PhantomTruth)``.
 
     Parameters
     ----------
     out : path
         Folder to write (created; existing study files are overwritten).
-    kind : {"compression", "chest-wall"}
-        The breast phantom in the compression device, or the same breast on
-        its chest wall imaged prone (source) and supine (target; study kind
-        "reorientation"), with an 8 mm pectoral muscle layer of known C1 on
-        the wall. The plate effects need plates and are refused for the
-        chest-wall kind.
-    wall : {"plane", "ribs"}
-        The chest wall: the plane x = 0, or (chest-wall kind only) a curved
-        rib surface written as ``chest_wall.vtk``, convex towards the breast
-        (radii :data:`RIB_RADII_MM`; ``itkbiomech phantom --wall ribs``).
-        On the ribs the 10 mm model's predictions depend more on the mesh than
-        on the plane: the diagnosis' discretisation floor is 1.7-4.4 mm
-        (0.4 mm on the plane), so only large effects are claimed there
-        (chest-wall sliding seed 1, 11.8 mm, is; README).
-    anatomy : {"parametric", "breast-ct"}
-        The breast: the analytic half-ellipsoid with its dense region and
-        inclusions, or (chest-wall kind, plane wall) the real prone breast
-        CT of ``shared/data/breast_ct_compression``: adipose and skin as
-        the bulk, fibroglandular tissue as the dense label, its footprint
-        extruded into the muscle layer, and synthetic stiff and soft
-        lesions (as many as the size's inclusions; the landmarks) placed by
-        the seed. Its field of view is :data:`FOV_CT_MM`.
-    data_dir : path, optional
-        The ``breast_ct_compression`` folder for ``anatomy="breast-ct"``
-        (default: ``$ITKBIOMECH_SHARED_DATA/breast_ct_compression`` or
-        ``../shared/data/breast_ct_compression`` beside the checkout).
-    effect : str
-        One of :data:`EFFECTS`, or several joined by ``+``.
-    seed : int
-        Picks the anatomy and the effect's size and location.
-    size : {"small", "full"}
-        See :data:`SIZES`; "small" takes about 1.5 minutes on 2 cores (most
-        of it the truth FE solve).
-    level : int, optional
-        Compression kind: compress every target at the thesis' level 1-5
-        (:data:`THESIS_LEVELS`) instead of the size's default (small: AP
-        30 %; full: AP 37 %, CC 49 %). At level 5 (AP 46 %) the full size's
-        AP equilibrium is unstable (see :data:`SIZES`): the generator then
-        warns of an unstable truth.
+    spec : PhantomSpec
+        The phantom: kind, anatomy, chest wall, size, compression level,
+        hidden effect and seed.
     progress : callable(str), optional
         Receives one line per stage.
     """
     import itk
 
-    _check_kind_size(kind, size, wall, anatomy, level)
+    if not isinstance(spec, PhantomSpec):
+        raise InputError(f"spec must be a PhantomSpec, got {spec!r}")
+    kind, size, wall, anatomy, level, data_dir, seed = (spec.kind, spec.size, spec.wall, spec.anatomy, spec.level,
+                                                        spec.data_dir, spec.seed)
     if anatomy == "breast-ct":
         breast_ct_file(data_dir)                # a missing CT is named before anything is written
-    effects = parse_effects(effect)
-    if kind == "chest-wall" and set(effects) & set(PLATE_EFFECTS):
-        raise InputError(f"effect {'+'.join(sorted(set(effects) & set(PLATE_EFFECTS)))!r} needs plates; the "
-                         "chest-wall phantom (prone to supine) has none. Use --kind compression")
-    if kind == "chest-wall" and "unloaded_reference" in effects:
-        raise InputError("effect 'unloaded_reference' cannot be hidden in the chest-wall phantom: its prone source "
-                         "is recorded as loaded, so the baseline already computes the unloaded state")
+    effects = spec.effects
     say = progress or (lambda msg: log.info(msg))
     cfg = SIZES[size]
     rng = np.random.default_rng(int(seed))
@@ -651,7 +684,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     study, anat, lab_fine, fine = _recorded_setup(rng, size, out, name, kind, wall, anatomy, data_dir, level)
     source = study.source
     intensity_fine = _mr_intensity(lab_fine, fine, rng).astype(np.float32)
-    spec, params = _truth_spec(effects, rng, study, kind)
+    truth_model, params = _truth_spec(effects, rng, study, kind)
 
     # Truth physics on a fine mesh of the analytic anatomy (the truth reference).
 
@@ -663,7 +696,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     centres = np.array([q["centre_mm"] for q in anat["inclusions"]])
     if "unloaded_reference" in effects or study.source.loaded:
         say("truth: the source shape carries the source gravity")
-        sol = solve(build_problem(mesh, spec, source, rstudy.chest_wall), n_steps=4, settings=solver_settings())
+        sol = solve(build_problem(mesh, truth_model, source, rstudy.chest_wall), n_steps=4, settings=solver_settings())
         x_source = sol.positions
     else:
         x_source = mesh.nodes
@@ -675,7 +708,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
         say(f"truth: target {t.name!r} ({len(t.plates)} plates, gravity {t.gravity})")
         details = {}
         try:
-            x_t = simulate(mesh, dataclasses.replace(spec, loaded=False), rstudy, t, details=details)
+            x_t = simulate(mesh, dataclasses.replace(truth_model, loaded=False), rstudy, t, details=details)
         except SolverError as exc:
             # a truth without equilibrium is the generator's failure, not the
             # study's (compression/anisotropy seed 2 stalled at 97.6 % of the load
@@ -704,7 +737,7 @@ def generate_phantom(out, *, kind: str = "compression", effect: str = "none", se
     truth = PhantomTruth(kind, effects, int(seed), size, params,
                          [{**q, "centre_mm": list(map(float, q["centre_mm"]))} for q in anat["inclusions"]],
                          anatomy)
-    (out / "truth" / "truth.json").write_text(json.dumps({**truth.to_json(), "truth_spec": spec.describe(),
+    (out / "truth" / "truth.json").write_text(json.dumps({**truth.to_json(), "truth_spec": truth_model.describe(),
                                                           "truth_mesh_elements": mesh.n_elements,
                                                           "truth_negative_eigenvalues": stability}, indent=2))
     say(f"wrote {out / 'study.toml'}")

@@ -80,6 +80,7 @@ from ..mesh.locate import PointLocator
 from ..model import model_mesh
 from ..studies.data import breast_ct_data_dir
 from ..studies.folder import ChestWall
+from ..units import M_TO_MM, MM
 
 __all__ = ["ANALYSES", "COEFFICIENTS", "ELEMENTS", "STARTS", "niftysim_problem",
            "niftysim_hex_problem", "niftysim_roundoff_springs",
@@ -267,7 +268,7 @@ def niftysim_hex_problem(model, labels, grid, *, element_mm: float = 3.3, cn: fl
         nodes -= np.minimum(d, 0.0)[:, None] * n[None, :]
     mesh = mesh.with_nodes(nodes)
     mesh.check_elements(what="hexahedral mesh of the NiftySim breast")
-    base = np.flatnonzero(np.abs(mesh.nodes[:, 2] - wall_z * 1e-3) < 1e-9)
+    base = np.flatnonzero(np.abs(mesh.nodes[:, 2] - wall_z * MM) < 1e-9)
     if base.size < 3:
         raise InputError("the hexahedral mesh has no nodes on the chest wall z = 0")
     mats = {L: NeoHookean.from_niftysim(model.materials[L - 1].mu, model.materials[L - 1].kappa,
@@ -432,8 +433,8 @@ def niftysim_state_check(model, u_ref) -> dict:
     # NiftySim keeps displacements in float32 (mm). A central-difference step
     # adds a dt^2 to u; an acceleration below half the float32 spacing of u
     # over dt^2 is rounded away and never moves the node.
-    spacing_mm = np.spacing(np.abs(u_ref * 1e3).astype(np.float32)).max(axis=1).astype(float)
-    a_min = spacing_mm * 1e-3 / (2.0 * model.time_step ** 2)
+    spacing_mm = np.spacing(np.abs(u_ref * M_TO_MM).astype(np.float32)).max(axis=1).astype(float)
+    a_min = spacing_mm * MM / (2.0 * model.time_step ** 2)
     g = float(np.linalg.norm(model.gravity))
     out["float32_acceleration_resolution_median_m_s2"] = float(np.median(a_min))
     out["nodes_below_float32_gravity_resolution"] = float(np.mean(a_min > g))
@@ -455,10 +456,10 @@ def niftysim_state_check(model, u_ref) -> dict:
 def _distances(x, x_n, offset_x=True):
     """RMS, 95th percentile, max and mean of |x - x_n| (mm), after the mean x offset if asked."""
     offset = float(np.mean(x[:, 0] - x_n[:, 0])) if offset_x else 0.0
-    raw = np.linalg.norm(x - x_n, axis=1) * 1e3
-    err = np.linalg.norm(x - np.array([offset, 0.0, 0.0]) - x_n, axis=1) * 1e3
+    raw = np.linalg.norm(x - x_n, axis=1) * M_TO_MM
+    err = np.linalg.norm(x - np.array([offset, 0.0, 0.0]) - x_n, axis=1) * M_TO_MM
     return {"rms_mm": float(np.sqrt(np.mean(err ** 2))), "p95_mm": float(np.percentile(err, 95)),
-                 "max_mm": float(err.max()), "mean_mm": float(err.mean()), "x_offset_mm": offset * 1e3,
+                 "max_mm": float(err.max()), "mean_mm": float(err.mean()), "x_offset_mm": offset * M_TO_MM,
                  "rms_without_offset_removal_mm": float(np.sqrt(np.mean(raw ** 2))), "compared_nodes": int(len(err))}
 
 
@@ -545,7 +546,7 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "tet4-anp"), ana
     say = progress or (lambda msg: None)
     model = read_niftysim_model(d / MODEL_FILE)
     ref = meshio.read(d / RESULT_FILE)
-    u_ref = np.asarray(ref.point_data["displacements"], dtype=float) * 1e-3     # mm -> m
+    u_ref = np.asarray(ref.point_data["displacements"], dtype=float) * MM     # mm -> m
     if u_ref.shape != model.mesh.nodes.shape:
         raise InputError(f"{d / RESULT_FILE}: {u_ref.shape[0]} displacements for the model's "
                          f"{model.mesh.n_nodes} nodes")
@@ -555,9 +556,9 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "tet4-anp"), ana
         f"their weight (median; 40 mm cubes {check['residual_to_load_block']:.1f}x), plates carrying "
         + ", ".join(f"{f:.1f}" for f in check["plate_forces_N"]) + f" N against a weight of "
         f"{check['load_N']:.2f} N")
-    out = {"niftysim": {"mean_displacement_mm": float(np.linalg.norm(u_ref, axis=1).mean() * 1e3),
-                        "max_displacement_mm": float(np.linalg.norm(u_ref, axis=1).max() * 1e3),
-                        "thickness_mm": float(np.ptp(x_ref[:, 1]) * 1e3),
+    out = {"niftysim": {"mean_displacement_mm": float(np.linalg.norm(u_ref, axis=1).mean() * M_TO_MM),
+                        "max_displacement_mm": float(np.linalg.norm(u_ref, axis=1).max() * M_TO_MM),
+                        "thickness_mm": float(np.ptp(x_ref[:, 1]) * M_TO_MM),
                         "nodes": int(model.mesh.n_nodes), "elements": int(model.mesh.n_elements),
                         "time_step_s": model.time_step, "total_time_s": model.total_time,
                         "mass_damping_per_s": model.damping, "state_check": check},
@@ -587,9 +588,9 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "tet4-anp"), ana
             name = (f"niftysim_{element}" + ("_explicit" if analysis == "explicit" else "")
                     + ("_float32" if coef == "float32" else "") + ".vtu")
             write_mesh(Path(mesh_dir) / name, mesh,
-                       point_data={"displacement_mm": (x - mesh.nodes[:n]) * 1e3,
-                                   "niftysim_displacement_mm": (x_n - mesh.nodes[:n]) * 1e3,
-                                   "difference_mm": (x - x_n) * 1e3})
+                       point_data={"displacement_mm": (x - mesh.nodes[:n]) * M_TO_MM,
+                                   "niftysim_displacement_mm": (x_n - mesh.nodes[:n]) * M_TO_MM,
+                                   "difference_mm": (x - x_n) * M_TO_MM})
         say(f"{element} {analysis} ({coef}): RMS {run['rms_mm']:.2f} mm, 95th percentile {run['p95_mm']:.2f} mm, max "
             f"{run['max_mm']:.2f} mm from NiftySim; thickness {run['thickness_mm']:.1f} mm (NiftySim "
             f"{run['niftysim_thickness_mm']:.1f}); {run['wall_s']:.0f} s")
@@ -655,8 +656,8 @@ def _static_run(model, d, element, u_ref, x_ref, n_steps, hex_element_mm, say, s
     return {"element": element, "analysis": "static", "coefficients": coefficients, "start": start,
             "status": "converged",
             **dist,
-            "thickness_mm": float(np.ptp(sol.positions[:, 1]) * 1e3),
-            "max_penetration_mm": pen * 1e3, "wall_s": wall, "build_s": build_s,
+            "thickness_mm": float(np.ptp(sol.positions[:, 1]) * M_TO_MM),
+            "max_penetration_mm": pen * M_TO_MM, "wall_s": wall, "build_s": build_s,
             "newton_iterations": int(sum(s.iterations for s in sol.steps if s.converged)),
             "load_steps": int(sum(s.converged for s in sol.steps)),
             "failed_steps": int(sum(not s.converged for s in sol.steps)),
@@ -692,8 +693,8 @@ def _explicit_run(model, x_ref, say, solve_progress, coefficients="exact"):
     return {"element": "tet4", "analysis": "explicit", "coefficients": coefficients, "start": "rest",
             "status": "converged",
             **dist,
-            "thickness_mm": float(np.ptp(x[:, 1]) * 1e3),
-            "max_penetration_mm": pen * 1e3,
+            "thickness_mm": float(np.ptp(x[:, 1]) * M_TO_MM),
+            "max_penetration_mm": pen * M_TO_MM,
             "wall_s": sol.wall_s, "newton_iterations": 0, "time_steps": sol.steps,
             "time_step_s": sol.time_step, "critical_time_step_s": sol.critical_time_step,
             "kinetic_energy_end_J": float(ke[-1]), "kinetic_energy_max_J": float(ke.max()),

@@ -17,6 +17,7 @@ from ..mechanics import Gravity, NeoHookean, NewtonSettings, Problem, fixed, pre
 from ..mechanics.contact import Contact, Frictional, Frictionless, RigidPlate, Tied
 from ..mechanics.inverse import unloaded_reference
 from ..mesh.generators import box_mesh, hemisphere_mesh
+from ..units import M_TO_MM
 from .common import CaseResult, run_cases, timed
 
 
@@ -174,7 +175,7 @@ def inverse_recovery_mm(problem) -> float:
     fwd = solve(problem, n_steps=4)
     loaded = problem.with_mesh(problem.mesh.with_nodes(fwd.positions))
     state = unloaded_reference(loaded, tolerance=1e-6)
-    return float(np.linalg.norm(state.mesh.nodes - problem.mesh.nodes, axis=1).max() * 1e3)
+    return float(np.linalg.norm(state.mesh.nodes - problem.mesh.nodes, axis=1).max() * M_TO_MM)
 
 
 def _gravity_sag_problem(c1=300.0, n=8):

@@ -10,6 +10,7 @@ from ..drr.geometry import ProjectionGeometry, VolumePose, rotation_matrix
 from ..drr.project import itk_ray_cast_drr, project_intensity, project_labels, pseudo_xray
 from ..drr.xray import attenuation_from_tissues, for_presentation
 from ..itk_adapters import ImageGrid, image_from_array
+from ..units import MM
 from .common import CaseResult, run_flat, timed
 
 __all__ = ["run_drr_verification", "CASES", "phantom_labels"]
@@ -124,7 +125,7 @@ def beer_lambert():
     d = geom.pixel_centres().reshape(-1, 3) - geom.source
     cos = d[:, 2] / np.linalg.norm(d, axis=1)
     # Rays leaving the slab through its sides are excluded (|u|, |v| small enough).
-    ref = np.exp(-(79.0 * 10.0 + 104.0 * 10.0) * 1e-3 / cos).reshape(I.shape)
+    ref = np.exp(-(79.0 * 10.0 + 104.0 * 10.0) * MM / cos).reshape(I.shape)
     return CaseResult.below("beer_lambert", 1e-9, float(np.max(np.abs(I / ref - 1.0))), dofs=0,
                             description="largest relative difference from the closed form over the detector",
                             details={"transmission_centre": float(I.max()), "pixels": int(I.size)})

@@ -51,6 +51,7 @@ from itkbiomech.studies.phantoms import (
     MUSCLE_MM,
     PLATE_EFFECTS,
     SEMI_AXES_MM,
+    PhantomSpec,
     _targets,
     _truth_spec,
     generate_phantom,
@@ -73,18 +74,18 @@ def test_parse_effects():
 
 def test_generator_rejects_bad_requests(tmp_path):
     with pytest.raises(InputError, match="kind must be one of"):
-        generate_phantom(tmp_path, kind="ribcage")
+        generate_phantom(tmp_path, PhantomSpec(kind="ribcage"))
     with pytest.raises(InputError, match="'plate_pose' needs plates"):
-        generate_phantom(tmp_path, kind="chest-wall", effect="global_stiffness+plate_pose")
+        generate_phantom(tmp_path, PhantomSpec(kind="chest-wall", effect="global_stiffness+plate_pose"))
     with pytest.raises(InputError, match="cannot be hidden in the chest-wall phantom"):
-        generate_phantom(tmp_path, kind="chest-wall", effect="unloaded_reference")
+        generate_phantom(tmp_path, PhantomSpec(kind="chest-wall", effect="unloaded_reference"))
     with pytest.raises(InputError, match="size"):
-        generate_phantom(tmp_path, size="huge")
+        generate_phantom(tmp_path, PhantomSpec(size="huge"))
     for level in (0, 6, 2.5):
         with pytest.raises(InputError, match="compression levels 1-5"):
-            generate_phantom(tmp_path, level=level)
+            generate_phantom(tmp_path, PhantomSpec(level=level))
     with pytest.raises(InputError, match="for kind 'chest-wall'"):
-        generate_phantom(tmp_path, kind="chest-wall", level=2)
+        generate_phantom(tmp_path, PhantomSpec(kind="chest-wall", level=2))
 
 
 def test_compression_levels_are_the_thesis_ones():
@@ -104,7 +105,7 @@ def test_compression_levels_are_the_thesis_ones():
     defaults = {t.name: 1 - final_gap(t.plates) / width[t.name] for t in _targets("full", (lo, hi))}
     assert defaults == pytest.approx({"ap": 0.37, "cc": 0.49})
     # on the small phantom's own body (its rendered labels)
-    study, labels, grid = recorded_setup(size="small", level=2)
+    study, labels, grid = recorded_setup(PhantomSpec(size="small", level=2))
     ys = np.flatnonzero((labels > 0).any(axis=(0, 2)))          # labels are (z, y, x)
     body_w = (ys.max() - ys.min() + 1) * grid.spacing[1]
     assert final_gap(study.target("ap").plates) == pytest.approx(body_w * (1 - 0.29), abs=0.5)
@@ -118,7 +119,7 @@ def test_a_truth_without_solution_is_the_generators_error(tmp_path, monkeypatch)
     monkeypatch.setattr(phantoms, "simulate", no_equilibrium)
     with pytest.raises(SolverError, match=r"compression anisotropy seed 2: the truth has no solution for target "
                                           r"'ap' on the 7.0 mm truth mesh \(Newton failed"):
-        generate_phantom(tmp_path / "s", effect="anisotropy", seed=2)
+        generate_phantom(tmp_path / "s", PhantomSpec(effect="anisotropy", seed=2))
     assert not (tmp_path / "s" / "study.toml").exists()
 
 
@@ -130,7 +131,7 @@ def test_soft_chest_wall_truths_stay_below_the_supine_limit_point(tmp_path):
     of the compression kind, x1.6-2.2. Seed 1 drew x0.46 before and failed;
     now its truth solves."""
     for kind, soft in (("compression", (1 / 2.2, 1 / 1.6)), ("chest-wall", (1 / 1.6, 1 / 1.4))):
-        study = recorded_setup(kind=kind, seed=0)[0]
+        study = recorded_setup(PhantomSpec(kind=kind, seed=0))[0]
         factors = [_truth_spec(("global_stiffness",), np.random.default_rng(s), study, kind)[1]["c1_factor"]
                    for s in range(40)]
         lo = [f for f in factors if f < 1]
@@ -139,7 +140,8 @@ def test_soft_chest_wall_truths_stay_below_the_supine_limit_point(tmp_path):
         assert soft[0] <= min(lo) and max(lo) <= soft[1], (kind, lo)
         assert 1.6 <= min(hi) and max(hi) <= 2.2, (kind, hi)
         assert baseline_spec(study).c1_of(1) == pytest.approx(300.0 if kind == "chest-wall" else 1000.0)
-    _, truth = generate_phantom(tmp_path / "cw", kind="chest-wall", effect="global_stiffness", seed=1)
+    _, truth = generate_phantom(tmp_path / "cw", PhantomSpec(kind="chest-wall", effect="global_stiffness",
+                                                             seed=1))
     assert 1 / 1.6 <= truth.parameters["c1_factor"] <= 1 / 1.4
 
 
@@ -280,7 +282,7 @@ def test_plates_that_pass_held_chest_wall_nodes_are_reported():
     60 mm from the midline (the half-ellipsoid's half width) and the plates
     stop at 60 + 8 - 26 = 42 mm (30 % of 120 mm plus the 8 mm clearance), so
     held nodes lie up to 18 mm beyond each plate. A tied wall holds nothing."""
-    study, lab, grid = recorded_setup(kind="compression", seed=3)
+    study, lab, grid = recorded_setup(PhantomSpec(kind="compression", seed=3))
     mesh = model_mesh(lab, grid, 10.0, study.chest_wall)
     spec = baseline_spec(study)
     found = supports_beyond_plates(mesh, spec, study)
@@ -445,7 +447,7 @@ def test_demo_finds_the_hidden_chest_wall_sliding(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def none_study(tmp_path_factory):
     """The no-effect phantom (seed 1), generated once for the tests that share it."""
-    return generate_phantom(tmp_path_factory.mktemp("none") / "study", effect="none", seed=1)
+    return generate_phantom(tmp_path_factory.mktemp("none") / "study", PhantomSpec(effect="none", seed=1))
 
 
 CI_CASES = [("compression", "none", 1), ("chest-wall", "chest_wall_sliding", 1),
@@ -467,8 +469,9 @@ def test_hidden_effect_is_found(tmp_path, kind, effect, seed, request):
         anatomy = variant if variant == "breast-ct" else "parametric"
         if anatomy == "breast-ct":
             request.getfixturevalue("breast_ct_image")
-        study, truth = generate_phantom(tmp_path / "study", kind=phantom, effect=effect, seed=seed,
-                                        wall="ribs" if variant == "ribs" else "plane", anatomy=anatomy)
+        spec = PhantomSpec(kind=phantom, effect=effect, seed=seed, wall="ribs" if variant == "ribs" else "plane",
+                           anatomy=anatomy)
+        study, truth = generate_phantom(tmp_path / "study", spec)
     # one rung in CI (the claim rule decides on the first); the full run climbs the ladder
     diagnose(study, tmp_path / "diag", settings=DiagnosisSettings(mesh_check=False, max_causes=3 if FULL else 1))
     summary = json.loads((tmp_path / "diag" / "summary.json").read_text())
@@ -518,7 +521,7 @@ def test_breast_ct_anatomy_keeps_the_breast(breast_ct_image, tmp_path):
     h = float(g.spacing[0])
     body_ct = ct > 0
     v_ct = h ** 3 * 1e-3                                           # cm^3 per CT voxel
-    study, lab, grid = recorded_setup(kind="chest-wall", anatomy="breast-ct", seed=2)
+    study, lab, grid = recorded_setup(PhantomSpec(kind="chest-wall", anatomy="breast-ct", seed=2))
     v = float(np.prod(grid.spacing)) * 1e-3
     assert study.source.loaded and study.chest_wall.condition == "fixed"
     muscle = (lab == 5).sum() * v
@@ -537,9 +540,9 @@ def test_breast_ct_anatomy_keeps_the_breast(breast_ct_image, tmp_path):
     for got, want in zip(ours, (depth + MUSCLE_MM, lateral, cc)):
         assert got.max() - got.min() + grid.spacing[0] == pytest.approx(want, abs=1.5)
     with pytest.raises(InputError, match="chest-wall kind on its plane wall"):
-        recorded_setup(kind="compression", anatomy="breast-ct")
+        recorded_setup(PhantomSpec(kind="compression", anatomy="breast-ct"))
     with pytest.raises(InputError, match="UncompressedBreast3_resampled.nrrd"):
-        recorded_setup(kind="chest-wall", anatomy="breast-ct", data_dir=tmp_path)
+        recorded_setup(PhantomSpec(kind="chest-wall", anatomy="breast-ct", data_dir=tmp_path))
 
 
 def test_breast_ct_anatomy_refuses_a_foreign_label_image(tmp_path):
@@ -559,7 +562,7 @@ def test_breast_ct_anatomy_refuses_a_foreign_label_image(tmp_path):
         edit(a)
         itk.imwrite(image_from_array(a, grid), str(d / BREAST_CT_FILE))
         with pytest.raises(InputError, match=match):
-            recorded_setup(kind="chest-wall", anatomy="breast-ct", data_dir=d)
+            recorded_setup(PhantomSpec(kind="chest-wall", anatomy="breast-ct", data_dir=d))
 
 
 def test_model_mesh_on_a_curved_chest_wall_surface(tmp_path):
@@ -567,7 +570,7 @@ def test_model_mesh_on_a_curved_chest_wall_surface(tmp_path):
     the mesh's back nodes lie on the surface, nothing inverts, and the tied wall
     (CT 30 kPa/m) holds the supine breast in a converged solve in which it slides
     along the wall; a surface whose normals face away from the body is refused."""
-    study, lab, grid = recorded_setup(kind="chest-wall", wall="ribs", seed=1)
+    study, lab, grid = recorded_setup(PhantomSpec(kind="chest-wall", wall="ribs", seed=1))
     mesh = model_mesh(lab, grid, 10.0, study.chest_wall)
     mesh.check_elements()
     wall = chest_wall_nodes(mesh, study.chest_wall)
