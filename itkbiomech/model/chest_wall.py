@@ -22,7 +22,7 @@ def _wall_surface(path: str):
     return RigidSurface.from_file(path, length_unit="mm")
 
 
-def wall_master(chest_wall):
+def wall_master(chest_wall) -> RigidPlate | RigidSurface:
     """The chest wall as a rigid contact master (m): a RigidPlate for a plane, a RigidSurface for a file.
 
     A surface file is in mm; its triangles' normals must face the body
@@ -35,7 +35,7 @@ def wall_master(chest_wall):
 
 
 def wall_signed_distance_mm(chest_wall, points_mm) -> np.ndarray:
-    """Distance (mm) of points to the chest wall, positive on the body's side."""
+    """Distance (mm) of points (k, 3) in mm to the chest wall (plane or surface), positive on the body's side."""
     p = np.asarray(points_mm, float).reshape(-1, 3)
     if chest_wall.surface is None:
         n = np.asarray(chest_wall.normal, float)
@@ -45,7 +45,10 @@ def wall_signed_distance_mm(chest_wall, points_mm) -> np.ndarray:
 
 
 def chest_wall_nodes(mesh, chest_wall, *, tolerance_mm: float = 0.5) -> np.ndarray:
-    """Mesh nodes on the chest wall, plane or surface (within ``tolerance_mm``)."""
+    """Indices of the mesh nodes (m) on the chest wall, plane or surface, within ``tolerance_mm`` (mm).
+
+    Refuses a wall that touches fewer than 3 nodes (it must lie on the body's back).
+    """
     if chest_wall is None:
         return np.zeros(0, dtype=np.int64)
     dist = wall_signed_distance_mm(chest_wall, mesh.nodes * M_TO_MM)
@@ -58,7 +61,7 @@ def chest_wall_nodes(mesh, chest_wall, *, tolerance_mm: float = 0.5) -> np.ndarr
 
 
 def chest_wall_faces(mesh, chest_wall) -> np.ndarray:
-    """Boundary faces lying on the chest-wall plane (the slave surface of a tied wall)."""
+    """Boundary faces (quadrilaterals, node indices) lying on the chest wall: the slave surface of a tied wall."""
     on = np.zeros(mesh.n_nodes, bool)
     on[chest_wall_nodes(mesh, chest_wall)] = True
     faces = mesh.boundary_faces()

@@ -6,12 +6,13 @@ Units: label grids in mm; meshes in m.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import numpy as np
 from scipy import ndimage
 
 from ..errors import InputError, MeshError
-from ..mesh import hex_mesh_from_labels
+from ..mesh import Mesh, hex_mesh_from_labels
 from ..mesh.smoothing import smooth_surface, snap_to_surface
 from ..units import M_TO_MM, MM
 from .chest_wall import wall_master, wall_signed_distance_mm
@@ -21,8 +22,11 @@ __all__ = ["model_mesh", "body_signed_distance", "block_edge_mm"]
 log = logging.getLogger(__name__)
 
 
-def body_signed_distance(labels, grid, *, smoothing_voxels: float = 1.0):
+def body_signed_distance(labels, grid, *, smoothing_voxels: float = 1.0) -> Callable:
     """Signed distance (m, negative inside) to the body (labels > 0) and its gradient, as a callable.
+
+    ``evaluate(points_m)`` takes points (k, 3) in m and returns the distances
+    (k,) in m and their gradients (k, 3).
 
     From Euclidean distance transforms of the mask and its complement on
     the label grid (the boundary half a voxel from the voxel centres),
@@ -65,7 +69,7 @@ def block_edge_mm(element_mm, grid) -> float:
 
 
 def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, smoothing_iterations: int = 5,
-               snap: bool = True):
+               snap: bool = True) -> Mesh:
     """Hexahedral FE mesh (m) of a label array on ``grid`` with element edge about ``element_mm``.
 
     With a chest-wall plane normal to an image axis the voxel blocks start

@@ -81,8 +81,20 @@ def _normal_components(n):
     return "xyz"[axis]
 
 
-def build_problem(mesh, spec: ModelSpec, scan, chest_wall):
-    """The FE problem of one scan on ``mesh`` (its reference configuration)."""
+def build_problem(mesh, spec: ModelSpec, scan, chest_wall) -> Problem:
+    """The FE problem of one scan on ``mesh`` (its reference configuration).
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The model mesh (m).
+    spec : ModelSpec
+        Materials per label, the chest-wall condition, the plate law and pose.
+    scan : Scan
+        The scan's gravity (m/s^2) and plates (mm, degrees).
+    chest_wall : ChestWall or None
+        The study's chest wall (mm); None for a body held by its plates alone.
+    """
     cons, contacts = _chest_wall_bcs(mesh, chest_wall, spec)
     rot = {(t, p): r for t, p, r in spec.plate_rotation}
     for i, p in enumerate(scan.plates):
@@ -112,9 +124,19 @@ def supports_beyond_plates(mesh, spec: ModelSpec, study, *, tolerance_mm: float 
     the held node to the plate surface within one element, so the
     predictions near the wall's rim depend on the element size. The
     phantom in the compression device does this: its whole back is held on
-    the wall, and its plates close to 42 mm (small) and 32.4 mm (full) from
-    the midline, and its back reaches 60 mm from it. Only a ``fixed`` wall holds
+    the wall, its back reaches 60 mm from the midline, and its AP plates
+    close to 42 mm (small, 30 %) and 37.8 mm (full, 37 %) from it. Only a ``fixed`` wall holds
     nodes; a tied or frictionless wall lets them move.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The model mesh (m).
+    spec : ModelSpec
+    study : Study
+        Its chest wall and targets' plates.
+    tolerance_mm : float
+        How far beyond a plate (mm) a held node must lie to count.
 
     Returns
     -------

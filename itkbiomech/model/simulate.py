@@ -19,7 +19,15 @@ __all__ = ["solver_settings", "simulate"]
 log = logging.getLogger(__name__)
 
 
-def solver_settings(*, check_stability: bool = False):
+def solver_settings(*, check_stability: bool = False) -> NewtonSettings:
+    """The Newton settings of every model solve of a study: relative tolerance 1e-5 of the force scale.
+
+    Parameters
+    ----------
+    check_stability : bool
+        Count the negative eigenvalues of the tangent at convergence
+        (:attr:`~itkbiomech.mechanics.Solution.negative_eigenvalues`).
+    """
     # Image-level accuracy: 1e-5 of the force scale moves nodes by far less
     # than the 2 mm voxels here; tighter tolerances stall on contact and
     # stick/slip sets (a 4.6e-6 plateau was seen with fibres and plates).
@@ -52,21 +60,33 @@ def _solve(problem, *, n_steps, warm=None, check_stability=False):
 
 def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 6,
              details: dict | None = None) -> np.ndarray:
-    """Target positions (m) of the mesh nodes; ``mesh`` is the source (imaged) configuration.
+    """Target positions (m) of the mesh nodes, shape (n_nodes, 3); ``mesh`` is the source (imaged) configuration.
 
     With ``spec.loaded`` the unloaded state under the source gravity comes
     first and the target load acts on it; either way the returned nodal
     positions pair with ``mesh.nodes`` as reference, so source points map
     to the target by interpolation on ``mesh``.
 
-    ``warm`` (target positions of a nearby model) starts Newton at the
-    full load from there: a parameter change of a few percent converges in
-    a few iterations. Path-dependent laws (frictional plates) and the
-    unloaded state always solve with load steps.
-
-    ``details``, when given, receives ``negative_eigenvalues`` of the
-    converged state (:attr:`Solution.negative_eigenvalues`: more than 0
-    is an unstable equilibrium).
+    Parameters
+    ----------
+    mesh : Mesh
+        The model mesh of the source labels (m).
+    spec : ModelSpec
+    study : Study
+        Its chest wall and source scan (gravity, loaded) complete the problem.
+    target : Scan
+        The target scan: its gravity and plates.
+    warm : (n_nodes, 3) array, optional
+        Target positions (m) of a nearby model: Newton starts at the full
+        load from there (a parameter change of a few percent converges in a
+        few iterations). Path-dependent laws (frictional plates) and the
+        unloaded state always solve with load steps.
+    n_steps : int
+        Load steps of a cold solve (tripled on a retry).
+    details : dict, optional
+        Receives ``negative_eigenvalues`` of the converged state
+        (:attr:`~itkbiomech.mechanics.Solution.negative_eigenvalues`: more
+        than 0 is an unstable equilibrium).
     """
     ref = mesh
     if spec.loaded:

@@ -119,7 +119,7 @@ def baseline_spec(study) -> ModelSpec:
     """The model exactly as the study records it; tissues without a C1 start from the bulk value.
 
     The bulk tissue is the first ``[tissues]`` entry with a known C1 (the
-    README's study format lists the bulk first).
+    study format lists the bulk first).
     """
     known = [t for t in study.tissues if t.c1_pa is not None]
     if not known:

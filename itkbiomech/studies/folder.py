@@ -325,6 +325,7 @@ def read_landmarks(path) -> dict:
 
 
 def write_landmarks(path, landmarks: dict) -> Path:
+    """Write landmarks ``{name: (x, y, z) mm}`` as the study format's CSV (``name,x,y,z``, 6 significant digits)."""
     p = Path(path)
     with p.open("w", newline="") as fh:
         w = csv.writer(fh)

@@ -87,7 +87,7 @@ EFFECTS = ("none", "global_stiffness", "inclusion_stiffness", "plate_friction", 
 #: model's AP baseline converged to a saddle point (2 negative eigenvalues,
 #: modes in the node layer in front of the held rim), its 4 mm truth mesh
 #: stalled at 41 %, and the tied-wall truth had 1 negative eigenvalue. At
-#: 37 % both meshes converge to stable states (README, "--size full").
+#: 37 % both meshes converge to stable states (docs/compression-phantom.md).
 SIZES = {
     "small": {"voxel_mm": 2.0, "render_factor": 2, "truth_element_mm": 7.0, "inclusions": 2,
               "inclusion_radius_mm": (5.0, 7.0), "targets": ("ap",), "compression": {"ap": 0.30}},

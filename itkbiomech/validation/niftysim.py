@@ -500,7 +500,7 @@ def run_niftysim_comparison(data_dir=None, *, elements=("tet4", "tet4-anp"), ana
         0.53 mm to NiftySim either way). Nodes that end behind a plate are
         put on it. Constrained DOFs keep their initial displacement (the x
         supports of an exact run stay where NiftySim put them). The exact
-        tet4 run and the hex8 runs did not converge from there (README).
+        tet4 run and the hex8 runs did not converge from there (docs/niftysim.md).
         Static runs only.
     progress : callable(str), optional
         Receives a line per stage.
