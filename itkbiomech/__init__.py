@@ -25,28 +25,28 @@ pymetis), which the functions that need them import, so that
 """
 
 from .errors import (
-                     InputError,
-                     ItkBiomechError,
-                     MaterialError,
-                     MeshError,
-                     RegistrationError,
-                     SingularSystemError,
-                     SolverError,
+    InputError,
+    ItkBiomechError,
+    MaterialError,
+    MeshError,
+    RegistrationError,
+    SingularSystemError,
+    SolverError,
 )
 from .mechanics import (
-                     Displacement,
-                     Gravity,
-                     NeoHookean,
-                     NewtonSettings,
-                     NodalForce,
-                     NodalSpring,
-                     Problem,
-                     Solution,
-                     SurfaceTraction,
-                     TransverselyIsotropic,
-                     fixed,
-                     prescribed,
-                     solve,
+    Displacement,
+    Gravity,
+    NeoHookean,
+    NewtonSettings,
+    NodalForce,
+    NodalSpring,
+    Problem,
+    Solution,
+    SurfaceTraction,
+    TransverselyIsotropic,
+    fixed,
+    prescribed,
+    solve,
 )
 from .mechanics.contact import Contact, Frictional, Frictionless, RigidPlate, Tied
 from .mechanics.surface import RigidSurface

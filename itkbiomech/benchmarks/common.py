@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import os
 import platform
-import resource
 import statistics
 import sys
 import time
+from importlib.metadata import version
 
 import numba
 import numpy as np
@@ -19,7 +19,6 @@ __all__ = ["machine_info", "median", "median_time", "peak_memory_mb"]
 # ----------------------------------------------------------------- helpers
 def _version(dist: str):
     try:
-        from importlib.metadata import version
         return version(dist)
     except Exception:
         return None
@@ -96,6 +95,9 @@ def median_time(fn, repeats: int):
 
 
 def peak_memory_mb() -> float:
+    """Peak resident memory of this process (MB)."""
+    import resource  # Unix only: imported here, so that the CLI starts on any platform
+
     r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     # Linux reports KiB, macOS bytes
     return round(r / (1024.0 ** 2) if sys.platform == "darwin" else r / 1024.0, 1)

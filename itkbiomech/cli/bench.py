@@ -11,6 +11,7 @@ from .common import emit, progress
 NAME = "bench"
 HELP = "speed benchmarks (JSON with a baseline in the same run)"
 
+
 def _mechanics(args) -> dict:
     kwargs = {}
     if args.quick:

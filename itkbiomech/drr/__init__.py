@@ -10,12 +10,12 @@ from .align import PoseAlignment, Rigid2D, align_pose, rigid_2d
 from .geometry import ProjectionGeometry, VolumePose, rotation_matrix
 from .project import detector_image, itk_ray_cast_drr, project_intensity, project_labels, projected_mask, pseudo_xray
 from .xray import (
-                      BREAST_MU_PER_M,
-                      PHANTOM_MU_PER_M,
-                      attenuation_from_tissues,
-                      beer_lambert,
-                      effective_mu,
-                      for_presentation,
+    BREAST_MU_PER_M,
+    PHANTOM_MU_PER_M,
+    attenuation_from_tissues,
+    beer_lambert,
+    effective_mu,
+    for_presentation,
 )
 
 __all__ = ["ProjectionGeometry", "VolumePose", "rotation_matrix", "project_labels", "project_intensity",

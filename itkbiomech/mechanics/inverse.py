@@ -15,7 +15,6 @@ thesis could only fix the contact nodes; THESIS_NOTES "Open problems" 2).
 from __future__ import annotations
 
 import dataclasses
-import dataclasses as _dc
 import logging
 import time
 from dataclasses import dataclass, field
@@ -261,8 +260,8 @@ def unload_and_compress(imaged: Problem, plates, *, gravity_ramp=(0.0, 0.3), pla
     (the plate it rested on) are kept. Returns (UnloadedState, Solution).
     """
     state = unloaded_reference(imaged, tolerance=tolerance, progress=progress)
-    loads = [(_dc.replace(ld, ramp=gravity_ramp) if isinstance(ld, Gravity) else ld) for ld in imaged.loads]
-    moved = [_dc.replace(c, master=_dc.replace(c.master, ramp=plate_ramp)) for c in plates]
+    loads = [(dataclasses.replace(ld, ramp=gravity_ramp) if isinstance(ld, Gravity) else ld) for ld in imaged.loads]
+    moved = [dataclasses.replace(c, master=dataclasses.replace(c.master, ramp=plate_ramp)) for c in plates]
     sol = reload(state, loads=loads, contacts=list(imaged.contacts) + moved, n_steps=n_steps,
                  progress=progress)
     return state, sol

@@ -11,7 +11,7 @@ Layers, bottom up (each imports only those before it):
   the source labels with its back on the chest wall;
 - :mod:`~itkbiomech.model.problem`: :func:`build_problem`, one scan's FE
   problem, and :func:`supports_beyond_plates`, a check of the set-up;
-- :mod:`~itkbiomech.model.simulate`: :func:`simulate`, the target positions
+- :mod:`~itkbiomech.model.solve`: :func:`simulate`, the target positions
   of the mesh nodes (unloaded state first where the source is loaded).
 
 The diagnosis, the digital phantoms, the validations and the benchmarks all
@@ -23,7 +23,7 @@ SI (m).
 from .chest_wall import chest_wall_faces, chest_wall_nodes, wall_master, wall_signed_distance_mm
 from .mesh import block_edge_mm, body_signed_distance, model_mesh
 from .problem import PLATE_CN, build_problem, supports_beyond_plates
-from .simulate import simulate, solver_settings
+from .solve import simulate, solver_settings
 from .spec import ModelSpec, baseline_spec, resolve_chest_wall
 
 __all__ = ["ModelSpec", "baseline_spec", "resolve_chest_wall", "wall_master", "wall_signed_distance_mm",

@@ -616,6 +616,8 @@ class PhantomSpec:
 
     def __post_init__(self):
         _check_kind_size(self.kind, self.size, self.wall, self.anatomy, self.level)
+        if self.anatomy == "breast-ct":
+            breast_ct_file(self.data_dir)          # a missing CT is named before the effect is checked
         effects = self.effects
         if self.kind == "chest-wall" and set(effects) & set(PLATE_EFFECTS):
             raise InputError(f"effect {'+'.join(sorted(set(effects) & set(PLATE_EFFECTS)))!r} needs plates; the "
@@ -666,8 +668,6 @@ def generate_phantom(out, spec: PhantomSpec = PhantomSpec(), *, progress=None):
         raise InputError(f"spec must be a PhantomSpec, got {spec!r}")
     kind, size, wall, anatomy, level, data_dir, seed = (spec.kind, spec.size, spec.wall, spec.anatomy, spec.level,
                                                         spec.data_dir, spec.seed)
-    if anatomy == "breast-ct":
-        breast_ct_file(data_dir)                # a missing CT is named before anything is written
     effects = spec.effects
     say = progress or (lambda msg: log.info(msg))
     cfg = SIZES[size]

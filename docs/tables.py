@@ -1,0 +1,71 @@
+"""Results tables of the docs/ pages, generated from the diagnoses' JSON (never retyped).
+
+    # keep a diagnosis as a record (the numbers a table needs, with the command and commit)
+    python docs/tables.py record itkbiomech-demo/diagnosis --truth itkbiomech-demo/study/truth/truth.json \
+        --command "itkbiomech demo" --version $(git rev-parse --short HEAD) --out docs/data/demo-small.json
+
+    # print the table of some records, or rewrite the tables of a page in place
+    python docs/tables.py render docs/data/demo-small.json
+    python docs/tables.py update docs/diagnosis.md
+
+``update`` rewrites every block of a page that lies between
+``<!-- table: a.json b.json -->`` and ``<!-- /table -->`` (paths relative to
+``docs/data``) with the table of those records; ``tests/report/test_tables.py``
+checks that the committed pages are what ``update`` would write.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+from itkbiomech.report.tables import diagnosis_record, diagnosis_table
+
+DATA = Path(__file__).resolve().parent / "data"
+BLOCK = re.compile(r"(<!-- table: (?P<files>[^>]*?) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
+
+
+def render_block(files: str) -> str:
+    """The table of the records named in a block's opening marker."""
+    records = [json.loads((DATA / f).read_text()) for f in files.split()]
+    return diagnosis_table(records) + "\n"
+
+
+def updated(text: str) -> str:
+    """A page with every table block regenerated from its records."""
+    return BLOCK.sub(lambda m: m.group(1) + render_block(m.group("files")) + m.group(4), text)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    rec = sub.add_parser("record", help="extract a record from a diagnosis folder (summary.json)")
+    rec.add_argument("diagnosis")
+    rec.add_argument("--truth", help="the phantom's truth.json")
+    rec.add_argument("--command", default="")
+    rec.add_argument("--version", default="")
+    rec.add_argument("--out", required=True)
+    ren = sub.add_parser("render", help="print the table of records")
+    ren.add_argument("records", nargs="+")
+    upd = sub.add_parser("update", help="regenerate the table blocks of pages in place")
+    upd.add_argument("pages", nargs="+")
+    args = ap.parse_args(argv)
+    if args.what == "record":
+        summary = json.loads((Path(args.diagnosis) / "summary.json").read_text())
+        truth = json.loads(Path(args.truth).read_text()) if args.truth else None
+        record = diagnosis_record(summary, truth, command=args.command, version=args.version)
+        Path(args.out).write_text(json.dumps(record, indent=2) + "\n")
+    elif args.what == "render":
+        print(diagnosis_table([json.loads(Path(f).read_text()) for f in args.records]))
+    else:
+        for page in args.pages:
+            p = Path(page)
+            p.write_text(updated(p.read_text()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

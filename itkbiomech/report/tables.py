@@ -1,0 +1,97 @@
+"""Measured diagnoses as Markdown tables, generated from their ``summary.json`` (and the phantom's truth).
+
+A *record* is the compact, JSON-able extract of one diagnosis that a results
+page needs (:func:`diagnosis_record`); :func:`diagnosis_table` renders
+records as the table the ``docs/`` pages show, so that the numbers there are
+generated, never retyped. ``docs/tables.py`` is the command-line front.
+"""
+
+from __future__ import annotations
+
+__all__ = ["diagnosis_record", "diagnosis_table", "TABLE_COLUMNS"]
+
+#: The columns of :func:`diagnosis_table`.
+TABLE_COLUMNS = ("study", "hidden effect (truth)", "claimed, estimate", "block matching, baseline -> final",
+                 "noise / discretisation floor / threshold", "time", "command, commit")
+
+
+#: How a parameter of a cause or a truth is named in a table.
+_LABELS = {"ct": "CT", "chest_wall_ct": "CT", "plate_ct": "plate CT", "c1_factor": "C1 x", "plate_mu": "mu"}
+
+
+def _parameters(params: dict) -> str:
+    parts = []
+    for k, v in sorted(params.items()):
+        if isinstance(v, float) and k.endswith("_pa_per_m"):
+            name = k[:-len("_pa_per_m")]
+            parts.append(f"{_LABELS.get(name, name)} {v / 1e3:.1f} kPa/m")
+        elif isinstance(v, float):
+            label = _LABELS.get(k, k.replace("_", " ") + " ")
+            parts.append(f"{label}{v:.3g}")
+        elif isinstance(v, (list, tuple)) and all(isinstance(x, (int, float)) for x in v):
+            parts.append(f"{k.replace('_', ' ')} ({', '.join(f'{x:.3g}' for x in v)})")
+        else:
+            parts.append(f"{k.replace('_', ' ')} {v}")
+    return ", ".join(parts)
+
+
+def diagnosis_record(summary: dict, truth: dict | None = None, *, command: str = "", version: str = "") -> dict:
+    """The extract of one diagnosis that a results table needs.
+
+    Parameters
+    ----------
+    summary : dict
+        A diagnosis' ``summary.json``.
+    truth : dict, optional
+        The phantom's ``truth/truth.json`` (hidden effects and their
+        parameters); None for a study without a known truth.
+    command, version : str
+        The command that produced the diagnosis and the commit it ran at,
+        kept with the numbers.
+    """
+    if summary.get("status") != "complete":
+        raise ValueError(f"diagnosis of {summary.get('study')!r} is not complete (status {summary.get('status')!r})")
+    claimed = [{"effect": c["effect"], "parameters": c["parameters"]} for c in summary["causes"] if c["claimed"]]
+    bm = (summary.get("gain") or {}).get("block_matching")
+    models = summary["models"]
+    rounds = summary.get("rounds") or []
+    return {
+        "study": summary["study"], "command": command, "version": version,
+        "truth": None if truth is None else {"effects": list(truth["effects"]), "parameters": truth["parameters"]},
+        "claimed": claimed,
+        # the paired test's means (blocks valid in both models), as the CLI prints them; the
+        # models' own means where nothing joined the baseline
+        "block_matching": ({"baseline_mm": bm["baseline_mean_mm"], "final_mm": bm["model_mean_mm"], "p": bm["p"],
+                            "n": bm["n"]} if bm is not None else
+                           {"baseline_mm": models[0]["block_matching"]["mean_mm"],
+                            "final_mm": models[-1]["block_matching"]["mean_mm"], "p": None, "n": None}),
+        "noise_floor_mm": summary["noise_floor_mm"],
+        "discretisation_floor_mm": summary["discretisation_floor"]["mean_mm"],
+        "threshold_mm": rounds[0]["threshold_mm"] if rounds else None,
+        "seconds": summary["seconds"],
+    }
+
+
+def _mm(v) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
+def diagnosis_table(records) -> str:
+    """A Markdown table of diagnosis records (:func:`diagnosis_record`), one row each."""
+    lines = ["| " + " | ".join(TABLE_COLUMNS) + " |", "|" + "---|" * len(TABLE_COLUMNS)]
+    for r in records:
+        t = r.get("truth")
+        hidden = "-" if t is None else (
+            "+".join(t["effects"]) + (f" ({_parameters(t['parameters'])})" if t["parameters"] else ""))
+        claimed = "; ".join(f"{c['effect']}" + (f", {_parameters(c['parameters'])}" if c["parameters"] else "")
+                            for c in r["claimed"]) or "nothing"
+        b = r["block_matching"]
+        gain = f"{b['baseline_mm']:.2f} -> {b['final_mm']:.2f} mm"
+        if b["p"] is not None:
+            gain += f" (p = {b['p']:.2g}, n = {b['n']})"
+        floors = f"{_mm(r['noise_floor_mm'])} / {_mm(r['discretisation_floor_mm'])} / {_mm(r['threshold_mm'])} mm"
+        run = f"`{r['command']}`" if r.get("command") else "-"
+        if r.get("version"):
+            run += f" at {r['version']}"
+        lines.append(f"| {r['study']} | {hidden} | {claimed} | {gain} | {floors} | {r['seconds']:.0f} s | {run} |")
+    return "\n".join(lines)

@@ -1,0 +1,64 @@
+"""The docs' results tables are generated from the diagnoses' records, and the records from summary.json."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from itkbiomech.report.tables import TABLE_COLUMNS, diagnosis_record, diagnosis_table
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _tables_script():
+    spec = importlib.util.spec_from_file_location("docs_tables", ROOT / "docs" / "tables.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _summary(status="complete"):
+    return {
+        "study": "phantom-x-1", "status": status, "seconds": 61.4, "noise_floor_mm": 0.181,
+        "discretisation_floor": {"mean_mm": 0.284},
+        "causes": [{"effect": "chest_wall_sliding", "claimed": True, "parameters": {"ct_pa_per_m": 45779.1}},
+                   {"effect": "plate_pose", "claimed": False, "parameters": {}}],
+        "models": [{"block_matching": {"mean_mm": 15.13}}, {"block_matching": {"mean_mm": 0.504}}],
+        "gain": {"block_matching": {"baseline_mean_mm": 15.187, "model_mean_mm": 0.4788, "p": 0.0, "n": 1658}},
+        "rounds": [{"threshold_mm": 3.026}],
+    }
+
+
+def test_a_record_keeps_the_claim_the_gain_and_the_floors():
+    truth = {"effects": ["chest_wall_sliding"], "parameters": {"chest_wall_ct_pa_per_m": 45036.4}, "seed": 3}
+    r = diagnosis_record(_summary(), truth, command="itkbiomech demo", version="abc1234")
+    assert r["claimed"] == [{"effect": "chest_wall_sliding", "parameters": {"ct_pa_per_m": 45779.1}}]
+    assert r["block_matching"] == {"baseline_mm": 15.187, "final_mm": 0.4788, "p": 0.0, "n": 1658}
+    assert (r["noise_floor_mm"], r["discretisation_floor_mm"], r["threshold_mm"]) == (0.181, 0.284, 3.026)
+    table = diagnosis_table([r]).splitlines()
+    assert table[0] == "| " + " | ".join(TABLE_COLUMNS) + " |"
+    assert table[2] == ("| phantom-x-1 | chest_wall_sliding (CT 45.0 kPa/m) | chest_wall_sliding, CT "
+                        "45.8 kPa/m | 15.19 -> 0.48 mm (p = 0, n = 1658) | 0.18 / 0.28 / 3.03 mm | 61 s | "
+                        "`itkbiomech demo` at abc1234 |")
+
+
+def test_without_a_claim_the_models_own_mean_is_the_result():
+    s = _summary()
+    s["causes"] = [dict(s["causes"][0], claimed=False)]
+    s["models"], s["gain"] = s["models"][:1], {"block_matching": None}
+    r = diagnosis_record(s)
+    assert r["claimed"] == [] and r["block_matching"] == {"baseline_mm": 15.13, "final_mm": 15.13, "p": None,
+                                                          "n": None}
+    assert "| - | nothing | 15.13 -> 15.13 mm |" in diagnosis_table([r])
+
+
+def test_an_unfinished_diagnosis_is_not_a_result():
+    with pytest.raises(ValueError, match="not complete"):
+        diagnosis_record(_summary(status="failed"))
+
+
+@pytest.mark.parametrize("page", sorted((ROOT / "docs").glob("*.md")), ids=lambda p: p.name)
+def test_the_docs_tables_are_what_their_records_give(page):
+    """Regenerating a page's table blocks from docs/data changes nothing: no number was retyped."""
+    text = page.read_text()
+    assert _tables_script().updated(text) == text, f"run: python docs/tables.py update docs/{page.name}"
