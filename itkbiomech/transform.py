@@ -52,7 +52,7 @@ from .units import MM, length_scale
 
 __all__ = ["FEDisplacementField", "fe_displacement_field", "fe_transform", "map_points",
            "to_simpleitk_transform", "write_transform", "read_transform", "write_displacement_field",
-           "read_displacement_field", "displacement_field_transform", "downcast_transform"]
+           "read_displacement_field", "displacement_field_transform", "downcast_transform", "mask_path"]
 
 DIRECTIONS = ("pullback", "pushforward")
 OUTSIDE_POLICIES = ("zero", "nearest")
@@ -238,6 +238,16 @@ def map_points(mesh: Mesh, deformed, points, *, direction: str = "forward", outs
     -------
     ndarray (n, 3)
         Mapped points in mm.
+
+    Notes
+    -----
+    Points move the other way to images. Resampling an image needs the
+    pull-back field (``out(x) = in(x + d(x))``), so the transform written
+    for images maps target points to source points. To move source
+    landmarks to the target with ITK's or ANTs' point mapping
+    (``TransformPoint``, ``ants.apply_transforms_to_points``), give them the
+    push-forward field (``fe_displacement_field(..., direction="pushforward")``),
+    or use this function, which inverts the element map exactly.
     """
     if direction not in ("forward", "inverse"):
         raise InputError(f"direction must be 'forward' or 'inverse', got {direction!r}")
@@ -341,28 +351,51 @@ def downcast_transform(transform):
     return transform
 
 
-def write_displacement_field(field, path) -> Path:
+def mask_path(path) -> Path:
+    """Where :func:`write_displacement_field` puts the body mask of a field file: ``NAME_mask.EXT`` beside it."""
+    path = Path(path)
+    suffix = _suffix(path)
+    return path.with_name(path.name[:-len(suffix)] + "_mask" + suffix)
+
+
+def write_displacement_field(field, path, *, write_mask: bool = True) -> Path:
     """Write a displacement field as an image (``.nii.gz``, ``.nrrd``, ``.mha``).
 
     Parameters
     ----------
     field : FEDisplacementField, itk.DisplacementFieldTransform or vector image
     path : str or Path
+    write_mask : bool
+        For an :class:`FEDisplacementField`, also write its body mask
+        (uint8, 1 inside the deformed body) as :func:`mask_path` beside the
+        field. A tool that reads only the field (ANTs, 3D Slicer) warps the
+        voxels outside the body with whatever source tissue lies there;
+        :func:`~itkbiomech.warp.warp_image` keeps them at background, and the
+        mask lets other tools do the same.
+
+    Returns
+    -------
+    Path
+        The field file.
 
     Notes
     -----
     The vectors are written as float64 in ITK physical (LPS) mm, the
     convention of ITK, SimpleITK, ANTs and 3D Slicer's grid transforms. ITK
     Python wraps file I/O for ``VectorImage`` only, so the field is copied to
-    one on the way out.
+    one on the way out. NIfTI fields carry intent code 1007 (a vector per
+    voxel), as ITK and ANTs read them; 3D Slicer logs that it expects 1006
+    and reads the field all the same. For Slicer, ``.nrrd`` or an ``.h5``
+    transform (:func:`write_transform`) avoids the message.
     """
     import itk
 
     path = Path(path)
     if _suffix(path) not in _FIELD_SUFFIXES:
         raise InputError(f"{path}: displacement-field images end in one of {_FIELD_SUFFIXES}")
+    mask = None
     if isinstance(field, FEDisplacementField):
-        field = field.field
+        field, mask = field.field, field.mask
     elif hasattr(field, "GetDisplacementField"):
         field = itk.DisplacementFieldTransform[itk.D, 3].cast(field).GetDisplacementField()
     grid = image_grid(field)
@@ -371,7 +404,10 @@ def write_displacement_field(field, path) -> Path:
     out.SetOrigin([float(v) for v in grid.origin])
     out.SetDirection(itk.matrix_from_array(np.ascontiguousarray(grid.direction)))
     path.parent.mkdir(parents=True, exist_ok=True)
-    itk.imwrite(out, str(path), compression=_suffix(path) in (".nii.gz", ".nrrd", ".mha"))
+    compress = _suffix(path) in (".nii.gz", ".nrrd", ".mha")
+    itk.imwrite(out, str(path), compression=compress)
+    if mask is not None and write_mask:
+        itk.imwrite(mask, str(mask_path(path)), compression=compress)
     return path
 
 

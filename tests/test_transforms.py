@@ -12,6 +12,7 @@ from itkbiomech.transform import (
     displacement_field_transform,
     fe_displacement_field,
     map_points,
+    mask_path,
     read_displacement_field,
     read_transform,
     write_displacement_field,
@@ -218,3 +219,17 @@ def test_transform_files_bad_input(tmp_path):
         read_transform(tmp_path / "missing.h5")
     with pytest.raises(InputError, match="does not exist"):
         read_displacement_field(tmp_path / "missing.nrrd")
+
+
+def test_a_field_file_comes_with_its_body_mask(tmp_path):
+    """Tools that read only the field (ANTs, Slicer) need the mask to keep the outside at background."""
+    mesh, x, A, c, grid = _affine_case()
+    fe = fe_displacement_field(mesh, x, grid)
+    for name in ("fe.nii.gz", "fe.nrrd"):
+        path = write_displacement_field(fe, tmp_path / name)
+        assert mask_path(path) == tmp_path / name.replace("fe.", "fe_mask.")
+        mask = itk.imread(str(mask_path(path)))
+        np.testing.assert_array_equal(itk.array_from_image(mask), itk.array_from_image(fe.mask))
+        assert 0 < itk.array_from_image(mask).sum() < itk.array_from_image(mask).size
+    write_displacement_field(fe, tmp_path / "only.nrrd", write_mask=False)
+    assert not (tmp_path / "only_mask.nrrd").exists()

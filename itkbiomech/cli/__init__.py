@@ -2,8 +2,11 @@
 
 One module per command, each with ``NAME``, ``HELP``, ``add_arguments(parser)``
 and ``run(args) -> int`` (the exit status); :data:`COMMANDS` is the registry
-the parser is built from. Exit status: 0 success, 1 a failed simulation or
-check, 2 bad input (with its message, never a traceback).
+the parser is built from. Exit status: 0 done (for ``verify``, every case
+passed), 2 bad input (a study, option or file that cannot be used, with its
+message), 3 a simulation that failed (with the value or step), 1 a failed
+verification case or a defect of itkbiomech (its traceback, and a request to
+report it).
 """
 
 from __future__ import annotations
@@ -33,7 +36,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run one command; returns its exit status (see :mod:`itkbiomech.cli.common`: 0, 1, 2 or 3)."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:               # argparse: --help (0) or a bad option (2), message printed
+        return int(exc.code or 0)
     level = {0: logging.WARNING, 1: logging.INFO}.get(args.verbose, logging.DEBUG)
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s", stream=sys.stderr)
     logging.getLogger("itkbiomech").setLevel(level)

@@ -6,7 +6,7 @@ import importlib
 import sys
 
 from ..benchmarks.contact import CONTACT_CASES
-from .common import emit, progress
+from .common import emit, progress, report_errors
 
 NAME = "bench"
 HELP = "speed benchmarks (JSON with a baseline in the same run)"
@@ -61,4 +61,5 @@ def run(args) -> int:
         return 2
     module, runner, formatter, options = SUITES[args.suite]
     mod = importlib.import_module(module)
-    return emit(args, getattr(mod, runner)(progress=progress, **options(args)), getattr(mod, formatter))
+    return report_errors(lambda: emit(args, getattr(mod, runner)(progress=progress, **options(args)),
+                                      getattr(mod, formatter)))

@@ -7,7 +7,15 @@ from pathlib import Path
 
 from ..diagnosis import diagnose
 from ..studies.phantoms import EFFECTS, SIZES, PhantomSpec, generate_phantom
-from .common import add_diagnosis_options, diagnosis_settings, print_outcome, progress, report_errors
+from .common import (
+    add_diagnosis_options,
+    count,
+    diagnosis_settings,
+    output_folder,
+    print_outcome,
+    progress,
+    report_errors,
+)
 from .phantom import add_phantom_options
 
 NAME = "demo"
@@ -19,7 +27,7 @@ def add_arguments(d) -> None:
     d.add_argument("--size", choices=sorted(SIZES), default="small")
     d.add_argument("--effect", default="chest_wall_sliding",
                    help=f"the hidden effect: one of {', '.join(EFFECTS)} or several joined by '+'")
-    d.add_argument("--seed", type=int, default=3, help="picks the anatomy and the effect size (default 3)")
+    d.add_argument("--seed", type=count(0), default=3, help="picks the anatomy and the effect size (default 3)")
     add_phantom_options(d)
     add_diagnosis_options(d)
 
@@ -39,11 +47,15 @@ def run(args) -> int:
         args.max_causes = 1
 
     def demonstrate():
+        output_folder(out, kind="demo")
+        if (study_dir / "study.toml").exists() or (out / "diagnosis" / "summary.json").exists():
+            print(f"replacing the previous demo in {out}", flush=True)
         spec = PhantomSpec(kind=args.kind, effect=args.effect, seed=args.seed, size=args.size, anatomy=args.anatomy,
                            level=args.level, data_dir=args.data)
-        generate_phantom(study_dir, spec, progress=progress)
+        # the demo owns its two sub-folders: a second demo replaces the first, never mixes with it
+        generate_phantom(study_dir, spec, progress=progress, replace=True)
         d = diagnose(study_dir, out / "diagnosis", settings=diagnosis_settings(args),
-                     scheduler=args.scheduler or "local", progress=progress, n_workers=args.workers)
+                     scheduler=args.scheduler or "local", progress=progress, n_workers=args.workers, replace=True)
         print_outcome(d)
         truth = json.loads((study_dir / "truth" / "truth.json").read_text())
         print(f"hidden effect (from {study_dir / 'truth' / 'truth.json'}): {'+'.join(truth['effects'])} "

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..studies.phantoms import ANATOMIES, EFFECTS, SIZES, PhantomSpec, generate_phantom
-from .common import progress, report_errors
+from .common import count, output_folder, progress, report_errors
 
 NAME = "phantom"
 HELP = "write a digital-phantom study folder with a hidden effect"
@@ -28,19 +28,21 @@ def add_phantom_options(q) -> None:
 def add_arguments(ph) -> None:
     add_phantom_options(ph)
     ph.add_argument("--effect", default="none", help=f"one of {', '.join(EFFECTS)}, or several joined by '+'")
-    ph.add_argument("--seed", type=int, default=0, help="picks the anatomy and the effect's size and location")
+    ph.add_argument("--seed", type=count(0), default=0, help="picks the anatomy and the effect's size and location")
     ph.add_argument("--size", choices=sorted(SIZES), default="small")
     ph.add_argument("--wall", default="plane",
                     help="chest-wall kind: the plane x = 0 (default) or 'ribs', a curved rib surface "
                          "written as chest_wall.vtk")
-    ph.add_argument("--out", required=True)
+    ph.add_argument("--out", required=True, help="the study folder to write")
+    ph.add_argument("--force", action="store_true", help="replace a study already in --out")
 
 
 def run(args) -> int:
     def write():
         spec = PhantomSpec(kind=args.kind, effect=args.effect, seed=args.seed, size=args.size, wall=args.wall,
                            anatomy=args.anatomy, level=args.level, data_dir=args.data)
-        generate_phantom(args.out, spec, progress=progress)
+        out = output_folder(args.out, kind="study")
+        generate_phantom(out, spec, progress=progress, replace=args.force)
         print(f"study folder written to {args.out} (truth in {args.out}/truth/truth.json)")
         return 0
     return report_errors(write)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..validation.niftysim import format_niftysim_validation, run_niftysim_comparison
-from .common import emit, progress, report_errors
+from .common import emit, positive_mm, progress, report_errors
 
 NAME = "validate"
 HELP = "cross-solver validation on real data (NiftySim's breast compression)"
@@ -31,7 +31,7 @@ def add_arguments(va) -> None:
                          "niftysim: they start at NiftySim's final state with the full load, and Newton finds "
                          "the model's equilibrium nearest it (a check of a minute; static runs only, the "
                          "default --analysis becomes static)")
-    va.add_argument("--hex-mm", type=float, default=3.3, help="element edge of the hex8 mesh, mm (default 3.3)")
+    va.add_argument("--hex-mm", type=positive_mm, default=3.3, help="element edge of the hex8 mesh, mm (default 3.3)")
     va.add_argument("--meshes", help="write niftysim_<element>[_explicit][_float32].vtu (displacements and the "
                                      "difference, mm) to this folder")
     va.add_argument("--json", action="store_true", help="print only JSON")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import importlib
 
 from ..verification import format_table
-from .common import progress, to_json
+from .common import progress, report_errors, to_json
 
 NAME = "verify"
 HELP = "verification against analytic and published results"
@@ -38,4 +38,4 @@ def run_suite(suite: str, as_json: bool, cases=None) -> int:
 
 
 def run(args) -> int:
-    return run_suite(args.suite, args.json, args.case or None)
+    return report_errors(lambda: run_suite(args.suite, args.json, args.case or None))

@@ -41,6 +41,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import time
 from pathlib import Path
 
@@ -55,7 +56,7 @@ from ..metrics.similarity import ncc
 from ..metrics.statistics import describe
 from ..model import baseline_spec, block_edge_mm, model_mesh, resolve_chest_wall, simulate, supports_beyond_plates
 from ..report import write_report
-from ..studies.folder import Study, read_study
+from ..studies.folder import Study, check_image_file, read_study
 from ..units import M_TO_MM
 from .candidates import WALL_LAYER_MM, candidates_for, fit_candidate, screen_candidate
 from .evidence import (
@@ -118,6 +119,24 @@ class DiagnosisSettings:
     max_causes: int = 3
     fit_evaluations: int = 6
     mesh_check: bool = True
+
+    def __post_init__(self):
+        for key in ("element_mm", "block_mm"):
+            v = getattr(self, key)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                                  or not 0 < v <= 1000):
+                raise InputError(f"DiagnosisSettings.{key} must be a length in mm above 0 and at most 1000, got {v!r}")
+        for key in ("max_causes", "fit_evaluations"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise InputError(f"DiagnosisSettings.{key} must be a whole number of at least 1, got {v!r}")
+        if not 0 < self.alpha < 1:
+            raise InputError(f"DiagnosisSettings.alpha must lie between 0 and 1, got {self.alpha!r}")
+        for key in ("min_gain_fraction", "separable_fraction"):
+            if not 0 <= getattr(self, key) <= 1:
+                raise InputError(f"DiagnosisSettings.{key} must lie between 0 and 1, got {getattr(self, key)!r}")
+        if not self.min_gain_mm >= 0:
+            raise InputError(f"DiagnosisSettings.min_gain_mm must be at least 0, got {self.min_gain_mm!r}")
 
 
 class Executor:
@@ -195,6 +214,42 @@ class Diagnosis:
         return [c["effect"] for c in self.summary["causes"] if c["claimed"]]
 
 
+#: The files a diagnosis writes into its folder.
+OUTPUT_FILES = ("summary.json", "report.md", "report.html", "*.png")
+
+
+def _prepare_out(out: Path, study, replace: bool) -> Path:
+    """The output folder, checked before any work: not a file, not the study folder, no previous diagnosis."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"the output {out} is a file; give a folder for the diagnosis")
+    root = study.root.resolve()
+    if out.resolve() == root or root in out.resolve().parents:
+        raise InputError(f"the output {out} lies in the study folder {study.root}; write the diagnosis elsewhere")
+    if (out / "summary.json").exists():
+        if not replace:
+            raise InputError(f"{out} already holds a diagnosis (summary.json); choose another folder, or replace it "
+                             "(--force, replace=True)")
+        for pattern in OUTPUT_FILES:
+            for f in out.glob(pattern):
+                f.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _check_element_size(study, s: DiagnosisSettings) -> None:
+    """Refuse an element or block edge that the source image cannot mesh: below a voxel, or a quarter of its extent."""
+    if s.element_mm is None and s.block_mm is None:
+        return
+    dims = check_image_file(study.path(study.source.labels))
+    spacing = np.asarray(image_grid(study.read_image(study.source.labels)).spacing, float)
+    extent = float(np.min(np.asarray(dims) * spacing))
+    for key, v in (("element_mm", s.element_mm), ("block_mm", s.block_mm)):
+        if v is not None and not float(spacing.min()) <= v <= extent / 4:
+            raise InputError(f"{key} = {v:g} mm does not fit the source image ({study.source.labels}: voxels "
+                             f"{np.round(spacing, 3).tolist()} mm, extent {extent:g} mm): expected one voxel "
+                             f"({spacing.min():g} mm) to a quarter of the extent ({extent / 4:g} mm)")
+
+
 def _target_data(study, scan):
     import itk
 
@@ -231,7 +286,7 @@ def _indep(corr) -> np.ndarray:
 
 
 def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), scheduler="local",
-             progress=None, n_workers: int = 2) -> Diagnosis:
+             progress=None, n_workers: int = 2, replace: bool = False) -> Diagnosis:
     """Diagnose a study folder; writes ``out/summary.json``, ``out/report.md``, ``out/report.html``.
 
     Parameters
@@ -245,15 +300,23 @@ def diagnose(study, out, *, settings: DiagnosisSettings = DiagnosisSettings(), s
         Where the candidate fits run (see :class:`Executor`).
     progress : callable(str), optional
         Receives one line per stage.
+    n_workers : int
+        Workers of the local Dask cluster (at least 1).
+    replace : bool
+        An ``out`` that already holds a diagnosis (``summary.json``) is
+        refused unless ``replace``: then the previous diagnosis' files are
+        removed before this one starts, so the folder never mixes two runs.
     """
     t_start = time.perf_counter()
     say = progress or (lambda m: log.info(m))
+    if isinstance(n_workers, bool) or not isinstance(n_workers, int) or n_workers < 1:
+        raise InputError(f"n_workers must be a whole number of at least 1, got {n_workers!r}")
     if not isinstance(study, Study):
         study = read_study(study)
     study.validate()
+    _check_element_size(study, settings)
     study = resolve_chest_wall(study)          # worker processes need the surface file's full path
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _prepare_out(Path(out), study, replace)
     # What is known so far; written to summary.json if a later stage fails,
     # so that an error (or an interrupt) in round 3 does not lose rounds 1-2.
     partial = {"study": study.name, "root": str(study.root), "status": "running"}

@@ -19,8 +19,14 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import gzip
+import logging
 import math
+import os
+import re
+import struct
 import sys
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -28,45 +34,220 @@ import numpy as np
 from ..errors import InputError
 from ..itk_adapters import image_grid
 from ..metrics.similarity import as_array
+from ..rotations import rotation_about_axis
 
-__all__ = ["StudyError", "Tissue", "Plate", "ChestWall", "Scan", "Study", "read_study", "write_study",
+__all__ = ["StudyError", "check_image_file", "Tissue", "Plate", "ChestWall", "Scan", "Study", "read_study", "write_study",
            "read_landmarks", "write_landmarks"]
 
 CONTACT_LAWS = ("frictionless", "frictional", "tied")
 CHEST_WALL_CONDITIONS = ("fixed", "tied", "frictionless")
 KINDS = ("compression", "reorientation")
 
+log = logging.getLogger(__name__)
+
 
 class StudyError(InputError):
     """A study folder that cannot be used as it is; the message names the file and the key."""
 
 
+def _toml_type(v) -> str:
+    """The TOML name of a value's type, for messages."""
+    if isinstance(v, bool):
+        return "a boolean"
+    if isinstance(v, (int, float)):
+        return "a number"
+    if isinstance(v, str):
+        return "a string"
+    if isinstance(v, dict):
+        return "a table"
+    if isinstance(v, list):
+        return "an array"
+    return type(v).__name__
+
+
+def _number(v, where) -> float:
+    """A finite TOML number (an integer or a float; not a boolean, not a string)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise StudyError(f"{where} must be a number, got {v!r} ({_toml_type(v)})")
+    x = float(v)
+    if not math.isfinite(x):
+        raise StudyError(f"{where} must be a finite number, got {v!r}")
+    return x
+
+
 def _vec(v, where, n=3):
-    try:
-        a = np.asarray(v, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        raise StudyError(f"{where} must be {n} numbers, got {v!r}") from None
-    if a.shape != (n,) or not np.all(np.isfinite(a)):
-        raise StudyError(f"{where} must be {n} finite numbers, got {v!r}")
-    return tuple(float(x) for x in a)
+    """``n`` finite TOML numbers (an array)."""
+    if not isinstance(v, (list, tuple)) or len(v) != n:
+        raise StudyError(f"{where} must be {n} numbers, got {v!r}")
+    return tuple(_number(x, f"{where}[{i}]") for i, x in enumerate(v))
 
 
 def _positive(v, where, allow_none=True):
     if v is None and allow_none:
         return None
-    try:
-        x = float(v)
-    except (TypeError, ValueError):
-        raise StudyError(f"{where} must be a positive number, got {v!r}") from None
-    if not (math.isfinite(x) and x > 0):
+    x = _number(v, where)
+    if not x > 0:
         raise StudyError(f"{where} must be a positive number, got {v!r}")
     return x
+
+
+def _bool(v, where) -> bool:
+    """A TOML boolean: ``true`` or ``false`` (a string such as "false" is refused, not read as true)."""
+    if not isinstance(v, bool):
+        raise StudyError(f"{where} must be true or false (a TOML boolean, no quotes), got {v!r} ({_toml_type(v)})")
+    return v
+
+
+def _table(v, where, what="a table") -> dict:
+    if not isinstance(v, dict):
+        raise StudyError(f"{where} must be {what}, got {v!r} ({_toml_type(v)})")
+    return v
+
+
+#: Names that become file names (targets): letters, digits and ``_ . + -``, not starting with a dot.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
+
+
+def _name(v, where) -> str:
+    if not isinstance(v, str) or not NAME_PATTERN.fullmatch(v):
+        raise StudyError(f"{where} must be a name of letters, digits and _ . + - (it is used in file names), "
+                         f"got {v!r}")
+    return v
+
+
+def _file(v, where, root: Path, allow_outside: bool) -> str:
+    """A file name relative to the study folder; it must stay inside it unless ``allow_outside``."""
+    if not isinstance(v, str) or not v.strip():
+        raise StudyError(f"{where} must name a file (a non-empty string), got {v!r} ({_toml_type(v)})")
+    if not allow_outside:
+        inside = root.resolve()
+        full = (root / v).resolve()
+        if Path(v).is_absolute() or (full != inside and inside not in full.parents):
+            raise StudyError(f"{where} = {v!r} lies outside the study folder {root}; a study refers to its own "
+                             "files (read_study(..., allow_outside_paths=True) allows others)")
+    return v
 
 
 def _keys(table: dict, allowed, where):
     unknown = sorted(set(table) - set(allowed))
     if unknown:
         raise StudyError(f"unknown key(s) {unknown} in {where}; expected some of {sorted(allowed)}")
+
+
+def _text(path: Path, what: str) -> str:
+    """A text file's contents as UTF-8, with an error that names the file and the first bad byte."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise StudyError(f"cannot read {what} {path}: {exc}") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise StudyError(f"{what} {path} is not UTF-8 text (byte {exc.start}: {data[exc.start:exc.start + 1]!r}); "
+                         "save it as UTF-8") from None
+
+
+#: Plausible ranges (SI): a value outside is refused as absurd; inside but outside the second range, a warning.
+PLAUSIBLE = {
+    "gravity": ((0.0, 100.0), (9.0, 10.5), "m/s^2 (Earth's is 9.81)"),
+    "c1": ((10.0, 1e9), (50.0, 1e6), "Pa (soft tissue and silicone phantoms: 50 Pa - 1 MPa)"),
+    "density": ((100.0, 2e4), (800.0, 1500.0), "kg/m^3 (soft tissue: about 900-1100)"),
+    "ct": ((1.0, 1e12), (1e2, 1e9), "Pa/m"),
+    "mu": ((0.0, 1e4), (1.0, 1e3), "1/m (breast tissue at mammography energies: 50-110)"),
+}
+
+
+def _plausible(x, kind: str, where: str) -> None:
+    """Refuse an absurd physical value and warn of an implausible one (``x`` > 0 or, for gravity, its norm)."""
+    (lo, hi), (wlo, whi), unit = PLAUSIBLE[kind]
+    if x is None or (kind == "gravity" and x == 0.0):
+        return
+    if not lo <= x <= hi:
+        raise StudyError(f"{where} = {x:g} is not a physical value: expected {lo:g} to {hi:g} {unit}")
+    if not wlo <= x <= whi:
+        log.warning("%s = %g lies outside the usual range %g to %g %s", where, x, wlo, whi, unit)
+
+
+#: The largest image (voxels) a study may name; ``$ITKBIOMECH_MAX_VOXELS`` raises it.
+MAX_VOXELS = 2 ** 30
+
+
+def _nifti_offset(head: bytes) -> int:
+    """Where a NIfTI-1 or NIfTI-2 file's pixels start (its vox_offset), from the first bytes of its header."""
+    for order in "<>":
+        size = struct.unpack(order + "i", head[:4])[0] if len(head) >= 4 else 0
+        if size == 348 and len(head) >= 112:
+            return int(struct.unpack(order + "f", head[108:112])[0])
+        if size == 540 and len(head) >= 176:
+            return int(struct.unpack(order + "q", head[168:176])[0])
+    return 352
+
+
+def _stored_bytes(p: Path) -> int | None:
+    """Bytes of pixel data the file holds, where that can be told cheaply; None otherwise.
+
+    A gzip stream (``.gz``) is read to its end (a cut stream raises); an
+    uncompressed NIfTI, a raw-encoded NRRD and an uncompressed MetaImage with
+    local data hold the pixels after their header.
+    """
+    name = p.name.lower()
+    if name.endswith(".gz"):
+        n, head = 0, b""
+        try:
+            with gzip.open(p, "rb") as fh:
+                while chunk := fh.read(1 << 22):
+                    head = head or chunk[:4096]
+                    n += len(chunk)
+        except (EOFError, OSError, zlib.error) as exc:
+            raise StudyError(f"{p} is truncated or corrupt ({exc})") from None
+        return n - _nifti_offset(head) if name.endswith(".nii.gz") else None
+    size = p.stat().st_size
+    with p.open("rb") as fh:
+        head = fh.read(4096)
+    if name.endswith(".nii"):
+        return size - _nifti_offset(head)
+    if name.endswith(".nrrd") and b"encoding: raw" in head and b"data file" not in head:
+        return size - (head.find(b"\n\n") + 2)
+    if name.endswith(".mha") and b"ElementDataFile = LOCAL" in head and b"CompressedData = True" not in head:
+        return size - (head.find(b"ElementDataFile = LOCAL") + len(b"ElementDataFile = LOCAL\n"))
+    return None
+
+
+def check_image_file(path) -> tuple:
+    """Check an image file from its header before its pixels are read; returns its size (voxels per axis).
+
+    Refused: a format ITK cannot read, an image that is not 3-D, a size
+    above :data:`MAX_VOXELS` (``$ITKBIOMECH_MAX_VOXELS``), and a file that
+    holds fewer pixel bytes than its header promises (ITK would read a cut
+    ``.nii.gz`` and fill the rest with zeros).
+    """
+    import itk
+
+    p = Path(path)
+    io = itk.ImageIOFactory.CreateImageIO(str(p), itk.CommonEnums.IOFileMode_ReadMode)
+    if io is None:
+        raise StudyError(f"cannot read {p}: not an image format ITK knows (use .nii.gz, .nrrd or .mha)")
+    io.SetFileName(str(p))
+    try:
+        io.ReadImageInformation()
+    except Exception as exc:                # ITK raises RuntimeError with its own text
+        raise StudyError(f"cannot read the header of {p}: {exc}") from None
+    dims = tuple(int(io.GetDimensions(i)) for i in range(io.GetNumberOfDimensions()))
+    if len(dims) != 3:
+        raise StudyError(f"{p} is a {len(dims)}-D image of size {list(dims)}; the scans and labels of a study are "
+                         "3-D")
+    n = math.prod(dims)
+    limit = int(float(os.environ.get("ITKBIOMECH_MAX_VOXELS", MAX_VOXELS)))
+    if n > limit:
+        gib = n * io.GetComponentSize() * io.GetNumberOfComponents() / 2 ** 30
+        raise StudyError(f"{p}: its header claims {list(dims)} voxels ({n:.3g}, {gib:.3g} GiB), above the limit of "
+                         f"{limit:.3g} voxels; set ITKBIOMECH_MAX_VOXELS to raise it")
+    stored = _stored_bytes(p)
+    expected = int(io.GetImageSizeInBytes())
+    if stored is not None and stored < expected:
+        raise StudyError(f"{p} is truncated: its header promises {expected} bytes of pixels ({list(dims)} voxels), "
+                         f"the file holds {max(stored, 0)}")
+    return dims
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,6 +333,7 @@ class Study:
         p = self.path(relative)
         if not p.is_file():
             raise StudyError(f"missing file {p} (named in {self.root / 'study.toml'})")
+        check_image_file(p)
         try:
             return itk.imread(str(p))
         except Exception as exc:            # ITK raises RuntimeError with its own text
@@ -175,9 +357,15 @@ class Study:
         if self.chest_wall is not None and self.chest_wall.surface is not None:
             if not self.path(self.chest_wall.surface).is_file():
                 raise StudyError(f"missing file {self.path(self.chest_wall.surface)} ([chest_wall] surface)")
-        for s in scans:
-            if s.landmarks:
-                self.landmarks(s)
+        source_names = set(self.landmarks(self.source))
+        for s in self.targets:
+            names = set(self.landmarks(s))
+            if source_names and names and not names & source_names:
+                raise StudyError(f"the landmarks of target {s.name!r} ({s.landmarks}) share no name with the "
+                                 f"source's ({self.source.landmarks}): landmarks pair by name (source "
+                                 f"{sorted(source_names)[:5]}, target {sorted(names)[:5]})")
+        for s in self.targets:
+            _check_plates_do_not_cross(s)
         if not check_images:
             return self
         src = self.read_image(self.source.image)
@@ -204,45 +392,120 @@ class Study:
                                  f"{np.round(tlo, 1).tolist()}..{np.round(thi, 1).tolist()} mm")
             if t.labels is not None and not image_grid(self.read_image(t.labels)).same_as(gt):
                 raise StudyError(f"{t.labels} does not lie on the grid of {t.image} (target {t.name!r})")
+        body = g.index_to_physical_points(np.argwhere(np.rint(as_array(lab, self.source.labels)) > 0)[:, ::-1])
+        for t in self.targets:
+            _check_plates_reach(t, body)
         return self
 
 
-def _scan(table: dict, where: str, *, source: bool) -> Scan:
+def _plate(p, pw: str) -> Plate:
+    p = _table(p, pw)
+    _keys(p, {"point", "normal", "travel", "pivot", "axis", "rotation_deg"}, pw)
+    for k in ("point", "normal"):
+        if k not in p:
+            raise StudyError(f"{pw} needs {k!r}")
+    normal = _vec(p["normal"], f"{pw}.normal")
+    if np.linalg.norm(normal) == 0:
+        raise StudyError(f"{pw}.normal must not be zero")
+    rot = _number(p.get("rotation_deg", 0.0), f"{pw}.rotation_deg")
+    if not -90.0 < rot < 90.0:
+        raise StudyError(f"{pw}.rotation_deg must lie between -90 and 90 degrees, got {rot:g}")
+    if rot and ("pivot" not in p or "axis" not in p):
+        raise StudyError(f"{pw}: rotation_deg needs a pivot and an axis")
+    axis = _vec(p["axis"], f"{pw}.axis") if "axis" in p else None
+    if axis is not None and np.linalg.norm(axis) == 0:
+        raise StudyError(f"{pw}.axis must not be zero")
+    return Plate(_vec(p["point"], f"{pw}.point"), normal, _vec(p.get("travel", [0, 0, 0]), f"{pw}.travel"),
+                 _vec(p["pivot"], f"{pw}.pivot") if "pivot" in p else None, axis, rot)
+
+
+def plate_at_full_load(plate: Plate) -> tuple:
+    """The plate's contact face at full load: ``(point, unit normal)`` in mm, rotated about its pivot, then moved."""
+    n = np.asarray(plate.normal, float)
+    n = n / np.linalg.norm(n)
+    x = np.asarray(plate.point_mm, float)
+    if plate.rotation_deg:
+        R = rotation_about_axis(np.asarray(plate.axis, float) / np.linalg.norm(plate.axis),
+                                np.deg2rad(plate.rotation_deg))
+        c = np.asarray(plate.pivot_mm, float)
+        x, n = c + R @ (x - c), R @ n
+    return x + np.asarray(plate.travel_mm, float), n
+
+
+def _check_plates_do_not_cross(scan: Scan) -> None:
+    """Two plates facing each other must still face each other at full load (a positive gap)."""
+    faces = [plate_at_full_load(p) for p in scan.plates]
+    for i, (xi, ni) in enumerate(faces):
+        for j, (xj, nj) in enumerate(faces[i + 1:], start=i + 1):
+            if ni @ nj < -0.5:
+                gap = float((xj - xi) @ ni)
+                if gap <= 0:
+                    raise StudyError(f"plates {i} and {j} of target {scan.name!r} cross at full load (their "
+                                     f"final gap is {gap:.1f} mm): check their points, normals and travel")
+
+
+def _check_plates_reach(scan: Scan, body_mm: np.ndarray) -> None:
+    """Each plate must reach the body (source labels, mm) at full load, give or take the sag under gravity.
+
+    A plate whose final face stays farther from the body than a quarter of
+    the body's depth along its normal (at least 20 mm) never touches it:
+    usually a sign error in its normal or its travel.
+    """
+    if not len(body_mm):
+        return
+    for i, p in enumerate(scan.plates):
+        x, n = plate_at_full_load(p)
+        depth = body_mm @ n
+        gap = float(depth.min() - x @ n)
+        allowed = max(20.0, 0.25 * float(np.ptp(depth)))
+        if gap > allowed:
+            raise StudyError(f"plate {i} of target {scan.name!r} never reaches the body: at full load its face stays "
+                             f"{gap:.1f} mm from the source labels (more than {allowed:.0f} mm); check its normal "
+                             "(from the plate into the body) and its travel")
+        if gap > 0:
+            log.warning("plate %d of target %r stops %.1f mm short of the source labels at full load; it touches the "
+                        "body only if the body moves towards it", i, scan.name, gap)
+
+
+def _scan(table, where: str, *, source: bool, root: Path, allow_outside: bool = False) -> Scan:
+    table = _table(table, where)
     allowed = {"name", "image", "gravity", "labels", "plates", "contact", "xray", "landmarks", "loaded"}
     _keys(table, allowed, where)
     if "image" not in table:
         raise StudyError(f"{where} needs an image")
-    name = str(table.get("name", "source" if source else ""))
-    if not name:
-        raise StudyError(f"{where} needs a name")
-    plates = []
-    for i, p in enumerate(table.get("plates", ())):
-        pw = f"{where}.plates[{i}]"
-        if not isinstance(p, dict):
-            raise StudyError(f"{pw} must be a table")
-        _keys(p, {"point", "normal", "travel", "pivot", "axis", "rotation_deg"}, pw)
-        for k in ("point", "normal"):
-            if k not in p:
-                raise StudyError(f"{pw} needs {k!r}")
-        normal = _vec(p["normal"], f"{pw}.normal")
-        if np.linalg.norm(normal) == 0:
-            raise StudyError(f"{pw}.normal must not be zero")
-        rot = float(p.get("rotation_deg", 0.0))
-        if rot and ("pivot" not in p or "axis" not in p):
-            raise StudyError(f"{pw}: rotation_deg needs a pivot and an axis")
-        plates.append(Plate(_vec(p["point"], f"{pw}.point"), normal, _vec(p.get("travel", (0, 0, 0)), f"{pw}.travel"),
-                            _vec(p["pivot"], f"{pw}.pivot") if "pivot" in p else None,
-                            _vec(p["axis"], f"{pw}.axis") if "axis" in p else None, rot))
+    if source:
+        name = "source" if "name" not in table else _name(table["name"], f"{where}.name")
+    else:
+        if "name" not in table:
+            raise StudyError(f"{where} needs a name")
+        name = _name(table["name"], f"{where}.name")
+    plates = table.get("plates", [])
+    if not isinstance(plates, list):
+        raise StudyError(f"{where}.plates must be an array of tables: write [[targets.plates]] (two brackets) "
+                         f"for each plate, got {_toml_type(plates)}")
+    plates = [_plate(p, f"{where}.plates[{i}]") for i, p in enumerate(plates)]
     contact = table.get("contact")
     if contact is not None and contact not in CONTACT_LAWS:
         raise StudyError(f"{where}.contact must be one of {CONTACT_LAWS}, got {contact!r}")
-    return Scan(name, str(table["image"]), _vec(table.get("gravity", (0, 0, 0)), f"{where}.gravity"),
-                table.get("labels"), tuple(plates), contact, table.get("xray"), table.get("landmarks"),
-                bool(table.get("loaded", True)))
+    gravity = _vec(table.get("gravity", [0, 0, 0]), f"{where}.gravity")
+    _plausible(float(np.linalg.norm(gravity)), "gravity", f"|{where}.gravity|")
+
+    def file(key):
+        return _file(table[key], f"{where}.{key}", root, allow_outside) if key in table else None
+
+    return Scan(name, file("image"), gravity, file("labels"), tuple(plates), contact, file("xray"),
+                file("landmarks"), _bool(table.get("loaded", True), f"{where}.loaded"))
 
 
-def read_study(folder) -> Study:
-    """Read ``folder/study.toml``; structural errors raise :class:`StudyError` naming the key."""
+def read_study(folder, *, allow_outside_paths: bool = False) -> Study:
+    """Read ``folder/study.toml``; structural errors raise :class:`StudyError` naming the key.
+
+    Every key is checked for its TOML type (paths are strings, booleans are
+    TOML booleans, numbers are numbers), physical values for plausibility
+    (absurd ones are refused, unusual ones logged as warnings), and the
+    files a study names must lie inside its folder unless
+    ``allow_outside_paths``.
+    """
     if sys.version_info >= (3, 11):
         import tomllib
     else:                                   # pragma: no cover - Python 3.10
@@ -253,74 +516,95 @@ def read_study(folder) -> Study:
     if not f.is_file():
         raise StudyError(f"no study.toml in {root}")
     try:
-        data = tomllib.loads(f.read_text())
+        data = tomllib.loads(_text(f, "study file"))
     except tomllib.TOMLDecodeError as exc:
         raise StudyError(f"{f} is not valid TOML: {exc}") from None
     _keys(data, {"study", "source", "tissues", "chest_wall", "targets"}, str(f))
-    st = data.get("study", {})
+    st = _table(data.get("study", {}), "[study]")
     _keys(st, {"name", "kind"}, "[study]")
     if "name" not in st:
         raise StudyError(f"[study] in {f} needs a name")
+    if not isinstance(st["name"], str) or not st["name"].strip():
+        raise StudyError(f"[study].name must be a non-empty string, got {st['name']!r}")
     kind = st.get("kind", "compression")
     if kind not in KINDS:
         raise StudyError(f"[study].kind must be one of {KINDS}, got {kind!r}")
     if "source" not in data:
         raise StudyError(f"{f} needs a [source] table")
-    source = _scan(data["source"], "[source]", source=True)
+    source = _scan(data["source"], "[source]", source=True, root=root, allow_outside=allow_outside_paths)
     if source.labels is None:
         raise StudyError("[source] needs labels (the tissue label image the model is built from)")
     tissues = []
-    for name, t in data.get("tissues", {}).items():
+    for name, t in _table(data.get("tissues", {}), "[tissues]", "a table of tissue tables ([tissues.NAME])").items():
         w = f"[tissues.{name}]"
-        if not isinstance(t, dict):
-            raise StudyError(f"{w} must be a table")
+        t = _table(t, w)
         _keys(t, {"label", "c1", "density", "mu"}, w)
-        if "label" not in t or not isinstance(t["label"], int) or t["label"] <= 0:
+        if "label" not in t or isinstance(t["label"], bool) or not isinstance(t["label"], int) or t["label"] <= 0:
             raise StudyError(f"{w} needs a positive integer label, got {t.get('label')!r}")
-        tissues.append(Tissue(name, int(t["label"]), _positive(t.get("c1"), f"{w}.c1 (Pa)"),
-                              _positive(t.get("density"), f"{w}.density (kg/m^3)"),
-                              _positive(t.get("mu"), f"{w}.mu (1/m)")))
+        tissue = Tissue(name, int(t["label"]), _positive(t.get("c1"), f"{w}.c1 (Pa)"),
+                        _positive(t.get("density"), f"{w}.density (kg/m^3)"), _positive(t.get("mu"), f"{w}.mu (1/m)"))
+        _plausible(tissue.c1_pa, "c1", f"{w}.c1")
+        _plausible(tissue.density, "density", f"{w}.density")
+        _plausible(tissue.mu_per_m, "mu", f"{w}.mu")
+        tissues.append(tissue)
     labels = [t.label for t in tissues]
     if len(set(labels)) != len(labels):
         raise StudyError(f"[tissues] use a label twice: {sorted(labels)}")
     cw = None
     if "chest_wall" in data:
-        c = data["chest_wall"]
+        c = _table(data["chest_wall"], "[chest_wall]")
         _keys(c, {"plane", "surface", "condition", "ct"}, "[chest_wall]")
         cond = c.get("condition", "fixed")
         if cond not in CHEST_WALL_CONDITIONS:
             raise StudyError(f"[chest_wall].condition must be one of {CHEST_WALL_CONDITIONS}, got {cond!r}")
         if ("plane" in c) == ("surface" in c):
             raise StudyError("[chest_wall] needs exactly one of plane = {point, normal} or surface = FILE")
-        point = normal = None
+        point = normal = surface = None
         if "plane" in c:
-            _keys(c["plane"], {"point", "normal"}, "[chest_wall].plane")
-            point = _vec(c["plane"].get("point"), "[chest_wall].plane.point")
-            normal = _vec(c["plane"].get("normal"), "[chest_wall].plane.normal")
-        cw = ChestWall(cond, point, normal, c.get("surface"), _positive(c.get("ct"), "[chest_wall].ct (Pa/m)"))
-    targets = [_scan(t, f"[[targets]] #{i + 1}", source=False) for i, t in enumerate(data.get("targets", ()))]
+            plane = _table(c["plane"], "[chest_wall].plane", "a table { point = [x, y, z], normal = [x, y, z] }")
+            _keys(plane, {"point", "normal"}, "[chest_wall].plane")
+            point = _vec(plane.get("point"), "[chest_wall].plane.point")
+            normal = _vec(plane.get("normal"), "[chest_wall].plane.normal")
+            if np.linalg.norm(normal) == 0:
+                raise StudyError("[chest_wall].plane.normal must not be zero")
+        else:
+            surface = _file(c["surface"], "[chest_wall].surface", root, allow_outside_paths)
+        ct = _positive(c.get("ct"), "[chest_wall].ct (Pa/m)")
+        _plausible(ct, "ct", "[chest_wall].ct")
+        cw = ChestWall(cond, point, normal, surface, ct)
+    targets = data.get("targets", [])
+    if isinstance(targets, dict):
+        raise StudyError(f"{f}: [targets] must be an array of tables: write [[targets]] (two brackets) for each "
+                         "target")
+    if not isinstance(targets, list):
+        raise StudyError(f"{f}: targets must be an array of tables ([[targets]]), got {_toml_type(targets)}")
+    targets = [_scan(t, f"[[targets]] #{i + 1}", source=False, root=root, allow_outside=allow_outside_paths)
+               for i, t in enumerate(targets)]
     if not targets:
         raise StudyError(f"{f} needs at least one [[targets]] entry")
     names = [t.name for t in targets]
     if len(set(names)) != len(names) or "source" in names:
         raise StudyError(f"target names must be unique and not 'source', got {names}")
-    return Study(root, str(st["name"]), kind, source, tuple(targets), tuple(tissues), cw)
+    return Study(root, st["name"], kind, source, tuple(targets), tuple(tissues), cw)
 
 
 def read_landmarks(path) -> dict:
     """Landmarks from a CSV with columns name, x, y, z (mm); a header row is required."""
     p = Path(path)
-    try:
-        rows = list(csv.DictReader(p.read_text().splitlines()))
-    except OSError as exc:
-        raise StudyError(f"cannot read landmarks {p}: {exc}") from None
+    rows = list(csv.DictReader(_text(p, "landmarks file").splitlines()))
     if not rows or set(rows[0]) != {"name", "x", "y", "z"}:
         raise StudyError(f"{p} must have the header name,x,y,z and at least one row")
     out = {}
     for i, r in enumerate(rows):
         if r["name"] in out:
             raise StudyError(f"{p}: landmark {r['name']!r} appears twice")
-        out[r["name"]] = _vec([r["x"], r["y"], r["z"]], f"{p} row {i + 2}")
+        try:
+            xyz = tuple(float(r[k]) for k in "xyz")
+        except (TypeError, ValueError):
+            raise StudyError(f"{p} row {i + 2}: x, y, z must be numbers (mm), got {[r[k] for k in 'xyz']}") from None
+        if not all(math.isfinite(v) for v in xyz):
+            raise StudyError(f"{p} row {i + 2}: x, y, z must be finite, got {xyz}")
+        out[r["name"]] = xyz
     return out
 
 

@@ -54,6 +54,7 @@ import dataclasses
 import functools
 import json
 import logging
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -615,6 +616,8 @@ class PhantomSpec:
     data_dir: str | Path | None = None
 
     def __post_init__(self):
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise InputError(f"seed must be a whole number of at least 0, got {self.seed!r}")
         _check_kind_size(self.kind, self.size, self.wall, self.anatomy, self.level)
         if self.anatomy == "breast-ct":
             breast_ct_file(self.data_dir)          # a missing CT is named before the effect is checked
@@ -649,23 +652,34 @@ def recorded_setup(spec: PhantomSpec = PhantomSpec()):
     return resolve_chest_wall(study), lab_fine, fine
 
 
-def generate_phantom(out, spec: PhantomSpec = PhantomSpec(), *, progress=None):
+def generate_phantom(out, spec: PhantomSpec = PhantomSpec(), *, progress=None, replace: bool = False):
     """Write a phantom study folder with a hidden effect; returns ``(Study, PhantomTruth)``.
 
     Parameters
     ----------
     out : path
-        Folder to write (created; existing study files are overwritten).
+        Folder to write (created; a previous study in it is refused unless ``replace``).
     spec : PhantomSpec
         The phantom: kind, anatomy, chest wall, size, compression level,
         hidden effect and seed.
     progress : callable(str), optional
         Receives one line per stage.
+    replace : bool
+        An ``out`` that already holds a study (``study.toml``) is refused
+        unless ``replace``: then the whole previous folder is removed first.
     """
     import itk
 
     if not isinstance(spec, PhantomSpec):
         raise InputError(f"spec must be a PhantomSpec, got {spec!r}")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"the output {out} is a file; give a folder for the study")
+    if (out / "study.toml").exists():
+        if not replace:
+            raise InputError(f"{out} already holds a study (study.toml); choose another folder, or replace it "
+                             "(--force, replace=True)")
+        shutil.rmtree(out)
     kind, size, wall, anatomy, level, data_dir, seed = (spec.kind, spec.size, spec.wall, spec.anatomy, spec.level,
                                                         spec.data_dir, spec.seed)
     effects = spec.effects

@@ -7,6 +7,8 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 
+from ..errors import InputError
+
 
 @dataclass
 class CaseResult:
@@ -79,7 +81,7 @@ def run_cases(cases: dict, names=None, *, suite: str, progress=None):
     names = list(cases) if names is None else list(names)
     unknown = [n for n in names if n not in cases]
     if unknown:
-        raise ValueError(f"unknown {suite} verification cases {unknown}; known: {list(cases)}")
+        raise InputError(f"unknown {suite} verification cases {unknown}; known: {list(cases)}")
     out = []
     for name in names:
         if progress:

@@ -56,9 +56,9 @@ def test_verify_human_table(capsys):
     assert rc == 0 and "uniaxial_stretch_2" in out and "PASS" in out
 
 
-def test_unknown_case_is_an_error():
-    with pytest.raises(ValueError, match="unknown mechanics verification cases"):
-        cli.main(["verify", "mechanics", "--case", "nope"])
+def test_unknown_case_is_an_error(capsys):
+    assert cli.main(["verify", "mechanics", "--case", "nope"]) == 2
+    assert "unknown mechanics verification cases ['nope']" in capsys.readouterr().err
 
 
 def test_bench_case_selection_is_checked(capsys):

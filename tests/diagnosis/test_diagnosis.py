@@ -352,7 +352,7 @@ def test_diagnose_refuses_a_broken_study(tmp_path, capsys):
     assert main(["diagnose", str(tmp_path / "s"), "--out", str(tmp_path / "d")]) == 2
     assert "missing file" in capsys.readouterr().err
     assert main(["diagnose", str(tmp_path / "s"), "--out", str(tmp_path / "d"), "--fit-evaluations", "0"]) == 2
-    assert "--fit-evaluations must be at least 1, got 0" in capsys.readouterr().err
+    assert "argument --fit-evaluations: must be at least 1, got 0" in capsys.readouterr().err
     assert main(["phantom", "--kind", "compression", "--wall", "ribs", "--out", str(tmp_path / "p")]) == 2
     assert "'ribs' for the chest-wall kind" in capsys.readouterr().err
     assert main(["phantom", "--anatomy", "breast-ct", "--out", str(tmp_path / "p")]) == 2

@@ -1,57 +1,20 @@
 """Study folders: write, read back, validate; every malformed input named."""
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from itkbiomech.itk_adapters import ImageGrid, image_from_array
-from itkbiomech.studies.folder import (
-    ChestWall,
-    Plate,
-    Scan,
-    Study,
-    StudyError,
-    Tissue,
-    read_landmarks,
-    read_study,
-    write_landmarks,
-    write_study,
-)
+from itkbiomech.itk_adapters import ImageGrid
+from itkbiomech.studies.folder import StudyError, read_landmarks, read_study, write_landmarks, write_study
 
 
-def _write_images(root, *, target_origin=(0.0, 0.0, 0.0), labels_values=(1, 2), label_grid=None):
-    import itk
-
-    grid = ImageGrid((20, 18, 16), np.array([1.0, 1.2, 1.5]), np.zeros(3), np.eye(3))
-    rng = np.random.default_rng(0)
-    itk.imwrite(image_from_array(rng.random(grid.shape).astype(np.float32), grid), str(root / "source.nrrd"))
-    lab = np.zeros(grid.shape, np.uint8)
-    lab[4:12, 4:14, 4:16] = labels_values[0]
-    lab[6:9, 6:9, 6:9] = labels_values[1]
-    itk.imwrite(image_from_array(lab, label_grid or grid), str(root / "labels.nrrd"))
-    tgrid = ImageGrid(grid.size, grid.spacing, np.asarray(target_origin, dtype=float), np.eye(3))
-    itk.imwrite(image_from_array(rng.random(grid.shape).astype(np.float32), tgrid), str(root / "cc.nrrd"))
-    write_landmarks(root / "lm_source.csv", {"nipple": (10.0, 11.0, 12.0), "lesion": (7.5, 8.0, 9.0)})
-
-
-def _study(root, **changes):
-    s = Study(root, "phantom-01", "compression",
-              Scan("source", "source.nrrd", (0.0, 0.0, -9.81), labels="labels.nrrd", landmarks="lm_source.csv"),
-              (Scan("cc", "cc.nrrd", (0.0, 0.0, -9.81), contact="frictionless",
-                    plates=(Plate((0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
-                            Plate((0.0, 0.0, 24.0), (0.0, 0.0, -1.0), (0.0, 0.0, -10.0), (-280.0, 0.0, 24.0),
-                                  (0.0, 1.0, 0.0), 2.0))),),
-              (Tissue("bulk", 1, 1070.0, 1000.0, 79.0), Tissue("solid", 2, None, 1040.0, 104.0)),
-              ChestWall("tied", (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), ct_pa_per_m=1e4))
-    return Study(**{**s.__dict__, **changes})
-
-
-def test_round_trip_and_validate(tmp_path):
-    _write_images(tmp_path)
-    write_study(_study(tmp_path))
+def test_round_trip_and_validate(tmp_path, study_images, small_study):
+    study_images(tmp_path)
+    write_study(small_study(tmp_path))
     s = read_study(tmp_path).validate()
-    assert s == _study(tmp_path)
+    assert s == small_study(tmp_path)
     assert s.tissue_of(2).c1_pa is None and s.tissue_of(2).mu_per_m == 104.0
     assert s.target("cc").plates[1].rotation_deg == 2.0
     assert s.landmarks(s.source)["nipple"] == (10.0, 11.0, 12.0)
@@ -73,41 +36,41 @@ def test_round_trip_and_validate(tmp_path):
     (lambda t: t + "\n[extra]\nx = 1\n", r"unknown key.*extra"),
     (lambda t: t.replace("[study]", "[study"), "not valid TOML"),
 ])
-def test_malformed_study_toml_is_named(tmp_path, edit, match):
-    _write_images(tmp_path)
-    f = write_study(_study(tmp_path))
+def test_malformed_study_toml_is_named(tmp_path, edit, match, study_images, small_study):
+    study_images(tmp_path)
+    f = write_study(small_study(tmp_path))
     f.write_text(edit(f.read_text()))
     with pytest.raises(StudyError, match=match):
         read_study(tmp_path)
 
 
-def test_data_errors_are_named(tmp_path):
+def test_data_errors_are_named(tmp_path, study_images, small_study):
     with pytest.raises(StudyError, match="no study.toml"):
         read_study(tmp_path)
-    _write_images(tmp_path)
-    write_study(_study(tmp_path))
+    study_images(tmp_path)
+    write_study(small_study(tmp_path))
     (tmp_path / "cc.nrrd").unlink()
     with pytest.raises(StudyError, match="missing file.*cc.nrrd"):
         read_study(tmp_path).validate()
 
     far = tmp_path / "far"
     far.mkdir()
-    _write_images(far, target_origin=(500.0, 0.0, 0.0))
-    write_study(_study(far))
+    study_images(far, target_origin=(500.0, 0.0, 0.0))
+    write_study(small_study(far))
     with pytest.raises(StudyError, match="does not overlap the source"):
         read_study(far).validate()
 
     unknown = tmp_path / "unknown"
     unknown.mkdir()
-    _write_images(unknown, labels_values=(1, 7))
-    write_study(_study(unknown))
+    study_images(unknown, labels_values=(1, 7))
+    write_study(small_study(unknown))
     with pytest.raises(StudyError, match=r"labels \[7\].*no \[tissues\] entry"):
         read_study(unknown).validate()
 
     grid = tmp_path / "grid"
     grid.mkdir()
-    _write_images(grid, label_grid=ImageGrid((20, 18, 16), np.ones(3), np.zeros(3), np.eye(3)))
-    write_study(_study(grid))
+    study_images(grid, label_grid=ImageGrid((20, 18, 16), np.ones(3), np.zeros(3), np.eye(3)))
+    write_study(small_study(grid))
     with pytest.raises(StudyError, match="does not lie on the grid"):
         read_study(grid).validate()
 
@@ -132,3 +95,147 @@ def test_readme_study_toml_parses(tmp_path):
     assert s.name == "phantom-01" and s.tissue_of(1).c1_pa == 1070.0
     assert s.target("cc").plates[1].pivot_mm == (-280.0, 0.0, 24.0)
     assert s.chest_wall.condition == "tied" and s.chest_wall.ct_pa_per_m == 1e4
+
+
+# ------------------------------------------------------------------ bad input, by class
+def _dump(data: dict) -> str:
+    """A small TOML writer for the mutated studies (tables, arrays of tables, values)."""
+    from itkbiomech.studies.folder import _toml_value
+
+    def table(d, prefix):
+        scalars = [(k, v) for k, v in d.items() if not isinstance(v, dict)
+                   and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v))]
+        out = [f"{k} = {_toml_value(v)}" for k, v in scalars]
+        for k, v in d.items():
+            if isinstance(v, dict):
+                out += ["", f"[{prefix}{k}]"] + table(v, f"{prefix}{k}.")
+            elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+                for x in v:
+                    out += ["", f"[[{prefix}{k}]]"] + table(x, f"{prefix}{k}.")
+        return out
+    return "\n".join(table(data, "")) + "\n"
+
+
+def _mutated(tmp_path, change, study_images, small_study):
+    """The small study with ``change(data)`` applied to its parsed study.toml."""
+    import tomllib
+
+    study_images(tmp_path)
+    f = write_study(small_study(tmp_path))
+    data = tomllib.loads(f.read_text())
+    change(data)
+    f.write_text(_dump(data))
+    return tmp_path
+
+
+def _set(path, value):
+    def change(data):
+        *head, last = path
+        d = data
+        for k in head:
+            d = d[k]
+        d[last] = value
+    return change
+
+
+BAD_STUDIES = [
+    # types: booleans only as TOML booleans, numbers as numbers, paths as strings, tables as tables
+    ("loaded-string", _set(["source", "loaded"], "false"), r"\[source\]\.loaded must be true or false"),
+    ("label-boolean", _set(["tissues", "bulk", "label"], True), "needs a positive integer label, got True"),
+    ("c1-string", _set(["tissues", "bulk", "c1"], "1000"), r"c1 \(Pa\) must be a number, got '1000' \(a string\)"),
+    ("c1-boolean", _set(["tissues", "bulk", "c1"], True), r"c1 \(Pa\) must be a number, got True \(a boolean\)"),
+    ("rotation-string", _set(["targets", 0, "plates", 1, "rotation_deg"], "2"), "rotation_deg must be a number"),
+    ("tissues-number", _set(["tissues"], 5), r"\[tissues\] must be a table of tissue tables"),
+    ("source-string", _set(["source"], "x"), r"\[source\] must be a table, got 'x'"),
+    ("labels-number", _set(["source", "labels"], 3), r"\[source\]\.labels must name a file.*a number"),
+    ("image-empty", _set(["source", "image"], ""), r"\[source\]\.image must name a file"),
+    ("targets-table", lambda d: d.update(targets=d["targets"][0]), r"write \[\[targets\]\] \(two brackets\)"),
+    ("plane-string", _set(["chest_wall", "plane"], "x=0"), r"\[chest_wall\]\.plane must be a table"),
+    ("gravity-strings", _set(["source", "gravity"], ["0", "0", "-9.81"]), r"gravity\[0\] must be a number"),
+    # names and paths
+    ("target-escape", _set(["targets", 0, "name"], "../../escape"), "used in file names"),
+    ("image-outside", _set(["source", "image"], "../outside.nrrd"), "lies outside the study folder"),
+    ("image-absolute", _set(["source", "image"], "/etc/passwd"), "lies outside the study folder"),
+    # physics
+    ("c1-one-pascal", _set(["tissues", "bulk", "c1"], 1.0), r"c1 = 1 is not a physical value"),
+    ("density-absurd", _set(["tissues", "bulk", "density"], 1e30), r"density = 1e\+30 is not a physical value"),
+    ("gravity-absurd", _set(["source", "gravity"], [0.0, 0.0, 1e9]), r"gravity\| = 1e\+09 is not a physical"),
+    ("rotation-absurd", _set(["targets", 0, "plates", 1, "rotation_deg"], 120.0), "between -90 and 90"),
+    ("plates-cross", _set(["targets", 0, "plates", 1, "travel"], [0.0, 0.0, -40.0]), "cross at full load"),
+]
+
+
+@pytest.mark.parametrize("name, change, match", BAD_STUDIES, ids=[c[0] for c in BAD_STUDIES])
+def test_bad_study_is_refused_by_name(tmp_path, name, change, match, study_images, small_study):
+    """Every class of malformed study.toml is refused with a message that names the key and what was expected."""
+    (tmp_path / "s").mkdir()
+    root = _mutated(tmp_path / "s", change, study_images, small_study)
+    with pytest.raises(StudyError, match=match):
+        read_study(root).validate()
+
+
+def test_the_dumper_round_trips_the_small_study(tmp_path, study_images, small_study):
+    (tmp_path / "s").mkdir()
+    root = _mutated(tmp_path / "s", lambda d: None, study_images, small_study)
+    assert read_study(root).validate() == small_study(root)
+
+
+def test_outside_paths_are_allowed_on_request(tmp_path, study_images, small_study):
+    (tmp_path / "s").mkdir()
+    study_images(tmp_path)                  # the images one folder up
+    root = _mutated(tmp_path / "s", _set(["source", "image"], "../source.nrrd"), study_images, small_study)
+    assert read_study(root, allow_outside_paths=True).source.image == "../source.nrrd"
+
+
+def test_text_files_must_be_utf8(tmp_path, study_images, small_study):
+    study_images(tmp_path)
+    f = write_study(small_study(tmp_path))
+    f.write_bytes(f.read_bytes().replace(b"phantom-01", b"phantom-\xe901"))
+    with pytest.raises(StudyError, match=r"study.toml is not UTF-8 text \(byte \d+: b'\\xe9'\)"):
+        read_study(tmp_path)
+    (tmp_path / "lm.csv").write_bytes(b"name,x,y,z\nn\xff,1,2,3\n")
+    with pytest.raises(StudyError, match="landmarks file .*lm.csv is not UTF-8"):
+        read_landmarks(tmp_path / "lm.csv")
+
+
+def test_target_landmarks_must_share_names_with_the_source(tmp_path, study_images, small_study):
+    study_images(tmp_path)
+    write_landmarks(tmp_path / "lm_cc.csv", {"elsewhere": (1.0, 2.0, 3.0)})
+    target = dataclasses.replace(small_study(tmp_path).targets[0], landmarks="lm_cc.csv")
+    write_study(small_study(tmp_path, targets=(target,)))
+    with pytest.raises(StudyError, match="share no name with the source's"):
+        read_study(tmp_path).validate()
+
+
+def test_a_plate_that_never_reaches_the_body_is_refused(tmp_path, study_images, small_study):
+    study_images(tmp_path)
+    t = small_study(tmp_path).targets[0]
+    far = dataclasses.replace(t.plates[0], point_mm=(0.0, 0.0, -60.0))
+    write_study(small_study(tmp_path, targets=(dataclasses.replace(t, plates=(far, t.plates[1])),)))
+    with pytest.raises(StudyError, match=r"plate 0 of target 'cc' never reaches the body: .* 66.0 mm"):
+        read_study(tmp_path).validate()
+
+
+def test_images_are_checked_from_their_header(tmp_path, monkeypatch, study_images, small_study):
+    """A cut file is refused (ITK would fill the rest with zeros), so are a 2-D image and an absurd size."""
+    import itk
+
+    study_images(tmp_path)
+    write_study(small_study(tmp_path))
+    study = read_study(tmp_path).validate()
+    data = (tmp_path / "source.nrrd").read_bytes()
+    (tmp_path / "source.nrrd").write_bytes(data[:len(data) // 2])
+    with pytest.raises(StudyError, match=r"source.nrrd is truncated: its header promises 23040 bytes"):
+        study.read_image("source.nrrd")
+    itk.imwrite(itk.image_from_array(np.zeros((4, 5), np.float32)), str(tmp_path / "cc.nrrd"))
+    with pytest.raises(StudyError, match=r"cc.nrrd is a 2-D image of size \[5, 4\]"):
+        study.read_image("cc.nrrd")
+    monkeypatch.setenv("ITKBIOMECH_MAX_VOXELS", "1000")
+    with pytest.raises(StudyError, match=r"labels.nrrd: its header claims \[20, 18, 16\] voxels .* "
+                                         "ITKBIOMECH_MAX_VOXELS"):
+        study.read_image("labels.nrrd")
+    gz = tmp_path / "cut.nii.gz"
+    itk.imwrite(itk.image_from_array(np.random.default_rng(0).random((8, 8, 8)).astype(np.float32)), str(gz))
+    gz.write_bytes(gz.read_bytes()[:-40])
+    with pytest.raises(StudyError, match="cut.nii.gz is truncated or corrupt"):
+        study.read_image("cut.nii.gz")
