@@ -104,3 +104,15 @@ def test_exit_status_tells_a_failed_simulation_from_a_defect(small_study_folder,
     assert main(["diagnose", str(small_study_folder), "--out", str(tmp_path / "b")]) == 1
     err = capsys.readouterr().err
     assert "Traceback" in err and "KeyError: 'a defect'" in err and "please report it" in err
+
+
+def test_outside_paths_need_the_option(small_study_folder, tmp_path, monkeypatch, capsys):
+    toml = small_study_folder / "study.toml"
+    (small_study_folder / "source.nrrd").rename(tmp_path / "source.nrrd")
+    toml.write_text(toml.read_text().replace('image = "source.nrrd"', 'image = "../source.nrrd"'))
+    assert main(["diagnose", str(small_study_folder), "--out", str(tmp_path / "a")]) == 2
+    assert "[source].image = '../source.nrrd' lies outside the study folder" in capsys.readouterr().err
+    seen = []
+    monkeypatch.setattr(diagnose_command, "diagnose", lambda study, out, **kw: seen.append(study) or 1 / 0)
+    assert main(["diagnose", str(small_study_folder), "--out", str(tmp_path / "b"), "--allow-outside-paths"]) == 1
+    assert seen[0].source.image == "../source.nrrd"
