@@ -3,14 +3,15 @@
 ITK physical space, image spacing, mesh files and everything a user sees are
 in millimetres; the mechanics core works in SI units (m, Pa, N, kg/m^3,
 m/s^2). Conversions happen here and only at adapter boundaries: write
-``x_m = x_mm * MM`` and ``x_mm = x_m * M_TO_MM`` (or :func:`to_m` and
-:func:`to_mm` for arrays) rather than the literals 1e-3 and 1e3.
+``x_m = x_mm * MM`` and ``x_mm = x_m * M_TO_MM`` rather than the literals
+1e-3 and 1e3.
 """
-
-import numpy as np
 
 MM = 1.0e-3
 """One millimetre in metres."""
+
+M_TO_MM = 1.0e3
+"""Millimetres per metre: ``x_mm = x_m * M_TO_MM``."""
 
 LENGTH_UNITS = {"m": 1.0, "mm": MM, "cm": 1.0e-2}
 
@@ -23,16 +24,3 @@ def length_scale(unit: str) -> float:
         raise ValueError(
             f"length unit {unit!r} is not known; expected one of {sorted(LENGTH_UNITS)}"
         ) from None
-
-M_TO_MM = 1.0e3
-"""Millimetres per metre: ``x_mm = x_m * M_TO_MM``."""
-
-
-def to_m(values_mm):
-    """Lengths (mm) as metres: a float array of ``values_mm * MM``."""
-    return np.asarray(values_mm, dtype=float) * MM
-
-
-def to_mm(values_m):
-    """Lengths (m) as millimetres: a float array of ``values_m * M_TO_MM``."""
-    return np.asarray(values_m, dtype=float) * M_TO_MM

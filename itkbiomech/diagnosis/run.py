@@ -240,8 +240,8 @@ def _check_element_size(study, s: DiagnosisSettings) -> None:
     """Refuse an element or block edge that the source image cannot mesh: below a voxel, or a quarter of its extent."""
     if s.element_mm is None and s.block_mm is None:
         return
-    dims = check_image_file(study.path(study.source.labels))
-    spacing = np.asarray(image_grid(study.read_image(study.source.labels)).spacing, float)
+    dims, spacing = check_image_file(study.path(study.source.labels))       # the header only
+    spacing = np.asarray(spacing, float)
     extent = float(np.min(np.asarray(dims) * spacing))
     for key, v in (("element_mm", s.element_mm), ("block_mm", s.block_mm)):
         if v is not None and not float(spacing.min()) <= v <= extent / 4:
@@ -402,8 +402,8 @@ class Ladder:
         return {**baseline.discretisation, "per_round_mm": dict(self.floor_per_round_mm)}
 
     def to_json(self, baseline: Baseline) -> dict:
-        return {"discretisation_floor": self.discretisation(baseline), "rounds": self.rounds,
-                "causes": [_public(c) for c in self.causes]}
+        # the live lists: the partial summary grows with them, round by round
+        return {"discretisation_floor": self.discretisation(baseline), "rounds": self.rounds, "causes": self.causes}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -431,17 +431,16 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
     finally:
         executor.close()
 
+    st, b, lad, m = setup.to_json(), base.to_json(), ladder.to_json(base), measured.to_json()
     summary = {
         "study": study.name, "root": str(study.root), "status": "complete",
         "seconds": round(time.perf_counter() - t_start, 1),
-        "mesh": setup.to_json()["mesh"], "block_mm": setup.block_mm, "alpha": s.alpha,
-        "noise_floor_mm": base.noise_floor_mm, "noise": base.noise,
-        "discretisation_floor": ladder.discretisation(base),
-        "causes": [_public(c) for c in ladder.causes],
-        "models": [_public(m) for m in measured.models],
-        "gain": measured.gain, "rounds": ladder.rounds, "baseline_regional": base.regional,
-        "mesh_convergence": measured.convergence, "warnings": setup.warnings,
-        "baseline_negative_eigenvalues": base.negative_eigenvalues,
+        "mesh": st["mesh"], "block_mm": setup.block_mm, "alpha": s.alpha,
+        "noise_floor_mm": b["noise_floor_mm"], "noise": b["noise"],
+        "discretisation_floor": lad["discretisation_floor"], "causes": lad["causes"], "models": m["models"],
+        "gain": m["gain"], "rounds": lad["rounds"], "baseline_regional": b["baseline_regional"],
+        "mesh_convergence": m["mesh_convergence"], "warnings": st["warnings"],
+        "baseline_negative_eigenvalues": b["baseline_negative_eigenvalues"],
         "scheduler": str(scheduler) if not hasattr(scheduler, "scheduler") else "client",
     }
     (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
@@ -545,7 +544,7 @@ def _climb_ladder(study, s, setup: Setup, base: Baseline, executor, say, partial
     steps = [{"name": "baseline", "spec": setup.spec, "positions": base.positions, "residuals": base.residuals,
               "adds": None, "parameters": {}}]
     ladder = Ladder(steps, [], [], [], {})
-    partial.update(ladder.to_json(base), causes=ladder.causes)
+    partial.update(ladder.to_json(base))
     f_scale = max(base.noise_floor_mm, 0.5)
     disc_mm = base.discretisation["mean_mm"] or 0.0
     for rung in range(s.max_causes):

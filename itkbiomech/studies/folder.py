@@ -33,8 +33,8 @@ import numpy as np
 
 from ..errors import InputError
 from ..itk_adapters import image_grid
+from ..mechanics.contact import RigidPlate
 from ..metrics.similarity import as_array
-from ..rotations import rotation_about_axis
 
 __all__ = ["StudyError", "check_image_file", "Tissue", "Plate", "ChestWall", "Scan", "Study", "read_study", "write_study",
            "read_landmarks", "write_landmarks"]
@@ -213,17 +213,37 @@ def _stored_bytes(p: Path) -> int | None:
     return None
 
 
+#: Files already checked in this process: (path, size, mtime, limit) -> (size, spacing). Every
+#: read of a study image is checked, and a gzip stream is decompressed for it, so each file
+#: version is checked once.
+_CHECKED: dict = {}
+
+
 def check_image_file(path) -> tuple:
-    """Check an image file from its header before its pixels are read; returns its size (voxels per axis).
+    """Check an image file from its header before its pixels are read.
 
     Refused: a format ITK cannot read, an image that is not 3-D, a size
     above :data:`MAX_VOXELS` (``$ITKBIOMECH_MAX_VOXELS``), and a file that
     holds fewer pixel bytes than its header promises (ITK would read a cut
     ``.nii.gz`` and fill the rest with zeros).
+
+    Returns
+    -------
+    (size, spacing) : tuple of 3-tuples
+        Voxels per axis (x, y, z) and the spacing (mm) from the header.
     """
+    p = Path(path)
+    limit = int(float(os.environ.get("ITKBIOMECH_MAX_VOXELS", MAX_VOXELS)))
+    st = p.stat()
+    key = (str(p.resolve()), st.st_size, st.st_mtime_ns, limit)
+    if key not in _CHECKED:
+        _CHECKED[key] = _check_image_file(p, limit)
+    return _CHECKED[key]
+
+
+def _check_image_file(p: Path, limit: int) -> tuple:
     import itk
 
-    p = Path(path)
     io = itk.ImageIOFactory.CreateImageIO(str(p), itk.CommonEnums.IOFileMode_ReadMode)
     if io is None:
         raise StudyError(f"cannot read {p}: not an image format ITK knows (use .nii.gz, .nrrd or .mha)")
@@ -237,7 +257,6 @@ def check_image_file(path) -> tuple:
         raise StudyError(f"{p} is a {len(dims)}-D image of size {list(dims)}; the scans and labels of a study are "
                          "3-D")
     n = math.prod(dims)
-    limit = int(float(os.environ.get("ITKBIOMECH_MAX_VOXELS", MAX_VOXELS)))
     if n > limit:
         gib = n * io.GetComponentSize() * io.GetNumberOfComponents() / 2 ** 30
         raise StudyError(f"{p}: its header claims {list(dims)} voxels ({n:.3g}, {gib:.3g} GiB), above the limit of "
@@ -247,7 +266,7 @@ def check_image_file(path) -> tuple:
     if stored is not None and stored < expected:
         raise StudyError(f"{p} is truncated: its header promises {expected} bytes of pixels ({list(dims)} voxels), "
                          f"the file holds {max(stored, 0)}")
-    return dims
+    return dims, tuple(float(io.GetSpacing(i)) for i in range(3))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -420,16 +439,16 @@ def _plate(p, pw: str) -> Plate:
 
 
 def plate_at_full_load(plate: Plate) -> tuple:
-    """The plate's contact face at full load: ``(point, unit normal)`` in mm, rotated about its pivot, then moved."""
-    n = np.asarray(plate.normal, float)
-    n = n / np.linalg.norm(n)
-    x = np.asarray(plate.point_mm, float)
+    """The plate's contact face at full load: ``(point, unit normal)`` in mm, rotated about its pivot, then moved.
+
+    The mechanics' own plate motion (:meth:`~itkbiomech.mechanics.contact.RigidPlate.pose`), which
+    is linear in the length unit, so it runs on the study's mm.
+    """
+    kw = {}
     if plate.rotation_deg:
-        R = rotation_about_axis(np.asarray(plate.axis, float) / np.linalg.norm(plate.axis),
-                                np.deg2rad(plate.rotation_deg))
-        c = np.asarray(plate.pivot_mm, float)
-        x, n = c + R @ (x - c), R @ n
-    return x + np.asarray(plate.travel_mm, float), n
+        kw = {"pivot": plate.pivot_mm, "axis": plate.axis, "rotation": float(np.deg2rad(plate.rotation_deg))}
+    point, normal, *_ = RigidPlate(plate.point_mm, plate.normal, translation=plate.travel_mm, **kw).pose(1.0)
+    return point, normal
 
 
 def _check_plates_do_not_cross(scan: Scan) -> None:
