@@ -43,6 +43,7 @@ from .mechanics import (
     Problem,
     Solution,
     SurfaceTraction,
+    Hyperelastic,
     TransverselyIsotropic,
     fixed,
     prescribed,
@@ -58,7 +59,7 @@ from .warp import jacobian_determinant, warp_image, warp_labels, warp_mask
 __version__ = "0.1.0"
 
 __all__ = [
-    "Mesh", "NeoHookean", "TransverselyIsotropic", "Problem", "Displacement", "fixed", "prescribed", "Gravity",
+    "Mesh", "NeoHookean", "Hyperelastic", "TransverselyIsotropic", "Problem", "Displacement", "fixed", "prescribed", "Gravity",
     "NodalForce", "NodalSpring", "SurfaceTraction", "NewtonSettings", "Solution", "solve",
     "ItkBiomechError", "InputError", "MeshError", "MaterialError", "SolverError",
     "SingularSystemError", "Contact", "RigidPlate", "Frictionless", "Frictional", "Tied", "RigidSurface",

@@ -40,6 +40,12 @@ class Assembler:
         five, which removes the locking of linear tetrahedra. Its tangent
         couples the nodes of neighbouring elements' neighbours, so the
         pattern is the node graph's two-ring (4.5x the non-zeros on NiftySim's breast mesh).
+    law_terms : tuple of ndarray, optional
+        The isochoric law per Gauss point for laws other than neo-Hookean
+        (:meth:`~itkbiomech.mechanics.problem.Problem.gauss_point_laws`):
+        ``poly`` (n_el, n_gauss, 6), Ogden ``mu, alpha`` (n_el, n_gauss, m)
+        and exponential ``c, k`` (n_el, n_gauss, k); ``c1`` then only scales
+        tolerances. Not combined with fibres.
     nodal_weight : float
         ANP only: the fraction w of the volumetric energy carried by the
         nodes, the rest, (1 - w) kappa/2 (J_e - 1)^2, by the elements as in
@@ -49,7 +55,7 @@ class Assembler:
 
     def __init__(self, mesh: Mesh, c1: np.ndarray, kappa: np.ndarray, *, mean_dilatation: bool = True,
                  c2: np.ndarray | None = None, fibre: np.ndarray | None = None,
-                 formulation: str | None = None, nodal_weight: float = 1.0):
+                 formulation: str | None = None, nodal_weight: float = 1.0, law_terms=None):
         self.mesh = mesh
         ct = mesh.cell_type
         if formulation is not None:
@@ -92,6 +98,18 @@ class Assembler:
         self.fibre = np.ascontiguousarray(fibre, dtype=np.float64)
         if self.c2.shape != shape or self.fibre.shape != shape + (3,):
             raise ValueError(f"c2 must have shape {shape} and fibre {shape + (3,)}")
+        self.law_terms = None
+        if law_terms is not None:
+            if np.any(self.c2 > 0):
+                raise InputError("fibres (TransverselyIsotropic) and laws other than neo-Hookean "
+                                 "(Hyperelastic) cannot be combined in one problem")
+            terms = tuple(np.ascontiguousarray(t, dtype=np.float64) for t in law_terms)
+            want = ((6,), None, None, None, None)
+            if len(terms) != 5 or any(t.shape[:2] != shape for t in terms) or terms[0].shape[2:] != want[0] \
+                    or terms[1].shape != terms[2].shape or terms[3].shape != terms[4].shape:
+                raise ValueError(f"law_terms must be (poly (n_el, n_gauss, 6), ogden mu and alpha "
+                                 f"(n_el, n_gauss, m), exponential c and k (n_el, n_gauss, k)) for {shape}")
+            self.law_terms = terms
         colors, status = kernels.color_elements(conn, mesh.n_nodes)
         if status != 0:
             raise MeshError("element colouring needs more than 63 colours; the mesh "
@@ -235,11 +253,17 @@ class Assembler:
         inverted = np.zeros(self.mesh.n_elements, dtype=np.int8)
         # ANP: the element kernel gives the isochoric (and fibre) part, and
         # the elements' share 1 - nodal_weight of the volumetric energy
-        kernels.assemble_neo_hookean(
-            x, self.mesh.elements, self.dNdX, self.w0, self.c1,
-            self._kappa_elements if self.nodal_pressure else self.kappa, self.c2, self.fibre,
-            self.mean_dilatation, self.order, self.color_ptr, self.blk, self.node_rowptr,
-            tangent, rint, kdata, energy, inverted)
+        kappa = self._kappa_elements if self.nodal_pressure else self.kappa
+        if self.law_terms is None:
+            kernels.assemble_neo_hookean(
+                x, self.mesh.elements, self.dNdX, self.w0, self.c1, kappa, self.c2, self.fibre,
+                self.mean_dilatation, self.order, self.color_ptr, self.blk, self.node_rowptr,
+                tangent, rint, kdata, energy, inverted)
+        else:
+            kernels.assemble_hyperelastic(
+                x, self.mesh.elements, self.dNdX, self.w0, *self.law_terms, kappa,
+                self.mean_dilatation, self.order, self.color_ptr, self.blk, self.node_rowptr,
+                tangent, rint, kdata, energy, inverted)
         bad = np.flatnonzero(inverted)
         if self.nodal_pressure and bad.size == 0:
             energy[0] += self._assemble_nodal_pressure(x, tangent, rint, kdata)

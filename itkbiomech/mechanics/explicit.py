@@ -434,6 +434,11 @@ def solve_explicit(problem: Problem, settings: ExplicitSettings, *, progress: bo
                              f"only, got {type(c.master).__name__} with {type(c.law).__name__}")
     if problem.nodal_springs()[0].size:
         raise InputError("explicit dynamics does not support NodalSpring loads (use the static solve)")
+    if problem.gauss_point_fibres()[0] is not None:
+        raise InputError("explicit dynamics does not model fibres (TransverselyIsotropic); use the static solve")
+    if problem.gauss_point_laws() is not None:
+        raise InputError("explicit dynamics supports neo-Hookean materials only; this problem has "
+                         "Hyperelastic laws (use the static solve)")
     c1, kappa, rho = problem.gauss_point_properties()
     dt_crit = critical_time_step(mesh, c1, kappa, rho)
     dt = float(settings.time_step)

@@ -558,3 +558,336 @@ def color_graph(rowptr, cols):
             c += 1
         colors[a] = c
     return colors
+
+
+# --------------------------------------------------------------------------
+# Isotropic hyperelastic laws in principal stretches (any law of
+# materials.LAWS). The isochoric energy W(l1, l2, l3) of the isochoric
+# stretches l_a (squares s_a, the eigenvalues of J^{-2/3} b, directions n_a)
+# gives, with psi_a = l_a dW/dl_a and psi_ab = d psi_a / d ln l_b, the
+# deviatoric Kirchhoff stress and its derivative (P = I - 1/3 1 1^T, the
+# isochoric projection of d ln l / d ln lambda):
+#
+#     tau_a = (P psi)_a,     D = P psi P,
+#
+# and the spatial elasticity tensor (Bonet & Wood, Nonlinear continuum
+# mechanics for FEA, 2nd ed., sec. 6.6)
+#
+#     J c = sum_ab (D_ab - 2 tau_a delta_ab) N_a (x) N_b
+#           + sum_(a != b) G_ab (n_a n_b n_a n_b + n_a n_b n_b n_a),
+#     G_ab = (tau_a s_b - tau_b s_a) / (s_a - s_b),
+#
+# N_a = n_a (x) n_a, with the limit G_ab = (D_aa - D_ba) / 2 - tau_a for
+# equal stretches (the reference state, uniaxial and equibiaxial states), so
+# the tangent stays exact where the eigenvectors are not unique. The
+# volumetric part and the element stiffness are as in assemble_neo_hookean.
+# --------------------------------------------------------------------------
+
+#: Relative gap below which two principal stretches are taken as equal in
+#: the tangent (the limit form of G_ab); its error is of the order of the gap.
+EQUAL_STRETCH_GAP = 1.0e-7
+
+
+@njit(cache=True)
+def eig_sym3(A, w, V):
+    """Eigenvalues ``w`` and unit eigenvectors (columns of ``V``) of a symmetric 3x3 ``A``.
+
+    Cyclic Jacobi rotations: accurate for equal and nearly equal eigenvalues
+    (where closed-form cubic roots lose digits), a few sweeps for 3x3.
+    """
+    a = A.copy()
+    for i in range(3):
+        for j in range(3):
+            V[i, j] = 1.0 if i == j else 0.0
+    for _sweep in range(30):
+        off = a[0, 1] * a[0, 1] + a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2]
+        diag = a[0, 0] * a[0, 0] + a[1, 1] * a[1, 1] + a[2, 2] * a[2, 2]
+        if off <= 1e-34 * diag or off == 0.0:
+            break
+        for pq in range(3):
+            p = 0 if pq < 2 else 1
+            q = 1 if pq == 0 else 2
+            apq = a[p, q]
+            if apq == 0.0:
+                continue
+            theta = (a[q, q] - a[p, p]) / (2.0 * apq)
+            if abs(theta) > 1e150:
+                t = 0.5 / theta
+            else:
+                t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+            c = 1.0 / np.sqrt(t * t + 1.0)
+            s = t * c
+            for k in range(3):
+                akp = a[k, p]
+                akq = a[k, q]
+                a[k, p] = c * akp - s * akq
+                a[k, q] = s * akp + c * akq
+            for k in range(3):
+                apk = a[p, k]
+                aqk = a[q, k]
+                a[p, k] = c * apk - s * aqk
+                a[q, k] = s * apk + c * aqk
+            for k in range(3):
+                vkp = V[k, p]
+                vkq = V[k, q]
+                V[k, p] = c * vkp - s * vkq
+                V[k, q] = s * vkp + c * vkq
+    for i in range(3):
+        w[i] = a[i, i]
+
+
+@njit(cache=True)
+def isochoric_principal(s, poly, og_mu, og_al, ex_c, ex_k, psi, dpsi):
+    """Energy, ``psi_a = l_a dW/dl_a`` and ``psi_ab = d psi_a / d ln l_b`` of the isochoric law.
+
+    ``s`` are the squared isochoric stretches; the law is the sum of the
+    polynomial ``sum cij (I1 - 3)^i (I2 - 3)^j`` (``poly = c10, c01, c11,
+    c20, c30, c02``), the Ogden terms ``mu_p / alpha_p (sum_a l_a^alpha_p - 3)``
+    and the exponential terms ``c (exp(k (I1 - 3)) - 1)``. Returns W (Pa).
+    """
+    I1 = s[0] + s[1] + s[2]
+    I2 = s[0] * s[1] + s[0] * s[2] + s[1] * s[2]
+    A = I1 - 3.0
+    B = I2 - 3.0
+    c10, c01, c11, c20, c30, c02 = poly[0], poly[1], poly[2], poly[3], poly[4], poly[5]
+    W = c10 * A + c01 * B + c11 * A * B + c20 * A * A + c30 * A * A * A + c02 * B * B
+    W1 = c10 + c11 * B + 2.0 * c20 * A + 3.0 * c30 * A * A
+    W2 = c01 + c11 * A + 2.0 * c02 * B
+    W11 = 2.0 * c20 + 6.0 * c30 * A
+    W12 = c11
+    W22 = 2.0 * c02
+    for t in range(ex_c.shape[0]):
+        c = ex_c[t]
+        if c == 0.0:
+            continue
+        k = ex_k[t]
+        ek = np.exp(k * A)
+        W += c * (ek - 1.0)
+        W1 += c * k * ek
+        W11 += c * k * k * ek
+    for a in range(3):
+        ra = I1 - s[a]
+        psi[a] = 2.0 * s[a] * W1 + 2.0 * s[a] * ra * W2
+        for b in range(3):
+            rb = I1 - s[b]
+            v = 4.0 * s[a] * s[b] * (W11 + W12 * (ra + rb) + W22 * ra * rb + W2)
+            if a == b:
+                v += 4.0 * s[a] * W1 + 4.0 * s[a] * ra * W2 - 4.0 * s[a] * s[a] * W2
+            dpsi[a, b] = v
+    for t in range(og_mu.shape[0]):
+        mu = og_mu[t]
+        if mu == 0.0:
+            continue
+        al = og_al[t]
+        tot = 0.0
+        for a in range(3):
+            la = s[a] ** (0.5 * al)
+            tot += la
+            psi[a] += mu * la
+            dpsi[a, a] += mu * al * la
+        W += mu / al * (tot - 3.0)
+    return W
+
+
+@njit(cache=True, parallel=True)
+def assemble_hyperelastic(x, conn, dNdX, w0, poly, og_mu, og_al, ex_c, ex_k, kappa, mean_dilatation,  # noqa: C901
+                          order, color_ptr, blk, node_rowptr, want_tangent, rint, kdata, energy, inverted):
+    """Internal forces, tangent and strain energy for the laws of ``materials.LAWS``.
+
+    As :func:`assemble_neo_hookean` (same arguments and outputs), with the
+    isochoric law per Gauss point given by ``poly`` (n_el, ng, 6), the Ogden
+    terms ``og_mu, og_al`` (n_el, ng, m) and the exponential terms
+    ``ex_c, ex_k`` (n_el, ng, k); see :func:`isochoric_principal`.
+    """
+    ng = dNdX.shape[1]
+    nn = dNdX.shape[2]
+    n_colors = color_ptr.shape[0] - 1
+    for col in range(n_colors):
+        for q in prange(color_ptr[col], color_ptr[col + 1]):
+            e = order[q]
+            F = np.empty((3, 3))
+            Finv = np.empty((3, 3))
+            g = np.empty((ng, nn, 3))
+            Js = np.empty(ng)
+            bs = np.empty((ng, 3, 3))
+            vol = 0.0
+            vol0 = 0.0
+            kap_e = 0.0
+            bad = False
+            for gp in range(ng):
+                for i in range(3):
+                    for j in range(3):
+                        s_ = 0.0
+                        for a in range(nn):
+                            s_ += x[conn[e, a], i] * dNdX[e, gp, a, j]
+                        F[i, j] = s_
+                J = _inv3(F, Finv)
+                if not (J > 0.0):
+                    bad = True
+                    J = 1.0
+                Js[gp] = J
+                for a in range(nn):
+                    for i in range(3):
+                        s_ = 0.0
+                        for j in range(3):
+                            s_ += Finv[j, i] * dNdX[e, gp, a, j]
+                        g[gp, a, i] = s_
+                for i in range(3):
+                    for j in range(3):
+                        bs[gp, i, j] = F[i, 0] * F[j, 0] + F[i, 1] * F[j, 1] + F[i, 2] * F[j, 2]
+                vol += J * w0[e, gp]
+                vol0 += w0[e, gp]
+                kap_e += kappa[e, gp] * w0[e, gp]
+            if bad:
+                inverted[e] = 1
+                energy[e] = np.inf
+                continue
+            kap_e /= vol0
+            theta = vol / vol0
+            p_el = kap_e * (theta - 1.0)
+            Ke = np.zeros((3 * nn, 3 * nn))
+            sig = np.empty((3, 3))
+            bbar = np.empty((3, 3))
+            sv = np.empty(3)
+            nv = np.empty((3, 3))
+            psi = np.empty(3)
+            dpsi = np.empty((3, 3))
+            tau = np.empty(3)
+            D = np.empty((3, 3))
+            M = np.empty((3, 3))
+            G = np.zeros((3, 3))
+            rm = np.empty(3)
+            cm = np.empty(3)
+            c4 = np.empty((3, 3, 3, 3))
+            T = np.empty((nn, 3, 3, 3))
+            Gv = np.zeros((nn, 3))
+            fe = np.zeros((nn, 3))
+            en = 0.0
+            for gp in range(ng):
+                J = Js[gp]
+                Jm23 = J ** (-2.0 / 3.0)
+                for i in range(3):
+                    for j in range(3):
+                        bbar[i, j] = Jm23 * bs[gp, i, j]
+                eig_sym3(bbar, sv, nv)
+                en += isochoric_principal(sv, poly[e, gp], og_mu[e, gp], og_al[e, gp], ex_c[e, gp],
+                                          ex_k[e, gp], psi, dpsi) * w0[e, gp]
+                if mean_dilatation:
+                    p = p_el
+                else:
+                    p = kappa[e, gp] * (J - 1.0)
+                    en += 0.5 * kappa[e, gp] * (J - 1.0) ** 2 * w0[e, gp]
+                mpsi = (psi[0] + psi[1] + psi[2]) / 3.0
+                for a in range(3):
+                    tau[a] = psi[a] - mpsi
+                for i in range(3):
+                    for j in range(3):
+                        v = 0.0
+                        for a in range(3):
+                            v += tau[a] * nv[i, a] * nv[j, a]
+                        sig[i, j] = v / J
+                    sig[i, i] += p
+                dv = J * w0[e, gp]
+                for a in range(nn):
+                    for i in range(3):
+                        fe[a, i] += (sig[i, 0] * g[gp, a, 0] + sig[i, 1] * g[gp, a, 1]
+                                     + sig[i, 2] * g[gp, a, 2]) * dv
+                        Gv[a, i] += g[gp, a, i] * dv
+                if not want_tangent:
+                    continue
+                # D = P dpsi P
+                for a in range(3):
+                    rm[a] = (dpsi[a, 0] + dpsi[a, 1] + dpsi[a, 2]) / 3.0
+                for b in range(3):
+                    cm[b] = (dpsi[0, b] + dpsi[1, b] + dpsi[2, b]) / 3.0
+                am = (rm[0] + rm[1] + rm[2]) / 3.0
+                for a in range(3):
+                    for b in range(3):
+                        D[a, b] = dpsi[a, b] - rm[a] - cm[b] + am
+                for a in range(3):
+                    for b in range(3):
+                        M[a, b] = D[a, b] - (2.0 * tau[a] if a == b else 0.0)
+                for a in range(3):
+                    for b in range(a + 1, 3):
+                        gap = abs(sv[a] - sv[b])
+                        if gap <= EQUAL_STRETCH_GAP * (sv[a] + sv[b]):
+                            gab = 0.25 * (D[a, a] - D[b, a] + D[b, b] - D[a, b]) - 0.5 * (tau[a] + tau[b])
+                        else:
+                            gab = (tau[a] * sv[b] - tau[b] * sv[a]) / (sv[a] - sv[b])
+                        G[a, b] = gab
+                        G[b, a] = gab
+                iJ = 1.0 / J
+                for i in range(3):
+                    for j in range(3):
+                        for k in range(3):
+                            for l in range(3):
+                                v = 0.0
+                                for a in range(3):
+                                    na_ij = nv[i, a] * nv[j, a]
+                                    for b in range(3):
+                                        v += M[a, b] * na_ij * nv[k, b] * nv[l, b]
+                                        if a != b:
+                                            v += G[a, b] * nv[i, a] * nv[j, b] * (nv[k, a] * nv[l, b]
+                                                                                  + nv[k, b] * nv[l, a])
+                                v *= iJ
+                                if i == j and k == l:
+                                    v += p
+                                    if not mean_dilatation:
+                                        v += J * kappa[e, gp]
+                                if i == k and j == l:
+                                    v -= p
+                                if i == l and j == k:
+                                    v -= p
+                                c4[i, j, k, l] = v
+                for a in range(nn):
+                    for i in range(3):
+                        for k in range(3):
+                            for l in range(3):
+                                T[a, i, k, l] = (g[gp, a, 0] * c4[i, 0, k, l] + g[gp, a, 1] * c4[i, 1, k, l]
+                                                 + g[gp, a, 2] * c4[i, 2, k, l])
+                for a in range(nn):
+                    ga0, ga1, ga2 = g[gp, a, 0], g[gp, a, 1], g[gp, a, 2]
+                    sa0 = sig[0, 0] * ga0 + sig[0, 1] * ga1 + sig[0, 2] * ga2
+                    sa1 = sig[1, 0] * ga0 + sig[1, 1] * ga1 + sig[1, 2] * ga2
+                    sa2 = sig[2, 0] * ga0 + sig[2, 1] * ga1 + sig[2, 2] * ga2
+                    for bb in range(a, nn):
+                        gb0, gb1, gb2 = g[gp, bb, 0], g[gp, bb, 1], g[gp, bb, 2]
+                        geo = (sa0 * gb0 + sa1 * gb1 + sa2 * gb2) * dv
+                        for i in range(3):
+                            for k in range(3):
+                                Ke[3 * a + i, 3 * bb + k] += (T[a, i, k, 0] * gb0 + T[a, i, k, 1] * gb1
+                                                              + T[a, i, k, 2] * gb2) * dv
+                            Ke[3 * a + i, 3 * bb + i] += geo
+            if mean_dilatation:
+                en += 0.5 * kap_e * (theta - 1.0) ** 2 * vol0
+            energy[e] = en
+            for a in range(nn):
+                r = conn[e, a]
+                for i in range(3):
+                    rint[3 * r + i] += fe[a, i]
+            if not want_tangent:
+                continue
+            if mean_dilatation:
+                kv = kap_e / vol0
+                for a in range(nn):
+                    for bb in range(a, nn):
+                        for i in range(3):
+                            for k in range(3):
+                                Ke[3 * a + i, 3 * bb + k] += kv * Gv[a, i] * Gv[bb, k]
+            for a in range(nn):
+                for bb in range(a + 1, nn):
+                    for i in range(3):
+                        for k in range(3):
+                            Ke[3 * bb + k, 3 * a + i] = Ke[3 * a + i, 3 * bb + k]
+            for a in range(nn):
+                r = conn[e, a]
+                start = node_rowptr[r]
+                deg = node_rowptr[r + 1] - start
+                for bb in range(nn):
+                    base = 9 * start + 3 * (blk[e, a, bb] - start)
+                    for i in range(3):
+                        row = base + 3 * i * deg
+                        for k in range(3):
+                            kdata[row + k] += Ke[3 * a + i, 3 * bb + k]

@@ -17,6 +17,8 @@ adds a fibre term.
 from __future__ import annotations
 
 import math
+
+import numpy as np
 from dataclasses import dataclass
 
 from ..errors import MaterialError
@@ -146,3 +148,178 @@ class TransverselyIsotropic(NeoHookean):
     def with_c1(self, c1: float) -> "TransverselyIsotropic":
         return TransverselyIsotropic(c1=c1, kappa=self.kappa / self.c1 * c1, density=self.density,
                                      c2=self.c2, fibre=self.fibre)
+
+
+# --------------------------------------------------------------------------
+# Isotropic hyperelastic laws beyond neo-Hookean
+# --------------------------------------------------------------------------
+
+#: The isotropic laws of :class:`Hyperelastic`, each with its parameters
+#: (stress-like ones in Pa) and strain energy of the isochoric invariants
+#: ``I1, I2`` (of ``J^{-2/3} C``) or the isochoric principal stretches ``l_a``.
+LAWS = {
+    "neo-hookean": "(c10,): W = c10 (I1 - 3)",
+    "mooney-rivlin": "(c10, c01) or (c10, c01, c11): W = c10 (I1 - 3) + c01 (I2 - 3) + c11 (I1 - 3)(I2 - 3)",
+    "yeoh": "(c10,), (c10, c20) or (c10, c20, c30): W = sum_i ci0 (I1 - 3)^i",
+    "polynomial": "(c10, c01, c20, c11, c02): W = sum_{i+j<=2} cij (I1 - 3)^i (I2 - 3)^j",
+    "ogden": "(mu1, alpha1[, mu2, alpha2[, mu3, alpha3]]): W = sum_p mu_p / alpha_p (l1^alpha_p + l2^alpha_p "
+             "+ l3^alpha_p - 3), initial shear modulus sum_p mu_p alpha_p / 2",
+    "veronda-westmann": "(c1, c2): W = c1 (exp(c2 (I1 - 3)) - 1) - c1 c2 / 2 (I2 - 3), c2 dimensionless",
+    "humphrey": "(c1, c2): W = c1 (exp(c2 (I1 - 3)) - 1), c2 dimensionless",
+}
+
+_N_PARAMETERS = {"neo-hookean": (1,), "mooney-rivlin": (2, 3), "yeoh": (1, 2, 3), "polynomial": (5,),
+                 "ogden": (2, 4, 6),
+                 "veronda-westmann": (2,), "humphrey": (2,)}
+
+
+def initial_shear_modulus(law: str, parameters) -> float:
+    """Small-strain shear modulus mu0 (Pa) of ``law`` with ``parameters`` (see :data:`LAWS`)."""
+    p = tuple(float(v) for v in parameters)
+    if law == "neo-hookean" or law == "yeoh":
+        return 2.0 * p[0]
+    if law in ("mooney-rivlin", "polynomial"):
+        return 2.0 * (p[0] + p[1])
+    if law == "ogden":
+        return 0.5 * sum(m * a for m, a in zip(p[0::2], p[1::2]))
+    if law == "veronda-westmann":
+        return p[0] * p[1]
+    if law == "humphrey":
+        return 2.0 * p[0] * p[1]
+    raise MaterialError(f"material law {law!r} is not known; expected one of {sorted(LAWS)}")
+
+
+def _stress_like(law: str) -> tuple:
+    """Mask of the parameters that scale with stress (Pa); the others are exponents."""
+    n = max(_N_PARAMETERS[law])
+    if law == "ogden":
+        return tuple(i % 2 == 0 for i in range(n))
+    if law in ("veronda-westmann", "humphrey"):
+        return (True, False)
+    return (True,) * n
+
+
+@dataclass(frozen=True)
+class Hyperelastic(NeoHookean):
+    """Nearly incompressible isotropic solid with any law of :data:`LAWS`.
+
+    The same split as :class:`NeoHookean`: the law is the isochoric energy
+    (of ``J^{-2/3} C``) and ``kappa/2 (J - 1)^2`` the volumetric penalty.
+    ``c1`` is derived: half the law's initial shear modulus, so that code that
+    reads a material's stiffness as C1 (bulk modulus ratios, C1 scalings of
+    the diagnosis) sees the neo-Hookean equivalent at small strain.
+
+    Parameters
+    ----------
+    law : str
+        A key of :data:`LAWS`.
+    parameters : tuple of float
+        The law's parameters in the order of :data:`LAWS`; stress-like ones
+        in Pa, exponents dimensionless.
+    kappa, density, kappa_ratio
+        As :class:`NeoHookean` (``kappa`` defaults to ``kappa_ratio * c1``).
+
+    Raises
+    ------
+    MaterialError
+        Unknown law, wrong number of parameters, non-finite values, a
+        non-positive initial shear modulus, or an Ogden term with
+        ``alpha_p = 0`` or ``mu_p alpha_p <= 0`` (a term that softens
+        under load, unstable at large strain).
+    """
+
+    c1: float | None = None
+    law: str = "neo-hookean"
+    parameters: tuple = ()
+
+    def __post_init__(self):
+        law = str(self.law).lower()
+        if law not in LAWS:
+            raise MaterialError(f"material law {self.law!r} is not known; expected one of {sorted(LAWS)}")
+        try:
+            p = tuple(float(v) for v in self.parameters)
+        except (TypeError, ValueError):
+            raise MaterialError(f"{law} parameters must be numbers, got {self.parameters!r}") from None
+        if len(p) not in _N_PARAMETERS[law]:
+            raise MaterialError(f"{law} takes {' or '.join(map(str, _N_PARAMETERS[law]))} parameters "
+                                f"({LAWS[law]}), got {len(p)}: {p}")
+        if not all(math.isfinite(v) for v in p):
+            raise MaterialError(f"{law} parameters must be finite, got {p}")
+        if law == "ogden":
+            for i, (m, a) in enumerate(zip(p[0::2], p[1::2]), start=1):
+                if a == 0.0 or not m * a > 0.0:
+                    raise MaterialError(
+                        f"ogden term {i}: mu{i} * alpha{i} must be > 0 (mu{i} = {m:g} Pa, alpha{i} = {a:g}); "
+                        f"a term with mu alpha <= 0 softens under load")
+        if law in ("veronda-westmann", "humphrey") and not p[1] > 0.0:
+            raise MaterialError(f"{law}: the exponent c2 must be > 0, got {p[1]:g}")
+        mu0 = initial_shear_modulus(law, p)
+        if not mu0 > 0.0:
+            raise MaterialError(f"{law} parameters {p} give a non-positive initial shear modulus "
+                                f"mu0 = {mu0:g} Pa; a solid needs mu0 > 0")
+        if self.c1 is not None and not math.isclose(float(self.c1), mu0 / 2.0, rel_tol=1e-9):
+            raise MaterialError(f"Hyperelastic.c1 is derived (mu0 / 2 = {mu0 / 2:g} Pa for {law} {p}); "
+                                f"got c1 = {self.c1!r}: leave it out")
+        object.__setattr__(self, "law", law)
+        object.__setattr__(self, "parameters", p)
+        object.__setattr__(self, "c1", mu0 / 2.0)
+        super().__post_init__()
+
+    def with_c1(self, c1: float) -> "Hyperelastic":
+        """Same law scaled so that its initial shear modulus is ``2 c1`` (exponents kept)."""
+        f = _check_positive("c1 (Pa)", c1) / self.c1
+        p = tuple(v * f if s else v for v, s in zip(self.parameters, _stress_like(self.law)))
+        return Hyperelastic(law=self.law, parameters=p, kappa=self.kappa * f, density=self.density)
+
+    def energy_terms(self):
+        """The law as kernel terms: polynomial, Ogden and exponential coefficients.
+
+        Returns
+        -------
+        poly : (6,) array
+            ``c10, c01, c11, c20, c30, c02`` (Pa) of ``sum cij (I1 - 3)^i (I2 - 3)^j``.
+        ogden : (n, 2) array
+            ``(mu_p, alpha_p)`` of ``mu_p / alpha_p (sum_a l_a^alpha_p - 3)``.
+        expo : (n, 2) array
+            ``(c, k)`` of ``c (exp(k (I1 - 3)) - 1)``.
+        """
+        return energy_terms(self.law, self.parameters)
+
+
+def energy_terms(law: str, parameters):
+    """Kernel terms of a law (see :meth:`Hyperelastic.energy_terms`)."""
+    p = list(parameters)
+    poly = np.zeros(6)
+    ogden = np.zeros((0, 2))
+    expo = np.zeros((0, 2))
+    if law == "neo-hookean":
+        poly[0] = p[0]
+    elif law == "mooney-rivlin":
+        poly[0], poly[1] = p[0], p[1]
+        if len(p) > 2:
+            poly[2] = p[2]
+    elif law == "yeoh":
+        poly[0] = p[0]
+        if len(p) > 1:
+            poly[3] = p[1]
+        if len(p) > 2:
+            poly[4] = p[2]
+    elif law == "polynomial":
+        poly[0], poly[1], poly[3], poly[2], poly[5] = p
+    elif law == "ogden":
+        ogden = np.array(p, dtype=float).reshape(-1, 2)
+    elif law == "veronda-westmann":
+        expo = np.array([[p[0], p[1]]])
+        poly[1] = -0.5 * p[0] * p[1]
+    elif law == "humphrey":
+        expo = np.array([[p[0], p[1]]])
+    else:
+        raise MaterialError(f"material law {law!r} is not known; expected one of {sorted(LAWS)}")
+    return poly, ogden, expo
+
+
+def material_energy_terms(material: NeoHookean):
+    """Kernel terms of any material (a plain :class:`NeoHookean` is ``c10 = c1``)."""
+    if isinstance(material, Hyperelastic):
+        return material.energy_terms()
+    return energy_terms("neo-hookean", (material.c1,))

@@ -20,7 +20,7 @@ from ..mesh.core import Mesh
 from .assembly import FORMULATIONS
 from .contact import Contact
 from .loading import LoadHistory, check_ramp
-from .materials import NeoHookean
+from .materials import Hyperelastic, NeoHookean, material_energy_terms
 
 _COMPONENTS = {"x": 0, "y": 1, "z": 2}
 
@@ -229,6 +229,36 @@ class Problem:
         ka = np.array([mm[l].kappa for l in self.mesh.tissue_labels])
         rho = np.array([mm[l].density for l in self.mesh.tissue_labels])
         return fr @ c1, fr @ ka, fr @ rho
+
+    def gauss_point_laws(self):
+        """The isochoric laws per Gauss point, or None where every material is neo-Hookean.
+
+        Each Gauss point's energy is the tissue-fraction weighted sum of its
+        tissues' laws (the thesis' mixing rule, here of energies): polynomial
+        coefficients add, and each tissue's Ogden and exponential terms are
+        kept as terms of their own, scaled by its fraction.
+
+        Returns
+        -------
+        tuple (poly, og_mu, og_alpha, ex_c, ex_k) or None
+            ``poly`` (n_el, n_gauss, 6) in Pa; the others (n_el, n_gauss, m)
+            and (n_el, n_gauss, k); see :class:`.assembly.Assembler`.
+        """
+        mm = self.material_map()
+        labels = self.mesh.tissue_labels
+        if not any(isinstance(mm[l], Hyperelastic) and mm[l].law != "neo-hookean" for l in labels):
+            return None
+        fr = self.mesh.tissue_fractions()
+        terms = [material_energy_terms(mm[l]) for l in labels]
+        poly = np.einsum("egl,lk->egk", fr, np.array([t[0] for t in terms]))
+        shape = fr.shape[:2]
+        og = [(i, m, a) for i, t in enumerate(terms) for m, a in t[1]]
+        ex = [(i, c, k) for i, t in enumerate(terms) for c, k in t[2]]
+        og_mu = np.stack([fr[..., i] * m for i, m, _ in og], axis=-1) if og else np.zeros(shape + (0,))
+        og_al = np.stack([np.full(shape, a) for _, _, a in og], axis=-1) if og else np.zeros(shape + (0,))
+        ex_c = np.stack([fr[..., i] * c for i, c, _ in ex], axis=-1) if ex else np.zeros(shape + (0,))
+        ex_k = np.stack([np.full(shape, k) for _, _, k in ex], axis=-1) if ex else np.zeros(shape + (0,))
+        return poly, og_mu, og_al, ex_c, ex_k
 
     def gauss_point_fibres(self):
         """Fibre stiffness c2 (Pa) and unit fibre direction per Gauss point, or (None, None).

@@ -302,7 +302,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     c2, fibre = problem.gauss_point_fibres()
     asm = Assembler(mesh, c1, kappa, formulation=problem.formulation,
                     nodal_weight=problem.nodal_pressure_weight,
-                    c2=c2, fibre=fibre)
+                    c2=c2, fibre=fibre, law_terms=problem.gauss_point_laws())
     fext = problem.external_force_history(asm, rho)
     cdofs, cvals = problem.dirichlet_history()
     supported = True
