@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import integrate, optimize
 
-from ..mechanics import Gravity, NeoHookean, Problem, SurfaceTraction, fixed, prescribed, solve
+from ..mechanics import Gravity, Hyperelastic, NeoHookean, Problem, SurfaceTraction, fixed, prescribed, solve
+from ..mechanics.homogeneous import nominal_stress
 from ..mesh.generators import box_mesh, quad_slab_mesh, sphere_octant_shell_mesh, tetrahedralize
 from .common import CaseResult, run_cases, timed
 
@@ -251,6 +252,55 @@ def patch_test(*, n: int = 3, formulation: str = "mean_dilatation", cell: str = 
                               description=patch_test.__doc__.split("\n")[0])
 
 
+#: Parameters (Pa; exponents dimensionless) of the law cases: terms of both
+#: signs where the law allows them, stiffening about as much as silicone.
+LAW_PARAMETERS = {
+    "mooney-rivlin": (400.0, 150.0, 30.0),
+    "yeoh": (500.0, -40.0, 20.0),
+    "polynomial": (400.0, 100.0, 30.0, 20.0, 10.0),
+    "ogden": (300.0, 4.0, -20.0, -3.0, 50.0, 1.5),
+    "veronda-westmann": (800.0, 0.7),
+    "humphrey": (400.0, 0.8),
+}
+
+#: The stretch of each homogeneous law case: uniaxial compression to 40 %
+#: of the height (the silicone tests reach 33 %), equibiaxial and pure-shear tension.
+LAW_STRETCHES = {"uniaxial": 0.4, "equibiaxial": 1.3, "pure_shear": 1.5}
+
+
+@timed
+def homogeneous_law(law: str, mode: str, stretch: float | None = None, *, parameters=None, n: int = 2,
+                    kappa_ratio: float = INCOMPRESSIBLE_RATIO) -> CaseResult:
+    """Homogeneous stretch of a unit cube with a law of ``materials.LAWS``, against its closed form.
+
+    ``uniaxial``: stretch l in z, traction-free sides; ``equibiaxial``: l in
+    x and y, free in z; ``pure_shear``: l in x, y held, free in z. The
+    nominal stress P (reaction on the loaded face over its reference area)
+    divided by the initial shear modulus mu0 is compared with the
+    incompressible closed form of :mod:`itkbiomech.mechanics.homogeneous`.
+    """
+    parameters = LAW_PARAMETERS[law] if parameters is None else tuple(parameters)
+    stretch = LAW_STRETCHES[mode] if stretch is None else float(stretch)
+    mesh, sym = _cube_with_symmetry(n)
+    mat = Hyperelastic(law=law, parameters=parameters, kappa_ratio=kappa_ratio)
+    d = stretch - 1.0
+    if mode == "uniaxial":
+        bcs, face, axis = [prescribed("zmax", d, "z")], "zmax", 2
+    elif mode == "equibiaxial":
+        bcs, face, axis = [prescribed("xmax", d, "x"), prescribed("ymax", d, "y")], "xmax", 0
+    elif mode == "pure_shear":
+        bcs, face, axis = [prescribed("xmax", d, "x"), fixed("ymax", "y")], "xmax", 0
+    else:
+        raise ValueError(f"mode must be one of {tuple(LAW_STRETCHES)}, got {mode!r}")
+    sol = solve(Problem(mesh, mat, sym + bcs), n_steps=6)
+    P = sol.reaction_forces[mesh.node_set(face), axis].sum() / 1.0
+    mu0 = mat.mu
+    ref = float(nominal_stress(law, parameters, stretch, mode)) / mu0
+    name = f"{mode}_{law.replace('-', '_')}"
+    return CaseResult.compare(name, ref, P / mu0, tolerance=1e-3, dofs=3 * mesh.n_nodes,
+                              description=f"{mode.replace('_', ' ')} {law} to l = {stretch:g}, P / mu0")
+
+
 CASES = {
     "uniaxial_stretch_2": lambda: uniaxial_stretch(2.0),
     "equibiaxial_1.5": lambda: equibiaxial_stretch(1.5),
@@ -263,6 +313,8 @@ CASES = {
     "patch_test_tet4_anp": lambda: patch_test(formulation="average_nodal_pressure", cell="tetra",
                                               name="patch_test_tet4_anp"),
 }
+CASES.update({f"{mode}_{law.replace('-', '_')}": (lambda law=law, mode=mode: homogeneous_law(law, mode))
+              for law in LAW_PARAMETERS for mode in LAW_STRETCHES})
 
 
 def run_mechanics_verification(names=None, progress=None):

@@ -94,3 +94,22 @@ def test_cook_membrane_locking_free_tetrahedron():
     assert locked < 3.6
     r = vm.patch_test(formulation="average_nodal_pressure", cell="tetra", name="patch_test_tet4_anp")
     assert r.passed, r
+
+
+@pytest.mark.parametrize("name", [k for k in vm.CASES if k.split("_")[0] in ("uniaxial", "equibiaxial", "pure")
+                                  and k not in ("uniaxial_stretch_2", "equibiaxial_1.5")])
+def test_every_law_matches_its_homogeneous_closed_forms(name):
+    r = vm.CASES[name]()
+    assert r.passed and r.rel_error < 3e-4, r
+
+
+def test_a_wrong_ogden_convention_would_fail():
+    """The cases can fail: Ogden parameters read in the other common convention
+    (W = sum 2 mu / alpha^2 (...), mu0 = sum mu) are 20 % and more off."""
+    from itkbiomech.mechanics.homogeneous import nominal_stress
+
+    p = vm.LAW_PARAMETERS["ogden"]
+    other = tuple(v * 2.0 / p[i + 1] if i % 2 == 0 else v for i, v in enumerate(p))
+    r = vm.homogeneous_law("ogden", "uniaxial")
+    wrong = float(nominal_stress("ogden", other, 0.4)) / (0.5 * sum(m * a for m, a in zip(p[0::2], p[1::2])))
+    assert abs(wrong - r.computed) > 0.2 * abs(r.computed)
