@@ -85,6 +85,10 @@ class NewtonSettings:
         (every step uses ``rtol``) when a contact is frictional: there the
         slip history makes the path part of the answer. None: ``rtol``
         everywhere.
+    max_increment : float
+        Largest load-factor increment the step control grows to (1: no
+        limit); a smaller value samples a load curve densely (with
+        ``solve(on_step=...)``).
     """
 
     rtol: float = 1e-8
@@ -100,6 +104,7 @@ class NewtonSettings:
     extrapolate: bool = False
     intermediate_rtol: float | None = None
     check_stability: bool = True
+    max_increment: float = 1.0
 
 
 @dataclass
@@ -255,7 +260,7 @@ class _Reducer:
 def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | None = None,  # noqa: C901
           linear_solver: str | LinearSolver = "auto", initial_positions: np.ndarray | None = None,
           progress: bool = False, check_supports: bool = True,
-          check_initial_contact: bool = True) -> Solution:
+          check_initial_contact: bool = True, on_step=None) -> Solution:
     """Solve a quasi-static problem by Newton's method with load stepping.
 
     Loads and prescribed displacements ramp linearly with the load factor
@@ -281,6 +286,10 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
         Refuse a start in which the body penetrates a plate (more than 1e-3
         of the mesh size); the unloaded-state iteration turns it off, as its
         first iterate is the loaded shape, pressed into its plate.
+    on_step : callable, optional
+        Called with the :class:`Solution` of every converged load step (its
+        ``load_factor`` below 1 until the last): the load path, for example
+        a force-displacement curve.
 
     Returns
     -------
@@ -297,6 +306,8 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     settings = settings or NewtonSettings()
     if int(n_steps) < 1:
         raise InputError(f"n_steps must be >= 1, got {n_steps}")
+    if not 0.0 < settings.max_increment <= 1.0:
+        raise InputError(f"NewtonSettings.max_increment must lie in (0, 1], got {settings.max_increment!r}")
     mesh = problem.mesh
     c1, kappa, rho = problem.gauss_point_properties()
     c2, fibre = problem.gauss_point_fibres()
@@ -348,7 +359,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     reducer = None
     records = []
     lam = 0.0
-    dlam = 1.0 / int(n_steps)
+    dlam = min(1.0 / int(n_steps), settings.max_increment)
     r_conv, _, W_conv, bad = system.evaluate(x, 0.0, tangent=False)
     if bad.size:
         raise SolverError(f"initial configuration has {bad.size} inverted elements, e.g. {bad[:10].tolist()}")
@@ -411,8 +422,10 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
                 if bar is not None:
                     bar.update(lam - bar.n)
                 cutbacks = 0
-                if rec.iterations <= 4 and dlam < 1.0:
-                    dlam = min(1.0, dlam * 1.5)
+                if rec.iterations <= 4 and dlam < settings.max_increment:
+                    dlam = min(settings.max_increment, dlam * 1.5)
+                if on_step is not None:
+                    on_step(make_solution(x, lam, r_conv, W_conv))
             else:
                 system.restore(saved)        # multipliers and frozen sets of the failed try
                 cutbacks += 1

@@ -258,3 +258,109 @@ def quadratic_tetrahedra(mesh: Mesh) -> Mesh:
         mids = mesh.n_nodes + np.flatnonzero(member[uniq[:, 0]] & member[uniq[:, 1]])
         sets[name] = np.concatenate([ids, mids])
     return Mesh(nodes, conn, "tetra10", element_labels=mesh.element_labels, node_sets=sets)
+
+
+def _merge_quads(points: np.ndarray, quads: np.ndarray, tol: float):
+    """Merge coincident 2-D points and orient every quad counter-clockwise."""
+    key = np.round(points / tol).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    pts = points[first]
+    q = inverse.ravel()[quads]
+    p = pts[q]
+    area = 0.5 * np.sum(p[:, :, 0] * np.roll(p[:, :, 1], -1, axis=1) - np.roll(p[:, :, 0], -1, axis=1) * p[:, :, 1],
+                        axis=1)
+    q[area < 0] = q[area < 0][:, ::-1]
+    return pts, q
+
+
+def _patch_quads(nu: int, nv: int, offset: int) -> np.ndarray:
+    i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
+    n0 = offset + i * (nv + 1) + j
+    return np.stack([n0.ravel(), (n0 + nv + 1).ravel(), (n0 + nv + 2).ravel(), (n0 + 1).ravel()], axis=1)
+
+
+def cylinder_mesh(radius: float, height: float, n_radial: int, n_height: int, *, sector: str = "quarter",
+                  z0: float = 0.0) -> Mesh:
+    """A circular cylinder of hexahedra (axis z, base at ``z0``), on an O-grid.
+
+    The cross-section is a square core of half the radius surrounded by a
+    ring of elements that follow the circle, so no element degenerates at
+    the axis or the rim. The section is scaled radially (by 1 + 0.3 % at
+    ``n_radial = 8``) so that its area is the circle's, which straight
+    element edges would otherwise cut.
+
+    Parameters
+    ----------
+    radius, height : float
+        In m.
+    n_radial : int
+        Elements from the axis to the rim (>= 2).
+    n_height : int
+        Element layers along the axis.
+    sector : {"quarter", "full"}
+        The quarter x >= 0, y >= 0 (for problems symmetric about x = 0 and
+        y = 0) or the whole cylinder.
+    z0 : float
+        Height of the base, m.
+
+    Returns
+    -------
+    Mesh
+        Node sets and surfaces ``top`` (z = z0 + height), ``bottom``
+        (z = z0) and ``side`` (the curved face); node sets ``x0`` and ``y0``
+        (the symmetry planes) for a quarter.
+    """
+    radius, height = float(radius), float(height)
+    if not (radius > 0 and height > 0):
+        raise MeshError(f"cylinder_mesh radius and height must be > 0 (m), got {radius!r}, {height!r}")
+    n_radial, n_height = int(n_radial), int(n_height)
+    if n_radial < 2 or n_height < 1:
+        raise MeshError(f"cylinder_mesh needs n_radial >= 2 and n_height >= 1, got {n_radial}, {n_height}")
+    if sector not in ("quarter", "full"):
+        raise MeshError(f"sector must be 'quarter' or 'full', got {sector!r}")
+    n_core = max(1, n_radial // 2)                  # core elements per side
+    n_ring = n_radial - n_core                      # elements across the ring
+    a = radius * n_core / n_radial                  # core half-size: elements of about equal width
+    u = np.linspace(0.0, 1.0, n_core + 1)
+    cx, cy = np.meshgrid(u * a, u * a, indexing="ij")
+    pts = [np.stack([cx.ravel(), cy.ravel()], axis=1)]
+    quads = [_patch_quads(n_core, n_core, 0)]
+    s, t = np.meshgrid(u, np.linspace(0.0, 1.0, n_ring + 1), indexing="ij")
+    th = 0.25 * np.pi * s
+    right = np.stack([(1 - t) * a + t * radius * np.cos(th), (1 - t) * a * s + t * radius * np.sin(th)], axis=-1)
+    for patch in (right, right[..., ::-1]):          # the second ring patch is the first mirrored in x = y
+        offset = sum(len(p) for p in pts)
+        pts.append(patch.reshape(-1, 2))
+        quads.append(_patch_quads(n_core, n_ring, offset))
+    tol = 1e-9 * radius
+    p2, q2 = _merge_quads(np.concatenate(pts), np.concatenate(quads), tol)
+    if sector == "full":
+        for axis in (0, 1):
+            m = p2.copy()
+            m[:, axis] *= -1.0
+            p2, q2 = _merge_quads(np.concatenate([p2, m]), np.concatenate([q2, q2 + len(p2)]), tol)
+    # straight element edges cut the circle's area by ~(pi/4n)^2 / 3; scaling the
+    # section radially restores the true area, so that a force (stress x area) is right
+    area = 0.5 * np.abs(np.sum(p2[q2][:, :, 0] * np.roll(p2[q2][:, :, 1], -1, axis=1)
+                               - np.roll(p2[q2][:, :, 0], -1, axis=1) * p2[q2][:, :, 1], axis=1)).sum()
+    p2 = p2 * np.sqrt(np.pi * radius ** 2 / (4.0 if sector == "quarter" else 1.0) / area)
+    radius_rim = np.hypot(p2[:, 0], p2[:, 1]).max()
+    zs = z0 + np.linspace(0.0, height, n_height + 1)
+    nodes = np.concatenate([np.column_stack([p2, np.full(len(p2), z)]) for z in zs])
+    n2 = len(p2)
+    conn = np.concatenate([np.concatenate([q2 + k * n2, q2 + (k + 1) * n2], axis=1) for k in range(n_height)])
+    mesh = Mesh(nodes, conn, "hexahedron")
+    mesh.check_elements(what="cylinder_mesh")
+    r = np.hypot(nodes[:, 0], nodes[:, 1])
+    on_side = r > radius_rim * (1 - 1e-9)
+    bnd = mesh.boundary_faces()
+    sets = {"top": mesh.select_nodes_on_plane([0, 0, z0 + height], [0, 0, 1]),
+            "bottom": mesh.select_nodes_on_plane([0, 0, z0], [0, 0, 1]),
+            "side": np.flatnonzero(on_side)}
+    surfaces = {"top": mesh.select_faces_on_plane([0, 0, z0 + height], [0, 0, 1]),
+                "bottom": mesh.select_faces_on_plane([0, 0, z0], [0, 0, 1]),
+                "side": bnd[np.all(on_side[bnd], axis=1)]}
+    if sector == "quarter":
+        sets["x0"] = mesh.select_nodes_on_plane([0, 0, 0], [1, 0, 0])
+        sets["y0"] = mesh.select_nodes_on_plane([0, 0, 0], [0, 1, 0])
+    return mesh.replace(node_sets=sets, surfaces=surfaces)

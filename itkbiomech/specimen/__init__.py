@@ -1,0 +1,1 @@
+"""Mechanical tests of specimens: measured force curves, FE models of the test, and their diagnosis."""
