@@ -36,6 +36,7 @@ from .errors import (
 from .mechanics import (
     Displacement,
     Gravity,
+    Hyperelastic,
     NeoHookean,
     NewtonSettings,
     NodalForce,
@@ -43,7 +44,6 @@ from .mechanics import (
     Problem,
     Solution,
     SurfaceTraction,
-    Hyperelastic,
     TransverselyIsotropic,
     fixed,
     prescribed,

@@ -20,7 +20,7 @@ RANKS = {
     "errors": 0, "units": 0, "rotations": 0,
     "mesh": 1,
     "mechanics": 2,
-    "model": 3, "itk_adapters": 3,
+    "model": 3, "itk_adapters": 3, "specimen": 3,
     "transform": 4,
     "warp": 5,
     "registration": 6, "metrics": 6, "results": 6,

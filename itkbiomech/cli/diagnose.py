@@ -19,7 +19,25 @@ def add_arguments(dg) -> None:
 
 
 def run(args) -> int:
+    from ..specimen.study import study_kind
+
+    def diagnose_specimen():
+        from ..specimen.diagnosis import diagnose_tests
+        from ..specimen.report import write_specimen_report
+        from ..specimen.study import read_specimen_study
+
+        out = output_folder(args.out, kind="diagnosis", inputs=[args.study])
+        study = read_specimen_study(args.study, allow_outside_paths=args.allow_outside_paths)
+        d = diagnose_tests(study.tests, name=study.name, settings=study.settings, progress=progress)
+        write_specimen_report(d, out, replace=args.force, command=f"itkbiomech diagnose {args.study}")
+        claimed = ", ".join(c["name"] for c in d.claimed) or "nothing"
+        print(f"{study.name}: claimed {claimed}; held-out RMS {d.baseline.heldout_rms_kpa:.3f} -> "
+              f"{d.final.heldout_rms_kpa:.3f} kPa (p = {d.p_value:.2g}); report in {out / 'report.md'}")
+        return 0
+
     def diagnose_study():
+        if study_kind(args.study) == "specimen":
+            return diagnose_specimen()
         out = output_folder(args.out, kind="diagnosis", inputs=[args.study])
         study = read_study(args.study, allow_outside_paths=args.allow_outside_paths)
         d = diagnose(study, out, settings=diagnosis_settings(args), scheduler=args.scheduler or "local",

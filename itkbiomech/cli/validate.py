@@ -1,18 +1,24 @@
-"""``itkbiomech validate CASE``: cross-solver validation on real data (NiftySim's breast compression)."""
+"""``itkbiomech validate CASE``: validation on real data (NiftySim's breast compression, silicone compression tests)."""
 
 from __future__ import annotations
 
 from ..validation.niftysim import format_niftysim_validation, run_niftysim_comparison
-from .common import emit, positive_mm, progress, report_errors
+from .common import emit, output_folder, positive_mm, progress, report_errors
 
 NAME = "validate"
-HELP = "cross-solver validation on real data (NiftySim's breast compression)"
+HELP = "validation on real data (niftysim: NiftySim's breast compression; silicone: measured compression tests)"
 
 
 def add_arguments(va) -> None:
-    va.add_argument("case", choices=("niftysim",))
-    va.add_argument("--data", help="the breast_ct_compression folder (default ../shared/data/breast_ct_compression "
-                                   "beside the checkout, or $ITKBIOMECH_SHARED_DATA/breast_ct_compression)")
+    va.add_argument("case", choices=("niftysim", "silicone"))
+    va.add_argument("--data", help="niftysim: the breast_ct_compression folder; silicone: the folder of phantom "
+                                   "folders (<phantom>/<phantom>_A1.csv ...). Default ../shared/data/<folder> "
+                                   "beside the checkout, or under $ITKBIOMECH_SHARED_DATA")
+    va.add_argument("--phantom", action="append",
+                    help="silicone: only this phantom folder (repeatable; default all)")
+    va.add_argument("--reports", help="silicone: write each phantom's report (summary.json, report.md, figures, "
+                                      "FE checks) to REPORTS/<phantom>")
+    va.add_argument("--force", action="store_true", help="silicone: replace previous reports in --reports")
     va.add_argument("--element", action="append", choices=("tet4", "tet4-anp", "hex8", "tet10"),
                     help="tet4: NiftySim's mesh and element (like for like); tet4-anp: NiftySim's mesh with the "
                          "locking-free average-nodal-pressure tetrahedron; hex8: locking-free Q1/P0 mesh of the "
@@ -39,6 +45,8 @@ def add_arguments(va) -> None:
 
 
 def run(args) -> int:
+    if args.case == "silicone":
+        return _silicone(args)
     elements = tuple(args.element) if args.element else ("tet4", "tet4-anp")
     # the explicit run always starts from rest: a start from NiftySim's state
     # is static only
@@ -53,5 +61,17 @@ def run(args) -> int:
         emit(args, out, format_niftysim_validation)
         # every run is reported; a failed one makes the exit status 1
         return 1 if any(r.get("status") == "failed" for r in out["runs"]) else 0
+
+    return report_errors(validate)
+
+
+def _silicone(args) -> int:
+    from ..validation.silicone import format_silicone_validation, run_silicone_validation
+
+    def validate():
+        reports = output_folder(args.reports, kind="reports") if args.reports else None
+        out = run_silicone_validation(args.data, phantoms=args.phantom, reports=reports, replace=args.force,
+                                      progress=progress)
+        return emit(args, out, format_silicone_validation)
 
     return report_errors(validate)

@@ -17,9 +17,9 @@ adds a fibre term.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
-from dataclasses import dataclass
 
 from ..errors import MaterialError
 

@@ -25,8 +25,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError, SolverError
-from ..mechanics import (Contact, Frictional, Frictionless, Hyperelastic, NewtonSettings, Problem, RigidPlate,
-                         fixed, prescribed, solve)
+from ..mechanics import (
+    Contact,
+    Frictional,
+    Frictionless,
+    Hyperelastic,
+    NewtonSettings,
+    Problem,
+    RigidPlate,
+    fixed,
+    prescribed,
+    solve,
+)
 from ..mesh.generators import cylinder_mesh
 
 log = logging.getLogger(__name__)
