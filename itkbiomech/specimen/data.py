@@ -91,12 +91,12 @@ def _unit_of(column: str, table: dict, what: str, path) -> float:
 
 def _find_column(columns, wanted: str | None, candidates, what: str, path) -> int:
     if wanted is not None:
-        matches = [i for i, c in enumerate(columns) if c == wanted or c.split("(")[0].strip() == wanted]
+        matches = [i for i, c in enumerate(columns) if c == wanted or re.split(r"[\(\[]", c)[0].strip() == wanted]
         if not matches:
             raise InputError(f"{path}: no column {wanted!r} for the {what}; the columns are {columns}")
         return matches[0]
     for i, c in enumerate(columns):
-        if c.split("(")[0].split("[")[0].strip().lower() in candidates:
+        if re.split(r"[\(\[]", c)[0].strip().lower() in candidates:
             return i
     raise InputError(f"{path}: no {what} column (looked for {sorted(candidates)}); the columns are {columns}. "
                      f"Name it with displacement_column= / force_column=")

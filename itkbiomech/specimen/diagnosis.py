@@ -7,7 +7,9 @@ curves:
    (<= 10 % strain by default), frictionless plates, incompressible. With
    frictionless plates the FE solution of the cylinder is the homogeneous one,
    so the baseline's curve is the closed form (the FE run of the report
-   checks it).
+   checks it). The same law refitted on the whole range is the first
+   rung's reference where it predicts better: a law is claimed for its
+   shape, not for the range it was fitted on.
 2. **Error**: the stress residual against strain, per series.
 3. **Candidates**, each an extension of the current model, fitted and
    scored: ``material_law`` (every law of :data:`~.fit.LAW_VARIANTS`),
@@ -181,6 +183,7 @@ class SpecimenDiagnosis:
     settings: SpecimenSettings
     fe_runs: list = field(default_factory=list)
     intervals: dict = field(default_factory=dict)
+    refit: Evaluation | None = None
 
     @property
     def peak_kpa(self) -> float:
@@ -195,6 +198,8 @@ class SpecimenDiagnosis:
             "series": {s: {"tests": c.n_tests, "max_strain": float(c.strain[-1])} for s, c in self.curves.items()},
             "baseline": {"law": "neo-hookean", "fit_strain": self.settings.small_strain,
                          "heldout_rms_kpa": self.baseline.heldout_rms_kpa},
+            "refit": None if self.refit is None else {"law": "neo-hookean", "fit_strain": "all",
+                                                      "heldout_rms_kpa": self.refit.heldout_rms_kpa},
             "claimed": [c["effect"] for c in self.claimed],
             "claims": self.claimed,
             "final": {"law": final_fit.model.variant, "parameters": _pooled_parameters(self.final),
@@ -294,7 +299,10 @@ def diagnose_tests(tests_by_series: dict, *, name: str = "specimen", settings: S
     baseline = _evaluate("baseline", curves, fit_baseline)
     say(f"{name}: baseline neo-Hookean (<= {st.small_strain:.0%} strain) held-out RMS "
         f"{baseline.heldout_rms_kpa:.3f} kPa")
-    current = baseline
+    # the baseline's law refitted on the whole range: a law is claimed for its shape, so it must beat
+    # this too (the better of the two is the first rung's reference; neither is a cause)
+    refit = _evaluate("neo-hookean refit", curves, lambda s: (fit_model(curves[s], base_model), None))
+    current = refit if refit.heldout_rms_kpa < baseline.heldout_rms_kpa else baseline
     claimed, rungs, fe_runs = [], [], []
     done = set()
     for rung in range(st.max_rungs):
@@ -302,7 +310,7 @@ def diagnose_tests(tests_by_series: dict, *, name: str = "specimen", settings: S
         for effect in st.effects:
             if effect != "material_law" and effect in done:
                 continue
-            cands += _candidates(effect, current, curves, st, fe_runs, first=(rung == 0))
+            cands += _candidates(effect, current, curves, st, fe_runs, first=(current in (baseline, refit)))
         rows = [_score(cand, current, st) for cand in cands]
         best = _choose(cands, rows, st)
         rungs.append({"rung": rung + 1, "current": current.name,
@@ -323,7 +331,7 @@ def diagnose_tests(tests_by_series: dict, *, name: str = "specimen", settings: S
     p = paired_test(baseline.binned(st.n_bins), current.binned(st.n_bins)) if claimed else 1.0
     intervals = _single_test_intervals(current, tests_by_series, grid)
     return SpecimenDiagnosis(name, curves, baseline, rungs, current, claimed, p, time.perf_counter() - t0, st,
-                             fe_runs, intervals)
+                             fe_runs, intervals, refit)
 
 
 def _single_test_intervals(final: Evaluation, tests_by_series: dict, grid) -> dict:
@@ -382,6 +390,9 @@ def _score(cand: Evaluation, current: Evaluation, st: SpecimenSettings) -> dict:
                      f"better (held-out gain {gain:+.0%}): not identifiable from these tests"
                      + (" (one aspect ratio: the law's stiffening absorbs the plates' friction)"
                         if cand.name == "plate_friction" else ""))
+    elif gain >= st.min_gain and aic_drop > st.min_aic_drop and p >= st.alpha:
+        notes.append(f"predicts the other casting {gain:.0%} better, but not significantly (p = {p:.2g}): "
+                     f"not identifiable against the spread between the castings")
     passes = gain >= st.min_gain and p < st.alpha and aic_drop > st.min_aic_drop
     return {"name": cand.name, "heldout_rms_kpa": cand.heldout_rms_kpa, "gain": gain, "p_value": p,
             "aic_drop": aic_drop, "passes": bool(passes), "notes": notes, "evaluation": cand.to_json()}
@@ -395,8 +406,8 @@ def _candidates(effect: str, current: Evaluation, curves: dict, st: SpecimenSett
                        if on) for s, f in current.fits.items()}
     if effect == "material_law":
         for v in st.laws:
-            if not first and v == current.fits[next(iter(current.fits))].model.variant:
-                continue
+            if v == current.fits[next(iter(current.fits))].model.variant:
+                continue            # the current law (neo-Hookean at first: the baseline and its refit)
             out.append(_evaluate(f"material_law:{v}", curves, lambda s, v=v: (
                 fit_model(curves[s], current.fits[s].model if not first else TestModel(v, ()), variant=v,
                           free_extra=extras[s], ratio=current.ratios.get(s)), current.ratios.get(s))))
@@ -439,7 +450,10 @@ def _candidates(effect: str, current: Evaluation, curves: dict, st: SpecimenSett
         chosen[s] = (fit, ratio)
         spread = (max(prof.values()) - min(prof.values())) / max(min(prof.values()), 1e-300)
         drop = fit.n * math.log(prof[0.0] / max(fit.sse, 1e-300))
-        if drop < 2.0:
+        if drop < 0.0:
+            notes.append(f"series {s}: every friction coefficient tried "
+                         f"({', '.join(_mu_name(m) for m in st.friction_grid)}) fits worse than frictionless plates")
+        elif drop < 2.0:
             notes.append(f"series {s}: friction is not identifiable from this test: the best coefficient "
                          f"({_mu_name(fit.model.mu)}) lowers the fit's n ln SSE by {drop:.2f} only, less than the "
                          f"AIC price of its parameter; the law's stiffening absorbs the friction "
