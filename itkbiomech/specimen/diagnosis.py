@@ -86,8 +86,8 @@ class SpecimenSettings:
         Smallest drop of Akaike's criterion (each fit) of a claim.
     tie_tolerance : float
         Candidates whose held-out RMS is within this fraction of the best one
-        count as equal; of those the one with fewest parameters (and no
-        identifiability note) is claimed.
+        count as equal; of those, one whose parameters are identifiable and,
+        of those, the one with fewest parameters is claimed.
     laws : tuple of str
         The law variants the ``material_law`` candidate tries.
     friction_grid : tuple of float
@@ -364,14 +364,15 @@ def _single_test_intervals(final: Evaluation, tests_by_series: dict, grid) -> di
 
 def _choose(cands: list, rows: list, st: SpecimenSettings):
     """The claim of a rung: the passing candidate of lowest held-out error, or, within
-    ``tie_tolerance`` of it, the one with fewest parameters and no identifiability note
-    (parsimony: of models that predict the other casting equally well, the simplest)."""
+    ``tie_tolerance`` of it, one without an identifiability note and, of those, the one
+    with fewest parameters (parsimony: of models that predict the other casting equally
+    well, the simplest whose parameters the test determines)."""
     passing = [(c, r) for c, r in zip(cands, rows) if r["passes"]]
     if not passing:
         return None
     best = min(r["heldout_rms_kpa"] for _, r in passing)
     tied = [(c, r) for c, r in passing if r["heldout_rms_kpa"] <= best * (1.0 + st.tie_tolerance)]
-    return min(tied, key=lambda cr: (max(f.k for f in cr[0].fits.values()), bool(cr[1]["notes"]),
+    return min(tied, key=lambda cr: (bool(cr[1]["notes"]), max(f.k for f in cr[0].fits.values()),
                                      cr[1]["heldout_rms_kpa"]))
 
 
