@@ -4,6 +4,10 @@
     python docs/tables.py record itkbiomech-demo/diagnosis --truth itkbiomech-demo/study/truth/truth.json \
         --command "itkbiomech demo" --version $(git rev-parse --short HEAD) --out docs/data/demo-small.json
 
+    # keep the record of a validate-silicone run
+    python docs/tables.py silicone silicone.json --command "itkbiomech validate silicone --json" \
+        --version $(git rev-parse --short HEAD) --out docs/data/silicone.json
+
     # print the table of some records, or rewrite the tables of a page in place
     python docs/tables.py render docs/data/demo-small.json
     python docs/tables.py update docs/diagnosis.md
@@ -22,7 +26,7 @@ import re
 import sys
 from pathlib import Path
 
-from itkbiomech.report.tables import diagnosis_record, diagnosis_table
+from itkbiomech.report.tables import diagnosis_record, diagnosis_table, silicone_record, silicone_table
 
 DATA = Path(__file__).resolve().parent / "data"
 BLOCK = re.compile(r"(<!-- table: (?P<files>[^>]*?) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
@@ -31,6 +35,8 @@ BLOCK = re.compile(r"(<!-- table: (?P<files>[^>]*?) -->\n)(?P<body>.*?)(<!-- /ta
 def render_block(files: str) -> str:
     """The table of the records named in a block's opening marker."""
     records = [json.loads((DATA / f).read_text()) for f in files.split()]
+    if len(records) == 1 and records[0].get("kind") == "silicone":
+        return silicone_table(records[0]) + "\n"
     return diagnosis_table(records) + "\n"
 
 
@@ -48,6 +54,11 @@ def main(argv=None) -> int:
     rec.add_argument("--command", default="")
     rec.add_argument("--version", default="")
     rec.add_argument("--out", required=True)
+    sil = sub.add_parser("silicone", help="extract the record of a `validate silicone --json` output")
+    sil.add_argument("validation")
+    sil.add_argument("--command", default="")
+    sil.add_argument("--version", default="")
+    sil.add_argument("--out", required=True)
     ren = sub.add_parser("render", help="print the table of records")
     ren.add_argument("records", nargs="+")
     upd = sub.add_parser("update", help="regenerate the table blocks of pages in place")
@@ -57,6 +68,10 @@ def main(argv=None) -> int:
         summary = json.loads((Path(args.diagnosis) / "summary.json").read_text())
         truth = json.loads(Path(args.truth).read_text()) if args.truth else None
         record = diagnosis_record(summary, truth, command=args.command, version=args.version)
+        Path(args.out).write_text(json.dumps(record, indent=2) + "\n")
+    elif args.what == "silicone":
+        record = silicone_record(json.loads(Path(args.validation).read_text()), command=args.command,
+                                 version=args.version)
         Path(args.out).write_text(json.dumps(record, indent=2) + "\n")
     elif args.what == "render":
         print(diagnosis_table([json.loads(Path(f).read_text()) for f in args.records]))

@@ -25,7 +25,7 @@ import numpy as np
 from scipy import optimize
 
 from ..errors import InputError, SolverError
-from ..model import simulate
+from ..model import SILICONE_OGDEN_ALPHA, simulate
 
 __all__ = ["Candidate", "CandidateFit", "candidates_for", "fit_candidate", "screen_candidate", "WALL_LAYER_MM"]
 
@@ -81,6 +81,8 @@ class Candidate:
             return spec.with_unloading()
         if e == "anisotropy":
             return spec.with_fibre(np.eye(3)[opts["axis"]], float(np.exp(t[0])))
+        if e == "material_law":
+            return spec.with_material_law(float(t[0]))
         raise InputError(f"unknown candidate effect {e!r}")
 
     def physical(self, theta) -> dict:
@@ -104,6 +106,8 @@ class Candidate:
             return {"ct_pa_per_m": float(10 ** t[0])}
         if e == "anisotropy":
             return {"fibre_axis": "xyz"[dict(self.options)["axis"]], "fibre_ratio": float(np.exp(t[0]))}
+        if e == "material_law":
+            return {"ogden_alpha": float(t[0])}
         return {}
 
     def uncertainty(self, theta, se, sensitivity, resolution_mm: float) -> dict:
@@ -219,7 +223,14 @@ def _candidates(study, spec, mesh) -> list:
         out.append(Candidate("unloaded_reference", (), (), (), (), (),
                              description="unloaded state under the source gravity before the target load",
                              sweep=((),)))
-    if spec.fibre is None:
+    if spec.ogden_alpha is None and spec.fibre is None:
+        # the strain stiffening of a one-term Ogden law; screened at the exponent of the measured silicone
+        # EF10_100T (itkbiomech validate silicone: ogden-1 alpha 5.5, both castings)
+        out.append(Candidate("material_law", ("ogden_alpha",), (2.0,), (0.5,), (12.0,), (0.2,),
+                             description="one-term Ogden law instead of neo-Hookean (exponent alpha; alpha = 2 is "
+                                         "neo-Hookean), same small-strain C1", warm=True,
+                             sweep=((SILICONE_OGDEN_ALPHA,),)))
+    if spec.fibre is None and spec.ogden_alpha is None:
         for axis in range(3):
             out.append(Candidate("anisotropy", ("log_fibre_ratio",), (0.0,), (np.log(0.05),), (np.log(10.0),), (0.2,),
                                  options=(("axis", axis),),

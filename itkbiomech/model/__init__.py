@@ -24,8 +24,8 @@ from .chest_wall import chest_wall_faces, chest_wall_nodes, wall_master, wall_si
 from .mesh import block_edge_mm, body_signed_distance, model_mesh
 from .problem import PLATE_CN, build_problem, supports_beyond_plates
 from .solve import simulate, solver_settings
-from .spec import ModelSpec, baseline_spec, resolve_chest_wall
+from .spec import SILICONE_OGDEN_ALPHA, ModelSpec, baseline_spec, resolve_chest_wall
 
-__all__ = ["ModelSpec", "baseline_spec", "resolve_chest_wall", "wall_master", "wall_signed_distance_mm",
+__all__ = ["SILICONE_OGDEN_ALPHA", "ModelSpec", "baseline_spec", "resolve_chest_wall", "wall_master", "wall_signed_distance_mm",
            "chest_wall_nodes", "chest_wall_faces", "model_mesh", "body_signed_distance", "block_edge_mm",
            "PLATE_CN", "build_problem", "supports_beyond_plates", "simulate", "solver_settings"]

@@ -13,6 +13,7 @@ from ..mechanics import (
     Frictional,
     Frictionless,
     Gravity,
+    Hyperelastic,
     NeoHookean,
     Problem,
     RigidPlate,
@@ -43,8 +44,15 @@ def _rotate(v, rot_deg):
 def _materials(spec: ModelSpec):
     dens = dict(spec.density)
     out = {}
+    anisotropic = spec.fibre is not None and spec.fibre_ratio > 0
+    if anisotropic and spec.ogden_alpha is not None:
+        raise InputError("a model with fibres (anisotropy) and an Ogden law (material_law) is not supported: "
+                         "the fibre terms are neo-Hookean's")
     for lab, c1 in spec.c1:
-        if spec.fibre is not None and spec.fibre_ratio > 0:
+        if spec.ogden_alpha is not None:
+            a = spec.ogden_alpha          # mu alpha / 2 = 2 C1: the same small-strain shear modulus
+            out[lab] = Hyperelastic(law="ogden", parameters=(4.0 * c1 / a, a), density=dens.get(lab, 1000.0))
+        elif anisotropic:
             out[lab] = TransverselyIsotropic(c1=c1, c2=spec.fibre_ratio * c1, fibre=spec.fibre,
                                              density=dens.get(lab, 1000.0))
         else:

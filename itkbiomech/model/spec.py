@@ -17,7 +17,12 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["ModelSpec", "baseline_spec", "resolve_chest_wall"]
+__all__ = ["ModelSpec", "baseline_spec", "resolve_chest_wall", "SILICONE_OGDEN_ALPHA"]
+
+#: The exponent of the one-term Ogden law fitted to the measured silicone EF10_100T (the thesis'
+#: phantom stiffness) by ``itkbiomech validate silicone`` (5.52 on casting A, see docs/silicone.md):
+#: the phantoms' hidden ``material_law`` and the diagnosis' screening point.
+SILICONE_OGDEN_ALPHA = 5.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +52,10 @@ class ModelSpec:
     loaded : bool
         The source image shows the shape loaded by the source gravity; the
         unloaded state is computed before the target load.
+    ogden_alpha : float or None
+        Exponent of a one-term Ogden law replacing neo-Hookean in every
+        tissue, with the same small-strain shear modulus 2 C1 (alpha = 2 is
+        neo-Hookean); None: neo-Hookean.
     """
 
     c1: tuple
@@ -60,6 +69,7 @@ class ModelSpec:
     plate_ct: float = 2.9e4
     plate_rotation: tuple = ()
     loaded: bool = False
+    ogden_alpha: float | None = None
 
     def c1_of(self, label: int) -> float:
         return dict(self.c1)[int(label)]
@@ -94,6 +104,13 @@ class ModelSpec:
         rot = tuple(float(x) for x in rotation_deg)
         return dataclasses.replace(self, plate_rotation=rest + ((target, int(plate), rot),))
 
+    def with_material_law(self, alpha: float) -> "ModelSpec":
+        """Every tissue with a one-term Ogden law of exponent ``alpha`` (same small-strain stiffness)."""
+        a = float(alpha)
+        if not (np.isfinite(a) and a > 0):
+            raise InputError(f"the Ogden exponent alpha must be a positive number, got {alpha!r}")
+        return dataclasses.replace(self, ogden_alpha=a)
+
     def with_unloading(self) -> "ModelSpec":
         return dataclasses.replace(self, loaded=True)
 
@@ -109,6 +126,9 @@ class ModelSpec:
         if self.plate_law == "frictional":
             d["plate_mu"] = self.plate_mu
             d["plate_ct_pa_per_m"] = self.plate_ct
+        if self.ogden_alpha is not None:
+            d["material_law"] = "ogden-1"
+            d["ogden_alpha"] = self.ogden_alpha
         if self.plate_rotation:
             d["plate_rotation_deg"] = [{"target": t, "plate": p, "rotation": list(r)}
                                        for t, p, r in self.plate_rotation]

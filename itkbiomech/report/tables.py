@@ -95,3 +95,62 @@ def diagnosis_table(records) -> str:
             run += f" at {r['version']}"
         lines.append(f"| {r['study']} | {hidden} | {claimed} | {gain} | {floors} | {r['seconds']:.0f} s | {run} |")
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------
+# validate silicone: one row per phantom, next to the authors' fits
+# --------------------------------------------------------------------------
+
+#: The columns of :func:`silicone_table`.
+SILICONE_COLUMNS = ("phantom", "peak (kPa)", "baseline held-out RMS (kPa)", "claimed", "final law, parameters",
+                    "final held-out RMS (kPa)", "p", "authors' best (AIC), S (kPa)", "time (s)")
+
+
+def silicone_record(out: dict, *, command: str = "", version: str = "") -> dict:
+    """The extract of a ``validate silicone`` JSON that the docs table needs."""
+    rows = []
+    for r in out["phantoms"]:
+        a = r.get("authors") or {}
+        rows.append({"name": r["name"], "peak_kpa": r["peak_kpa"], "baseline": r["baseline"],
+                     "refit": r.get("refit"), "claimed": r["claimed"],
+                     "claims": [{k: c[k] for k in ("name", "heldout_rms_kpa", "gain", "p_value", "aic_drop", "notes")}
+                                for c in r["claims"]],
+                     "final": {k: r["final"][k] for k in ("law", "parameters", "parameter_names", "mu",
+                                                          "heldout_rms_kpa", "intervals")},
+                     "p_value": r["p_value"], "wall_s": r["wall_s"],
+                     "friction": _friction_verdict(r),
+                     "authors": {"best_by_aic": a.get("best_by_aic"), "best_S_kpa": a.get("best_S_kpa")}})
+    return {"kind": "silicone", "command": command, "version": version, "wall_s": out["wall_s"], "phantoms": rows}
+
+
+def _friction_verdict(row: dict) -> str:
+    """What the last rung said of the plates' friction."""
+    for rung in reversed(row.get("rungs", [])):
+        for c in rung["candidates"]:
+            if c["name"] == "plate_friction":
+                if c["passes"]:
+                    return "claimed" if c["name"] == rung["claimed"] else "passes"
+                return "; ".join(c["notes"]) or f"held-out gain {c['gain']:+.0%}"
+    return "not tried"
+
+
+def silicone_table(record: dict) -> str:
+    """The ``validate silicone`` table of a :func:`silicone_record`."""
+    lines = ["| " + " | ".join(SILICONE_COLUMNS) + " |", "|" + "---|" * len(SILICONE_COLUMNS)]
+    for r in record["phantoms"]:
+        f = r["final"]
+        params = ", ".join(f"{n} {v:.3g}" for n, v in zip(f["parameter_names"], f["parameters"]) if n != "mu")
+        if f.get("mu"):
+            params += ", bonded plates" if f["mu"] >= 10 else f", mu {f['mu']:g}"
+        a = r["authors"]
+        authors = f"{a['best_by_aic']}, {a['best_S_kpa']:.3f}" if a.get("best_by_aic") else "-"
+        lines.append(f"| {r['name']} | {r['peak_kpa']:.1f} | {r['baseline']['heldout_rms_kpa']:.3f} | "
+                     f"{', '.join(c['name'] for c in r['claims']) or 'nothing'} | {f['law']}: {params} | "
+                     f"{f['heldout_rms_kpa']:.3f} | {r['p_value']:.2g} | {authors} | {r['wall_s']:.0f} |")
+    lines.append("")
+    lines.append(f"Made by `{record['command']}` at commit {record['version']} "
+                 f"({record['wall_s'] / 60:.1f} min for the {len(record['phantoms'])} phantoms on 2 cores).")
+    return "\n".join(lines)
+
+
+__all__ += ["silicone_record", "silicone_table", "SILICONE_COLUMNS"]

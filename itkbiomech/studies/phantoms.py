@@ -42,6 +42,8 @@ Effects (the names of the diagnosis' causes):
 ``chest_wall_sliding``      the back slides on the wall: tied, CT 20-100 kPa/m
 ``unloaded_reference``      the source shape is loaded by its gravity (recorded unloaded)
 ``anisotropy``              transversely isotropic, stiffer along x (AP), c2/C1 = 2-5
+``material_law``            every tissue a one-term Ogden law, exponent 0.9-1.1 x that of the
+                            measured silicone EF10_100T (5.5; neo-Hookean is 2), same small-strain C1
 ==========================  ===========================================================
 
 Effects combine with ``+`` (``"global_stiffness+plate_friction"``). The seed
@@ -65,7 +67,15 @@ from scipy import ndimage
 from ..errors import InputError, SolverError
 from ..itk_adapters import ImageGrid, image_from_array, read_image_array
 from ..mechanics import solve
-from ..model import baseline_spec, build_problem, model_mesh, resolve_chest_wall, simulate, solver_settings
+from ..model import (
+    SILICONE_OGDEN_ALPHA,
+    baseline_spec,
+    build_problem,
+    model_mesh,
+    resolve_chest_wall,
+    simulate,
+    solver_settings,
+)
 from ..transform import fe_displacement_field, map_points
 from ..warp import warp_image, warp_labels
 from .data import breast_ct_data_dir
@@ -77,7 +87,7 @@ __all__ = ["ANATOMIES", "EFFECTS", "KINDS", "SIZES", "PhantomSpec", "PhantomTrut
 log = logging.getLogger(__name__)
 
 EFFECTS = ("none", "global_stiffness", "inclusion_stiffness", "plate_friction", "plate_pose",
-           "chest_wall_sliding", "unloaded_reference", "anisotropy")
+           "chest_wall_sliding", "unloaded_reference", "anisotropy", "material_law")
 
 #: Size presets: image voxel (mm), fine render voxel, truth element edge (mm),
 #: inclusions per kind and their radius range (mm), targets and their
@@ -153,6 +163,8 @@ def parse_effects(effect: str) -> tuple:
         raise InputError("'none' cannot be combined with another effect")
     if len(set(parts)) != len(parts):
         raise InputError(f"effect {effect!r} names an effect twice")
+    if {"anisotropy", "material_law"} <= set(parts):
+        raise InputError("'anisotropy' and 'material_law' cannot be combined (the fibre terms are neo-Hookean's)")
     return parts
 
 
@@ -490,6 +502,11 @@ def _truth_spec(effects, rng, study, kind="compression"):
             params["chest_wall_ct_pa_per_m"] = ct
         elif e == "unloaded_reference":
             params["source_loaded"] = True
+        elif e == "material_law":
+            alpha = float(rng.uniform(0.9, 1.1) * SILICONE_OGDEN_ALPHA)
+            spec = spec.with_material_law(alpha)
+            params["material_law"] = "ogden-1"
+            params["ogden_alpha"] = alpha
         elif e == "anisotropy":
             ratio = float(rng.uniform(2, 5))
             spec = spec.with_fibre((1.0, 0.0, 0.0), ratio)

@@ -23,6 +23,7 @@ from ..errors import InputError
 from ..specimen.data import read_phantom, series_curve
 from ..specimen.diagnosis import SpecimenSettings, diagnose_tests
 from ..specimen.fit import homogeneous_stress_kpa
+from ..specimen.model import BONDED_MU
 from ..studies.data import shared_data_dir
 
 #: The authors' law names, and how their parameter lists map onto ours.
@@ -47,6 +48,12 @@ AUTHORS_LAWS = {
 def _interleave(p):
     n = len(p) // 2
     return tuple(v for pair in zip(p[:n], p[n:]) for v in pair)
+
+
+#: The table's settings: the friction candidate is bonded plates only (Coulomb's extreme; each
+#: coefficient in between costs FE solves of 15-30 s, which fourteen phantoms cannot afford in the
+#: table's half hour); a phantom's own study (``itkbiomech diagnose``) tries the whole grid.
+TABLE_SETTINGS = SpecimenSettings(friction_grid=(BONDED_MU,), friction_refine=False)
 
 
 def silicone_data_dir() -> Path:
@@ -105,8 +112,7 @@ def run_silicone_validation(data=None, *, phantoms=None, settings: SpecimenSetti
     phantoms : sequence of str, optional
         Only these phantom folders.
     settings : SpecimenSettings, optional
-        Default: the diagnosis' defaults without the friction refinement (the
-        table's time budget; each report says whether friction was refined).
+        Default :data:`TABLE_SETTINGS`.
     reports : path, optional
         Write each phantom's report (summary, figures, FE checks) to ``reports/<phantom>``.
     progress : callable, optional
@@ -128,7 +134,7 @@ def run_silicone_validation(data=None, *, phantoms=None, settings: SpecimenSetti
         if missing:
             raise InputError(f"phantoms {missing} are not under {data}; there are {sorted(names)}")
         folders = [p for p in folders if p.name in set(phantoms)]
-    st = settings or SpecimenSettings(friction_refine=False)
+    st = settings or TABLE_SETTINGS
     say = progress or (lambda m: None)
     t0 = time.perf_counter()
     rows = []

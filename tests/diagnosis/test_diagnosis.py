@@ -405,6 +405,8 @@ def _near_truth(effect, params, truth, uncertainty=None):
         return abs(np.log(params["c1_factor_4"] / truth["c1_factor_per_label"]["4"])) < np.log(2.0)
     if effect == "anisotropy":
         return params["fibre_axis"] == "x" and abs(np.log(params["fibre_ratio"] / truth["fibre_ratio"])) < np.log(2)
+    if effect == "material_law":
+        return abs(params["ogden_alpha"] - truth["ogden_alpha"]) < 1.0
     return True
 
 
