@@ -40,6 +40,7 @@ SUITES = {
     "blockmatching": ("itkbiomech.benchmarks.blockmatching", "run_blockmatching_benchmark",
                       "format_blockmatching_benchmark", _quick),
     "drr": ("itkbiomech.benchmarks.drr", "run_drr_benchmark", "format_drr_benchmark", _quick),
+    "specimen": ("itkbiomech.benchmarks.specimen", "run_specimen_benchmark", "format_specimen_benchmark", _quick),
 }
 
 
