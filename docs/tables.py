@@ -58,6 +58,7 @@ def main(argv=None) -> int:
     sil.add_argument("validation")
     sil.add_argument("--command", default="")
     sil.add_argument("--version", default="")
+    sil.add_argument("--reports", help="the --reports folder of the run (its FE checks join the record)")
     sil.add_argument("--out", required=True)
     ren = sub.add_parser("render", help="print the table of records")
     ren.add_argument("records", nargs="+")
@@ -70,8 +71,13 @@ def main(argv=None) -> int:
         record = diagnosis_record(summary, truth, command=args.command, version=args.version)
         Path(args.out).write_text(json.dumps(record, indent=2) + "\n")
     elif args.what == "silicone":
-        record = silicone_record(json.loads(Path(args.validation).read_text()), command=args.command,
-                                 version=args.version)
+        out = json.loads(Path(args.validation).read_text())
+        if args.reports:          # the FE checks of the phantoms' reports
+            for r in out["phantoms"]:
+                f = Path(args.reports) / r["name"] / "summary.json"
+                if f.is_file() and "fe_checks" not in r:
+                    r["fe_checks"] = json.loads(f.read_text()).get("fe_checks")
+        record = silicone_record(out, command=args.command, version=args.version)
         Path(args.out).write_text(json.dumps(record, indent=2) + "\n")
     elif args.what == "render":
         print(diagnosis_table([json.loads(Path(f).read_text()) for f in args.records]))

@@ -103,7 +103,8 @@ def diagnosis_table(records) -> str:
 
 #: The columns of :func:`silicone_table`.
 SILICONE_COLUMNS = ("phantom", "peak (kPa)", "baseline held-out RMS (kPa)", "claimed", "final law, parameters",
-                    "final held-out RMS (kPa)", "p", "authors' best (AIC), S (kPa)", "time (s)")
+                    "final held-out RMS (kPa)", "p", "authors' best (AIC), S (kPa)",
+                    "authors' fits read back: RMS / S", "plate friction (last rung)", "time (s)")
 
 
 def silicone_record(out: dict, *, command: str = "", version: str = "") -> dict:
@@ -117,20 +118,33 @@ def silicone_record(out: dict, *, command: str = "", version: str = "") -> dict:
                                 for c in r["claims"]],
                      "final": {k: r["final"][k] for k in ("law", "parameters", "parameter_names", "mu",
                                                           "heldout_rms_kpa", "intervals")},
-                     "p_value": r["p_value"], "wall_s": r["wall_s"],
+                     "p_value": r["p_value"], "wall_s": r["wall_s"], "fe_checks": r.get("fe_checks"),
                      "friction": _friction_verdict(r),
-                     "authors": {"best_by_aic": a.get("best_by_aic"), "best_S_kpa": a.get("best_S_kpa")}})
+                     "authors": {"best_by_aic": a.get("best_by_aic"), "best_S_kpa": a.get("best_S_kpa"),
+                                 "readback": _readback(a.get("fits") or {})}})
     return {"kind": "silicone", "command": command, "version": version, "wall_s": out["wall_s"], "phantoms": rows}
 
 
+def _readback(fits: dict):
+    """The range of RMS / S over the authors' fits (our closed forms, their parameters, the mean curve)."""
+    r = [f["rms_kpa"] / f["authors_S_kpa"] for f in fits.values() if f.get("authors_S_kpa")]
+    return [min(r), max(r)] if r else None
+
+
 def _friction_verdict(row: dict) -> str:
-    """What the last rung said of the plates' friction."""
+    """What the last rung that tried it said of the plates' friction, in a few words."""
     for rung in reversed(row.get("rungs", [])):
         for c in rung["candidates"]:
-            if c["name"] == "plate_friction":
-                if c["passes"]:
-                    return "claimed" if c["name"] == rung["claimed"] else "passes"
-                return "; ".join(c["notes"]) or f"held-out gain {c['gain']:+.0%}"
+            if c["name"] != "plate_friction":
+                continue
+            if c["passes"]:
+                return "claimed" if c["name"] == rung["claimed"] else "passes, not claimed"
+            notes = " ".join(c["notes"])
+            if "fits worse than frictionless" in notes:
+                return f"fits worse (held-out {c['gain']:+.0%})"
+            if "not identifiable" in notes:
+                return f"not identifiable (held-out {c['gain']:+.0%})"
+            return f"held-out {c['gain']:+.0%}"
     return "not tried"
 
 
@@ -144,9 +158,23 @@ def silicone_table(record: dict) -> str:
             params += ", bonded plates" if f["mu"] >= 10 else f", mu {f['mu']:g}"
         a = r["authors"]
         authors = f"{a['best_by_aic']}, {a['best_S_kpa']:.3f}" if a.get("best_by_aic") else "-"
+        rb = a.get("readback")
+        readback = f"{rb[0]:.2f} - {rb[1]:.2f}" if rb else "-"
         lines.append(f"| {r['name']} | {r['peak_kpa']:.1f} | {r['baseline']['heldout_rms_kpa']:.3f} | "
                      f"{', '.join(c['name'] for c in r['claims']) or 'nothing'} | {f['law']}: {params} | "
-                     f"{f['heldout_rms_kpa']:.3f} | {r['p_value']:.2g} | {authors} | {r['wall_s']:.0f} |")
+                     f"{f['heldout_rms_kpa']:.3f} | {r['p_value']:.2g} | {authors} | {readback} | {r['friction']} | "
+                     f"{r['wall_s']:.0f} |")
+    checks = [r["fe_checks"] for r in record["phantoms"] if r.get("fe_checks")]
+    if checks:
+        def span(which, key):
+            v = [c[which][key] for c in checks if which in c and c[which].get(key) is not None]
+            return f"{min(v):.3g} - {max(v):.3g}" if v else "-"
+        lines.append("")
+        lines.append(f"FE checks of the {len(checks)} reports (the eighth cylinder, frictionless unless claimed): the "
+                     f"baseline's neo-Hookean compression reached strain {span('baseline', 'reached_strain')} "
+                     f"(largest difference from its closed form beyond 5 % strain "
+                     f"{span('baseline', 'max_relative_difference')}); the final model's reached "
+                     f"{span('final', 'reached_strain')} (difference {span('final', 'max_relative_difference')}).")
     lines.append("")
     lines.append(f"Made by `{record['command']}` at commit {record['version']} "
                  f"({record['wall_s'] / 60:.1f} min for the {len(record['phantoms'])} phantoms on 2 cores).")

@@ -144,8 +144,11 @@ def run_silicone_validation(data=None, *, phantoms=None, settings: SpecimenSetti
         d = diagnose_tests(tests, name=folder.name, settings=st, progress=say)
         row = d.to_json()
         if reports is not None:
-            write_specimen_report(d, Path(reports) / folder.name, replace=replace,
-                                  command=f"itkbiomech validate silicone --phantom {folder.name}")
+            summary = write_specimen_report(d, Path(reports) / folder.name, replace=replace,
+                                            command=f"itkbiomech validate silicone --phantom {folder.name}")
+            row["fe_checks"] = {k: {q: v[q] for q in ("status", "reached_strain", "max_relative_difference", "dofs",
+                                                      "wall_s", "mu") if q in v}
+                                for k, v in summary["fe_checks"].items()}
         if (data / "hyperelastic_parameters.json").is_file():
             af = authors_fits(data, folder.name, max_strain=float(d.curves[sorted(d.curves)[0]].strain[-1]))
             best = min(af, key=lambda n: af[n]["authors_AIC"])

@@ -62,3 +62,25 @@ def test_the_docs_tables_are_what_their_records_give(page):
     """Regenerating a page's table blocks from docs/data changes nothing: no number was retyped."""
     text = page.read_text()
     assert _tables_script().updated(text) == text, f"run: python docs/tables.py update docs/{page.name}"
+
+
+def test_the_silicone_table_is_generated_from_the_validation_json():
+    from itkbiomech.report.tables import silicone_record, silicone_table
+
+    row = {"name": "P", "peak_kpa": 38.1, "baseline": {"law": "neo-hookean", "heldout_rms_kpa": 4.92},
+           "refit": {"heldout_rms_kpa": 2.64}, "claimed": ["material_law"],
+           "claims": [{"name": "material_law:yeoh-3", "heldout_rms_kpa": 0.917, "gain": 0.65, "p_value": 1e-5,
+                       "aic_drop": 500.0, "notes": [], "effect": "material_law"}],
+           "final": {"law": "yeoh-3", "parameters": [0.88, 0.056, 0.037], "parameter_names": ["c10", "c20", "c30"],
+                     "mu": 0.0, "heldout_rms_kpa": 0.917, "intervals": {}},
+           "p_value": 0.0016, "wall_s": 61.0,
+           "rungs": [{"claimed": None, "candidates": [{"name": "plate_friction", "passes": False, "gain": 0.001,
+                                                       "notes": ["... but not significantly: not identifiable"]}]}],
+           "authors": {"best_by_aic": "Yeoh_o3", "best_S_kpa": 0.066,
+                       "fits": {"Yeoh_o3": {"rms_kpa": 0.065, "authors_S_kpa": 0.066}}}}
+    record = silicone_record({"phantoms": [row], "wall_s": 61.0}, command="itkbiomech validate silicone",
+                             version="abc1234")
+    table = silicone_table(record)
+    assert "| P | 38.1 | 4.920 | material_law:yeoh-3 | yeoh-3: c10 0.88, c20 0.056, c30 0.037 | 0.917 |" in table
+    assert "Yeoh_o3, 0.066 | 0.98 - 0.98 | not identifiable (held-out +0%) |" in table
+    assert "at commit abc1234" in table
