@@ -161,6 +161,8 @@ def with_joint_c1(c: Candidate) -> Candidate:
     return dataclasses.replace(c, names=c.names + ("log_c1_rescale",), x0=c.x0 + (0.0,),
                                lower=c.lower + (np.log(0.5),), upper=c.upper + (np.log(2.0),),
                                step=c.step + (0.1,), rescale=True,
+                               # screening points start from the current C1 (a factor of 1)
+                               sweep=None if c.sweep is None else tuple(tuple(p) + (0.0,) for p in c.sweep),
                                description=c.description + ", with every C1 re-estimated")
 
 

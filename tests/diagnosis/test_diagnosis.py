@@ -247,6 +247,23 @@ def test_model_spec_extensions_return_new_models():
         s.with_c1({1: -1.0})
 
 
+def test_an_ogden_model_keeps_the_small_strain_stiffness():
+    """material_law: every tissue a one-term Ogden law whose initial shear modulus is 2 C1."""
+    from itkbiomech.model.problem import _materials
+
+    s = ModelSpec(c1=((1, 1000.0), (2, 3000.0)), density=((1, 1000.0), (2, 1000.0))).with_material_law(5.5)
+    mats = _materials(s)
+    assert [mats[k].law for k in (1, 2)] == ["ogden", "ogden"]
+    assert [mats[k].mu for k in (1, 2)] == pytest.approx([2000.0, 6000.0])
+    assert s.describe()["ogden_alpha"] == 5.5
+    with pytest.raises(InputError, match="not supported"):
+        _materials(s.with_fibre((1, 0, 0), 2.0))
+    with pytest.raises(InputError, match="positive"):
+        s.with_material_law(-1.0)
+    with pytest.raises(InputError, match="cannot be combined"):
+        parse_effects("anisotropy+material_law")
+
+
 def test_joint_c1_refit_scales_the_bulk_before_the_inclusions():
     """The joint candidate's last parameter scales every C1; the inclusions are set relative to the new bulk."""
     s = ModelSpec(c1=((1, 1000.0), (2, 1000.0), (3, 1000.0)), density=((1, 1e3), (2, 1e3), (3, 1e3)))
@@ -260,6 +277,12 @@ def test_joint_c1_refit_scales_the_bulk_before_the_inclusions():
         {"c1_factor_2": 4.0, "c1_factor_3": 0.25, "c1_rescale": 0.8})
     assert set(j.uncertainty([0.0, 0.0, 0.0], [0.1] * 3, [5.0] * 3, 0.3)) == {"c1_factor_2", "c1_factor_3",
                                                                               "c1_rescale"}
+    # a screened candidate keeps its screening points, at the current C1
+    law = with_joint_c1(Candidate("material_law", ("ogden_alpha",), (2.0,), (0.5,), (12.0,), (0.2,), warm=True,
+                                  sweep=((5.5,),)))
+    assert law.sweep == ((5.5, 0.0),)
+    m = law.apply(s, law.sweep[0])
+    assert m.ogden_alpha == 5.5 and m.c1_of(1) == pytest.approx(1000.0)
 
 
 def test_model_mesh_puts_the_back_face_on_the_chest_wall():
