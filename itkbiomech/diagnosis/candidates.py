@@ -232,7 +232,7 @@ def _candidates(study, spec, mesh) -> list:
                              description="one-term Ogden law instead of neo-Hookean (exponent alpha; alpha = 2 is "
                                          "neo-Hookean), same small-strain C1", warm=True,
                              sweep=((SILICONE_OGDEN_ALPHA,),)))
-    if spec.fibre is None and spec.ogden_alpha is None:
+    if spec.fibre is None and spec.ogden_alpha is None and not spec.laws:
         for axis in range(3):
             out.append(Candidate("anisotropy", ("log_fibre_ratio",), (0.0,), (np.log(0.05),), (np.log(10.0),), (0.2,),
                                  options=(("axis", axis),),

@@ -45,13 +45,17 @@ def _materials(spec: ModelSpec):
     dens = dict(spec.density)
     out = {}
     anisotropic = spec.fibre is not None and spec.fibre_ratio > 0
-    if anisotropic and spec.ogden_alpha is not None:
-        raise InputError("a model with fibres (anisotropy) and an Ogden law (material_law) is not supported: "
-                         "the fibre terms are neo-Hookean's")
+    if anisotropic and (spec.ogden_alpha is not None or spec.laws):
+        raise InputError("a model with fibres (anisotropy) and a law other than neo-Hookean (material_law, or a "
+                         "tissue's law) is not supported: the fibre terms are neo-Hookean's")
+    laws = {int(lab): (law, p) for lab, law, p in spec.laws}
     for lab, c1 in spec.c1:
         if spec.ogden_alpha is not None:
             a = spec.ogden_alpha          # mu alpha / 2 = 2 C1: the same small-strain shear modulus
             out[lab] = Hyperelastic(law="ogden", parameters=(4.0 * c1 / a, a), density=dens.get(lab, 1000.0))
+        elif lab in laws:
+            law, p = laws[lab]          # the study's law, scaled to the label's current C1
+            out[lab] = Hyperelastic(law=law, parameters=p, density=dens.get(lab, 1000.0)).with_c1(c1)
         elif anisotropic:
             out[lab] = TransverselyIsotropic(c1=c1, c2=spec.fibre_ratio * c1, fibre=spec.fibre,
                                              density=dens.get(lab, 1000.0))

@@ -53,9 +53,12 @@ class ModelSpec:
         The source image shows the shape loaded by the source gravity; the
         unloaded state is computed before the target load.
     ogden_alpha : float or None
-        Exponent of a one-term Ogden law replacing neo-Hookean in every
-        tissue, with the same small-strain shear modulus 2 C1 (alpha = 2 is
-        neo-Hookean); None: neo-Hookean.
+        Exponent of a one-term Ogden law replacing every tissue's law, with
+        the same small-strain shear modulus 2 C1 (alpha = 2 is
+        neo-Hookean); None: the tissues' own laws.
+    laws : tuple of (label, law, parameters)
+        Tissues whose ``study.toml`` names a law other than neo-Hookean: its
+        shape; its scale follows the label's C1 (so C1 estimates scale it).
     """
 
     c1: tuple
@@ -70,6 +73,7 @@ class ModelSpec:
     plate_rotation: tuple = ()
     loaded: bool = False
     ogden_alpha: float | None = None
+    laws: tuple = ()
 
     def c1_of(self, label: int) -> float:
         return dict(self.c1)[int(label)]
@@ -126,6 +130,8 @@ class ModelSpec:
         if self.plate_law == "frictional":
             d["plate_mu"] = self.plate_mu
             d["plate_ct_pa_per_m"] = self.plate_ct
+        if self.laws:
+            d["laws"] = {str(lab): {"law": law, "parameters": list(p)} for lab, law, p in self.laws}
         if self.ogden_alpha is not None:
             d["material_law"] = "ogden-1"
             d["ogden_alpha"] = self.ogden_alpha
@@ -152,7 +158,9 @@ def baseline_spec(study) -> ModelSpec:
     law = "frictionless" if not contact or contact == {None} or contact == {"frictionless"} else contact.pop()
     if law not in ("frictionless", "frictional"):
         raise InputError(f"plate contact {law!r} is not supported by the diagnosis (frictionless or frictional)")
-    return ModelSpec(c1=c1, density=dens, chest_wall=cw.condition if cw else "fixed",
+    laws = tuple(sorted((t.label, t.law, tuple(t.parameters)) for t in study.tissues
+                        if getattr(t, "law", None) not in (None, "neo-hookean")))
+    return ModelSpec(c1=c1, density=dens, laws=laws, chest_wall=cw.condition if cw else "fixed",
                      chest_wall_ct=float(cw.ct_pa_per_m or 0.0) if cw else 0.0, plate_law=law,
                      loaded=bool(study.source.loaded) and any(g != 0 for g in study.source.gravity))
 

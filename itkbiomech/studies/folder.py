@@ -31,9 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, MaterialError
 from ..itk_adapters import image_grid
 from ..mechanics.contact import RigidPlate
+from ..mechanics.materials import LAWS, Hyperelastic
 from ..metrics.similarity import as_array
 
 __all__ = ["StudyError", "check_image_file", "Tissue", "Plate", "ChestWall", "Scan", "Study", "read_study", "write_study",
@@ -278,6 +279,8 @@ class Tissue:
     c1_pa: float | None = None
     density: float | None = None
     mu_per_m: float | None = None
+    law: str | None = None              # a key of mechanics.LAWS; None: neo-Hookean
+    parameters: tuple | None = None     # the law's parameters (Pa for the stress-like ones)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -557,11 +560,19 @@ def read_study(folder, *, allow_outside_paths: bool = False) -> Study:
     for name, t in _table(data.get("tissues", {}), "[tissues]", "a table of tissue tables ([tissues.NAME])").items():
         w = f"[tissues.{name}]"
         t = _table(t, w)
-        _keys(t, {"label", "c1", "density", "mu"}, w)
+        _keys(t, {"label", "c1", "density", "mu", "law", "parameters"}, w)
         if "label" not in t or isinstance(t["label"], bool) or not isinstance(t["label"], int) or t["label"] <= 0:
             raise StudyError(f"{w} needs a positive integer label, got {t.get('label')!r}")
-        tissue = Tissue(name, int(t["label"]), _positive(t.get("c1"), f"{w}.c1 (Pa)"),
-                        _positive(t.get("density"), f"{w}.density (kg/m^3)"), _positive(t.get("mu"), f"{w}.mu (1/m)"))
+        c1 = _positive(t.get("c1"), f"{w}.c1 (Pa)")
+        law, params = _tissue_law(t, w)
+        if law is not None:
+            derived = Hyperelastic(law=law, parameters=params).c1
+            if c1 is not None and not math.isclose(c1, derived, rel_tol=1e-6):
+                raise StudyError(f"{w}.c1 = {c1:g} Pa disagrees with its law: {law} {list(params)} has C1 = mu0 / 2 "
+                                 f"= {derived:g} Pa (leave c1 out: the law gives it)")
+            c1 = derived
+        tissue = Tissue(name, int(t["label"]), c1, _positive(t.get("density"), f"{w}.density (kg/m^3)"),
+                        _positive(t.get("mu"), f"{w}.mu (1/m)"), law, params)
         _plausible(tissue.c1_pa, "c1", f"{w}.c1")
         _plausible(tissue.density, "density", f"{w}.density")
         _plausible(tissue.mu_per_m, "mu", f"{w}.mu")
@@ -667,6 +678,23 @@ def _scan_table(s: Scan) -> dict:
     return {k: v for k, v in t.items() if v is not None}
 
 
+def _tissue_law(t: dict, where: str):
+    """A tissue's ``law`` and ``parameters`` (checked as a material), or (None, None)."""
+    if "law" not in t and "parameters" not in t:
+        return None, None
+    law = t.get("law")
+    if not isinstance(law, str) or law not in LAWS:
+        raise StudyError(f"{where}.law must be one of {sorted(LAWS)}, got {law!r}")
+    p = t.get("parameters")
+    if not isinstance(p, list) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in p):
+        raise StudyError(f"{where}.parameters must be a list of numbers ({LAWS[law]}; Pa), got {p!r}")
+    try:
+        Hyperelastic(law=law, parameters=tuple(p))
+    except MaterialError as exc:
+        raise StudyError(f"{where}: {exc}") from None
+    return law, tuple(float(v) for v in p)
+
+
 def write_study(study: Study) -> Path:
     """Write ``study.root/study.toml`` for a :class:`Study` (the images are the caller's to write)."""
     lines = ["# study.toml: positions in mm in the source image's physical space, stiffness in Pa,",
@@ -677,7 +705,8 @@ def write_study(study: Study) -> Path:
     lines += [f"{k} = {_toml_value(v)}" for k, v in src.items()]
     for t in study.tissues:
         lines += ["", f"[tissues.{t.name}]", f"label = {t.label}"]
-        for key, v in (("c1", t.c1_pa), ("density", t.density), ("mu", t.mu_per_m)):
+        for key, v in (("c1", None if t.law else t.c1_pa), ("density", t.density), ("mu", t.mu_per_m),
+                       ("law", t.law), ("parameters", None if t.parameters is None else list(t.parameters))):
             if v is not None:
                 lines.append(f"{key} = {_toml_value(v)}")
     if study.chest_wall is not None:

@@ -162,6 +162,13 @@ BAD_STUDIES = [
     ("gravity-absurd", _set(["source", "gravity"], [0.0, 0.0, 1e9]), r"gravity\| = 1e\+09 is not a physical"),
     ("rotation-absurd", _set(["targets", 0, "plates", 1, "rotation_deg"], 120.0), "between -90 and 90"),
     ("plates-cross", _set(["targets", 0, "plates", 1, "travel"], [0.0, 0.0, -40.0]), "cross at full load"),
+    # material laws
+    ("law-unknown", _set(["tissues", "solid", "law"], "hooke"), r"\[tissues.solid\]\.law must be one of"),
+    ("law-no-parameters", _set(["tissues", "solid", "law"], "yeoh"), r"parameters must be a list of numbers"),
+    ("law-ogden-softening", lambda d: d["tissues"]["solid"].update(law="ogden", parameters=[-800.0, 5.0]),
+     r"\[tissues.solid\]: ogden term 1: mu1 \* alpha1 must be > 0"),
+    ("law-c1-disagrees", lambda d: d["tissues"]["bulk"].update(law="yeoh", parameters=[500.0, 20.0]),
+     r"c1 = 1070 Pa disagrees with its law"),
 ]
 
 
@@ -172,6 +179,27 @@ def test_bad_study_is_refused_by_name(tmp_path, name, change, match, study_image
     root = _mutated(tmp_path / "s", change, study_images, small_study)
     with pytest.raises(StudyError, match=match):
         read_study(root).validate()
+
+
+def test_a_tissue_law_is_read_written_and_modelled(tmp_path, study_images, small_study):
+    """[tissues.NAME] law and parameters: C1 is the law's mu0 / 2, the file round-trips, and the
+    model scales the law's shape with the label's C1 (the diagnosis' stiffness estimates)."""
+    import dataclasses
+
+    from itkbiomech.model import baseline_spec
+    from itkbiomech.model.problem import _materials
+
+    study_images(tmp_path)
+    base = small_study(tmp_path)
+    solid = dataclasses.replace(base.tissues[1], c1_pa=None, law="ogden", parameters=(400.0, 5.5))
+    write_study(dataclasses.replace(base, tissues=(base.tissues[0], solid)))
+    s = read_study(tmp_path)
+    assert s.tissue_of(2).law == "ogden" and s.tissue_of(2).c1_pa == pytest.approx(550.0)
+    spec = baseline_spec(s)
+    assert spec.laws == ((2, "ogden", (400.0, 5.5)),) and spec.c1_of(2) == pytest.approx(550.0)
+    mats = _materials(spec.scaled_c1(2.0))
+    assert mats[2].law == "ogden" and mats[2].parameters == pytest.approx((800.0, 5.5))
+    assert mats[1].__class__.__name__ == "NeoHookean" and mats[1].c1 == pytest.approx(2140.0)
 
 
 def test_the_dumper_round_trips_the_small_study(tmp_path, study_images, small_study):
