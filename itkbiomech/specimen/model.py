@@ -6,11 +6,12 @@ the two vertical planes through the axis and about the mid-height plane (for
 the same friction at both plates), so one eighth is solved: a quarter
 cylinder of height H/2 on the mid-plane (held in z), held in x on x = 0 and
 in y on y = 0, pressed by one plate moving ``travel / 2``; the plate force
-is four times that of the quarter. Contact is a penalty with augmented-
-Lagrangian updates to a gap tolerance; friction is Coulomb's with a penalty
-stick (``mu = inf`` not allowed: bonded plates are ``mu`` large, see
-:data:`BONDED_MU`). The side of the cylinder is part of the contact surface,
-so the bulge can roll onto the plate, as silicone does at large strain.
+is four times that of the quarter. The plate face is in penalty contact with
+the plate (augmented-Lagrangian updates to a gap tolerance), frictionless or
+with Coulomb friction ``mu`` (penalty stick); ``mu >= BONDED_MU`` holds the
+face to the plate (bonded). With friction the bulging side can roll onto
+the plate (frictionless there: with friction the rim elements fold), as
+silicone does at large strain.
 
 SI units inside (m, N, Pa); the public functions take and give mm and N,
 the units of the test files.
@@ -30,6 +31,7 @@ from ..mechanics import (
     Frictional,
     Frictionless,
     Hyperelastic,
+    NeoHookean,
     NewtonSettings,
     Problem,
     RigidPlate,
@@ -41,8 +43,7 @@ from ..mesh.generators import cylinder_mesh
 
 log = logging.getLogger(__name__)
 
-#: A friction coefficient that holds the plate faces as bonded (no slip
-#: anywhere in these tests: the largest traction ratio is about 1).
+#: A friction coefficient from which the plate faces are bonded (held to the plates).
 BONDED_MU = 10.0
 
 #: Penetration of a pressure 2 C1 under the contact penalty, as a fraction of an element height
@@ -139,6 +140,16 @@ class FECurve:
         return np.interp(c, self.compression_mm, self.force_n)
 
 
+def _with_kappa_ratio(material, ratio: float):
+    """The material with bulk modulus ``ratio * c1`` (the model's compressibility, not the caller's)."""
+    if isinstance(material, Hyperelastic):
+        return Hyperelastic(law=material.law, parameters=material.parameters, kappa=ratio * material.c1,
+                            density=material.density)
+    if type(material) is NeoHookean:
+        return NeoHookean(c1=material.c1, kappa=ratio * material.c1, density=material.density)
+    raise InputError(f"the specimen model takes NeoHookean or Hyperelastic materials, got {type(material).__name__}")
+
+
 def compress(specimen: Cylinder, material: Hyperelastic, travel_mm: float, *, mu: float = 0.0,
              settings: FESettings | None = None) -> FECurve:
     """Compress ``specimen`` by ``travel_mm`` between plates with friction ``mu``.
@@ -169,9 +180,7 @@ def compress(specimen: Cylinder, material: Hyperelastic, travel_mm: float, *, mu
     h = 0.5e-3 * specimen.height_mm
     d = 0.5e-3 * travel_mm
     mesh = cylinder_mesh(R, h, st.n_radial, st.n_height, sector="quarter")
-    mat = material.with_c1(material.c1)
-    mat = type(mat)(**{**{k: getattr(mat, k) for k in mat.__dataclass_fields__}, "kappa": st.kappa_ratio * mat.c1,
-                       **({"c1": None} if isinstance(mat, Hyperelastic) else {})})
+    mat = _with_kappa_ratio(material, st.kappa_ratio)
     # penalty: a pressure of mu0 penetrates 1e-4 of the element height before augmentation
     h_el = h / st.n_height
     cn = 2.0 * mat.mu / (PENALTY_DEPTH * h_el)
