@@ -226,12 +226,13 @@ def _candidates(study, spec, mesh) -> list:
                              description="unloaded state under the source gravity before the target load",
                              sweep=((),)))
     if spec.ogden_alpha is None and spec.fibre is None:
-        # the strain stiffening of a one-term Ogden law; screened at the exponent of the measured silicone
-        # EF10_100T (itkbiomech validate silicone: ogden-1 alpha 5.5, both castings)
-        out.append(Candidate("material_law", ("ogden_alpha",), (2.0,), (0.5,), (12.0,), (0.2,),
+        # the strain stiffening of a one-term Ogden law, screened by a fit from the exponent of the
+        # measured silicone EF10_100T: at one compression level a stiffer law and a stiffer tissue are
+        # nearly one model, so a fixed screening point loses to a fitted C1 (measured: 3.90 against
+        # 3.94 mm on the small compression phantom, seed 1)
+        out.append(Candidate("material_law", ("ogden_alpha",), (SILICONE_OGDEN_ALPHA,), (0.5,), (12.0,), (0.2,),
                              description="one-term Ogden law instead of neo-Hookean (exponent alpha; alpha = 2 is "
-                                         "neo-Hookean), same small-strain C1", warm=True,
-                             sweep=((SILICONE_OGDEN_ALPHA,),)))
+                                         "neo-Hookean), same small-strain C1", warm=True))
     if spec.fibre is None and spec.ogden_alpha is None and not spec.laws:
         for axis in range(3):
             out.append(Candidate("anisotropy", ("log_fibre_ratio",), (0.0,), (np.log(0.05),), (np.log(10.0),), (0.2,),

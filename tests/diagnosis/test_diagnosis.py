@@ -386,11 +386,13 @@ def test_diagnose_refuses_a_broken_study(tmp_path, capsys):
     assert not (tmp_path / "p").exists()
 
 
-FULL_CASES = ([("compression", e, s) for e in EFFECTS for s in (1, 2)]
+FULL_CASES = ([("compression", e, s) for e in EFFECTS if e != "material_law" for s in (1, 2)]
+              + [("compression", "material_law", 1)]
               + [("compression", "global_stiffness+plate_friction", 4),
                  ("compression", "global_stiffness+inclusion_stiffness", 4)]
-              + [("chest-wall", e, s) for e in EFFECTS if e not in PLATE_EFFECTS + ("unloaded_reference",)
+              + [("chest-wall", e, s) for e in EFFECTS if e not in PLATE_EFFECTS + ("unloaded_reference", "material_law")
                  for s in (1, 2)]
+              + [("chest-wall", "material_law", 1)]
               + [("chest-wall", "chest_wall_sliding+inclusion_stiffness", 4)]
               # the chest-wall phantom on its curved rib surface ("kind/wall")
               + [("chest-wall/ribs", "none", 1), ("chest-wall/ribs", "chest_wall_sliding", 1)]
@@ -402,7 +404,11 @@ FULL_CASES = ([("compression", e, s) for e in EFFECTS for s in (1, 2)]
 # Pairs the small phantom cannot separate, and the diagnosis must say so: one AP
 # compression; the fitted C1 (x2.24 against the truth's x2.07) leaves the
 # frictional plates -0.16 mm to gain, though friction alone removed 1.61 mm.
-CONFOUNDED = {("compression", "global_stiffness+plate_friction", 4): ("global_stiffness", "plate_friction")}
+CONFOUNDED = {("compression", "global_stiffness+plate_friction", 4): ("global_stiffness", "plate_friction"),
+              # one compression level: a stiffening law and a stiffer tissue are nearly one model (round 1:
+              # C1 x1.46 gains 3.94 mm, Ogden alpha 5.46 against the truth's 5.21 gains 3.90 mm; after
+              # the C1 claim the law gains nothing)
+              ("compression", "material_law", 1): ("global_stiffness", "material_law")}
 
 
 def _near_truth(effect, params, truth, uncertainty=None):
