@@ -137,7 +137,7 @@ class SpecimenSettings:
             raise InputError(f"friction_grid must hold finite coefficients > 0, got {self.friction_grid!r}")
 
 
-@dataclass
+@dataclass(eq=False)
 class Evaluation:
     """A model fitted on each series and scored on the other."""
 
@@ -310,7 +310,8 @@ def diagnose_tests(tests_by_series: dict, *, name: str = "specimen", settings: S
         for effect in st.effects:
             if effect != "material_law" and effect in done:
                 continue
-            cands += _candidates(effect, current, curves, st, fe_runs, first=(current in (baseline, refit)))
+            cands += _candidates(effect, current, curves, st, fe_runs,
+                                 first=current is baseline or current is refit)
         rows = [_score(cand, current, st) for cand in cands]
         best = _choose(cands, rows, st)
         rungs.append({"rung": rung + 1, "current": current.name,
