@@ -51,7 +51,7 @@ def _interleave(p):
 
 
 #: The table's settings: the friction candidate is bonded plates only (Coulomb's extreme; each
-#: coefficient in between costs FE solves of 15-30 s, which fourteen phantoms cannot afford in the
+#: coefficient in between costs FE solves of about 20 s, which fourteen phantoms cannot afford in the
 #: table's half hour); a phantom's own study (``itkbiomech diagnose``) tries the whole grid.
 TABLE_SETTINGS = SpecimenSettings(friction_grid=(BONDED_MU,), friction_refine=False)
 
