@@ -65,6 +65,75 @@ def _inv3(F, Finv):
     return det
 
 
+@njit(cache=True, inline="always")
+def _kinematics(x, conn, dNdX, w0, kappa, e, F, Finv, Fs, g, Js, bs):
+    """F, J, spatial gradients and b at every Gauss point of element ``e``.
+
+    Fills ``Fs``, ``g``, ``Js``, ``bs``; returns (current volume, reference
+    volume, volume-weighted bulk modulus, whether some det F <= 0).
+    """
+    ng = dNdX.shape[1]
+    nn = dNdX.shape[2]
+    vol = 0.0
+    vol0 = 0.0
+    kap_e = 0.0
+    bad = False
+    for gp in range(ng):
+        for i in range(3):
+            for j in range(3):
+                s = 0.0
+                for a in range(nn):
+                    s += x[conn[e, a], i] * dNdX[e, gp, a, j]
+                F[i, j] = s
+        J = _inv3(F, Finv)
+        Fs[gp] = F
+        if not (J > 0.0):
+            bad = True
+            J = 1.0
+        Js[gp] = J
+        for a in range(nn):
+            for i in range(3):
+                s = 0.0
+                for j in range(3):
+                    s += Finv[j, i] * dNdX[e, gp, a, j]
+                g[gp, a, i] = s
+        for i in range(3):
+            for j in range(3):
+                bs[gp, i, j] = F[i, 0] * F[j, 0] + F[i, 1] * F[j, 1] + F[i, 2] * F[j, 2]
+        vol += J * w0[e, gp]
+        vol0 += w0[e, gp]
+        kap_e += kappa[e, gp] * w0[e, gp]
+    return vol, vol0, kap_e, bad
+
+
+@njit(cache=True, inline="always")
+def _finish_and_scatter(Ke, Gv, kv, mean_dilatation, conn, e, blk, node_rowptr, kdata):
+    """Add the mean-dilatation rank-one term ``kv G (x) G``, mirror the upper block
+    triangle and add the element matrix to the CSR values."""
+    nn = Gv.shape[0]
+    if mean_dilatation:
+        for a in range(nn):
+            for bb in range(a, nn):
+                for i in range(3):
+                    for k in range(3):
+                        Ke[3 * a + i, 3 * bb + k] += kv * Gv[a, i] * Gv[bb, k]
+    for a in range(nn):
+        for bb in range(a + 1, nn):
+            for i in range(3):
+                for k in range(3):
+                    Ke[3 * bb + k, 3 * a + i] = Ke[3 * a + i, 3 * bb + k]
+    for a in range(nn):
+        r = conn[e, a]
+        start = node_rowptr[r]
+        deg = node_rowptr[r + 1] - start
+        for bb in range(nn):
+            base = 9 * start + 3 * (blk[e, a, bb] - start)
+            for i in range(3):
+                row = base + 3 * i * deg
+                for k in range(3):
+                    kdata[row + k] += Ke[3 * a + i, 3 * bb + k]
+
+
 @njit(cache=True, parallel=True)
 def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatation,
                          order, color_ptr, blk, node_rowptr,
@@ -105,35 +174,7 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
             bs = np.empty((ng, 3, 3))
             Fs = np.empty((ng, 3, 3))
             # --- kinematics at all Gauss points (needed first for theta)
-            vol = 0.0
-            vol0 = 0.0
-            kap_e = 0.0
-            bad = False
-            for gp in range(ng):
-                for i in range(3):
-                    for j in range(3):
-                        s = 0.0
-                        for a in range(nn):
-                            s += x[conn[e, a], i] * dNdX[e, gp, a, j]
-                        F[i, j] = s
-                J = _inv3(F, Finv)
-                Fs[gp] = F
-                if not (J > 0.0):
-                    bad = True
-                    J = 1.0
-                Js[gp] = J
-                for a in range(nn):
-                    for i in range(3):
-                        s = 0.0
-                        for j in range(3):
-                            s += Finv[j, i] * dNdX[e, gp, a, j]
-                        g[gp, a, i] = s
-                for i in range(3):
-                    for j in range(3):
-                        bs[gp, i, j] = F[i, 0] * F[j, 0] + F[i, 1] * F[j, 1] + F[i, 2] * F[j, 2]
-                vol += J * w0[e, gp]
-                vol0 += w0[e, gp]
-                kap_e += kappa[e, gp] * w0[e, gp]
+            vol, vol0, kap_e, bad = _kinematics(x, conn, dNdX, w0, kappa, e, F, Finv, Fs, g, Js, bs)
             if bad:
                 inverted[e] = 1
                 energy[e] = np.inf
@@ -296,29 +337,7 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
                     rint[3 * r + i] += fe[a, i]
             if not want_tangent:
                 continue
-            if mean_dilatation:
-                kv = kap_e / vol0
-                for a in range(nn):
-                    for bb in range(a, nn):
-                        for i in range(3):
-                            for k in range(3):
-                                Ke[3 * a + i, 3 * bb + k] += kv * Gv[a, i] * Gv[bb, k]
-            # mirror the upper block triangle
-            for a in range(nn):
-                for bb in range(a + 1, nn):
-                    for i in range(3):
-                        for k in range(3):
-                            Ke[3 * bb + k, 3 * a + i] = Ke[3 * a + i, 3 * bb + k]
-            for a in range(nn):
-                r = conn[e, a]
-                start = node_rowptr[r]
-                deg = node_rowptr[r + 1] - start
-                for bb in range(nn):
-                    base = 9 * start + 3 * (blk[e, a, bb] - start)
-                    for i in range(3):
-                        row = base + 3 * i * deg
-                        for k in range(3):
-                            kdata[row + k] += Ke[3 * a + i, 3 * bb + k]
+            _finish_and_scatter(Ke, Gv, kap_e / vol0, mean_dilatation, conn, e, blk, node_rowptr, kdata)
 
 
 @njit(cache=True)
@@ -712,34 +731,8 @@ def assemble_hyperelastic(x, conn, dNdX, w0, poly, og_mu, og_al, ex_c, ex_k, kap
             g = np.empty((ng, nn, 3))
             Js = np.empty(ng)
             bs = np.empty((ng, 3, 3))
-            vol = 0.0
-            vol0 = 0.0
-            kap_e = 0.0
-            bad = False
-            for gp in range(ng):
-                for i in range(3):
-                    for j in range(3):
-                        s_ = 0.0
-                        for a in range(nn):
-                            s_ += x[conn[e, a], i] * dNdX[e, gp, a, j]
-                        F[i, j] = s_
-                J = _inv3(F, Finv)
-                if not (J > 0.0):
-                    bad = True
-                    J = 1.0
-                Js[gp] = J
-                for a in range(nn):
-                    for i in range(3):
-                        s_ = 0.0
-                        for j in range(3):
-                            s_ += Finv[j, i] * dNdX[e, gp, a, j]
-                        g[gp, a, i] = s_
-                for i in range(3):
-                    for j in range(3):
-                        bs[gp, i, j] = F[i, 0] * F[j, 0] + F[i, 1] * F[j, 1] + F[i, 2] * F[j, 2]
-                vol += J * w0[e, gp]
-                vol0 += w0[e, gp]
-                kap_e += kappa[e, gp] * w0[e, gp]
+            Fs = np.empty((ng, 3, 3))
+            vol, vol0, kap_e, bad = _kinematics(x, conn, dNdX, w0, kappa, e, F, Finv, Fs, g, Js, bs)
             if bad:
                 inverted[e] = 1
                 energy[e] = np.inf
@@ -869,25 +862,4 @@ def assemble_hyperelastic(x, conn, dNdX, w0, poly, og_mu, og_al, ex_c, ex_k, kap
                     rint[3 * r + i] += fe[a, i]
             if not want_tangent:
                 continue
-            if mean_dilatation:
-                kv = kap_e / vol0
-                for a in range(nn):
-                    for bb in range(a, nn):
-                        for i in range(3):
-                            for k in range(3):
-                                Ke[3 * a + i, 3 * bb + k] += kv * Gv[a, i] * Gv[bb, k]
-            for a in range(nn):
-                for bb in range(a + 1, nn):
-                    for i in range(3):
-                        for k in range(3):
-                            Ke[3 * bb + k, 3 * a + i] = Ke[3 * a + i, 3 * bb + k]
-            for a in range(nn):
-                r = conn[e, a]
-                start = node_rowptr[r]
-                deg = node_rowptr[r + 1] - start
-                for bb in range(nn):
-                    base = 9 * start + 3 * (blk[e, a, bb] - start)
-                    for i in range(3):
-                        row = base + 3 * i * deg
-                        for k in range(3):
-                            kdata[row + k] += Ke[3 * a + i, 3 * bb + k]
+            _finish_and_scatter(Ke, Gv, kap_e / vol0, mean_dilatation, conn, e, blk, node_rowptr, kdata)
