@@ -43,9 +43,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from .data import SeriesCurve, series_curve
+from .data import series_curve
 from .fit import (
-    BONDED_MU,
     LAW_VARIANTS,
     Fit,
     FrictionRatio,
@@ -56,7 +55,7 @@ from .fit import (
     paired_test,
     predict_kpa,
 )
-from .model import FESettings
+from .model import BONDED_MU, FESettings
 
 log = logging.getLogger(__name__)
 
@@ -476,4 +475,4 @@ def _fe_record(ratio: FrictionRatio, series: str, why: str) -> dict:
             "reached_strain": ratio.reached_strain}
 
 
-__all__ = ["EFFECTS", "SpecimenSettings", "SpecimenDiagnosis", "Evaluation", "diagnose_tests", "SeriesCurve"]
+__all__ = ["EFFECTS", "SpecimenSettings", "SpecimenDiagnosis", "Evaluation", "diagnose_tests"]

@@ -29,7 +29,7 @@ from ..mechanics import Hyperelastic
 from ..mechanics.homogeneous import nominal_stress
 from ..mechanics.kernels import isochoric_principal
 from ..mechanics.materials import _stress_like, energy_terms, initial_shear_modulus
-from .model import BONDED_MU, Cylinder, FESettings, compress
+from .model import Cylinder, FESettings, compress
 
 #: The laws a test is fitted with, by name: (law of ``mechanics.LAWS``, parameter count).
 LAW_VARIANTS = {
@@ -399,4 +399,4 @@ def paired_test(errors_current, errors_candidate) -> float:
 
 
 __all__ = ["LAW_VARIANTS", "TestModel", "Fit", "FrictionRatio", "friction_ratio", "fit_model", "predict_kpa",
-           "homogeneous_stress_kpa", "binned_rms", "paired_test", "parameter_names", "BONDED_MU"]
+           "homogeneous_stress_kpa", "binned_rms", "paired_test", "parameter_names"]

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import InputError, SolverError
 from .diagnosis import SpecimenDiagnosis
-from .fit import homogeneous_stress_kpa, predict_kpa
+from .fit import predict_kpa
 from .model import BONDED_MU, compress
 
 #: The files a report writes (a previous report is refused unless replaced).
@@ -170,7 +170,7 @@ def _markdown(diag: SpecimenDiagnosis, summary: dict) -> str:
               f"- final: held-out RMS {diag.final.heldout_rms_kpa:.3f} kPa, p = {diag.p_value:.2g} against the "
               f"baseline", ""]
     lines += ["![curves](curves.png)", "", "![residuals](residuals.png)", "", "![shape](shape.png)", ""]
-    for rg in diag_rungs(summary):
+    for rg in summary.get("rungs", []):
         lines += [f"## Rung {rg['rung']} (current: {rg['current']}, held-out "
                   f"{rg['current_heldout_rms_kpa']:.3f} kPa)", "",
                   "| candidate | held-out RMS (kPa) | gain | p | AIC drop | claimed | notes |", "|---|---|---|---|---|---|---|"]
@@ -207,8 +207,4 @@ def _markdown(diag: SpecimenDiagnosis, summary: dict) -> str:
     return "\n".join(lines)
 
 
-def diag_rungs(summary: dict) -> list:
-    return summary.get("rungs", [])
-
-
-__all__ = ["write_specimen_report", "fe_check", "homogeneous_stress_kpa"]
+__all__ = ["write_specimen_report", "fe_check", "FILES"]
