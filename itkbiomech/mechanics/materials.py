@@ -1,6 +1,6 @@
 """Hyperelastic materials (SI units: Pa, kg/m^3).
 
-All materials share the decoupled neo-Hookean strain energy
+The neo-Hookean materials share the decoupled strain energy
 
 .. math:: W = C_1 (J^{-2/3} I_1 - 3) + \\frac{\\kappa}{2} (J - 1)^2,
 
@@ -11,7 +11,9 @@ neo-Hookean (``mu/2 (I1bar - 3) + kappa/2 (J - 1)^2``), so the same element
 code serves like-for-like comparisons. In the (default) mean-dilatation
 element the volumetric term is evaluated once per element with the
 element's volume ratio theta in place of J; :class:`TransverselyIsotropic`
-adds a fibre term.
+adds a fibre term, and :class:`Hyperelastic` replaces the isochoric part by
+any law of :data:`LAWS` (Mooney-Rivlin, Yeoh, polynomial, Ogden,
+Veronda-Westmann, Humphrey) with the same volumetric penalty.
 """
 
 from __future__ import annotations
