@@ -22,6 +22,16 @@ def shared_data() -> Path:
 
 
 @pytest.fixture(scope="session")
+def silicone_data(shared_data) -> Path:
+    """The silicone_phantoms folder (measured compression tests); the test skips where it is absent."""
+    folder = shared_data / "silicone_phantoms"
+    if not (folder / "EF10_100T").is_dir():
+        pytest.skip(f"silicone compression data not found in {folder} "
+                    f"(set ITKBIOMECH_SHARED_DATA to the folder holding silicone_phantoms/)")
+    return folder
+
+
+@pytest.fixture(scope="session")
 def niftysim_data(shared_data) -> Path:
     """The breast_ct_compression folder with NiftySim's breast model; the test skips where it is absent."""
     folder = shared_data / "breast_ct_compression"

@@ -64,8 +64,8 @@ def test_phantom_folder_groups_series_and_averages_them(tmp_path):
         series_curve(tests["A"], np.linspace(0, 0.9, 10))
 
 
-def test_the_database_reads(shared_data):
-    tests = read_phantom(shared_data / "silicone_phantoms" / "EF10_100T")
+def test_the_database_reads(silicone_data):
+    tests = read_phantom(silicone_data / "EF10_100T")
     assert {s: len(v) for s, v in tests.items()} == {"A": 5, "B": 5}
     for t in tests["A"] + tests["B"]:
         assert t.specimen.diameter_mm == 50.0 and t.specimen.height_mm == 30.0

@@ -84,14 +84,12 @@ def test_a_study_with_one_series_is_refused(tmp_path):
         read_specimen_study(study)
 
 
-def test_authors_fits_are_read_in_their_conventions(shared_data):
+def test_authors_fits_are_read_in_their_conventions(silicone_data):
     """Each of the authors' fits, evaluated with our closed forms in the convention
     mapped in AUTHORS_LAWS, is as far from the measured mean curve as their own
     standard error S says (within 15 %); the three-term Mooney-Rivlin reading of
     their 'Mooney Rivlin_o2' (c10, c01, c11) would miss by orders of magnitude."""
-    data = shared_data / "silicone_phantoms"
-    if not data.is_dir():
-        pytest.skip(f"silicone data not found in {data}")
+    data = silicone_data
     for phantom in ("EF10_100T", "EF30_0T", "EF10_50T"):
         fits = authors_fits(data, phantom)
         for name, f in fits.items():
@@ -104,12 +102,10 @@ def test_authors_fits_are_read_in_their_conventions(shared_data):
     assert np.sqrt(np.mean((wrong - right) ** 2)) > 20 * fits["Mooney Rivlin_o2"]["authors_S_kpa"]
 
 
-def test_validate_silicone_on_one_phantom(shared_data, tmp_path):
+def test_validate_silicone_on_one_phantom(silicone_data, tmp_path):
     """The measured EF10_100T: neo-Hookean at small strain misses the other casting by
     several kPa; a stiffening law is claimed and predicts it to about 2.5 % of the peak."""
-    data = shared_data / "silicone_phantoms"
-    if not data.is_dir():
-        pytest.skip(f"silicone data not found in {data}")
+    data = silicone_data
     from itkbiomech.specimen.diagnosis import SpecimenSettings
 
     out = run_silicone_validation(data, phantoms=["EF10_100T"], settings=SpecimenSettings(effects=(
