@@ -86,11 +86,6 @@ class TestModel:
         p = tuple(v * 1e3 if s else v for v, s in zip(self.parameters, _stress_like(self.law)))
         return Hyperelastic(law=self.law, parameters=p, kappa_ratio=kappa_ratio)
 
-    def homogeneous_kpa(self, strain: np.ndarray) -> np.ndarray:
-        """Compressive homogeneous nominal stress (kPa) at engineering strain ``strain`` (offset applied)."""
-        e = np.asarray(strain, dtype=float)
-        return homogeneous_stress_kpa(self.law, self.parameters, e, offset_strain=0.0, poisson=self.poisson)
-
     def to_json(self) -> dict:
         return {"law": self.variant, "parameters": list(self.parameters), "parameter_names": parameter_names(
             self.variant), "mu": self.mu, "offset_mm": self.offset_mm, "poisson": self.poisson,
