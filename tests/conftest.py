@@ -21,24 +21,25 @@ def shared_data() -> Path:
     return shared_data_dir()
 
 
+def _data_set(shared_data: Path, name: str, probe: str, what: str) -> Path:
+    """``shared_data / name``, or skip the test with where it was looked for (``probe`` marks it present)."""
+    folder = shared_data / name
+    if not (folder / probe).exists():
+        pytest.skip(f"{what} data not found in {folder} "
+                    f"(set ITKBIOMECH_SHARED_DATA to the folder holding {name}/)")
+    return folder
+
+
 @pytest.fixture(scope="session")
 def silicone_data(shared_data) -> Path:
     """The silicone_phantoms folder (measured compression tests); the test skips where it is absent."""
-    folder = shared_data / "silicone_phantoms"
-    if not (folder / "EF10_100T").is_dir():
-        pytest.skip(f"silicone compression data not found in {folder} "
-                    f"(set ITKBIOMECH_SHARED_DATA to the folder holding silicone_phantoms/)")
-    return folder
+    return _data_set(shared_data, "silicone_phantoms", "EF10_100T", "silicone compression")
 
 
 @pytest.fixture(scope="session")
 def niftysim_data(shared_data) -> Path:
     """The breast_ct_compression folder with NiftySim's breast model; the test skips where it is absent."""
-    folder = shared_data / "breast_ct_compression"
-    if not (folder / "volmesh3-model.xml").is_file():
-        pytest.skip(f"breast CT compression data not found in {folder} "
-                    f"(set ITKBIOMECH_SHARED_DATA to the folder holding breast_ct_compression/)")
-    return folder
+    return _data_set(shared_data, "breast_ct_compression", "volmesh3-model.xml", "breast CT compression")
 
 
 @pytest.fixture(scope="session")

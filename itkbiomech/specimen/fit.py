@@ -152,8 +152,7 @@ class FrictionRatio:
     mu : float
     strain, ratio : ndarray
         Where the FE solve reached (a solve that stopped early holds its last
-        ratio beyond: ``reached_strain`` says where).
-    reached_strain : float
+        ratio beyond: ``reached_strain``, the last strain, says where).
     wall_s, newton_iterations, dofs : the FE cost.
     law_variant : str
         The law the ratio was computed with (it depends on the law's shape,
@@ -163,11 +162,14 @@ class FrictionRatio:
     mu: float
     strain: np.ndarray
     ratio: np.ndarray
-    reached_strain: float
     wall_s: float
     newton_iterations: int
     dofs: int
     law_variant: str
+
+    @property
+    def reached_strain(self) -> float:
+        return float(self.strain[-1])
 
     def __call__(self, strain) -> np.ndarray:
         return np.interp(np.asarray(strain, dtype=float), self.strain, self.ratio)
@@ -184,7 +186,7 @@ def friction_ratio(model: TestModel, specimen: Cylinder, max_strain: float, mu: 
     # at vanishing strain both forces vanish: hold the first ratio
     e = np.concatenate([[0.0], e])
     ratio = np.concatenate([[ratio[0]], ratio])
-    return FrictionRatio(mu, e, ratio, float(e[-1]), curve.wall_s, curve.newton_iterations, curve.dofs,
+    return FrictionRatio(mu, e, ratio, curve.wall_s, curve.newton_iterations, curve.dofs,
                          model.variant)
 
 

@@ -71,14 +71,15 @@ def phantom_folders(data) -> list:
     return out
 
 
-def authors_fits(data, phantom: str, *, max_strain: float = 0.66, step: float = 0.01) -> dict:
+def authors_fits(data, phantom: str, *, max_strain: float = 0.66, step: float = 0.01, tests=None) -> dict:
     """The authors' engineering-stress fits of one phantom, evaluated with our closed forms.
 
     Returns ``{law_name: {"law", "parameters" (ours), "rms_kpa", "authors_S_kpa"}}``:
     ``rms_kpa`` is the RMS difference (kPa) between the authors' curve and the
     mean measured curve of all ten tests; with the right conventions it is
     the authors' standard error S (theirs is of their own resampled mean
-    curve) within a few per cent.
+    curve) within a few per cent. ``tests``: the phantom's tests where
+    already read (``{series: [CompressionTest, ...]}``).
     """
     f = Path(data) / "hyperelastic_parameters.json"
     if not f.is_file():
@@ -86,7 +87,8 @@ def authors_fits(data, phantom: str, *, max_strain: float = 0.66, step: float = 
     fits = json.loads(f.read_text()).get("engineering", {}).get(phantom)
     if fits is None:
         raise InputError(f"{f} has no engineering fits of {phantom}")
-    tests = [t for ts in read_phantom(Path(data) / phantom).values() for t in ts]
+    by_series = read_phantom(Path(data) / phantom) if tests is None else tests
+    tests = [t for ts in by_series.values() for t in ts]
     grid = np.arange(1, int(round(max_strain / step)) + 1) * step
     mean = series_curve(tests, grid).stress_kpa
     out = {}
@@ -150,7 +152,8 @@ def run_silicone_validation(data=None, *, phantoms=None, settings: SpecimenSetti
                                                       "wall_s", "mu") if q in v}
                                 for k, v in summary["fe_checks"].items()}
         if (data / "hyperelastic_parameters.json").is_file():
-            af = authors_fits(data, folder.name, max_strain=float(d.curves[sorted(d.curves)[0]].strain[-1]))
+            af = authors_fits(data, folder.name, max_strain=float(d.curves[sorted(d.curves)[0]].strain[-1]),
+                              tests=tests)
             best = min(af, key=lambda n: af[n]["authors_AIC"])
             row["authors"] = {"best_by_aic": best, "best_S_kpa": af[best]["authors_S_kpa"], "fits": af}
         rows.append(row)
