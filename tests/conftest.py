@@ -43,6 +43,12 @@ def niftysim_data(shared_data) -> Path:
 
 
 @pytest.fixture(scope="session")
+def prone_supine_data(shared_data) -> Path:
+    """The prone_supine_landmarks folder (measured landmark motion in volunteers); the test skips where it is absent."""
+    return _data_set(shared_data, "prone_supine_landmarks", "landmarks.csv", "prone-to-supine landmark")
+
+
+@pytest.fixture(scope="session")
 def breast_ct_image(shared_data) -> Path:
     """The prone breast CT (nrrd) of breast_ct_compression; the test skips where it is absent."""
     f = shared_data / "breast_ct_compression" / "UncompressedBreast3_resampled.nrrd"

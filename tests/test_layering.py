@@ -26,6 +26,7 @@ RANKS = {
     "registration": 6, "metrics": 6, "results": 6,
     "drr": 7,
     "studies": 8,
+    "population": 8.5,           # above the studies (their folder format), below validation
     "validation": 9, "verification": 9, "report": 9,
     "diagnosis": 10,
     "benchmarks": 11,

@@ -1,4 +1,5 @@
-"""``itkbiomech validate CASE``: validation on real data (NiftySim's breast compression, silicone compression tests)."""
+"""``itkbiomech validate CASE``: validation on real data (NiftySim's breast compression, silicone compression tests,
+prone-to-supine landmarks in volunteers)."""
 
 from __future__ import annotations
 
@@ -6,19 +7,28 @@ from ..validation.niftysim import format_niftysim_validation, run_niftysim_compa
 from .common import emit, output_folder, positive_mm, progress, report_errors
 
 NAME = "validate"
-HELP = "validation on real data (niftysim: NiftySim's breast compression; silicone: measured compression tests)"
+HELP = ("validation on real data (niftysim: NiftySim's breast compression; silicone: measured compression tests; "
+        "prone-supine: measured landmark motion in volunteers)")
 
 
 def add_arguments(va) -> None:
-    va.add_argument("case", choices=("niftysim", "silicone"))
+    va.add_argument("case", choices=("niftysim", "silicone", "prone-supine"))
     va.add_argument("--data", help="niftysim: the breast_ct_compression folder; silicone: the folder of phantom "
-                                   "folders (<phantom>/<phantom>_A1.csv ...). Default ../shared/data/<folder> "
+                                   "folders (<phantom>/<phantom>_A1.csv ...); prone-supine: the landmark table or "
+                                   "its folder (landmarks.csv). Default ../shared/data/<folder> "
                                    "beside the checkout, or under $ITKBIOMECH_SHARED_DATA")
     va.add_argument("--phantom", action="append",
                     help="silicone: only this phantom folder (repeatable; default all)")
     va.add_argument("--reports", help="silicone: write each phantom's report (summary.json, report.md, figures, "
                                       "FE checks) to REPORTS/<phantom>")
     va.add_argument("--force", action="store_true", help="silicone: replace previous reports in --reports")
+    va.add_argument("--report", help="prone-supine: write the report (summary.json, report.md, figures) here; the "
+                                     "twin's response grid is kept there too, and a rerun with the same inputs "
+                                     "reads it back instead of solving")
+    va.add_argument("--element-mm", type=positive_mm, default=15.0,
+                    help="prone-supine: element edge of the twin at its median depth, mm (default 15)")
+    va.add_argument("--no-checks", action="store_true",
+                    help="prone-supine: skip the direct FE checks of the grid's interpolation and of the mesh")
     va.add_argument("--element", action="append", choices=("tet4", "tet4-anp", "hex8", "tet10"),
                     help="tet4: NiftySim's mesh and element (like for like); tet4-anp: NiftySim's mesh with the "
                          "locking-free average-nodal-pressure tetrahedron; hex8: locking-free Q1/P0 mesh of the "
@@ -47,6 +57,8 @@ def add_arguments(va) -> None:
 def run(args) -> int:
     if args.case == "silicone":
         return _silicone(args)
+    if args.case == "prone-supine":
+        return _prone_supine(args)
     elements = tuple(args.element) if args.element else ("tet4", "tet4-anp")
     # the explicit run always starts from rest: a start from NiftySim's state
     # is static only
@@ -73,5 +85,17 @@ def _silicone(args) -> int:
         out = run_silicone_validation(args.data, phantoms=args.phantom, reports=reports, replace=args.force,
                                       progress=progress)
         return emit(args, out, format_silicone_validation)
+
+    return report_errors(validate)
+
+
+def _prone_supine(args) -> int:
+    from ..population.twin import TwinSettings
+    from ..validation.prone_supine import format_prone_supine_validation, run_prone_supine_validation
+
+    def validate():
+        out = run_prone_supine_validation(args.data, out=args.report, progress=progress, checks=not args.no_checks,
+                                          twin_settings=TwinSettings(element_mm=args.element_mm))
+        return emit(args, out, format_prone_supine_validation)
 
     return report_errors(validate)

@@ -59,7 +59,8 @@ def _solve(problem, *, n_steps, warm=None, check_stability=False):
 
 
 def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 6,
-             details: dict | None = None) -> np.ndarray:
+             details: dict | None = None, unloading_iterations: int = 30,
+             unloading_tolerance_mm: float = 0.02) -> np.ndarray:
     """Target positions (m) of the mesh nodes, shape (n_nodes, 3); ``mesh`` is the source (imaged) configuration.
 
     With ``spec.loaded`` the unloaded state under the source gravity comes
@@ -86,14 +87,23 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
     details : dict, optional
         Receives ``negative_eigenvalues`` of the converged state
         (:attr:`~itkbiomech.mechanics.Solution.negative_eigenvalues`: more
-        than 0 is an unstable equilibrium).
+        than 0 is an unstable equilibrium) and, with ``spec.loaded``,
+        ``unloaded_converged``, ``unloaded_max_error_mm`` and
+        ``unloaded_rms_error_mm`` (the distance between the reloaded
+        unloaded state and the imaged shape).
+    unloading_iterations : int
+        Fixed-point iterations of the unloaded state (each one a forward solve).
+    unloading_tolerance_mm : float
+        Largest distance (mm) at any node between the reloaded unloaded
+        state and the imaged shape; the best state found is used (with a
+        warning) when the iterations do not reach it.
     """
     ref = mesh
     if spec.loaded:
         src = build_problem(mesh, spec, study.source, study.chest_wall)
         try:
-            state = unloaded_reference(src, tolerance=2e-5, max_iterations=30, n_steps=3,
-                                       settings=solver_settings())
+            state = unloaded_reference(src, tolerance=unloading_tolerance_mm / M_TO_MM,
+                                       max_iterations=unloading_iterations, n_steps=3, settings=solver_settings())
         except SolverError as exc:
             best = exc.last_converged
             if best is None:
@@ -103,6 +113,11 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
             state = best
         ref = state.mesh
         warm = None
+        if details is not None:
+            last = state.history[-1] if state.history else {}
+            details.update(unloaded_converged=bool(state.converged),
+                           unloaded_max_error_mm=float(state.max_error * M_TO_MM),
+                           unloaded_rms_error_mm=float(last.get("rms_error", np.nan) * M_TO_MM))
     prob = build_problem(ref, spec, target, study.chest_wall)
     if spec.plate_law == "frictional":
         # frictional plates: the path matters (a tied wall does not: its
