@@ -8,6 +8,10 @@
     python docs/tables.py silicone silicone.json --command "itkbiomech validate silicone --json" \
         --version $(git rev-parse --short HEAD) --out docs/data/silicone.json
 
+    # keep the record of a validate-prone-supine run, and draw its figures from the record
+    python docs/tables.py prone-supine prone-supine.json --command "itkbiomech validate prone-supine --json" \
+        --version $(git rev-parse --short HEAD) --out docs/data/prone-supine.json --figures docs/figures
+
     # print the table of some records, or rewrite the tables of a page in place
     python docs/tables.py render docs/data/demo-small.json
     python docs/tables.py update docs/diagnosis.md
@@ -26,7 +30,14 @@ import re
 import sys
 from pathlib import Path
 
-from itkbiomech.report.tables import diagnosis_record, diagnosis_table, silicone_record, silicone_table
+from itkbiomech.report.tables import (
+    diagnosis_record,
+    diagnosis_table,
+    prone_supine_record,
+    prone_supine_table,
+    silicone_record,
+    silicone_table,
+)
 
 DATA = Path(__file__).resolve().parent / "data"
 BLOCK = re.compile(r"(<!-- table: (?P<files>[^>]*?) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
@@ -37,6 +48,8 @@ def render_block(files: str) -> str:
     records = [json.loads((DATA / f).read_text()) for f in files.split()]
     if len(records) == 1 and records[0].get("kind") == "silicone":
         return silicone_table(records[0]) + "\n"
+    if len(records) == 1 and records[0].get("kind") == "prone-supine":
+        return prone_supine_table(records[0]) + "\n"
     return diagnosis_table(records) + "\n"
 
 
@@ -60,6 +73,12 @@ def main(argv=None) -> int:
     sil.add_argument("--version", default="")
     sil.add_argument("--reports", help="the --reports folder of the run (its FE checks join the record)")
     sil.add_argument("--out", required=True)
+    ps = sub.add_parser("prone-supine", help="extract the record of a `validate prone-supine --json` output")
+    ps.add_argument("validation")
+    ps.add_argument("--command", default="")
+    ps.add_argument("--version", default="")
+    ps.add_argument("--figures", help="draw the record's figures here (prone-supine-*.png)")
+    ps.add_argument("--out", required=True)
     ren = sub.add_parser("render", help="print the table of records")
     ren.add_argument("records", nargs="+")
     upd = sub.add_parser("update", help="regenerate the table blocks of pages in place")
@@ -79,6 +98,14 @@ def main(argv=None) -> int:
                     r["fe_checks"] = json.loads(f.read_text()).get("fe_checks")
         record = silicone_record(out, command=args.command, version=args.version)
         Path(args.out).write_text(json.dumps(record, indent=2) + "\n")
+    elif args.what == "prone-supine":
+        record = prone_supine_record(json.loads(Path(args.validation).read_text()), command=args.command,
+                                     version=args.version)
+        Path(args.out).write_text(json.dumps(record, indent=1) + "\n")
+        if args.figures:
+            from itkbiomech.population.report import population_figures
+
+            population_figures(record, args.figures, prefix="prone-supine-")
     elif args.what == "render":
         print(diagnosis_table([json.loads(Path(f).read_text()) for f in args.records]))
     else:

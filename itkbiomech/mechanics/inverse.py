@@ -66,7 +66,8 @@ class UnloadedState:
 
 def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iterations: int = 40,
                        relaxation: float = 1.0, n_steps: int = 4,
-                       settings: NewtonSettings | None = None, progress: bool = False) -> UnloadedState:
+                       settings: NewtonSettings | None = None, progress: bool = False,
+                       stall_iterations: int | None = None) -> UnloadedState:
     """Compute the unloaded reference state of an imaged, loaded shape.
 
     Parameters
@@ -83,6 +84,11 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
         Initial relaxation factor; Aitken's rule adapts it.
     n_steps : int
         Load steps of each forward solve.
+    stall_iterations : int, optional
+        Stop early when the best maximum error has not dropped by 2 % in
+        this many iterations (a stalled iteration: soft tissue hanging far
+        from a fixed wall stalls at millimetres and each further iteration
+        is a full forward solve). None: run to ``max_iterations``.
 
     Returns
     -------
@@ -96,6 +102,8 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
     """
     if not (tolerance > 0 and max_iterations >= 1 and 0 < relaxation <= 2):
         raise InputError("unloaded_reference needs tolerance > 0, max_iterations >= 1 and 0 < relaxation <= 2")
+    if stall_iterations is not None and stall_iterations < 1:
+        raise InputError(f"unloaded_reference: stall_iterations must be >= 1 or None, got {stall_iterations!r}")
     x_img = loaded.mesh.nodes.copy()
     X = x_img.copy()
     w = float(relaxation)
@@ -141,6 +149,10 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
                 best_r = r
             if rec["max_error"] <= tolerance:
                 return UnloadedState(prob, sol, history, True)
+            if stall_iterations is not None and _stalled(history, stall_iterations):
+                log.info("unloaded state: the best max error has not dropped by 2 %% in %d iterations; stopping",
+                         stall_iterations)
+                break
             # Aitken's dynamic relaxation on the fixed point X = X - r(X)
             if r_prev is not None:
                 dr = (r - r_prev).ravel()
@@ -155,9 +167,17 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
         if bar is not None:
             bar.close()
     raise SolverError(
-        f"unloaded_reference did not reach {tolerance * M_TO_MM:.3g} mm in {max_iterations} iterations "
+        f"unloaded_reference did not reach {tolerance * M_TO_MM:.3g} mm in {len(history)} iterations "
         f"(best max error {best.max_error * M_TO_MM:.3g} mm); the best state is kept in error.last_converged",
         last_converged=best, failed_step=max_iterations)
+
+
+def _stalled(history: list, n: int) -> bool:
+    """The best max error of the last ``n`` iterations is not 2 % below the best before them."""
+    errs = [h["max_error"] for h in history if np.isfinite(h["max_error"])]
+    if len(errs) <= n:
+        return False
+    return min(errs[-n:]) > 0.98 * min(errs[:-n])
 
 
 def _update_without_inversion(mesh, X: np.ndarray, step: np.ndarray, *, max_halvings: int = 12):

@@ -65,7 +65,7 @@ def _materials(spec: ModelSpec):
 
 
 def _chest_wall_bcs(mesh, chest_wall, spec):
-    """Constraints and contacts that the chest wall contributes."""
+    """Constraints and contacts that the chest wall contributes; ``mesh`` is where the wall's nodes are found."""
     if chest_wall is None:
         return [], []
     nodes = chest_wall_nodes(mesh, chest_wall)
@@ -93,7 +93,7 @@ def _normal_components(n):
     return "xyz"[axis]
 
 
-def build_problem(mesh, spec: ModelSpec, scan, chest_wall) -> Problem:
+def build_problem(mesh, spec: ModelSpec, scan, chest_wall, *, wall_mesh=None) -> Problem:
     """The FE problem of one scan on ``mesh`` (its reference configuration).
 
     Parameters
@@ -106,8 +106,18 @@ def build_problem(mesh, spec: ModelSpec, scan, chest_wall) -> Problem:
         The scan's gravity (m/s^2) and plates (mm, degrees).
     chest_wall : ChestWall or None
         The study's chest wall (mm); None for a body held by its plates alone.
+    wall_mesh : Mesh, optional
+        The same mesh in the configuration where its back lies on the wall
+        (the imaged one) to find the wall's nodes and faces in; default
+        ``mesh``. An unloaded reference on a tied curved wall has its back
+        slid along the wall, and sliding along a convex surface leaves it
+        (by several mm on a chest), so that the wall's nodes must be those
+        of the image.
     """
-    cons, contacts = _chest_wall_bcs(mesh, chest_wall, spec)
+    on_wall = mesh if wall_mesh is None else wall_mesh
+    if on_wall.n_nodes != mesh.n_nodes:
+        raise InputError(f"wall_mesh has {on_wall.n_nodes} nodes, the problem's mesh {mesh.n_nodes}")
+    cons, contacts = _chest_wall_bcs(on_wall, chest_wall, spec)
     rot = {(t, p): r for t, p, r in spec.plate_rotation}
     for i, p in enumerate(scan.plates):
         normal = _rotate(p.normal, rot.get((scan.name, i), (0.0, 0.0, 0.0)))

@@ -60,7 +60,7 @@ def _solve(problem, *, n_steps, warm=None, check_stability=False):
 
 def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 6,
              details: dict | None = None, unloading_iterations: int = 30,
-             unloading_tolerance_mm: float = 0.02) -> np.ndarray:
+             unloading_tolerance_mm: float = 0.02, unloading_stall: int | None = None) -> np.ndarray:
     """Target positions (m) of the mesh nodes, shape (n_nodes, 3); ``mesh`` is the source (imaged) configuration.
 
     With ``spec.loaded`` the unloaded state under the source gravity comes
@@ -97,13 +97,18 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         Largest distance (mm) at any node between the reloaded unloaded
         state and the imaged shape; the best state found is used (with a
         warning) when the iterations do not reach it.
+    unloading_stall : int, optional
+        Stop the unloaded state's iterations when its best error has not
+        dropped by 2 % in this many (see
+        :func:`~itkbiomech.mechanics.inverse.unloaded_reference`).
     """
     ref = mesh
     if spec.loaded:
         src = build_problem(mesh, spec, study.source, study.chest_wall)
         try:
             state = unloaded_reference(src, tolerance=unloading_tolerance_mm / M_TO_MM,
-                                       max_iterations=unloading_iterations, n_steps=3, settings=solver_settings())
+                                       max_iterations=unloading_iterations, n_steps=3, settings=solver_settings(),
+                                       stall_iterations=unloading_stall)
         except SolverError as exc:
             best = exc.last_converged
             if best is None:
@@ -118,7 +123,7 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
             details.update(unloaded_converged=bool(state.converged),
                            unloaded_max_error_mm=float(state.max_error * M_TO_MM),
                            unloaded_rms_error_mm=float(last.get("rms_error", np.nan) * M_TO_MM))
-    prob = build_problem(ref, spec, target, study.chest_wall)
+    prob = build_problem(ref, spec, target, study.chest_wall, wall_mesh=mesh)
     if spec.plate_law == "frictional":
         # frictional plates: the path matters (a tied wall does not: its
         # springs hold the reference, wherever Newton starts)

@@ -2,9 +2,10 @@
 
 The data are the measured displacement vectors of the landmarks; the model
 is the twin of :mod:`.twin` with its parameters (a C1 factor on the prior
-breast and muscle stiffness, and the chest wall's compliance 1 / CT: 0 is
-the fixed wall of the recorded model). The loop is that of the image
-diagnosis:
+breast and muscle stiffness, the chest wall's compliance 1 / CT: 0 is the
+fixed wall of the recorded model, and the chest wall's shape: the plane of
+the recorded model, or the curved chest when its twin is given). The loop
+is that of the image diagnosis:
 
 1. the baseline (the priors, fixed wall) and its residual against depth,
    direction and quadrant;
@@ -47,6 +48,7 @@ log = logging.getLogger(__name__)
 CANDIDATES = {
     "chest_wall_sliding": "compliance",      # the wall tied with a finite CT instead of fixed
     "global_stiffness": "c1_factor",         # breast (and muscle) C1 scaled from the prior
+    "chest_wall_shape": "chest_wall",        # the curved chest instead of the plane tangent to it
 }
 #: Depth bins (mm, prone distance to the rib cage) of the residual statistics.
 DEPTH_BINS_MM = (0.0, 15.0, 30.0, 60.0, math.inf)
@@ -86,15 +88,16 @@ class PopulationSettings:
 
 @dataclasses.dataclass(frozen=True)
 class Model:
-    """Parameters of the twin: C1 factor on the priors and wall compliance 1 / CT (m/Pa; 0 fixed)."""
+    """Parameters of the twin: C1 factor on the priors, wall compliance 1 / CT (m/Pa; 0 fixed), wall shape."""
 
     c1_factor: float = 1.0
     compliance: float = 0.0
     free: tuple = ()
+    shape: str = "plane"
 
     def describe(self, c1_prior_pa: float) -> dict:
         d = {"c1_factor": self.c1_factor, "c1_breast_pa": self.c1_factor * c1_prior_pa,
-             "chest_wall": "fixed" if self.compliance == 0 else "tied",
+             "chest_wall": "fixed" if self.compliance == 0 else "tied", "chest_wall_shape": self.shape,
              "free": list(self.free)}
         if self.compliance > 0:
             d["chest_wall_ct_pa_per_m"] = 1.0 / self.compliance
@@ -160,58 +163,67 @@ def residual_statistics(data: LandmarkSet, predicted) -> dict:
 
 
 class _Grid:
-    """Predictions of every landmark on the fine (C1 factor, compliance) grid, computed once."""
+    """Predictions of every landmark on the fine (shape, C1 factor, compliance) grid, computed once."""
 
-    def __init__(self, twin, surface, placement, data, n):
-        s = placement.scale
-        c = np.asarray(surface.c1_pa, float)
-        c1 = twin.settings.c1_pa
+    def __init__(self, twins: dict, data, n):
+        self.shapes = list(twins)
+        twin0, surface0, placement0 = twins[self.shapes[0]]
+        s = placement0.scale
+        c = np.asarray(surface0.c1_pa, float)
+        c1 = twin0.settings.c1_pa
         # C1 factors for which every landmark's effective C1 lies on the twin's grid
         lo, hi = c[0] * s.max() / c1, c[-1] * s.min() / c1
         if not lo < 1.0 < hi:
             raise InputError(f"the twin's C1 grid {c.tolist()} Pa does not cover the prior {c1} Pa for breasts "
                              f"{s.min():.2f}-{s.max():.2f} times the twin's size (C1 factors {lo:.2f}-{hi:.2f})")
+        for name, (tw, surf, pl) in twins.items():
+            if not (np.allclose(surf.c1_pa, c) and np.allclose(surf.compliance, surface0.compliance)
+                    and np.allclose(pl.scale, s) and tw.settings.c1_pa == c1):
+                raise InputError(f"the {name} twin's grid, sizes or prior differ from the {self.shapes[0]} twin's")
         self.factors = np.unique(np.concatenate([np.exp(np.linspace(np.log(lo), np.log(hi), n)), [1.0]]))
-        self.compliances = np.linspace(0.0, float(surface.compliance[-1]), n)
-        nf, nk = len(self.factors), len(self.compliances)
-        self.pred = np.empty((nf, nk, len(data), 3))
-        self.bad = np.zeros((nf, nk, len(data)), bool)
-        B = _bases(twin, data)
-        for i, f in enumerate(self.factors):
-            for j, k in enumerate(self.compliances):
-                self.pred[i, j], self.bad[i, j] = predict(twin, surface, placement, data, f, k, bases=B)
-        self.err = np.linalg.norm(self.pred - data.displacement_mm[None, None], axis=3)
+        self.compliances = np.linspace(0.0, float(surface0.compliance[-1]), n)
+        ng, nf, nk = len(self.shapes), len(self.factors), len(self.compliances)
+        self.pred = np.empty((ng, nf, nk, len(data), 3))
+        self.bad = np.zeros((ng, nf, nk, len(data)), bool)
+        for g, name in enumerate(self.shapes):
+            tw, surf, pl = twins[name]
+            B = _bases(tw, data)
+            for i, f in enumerate(self.factors):
+                for j, k in enumerate(self.compliances):
+                    self.pred[g, i, j], self.bad[g, i, j] = predict(tw, surf, pl, data, f, k, bases=B)
+        self.err = np.linalg.norm(self.pred - data.displacement_mm[None, None, None], axis=4)
         self.err[self.bad] = np.inf                  # a failed or clamped prediction never wins a fit
-        self.i1 = int(np.argmin(np.abs(self.factors - 1.0)))
 
-    def fit(self, free, train, base: Model) -> tuple:
-        """The best (i, j) grid point for the training landmarks, the non-free parameters as in ``base``."""
-        i_opts = range(len(self.factors)) if "c1_factor" in free else [self._index_f(base.c1_factor)]
-        j_opts = range(len(self.compliances)) if "compliance" in free else [self._index_k(base.compliance)]
+    def index(self, model: "Model") -> tuple:
+        return (self.shapes.index(model.shape), int(np.argmin(np.abs(np.log(self.factors) - math.log(model.c1_factor)))),
+                int(np.argmin(np.abs(self.compliances - model.compliance))))
+
+    def fit(self, free, train, base: "Model") -> tuple:
+        """The best (g, i, j) grid point for the training landmarks, the non-free parameters as in ``base``."""
+        g0, i0, j0 = self.index(base)
+        g_opts = range(len(self.shapes)) if "chest_wall" in free else [g0]
+        i_opts = range(len(self.factors)) if "c1_factor" in free else [i0]
+        j_opts = range(len(self.compliances)) if "compliance" in free else [j0]
         best, arg = math.inf, None
-        for i in i_opts:
-            for j in j_opts:
-                v = float(np.mean(self.err[i, j, train]))
-                if v < best:
-                    best, arg = v, (i, j)
+        for g in g_opts:
+            sub = self.err[g][np.ix_(list(i_opts), list(j_opts))][..., train]     # (ni, nj, n_train)
+            m = sub.mean(axis=2)
+            i, j = np.unravel_index(int(np.argmin(m)), m.shape)
+            if m[i, j] < best:
+                best, arg = float(m[i, j]), (g, list(i_opts)[i], list(j_opts)[j])
         if arg is None or not math.isfinite(best):
             raise InputError("no parameter of the twin's grid predicts every training landmark (failed solves)")
         return arg
 
-    def model(self, ij, free) -> Model:
-        return Model(float(self.factors[ij[0]]), float(self.compliances[ij[1]]), tuple(free))
+    def model(self, gij, free) -> "Model":
+        g, i, j = gij
+        return Model(float(self.factors[i]), float(self.compliances[j]), tuple(free), self.shapes[g])
 
-    def _index_f(self, f):
-        return int(np.argmin(np.abs(np.log(self.factors) - math.log(f))))
-
-    def _index_k(self, k):
-        return int(np.argmin(np.abs(self.compliances - k)))
-
-    def at_bound(self, ij, free) -> list:
+    def at_bound(self, gij, free) -> list:
         out = []
-        if "c1_factor" in free and ij[0] in (0, len(self.factors) - 1):
+        if "c1_factor" in free and gij[1] in (0, len(self.factors) - 1):
             out.append("c1_factor")
-        if "compliance" in free and ij[1] == len(self.compliances) - 1:
+        if "compliance" in free and gij[2] == len(self.compliances) - 1:
             out.append("compliance")
         return out
 
@@ -229,24 +241,33 @@ class PopulationDiagnosis:
     baseline_prediction: np.ndarray
     final_prediction: np.ndarray
     identifiability: list
+    not_tried: list = dataclasses.field(default_factory=list)
 
 
 def _heldout_errors(grid: _Grid, data: LandmarkSet, free, base: Model) -> tuple:
     """Leave-one-volunteer-out: per-volunteer mean error (mm) of the model with ``free`` parameters, and the fits."""
-    vols = data.volunteers
     errs, fits = [], []
-    for v in vols:
+    for v in data.volunteers:
         test = data.volunteer == v
-        ij = grid.fit(free, ~test, base) if free else (grid._index_f(base.c1_factor), grid._index_k(base.compliance))
-        e = grid.err[ij[0], ij[1], test]
-        errs.append(float(np.mean(e)))
-        fits.append(grid.model(ij, free))
+        gij = grid.fit(free, ~test, base) if free else grid.index(base)
+        errs.append(float(np.mean(grid.err[gij][test])))
+        fits.append(grid.model(gij, free))
     return np.asarray(errs), fits
 
 
 def diagnose_population(twin: BreastTwin, surface: ResponseSurface, placement: Placement, data: LandmarkSet, *,
-                        settings: PopulationSettings | None = None, progress=None) -> PopulationDiagnosis:
+                        curved: tuple | None = None, settings: PopulationSettings | None = None,
+                        progress=None) -> PopulationDiagnosis:
     """Run the population diagnosis (see the module's description).
+
+    Parameters
+    ----------
+    twin, surface, placement :
+        The recorded model's twin (a plane chest wall), its grid and the landmarks placed in it.
+    data : LandmarkSet
+    curved : (twin, surface, placement), optional
+        The curved-chest twin on the same grid: the ``chest_wall_shape``
+        candidate is tried only with it.
 
     Raises
     ------
@@ -264,13 +285,19 @@ def diagnose_population(twin: BreastTwin, surface: ResponseSurface, placement: P
     floor = float(st.floor_mm if st.floor_mm is not None else np.nanmedian(data.alignment_error_mm))
     if not math.isfinite(floor):
         raise InputError("the data have no rib-cage alignment error column: give PopulationSettings.floor_mm (mm)")
-    grid = _Grid(twin, surface, placement, data, st.fit_points)
-    base = Model()
+    twins = {twin.chest_wall: (twin, surface, placement)}
+    if curved is not None:
+        if curved[0].chest_wall != "curved" or twin.chest_wall != "plane":
+            raise InputError("diagnose_population takes the plane twin first and the curved one as curved=")
+        twins["curved"] = tuple(curved)
+    grid = _Grid(twins, data, st.fit_points)
+    base = Model(shape=twin.chest_wall)
     current, free = base, ()
     cur_err, _ = _heldout_errors(grid, data, free, current)
     base_err = cur_err
     claimed, rounds = [], []
-    remaining = list(st.candidates)
+    remaining = [c for c in st.candidates if CANDIDATES[c] != "chest_wall" or curved is not None]
+    not_tried = [c for c in st.candidates if c not in remaining]
     while remaining:
         rows = []
         for name in remaining:
@@ -309,29 +336,32 @@ def diagnose_population(twin: BreastTwin, surface: ResponseSurface, placement: P
     heldout = {"volunteers": vols, "baseline_mm": base_err.tolist(), "final_mm": cur_err.tolist(),
                "test": final_cmp["test"] if final_cmp else None, "why": final_cmp["why"] if final_cmp else None,
                "p": float(final_cmp["p"]) if final_cmp else None}
-    bp, _ = predict(twin, surface, placement, data, base.c1_factor, base.compliance)
-    fp, _ = predict(twin, surface, placement, data, current.c1_factor, current.compliance)
+    bp = grid.pred[grid.index(base)]
+    fp = grid.pred[grid.index(current)]
     return PopulationDiagnosis(base, current, claimed, rounds, heldout, floor, bp, fp,
-                               _valley(grid, twin.settings.c1_pa))
+                               _valley(grid, grid.shapes.index(current.shape), twin.settings.c1_pa), not_tried)
 
 
 def _fold_spread(fits, c1_prior) -> dict:
     """Range of the leave-one-out fits' parameters (how much one volunteer moves them)."""
     f = np.array([m.c1_factor for m in fits])
     k = np.array([m.compliance for m in fits])
-    out = {"c1_breast_pa": [float(f.min() * c1_prior), float(f.max() * c1_prior)]}
+    out = {"c1_breast_pa": [float(f.min() * c1_prior), float(f.max() * c1_prior)],
+           "chest_wall_shapes": sorted({m.shape for m in fits})}
     if k.max() > 0:
         out["chest_wall_ct_pa_per_m"] = [float(1 / k.max()), float(1 / k.min()) if k.min() > 0 else None]
     return out
 
 
-def _valley(grid: _Grid, c1_prior: float, within: float = 0.05) -> list:
-    """Identifiability of (C1, CT) jointly: the parameter ranges whose mean error lies within ``within`` of the best."""
-    e = np.mean(grid.err, axis=2)
+def _valley(grid: _Grid, g: int, c1_prior: float, within: float = 0.05) -> list:
+    """Identifiability of (C1, CT) jointly on chest-wall shape ``g``: the parameter ranges whose mean error
+    lies within ``within`` of the best."""
+    e = np.mean(grid.err[g], axis=2)
     best = float(np.min(e))
     i, j = np.nonzero(e <= best * (1 + within))
     k = grid.compliances[j]
-    notes = [{"objective": "mean landmark error (mm), all volunteers", "best_mm": best,
+    notes = [{"objective": "mean landmark error (mm), all volunteers", "chest_wall_shape": grid.shapes[g],
+              "best_mm": best,
               "within_percent": 100 * within,
               "c1_breast_pa": [float(grid.factors[i].min() * c1_prior), float(grid.factors[i].max() * c1_prior)],
               "chest_wall_ct_pa_per_m": [float(1 / k.max()) if k.max() > 0 else None,

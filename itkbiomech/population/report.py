@@ -144,12 +144,19 @@ def report_markdown(r: dict, *, command: str = "") -> str:
     out = [f"# Prone to supine: {r['landmarks']} landmarks of {r['volunteers']} volunteers", ""]
     if command:
         out += [f"`{command}`", ""]
-    out += [f"Data: `{r['source']}`. Twin: a half-ellipsoid {tw['depth_mm']:.0f} mm deep, base radius "
-            f"{tw['base_radius_mm']:.0f} mm, on a plane chest wall inclined {tw['inclination_deg']:.1f} deg "
-            f"towards the side, muscle layer {tw['muscle_mm']:.1f} mm, {tw['element_mm']:g} mm elements "
-            f"({tw['nodes']} nodes), scaled to each breast's depth (scales {r['placement']['scale_range'][0]:.2f}-"
-            f"{r['placement']['scale_range'][1]:.2f}). Grid: {r['grid']['usable']} of {r['grid']['total']} "
-            "solves usable.", "",
+    out += [f"Data: `{r['source']}`."]
+    for shape, tw in r["twins"].items():
+        g, pl = r["grid"][shape], r["placement"][shape]
+        wall = (f"a plane chest wall whose normal is turned {tw['inclination_deg']:.1f} deg from anterior "
+                "towards the side" if shape == "plane" else
+                f"an elliptic chest of semi-axes {tw['chest_semi_axes_mm'][0]:g} x {tw['chest_semi_axes_mm'][1]:g} mm, "
+                f"the breast {tw['lateral_offset_mm']:.0f} mm lateral of the sternum")
+        out.append(f"- {shape} twin: a breast {tw['depth_mm']:.0f} mm deep, section radius {tw['base_radius_mm']:.0f} "
+                   f"mm, on {wall}; muscle layer {tw['muscle_mm']:.1f} mm, {tw['element_mm']:g} mm elements "
+                   f"({tw['nodes']} nodes), scaled to each breast's depth (x {pl['scale_range'][0]:.2f}-"
+                   f"{pl['scale_range'][1]:.2f}); {pl['clipped']} landmarks not placed at their measured distances; "
+                   f"{g['usable']} of {g['total']} grid solves usable.")
+    out += ["",
             "| | mean error (mm) | mean displacement (mm) | slope (mm/mm) | intercept (mm) |",
             "|---|---|---|---|---|",
             f"| measured | | {m['mean_displacement_mm']:.1f} | {m['slope_mm_per_mm']:.2f} | {m['intercept_mm']:.1f} |",
@@ -167,12 +174,17 @@ def report_markdown(r: dict, *, command: str = "") -> str:
         for c in rows:
             par = {key: c["parameters"][key] for key in ("c1_breast_pa", "chest_wall_ct_pa_per_m")
                    if key in c["parameters"]}
+            par = {**par, "wall": c["parameters"].get("chest_wall_shape", "plane")}
             bound = f" (at the grid's bound: {', '.join(c['at_grid_bound'])})" if c["at_grid_bound"] else ""
             out.append(f"| {k} | {c['candidate']} | {c['current_heldout_mean_error_mm']:.1f} -> "
                        f"{c['heldout_mean_error_mm']:.1f} | {c['heldout_gain_mm']:.2f} | {c['test']} | {c['p']:.2g} | "
-                       f"{', '.join(f'{a} {v:.3g}' for a, v in par.items())}{bound} | {c['verdict']} |")
+                       f"{', '.join(f'{a} {v:.3g}' if isinstance(v, float) else f'{a} {v}' for a, v in par.items())}"
+                       f"{bound} | {c['verdict']} |")
     u = r["unexplained"]
-    out += ["", f"The claim floor is the data's median rib-cage alignment error, {r['floor_mm']:.1f} mm.", "",
+    out += ["", f"The claim floor is the data's median rib-cage alignment error, {r['floor_mm']:.1f} mm."]
+    if r.get("not_tried"):
+        out.append(f"Not tried (no twin for them): {', '.join(r['not_tried'])}.")
+    out += ["",
             "## What the final model leaves unexplained", "",
             f"Mean error {u['mean_error_mm']:.1f} mm, {u['times_floor']:.1f} times the floor. Mean residual "
             f"(measured - final): lateral {u['mean_residual_mm']['lateral']:.1f}, posterior "
@@ -191,27 +203,28 @@ def report_markdown(r: dict, *, command: str = "") -> str:
         out.append(f"| {row['quadrant']} | {row['n']} | {row['mean_error_mm']:.1f} | {res} |")
     idf = r["identifiability"][0]
     out += ["", "## Identifiability", "",
-            f"Within {idf['within_percent']:g} % of the best mean error ({idf['best_mm']:.1f} mm) over the whole "
-            f"grid: C1 {idf['c1_breast_pa'][0]:.0f}-{idf['c1_breast_pa'][1]:.0f} Pa, wall CT "
+            f"Within {idf['within_percent']:g} % of the best mean error ({idf['best_mm']:.1f} mm) over the "
+            f"{idf['chest_wall_shape']} twin's grid: C1 {idf['c1_breast_pa'][0]:.0f}-{idf['c1_breast_pa'][1]:.0f} Pa, wall CT "
             f"{_fmt(idf['chest_wall_ct_pa_per_m'][0], '.3g')}-{_fmt(idf['chest_wall_ct_pa_per_m'][1], '.3g')} Pa/m "
             "(- : the fixed wall)."]
-    failed = [s for s in r["grid"]["solves"] if not s["ok"]]
+    failed = [(shape, s) for shape, g in r["grid"].items() for s in g["solves"] if not s["ok"]]
     if failed:
         out += ["", "## Grid points not used", ""]
-        out += [f"- C1 {s['c1_pa']:g} Pa, " + ("fixed wall" if s["ct_pa_per_m"] is None else
-                                               f"CT {s['ct_pa_per_m']:.3g} Pa/m") + f": {s.get('error', '')}"
-                for s in failed]
+        out += [f"- {shape}, C1 {s['c1_pa']:g} Pa, " + ("fixed wall" if s["ct_pa_per_m"] is None else
+                                                        f"CT {s['ct_pa_per_m']:.3g} Pa/m") + f": {s.get('error', '')}"
+                for shape, s in failed]
     if r.get("checks"):
-        out += ["", "## Checks (direct FE solves)", "", "| check | element (mm) | C1 (Pa) | CT (Pa/m) | mean / max "
-                "difference to the grid (mm) | mean displacement (mm) |", "|---|---|---|---|---|---|"]
+        out += ["", "## Checks (direct FE solves)", "", "| check | wall | element (mm) | C1 (Pa) | CT (Pa/m) | mean / max "
+                "difference to the grid (mm) | mean displacement (mm) |", "|---|---|---|---|---|---|---|"]
         for name, c in r["checks"].items():
             if c.get("ok"):
-                out.append(f"| {name} | {c['element_mm']:g} | {c['c1_pa']:.0f} | {_fmt(c['ct_pa_per_m'], '.3g')} | "
+                out.append(f"| {name} | {c['chest_wall_shape']} | {c['element_mm']:g} | {c['c1_pa']:.0f} | "
+                           f"{_fmt(c['ct_pa_per_m'], '.3g')} | "
                            f"{c['mean_difference_mm']:.2f} / {c['max_difference_mm']:.2f} | "
                            f"{c['mean_displacement_mm']:.1f} |")
             else:
-                out.append(f"| {name} | {c['element_mm']:g} | {c['c1_pa']:.0f} | {_fmt(c['ct_pa_per_m'], '.3g')} | "
-                           f"failed: {c.get('error', '')[:80]} | |")
+                out.append(f"| {name} | {c['chest_wall_shape']} | {c['element_mm']:g} | {c['c1_pa']:.0f} | "
+                           f"{_fmt(c['ct_pa_per_m'], '.3g')} | failed: {c.get('error', '')[:80]} | |")
     out += ["", "## Figures", ""] + [f"![{what}]({name})" for name, what in FIGURES.items()]
     out += ["", f"Wall time {r['wall_s']:.0f} s.", ""]
     return "\n".join(out)

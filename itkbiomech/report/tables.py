@@ -8,7 +8,7 @@ generated, never retyped. ``docs/tables.py`` is the command-line front.
 
 from __future__ import annotations
 
-__all__ = ["diagnosis_record", "diagnosis_table", "TABLE_COLUMNS"]
+__all__ = ["diagnosis_record", "diagnosis_table", "TABLE_COLUMNS", "prone_supine_record", "prone_supine_table"]
 
 #: The columns of :func:`diagnosis_table`.
 TABLE_COLUMNS = ("study", "hidden effect (truth)", "claimed, estimate", "block matching, baseline -> final",
@@ -182,3 +182,59 @@ def silicone_table(record: dict) -> str:
 
 
 __all__ += ["silicone_record", "silicone_table", "SILICONE_COLUMNS"]
+
+
+#: The keys of a ``validate prone-supine`` JSON that its record keeps (the figures are drawn from them too).
+PRONE_SUPINE_KEYS = ("volunteers", "landmarks", "baseline", "claimed", "final", "measured", "heldout_p", "floor_mm",
+                     "heldout", "rounds", "unexplained", "identifiability", "twins", "checks", "not_tried",
+                     "landmark_table", "wall_s")
+
+
+def prone_supine_record(out: dict, *, command: str = "", version: str = "") -> dict:
+    """The extract of a ``validate prone-supine`` JSON that the docs page needs: its table and its figures."""
+    missing = [k for k in PRONE_SUPINE_KEYS if k not in out]
+    if missing:
+        raise ValueError(f"not a validate prone-supine output: missing {missing}")
+    rec = {k: out[k] for k in PRONE_SUPINE_KEYS}
+    rec["grid_usable"] = {s: [g["usable"], g["total"]] for s, g in out["grid"].items()}
+    return {"kind": "prone-supine", "command": command, "version": version, **rec}
+
+
+def _wall(p: dict) -> str:
+    shape = p.get("chest_wall_shape", "plane")
+    if p.get("chest_wall") == "tied":
+        return f"{shape}, tied CT {p['chest_wall_ct_pa_per_m'] / 1e3:.1f} kPa/m"
+    return f"{shape}, fixed"
+
+
+def prone_supine_table(record: dict) -> str:
+    """The ``validate prone-supine`` tables of a :func:`prone_supine_record`: the models, then the rounds."""
+    m, b, f = record["measured"], record["baseline"], record["final"]
+    lines = ["| | mean error (mm) | mean displacement (mm) | slope (mm/mm) | intercept (mm) | model |",
+             "|---|---|---|---|---|---|",
+             f"| measured | | {m['mean_displacement_mm']:.1f} | {m['slope_mm_per_mm']:.2f} | {m['intercept_mm']:.1f} | |"]
+    for name, x in (("baseline", b), ("final", f)):
+        par = x.get("parameters") or {"chest_wall": "fixed", "c1_breast_pa": record["twins"]["plane"]["c1_prior_pa"]}
+        lines.append(f"| {name} | {x['mean_error_mm']:.1f} | {x['mean_displacement_mm']:.1f} | "
+                     f"{x['slope_mm_per_mm']:.2f} | {x['intercept_mm']:.1f} | C1 {par['c1_breast_pa']:.0f} Pa, "
+                     f"{_wall(par)} |")
+    lines += ["", "| round | candidate | held-out error (mm), current -> candidate | gain (mm) | test | p | fit | verdict |",
+              "|---|---|---|---|---|---|---|---|"]
+    for k, rows in enumerate(record["rounds"], 1):
+        for c in rows:
+            par = c["parameters"]
+            lines.append(f"| {k} | {c['candidate']} | {c['current_heldout_mean_error_mm']:.1f} -> "
+                         f"{c['heldout_mean_error_mm']:.1f} | {c['heldout_gain_mm']:.2f} | {c['test']} | {c['p']:.2g} | "
+                         f"C1 {par['c1_breast_pa']:.0f} Pa, {_wall(par)} | {c['verdict']} |")
+    u = record["unexplained"]
+    p = record["heldout_p"]
+    lines += ["", f"Claimed: {', '.join(record['claimed']) or 'nothing'}"
+              + (f" (held-out, baseline against final: p = {p:.2g}, {record['heldout']['test']})" if p is not None
+                 else "") + f". Claim floor: the data's median rib-cage alignment error, {record['floor_mm']:.1f} mm. "
+              f"Left unexplained: {u['mean_error_mm']:.1f} mm mean error ({u['times_floor']:.1f} x the floor), "
+              f"mean residual lateral {u['mean_residual_mm']['lateral']:+.1f}, posterior "
+              f"{u['mean_residual_mm']['posterior']:+.1f}, superior {u['mean_residual_mm']['superior']:+.1f} mm.", "",
+              f"Made by `{record['command']}` at commit {record['version']} ({record['wall_s'] / 60:.1f} min on 2 cores; "
+              + ", ".join(f"{s} twin {u_}/{t} grid solves usable" for s, (u_, t) in record["grid_usable"].items())
+              + ")."]
+    return "\n".join(lines)

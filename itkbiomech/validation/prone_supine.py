@@ -16,6 +16,7 @@ discretisation's share of the residual).
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from pathlib import Path
 
@@ -44,7 +45,7 @@ def _summary_line(data, pred) -> dict:
             "mean_displacement_mm": float(np.mean(mag))}
 
 
-def _check_direct(twin, surface, placement, data, model, *, element_mm=None):
+def _check_direct(twin, surface, placement, data, model, *, element_mm=None, workdir=None):
     """The reference twin solved directly at ``model`` against the grid's interpolation there.
 
     Every placed landmark is compared at the twin's own size (the similarity
@@ -55,16 +56,18 @@ def _check_direct(twin, surface, placement, data, model, *, element_mm=None):
     """
     st = twin.settings
     tw = twin if element_mm is None else build_twin(data, dataclasses.replace(
-        st, element_mm=float(element_mm), depth_mm=twin.depth_mm, inclination_deg=twin.inclination_deg))
+        st, element_mm=float(element_mm), depth_mm=twin.depth_mm, inclination_deg=twin.inclination_deg),
+        workdir=workdir)
     pl = placement if element_mm is None else place_landmarks(tw, data)
     t0 = time.perf_counter()
     details = {}
-    rec = {"element_mm": float(tw.settings.element_mm), "c1_pa": st.c1_pa * model.c1_factor,
+    rec = {"chest_wall_shape": tw.chest_wall, "element_mm": float(tw.settings.element_mm),
+           "c1_pa": st.c1_pa * model.c1_factor,
            "ct_pa_per_m": None if model.compliance == 0 else 1.0 / model.compliance}
     try:
         x = simulate(tw.mesh, tw.spec(st.c1_pa * model.c1_factor, model.compliance), tw.study, tw.study.targets[0],
                      details=details, unloading_iterations=st.unloading_iterations,
-                     unloading_tolerance_mm=st.unloading_tolerance_mm)
+                     unloading_tolerance_mm=st.unloading_tolerance_mm, unloading_stall=st.unloading_stall)
     except SolverError as exc:
         return {**rec, "ok": False, "error": str(exc), "seconds": time.perf_counter() - t0}
     direct = interpolate_at(tw.mesh, (x - tw.mesh.nodes) * M_TO_MM, pl.element, pl.xi)
@@ -79,7 +82,7 @@ def _check_direct(twin, surface, placement, data, model, *, element_mm=None):
 
 def run_prone_supine_validation(data=None, *, out=None, twin_settings: TwinSettings | None = None,
                                 settings: PopulationSettings | None = None, cache_dir=None, checks: bool = True,
-                                progress=None) -> dict:
+                                curved: bool = True, progress=None) -> dict:
     """The population diagnosis on measured prone-to-supine landmarks (see the module's description).
 
     Parameters
@@ -95,6 +98,9 @@ def run_prone_supine_validation(data=None, *, out=None, twin_settings: TwinSetti
         run with the same inputs reads it back instead of solving.
     checks : bool
         Run the two direct-solve checks (interpolation, mesh).
+    curved : bool
+        Also solve the curved-chest twin, so that the chest wall's shape is
+        a candidate (its grid costs about as much as the plane's).
 
     Returns
     -------
@@ -108,18 +114,23 @@ def run_prone_supine_validation(data=None, *, out=None, twin_settings: TwinSetti
     t0 = time.perf_counter()
     say = progress or (lambda msg: None)
     path = Path(data) if data is not None else prone_supine_data_dir()
-    d = read_landmarks(path)
-    ts = twin_settings or TwinSettings()
-    twin = build_twin(d, ts)
-    say(f"twin: depth {twin.depth_mm:.0f} mm, base radius {twin.radius_mm:.0f} mm, wall inclined "
-        f"{twin.inclination_deg:.1f} deg, {twin.mesh.n_nodes} nodes")
-    pl = place_landmarks(twin, d)
+    # leaving a volunteer out needs three: two to fit on, and a paired test over the held-out ones
+    d = read_landmarks(path, min_volunteers=3)
+    ts = dataclasses.replace(twin_settings or TwinSettings(), chest_wall="plane")
     cache = cache_dir if cache_dir is not None else out
-    surf = response_surface(twin, pl, cache_dir=cache, progress=say)
-    if not any(s["ok"] for s in surf.solves):
-        raise InputError("every solve of the twin's grid failed or missed its unloaded state; see the grid's "
-                         "solves (a stiffer C1 grid or a finer element may help)")
-    diag = diagnose_population(twin, surf, pl, d, settings=settings, progress=say)
+    models = {}
+    for shape in ("plane", "curved") if curved else ("plane",):
+        tw = build_twin(d, dataclasses.replace(ts, chest_wall=shape), workdir=cache)
+        say(f"{shape} twin: depth {tw.depth_mm:.0f} mm, base radius {tw.radius_mm:.0f} mm, wall normal "
+            f"{tw.inclination_deg:.1f} deg from anterior, {tw.mesh.n_nodes} nodes")
+        pl = place_landmarks(tw, d)
+        surf = response_surface(tw, pl, cache_dir=cache, progress=say)
+        if not any(s["ok"] for s in surf.solves):
+            raise InputError(f"every solve of the {shape} twin's grid failed or missed its unloaded state; see the "
+                             "grid's solves (a stiffer C1 grid or a finer element may help)")
+        models[shape] = (tw, surf, pl)
+    twin, surf, pl = models["plane"]
+    diag = diagnose_population(twin, surf, pl, d, curved=models.get("curved"), settings=settings, progress=say)
     c1p = ts.c1_pa
     meas_line = line_fit(d.prone_rib_mm, np.linalg.norm(d.displacement_mm, axis=1))
     res_b = residual_statistics(d, diag.baseline_prediction)
@@ -136,25 +147,30 @@ def run_prone_supine_validation(data=None, *, out=None, twin_settings: TwinSetti
         "rounds": diag.rounds,
         "residual": {"baseline": res_b, "final": res_f},
         "identifiability": diag.identifiability,
+        "not_tried": diag.not_tried,
         "twin": twin.describe(),
-        "grid": {"c1_pa": surf.c1_pa.tolist(),
-                 "ct_pa_per_m": [None if k == 0 else float(1 / k) for k in surf.compliance],
-                 "solves": surf.solves,
-                 "usable": int(sum(s["ok"] for s in surf.solves)), "total": len(surf.solves)},
-        "placement": {"clipped": int(pl.clipped.sum()),
-                      "rib_error_mm_max": float(np.max(np.abs(pl.rib_mm - d.prone_rib_mm))),
-                      "skin_error_mm_median": float(np.median(np.abs(pl.skin_mm - d.prone_skin_mm))),
-                      "scale_range": [float(pl.scale.min()), float(pl.scale.max())]},
+        "twins": {shape: m[0].describe() for shape, m in models.items()},
+        "grid": {shape: {"c1_pa": m[1].c1_pa.tolist(),
+                         "ct_pa_per_m": [None if k == 0 else float(1 / k) for k in m[1].compliance],
+                         "solves": m[1].solves, "usable": int(sum(s["ok"] for s in m[1].solves)),
+                         "total": len(m[1].solves)} for shape, m in models.items()},
+        "placement": {shape: {"clipped": int(m[2].clipped.sum()),
+                              "rib_error_mm_median": float(np.median(np.abs(m[2].rib_mm - d.prone_rib_mm))),
+                              "skin_error_mm_median": float(np.median(np.abs(m[2].skin_mm - d.prone_skin_mm))),
+                              "scale_range": [float(m[2].scale.min()), float(m[2].scale.max())]}
+                      for shape, m in models.items()},
         "source": d.source,
     }
     result["unexplained"] = _unexplained(result)
     result["landmark_table"] = _landmark_table(d, diag)
     if checks:
         say("checks: the final model solved directly, and on a finer mesh")
+        fin = models[diag.final.shape]
+        fine = ts.element_mm * 2.0 / 3.0
         result["checks"] = {
-            "interpolation": _check_direct(twin, surf, pl, d, diag.final),
-            "mesh_baseline": _check_direct(twin, surf, pl, d, diag.baseline, element_mm=ts.element_mm * 2.0 / 3.0),
-            "mesh_final": _check_direct(twin, surf, pl, d, diag.final, element_mm=ts.element_mm * 2.0 / 3.0)}
+            "interpolation": _check_direct(*fin, d, diag.final),
+            "mesh_baseline": _check_direct(twin, surf, pl, d, diag.baseline, element_mm=fine, workdir=cache),
+            "mesh_final": _check_direct(*fin, d, diag.final, element_mm=fine, workdir=cache)}
     result["wall_s"] = time.perf_counter() - t0
     if out is not None:
         from ..population.report import write_population_report    # noqa: PLC0415  (matplotlib only when asked)
@@ -199,7 +215,7 @@ def format_prone_supine_validation(r: dict) -> str:
             lines.append(f"round {rnd}: {c['candidate']:<20} held-out {c['current_heldout_mean_error_mm']:.1f} -> "
                          f"{c['heldout_mean_error_mm']:.1f} mm, p = {c['p']:.2g} ({c['test']}): {c['verdict']}")
     p = r["heldout_p"]
-    lines.append(f"claimed: {', '.join(r['claimed']) or 'nothing'}; final {f['parameters']}; held-out p "
+    lines.append(f"claimed: {', '.join(r['claimed']) or 'nothing'}; final {json.dumps(f['parameters'])}; held-out p "
                  + (f"{p:.2g}" if p is not None else "-"))
     u = r["unexplained"]
     lines.append(f"unexplained: {u['mean_error_mm']:.1f} mm mean error ({u['times_floor']:.1f} x the "

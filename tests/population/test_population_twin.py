@@ -119,3 +119,26 @@ def test_bad_twin_settings_are_refused():
         TwinSettings(element_mm=0.0)
     with pytest.raises(InputError, match="depth_mm and inclination_deg"):
         build_twin(None, TwinSettings())
+
+
+def test_the_curved_twin_sits_on_its_chest_and_places_landmarks_at_their_distances(tmp_path):
+    from itkbiomech.model.chest_wall import chest_wall_nodes, wall_signed_distance_mm
+
+    d = read_landmarks(write_table(tmp_path / "t.csv", three_volunteers()))
+    st = dataclasses.replace(SMALL, chest_wall="curved", depth_mm=None, inclination_deg=None, element_mm=12.0)
+    twin = build_twin(d, st, workdir=tmp_path)
+    plane = build_twin(d, dataclasses.replace(st, chest_wall="plane"))
+    # the same breast axis: the curved chest's normal at the nipple offset is the plane's normal
+    assert twin.inclination_deg == pytest.approx(plane.inclination_deg)
+    assert np.allclose(twin.basis("L"), np.eye(3)) and np.allclose(twin.basis("R"), np.diag([-1.0, 1.0, 1.0]))
+    wall = twin.study.chest_wall
+    nodes = chest_wall_nodes(twin.mesh, wall)
+    assert nodes.size > 10
+    assert np.abs(wall_signed_distance_mm(wall, twin.mesh.nodes[nodes] * 1e3)).max() < 0.5
+    # no tissue behind the chest: every node on the body's side of the wall
+    assert wall_signed_distance_mm(wall, twin.mesh.nodes * 1e3).min() > -0.5
+    pl = place_landmarks(twin, d)
+    assert pl.clipped.tolist() == [False, False, True, False, False, False]
+    ok = ~pl.clipped
+    assert np.abs(pl.rib_mm[ok] - d.prone_rib_mm[ok]).max() < 0.1
+    assert np.abs(pl.skin_mm[ok] - d.prone_skin_mm[ok]).max() < 1.5 * st.voxel_mm * pl.scale.max()
