@@ -219,6 +219,17 @@ class _Grid:
         g, i, j = gij
         return Model(float(self.factors[i]), float(self.compliances[j]), tuple(free), self.shapes[g])
 
+    def usable(self, free, base: "Model") -> float:
+        """Fraction of the candidate's fine-grid points (its free parameters, the rest as in ``base``; the other
+        chest-wall shapes when the shape is free) that predict every landmark: the rest lie beyond the twin's
+        usable solves."""
+        g0, i0, j0 = self.index(base)
+        g = [k for k in range(len(self.shapes)) if k != g0] if "chest_wall" in free else [g0]
+        i = range(len(self.factors)) if "c1_factor" in free else [i0]
+        j = range(len(self.compliances)) if "compliance" in free else [j0]
+        ok = np.isfinite(self.err[np.ix_(list(g), list(i), list(j))]).all(axis=3)
+        return float(ok.mean())
+
     def at_bound(self, gij, free) -> list:
         out = []
         if "c1_factor" in free and gij[1] in (0, len(self.factors) - 1):
@@ -316,9 +327,12 @@ def diagnose_population(twin: BreastTwin, surface: ResponseSurface, placement: P
                    "heldout_mean_error_mm": float(np.mean(err)), "current_heldout_mean_error_mm": float(np.mean(cur_err)),
                    "heldout_gain_mm": gain, "test": cmp["test"], "why": cmp["why"], "p": float(cmp["p"]),
                    "at_grid_bound": grid.at_bound(ij, f),
+                   "grid_usable": grid.usable(f, current),
                    "fold_parameters": _fold_spread(fits, twin.settings.c1_pa),
                    "claimed": bool(cmp["p"] < st.alpha and gain > floor)}
             row["verdict"] = ("claimed" if row["claimed"] else
+                              "not tested: no point of its grid predicts every landmark (failed solves, or unloaded "
+                              "states that miss the prone shape)" if row["grid_usable"] == 0.0 else
                               f"not claimed: gain {gain:.2f} mm <= floor {floor:.2f} mm" if gain <= floor else
                               f"not claimed: p = {row['p']:.3g} >= {st.alpha}")
             rows.append((row, model, err))

@@ -168,8 +168,8 @@ def report_markdown(r: dict, *, command: str = "") -> str:
             f"Held-out (leave one volunteer out) baseline against final: "
             + (f"{r['heldout']['test']}, p = {r['heldout_p']:.2g} ({r['heldout']['why']})." if r["heldout_p"] is not None
                else "nothing claimed."), "",
-            "## Rounds", "", "| round | candidate | held-out error (mm) | gain (mm) | test | p | parameters | verdict |",
-            "|---|---|---|---|---|---|---|---|"]
+            "## Rounds", "", "| round | candidate | held-out error (mm) | gain (mm) | test | p | parameters | "
+            "usable grid | verdict |", "|---|---|---|---|---|---|---|---|---|"]
     for k, rows in enumerate(r["rounds"], 1):
         for c in rows:
             par = {key: c["parameters"][key] for key in ("c1_breast_pa", "chest_wall_ct_pa_per_m")
@@ -179,7 +179,7 @@ def report_markdown(r: dict, *, command: str = "") -> str:
             out.append(f"| {k} | {c['candidate']} | {c['current_heldout_mean_error_mm']:.1f} -> "
                        f"{c['heldout_mean_error_mm']:.1f} | {c['heldout_gain_mm']:.2f} | {c['test']} | {c['p']:.2g} | "
                        f"{', '.join(f'{a} {v:.3g}' if isinstance(v, float) else f'{a} {v}' for a, v in par.items())}"
-                       f"{bound} | {c['verdict']} |")
+                       f"{bound} | {100 * c.get('grid_usable', 1.0):.0f} % | {c['verdict']} |")
     u = r["unexplained"]
     out += ["", f"The claim floor is the data's median rib-cage alignment error, {r['floor_mm']:.1f} mm."]
     if r.get("not_tried"):

@@ -218,14 +218,15 @@ def prone_supine_table(record: dict) -> str:
         lines.append(f"| {name} | {x['mean_error_mm']:.1f} | {x['mean_displacement_mm']:.1f} | "
                      f"{x['slope_mm_per_mm']:.2f} | {x['intercept_mm']:.1f} | C1 {par['c1_breast_pa']:.0f} Pa, "
                      f"{_wall(par)} |")
-    lines += ["", "| round | candidate | held-out error (mm), current -> candidate | gain (mm) | test | p | fit | verdict |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += ["", "| round | candidate | held-out error (mm), current -> candidate | gain (mm) | test | p | fit | "
+              "usable grid | verdict |", "|---|---|---|---|---|---|---|---|---|"]
     for k, rows in enumerate(record["rounds"], 1):
         for c in rows:
             par = c["parameters"]
             lines.append(f"| {k} | {c['candidate']} | {c['current_heldout_mean_error_mm']:.1f} -> "
                          f"{c['heldout_mean_error_mm']:.1f} | {c['heldout_gain_mm']:.2f} | {c['test']} | {c['p']:.2g} | "
-                         f"C1 {par['c1_breast_pa']:.0f} Pa, {_wall(par)} | {c['verdict']} |")
+                         f"C1 {par['c1_breast_pa']:.0f} Pa, {_wall(par)} | {100 * c.get('grid_usable', 1.0):.0f} % | "
+                         f"{c['verdict']} |")
     u = record["unexplained"]
     p = record["heldout_p"]
     lines += ["", f"Claimed: {', '.join(record['claimed']) or 'nothing'}"
