@@ -28,10 +28,10 @@ def _lateral(side, v):
 
 def population_figures(result: dict, out, *, prefix: str = "") -> list:
     """Draw :data:`FIGURES` from a validation result (its ``landmark_table`` and ``heldout``) into ``out``."""
-    import matplotlib                              # noqa: PLC0415  (only when figures are asked for)
+    import matplotlib  # noqa: PLC0415  (only when figures are asked for)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt                # noqa: PLC0415
+    import matplotlib.pyplot as plt  # noqa: PLC0415
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -88,7 +88,7 @@ def population_figures(result: dict, out, *, prefix: str = "") -> list:
     ax.set_xlabel("baseline: held-out mean error (mm)")
     ax.set_ylabel("final: held-out mean error (mm)")
     p = result.get("heldout_p")
-    ax.set_title(f"per volunteer, left out of the fit" + (f" ({h['test']}, p = {p:.2g})" if p is not None else ""),
+    ax.set_title("per volunteer, left out of the fit" + (f" ({h['test']}, p = {p:.2g})" if p is not None else ""),
                  fontsize=8)
     fig.tight_layout()
     files.append(out / f"{prefix}heldout.png")

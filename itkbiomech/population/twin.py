@@ -166,6 +166,9 @@ class TwinSettings:
             raise InputError(f"TwinSettings.ct_grid_pa_per_m must be decreasing positive values, got {ct}")
         if self.depth_mm is not None and not self.depth_mm > 0:
             raise InputError(f"TwinSettings.depth_mm must be positive, got {self.depth_mm!r}")
+        for k in ("unloading_iterations", "unloading_stall"):
+            if int(getattr(self, k)) < 1:
+                raise InputError(f"TwinSettings.{k} must be >= 1, got {getattr(self, k)!r}")
 
     @property
     def compliance_grid(self) -> np.ndarray:
@@ -206,7 +209,7 @@ def inclination_deg(data: LandmarkSet, chest_semi_axes_mm=(150.0, 100.0), offset
 
 def _chest_surface(path: Path, chest_semi_axes_mm, z_half_mm: float, x_max_mm: float) -> None:
     """The curved chest wall as triangles (mm), normals outwards (towards the breast)."""
-    import meshio                                  # noqa: PLC0415  (only the curved twin writes a surface)
+    import meshio  # noqa: PLC0415  (only the curved twin writes a surface)
 
     a, b = (float(v) for v in chest_semi_axes_mm)
     top = math.asin(min(0.999, x_max_mm / a))

@@ -39,7 +39,8 @@ Effects (the names of the diagnosis' causes):
 ``plate_friction``          frictional plates, mu 0.6-1.0, stick stiffness CT 100 kPa/m - 1 MPa/m
                             (recorded frictionless)
 ``plate_pose``              the first plate of each target is yawed 6-10 deg (and tilted)
-``chest_wall_sliding``      the back slides on the wall: tied, CT 20-100 kPa/m
+``chest_wall_sliding``      the back slides on the wall: tied, CT 20-100 kPa/m (chest-wall kind:
+                            15-50 kPa/m, around the 27 kPa/m measured in volunteers)
 ``unloaded_reference``      the source shape is loaded by its gravity (recorded unloaded)
 ``anisotropy``              transversely isotropic, stiffer along x (AP), c2/C1 = 2-5
 ``material_law``            every tissue a one-term Ogden law, exponent 0.9-1.1 x that of the
@@ -135,6 +136,11 @@ SUPINE_ROLL_DEG = 20.0
 SUPINE_GRAVITY = (-9.81 * float(np.cos(np.deg2rad(SUPINE_ROLL_DEG))),
                   -9.81 * float(np.sin(np.deg2rad(SUPINE_ROLL_DEG))), 0.0)
 PLATE_CLEARANCE_MM = 8.0
+#: The chest-wall kind's sliding wall (Pa/m, log-uniform range of its CT): around the tied-wall stiffness
+#: that ``itkbiomech validate prone-supine`` claims on the volunteers' measured prone-to-supine motion
+#: (26.7 kPa/m, docs/prone-supine.md; the thesis' two volunteers gave 10-25 kPa/m), a factor of about 1.8
+#: either way. The compression kind keeps 20-100 kPa/m.
+BREAST_WALL_CT_PA_PER_M = (1.5e4, 5.0e4)
 #: Where the breast comes from: the analytic half-ellipsoid, or the real
 #: prone breast CT of ``shared/data/breast_ct_compression`` (chest-wall kind).
 ANATOMIES = ("parametric", "breast-ct")
@@ -497,7 +503,8 @@ def _truth_spec(effects, rng, study, kind="compression"):
                 spec = spec.with_plate_rotation(t.name, 0, rot)
                 params.setdefault("plate_rotation_deg", {})[t.name] = rot.tolist()
         elif e == "chest_wall_sliding":
-            ct = float(10 ** rng.uniform(np.log10(2e4), np.log10(1e5)))
+            lo, hi = BREAST_WALL_CT_PA_PER_M if kind == "chest-wall" else (2e4, 1e5)
+            ct = float(10 ** rng.uniform(np.log10(lo), np.log10(hi)))
             spec = spec.with_tied_chest_wall(ct)
             params["chest_wall_ct_pa_per_m"] = ct
         elif e == "unloaded_reference":

@@ -173,7 +173,7 @@ def run_prone_supine_validation(data=None, *, out=None, twin_settings: TwinSetti
             "mesh_final": _check_direct(*fin, d, diag.final, element_mm=fine, workdir=cache)}
     result["wall_s"] = time.perf_counter() - t0
     if out is not None:
-        from ..population.report import write_population_report    # noqa: PLC0415  (matplotlib only when asked)
+        from ..population.report import write_population_report  # noqa: PLC0415  (matplotlib only when asked)
 
         write_population_report(result, out)
     return result

@@ -6,7 +6,7 @@ import csv
 
 import numpy as np
 
-from itkbiomech.population.data import COLUMNS, _XYZ
+from itkbiomech.population.data import _XYZ, COLUMNS
 
 VECTOR = "Landmark displacement vector v{}"
 

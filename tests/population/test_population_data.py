@@ -4,12 +4,11 @@ import math
 
 import numpy as np
 import pytest
+from population_files import landmark_row, three_volunteers, write_table
 
 from itkbiomech.errors import InputError
 from itkbiomech.population.data import read_landmarks
 from itkbiomech.population.diagnosis import line_fit
-
-from population_files import landmark_row, three_volunteers, write_table
 
 
 def test_the_shared_table_reads_as_its_readme_describes_it(prone_supine_data):

@@ -4,6 +4,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from population_files import three_volunteers, write_table
 
 from itkbiomech.errors import InputError
 from itkbiomech.model import simulate
@@ -16,7 +17,6 @@ from itkbiomech.population.twin import (
     place_landmarks,
     response_surface,
 )
-from population_files import three_volunteers, write_table
 
 SMALL = TwinSettings(depth_mm=60.0, inclination_deg=25.0, element_mm=15.0, voxel_mm=3.0,
                      unloading_tolerance_mm=0.05, c1_grid_pa=(150.0, 300.0, 600.0), ct_grid_pa_per_m=(2.0e4,))

@@ -3,13 +3,12 @@
 import json
 
 import pytest
+from population_files import landmark_row, write_table
 
 from itkbiomech.cli import main
 from itkbiomech.cli.common import EXIT_BAD_INPUT
 from itkbiomech.population.twin import TwinSettings
 from itkbiomech.validation.prone_supine import format_prone_supine_validation, run_prone_supine_validation
-
-from population_files import landmark_row, write_table
 
 #: A coarse twin and grid: the whole run, both chest shapes and the checks, in about a minute.
 QUICK = TwinSettings(element_mm=25.0, voxel_mm=4.0, c1_grid_pa=(160.0, 330.0, 700.0), ct_grid_pa_per_m=(2.0e4, 1.0e4))
