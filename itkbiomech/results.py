@@ -1,4 +1,4 @@
-"""Result files: a :class:`~itkbiomech.mechanics.Solution` as VTU (or any meshio format).
+"""Result files: a :class:`~itkbiomech.mechanics.Solution` as VTU (or any meshio format), and strict JSON.
 
 Lengths in the file are in ``length_unit`` (mm by default, like the images);
 forces in N, pressures in Pa.
@@ -6,10 +6,31 @@ forces in N, pressures in Pa.
 
 from __future__ import annotations
 
+import json
+import math
+
 import numpy as np
 
 from .mesh.io import write_mesh
 from .units import length_scale
+
+
+def strict_json(obj, *, indent: int = 2) -> str:
+    """JSON text that any parser reads: NaN and infinity (a number that was not computed) become null, numpy
+    scalars and arrays become numbers and lists."""
+    def clean(v):
+        if isinstance(v, np.ndarray):
+            v = v.tolist()
+        elif isinstance(v, np.generic):
+            v = v.item()
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return v
+    return json.dumps(clean(obj), indent=indent, allow_nan=False)
 
 
 def solution_point_data(solution, *, length_unit: str = "mm") -> dict:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import traceback
@@ -11,6 +10,7 @@ from pathlib import Path
 
 from ..diagnosis import DiagnosisSettings
 from ..errors import InputError, SolverError
+from ..results import strict_json
 
 __all__ = ["EXIT_OK", "EXIT_DEFECT", "EXIT_BAD_INPUT", "EXIT_SIMULATION_FAILED", "to_json", "progress",
            "report_errors", "emit", "add_diagnosis_options", "diagnosis_settings", "print_outcome", "count",
@@ -28,15 +28,7 @@ EXIT_SIMULATION_FAILED = 3
 
 def to_json(obj) -> str:
     """Strict JSON: NaN and infinity (a case that produced no number) become null."""
-    def clean(v):
-        if isinstance(v, float) and not (v == v and abs(v) != float("inf")):
-            return None
-        if isinstance(v, dict):
-            return {k: clean(x) for k, x in v.items()}
-        if isinstance(v, (list, tuple)):
-            return [clean(x) for x in v]
-        return v
-    return json.dumps(clean(obj), indent=2, allow_nan=False)
+    return strict_json(obj, indent=2)
 
 
 def progress(msg) -> None:

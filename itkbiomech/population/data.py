@@ -126,9 +126,6 @@ class LandmarkSet:
               for f in self.__dataclass_fields__}
         return LandmarkSet(**kw)
 
-    def of_volunteers(self, volunteers) -> "LandmarkSet":
-        return self.subset(np.isin(self.volunteer, list(volunteers)))
-
 
 def landmarks_file(path) -> Path:
     """The table: ``path`` itself when it names a file, else ``path / landmarks.csv``."""

@@ -40,7 +40,7 @@ from .data import LandmarkSet
 from .twin import BreastTwin, Placement, ResponseSurface
 
 __all__ = ["CANDIDATES", "PopulationSettings", "Model", "PopulationDiagnosis", "diagnose_population", "predict",
-           "line_fit", "residual_statistics"]
+           "line_fit", "residual_statistics", "lateral_frame"]
 
 log = logging.getLogger(__name__)
 
@@ -130,10 +130,11 @@ def line_fit(depth_mm, magnitude_mm) -> dict:
     return {"slope_mm_per_mm": float(slope), "intercept_mm": float(icpt)}
 
 
-def _lateral_frame(data: LandmarkSet, v):
-    """Vectors with x made lateral-positive (left breasts +x, right -x): (lateral, posterior, superior)."""
+def lateral_frame(side, v) -> np.ndarray:
+    """Vectors (n, 3) of breasts ``side`` ("L"/"R") with x made lateral-positive (left breasts +x, right -x):
+    (lateral, posterior, superior)."""
     out = np.array(v, float, copy=True)
-    out[:, 0] *= np.where(data.side == "L", 1.0, -1.0)
+    out[:, 0] *= np.where(np.asarray(side) == "L", 1.0, -1.0)
     return out
 
 
@@ -142,7 +143,7 @@ def residual_statistics(data: LandmarkSet, predicted) -> dict:
     meas = data.displacement_mm
     res = meas - predicted
     err = np.linalg.norm(res, axis=1)
-    lat = _lateral_frame(data, res)
+    lat = lateral_frame(data.side, res)
     out = {"mean_error_mm": float(np.mean(err)), "median_error_mm": float(np.median(err)),
            "mean_residual_lateral_posterior_superior_mm": lat.mean(axis=0).tolist(),
            "by_depth": [], "by_quadrant": []}
@@ -314,8 +315,8 @@ def diagnose_population(twin: BreastTwin, surface: ResponseSurface, placement: P
         for name in remaining:
             f = tuple(sorted(set(free) | {CANDIDATES[name]}))
             err, fits = _heldout_errors(grid, data, f, current)
-            ij = grid.fit(f, np.ones(len(data), bool), current)
-            model = grid.model(ij, f)
+            gij = grid.fit(f, np.ones(len(data), bool), current)
+            model = grid.model(gij, f)
             if np.allclose(cur_err, err, rtol=0.0, atol=1e-9):
                 # the fit kept the current parameters for every held-out volunteer
                 cmp = {"test": "none", "why": "the candidate's fits equal the current model on every volunteer",
@@ -326,15 +327,11 @@ def diagnose_population(twin: BreastTwin, surface: ResponseSurface, placement: P
             row = {"candidate": name, "parameters": model.describe(twin.settings.c1_pa),
                    "heldout_mean_error_mm": float(np.mean(err)), "current_heldout_mean_error_mm": float(np.mean(cur_err)),
                    "heldout_gain_mm": gain, "test": cmp["test"], "why": cmp["why"], "p": float(cmp["p"]),
-                   "at_grid_bound": grid.at_bound(ij, f),
+                   "at_grid_bound": grid.at_bound(gij, f),
                    "grid_usable": grid.usable(f, current),
                    "fold_parameters": _fold_spread(fits, twin.settings.c1_pa),
                    "claimed": bool(cmp["p"] < st.alpha and gain > floor)}
-            row["verdict"] = ("claimed" if row["claimed"] else
-                              "not tested: no point of its grid predicts every landmark (failed solves, or unloaded "
-                              "states that miss the prone shape)" if row["grid_usable"] == 0.0 else
-                              f"not claimed: gain {gain:.2f} mm <= floor {floor:.2f} mm" if gain <= floor else
-                              f"not claimed: p = {row['p']:.3g} >= {st.alpha}")
+            row["verdict"] = _verdict(row, floor, st.alpha)
             rows.append((row, model, err))
             say(f"round {len(rounds) + 1}: {name}: held-out {np.mean(cur_err):.2f} -> {np.mean(err):.2f} mm "
                 f"(p {row['p']:.2g}, {row['test']}), {row['verdict']}")
@@ -354,6 +351,18 @@ def diagnose_population(twin: BreastTwin, surface: ResponseSurface, placement: P
     fp = grid.pred[grid.index(current)]
     return PopulationDiagnosis(base, current, claimed, rounds, heldout, floor, bp, fp,
                                _valley(grid, grid.shapes.index(current.shape), twin.settings.c1_pa), not_tried)
+
+
+def _verdict(row: dict, floor: float, alpha: float) -> str:
+    """Why a candidate was claimed or not, in a few words."""
+    if row["claimed"]:
+        return "claimed"
+    if row["grid_usable"] == 0.0:
+        return ("not tested: no point of its grid predicts every landmark (failed solves, or unloaded states that "
+                "miss the prone shape)")
+    if row["heldout_gain_mm"] <= floor:
+        return f"not claimed: gain {row['heldout_gain_mm']:.2f} mm <= floor {floor:.2f} mm"
+    return f"not claimed: p = {row['p']:.3g} >= {alpha}"
 
 
 def _fold_spread(fits, c1_prior) -> dict:

@@ -8,8 +8,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..results import strict_json
+from .diagnosis import lateral_frame
 
-__all__ = ["FIGURES", "write_population_report", "population_figures"]
+__all__ = ["FIGURES", "write_population_report", "population_figures", "report_markdown", "models_table",
+           "rounds_table"]
 
 #: The figures a report draws (file name -> what it shows).
 FIGURES = {
@@ -18,12 +21,6 @@ FIGURES = {
     "heldout.png": "each volunteer's held-out mean error, baseline against final",
 }
 FILES = ("summary.json", "report.md") + tuple(FIGURES)
-
-
-def _lateral(side, v):
-    out = np.array(v, float, copy=True)
-    out[:, 0] *= np.where(np.asarray(side) == "L", 1.0, -1.0)
-    return out
 
 
 def population_figures(result: dict, out, *, prefix: str = "") -> list:
@@ -43,6 +40,12 @@ def population_figures(result: dict, out, *, prefix: str = "") -> list:
     lines = {"measured": result["measured"], "baseline": result["baseline"], "final": result["final"]}
     files = []
 
+    def save(fig, name):
+        fig.tight_layout()
+        files.append(out / f"{prefix}{name}")
+        fig.savefig(files[-1], dpi=110)
+        plt.close(fig)
+
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     xs = np.linspace(0, depth.max() * 1.05, 2)
     for name, (v, colour, marker) in series.items():
@@ -54,10 +57,7 @@ def population_figures(result: dict, out, *, prefix: str = "") -> list:
     ax.set_ylabel("prone-to-supine displacement (mm)")
     ax.set_title(f"{result['landmarks']} landmarks, {result['volunteers']} volunteers")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    files.append(out / f"{prefix}depth.png")
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    save(fig, "depth.png")
 
     quads = [q for q in ("UO", "UI", "LO", "LI", "central") if q in t["quadrant"]]
     fig, axes = plt.subplots(1, 3, figsize=(9.6, 3.4), sharey=True)
@@ -66,7 +66,7 @@ def population_figures(result: dict, out, *, prefix: str = "") -> list:
     for a, comp in enumerate(("lateral", "posterior", "superior")):
         ax = axes[a]
         for s, (name, (v, colour, _)) in enumerate(series.items()):
-            lat = _lateral(t["side"], v)
+            lat = lateral_frame(t["side"], v)
             means = [lat[qarr == q, a].mean() for q in quads]
             ax.bar(np.arange(len(quads)) + (s - 1) * width, means, width, color=colour, label=name)
         ax.axhline(0, c="k", lw=0.5)
@@ -74,10 +74,7 @@ def population_figures(result: dict, out, *, prefix: str = "") -> list:
         ax.set_title(f"{comp} (mm)", fontsize=9)
     axes[0].legend(fontsize=7)
     fig.suptitle("mean displacement by prone quadrant", fontsize=9)
-    fig.tight_layout()
-    files.append(out / f"{prefix}directions.png")
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    save(fig, "directions.png")
 
     h = result["heldout"]
     fig, ax = plt.subplots(figsize=(5.2, 4.4))
@@ -90,10 +87,7 @@ def population_figures(result: dict, out, *, prefix: str = "") -> list:
     p = result.get("heldout_p")
     ax.set_title("per volunteer, left out of the fit" + (f" ({h['test']}, p = {p:.2g})" if p is not None else ""),
                  fontsize=8)
-    fig.tight_layout()
-    files.append(out / f"{prefix}heldout.png")
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    save(fig, "heldout.png")
     return files
 
 
@@ -108,39 +102,55 @@ def write_population_report(result: dict, out, *, replace: bool = True, command:
     old = [f for f in FILES if (out / f).exists()]
     if old and not replace:
         raise InputError(f"{out} holds a previous report ({', '.join(old)}); give another folder or replace it")
-    (out / "summary.json").write_text(json.dumps(_strict(result), indent=1, default=_plain, allow_nan=False) + "\n")
+    (out / "summary.json").write_text(strict_json(result, indent=1) + "\n")
     population_figures(result, out)
     (out / "report.md").write_text(report_markdown(result, command=command))
     return out
-
-
-def _strict(v):
-    """NaN and infinity (a number that was not computed) become null: strict JSON."""
-    if isinstance(v, float) and not np.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _strict(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_strict(x) for x in v]
-    return v
-
-
-def _plain(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON: {type(o)}")
 
 
 def _fmt(v, spec=".1f"):
     return "-" if v is None else format(v, spec)
 
 
+def _wall(p: dict) -> str:
+    shape = p.get("chest_wall_shape", "plane")
+    if p.get("chest_wall") == "tied":
+        return f"{shape}, tied CT {p['chest_wall_ct_pa_per_m'] / 1e3:.1f} kPa/m"
+    return f"{shape}, fixed"
+
+
+def models_table(r: dict) -> list:
+    """Markdown lines: measured, baseline and final displacement against depth, and each model."""
+    m = r["measured"]
+    lines = ["| | mean error (mm) | mean displacement (mm) | slope (mm/mm) | intercept (mm) | model |",
+             "|---|---|---|---|---|---|",
+             f"| measured | | {m['mean_displacement_mm']:.1f} | {m['slope_mm_per_mm']:.2f} | {m['intercept_mm']:.1f} | |"]
+    for name in ("baseline", "final"):
+        x = r[name]
+        par = x.get("parameters") or {"chest_wall": "fixed", "c1_breast_pa": r["twins"]["plane"]["c1_prior_pa"]}
+        lines.append(f"| {name} | {x['mean_error_mm']:.1f} | {x['mean_displacement_mm']:.1f} | "
+                     f"{x['slope_mm_per_mm']:.2f} | {x['intercept_mm']:.1f} | C1 {par['c1_breast_pa']:.0f} Pa, "
+                     f"{_wall(par)} |")
+    return lines
+
+
+def rounds_table(r: dict) -> list:
+    """Markdown lines: every candidate of every round, its held-out gain, test, fit and verdict."""
+    lines = ["| round | candidate | held-out error (mm), current -> candidate | gain (mm) | test | p | fit | "
+             "usable grid | verdict |", "|---|---|---|---|---|---|---|---|---|"]
+    for k, rows in enumerate(r["rounds"], 1):
+        for c in rows:
+            par = c["parameters"]
+            bound = f" (at the grid's bound: {', '.join(c['at_grid_bound'])})" if c.get("at_grid_bound") else ""
+            lines.append(f"| {k} | {c['candidate']} | {c['current_heldout_mean_error_mm']:.1f} -> "
+                         f"{c['heldout_mean_error_mm']:.1f} | {c['heldout_gain_mm']:.2f} | {c['test']} | {c['p']:.2g} | "
+                         f"C1 {par['c1_breast_pa']:.0f} Pa, {_wall(par)}{bound} | "
+                         f"{100 * c.get('grid_usable', 1.0):.0f} % | {c['verdict']} |")
+    return lines
+
+
 def report_markdown(r: dict, *, command: str = "") -> str:
     """The report's text: the comparison, the rounds, the residual, the checks."""
-    b, f, m = r["baseline"], r["final"], r["measured"]
-    tw = r["twin"]
     out = [f"# Prone to supine: {r['landmarks']} landmarks of {r['volunteers']} volunteers", ""]
     if command:
         out += [f"`{command}`", ""]
@@ -156,30 +166,12 @@ def report_markdown(r: dict, *, command: str = "") -> str:
                    f"({tw['nodes']} nodes), scaled to each breast's depth (x {pl['scale_range'][0]:.2f}-"
                    f"{pl['scale_range'][1]:.2f}); {pl['clipped']} landmarks not placed at their measured distances; "
                    f"{g['usable']} of {g['total']} grid solves usable.")
-    out += ["",
-            "| | mean error (mm) | mean displacement (mm) | slope (mm/mm) | intercept (mm) |",
-            "|---|---|---|---|---|",
-            f"| measured | | {m['mean_displacement_mm']:.1f} | {m['slope_mm_per_mm']:.2f} | {m['intercept_mm']:.1f} |",
-            f"| baseline | {b['mean_error_mm']:.1f} | {b['mean_displacement_mm']:.1f} | {b['slope_mm_per_mm']:.2f} | "
-            f"{b['intercept_mm']:.1f} |",
-            f"| final | {f['mean_error_mm']:.1f} | {f['mean_displacement_mm']:.1f} | {f['slope_mm_per_mm']:.2f} | "
-            f"{f['intercept_mm']:.1f} |", "",
-            f"Claimed: {', '.join(r['claimed']) or 'nothing'}. Final parameters: `{json.dumps(f['parameters'])}`. "
-            f"Held-out (leave one volunteer out) baseline against final: "
-            + (f"{r['heldout']['test']}, p = {r['heldout_p']:.2g} ({r['heldout']['why']})." if r["heldout_p"] is not None
-               else "nothing claimed."), "",
-            "## Rounds", "", "| round | candidate | held-out error (mm) | gain (mm) | test | p | parameters | "
-            "usable grid | verdict |", "|---|---|---|---|---|---|---|---|---|"]
-    for k, rows in enumerate(r["rounds"], 1):
-        for c in rows:
-            par = {key: c["parameters"][key] for key in ("c1_breast_pa", "chest_wall_ct_pa_per_m")
-                   if key in c["parameters"]}
-            par = {**par, "wall": c["parameters"].get("chest_wall_shape", "plane")}
-            bound = f" (at the grid's bound: {', '.join(c['at_grid_bound'])})" if c["at_grid_bound"] else ""
-            out.append(f"| {k} | {c['candidate']} | {c['current_heldout_mean_error_mm']:.1f} -> "
-                       f"{c['heldout_mean_error_mm']:.1f} | {c['heldout_gain_mm']:.2f} | {c['test']} | {c['p']:.2g} | "
-                       f"{', '.join(f'{a} {v:.3g}' if isinstance(v, float) else f'{a} {v}' for a, v in par.items())}"
-                       f"{bound} | {100 * c.get('grid_usable', 1.0):.0f} % | {c['verdict']} |")
+    f = r["final"]
+    out += [""] + models_table(r) + [
+        "", f"Claimed: {', '.join(r['claimed']) or 'nothing'}. Final parameters: `{json.dumps(f['parameters'])}`. "
+        f"Held-out (leave one volunteer out) baseline against final: "
+        + (f"{r['heldout']['test']}, p = {r['heldout_p']:.2g} ({r['heldout']['why']})." if r["heldout_p"] is not None
+           else "nothing claimed."), "", "## Rounds", ""] + rounds_table(r)
     u = r["unexplained"]
     out += ["", f"The claim floor is the data's median rib-cage alignment error, {r['floor_mm']:.1f} mm."]
     if r.get("not_tried"):

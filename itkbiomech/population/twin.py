@@ -408,6 +408,18 @@ def _in_plane(data: LandmarkSet) -> np.ndarray:
     return np.where(np.isfinite(d), d, 0.0)
 
 
+def _at_skin_depth(depth_below_skin, origin, side, want: float, t_max: float) -> np.ndarray:
+    """The point of the ray ``origin + t side`` (0 <= t <= ``t_max``) ``want`` mm below the skin (bisection; the
+    depth falls along the ray); ``origin`` itself for a central landmark (no side) or where it is too shallow."""
+    if not side.any() or depth_below_skin(origin)[0] <= want:
+        return origin
+    lo, hi = 0.0, t_max
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if depth_below_skin(origin + mid * side)[0] > want else (lo, mid)
+    return origin + lo * side
+
+
 def place_landmarks(twin: BreastTwin, data: LandmarkSet) -> Placement:
     """Put each landmark into the reference twin at its measured depths, scaled to its breast.
 
@@ -440,20 +452,12 @@ def place_landmarks(twin: BreastTwin, data: LandmarkSet) -> Placement:
     want_rib = data.prone_rib_mm / scale
     want_skin = data.prone_skin_mm / scale
     pts = np.zeros((len(data), 3))
-    clipped = np.zeros(len(data), bool)
+    t_max = twin.radius_mm + 2 * twin.settings.voxel_mm
     for j in range(len(data)):
         side = direction[j, 0] * twin.lateral + direction[j, 1] * up
         h = min(want_rib[j], 0.97 * twin.depth_mm)
         for _ in range(6):                              # height above the foot -> distance to the wall
-            ray = lambda t, h=h: twin.base_mm + h * twin.normal + t * side   # noqa: E731
-            if not side.any() or depth_below_skin(ray(0.0))[0] <= want_skin[j]:
-                p = ray(0.0)                            # central, or too thin here: on the axis
-            else:
-                lo_t, hi_t = 0.0, twin.radius_mm + 2 * twin.settings.voxel_mm
-                for _ in range(40):                     # depth below the skin falls along the ray
-                    mid = 0.5 * (lo_t + hi_t)
-                    lo_t, hi_t = (mid, hi_t) if depth_below_skin(ray(mid))[0] > want_skin[j] else (lo_t, mid)
-                p = ray(lo_t)
+            p = _at_skin_depth(depth_below_skin, twin.base_mm + h * twin.normal, side, want_skin[j], t_max)
             miss = want_rib[j] - rib(p)[0]
             if abs(miss) < 0.05 or twin.chest_wall == "plane":
                 break
@@ -479,7 +483,7 @@ def place_landmarks(twin: BreastTwin, data: LandmarkSet) -> Placement:
     # a central landmark sits on the axis whatever its skin distance; any point whose
     # distances the twin could not honour to a voxel is marked
     tol = twin.settings.voxel_mm * scale
-    clipped = clipped | (np.abs(rib_mm - data.prone_rib_mm) > tol) | (np.abs(skin - data.prone_skin_mm) > 1.5 * tol)
+    clipped = (np.abs(rib_mm - data.prone_rib_mm) > tol) | (np.abs(skin - data.prone_skin_mm) > 1.5 * tol)
     return Placement(scale, pts, rib_mm, skin, clipped, elem, xi)
 
 
@@ -499,28 +503,24 @@ class ResponseSurface:
     solves : list of dict
         Per grid point: ``c1_pa``, ``ct_pa_per_m`` (None: fixed), ``seconds``,
         ``ok``, the unloaded state's convergence and errors, ``error``.
-    fields_mm : ndarray (nc, nk, n_nodes, 3)
-        Nodal displacements of the twin (mm), for figures (also where the
-        unloaded state was too far off to be used).
     """
 
     c1_pa: np.ndarray
     compliance: np.ndarray
     displacement_mm: np.ndarray
     solves: list
-    fields_mm: np.ndarray
 
     def save(self, path) -> Path:
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(p, c1_pa=self.c1_pa, compliance=self.compliance, displacement_mm=self.displacement_mm,
-                            fields_mm=self.fields_mm, solves=json.dumps(self.solves))
+                            solves=json.dumps(self.solves))
         return p
 
     @classmethod
     def load(cls, path) -> "ResponseSurface":
         z = np.load(path, allow_pickle=False)
-        return cls(z["c1_pa"], z["compliance"], z["displacement_mm"], json.loads(str(z["solves"])), z["fields_mm"])
+        return cls(z["c1_pa"], z["compliance"], z["displacement_mm"], json.loads(str(z["solves"])))
 
     def at(self, c1_eff_pa, compliance) -> tuple:
         """Displacement (mm, twin frame, reference size) of each landmark at its own effective C1.
@@ -583,7 +583,6 @@ def response_surface(twin: BreastTwin, placement: Placement, *, cache_dir=None, 
     comp = st.compliance_grid
     n = len(placement.points_mm)
     U = np.full((len(c1), len(comp), n, 3), np.nan)
-    F = np.full((len(c1), len(comp), twin.mesh.n_nodes, 3), np.nan)
     solves = [None] * (len(c1) * len(comp))
     total = len(solves)
     done = 0
@@ -608,7 +607,6 @@ def response_surface(twin: BreastTwin, placement: Placement, *, cache_dir=None, 
                              unloading_iterations=st.unloading_iterations,
                              unloading_tolerance_mm=st.unloading_tolerance_mm, unloading_stall=st.unloading_stall)
                 u = (x - twin.mesh.nodes) * M_TO_MM
-                F[i, j] = u
                 rms = details.get("unloaded_rms_error_mm", 0.0)
                 if rms > st.max_unloaded_rms_mm:
                     rec.update(ok=False, error=f"unloaded state misses the prone shape by {rms:.2f} mm RMS "
@@ -624,7 +622,7 @@ def response_surface(twin: BreastTwin, placement: Placement, *, cache_dir=None, 
             solves[i * len(comp) + j] = rec
             say(f"twin solve {done}/{total}: C1 {c:g} Pa, {wall}: "
                 + (f"{rec['seconds']:.1f} s" if rec["ok"] else f"not used ({rec['error'][:90]})"))
-    surf = ResponseSurface(c1, comp, U, solves, F)
+    surf = ResponseSurface(c1, comp, U, solves)
     if path is not None:
         surf.save(path)
     return surf

@@ -8,6 +8,8 @@ generated, never retyped. ``docs/tables.py`` is the command-line front.
 
 from __future__ import annotations
 
+from ..population.report import models_table, rounds_table
+
 __all__ = ["diagnosis_record", "diagnosis_table", "TABLE_COLUMNS", "prone_supine_record", "prone_supine_table"]
 
 #: The columns of :func:`diagnosis_table`.
@@ -200,33 +202,9 @@ def prone_supine_record(out: dict, *, command: str = "", version: str = "") -> d
     return {"kind": "prone-supine", "command": command, "version": version, **rec}
 
 
-def _wall(p: dict) -> str:
-    shape = p.get("chest_wall_shape", "plane")
-    if p.get("chest_wall") == "tied":
-        return f"{shape}, tied CT {p['chest_wall_ct_pa_per_m'] / 1e3:.1f} kPa/m"
-    return f"{shape}, fixed"
-
-
 def prone_supine_table(record: dict) -> str:
     """The ``validate prone-supine`` tables of a :func:`prone_supine_record`: the models, then the rounds."""
-    m, b, f = record["measured"], record["baseline"], record["final"]
-    lines = ["| | mean error (mm) | mean displacement (mm) | slope (mm/mm) | intercept (mm) | model |",
-             "|---|---|---|---|---|---|",
-             f"| measured | | {m['mean_displacement_mm']:.1f} | {m['slope_mm_per_mm']:.2f} | {m['intercept_mm']:.1f} | |"]
-    for name, x in (("baseline", b), ("final", f)):
-        par = x.get("parameters") or {"chest_wall": "fixed", "c1_breast_pa": record["twins"]["plane"]["c1_prior_pa"]}
-        lines.append(f"| {name} | {x['mean_error_mm']:.1f} | {x['mean_displacement_mm']:.1f} | "
-                     f"{x['slope_mm_per_mm']:.2f} | {x['intercept_mm']:.1f} | C1 {par['c1_breast_pa']:.0f} Pa, "
-                     f"{_wall(par)} |")
-    lines += ["", "| round | candidate | held-out error (mm), current -> candidate | gain (mm) | test | p | fit | "
-              "usable grid | verdict |", "|---|---|---|---|---|---|---|---|---|"]
-    for k, rows in enumerate(record["rounds"], 1):
-        for c in rows:
-            par = c["parameters"]
-            lines.append(f"| {k} | {c['candidate']} | {c['current_heldout_mean_error_mm']:.1f} -> "
-                         f"{c['heldout_mean_error_mm']:.1f} | {c['heldout_gain_mm']:.2f} | {c['test']} | {c['p']:.2g} | "
-                         f"C1 {par['c1_breast_pa']:.0f} Pa, {_wall(par)} | {100 * c.get('grid_usable', 1.0):.0f} % | "
-                         f"{c['verdict']} |")
+    lines = models_table(record) + [""] + rounds_table(record)
     u = record["unexplained"]
     p = record["heldout_p"]
     lines += ["", f"Claimed: {', '.join(record['claimed']) or 'nothing'}"

@@ -45,32 +45,28 @@ def _summary_line(data, pred) -> dict:
             "mean_displacement_mm": float(np.mean(mag))}
 
 
-def _check_direct(twin, surface, placement, data, model, *, element_mm=None, workdir=None):
-    """The reference twin solved directly at ``model`` against the grid's interpolation there.
+def _check_direct(surface, data, model, twin, placement):
+    """``twin`` solved directly at ``model`` against the grid's interpolation (``surface``) there.
 
     Every placed landmark is compared at the twin's own size (the similarity
-    law, checked by the tests, carries the result to the other sizes). With
-    ``element_mm`` the direct solve is on a mesh of that element size, and
-    the difference includes the discretisation's. Returns the mean and
-    largest difference (mm) and the mean displacement it is relative to.
+    law, checked by the tests, carries the result to the other sizes). On
+    the grid's own twin the difference is the interpolation's; on a finer
+    mesh of the same twin it includes the discretisation's. Returns the mean
+    and largest difference (mm) and the mean displacement it is relative to.
     """
     st = twin.settings
-    tw = twin if element_mm is None else build_twin(data, dataclasses.replace(
-        st, element_mm=float(element_mm), depth_mm=twin.depth_mm, inclination_deg=twin.inclination_deg),
-        workdir=workdir)
-    pl = placement if element_mm is None else place_landmarks(tw, data)
     t0 = time.perf_counter()
     details = {}
-    rec = {"chest_wall_shape": tw.chest_wall, "element_mm": float(tw.settings.element_mm),
+    rec = {"chest_wall_shape": twin.chest_wall, "element_mm": float(st.element_mm),
            "c1_pa": st.c1_pa * model.c1_factor,
            "ct_pa_per_m": None if model.compliance == 0 else 1.0 / model.compliance}
     try:
-        x = simulate(tw.mesh, tw.spec(st.c1_pa * model.c1_factor, model.compliance), tw.study, tw.study.targets[0],
-                     details=details, unloading_iterations=st.unloading_iterations,
+        x = simulate(twin.mesh, twin.spec(st.c1_pa * model.c1_factor, model.compliance), twin.study,
+                     twin.study.targets[0], details=details, unloading_iterations=st.unloading_iterations,
                      unloading_tolerance_mm=st.unloading_tolerance_mm, unloading_stall=st.unloading_stall)
     except SolverError as exc:
         return {**rec, "ok": False, "error": str(exc), "seconds": time.perf_counter() - t0}
-    direct = interpolate_at(tw.mesh, (x - tw.mesh.nodes) * M_TO_MM, pl.element, pl.xi)
+    direct = interpolate_at(twin.mesh, (x - twin.mesh.nodes) * M_TO_MM, placement.element, placement.xi)
     grid, outside = surface.at(np.full(len(data), st.c1_pa * model.c1_factor), model.compliance)
     ok = ~outside
     diff = np.linalg.norm(direct - grid, axis=1)[ok]
@@ -165,12 +161,22 @@ def run_prone_supine_validation(data=None, *, out=None, twin_settings: TwinSetti
     result["landmark_table"] = _landmark_table(d, diag)
     if checks:
         say("checks: the final model solved directly, and on a finer mesh")
-        fin = models[diag.final.shape]
-        fine = ts.element_mm * 2.0 / 3.0
+        finer = {}                                   # shape -> (twin, placement) on the 2/3 mesh, built once
+
+        def on_finer(shape):
+            if shape not in finer:
+                tw = models[shape][0]
+                ftw = build_twin(d, dataclasses.replace(tw.settings, element_mm=ts.element_mm * 2.0 / 3.0,
+                                                        depth_mm=tw.depth_mm, inclination_deg=tw.inclination_deg),
+                                 workdir=cache)
+                finer[shape] = (ftw, place_landmarks(ftw, d))
+            return finer[shape]
+
+        fin_twin, fin_surf, fin_pl = models[diag.final.shape]
         result["checks"] = {
-            "interpolation": _check_direct(*fin, d, diag.final),
-            "mesh_baseline": _check_direct(twin, surf, pl, d, diag.baseline, element_mm=fine, workdir=cache),
-            "mesh_final": _check_direct(*fin, d, diag.final, element_mm=fine, workdir=cache)}
+            "interpolation": _check_direct(fin_surf, d, diag.final, fin_twin, fin_pl),
+            "mesh_baseline": _check_direct(surf, d, diag.baseline, *on_finer(diag.baseline.shape)),
+            "mesh_final": _check_direct(fin_surf, d, diag.final, *on_finer(diag.final.shape))}
     result["wall_s"] = time.perf_counter() - t0
     if out is not None:
         from ..population.report import write_population_report  # noqa: PLC0415  (matplotlib only when asked)
