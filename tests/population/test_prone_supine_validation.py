@@ -49,10 +49,12 @@ def test_the_measured_population_is_diagnosed_end_to_end(prone_supine_data, tmp_
 def test_a_rerun_reads_the_grids_back(prone_supine_data, tmp_path):
     first = run_prone_supine_validation(prone_supine_data, cache_dir=tmp_path, twin_settings=QUICK, curved=False,
                                         checks=False)
+    said = []
     again = run_prone_supine_validation(prone_supine_data, cache_dir=tmp_path, twin_settings=QUICK, curved=False,
-                                        checks=False)
+                                        checks=False, progress=said.append)
     assert again["final"] == first["final"]
-    assert again["wall_s"] < 0.5 * first["wall_s"]
+    assert any("response surface read from" in m for m in said)
+    assert not any(m.startswith("twin solve") for m in said)          # no FE solve the second time
 
 
 def test_bad_input_stops_before_any_solve(tmp_path, capsys):
