@@ -27,6 +27,7 @@ RANKS = {
     "drr": 7,
     "studies": 8,
     "population": 8.5,           # above the studies (their folder format), below validation
+    "mammogram": 8.5,            # above the ray caster, below validation
     "validation": 9, "verification": 9, "report": 9,
     "diagnosis": 10,
     "benchmarks": 11,

@@ -90,14 +90,15 @@ def effective_mu(counts, mass_attenuation_cm2_g, density_g_cm3: float, thickness
 
 def for_presentation(transmitted: np.ndarray, pixel_spacing_mm, *, body=None, unsharp_sigma_mm: float = 5.0,
                      unsharp_amount: float = 1.0, equalise_sigma_mm: float | None = 20.0,
-                     i0: float = 1.0) -> np.ndarray:
+                     equalise_strength: float = 1.0, i0: float = 1.0) -> np.ndarray:
     """"For presentation" processing of a raw (transmitted) image, as clinical systems do.
 
     1. Negative log: ``y = -ln(I / I0)`` (dense tissue bright).
     2. Thickness equalisation (if ``equalise_sigma_mm``): inside ``body``,
        subtract the large-scale trend (normalised Gaussian of that sigma
        over the body) and add back its mean, which flattens the fall-off of
-       thickness towards the skin line.
+       thickness towards the skin line; ``equalise_strength`` (0-1) is the
+       fraction of the trend removed.
     3. Unsharp masking: ``y' = y + c (y - s)``, ``s`` a Gaussian blur of
        ``unsharp_sigma_mm``, ``c = unsharp_amount``.
 
@@ -119,11 +120,11 @@ def for_presentation(transmitted: np.ndarray, pixel_spacing_mm, *, body=None, un
     inside = (I < float(i0) * (1 - 1e-12)) if body is None else np.asarray(body, dtype=bool)
     if inside.shape != y.shape:
         raise InputError(f"body has shape {inside.shape}, the image {y.shape}")
-    if equalise_sigma_mm and inside.any():
+    if equalise_sigma_mm and equalise_strength and inside.any():
         sig = (float(equalise_sigma_mm) / dv, float(equalise_sigma_mm) / du)
         w = ndimage.gaussian_filter(inside.astype(float), sig)
         trend = ndimage.gaussian_filter(np.where(inside, y, 0.0), sig) / np.maximum(w, 1e-12)
-        y = np.where(inside, y - trend + y[inside].mean(), y)
+        y = np.where(inside, y - float(equalise_strength) * (trend - y[inside].mean()), y)
     if unsharp_amount:
         s = ndimage.gaussian_filter(y, (float(unsharp_sigma_mm) / dv, float(unsharp_sigma_mm) / du))
         y = y + float(unsharp_amount) * (y - s)

@@ -1,0 +1,161 @@
+"""Perspective projection of a tetrahedral mesh: exact path lengths and line integrals of nodal fields.
+
+No voxels: every detector ray is clipped against every tetrahedron whose
+projected bounding box holds the pixel centre. Inside a linear tetrahedron
+the barycentric coordinates are affine in the ray parameter, so the chord
+is the interval where all four are non-negative, and the integral of a
+nodal (piecewise-linear) field along the chord is the chord length times
+the field at its midpoint (exact).
+
+This is the projector for meshes that come with a field per node (the
+glandular fraction of a breast mesh built from a dual-energy mammogram),
+where voxelising first would add a second interpolation and a staircase
+at the skin line.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from ..errors import InputError
+from .geometry import ProjectionGeometry
+
+__all__ = ["project_tetrahedra", "tetra_barycentric_maps"]
+
+
+def tetra_barycentric_maps(nodes_mm: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Affine maps ``lambda = B[:, :, :3] x + B[:, :, 3]`` to the 4 barycentric coordinates, (n_tets, 4, 4).
+
+    Raises
+    ------
+    InputError
+        For a degenerate (zero-volume) tetrahedron, which has no such map.
+    """
+    X = nodes_mm[tets]                                         # (n, 4, 3)
+    A = np.concatenate([np.transpose(X, (0, 2, 1)), np.ones((len(tets), 1, 4))], axis=1)   # (n, 4, 4)
+    det = np.linalg.det(A)
+    scale = np.abs(X - X.mean(axis=1, keepdims=True)).max(axis=(1, 2)) + 1e-300
+    bad = np.flatnonzero(np.abs(det) <= 1e-12 * scale ** 3)
+    if bad.size:
+        raise InputError(f"{bad.size} tetrahedra have zero volume (first: element {int(bad[0])}); "
+                         "a projection needs proper elements")
+    return np.linalg.inv(A)                                    # lambda = inv(A) @ [x; 1]
+
+
+@njit(parallel=True, cache=True)
+def _project(B, values, bbox, band_tets, band_start, source, origin, du_vec, dv_vec, nrows, ncols, band_rows):
+    # pragma: no cover - compiled
+    L = np.zeros((nrows, ncols))
+    V = np.zeros((nrows, ncols))
+    nb = band_start.shape[0] - 1
+    for b in prange(nb):
+        r_lo = b * band_rows
+        r_hi = min(nrows, r_lo + band_rows)
+        for q in range(band_start[b], band_start[b + 1]):
+            e = band_tets[q]
+            i0 = max(int(np.ceil(bbox[e, 0])), r_lo)
+            i1 = min(int(np.floor(bbox[e, 1])), r_hi - 1)
+            j0 = max(int(np.ceil(bbox[e, 2])), 0)
+            j1 = min(int(np.floor(bbox[e, 3])), ncols - 1)
+            alpha = np.empty(4)
+            for k in range(4):
+                alpha[k] = B[e, k, 0] * source[0] + B[e, k, 1] * source[1] + B[e, k, 2] * source[2] + B[e, k, 3]
+            for i in range(i0, i1 + 1):
+                for j in range(j0, j1 + 1):
+                    # the ray from the source to pixel (i, j): x(t) = s + t d, t in [0, 1]
+                    d0 = origin[0] + i * dv_vec[0] + j * du_vec[0] - source[0]
+                    d1 = origin[1] + i * dv_vec[1] + j * du_vec[1] - source[1]
+                    d2 = origin[2] + i * dv_vec[2] + j * du_vec[2] - source[2]
+                    t0 = -1e300
+                    t1 = 1e300
+                    for k in range(4):
+                        beta = B[e, k, 0] * d0 + B[e, k, 1] * d1 + B[e, k, 2] * d2
+                        if beta > 0.0:
+                            t0 = max(t0, -alpha[k] / beta)
+                        elif beta < 0.0:
+                            t1 = min(t1, -alpha[k] / beta)
+                        elif alpha[k] < 0.0:
+                            t1 = -1e300
+                    if t1 <= t0:
+                        continue
+                    dl = (t1 - t0) * np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                    tm = 0.5 * (t0 + t1)
+                    vm = 0.0
+                    for k in range(4):
+                        lam = alpha[k] + tm * (B[e, k, 0] * d0 + B[e, k, 1] * d1 + B[e, k, 2] * d2)
+                        vm += lam * values[e, k]
+                    L[i, j] += dl
+                    V[i, j] += dl * vm
+    return L, V
+
+
+def project_tetrahedra(nodes_mm, tets, geometry: ProjectionGeometry, *, values=None,
+                       band_rows: int = 8) -> tuple:
+    """Path length through a tetrahedral mesh and the line integral of a nodal field, per detector pixel.
+
+    Parameters
+    ----------
+    nodes_mm : array (n, 3)
+        Node positions in the world (beam) frame, mm.
+    tets : int array (m, 4)
+        Linear tetrahedra (0-based node indices).
+    geometry : ProjectionGeometry
+        Source and detector.
+    values : array (n,), optional
+        A nodal field (for example the glandular fraction); linear in each tetrahedron.
+    band_rows : int
+        Detector rows per parallel task.
+
+    Returns
+    -------
+    (path_mm, integral) : ndarrays (rows, columns)
+        Chord length of every pixel's ray inside the mesh (mm), and
+        ``int values dl`` along it (value x mm; zeros if ``values`` is None).
+
+    Raises
+    ------
+    InputError
+        Bad shapes, non-finite input, degenerate elements, nodes behind the
+        source, or a mesh that no ray meets.
+    """
+    X = np.asarray(nodes_mm, dtype=float)
+    T = np.asarray(tets)
+    if X.ndim != 2 or X.shape[1] != 3 or not np.all(np.isfinite(X)):
+        raise InputError(f"nodes_mm must be a finite (n, 3) array, got shape {X.shape}")
+    if T.ndim != 2 or T.shape[1] != 4 or T.size == 0:
+        raise InputError(f"tets must be an (m, 4) array of node indices, got shape {T.shape}")
+    if not np.issubdtype(T.dtype, np.integer) or T.min() < 0 or T.max() >= len(X):
+        raise InputError(f"tets must hold node indices in [0, {len(X)}), got range [{T.min()}, {T.max()}]")
+    T = T.astype(np.int64)
+    v = np.zeros(len(X)) if values is None else np.asarray(values, dtype=float).reshape(-1)
+    if v.shape != (len(X),) or not np.all(np.isfinite(v)):
+        raise InputError(f"values must be a finite field with one value per node ({len(X)}), got shape {v.shape}")
+    B = tetra_barycentric_maps(X, T)
+    ncols, nrows = geometry.detector_pixels
+    du, dv = geometry.pixel_spacing_mm
+    uv = geometry.project_points(X)                           # raises for nodes behind the source
+    u0, v0 = geometry.detector_origin_2d()
+    col = (uv[:, 0] - u0) / du
+    row = (uv[:, 1] - v0) / dv
+    bbox = np.stack([row[T].min(1), row[T].max(1), col[T].min(1), col[T].max(1)], axis=1)
+    hit = (bbox[:, 1] >= 0) & (bbox[:, 0] <= nrows - 1) & (bbox[:, 3] >= 0) & (bbox[:, 2] <= ncols - 1)
+    if not hit.any():
+        raise InputError("the mesh misses the detector: no element projects onto a pixel")
+    band_rows = max(1, int(band_rows))
+    nb = (nrows + band_rows - 1) // band_rows
+    lo = np.clip(np.ceil(bbox[:, 0]), 0, nrows - 1).astype(np.int64) // band_rows
+    hi = np.clip(np.floor(bbox[:, 1]), 0, nrows - 1).astype(np.int64) // band_rows
+    ids = np.flatnonzero(hit & (np.floor(bbox[:, 1]) >= np.ceil(bbox[:, 0])))
+    counts = hi[ids] - lo[ids] + 1
+    band = np.repeat(lo[ids], counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
+    tet_of = np.repeat(ids, counts)
+    order = np.argsort(band, kind="stable")
+    band_start = np.searchsorted(band[order], np.arange(nb + 1))
+    centre00 = geometry.detector_centre + u0 * geometry.u + v0 * geometry.v - (
+        geometry.detector_offset_mm[0] * geometry.u + geometry.detector_offset_mm[1] * geometry.v)
+    L, V = _project(B, v[T], bbox, tet_of[order].astype(np.int64), band_start.astype(np.int64),
+                    geometry.source, centre00, du * geometry.u, dv * geometry.v, nrows, ncols, band_rows)
+    if not np.any(L > 0):
+        raise InputError("the mesh misses the detector: no ray passes through an element")
+    return L, V
