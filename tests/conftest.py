@@ -49,6 +49,12 @@ def prone_supine_data(shared_data) -> Path:
 
 
 @pytest.fixture(scope="session")
+def digibreast_data(shared_data) -> Path:
+    """The digibreast folder (a measured CC mammogram and its breast mesh); the test skips where it is absent."""
+    return _data_set(shared_data, "digibreast", "DigiBreast_source.mat", "DigiBreast mammogram")
+
+
+@pytest.fixture(scope="session")
 def breast_ct_image(shared_data) -> Path:
     """The prone breast CT (nrrd) of breast_ct_compression; the test skips where it is absent."""
     f = shared_data / "breast_ct_compression" / "UncompressedBreast3_resampled.nrrd"

@@ -1,5 +1,5 @@
 """``itkbiomech validate CASE``: validation on real data (NiftySim's breast compression, silicone compression tests,
-prone-to-supine landmarks in volunteers)."""
+prone-to-supine landmarks in volunteers, a real mammogram)."""
 
 from __future__ import annotations
 
@@ -8,27 +8,30 @@ from .common import emit, output_folder, positive_mm, progress, report_errors
 
 NAME = "validate"
 HELP = ("validation on real data (niftysim: NiftySim's breast compression; silicone: measured compression tests; "
-        "prone-supine: measured landmark motion in volunteers)")
+        "prone-supine: measured landmark motion in volunteers; digibreast: a measured CC mammogram and its "
+        "breast mesh)")
 
 
 def add_arguments(va) -> None:
-    va.add_argument("case", choices=("niftysim", "silicone", "prone-supine"))
+    va.add_argument("case", choices=("niftysim", "silicone", "prone-supine", "digibreast"))
     va.add_argument("--data", help="niftysim: the breast_ct_compression folder; silicone: the folder of phantom "
                                    "folders (<phantom>/<phantom>_A1.csv ...); prone-supine: the landmark table or "
-                                   "its folder (landmarks.csv). Default ../shared/data/<folder> "
+                                   "its folder (landmarks.csv); digibreast: the folder with DigiBreast.mat and "
+                                   "DigiBreast_source.mat. Default ../shared/data/<folder> "
                                    "beside the checkout, or under $ITKBIOMECH_SHARED_DATA")
     va.add_argument("--phantom", action="append",
                     help="silicone: only this phantom folder (repeatable; default all)")
     va.add_argument("--reports", help="silicone: write each phantom's report (summary.json, report.md, figures, "
                                       "FE checks) to REPORTS/<phantom>")
     va.add_argument("--force", action="store_true", help="silicone: replace previous reports in --reports")
-    va.add_argument("--report", help="prone-supine: write the report (summary.json, report.md, figures) here; the "
-                                     "twin's response grid is kept there too, and a rerun with the same inputs "
-                                     "reads it back instead of solving")
+    va.add_argument("--report", help="prone-supine, digibreast: write the report (summary.json, report.md, figures) "
+                                     "here; prone-supine keeps the twin's response grid there too, and a rerun "
+                                     "with the same inputs reads it back instead of solving")
     va.add_argument("--element-mm", type=positive_mm, default=15.0,
                     help="prone-supine: element edge of the twin at its median depth, mm (default 15)")
     va.add_argument("--no-checks", action="store_true",
-                    help="prone-supine: skip the direct FE checks of the grid's interpolation and of the mesh")
+                    help="prone-supine: skip the direct FE checks of the grid's interpolation and of the mesh; "
+                         "digibreast: skip the projector check")
     va.add_argument("--element", action="append", choices=("tet4", "tet4-anp", "hex8", "tet10"),
                     help="tet4: NiftySim's mesh and element (like for like); tet4-anp: NiftySim's mesh with the "
                          "locking-free average-nodal-pressure tetrahedron; hex8: locking-free Q1/P0 mesh of the "
@@ -59,6 +62,8 @@ def run(args) -> int:
         return _silicone(args)
     if args.case == "prone-supine":
         return _prone_supine(args)
+    if args.case == "digibreast":
+        return _digibreast(args)
     elements = tuple(args.element) if args.element else ("tet4", "tet4-anp")
     # the explicit run always starts from rest: a start from NiftySim's state
     # is static only
@@ -97,5 +102,16 @@ def _prone_supine(args) -> int:
         out = run_prone_supine_validation(args.data, out=args.report, progress=progress, checks=not args.no_checks,
                                           twin_settings=TwinSettings(element_mm=args.element_mm))
         return emit(args, out, format_prone_supine_validation)
+
+    return report_errors(validate)
+
+
+def _digibreast(args) -> int:
+    from ..validation.digibreast import format_digibreast_validation, run_digibreast_validation
+
+    def validate():
+        report = output_folder(args.report, kind="report") if args.report else None
+        out = run_digibreast_validation(args.data, out=report, progress=progress, checks=not args.no_checks)
+        return emit(args, out, format_digibreast_validation)
 
     return report_errors(validate)

@@ -23,6 +23,9 @@ from .geometry import ProjectionGeometry
 
 __all__ = ["project_tetrahedra", "tetra_barycentric_maps"]
 
+#: Shift of the source (mm) that breaks ties between a pixel ray and a mesh face containing it.
+_JITTER_MM = 1e-4 * np.array([0.5377, 0.3095, 0.7852])
+
 
 def tetra_barycentric_maps(nodes_mm: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """Affine maps ``lambda = B[:, :, :3] x + B[:, :, 3]`` to the 4 barycentric coordinates, (n_tets, 4, 4).
@@ -154,8 +157,11 @@ def project_tetrahedra(nodes_mm, tets, geometry: ProjectionGeometry, *, values=N
     band_start = np.searchsorted(band[order], np.arange(nb + 1))
     centre00 = geometry.detector_centre + u0 * geometry.u + v0 * geometry.v - (
         geometry.detector_offset_mm[0] * geometry.u + geometry.detector_offset_mm[1] * geometry.v)
+    # A ray that lies in a face shared by two elements would count in both (or neither): shift the
+    # source by 0.1 micrometre in a generic direction, so that no pixel ray is coplanar with a face.
+    source = geometry.source + _JITTER_MM
     L, V = _project(B, v[T], bbox, tet_of[order].astype(np.int64), band_start.astype(np.int64),
-                    geometry.source, centre00, du * geometry.u, dv * geometry.v, nrows, ncols, band_rows)
+                    source, centre00, du * geometry.u, dv * geometry.v, nrows, ncols, band_rows)
     if not np.any(L > 0):
         raise InputError("the mesh misses the detector: no ray passes through an element")
     return L, V

@@ -13,17 +13,21 @@ fraction per node instead of label masks):
    ``tilt_col_deg``, about the detector's axes through the breast).
 2. **Edge.** ``edge_mm`` > 0 rounds the breast's edge: within that distance
    of the outline (in the plate plane) the mesh is squeezed towards the
-   mid-plane with a circular profile, so the projected thickness falls
-   towards the skin line as a compressed breast's does.
+   mid-plane with a circular profile ``sqrt(1 - (1 - d / edge_mm)^2)`` of
+   the distance ``d`` to the skin line (taken 1 mm outside the mesh's side
+   wall), so the projected thickness falls towards the skin line as a
+   compressed breast's does.
 3. **Projection.** Exact path lengths per pixel through the tetrahedra, and
    the glandular path (the line integral of the nodal glandular fraction).
 4. **Attenuation.** Beer-Lambert with adipose ``mu_adipose_per_m`` (thesis:
    73 1/m) and glandular ``ratio`` x that (thesis: 92 / 73 at Rh/Rh 29 kVp).
 5. **Scatter.** ``spr`` x the local mean primary (Gaussian kernel of
    ``scatter_sigma_mm`` over the breast) is added to the primary.
-6. **Presentation.** Negative log, thickness equalisation (strength
-   ``equalise`` over ``equalise_sigma_mm``), unsharp masking (``unsharp``);
-   the thesis' processing has both at 1.
+6. **Presentation.** Negative log, peripheral equalisation from the
+   thickness (``thickness_eq``: the fraction of the adipose-equivalent
+   thickness signal removed), trend equalisation (strength ``equalise`` over
+   ``equalise_sigma_mm``), unsharp masking (``unsharp``); the thesis'
+   processing has the trend equalisation and the unsharp mask at 1.
 7. **Grey scale.** The measured grey values are an affine map of the model's
    (gain and offset, fitted in closed form on the pixels compared).
 
@@ -58,7 +62,7 @@ BASELINE = {
     "mu_adipose_per_m": BREAST_MU_PER_M["adipose"],
     "ratio": BREAST_MU_PER_M["glandular"] / BREAST_MU_PER_M["adipose"],
     "spr": 0.0, "scatter_sigma_mm": 20.0,
-    "equalise": 1.0, "equalise_sigma_mm": 20.0, "unsharp": 1.0, "unsharp_sigma_mm": 5.0,
+    "equalise": 1.0, "equalise_sigma_mm": 20.0, "thickness_eq": 0.0, "unsharp": 1.0, "unsharp_sigma_mm": 5.0,
 }
 #: What each parameter is, its unit and the range a fit may search.
 PARAMETERS = {
@@ -71,14 +75,19 @@ PARAMETERS = {
     "tilt_col_deg": ("plate tilt about the column axis", "deg", (-10.0, 10.0)),
     "edge_mm": ("width of the rounded breast edge", "mm", (0.0, 40.0)),
     "mu_adipose_per_m": ("adipose attenuation", "1/m", (20.0, 200.0)),
-    "ratio": ("glandular / adipose attenuation", "", (0.8, 4.0)),
+    # Tabulated attenuation of glandular and adipose tissue differs by 1.2-1.6 x over 15-40 keV: a ratio
+    # beyond 2 is not an effective energy (a log-linear chain cannot tell it from thickness equalisation).
+    "ratio": ("glandular / adipose attenuation", "", (1.0, 2.0)),
     "spr": ("scatter-to-primary ratio", "", (0.0, 1.5)),
     "scatter_sigma_mm": ("scatter kernel width", "mm", (3.0, 80.0)),
-    "equalise": ("thickness-equalisation strength", "", (0.0, 1.0)),
+    "equalise": ("trend-equalisation strength", "", (0.0, 1.0)),
+    "thickness_eq": ("thickness equalisation: fraction of the adipose-equivalent thickness signal removed", "",
+                     (0.0, 1.0)),
     "equalise_sigma_mm": ("thickness-equalisation scale", "mm", (5.0, 80.0)),
     "unsharp": ("unsharp-mask amount", "", (0.0, 3.0)),
     "unsharp_sigma_mm": ("unsharp-mask scale", "mm", (1.0, 30.0)),
 }
+_SKIN_OFFSET_MM = 1.0
 _GEOMETRIC = ("sid_mm", "gap_mm", "shift_row_mm", "shift_col_mm", "yaw_deg", "tilt_row_deg", "tilt_col_deg",
               "edge_mm")
 
@@ -213,8 +222,10 @@ class ChainModel:
         h0, h1 = self.height_range_mm
         if q["edge_mm"] > 0:
             mid = 0.5 * (h0 + h1)
-            s = np.clip(self.edge_distance_mm / q["edge_mm"], 0.0, 1.0)
-            f = np.maximum(np.sqrt(np.clip(1.0 - (1.0 - s) ** 2, 0.0, 1.0)), 0.1)
+            # The skin line sits 1 mm outside the side wall's nodes (within the outermost elements), so the
+            # profile starts from the identity as edge_mm grows from 0 instead of collapsing the wall.
+            s = np.clip((self.edge_distance_mm + _SKIN_OFFSET_MM) / q["edge_mm"], 0.0, 1.0)
+            f = np.sqrt(np.clip(1.0 - (1.0 - s) ** 2, 0.0, 1.0))
             X[:, 2] = mid + (X[:, 2] - mid) * f
         c = self.breast_centre
         R = (rotation_about_axis(np.array([0.0, 0.0, 1.0]), math.radians(q["yaw_deg"]))
@@ -265,10 +276,16 @@ class ChainModel:
         q = _params(p)
         I, body = self.transmitted(q)
         dc, dr = self.case.pixel_spacing_mm[1], self.case.pixel_spacing_mm[0]
+        L, _ = self.paths(q)
+        if q["thickness_eq"] > 0:
+            # peripheral equalisation as systems do it from the compressed thickness: -log I loses
+            # thickness_eq x mu_adipose x L (the log image of fat of the same thickness)
+            I = I * np.exp(q["thickness_eq"] * q["mu_adipose_per_m"] * 1e-3 * L)
         y = for_presentation(I, (dc, dr), body=body, unsharp_sigma_mm=q["unsharp_sigma_mm"],
                              unsharp_amount=q["unsharp"], equalise_sigma_mm=q["equalise_sigma_mm"],
                              equalise_strength=q["equalise"])
-        return y, body
+        # 0 outside the breast, as the measured image is masked (the unsharp mask's halo lies outside)
+        return np.where(body, y, 0.0), body
 
 
 def _boundary_faces(tets: np.ndarray) -> np.ndarray:
