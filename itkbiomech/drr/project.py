@@ -16,7 +16,8 @@ from ..errors import InputError
 from ..itk_adapters import ImageGrid, image_from_array, image_grid
 from ..metrics.similarity import as_array
 from .geometry import ProjectionGeometry, VolumePose
-from .raycast import detector_line_integrals, label_path_lengths, line_integrals, resample_to_frame
+from .raycast import (detector_line_integrals, label_path_lengths, line_integrals, resample_to_frame,
+                      shear_warp_line_integrals)
 from .xray import beer_lambert
 
 __all__ = ["project_labels", "project_intensity", "pseudo_xray", "detector_image", "itk_ray_cast_drr",
@@ -76,8 +77,21 @@ def _check_hit(values, what):
 
 
 def project_labels(label_image, geometry: ProjectionGeometry, *, pose: VolumePose | None = None,
-                   labels=None) -> tuple[np.ndarray, list]:
-    """Exact path length (mm) through each tissue label per detector pixel.
+                   labels=None, method: str = "siddon", oversample: float = 1.0) -> tuple[np.ndarray, list]:
+    """Path length (mm) through each tissue label per detector pixel.
+
+    Parameters
+    ----------
+    method : {"siddon", "planes"}
+        ``"siddon"``: exact path lengths through the voxels of each label
+        (all labels in one pass). ``"planes"``: each label's mask ray cast as
+        ITK's ray caster does it (one bilinear sample of the mask per voxel
+        plane; the thesis' per-tissue DRRs), by separable plane sums when the
+        volume lines up with the detector and by shear-warp
+        (:func:`~.raycast.shear_warp_line_integrals`) otherwise: partial
+        voxels at tissue boundaries count by interpolation, not exactly.
+    oversample : float
+        ``"planes"`` on a rotated volume: intermediate pixels per detector pixel and axis.
 
     Returns
     -------
@@ -85,15 +99,25 @@ def project_labels(label_image, geometry: ProjectionGeometry, *, pose: VolumePos
     labels : list of int
         The label of each of the k tissues (default: every non-zero label).
     """
+    if method not in ("siddon", "planes"):
+        raise InputError(f"method must be 'siddon' or 'planes', got {method!r}")
     grid, lab = _volume(label_image, "label_image")
     if labels is None:
         labels = [int(v) for v in np.unique(lab) if v != 0]
         if not labels:
             raise InputError("label_image has no non-zero label")
+    nu, nv = geometry.detector_pixels
+    if method == "planes":
+        _rays(grid, geometry, pose, targets=False)            # the geometry's checks
+        aligned = pose is None or np.allclose(np.asarray(pose.rotation), np.eye(3))
+        lab = np.rint(lab)
+        L = np.stack([_intensity((lab == v).astype(np.float32), grid, geometry, pose, None,
+                                 "auto" if aligned else "warp", oversample) for v in labels], axis=-1)
+        _check_hit(L.sum(axis=-1).ravel(), "labelled volume")
+        return L, list(labels)
     src, tgt = _rays(grid, geometry, pose)
     L = label_path_lengths(np.rint(lab).astype(np.int64), grid, src, tgt, labels)
     _check_hit(L.sum(axis=1), "labelled volume")
-    nu, nv = geometry.detector_pixels
     return L.reshape(nv, nu, len(labels)), list(labels)
 
 
@@ -113,7 +137,7 @@ def _beam_frame_volume(vol, grid, geometry: ProjectionGeometry, pose: VolumePose
 
 
 def project_intensity(image, geometry: ProjectionGeometry, *, pose: VolumePose | None = None,
-                      step_mm: float | None = None, method: str = "auto") -> np.ndarray:
+                      step_mm: float | None = None, method: str = "auto", oversample: float = 1.0) -> np.ndarray:
     """Line integral of the (trilinear) intensity per detector pixel, (nv, nu), intensity x mm.
 
     Parameters
@@ -128,24 +152,29 @@ def project_intensity(image, geometry: ProjectionGeometry, *, pose: VolumePose |
         does not line up is first resampled (trilinear) onto a beam-aligned
         grid of its smallest spacing and summed separably: several times
         faster for rotated poses (the pose loop), at the price of a second
-        interpolation (no longer ITK's samples exactly).
+        interpolation (no longer ITK's samples exactly). ``"warp"``: shear-warp
+        (:func:`~.raycast.shear_warp_line_integrals`): ITK's samples for the
+        rays of an intermediate image on the volume's far face, then a 2-D
+        bilinear warp to the detector; the fastest for any pose.
+    oversample : float
+        ``"warp"`` only: intermediate pixels per detector pixel and axis.
     """
-    if method not in ("auto", "rays", "resample"):
-        raise InputError(f"method must be 'auto', 'rays' or 'resample', got {method!r}")
+    if method not in ("auto", "rays", "resample", "warp"):
+        raise InputError(f"method must be 'auto', 'rays', 'resample' or 'warp', got {method!r}")
     grid = image_grid(image)
     vol = _native_array(image)
     if method == "resample" and step_mm is None and pose is not None and not np.allclose(pose.rotation, np.eye(3)):
         _rays(grid, geometry, pose, targets=False)          # the checks on the original volume
         vol, grid = _beam_frame_volume(vol, grid, geometry, pose)
         pose = None
-    out = _intensity(vol, grid, geometry, pose, step_mm, method)
+    out = _intensity(vol, grid, geometry, pose, step_mm, method, oversample)
     # An all-zero DRR of a non-zero volume: no ray met it.
     if not np.any(out) and np.any(vol):
         _check_hit(out, "volume")
     return out
 
 
-def _intensity(vol, grid, geometry, pose, step_mm, method):
+def _intensity(vol, grid, geometry, pose, step_mm, method, oversample=1.0):
     nu, nv = geometry.detector_pixels
     if method == "rays" and step_mm is None:
         src, tgt = _rays(grid, geometry, pose)
@@ -160,6 +189,8 @@ def _intensity(vol, grid, geometry, pose, step_mm, method):
         p00 = pose.inverse_apply((c + u0 * geometry.u + v0 * geometry.v)[None, :])[0]
         du = pose.rotation.T @ (geometry.pixel_spacing_mm[0] * geometry.u)
         dv = pose.rotation.T @ (geometry.pixel_spacing_mm[1] * geometry.v)
+        if method == "warp":
+            return shear_warp_line_integrals(vol, grid, src, p00, du, dv, (nv, nu), oversample=oversample)
         return detector_line_integrals(vol, grid, src, p00, du, dv, (nv, nu))
     src, tgt = _rays(grid, geometry, pose)
     out = line_integrals(vol, grid, src, tgt, step_mm=step_mm)
@@ -174,11 +205,12 @@ def projected_mask(label_image, geometry: ProjectionGeometry, label: int, *, pos
 
 
 def pseudo_xray(label_image, geometry: ProjectionGeometry, mu_per_m: dict, *, pose=None,
-                i0: float = 1.0) -> np.ndarray:
+                i0: float = 1.0, method: str = "siddon") -> np.ndarray:
     """Raw transmitted intensity ``I0 exp(-sum mu_t L_t)`` of a tissue-labelled volume, (nv, nu).
 
     Every non-zero label of the volume must have an attenuation value in
-    ``mu_per_m`` (1/m); label 0 is air.
+    ``mu_per_m`` (1/m); label 0 is air. ``method`` is :func:`project_labels`'
+    (``"planes"``: the fast per-tissue mode).
     """
     grid, lab = _volume(label_image, "label_image")
     present = [int(v) for v in np.unique(np.rint(lab)) if v != 0]
@@ -186,7 +218,7 @@ def pseudo_xray(label_image, geometry: ProjectionGeometry, mu_per_m: dict, *, po
     if missing:
         raise InputError(f"labels {missing} of the volume have no attenuation value; give mu_per_m for them "
                          f"(e.g. attenuation_from_tissues({{{missing[0]}: 'glandular'}}))")
-    L, labels = project_labels(label_image, geometry, pose=pose, labels=present)
+    L, labels = project_labels(label_image, geometry, pose=pose, labels=present, method=method)
     return beer_lambert(L, labels, mu_per_m, i0=i0)
 
 

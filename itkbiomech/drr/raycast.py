@@ -21,7 +21,7 @@ from numba import njit, prange
 
 from ..errors import InputError
 
-__all__ = ["label_path_lengths", "line_integrals", "rays_to_index"]
+__all__ = ["label_path_lengths", "line_integrals", "rays_to_index", "shear_warp_line_integrals"]
 
 
 def _ray_major_layout(vol, q0, q1):
@@ -407,6 +407,98 @@ def detector_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, du_
     j = np.arange(nv, dtype=float)[:, None]
     sq = (r0 @ r0 + 2 * i * (r0 @ U) + 2 * j * (r0 @ W) + i * i * (U @ U) + j * j * (W @ W) + 2 * i * j * (U @ W))
     return sums * np.sqrt(sq) / abs(A[d] - qs[d])
+
+
+def _separable_sums(V, qs, A, B, C, d, a, b, n, nu, nv):
+    """Separable plane sums of ``V`` (planes d, rows b, columns a) for a detector along axes a and b."""
+    ja, fa, wa = _axis_positions(qs, A, B, n[d], n[a], d, a, nu)
+    kb, gb, wb = _axis_positions(qs, A, C, n[d], n[b], d, b, nv)
+    return _separable_planes(V, ja, fa, wa, kb, gb, wb, 64)
+
+
+def shear_warp_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, du_mm, dv_mm, shape, *,
+                              oversample: float = 1.0) -> np.ndarray:
+    """Plane-sum line integrals onto any detector: separable sums onto a plane of voxels, then a 2-D warp.
+
+    The factorisation of shear-warp rendering (Lacroute and Levoy 1994) for a
+    point source: every ray from the source crosses the voxel planes of the
+    beam's dominant axis, and on an intermediate image lying in one such
+    plane (the far face of the voxel box), with its rows and columns along
+    the volume's other two axes, the plane sums separate as in
+    :func:`detector_line_integrals` (the same samples as ITK's ray caster,
+    one bilinear sample per voxel plane, for the intermediate image's rays).
+    Each detector pixel's ray meets the intermediate plane at one point; the
+    integral along it is the intermediate image interpolated there
+    (bilinear). The second interpolation is 2-D, of a smooth projection, and
+    its error falls with ``oversample`` (intermediate pixels per detector
+    pixel along each axis, at the plane's magnification).
+
+    Parameters
+    ----------
+    pixel00_mm, du_mm, dv_mm, shape
+        As in :func:`detector_line_integrals`.
+    oversample : float
+        Intermediate pixels per detector pixel and axis (1: about the
+        detector's pixel count).
+    """
+    vol = np.asarray(volume)
+    vol = vol.astype(np.float32 if vol.dtype == np.float32 else np.float64, copy=False)
+    if vol.ndim != 3 or vol.shape != grid.shape or min(vol.shape) < 2:
+        raise InputError(f"volume must be a 3-D array of the grid's shape {grid.shape} (>= 2 voxels per axis)")
+    if not np.all(np.isfinite(vol)):
+        raise InputError("volume contains non-finite values")
+    if not (np.isfinite(oversample) and oversample > 0):
+        raise InputError(f"oversample must be positive, got {oversample!r}")
+    nv, nu = (int(v) for v in shape)
+    src = np.asarray(source_mm, dtype=float)
+    P0, U, W = (np.asarray(v, dtype=float) for v in (pixel00_mm, du_mm, dv_mm))
+    M = np.linalg.inv(grid.index_to_physical)
+    qs = grid.physical_to_index(src[None, :])[0]
+    A = grid.physical_to_index(P0[None, :])[0]
+    B, C = M @ U, M @ W
+    n = np.asarray(grid.size)
+    centre = A + 0.5 * (nu - 1) * B + 0.5 * (nv - 1) * C
+    d = int(np.argmax(np.abs(centre - qs)))
+    a, b = [k for k in range(3) if k != d]
+    # the intermediate plane: the voxel box's face on the far side from the source
+    c = n[d] - 0.5 if centre[d] > qs[d] else -0.5
+    if (c - qs[d]) * (centre[d] - qs[d]) <= 0 or not (qs[d] < -0.5 or qs[d] > n[d] - 0.5):
+        raise InputError("the source lies within the volume's slab along the beam: no shear-warp factorisation")
+
+    def on_plane(Q):
+        t = (c - qs[d]) / (Q[..., d] - qs[d])
+        return qs[None, :] + t[:, None] * (Q - qs[None, :])
+
+    corners = np.array([A, A + (nu - 1) * B, A + (nv - 1) * C, A + (nu - 1) * B + (nv - 1) * C])
+    X = on_plane(corners)
+    t_c = (c - qs[d]) / (centre[d] - qs[d])
+    pitch = t_c * 0.5 * (np.linalg.norm(B) + np.linalg.norm(C)) / float(oversample)
+    # The intermediate image covers the detector's rays where they meet the plane, also beyond the voxel
+    # box's face: a ray that leaves through a side face meets the plane outside it.
+    lo = X[:, [a, b]].min(axis=0) - 2 * pitch
+    hi = X[:, [a, b]].max(axis=0) + 2 * pitch
+    na, nb = (int(np.ceil(v)) + 1 for v in (hi - lo) / pitch)
+    Av = np.zeros(3)
+    Av[d], Av[a], Av[b] = c, lo[0], lo[1]
+    Bv, Cv = np.zeros(3), np.zeros(3)
+    Bv[a], Cv[b] = pitch, pitch
+    V = np.ascontiguousarray(np.transpose(vol, (2 - d, 2 - b, 2 - a)))
+    sums = _separable_sums(V, qs, Av, Bv, Cv, d, a, b, n, na, nb)
+    # line integral = plane sum x the ray's length per unit index along d (world mm)
+    Hw = grid.index_to_physical
+    ia = np.arange(na, dtype=float)[None, :]
+    ib = np.arange(nb, dtype=float)[:, None]
+    rel = ((Av - qs) @ Hw.T)[None, None, :] + ia[..., None] * (Bv @ Hw.T) + ib[..., None] * (Cv @ Hw.T)
+    inter = sums * np.linalg.norm(rel, axis=-1) / abs(c - qs[d])
+    # the warp: each detector pixel's ray on the intermediate plane, bilinear
+    uu, vv = np.meshgrid(np.arange(nu, dtype=float), np.arange(nv, dtype=float))
+    Q = A[None, :] + uu.reshape(-1, 1) * B[None, :] + vv.reshape(-1, 1) * C[None, :]
+    Xq = on_plane(Q)
+    from scipy import ndimage  # noqa: PLC0415
+
+    out = ndimage.map_coordinates(inter, [(Xq[:, b] - lo[1]) / pitch, (Xq[:, a] - lo[0]) / pitch], order=1,
+                                  mode="constant", cval=0.0)
+    return out.reshape(nv, nu)
 
 
 @njit(parallel=True, cache=True)

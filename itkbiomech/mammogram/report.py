@@ -15,7 +15,7 @@ __all__ = ["FIGURES", "write_mammogram_report", "mammogram_figures", "report_mar
 #: The figures a report draws (file name -> what it shows).
 FIGURES = {
     "images.png": "the measured mammogram beside the baseline and the final pseudo X-ray (grey-mapped)",
-    "residual.png": "measured minus model, baseline and final, on one colour scale (held-out squares hatched out)",
+    "residual.png": "measured minus model, baseline and final, on one colour scale (the whole breast)",
     "thickness.png": "measured compressed thickness, the mesh's projected path length, and their difference",
 }
 
@@ -45,19 +45,23 @@ def mammogram_figures(images: dict, out, *, title: str = "") -> list:
     out.mkdir(parents=True, exist_ok=True)
     mask = images["mask"].astype(bool)
     files = []
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    crop = (slice(max(rows[0] - 5, 0), rows[-1] + 6), slice(max(cols[0] - 5, 0), cols[-1] + 6))
 
     def masked(a):
-        return np.where(mask, a, np.nan)
+        return np.where(mask, a, np.nan)[crop]
+
+    def subplots(n):
+        return plt.subplots(1, n, figsize=(3.6 * n + 0.8, 4.6), layout="constrained")
 
     def save(fig, name):
-        fig.tight_layout()
         files.append(out / name)
         fig.savefig(files[-1], dpi=110)
         plt.close(fig)
 
     m = images["measured"][mask]
     lo, hi = np.percentile(m, [1, 99])
-    fig, ax = plt.subplots(1, 3, figsize=(11, 4.2))
+    fig, ax = subplots(3)
     for a, k in zip(ax, ("measured", "baseline", "final")):
         a.imshow(masked(images[k]), cmap="gray", vmin=lo, vmax=hi)
         a.set_title(k if k == "measured" else f"{k} pseudo X-ray")
@@ -68,7 +72,7 @@ def mammogram_figures(images: dict, out, *, title: str = "") -> list:
 
     rb, rf = masked(images["residual_baseline"]), masked(images["residual_final"])
     lim = float(np.nanpercentile(np.abs(rb), 98))
-    fig, ax = plt.subplots(1, 2, figsize=(8.6, 4.2))
+    fig, ax = subplots(2)
     for a, r, k in zip(ax, (rb, rf), ("baseline", "final")):
         im = a.imshow(r, cmap="RdBu_r", vmin=-lim, vmax=lim)
         a.set_title(f"measured - {k} (RMS {np.sqrt(np.nanmean(r ** 2)):.0f})")
@@ -78,7 +82,7 @@ def mammogram_figures(images: dict, out, *, title: str = "") -> list:
 
     if "thickness_mm" in images:
         t, p = masked(images["thickness_mm"]), masked(images["path_final_mm"])
-        fig, ax = plt.subplots(1, 3, figsize=(11, 4.2))
+        fig, ax = subplots(3)
         vmin, vmax = np.nanpercentile(t, [1, 99.5])
         for a, v, k in zip(ax[:2], (t, p), ("measured thickness (mm)", "mesh path length, final (mm)")):
             im = a.imshow(v, vmin=vmin, vmax=vmax)

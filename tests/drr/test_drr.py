@@ -228,3 +228,36 @@ def test_resample_method_is_close_to_itk_for_a_rotated_volume():
     assert 1e-6 < rel < 0.005          # a second interpolation: close, not identical
     with pytest.raises(InputError, match="method"):
         project_intensity(img, g, method="fast")
+
+
+def test_shear_warp_and_the_per_tissue_plane_mode_are_close_to_itk_for_any_pose():
+    grid = ImageGrid((48, 44, 40), np.array([1.0, 1.1, 1.2]), np.array([-24.0, -24.0, -24.0]), np.eye(3))
+    vol = _smooth_volume(grid).astype(np.float32)
+    img = image_from_array(vol, grid)
+    g = ProjectionGeometry(700.0, 500.0, (60, 56), (1.0, 1.0))
+    rotated = VolumePose(rotation_matrix((0.2, 1.0, 0.1), 12.0), np.array([2.0, -3.0, 1.0]), np.zeros(3))
+
+    def rel(a, b):
+        m = b > 0.05 * b.max()
+        return np.sqrt(np.mean((a[m] - b[m]) ** 2)) / np.sqrt(np.mean(b[m] ** 2))
+
+    ref = itk_ray_cast_drr(img, g, pose=rotated)
+    warp = project_intensity(img, g, pose=rotated, method="warp")
+    assert 1e-7 < rel(warp, ref) < 2e-3            # ITK's samples on the intermediate image, a 2-D warp after
+    assert rel(project_intensity(img, g, pose=rotated, method="warp", oversample=3.0), ref) < rel(warp, ref)
+    # per tissue: each label's mask ray cast as ITK does it
+    labels = ((1 + (vol > np.median(vol))) * (vol > 0)).astype(np.uint8)
+    labels[:3], labels[-3:], labels[:, :3], labels[:, -3:], labels[:, :, :3], labels[:, :, -3:] = 0, 0, 0, 0, 0, 0
+    lab = image_from_array(labels, grid)
+    for pose, tol in ((None, 1e-6), (rotated, 2e-3)):
+        L, names = project_labels(lab, g, pose=pose, method="planes")
+        assert names == [1, 2]
+        for k, v in enumerate(names):
+            mask = image_from_array((labels == v).astype(np.float32), grid)
+            assert rel(L[..., k], itk_ray_cast_drr(mask, g, pose=pose)) < tol
+        exact, _ = project_labels(lab, g, pose=pose)
+        m = exact.sum(-1) > 5.0
+        # interpolated masks against exact voxel chords: the totals agree, boundaries differ by partial voxels
+        assert np.median(np.abs(L.sum(-1) - exact.sum(-1))[m]) < 1.5
+    with pytest.raises(InputError, match="method"):
+        project_labels(lab, g, method="fast")
