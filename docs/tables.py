@@ -12,6 +12,11 @@
     python docs/tables.py prone-supine prone-supine.json --command "itkbiomech validate prone-supine --json" \
         --version $(git rev-parse --short HEAD) --out docs/data/prone-supine.json --figures docs/figures
 
+    # keep the record of a validate-digibreast run, and draw its figures from the run's images.npz
+    python docs/tables.py digibreast digibreast.json --images db/images.npz --figures docs/figures \
+        --command "itkbiomech validate digibreast --report db/ --json" --version $(git rev-parse --short HEAD) \
+        --out docs/data/digibreast.json
+
     # print the table of some records, or rewrite the tables of a page in place
     python docs/tables.py render docs/data/demo-small.json
     python docs/tables.py update docs/diagnosis.md
@@ -33,6 +38,8 @@ from pathlib import Path
 from itkbiomech.report.tables import (
     diagnosis_record,
     diagnosis_table,
+    digibreast_record,
+    digibreast_table,
     prone_supine_record,
     prone_supine_table,
     silicone_record,
@@ -50,6 +57,8 @@ def render_block(files: str) -> str:
         return silicone_table(records[0]) + "\n"
     if len(records) == 1 and records[0].get("kind") == "prone-supine":
         return prone_supine_table(records[0]) + "\n"
+    if len(records) == 1 and records[0].get("kind") == "digibreast":
+        return digibreast_table(records[0]) + "\n"
     return diagnosis_table(records) + "\n"
 
 
@@ -79,6 +88,13 @@ def main(argv=None) -> int:
     ps.add_argument("--version", default="")
     ps.add_argument("--figures", help="draw the record's figures here (prone-supine-*.png)")
     ps.add_argument("--out", required=True)
+    db = sub.add_parser("digibreast", help="extract the record of a `validate digibreast --json` output")
+    db.add_argument("validation")
+    db.add_argument("--command", default="")
+    db.add_argument("--version", default="")
+    db.add_argument("--images", help="the run's images.npz (its --report folder): the figures are drawn from it")
+    db.add_argument("--figures", help="draw the figures here (digibreast-*.png)")
+    db.add_argument("--out", required=True)
     ren = sub.add_parser("render", help="print the table of records")
     ren.add_argument("records", nargs="+")
     upd = sub.add_parser("update", help="regenerate the table blocks of pages in place")
@@ -106,6 +122,21 @@ def main(argv=None) -> int:
             from itkbiomech.population.report import population_figures
 
             population_figures(record, args.figures, prefix="prone-supine-")
+    elif args.what == "digibreast":
+        record = digibreast_record(json.loads(Path(args.validation).read_text()), command=args.command,
+                                   version=args.version)
+        Path(args.out).write_text(json.dumps(record, indent=1) + "\n")
+        if args.figures and args.images:
+            import shutil
+            import tempfile
+
+            import numpy as np
+
+            from itkbiomech.mammogram.report import mammogram_figures
+
+            with tempfile.TemporaryDirectory() as tmp:
+                for f in mammogram_figures(dict(np.load(args.images)), tmp, title=f"DigiBreast at {args.version}"):
+                    shutil.copy(f, Path(args.figures) / f"digibreast-{Path(f).name}")
     elif args.what == "render":
         print(diagnosis_table([json.loads(Path(f).read_text()) for f in args.records]))
     else:

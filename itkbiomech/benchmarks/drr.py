@@ -9,15 +9,18 @@ pipeline warps the FE labels onto: separable plane sums) and for the volume
 rotated by 8 degrees (the general ray kernel): the intensity DRR of
 :func:`project_intensity` (one sample per voxel plane, as ITK) and ITK's
 ``RayCastInterpolateImageFunction`` through ``ResampleImageFilter`` (its own
-threads); and the exact per-tissue path lengths of :func:`project_labels`
-(Siddon, all labels in one pass; ITK has no counterpart). The rotated
-volume is also projected with ``method="resample"`` (resampled into the beam
-frame, then separable: faster, one more interpolation).
+threads); the rotated volume also by shear-warp (``method="warp"``) and
+resampled into the beam frame (``method="resample"``); the per-tissue path
+lengths of :func:`project_labels`, exact (Siddon, all labels in one pass)
+and as ITK samples each tissue's mask (``method="planes"``), against ITK's
+ray caster run once per mask, for both poses.
 Medians over ``repeats`` (ITK: ``itk_repeats``, default 1); a first call of each on a
 16 x 16 detector (numba compilation, ITK's lazy module loading) is a warm-up.
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 from scipy import ndimage
@@ -70,16 +73,40 @@ def run_drr_benchmark(*, size: int = 256, detector: int = 1024, quick: bool = Fa
     res_s, res_runs, ours_res = median_time(lambda: project_intensity(img, geom, pose=rotated, method="resample"),
                                         repeats)
     progress(f"  ours, intensity, rotated volume resampled into the beam frame: {res_s:.2f} s")
+    project_intensity(img, g_small, pose=rotated, method="warp")          # compile
+    warp_s, warp_runs, ours_warp = median_time(lambda: project_intensity(img, geom, pose=rotated, method="warp"),
+                                               repeats)
+    progress(f"  ours, intensity, rotated volume, shear-warp: {warp_s:.2f} s")
     lab_s, lab_runs, (L, names) = median_time(lambda: project_labels(lab, geom, pose=aligned), repeats)
     progress(f"  ours, labels ({len(names)} tissues, exact path lengths): {lab_s:.2f} s")
+    project_labels(lab, g_small, pose=rotated, method="planes")
+    tis_s, tis_runs, (Lp, _) = median_time(lambda: project_labels(lab, geom, pose=aligned, method="planes"),
+                                           repeats)
+    progress(f"  ours, labels ({len(names)} tissue masks, ITK's sampling), beam-aligned: {tis_s:.2f} s")
+    tis_rot_s, tis_rot_runs, (Lpr, _) = median_time(
+        lambda: project_labels(lab, geom, pose=rotated, method="planes"), repeats)
+    progress(f"  ours, labels ({len(names)} tissue masks, ITK's sampling), rotated (shear-warp): {tis_rot_s:.2f} s")
     itk_s, itk_runs, ref = median_time(lambda: itk_ray_cast_drr(img, geom, pose=aligned), itk_repeats)
     progress(f"  itk RayCastInterpolateImageFunction, aligned: {itk_s:.2f} s")
     itk_rot_s, itk_rot_runs, ref_rot = median_time(lambda: itk_ray_cast_drr(img, geom, pose=rotated), itk_repeats)
     progress(f"  itk RayCastInterpolateImageFunction, rotated: {itk_rot_s:.2f} s")
 
+    # ITK's ray caster once per tissue mask: the thesis' per-tissue path lengths
+    masks = [image_from_array((labels == v).astype(np.float32), grid) for v in names]
+    itk_tis = {}
+    for key, pz in (("aligned", aligned), ("rotated", rotated)):
+        t0, refs = time.perf_counter(), []
+        for mk in masks:
+            refs.append(itk_ray_cast_drr(mk, geom, pose=pz))
+        itk_tis[key] = (time.perf_counter() - t0, np.stack(refs, axis=-1))
+        progress(f"  itk RayCastInterpolateImageFunction, {len(masks)} tissue masks, {key}: {itk_tis[key][0]:.2f} s")
+
     def rel_rms(a, b):
         m = b > 0.05 * b.max()
         return float(np.sqrt(np.mean((a[m] - b[m]) ** 2)) / np.sqrt(np.mean(b[m] ** 2)))
+
+    def rel_rms_tissues(a, b):
+        return max(rel_rms(a[..., k], b[..., k]) for k in range(b.shape[-1]))
 
     return {
         "benchmark": "drr",
@@ -106,6 +133,20 @@ def run_drr_benchmark(*, size: int = 256, detector: int = 1024, quick: bool = Fa
         "ours_rotated_resample_runs_s": res_runs,
         "ratio_rotated_resample": itk_rot_s / res_s,
         "rel_rms_vs_itk_rotated_resample": rel_rms(ours_res, ref_rot),
+        "ours_rotated_warp_s": warp_s,
+        "ours_rotated_warp_runs_s": warp_runs,
+        "ratio_rotated_warp": itk_rot_s / warp_s,
+        "rel_rms_vs_itk_rotated_warp": rel_rms(ours_warp, ref_rot),
+        "ours_tissues_s": tis_s,
+        "ours_tissues_runs_s": tis_runs,
+        "itk_tissues_s": itk_tis["aligned"][0],
+        "ratio_tissues": itk_tis["aligned"][0] / tis_s,
+        "rel_rms_vs_itk_tissues": rel_rms_tissues(Lp, itk_tis["aligned"][1]),
+        "ours_tissues_rotated_s": tis_rot_s,
+        "ours_tissues_rotated_runs_s": tis_rot_runs,
+        "itk_tissues_rotated_s": itk_tis["rotated"][0],
+        "ratio_tissues_rotated": itk_tis["rotated"][0] / tis_rot_s,
+        "rel_rms_vs_itk_tissues_rotated": rel_rms_tissues(Lpr, itk_tis["rotated"][1]),
         "ours_labels_s": lab_s,
         "ours_labels_runs_s": lab_runs,
         "labels": names,
@@ -122,4 +163,12 @@ def format_drr_benchmark(r: dict) -> str:
         f"itk {r['itk_rotated_s']:.2f} s, ratio {r['ratio_rotated']:.1f}, relative RMS {r['rel_rms_vs_itk_rotated']:.1e}",
         f"  rotated, resampled into the beam frame: ours {r['ours_rotated_resample_s']:.2f} s, ratio "
         f"{r['ratio_rotated_resample']:.1f}, relative RMS {r['rel_rms_vs_itk_rotated_resample']:.1e}",
+        f"  rotated, shear-warp: ours {r['ours_rotated_warp_s']:.2f} s, ratio {r['ratio_rotated_warp']:.1f}, "
+        f"relative RMS {r['rel_rms_vs_itk_rotated_warp']:.1e}",
+        f"  {len(r['labels'])} tissue masks, beam-aligned: ours {r['ours_tissues_s']:.2f} s, itk "
+        f"{r['itk_tissues_s']:.2f} s, ratio {r['ratio_tissues']:.1f}, worst relative RMS "
+        f"{r['rel_rms_vs_itk_tissues']:.1e}",
+        f"  {len(r['labels'])} tissue masks, rotated (shear-warp): ours "
+        f"{r['ours_tissues_rotated_s']:.2f} s, itk {r['itk_tissues_rotated_s']:.2f} s, ratio "
+        f"{r['ratio_tissues_rotated']:.1f}, worst relative RMS {r['rel_rms_vs_itk_tissues_rotated']:.1e}",
         f"  {len(r['labels'])} tissue path lengths (Siddon, exact): {r['ours_labels_s']:.2f} s"])

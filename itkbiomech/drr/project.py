@@ -16,8 +16,13 @@ from ..errors import InputError
 from ..itk_adapters import ImageGrid, image_from_array, image_grid
 from ..metrics.similarity import as_array
 from .geometry import ProjectionGeometry, VolumePose
-from .raycast import (detector_line_integrals, label_path_lengths, line_integrals, resample_to_frame,
-                      shear_warp_line_integrals)
+from .raycast import (
+    detector_line_integrals,
+    label_path_lengths,
+    line_integrals,
+    resample_to_frame,
+    shear_warp_line_integrals,
+)
 from .xray import beer_lambert
 
 __all__ = ["project_labels", "project_intensity", "pseudo_xray", "detector_image", "itk_ray_cast_drr",
@@ -77,7 +82,7 @@ def _check_hit(values, what):
 
 
 def project_labels(label_image, geometry: ProjectionGeometry, *, pose: VolumePose | None = None,
-                   labels=None, method: str = "siddon", oversample: float = 1.0) -> tuple[np.ndarray, list]:
+                   labels=None, method: str = "siddon", oversample: float | None = None) -> tuple[np.ndarray, list]:
     """Path length (mm) through each tissue label per detector pixel.
 
     Parameters
@@ -90,8 +95,9 @@ def project_labels(label_image, geometry: ProjectionGeometry, *, pose: VolumePos
         volume lines up with the detector and by shear-warp
         (:func:`~.raycast.shear_warp_line_integrals`) otherwise: partial
         voxels at tissue boundaries count by interpolation, not exactly.
-    oversample : float
-        ``"planes"`` on a rotated volume: intermediate pixels per detector pixel and axis.
+    oversample : float, optional
+        ``"planes"`` on a rotated volume: intermediate pixels per detector pixel and axis (default: four
+        per voxel, at least one).
 
     Returns
     -------
@@ -137,7 +143,7 @@ def _beam_frame_volume(vol, grid, geometry: ProjectionGeometry, pose: VolumePose
 
 
 def project_intensity(image, geometry: ProjectionGeometry, *, pose: VolumePose | None = None,
-                      step_mm: float | None = None, method: str = "auto", oversample: float = 1.0) -> np.ndarray:
+                      step_mm: float | None = None, method: str = "auto", oversample: float | None = None) -> np.ndarray:
     """Line integral of the (trilinear) intensity per detector pixel, (nv, nu), intensity x mm.
 
     Parameters
@@ -156,8 +162,9 @@ def project_intensity(image, geometry: ProjectionGeometry, *, pose: VolumePose |
         (:func:`~.raycast.shear_warp_line_integrals`): ITK's samples for the
         rays of an intermediate image on the volume's far face, then a 2-D
         bilinear warp to the detector; the fastest for any pose.
-    oversample : float
-        ``"warp"`` only: intermediate pixels per detector pixel and axis.
+    oversample : float, optional
+        ``"warp"`` only: intermediate pixels per detector pixel and axis
+        (default: enough for four per voxel, at least one).
     """
     if method not in ("auto", "rays", "resample", "warp"):
         raise InputError(f"method must be 'auto', 'rays', 'resample' or 'warp', got {method!r}")
@@ -174,7 +181,7 @@ def project_intensity(image, geometry: ProjectionGeometry, *, pose: VolumePose |
     return out
 
 
-def _intensity(vol, grid, geometry, pose, step_mm, method, oversample=1.0):
+def _intensity(vol, grid, geometry, pose, step_mm, method, oversample=None):
     nu, nv = geometry.detector_pixels
     if method == "rays" and step_mm is None:
         src, tgt = _rays(grid, geometry, pose)

@@ -416,8 +416,14 @@ def _separable_sums(V, qs, A, B, C, d, a, b, n, nu, nv):
     return _separable_planes(V, ja, fa, wa, kb, gb, wb, 64)
 
 
+#: The intermediate image's pitch in voxels when the oversampling is chosen automatically: a mask's
+#: projection has voxel-sized steps, and a bilinear warp of four samples per voxel keeps them (a smooth
+#: volume needs fewer).
+SHEAR_WARP_PITCH_VOXELS = 0.25
+
+
 def shear_warp_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, du_mm, dv_mm, shape, *,
-                              oversample: float = 1.0) -> np.ndarray:
+                              oversample: float | None = None) -> np.ndarray:
     """Plane-sum line integrals onto any detector: separable sums onto a plane of voxels, then a 2-D warp.
 
     The factorisation of shear-warp rendering (Lacroute and Levoy 1994) for a
@@ -437,9 +443,10 @@ def shear_warp_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, d
     ----------
     pixel00_mm, du_mm, dv_mm, shape
         As in :func:`detector_line_integrals`.
-    oversample : float
+    oversample : float, optional
         Intermediate pixels per detector pixel and axis (1: about the
-        detector's pixel count).
+        detector's pixel count). Default: at least 1, and enough for
+        :data:`SHEAR_WARP_PITCH_VOXELS` voxels per intermediate pixel.
     """
     vol = np.asarray(volume)
     vol = vol.astype(np.float32 if vol.dtype == np.float32 else np.float64, copy=False)
@@ -447,7 +454,7 @@ def shear_warp_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, d
         raise InputError(f"volume must be a 3-D array of the grid's shape {grid.shape} (>= 2 voxels per axis)")
     if not np.all(np.isfinite(vol)):
         raise InputError("volume contains non-finite values")
-    if not (np.isfinite(oversample) and oversample > 0):
+    if oversample is not None and not (np.isfinite(oversample) and oversample > 0):
         raise InputError(f"oversample must be positive, got {oversample!r}")
     nv, nu = (int(v) for v in shape)
     src = np.asarray(source_mm, dtype=float)
@@ -472,7 +479,10 @@ def shear_warp_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, d
     corners = np.array([A, A + (nu - 1) * B, A + (nv - 1) * C, A + (nu - 1) * B + (nv - 1) * C])
     X = on_plane(corners)
     t_c = (c - qs[d]) / (centre[d] - qs[d])
-    pitch = t_c * 0.5 * (np.linalg.norm(B) + np.linalg.norm(C)) / float(oversample)
+    pitch = t_c * 0.5 * (np.linalg.norm(B) + np.linalg.norm(C))
+    if oversample is None:
+        oversample = max(1.0, pitch / SHEAR_WARP_PITCH_VOXELS)
+    pitch /= float(oversample)
     # The intermediate image covers the detector's rays where they meet the plane, also beyond the voxel
     # box's face: a ray that leaves through a side face meets the plane outside it.
     lo = X[:, [a, b]].min(axis=0) - 2 * pitch

@@ -8,6 +8,8 @@ generated, never retyped. ``docs/tables.py`` is the command-line front.
 
 from __future__ import annotations
 
+from ..mammogram.report import measures_table as mammogram_measures_table
+from ..mammogram.report import rounds_table as mammogram_rounds_table
 from ..population.report import models_table, rounds_table
 
 __all__ = ["diagnosis_record", "diagnosis_table", "TABLE_COLUMNS", "prone_supine_record", "prone_supine_table"]
@@ -216,4 +218,43 @@ def prone_supine_table(record: dict) -> str:
               f"Made by `{record['command']}` at commit {record['version']} ({record['wall_s'] / 60:.1f} min on 2 cores; "
               + ", ".join(f"{s} twin {u_}/{t} grid solves usable" for s, (u_, t) in record["grid_usable"].items())
               + ")."]
+    return "\n".join(lines)
+
+
+DIGIBREAST_KEYS = ("dice", "contour_mm", "thickness_mae_mm", "keypoints_mm", "ncc_baseline", "ncc_final", "claimed",
+                   "gain_p", "wall_s", "claims", "rounds", "measures", "floor", "identifiability", "baseline", "final",
+                   "placement", "case", "checks")
+
+
+def digibreast_record(out: dict, *, command: str = "", version: str = "") -> dict:
+    """The extract of a ``validate digibreast`` JSON that the docs page needs."""
+    missing = [k for k in DIGIBREAST_KEYS if k not in out and k != "checks"]
+    if missing:
+        raise ValueError(f"not a validate digibreast output: missing {missing}")
+    return {"kind": "digibreast", "command": command, "version": version,
+            **{k: out[k] for k in DIGIBREAST_KEYS if k in out}}
+
+
+def digibreast_table(record: dict) -> str:
+    """The ``validate digibreast`` tables of a :func:`digibreast_record`: the measures, then the rounds."""
+    m = record["measures"]
+    lines = [mammogram_measures_table(record), "", mammogram_rounds_table(record), ""]
+    alts = "; ".join(f"{c['candidate']} (alternatives: {', '.join(c['alternatives'])})" if c["alternatives"]
+                     else c["candidate"] for c in record["claims"])
+    conf = ", ".join(f"{c['a']} / {c['b']} ({c['correlation']:+.2f})"
+                     for c in record["identifiability"].get("confounded", []))
+    u = m["unexplained"]
+    lines.append(f"Claimed: {alts or 'nothing'}; held-out gain, baseline against final: p = {record['gain_p']:.2g} "
+                 f"({m['gain']['test']}, {m['gain']['units']} squares of {m['gain']['square_mm']:g} mm). Claim "
+                 f"floor: {record['floor']['split_spread']:.1f} grey values (the baseline's held-out RMS over four "
+                 f"checkerboards). Left unexplained: {u['heldout_rms']:.1f} grey values, {u['ratio_to_noise']:.1f} x "
+                 f"the pixel noise ({u['noise_sd']:.1f}). Not separable: {conf or 'none'}.")
+    chk = (record.get("checks") or {}).get("projector")
+    if chk:
+        lines.append("")
+        lines.append(f"Projector check: the exact tetrahedral path lengths against the voxel ray caster "
+                     f"({chk['voxel_mm']:g} mm voxels) differ by {chk['mean_abs_difference_mm']:.3f} mm on average "
+                     f"(95th percentile {chk['p95_abs_difference_mm']:.2f} mm) of {chk['mean_path_mm']:.1f} mm.")
+    lines += ["", f"Made by `{record['command']}` at commit {record['version']} ({record['wall_s'] / 60:.1f} min "
+                  "on 2 cores)."]
     return "\n".join(lines)

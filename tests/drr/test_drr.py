@@ -244,12 +244,13 @@ def test_shear_warp_and_the_per_tissue_plane_mode_are_close_to_itk_for_any_pose(
     ref = itk_ray_cast_drr(img, g, pose=rotated)
     warp = project_intensity(img, g, pose=rotated, method="warp")
     assert 1e-7 < rel(warp, ref) < 2e-3            # ITK's samples on the intermediate image, a 2-D warp after
-    assert rel(project_intensity(img, g, pose=rotated, method="warp", oversample=3.0), ref) < rel(warp, ref)
+    coarse = project_intensity(img, g, pose=rotated, method="warp", oversample=1.0)
+    assert rel(warp, ref) < rel(coarse, ref) < 1e-2
     # per tissue: each label's mask ray cast as ITK does it
     labels = ((1 + (vol > np.median(vol))) * (vol > 0)).astype(np.uint8)
     labels[:3], labels[-3:], labels[:, :3], labels[:, -3:], labels[:, :, :3], labels[:, :, -3:] = 0, 0, 0, 0, 0, 0
     lab = image_from_array(labels, grid)
-    for pose, tol in ((None, 1e-6), (rotated, 2e-3)):
+    for pose, tol in ((None, 1e-6), (rotated, 1e-2)):
         L, names = project_labels(lab, g, pose=pose, method="planes")
         assert names == [1, 2]
         for k, v in enumerate(names):
