@@ -107,10 +107,11 @@ def _prone_supine(args) -> int:
 
 
 def _digibreast(args) -> int:
-    from ..validation.digibreast import format_digibreast_validation, run_digibreast_validation
+    from ..validation.digibreast import digibreast_data_dir, format_digibreast_validation, run_digibreast_validation
 
     def validate():
-        report = output_folder(args.report, kind="report") if args.report else None
+        data = args.data or digibreast_data_dir()
+        report = output_folder(args.report, kind="report", inputs=(data,)) if args.report else None
         out = run_digibreast_validation(args.data, out=report, progress=progress, checks=not args.no_checks)
         return emit(args, out, format_digibreast_validation)
 

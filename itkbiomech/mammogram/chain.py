@@ -23,7 +23,9 @@ fraction per node instead of label masks):
    73 1/m) and glandular ``ratio`` x that (thesis: 92 / 73 at Rh/Rh 29 kVp).
 5. **Scatter.** ``spr`` x the local mean primary (Gaussian kernel of
    ``scatter_sigma_mm`` over the breast) is added to the primary.
-6. **Presentation.** Negative log, peripheral equalisation from the
+6. **Presentation.** The detector's response (``response`` k: the signal
+   ``(1 - I^k) / k``, the negative log at 0, linear in I at 1), peripheral
+   equalisation from the
    thickness (``thickness_eq``: the fraction of the adipose-equivalent
    thickness signal removed), trend equalisation (strength ``equalise`` over
    ``equalise_sigma_mm``), unsharp masking (``unsharp``); the thesis'
@@ -62,7 +64,7 @@ BASELINE = {
     "mu_adipose_per_m": BREAST_MU_PER_M["adipose"],
     "ratio": BREAST_MU_PER_M["glandular"] / BREAST_MU_PER_M["adipose"],
     "spr": 0.0, "scatter_sigma_mm": 20.0,
-    "equalise": 1.0, "equalise_sigma_mm": 20.0, "thickness_eq": 0.0, "unsharp": 1.0, "unsharp_sigma_mm": 5.0,
+    "equalise": 1.0, "equalise_sigma_mm": 20.0, "thickness_eq": 0.0, "response": 0.0, "unsharp": 1.0, "unsharp_sigma_mm": 5.0,
 }
 #: What each parameter is, its unit and the range a fit may search.
 PARAMETERS = {
@@ -83,6 +85,8 @@ PARAMETERS = {
     "equalise": ("trend-equalisation strength", "", (0.0, 1.0)),
     "thickness_eq": ("thickness equalisation: fraction of the adipose-equivalent thickness signal removed", "",
                      (0.0, 1.0)),
+    "response": ("detector response exponent: (1 - I^k) / k, the log image at 0, the linear one at 1", "",
+                 (-1.0, 1.5)),
     "equalise_sigma_mm": ("thickness-equalisation scale", "mm", (5.0, 80.0)),
     "unsharp": ("unsharp-mask amount", "", (0.0, 3.0)),
     "unsharp_sigma_mm": ("unsharp-mask scale", "mm", (1.0, 30.0)),
@@ -281,6 +285,11 @@ class ChainModel:
             # peripheral equalisation as systems do it from the compressed thickness: -log I loses
             # thickness_eq x mu_adipose x L (the log image of fat of the same thickness)
             I = I * np.exp(q["thickness_eq"] * q["mu_adipose_per_m"] * 1e-3 * L)
+        if q["response"] != 0:
+            # a detector whose signal is the Box-Cox transform (1 - I^k) / k of the transmission instead of
+            # -log I: for_presentation takes -log, so hand it exp(-(1 - I^k) / k)
+            k = q["response"]
+            I = np.exp(-(1.0 - I ** k) / k)
         y = for_presentation(I, (dc, dr), body=body, unsharp_sigma_mm=q["unsharp_sigma_mm"],
                              unsharp_amount=q["unsharp"], equalise_sigma_mm=q["equalise_sigma_mm"],
                              equalise_strength=q["equalise"])

@@ -145,6 +145,12 @@ class MammogramCase:
         """The breast in the measured image (pixels > 0)."""
         return self.mammogram > 0
 
+    def mesh(self):
+        """The breast mesh as a :class:`~itkbiomech.mesh.Mesh` of linear tetrahedra (nodes in m, the core's unit)."""
+        from ..mesh import Mesh
+
+        return Mesh(self.nodes_mm * 1e-3, self.tets, "tetra")
+
     def mammogram_image(self):
         """The mammogram as an ``itk.Image[F, 2]`` with its spacing (x = columns, y = rows; mm)."""
         import itk

@@ -55,7 +55,7 @@ CANDIDATES = {
     "thickness_equalisation": (("thickness_eq",),
                                "presentation processing that removes the thickness signal (peripheral "
                                "equalisation from the compressed thickness)"),
-    "presentation": (("equalise", "unsharp", "unsharp_sigma_mm"),
+    "presentation": (("response", "equalise", "unsharp", "unsharp_sigma_mm"),
                      "the detector's response and the rest of the presentation processing (trend "
                      "equalisation, unsharp masking)"),
     "edge": (("edge_mm",), "the breast edge's thickness roll-off (the mesh's vertical skin line)"),

@@ -100,15 +100,16 @@ def itk_agreement():
     img = image_from_array(_smooth_volume(grid).astype(np.float32), grid)
     geom = ProjectionGeometry(700.0, 500.0, (96, 80), (1.0, 1.0), isocentre_mm=(0.0, -3.0, 0.0))
     out = []
-    for name, pose in (("identity", None),
-                       ("rotated", VolumePose(rotation_matrix((0.2, 1.0, 0.1), 12.0), np.array([2.0, -3.0, 1.0]),
-                                              np.zeros(3)))):
-        ours = project_intensity(img, geom, pose=pose)
+    rotated = VolumePose(rotation_matrix((0.2, 1.0, 0.1), 12.0), np.array([2.0, -3.0, 1.0]), np.zeros(3))
+    for name, pose, method in (("identity", None, "auto"), ("rotated", rotated, "auto"),
+                               ("rotated_warp", rotated, "warp")):
+        ours = project_intensity(img, geom, pose=pose, method=method)
         ref = itk_ray_cast_drr(img, geom, pose=pose)
         m = ref > 0.05 * ref.max()
         rel = float(np.sqrt(np.mean((ours[m] - ref[m]) ** 2)) / np.sqrt(np.mean(ref[m] ** 2)))
         out.append(CaseResult.below(f"itk_agreement_{name}", 0.005, rel, dofs=0,
-                                    description="relative RMS difference from ITK's ray caster",
+                                    description="relative RMS difference from ITK's ray caster"
+                                                + (" (shear-warp)" if method == "warp" else ""),
                                     details={"pixels": int(m.sum()), "max_itk": float(ref.max())}))
     return out
 
@@ -171,8 +172,41 @@ def pose_recovery(offset_mm=(3.0, -2.0), angle_deg=4.0):
     return out
 
 
+@timed
+def tetra_box():
+    """The tetrahedral mesh projector against the closed-form chords of a box and a linear field's integrals.
+
+    A 70 x 50 x 30 mm box of 630 tetrahedra, an oblique beam; the field is
+    linear, so its integral along a chord is the chord times the value at
+    its midpoint. Exact up to the 0.1 micrometre shift of the source that
+    breaks ties with faces: largest errors below 1e-3 mm.
+    """
+    from ..drr.tetra import project_tetrahedra
+    from ..mesh import box_mesh
+    from ..mesh.generators import tetrahedralize
+
+    m = tetrahedralize(box_mesh((7, 5, 3), (0.07, 0.05, 0.03)))
+    X = m.nodes * 1000.0 - np.array([35.0, 25.0, 15.0])
+    geom = ProjectionGeometry(600.0, 550.0, (90, 70), (1.0, 1.0), beam_axis=(0.1, 0.05, 1.0))
+    a = np.array([0.01, -0.02, 0.005])
+    L, V = project_tetrahedra(X, m.elements, geom, values=0.3 + X @ a)
+    P = geom.pixel_centres().reshape(-1, 3)
+    chord = _box_chords(geom.source, P, X.min(0), X.max(0))
+    d = P - geom.source
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (X.min(0) - geom.source) / d, (X.max(0) - geom.source) / d
+    mid = geom.source + 0.5 * (np.nanmax(np.minimum(t1, t2), axis=1) + np.nanmin(np.maximum(t1, t2), axis=1))[:, None] * d
+    integral = chord * (0.3 + mid @ a)
+    return [CaseResult.below("tetra_box_chords", 1e-3, float(np.abs(L.ravel() - chord).max()), dofs=0,
+                             description="largest chord error (mm) of the tetrahedral projector",
+                             details={"rays_hit": int((chord > 0).sum())}),
+            CaseResult.below("tetra_box_field", 1e-3, float(np.abs(V.ravel() - integral).max()), dofs=0,
+                             description="largest error of a linear nodal field's line integral")]
+
+
 CASES = {
     "analytic_ellipsoid": analytic_ellipsoid,
+    "tetra_box": tetra_box,
     "itk_agreement": itk_agreement,
     "beer_lambert": beer_lambert,
     "pose_recovery": pose_recovery,

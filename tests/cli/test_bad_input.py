@@ -116,3 +116,11 @@ def test_outside_paths_need_the_option(small_study_folder, tmp_path, monkeypatch
     monkeypatch.setattr(diagnose_command, "diagnose", lambda study, out, **kw: seen.append(study) or 1 / 0)
     assert main(["diagnose", str(small_study_folder), "--out", str(tmp_path / "b"), "--allow-outside-paths"]) == 1
     assert seen[0].source.image == "../source.nrrd"
+
+
+def test_validate_digibreast_names_a_missing_data_set_and_an_output_inside_it(tmp_path, capsys):
+    assert main(["validate", "digibreast", "--data", str(tmp_path / "nowhere")]) == 2
+    assert "DigiBreast file" in capsys.readouterr().err
+    (tmp_path / "db").mkdir()
+    assert main(["validate", "digibreast", "--data", str(tmp_path / "db"), "--report", str(tmp_path / "db" / "r")]) == 2
+    assert "lies in the input folder" in capsys.readouterr().err
