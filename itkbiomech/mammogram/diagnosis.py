@@ -352,7 +352,12 @@ def diagnose_mammogram(model: ChainModel, *, settings: XRaySettings | None = Non
     say(f"pose on the breast's intensities: shift ({base['shift_row_mm']:.2f}, {base['shift_col_mm']:.2f}) mm, "
         f"yaw {base['yaw_deg']:.2f} deg ({info['nfev']} projections)")
     base_units = _heldout(model, base, split)
-    rms = lambda u: float(np.sqrt(np.sum(u * [len(x) for x in split.units]) / sum(len(x) for x in split.units)))  # noqa: E731
+    sizes = np.array([len(x) for x in split.units], dtype=float)
+
+    def rms(units):
+        """Held-out RMS over the test squares (each square's mean square weighted by its pixels)."""
+        return float(np.sqrt(np.sum(units * sizes) / sizes.sum()))
+
     r_all = _residual(model, base, split, which="all")
     noise = noise_floor(case.mammogram, case.mask)
     # The floor: how much the baseline's held-out RMS moves with the choice of checkerboard alone.
@@ -415,14 +420,16 @@ def diagnose_mammogram(model: ChainModel, *, settings: XRaySettings | None = Non
     ident = _identifiability(model, current, split, settings.candidates)
     r_final = _residual(model, current, split, which="all")
     measures = {"baseline": evaluate(model, base), "final": evaluate(model, current)}
-    for k in ("baseline", "final"):
-        r = r_all if k == "baseline" else r_final
-        measures[k]["heldout_rms"] = float(np.sqrt(np.mean(r[split.held] ** 2)))
+    for k, r, u in (("baseline", r_all, base_units), ("final", r_final, current_units)):
+        measures[k]["heldout_rms"] = rms(u)
         measures[k]["regions"] = _regions(model, r, split)
-    cmp = compare_models({"baseline": np.sqrt(base_units), "final": np.sqrt(current_units)}, paired=True,
-                         alpha=settings.alpha)
+    if claimed:
+        cmp = compare_models({"baseline": np.sqrt(base_units), "final": np.sqrt(current_units)}, paired=True,
+                             alpha=settings.alpha)
+    else:
+        cmp = {"p": 1.0, "test": "none", "why": "nothing claimed: the final model is the baseline"}
     measures["gain"] = {"heldout_rms_baseline": rms(base_units), "heldout_rms_final": rms(current_units),
-                        "p": float(cmp["p"]) if claimed else 1.0, "test": cmp["test"], "why": cmp["why"],
+                        "p": float(cmp["p"]), "test": cmp["test"], "why": cmp["why"],
                         "units": len(split.units), "square_mm": settings.square_mm}
     measures["unexplained"] = {"heldout_rms": rms(current_units), "noise_sd": noise,
                                "ratio_to_noise": rms(current_units) / noise if noise > 0 else float("inf")}
