@@ -116,9 +116,14 @@ def project_labels(label_image, geometry: ProjectionGeometry, *, pose: VolumePos
     if method == "planes":
         _rays(grid, geometry, pose, targets=False)            # the geometry's checks
         aligned = pose is None or np.allclose(np.asarray(pose.rotation), np.eye(3))
-        lab = np.rint(lab)
-        L = np.stack([_intensity((lab == v).astype(np.float32), grid, geometry, pose, None,
-                                 "auto" if aligned else "warp", oversample) for v in labels], axis=-1)
+        lab = np.rint(lab).astype(np.int64) if not np.issubdtype(lab.dtype, np.integer) else lab
+        if aligned:
+            L = np.stack([_intensity((lab == v).astype(np.float32), grid, geometry, pose, None, "auto")
+                          for v in labels], axis=-1)
+        else:
+            src, p00, du, dv = _detector_in_volume(grid, geometry, pose)
+            L = shear_warp_line_integrals(lab, grid, src, p00, du, dv, (nv, nu), oversample=oversample,
+                                          label_values=labels)
         _check_hit(L.sum(axis=-1).ravel(), "labelled volume")
         return L, list(labels)
     src, tgt = _rays(grid, geometry, pose)
@@ -181,21 +186,26 @@ def project_intensity(image, geometry: ProjectionGeometry, *, pose: VolumePose |
     return out
 
 
+def _detector_in_volume(grid, geometry, pose):
+    """The source, pixel (0, 0) and the column / row steps in volume coordinates (a rigid pose keeps the
+    detector a regular grid)."""
+    src, _ = _rays(grid, geometry, pose, targets=False)
+    pose = VolumePose() if pose is None else pose
+    u0, v0 = geometry.detector_origin_2d()
+    c = geometry.detector_centre - np.asarray(geometry.detector_offset_mm) @ np.stack([geometry.u, geometry.v])
+    p00 = pose.inverse_apply((c + u0 * geometry.u + v0 * geometry.v)[None, :])[0]
+    du = pose.rotation.T @ (geometry.pixel_spacing_mm[0] * geometry.u)
+    dv = pose.rotation.T @ (geometry.pixel_spacing_mm[1] * geometry.v)
+    return src, p00, du, dv
+
+
 def _intensity(vol, grid, geometry, pose, step_mm, method, oversample=None):
     nu, nv = geometry.detector_pixels
     if method == "rays" and step_mm is None:
         src, tgt = _rays(grid, geometry, pose)
         return line_integrals(vol, grid, src, tgt).reshape(nv, nu)
     if step_mm is None:
-        src, _ = _rays(grid, geometry, pose, targets=False)
-        # Pixel (0, 0) and the column / row steps in volume coordinates (the
-        # pose is rigid, so the detector stays a regular grid).
-        pose = VolumePose() if pose is None else pose
-        u0, v0 = geometry.detector_origin_2d()
-        c = geometry.detector_centre - np.asarray(geometry.detector_offset_mm) @ np.stack([geometry.u, geometry.v])
-        p00 = pose.inverse_apply((c + u0 * geometry.u + v0 * geometry.v)[None, :])[0]
-        du = pose.rotation.T @ (geometry.pixel_spacing_mm[0] * geometry.u)
-        dv = pose.rotation.T @ (geometry.pixel_spacing_mm[1] * geometry.v)
+        src, p00, du, dv = _detector_in_volume(grid, geometry, pose)
         if method == "warp":
             return shear_warp_line_integrals(vol, grid, src, p00, du, dv, (nv, nu), oversample=oversample)
         return detector_line_integrals(vol, grid, src, p00, du, dv, (nv, nu))

@@ -423,7 +423,7 @@ SHEAR_WARP_PITCH_VOXELS = 0.25
 
 
 def shear_warp_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, du_mm, dv_mm, shape, *,
-                              oversample: float | None = None) -> np.ndarray:
+                              oversample: float | None = None, label_values=None) -> np.ndarray:
     """Plane-sum line integrals onto any detector: separable sums onto a plane of voxels, then a 2-D warp.
 
     The factorisation of shear-warp rendering (Lacroute and Levoy 1994) for a
@@ -447,9 +447,17 @@ def shear_warp_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, d
         Intermediate pixels per detector pixel and axis (1: about the
         detector's pixel count). Default: at least 1, and enough for
         :data:`SHEAR_WARP_PITCH_VOXELS` voxels per intermediate pixel.
+    label_values : sequence of int, optional
+        ``volume`` holds labels: the line integral of each label's mask (its
+        path length as ITK's ray caster samples it), one geometry for all.
+
+    Returns
+    -------
+    ndarray (nv, nu), or (nv, nu, k) with ``label_values``
     """
     vol = np.asarray(volume)
-    vol = vol.astype(np.float32 if vol.dtype == np.float32 else np.float64, copy=False)
+    if label_values is None:
+        vol = vol.astype(np.float32 if vol.dtype == np.float32 else np.float64, copy=False)
     if vol.ndim != 3 or vol.shape != grid.shape or min(vol.shape) < 2:
         raise InputError(f"volume must be a 3-D array of the grid's shape {grid.shape} (>= 2 voxels per axis)")
     if not np.all(np.isfinite(vol)):
@@ -492,23 +500,27 @@ def shear_warp_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, d
     Av[d], Av[a], Av[b] = c, lo[0], lo[1]
     Bv, Cv = np.zeros(3), np.zeros(3)
     Bv[a], Cv[b] = pitch, pitch
-    V = np.ascontiguousarray(np.transpose(vol, (2 - d, 2 - b, 2 - a)))
-    sums = _separable_sums(V, qs, Av, Bv, Cv, d, a, b, n, na, nb)
-    # line integral = plane sum x the ray's length per unit index along d (world mm)
+    # the line integral = the plane sum x the ray's length per unit index along d (world mm)
     Hw = grid.index_to_physical
     ia = np.arange(na, dtype=float)[None, :]
     ib = np.arange(nb, dtype=float)[:, None]
     rel = ((Av - qs) @ Hw.T)[None, None, :] + ia[..., None] * (Bv @ Hw.T) + ib[..., None] * (Cv @ Hw.T)
-    inter = sums * np.linalg.norm(rel, axis=-1) / abs(c - qs[d])
+    scale = np.linalg.norm(rel, axis=-1) / abs(c - qs[d])
     # the warp: each detector pixel's ray on the intermediate plane, bilinear
     uu, vv = np.meshgrid(np.arange(nu, dtype=float), np.arange(nv, dtype=float))
-    Q = A[None, :] + uu.reshape(-1, 1) * B[None, :] + vv.reshape(-1, 1) * C[None, :]
-    Xq = on_plane(Q)
+    Xq = on_plane(A[None, :] + uu.reshape(-1, 1) * B[None, :] + vv.reshape(-1, 1) * C[None, :])
+    coords = [(Xq[:, b] - lo[1]) / pitch, (Xq[:, a] - lo[0]) / pitch]
     from scipy import ndimage  # noqa: PLC0415
 
-    out = ndimage.map_coordinates(inter, [(Xq[:, b] - lo[1]) / pitch, (Xq[:, a] - lo[0]) / pitch], order=1,
-                                  mode="constant", cval=0.0)
-    return out.reshape(nv, nu)
+    def project(V):
+        inter = _separable_sums(V, qs, Av, Bv, Cv, d, a, b, n, na, nb) * scale
+        return ndimage.map_coordinates(inter, coords, order=1, mode="constant", cval=0.0).reshape(nv, nu)
+
+    order = (2 - d, 2 - b, 2 - a)
+    if label_values is None:
+        return project(np.ascontiguousarray(np.transpose(vol, order)))
+    lab = np.ascontiguousarray(np.transpose(vol, order))            # the labels moved once, then each mask
+    return np.stack([project((lab == v).astype(np.float32)) for v in label_values], axis=-1)
 
 
 @njit(parallel=True, cache=True)

@@ -27,6 +27,33 @@ __all__ = ["project_tetrahedra", "tetra_barycentric_maps"]
 _JITTER_MM = 1e-4 * np.array([0.5377, 0.3095, 0.7852])
 
 
+@njit(parallel=True, cache=True)
+def _barycentric(X, T, B, det, size):  # pragma: no cover - compiled
+    for e in prange(T.shape[0]):
+        i0, i1, i2, i3 = T[e, 0], T[e, 1], T[e, 2], T[e, 3]
+        ax, ay, az = X[i1, 0] - X[i0, 0], X[i1, 1] - X[i0, 1], X[i1, 2] - X[i0, 2]
+        bx, by, bz = X[i2, 0] - X[i0, 0], X[i2, 1] - X[i0, 1], X[i2, 2] - X[i0, 2]
+        cx, cy, cz = X[i3, 0] - X[i0, 0], X[i3, 1] - X[i0, 1], X[i3, 2] - X[i0, 2]
+        size[e] = max(abs(ax), abs(ay), abs(az), abs(bx), abs(by), abs(bz), abs(cx), abs(cy), abs(cz))
+        # J = [a b c] (columns); the rows of its inverse are b x c, c x a, a x b over det
+        r = np.empty((3, 3))
+        r[0, 0], r[0, 1], r[0, 2] = by * cz - bz * cy, bz * cx - bx * cz, bx * cy - by * cx
+        r[1, 0], r[1, 1], r[1, 2] = cy * az - cz * ay, cz * ax - cx * az, cx * ay - cy * ax
+        r[2, 0], r[2, 1], r[2, 2] = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+        d = ax * r[0, 0] + ay * r[0, 1] + az * r[0, 2]
+        det[e] = d
+        if d == 0.0:
+            continue
+        for k in range(3):
+            s = 0.0
+            for j in range(3):
+                B[e, k + 1, j] = r[k, j] / d
+                s += B[e, k + 1, j] * X[i0, j]
+            B[e, k + 1, 3] = -s
+        for j in range(4):
+            B[e, 0, j] = (1.0 if j == 3 else 0.0) - B[e, 1, j] - B[e, 2, j] - B[e, 3, j]
+
+
 def tetra_barycentric_maps(nodes_mm: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """Affine maps ``lambda = B[:, :, :3] x + B[:, :, 3]`` to the 4 barycentric coordinates, (n_tets, 4, 4).
 
@@ -35,15 +62,18 @@ def tetra_barycentric_maps(nodes_mm: np.ndarray, tets: np.ndarray) -> np.ndarray
     InputError
         For a degenerate (zero-volume) tetrahedron, which has no such map.
     """
-    X = nodes_mm[tets]                                         # (n, 4, 3)
-    A = np.concatenate([np.transpose(X, (0, 2, 1)), np.ones((len(tets), 1, 4))], axis=1)   # (n, 4, 4)
-    det = np.linalg.det(A)
-    scale = np.abs(X - X.mean(axis=1, keepdims=True)).max(axis=(1, 2)) + 1e-300
-    bad = np.flatnonzero(np.abs(det) <= 1e-12 * scale ** 3)
+    X = np.ascontiguousarray(nodes_mm, dtype=np.float64)
+    T = np.ascontiguousarray(tets, dtype=np.int64)
+    B = np.zeros((len(T), 4, 4))
+    det = np.zeros(len(T))
+    size = np.zeros(len(T))
+    _barycentric(X, T, B, det, size)
+    # 6 x volume against the cube of the element's size: a relative test, whatever the unit
+    bad = np.flatnonzero(np.abs(det) <= 1e-12 * size ** 3)
     if bad.size:
         raise InputError(f"{bad.size} tetrahedra have zero volume (first: element {int(bad[0])}); "
                          "a projection needs proper elements")
-    return np.linalg.inv(A)                                    # lambda = inv(A) @ [x; 1]
+    return B
 
 
 @njit(parallel=True, cache=True)
@@ -55,15 +85,20 @@ def _project(B, values, bbox, band_tets, band_start, source, origin, du_vec, dv_
     for b in prange(nb):
         r_lo = b * band_rows
         r_hi = min(nrows, r_lo + band_rows)
+        alpha = np.empty(4)          # per band, not per element: no allocation in the inner loops
+        beta = np.empty(4)
+        Be = np.empty((4, 3))
+        ve = np.empty(4)
         for q in range(band_start[b], band_start[b + 1]):
             e = band_tets[q]
             i0 = max(int(np.ceil(bbox[e, 0])), r_lo)
             i1 = min(int(np.floor(bbox[e, 1])), r_hi - 1)
             j0 = max(int(np.ceil(bbox[e, 2])), 0)
             j1 = min(int(np.floor(bbox[e, 3])), ncols - 1)
-            alpha = np.empty(4)
             for k in range(4):
-                alpha[k] = B[e, k, 0] * source[0] + B[e, k, 1] * source[1] + B[e, k, 2] * source[2] + B[e, k, 3]
+                Be[k, 0], Be[k, 1], Be[k, 2] = B[e, k, 0], B[e, k, 1], B[e, k, 2]
+                alpha[k] = Be[k, 0] * source[0] + Be[k, 1] * source[1] + Be[k, 2] * source[2] + B[e, k, 3]
+                ve[k] = values[e, k]
             for i in range(i0, i1 + 1):
                 for j in range(j0, j1 + 1):
                     # the ray from the source to pixel (i, j): x(t) = s + t d, t in [0, 1]
@@ -73,11 +108,12 @@ def _project(B, values, bbox, band_tets, band_start, source, origin, du_vec, dv_
                     t0 = -1e300
                     t1 = 1e300
                     for k in range(4):
-                        beta = B[e, k, 0] * d0 + B[e, k, 1] * d1 + B[e, k, 2] * d2
-                        if beta > 0.0:
-                            t0 = max(t0, -alpha[k] / beta)
-                        elif beta < 0.0:
-                            t1 = min(t1, -alpha[k] / beta)
+                        bk = Be[k, 0] * d0 + Be[k, 1] * d1 + Be[k, 2] * d2
+                        beta[k] = bk
+                        if bk > 0.0:
+                            t0 = max(t0, -alpha[k] / bk)
+                        elif bk < 0.0:
+                            t1 = min(t1, -alpha[k] / bk)
                         elif alpha[k] < 0.0:
                             t1 = -1e300
                     if t1 <= t0:
@@ -86,8 +122,7 @@ def _project(B, values, bbox, band_tets, band_start, source, origin, du_vec, dv_
                     tm = 0.5 * (t0 + t1)
                     vm = 0.0
                     for k in range(4):
-                        lam = alpha[k] + tm * (B[e, k, 0] * d0 + B[e, k, 1] * d1 + B[e, k, 2] * d2)
-                        vm += lam * values[e, k]
+                        vm += (alpha[k] + tm * beta[k]) * ve[k]
                     L[i, j] += dl
                     V[i, j] += dl * vm
     return L, V

@@ -17,8 +17,8 @@ The rules are the image diagnosis' (:mod:`itkbiomech.diagnosis`):
   Shapiro-Wilk), claimed when ``p < alpha`` and the gain exceeds the
   **floor** measured on the data (how much the baseline's residual differs
   between the two halves of the checkerboard alone);
-* greedy **rounds**: the claimed candidate joins the model, the others are
-  refitted on top of it, until none is claimed; a candidate of the claim's
+* greedy **rounds**: the claimed candidate joins the model at its fitted
+  values, the others are fitted on top of it, until none is claimed; a candidate of the claim's
   round that gained as much (within the floor) and adds nothing on top of
   it is reported as its **alternative** (the data cannot tell them apart:
   for a log-linear chain a glandular / adipose attenuation ratio and an
@@ -173,7 +173,7 @@ def refine_pose(model: ChainModel, params: dict | None = None, *, progress=None)
     c0 = cost(z0)
     res = optimize.minimize(cost, z0, method="Powell",
                             bounds=[PARAMETERS[k][2] for k in _POSE],
-                            options={"xtol": 1e-2, "ftol": 1e-6, "maxfev": 150})
+                            options={"xtol": 2e-2, "ftol": 1e-5, "maxfev": 80})
     out = {**p, **dict(zip(_POSE, (float(v) for v in res.x)))}
     if progress:
         progress(f"pose refinement: shift ({out['shift_row_mm']:.2f}, {out['shift_col_mm']:.2f}) mm, "
@@ -250,8 +250,11 @@ def _fit(model, base: dict, free: tuple, split, settings) -> tuple:
         return _residual(model, {**base, **dict(zip(free, x))}, split)
 
     t = time.perf_counter()
+    # Tolerances far below what a held-out test can see: a 1e-5 relative change of the training sum of
+    # squares is a thousandth of the floor's size.
     res = optimize.least_squares(fun, x0, bounds=(lo, hi), x_scale=span * 0.1, diff_step=diff,
-                                 max_nfev=settings.max_evaluations * len(free), method="trf")
+                                 max_nfev=settings.max_evaluations * len(free), method="trf",
+                                 ftol=1e-5, xtol=1e-4, gtol=1e-8)
     params = {**base, **dict(zip(free, (float(v) for v in res.x)))}
     return params, {"nfev": int(res.nfev), "wall_s": time.perf_counter() - t, "jacobian": res.jac,
                     "cost": float(2 * res.cost)}
@@ -367,13 +370,13 @@ def diagnose_mammogram(model: ChainModel, *, settings: XRaySettings | None = Non
     say(f"baseline: held-out residual RMS {rms(base_units):.2f} grey values (noise {noise:.2f}, "
         f"floor {floor['split_spread']:.2f})")
     current, current_units, claimed, rounds, claims = dict(base), base_units, [], [], []
-    free_so_far: tuple = ()
     remaining = list(settings.candidates)
     for rnd in range(1, settings.max_rounds + 1):
         rows = []
         for name in remaining:
-            # The in-plane pose is refitted with every model (the thesis' pose loop runs with each).
-            free = tuple(dict.fromkeys(free_so_far + CANDIDATES[name][0] + _POSE))
+            # The candidate's parameters on top of the current model (the claimed ones stay where their round
+            # put them), and the in-plane pose with every model, as the thesis' pose loop runs with each.
+            free = tuple(dict.fromkeys(CANDIDATES[name][0] + _POSE))
             params, info = _fit(model, current, free, split, settings)
             units = _heldout(model, params, split)
             gain = rms(current_units) - rms(units)
@@ -409,7 +412,6 @@ def diagnose_mammogram(model: ChainModel, *, settings: XRaySettings | None = Non
                                  and r[0]["gain"] >= best[0]["gain"] - floor["split_spread"]]})
         claimed.append(best[0]["candidate"])
         current, current_units = best[1], best[2]
-        free_so_far = tuple(best[0]["free"])
         remaining.remove(best[0]["candidate"])
         if not remaining:
             break

@@ -84,7 +84,9 @@ def test_siddon_path_lengths_are_exact_for_a_box():
 def test_intensity_drr_matches_itk_ray_caster():
     results = itk_agreement()
     assert all(r.passed for r in results), [(r.name, r.computed) for r in results]
-    assert max(r.computed for r in results) < 1e-6        # the same sampling: agreement to float32
+    # the same sampling: agreement to float32; the shear-warp adds a 2-D interpolation
+    assert max(r.computed for r in results if not r.name.endswith("_warp")) < 1e-6
+    assert 1e-7 < next(r.computed for r in results if r.name.endswith("_warp")) < 2e-3
 
 
 def test_beer_lambert_slabs_and_analytic_ellipsoid():
