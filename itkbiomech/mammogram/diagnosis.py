@@ -66,6 +66,8 @@ _POSE = ("shift_row_mm", "shift_col_mm", "yaw_deg")
 #: Starting values where the baseline's value sits on a flat stretch of the model (a rounded edge
 #: narrower than the skin line's offset changes nothing).
 _START = {"edge_mm": 8.0}
+#: Points of the coarse scan of each candidate parameter before its local fit.
+_SCAN = 5
 #: Finite-difference steps (fraction of the range) where the default 0.2 % is too small: the
 #: geometric parameters move the outline across pixels.
 _STEP = {"sid_mm": 2e-3, "shift_row_mm": 5e-3, "shift_col_mm": 5e-3, "yaw_deg": 5e-3, "tilt_row_deg": 5e-3,
@@ -250,13 +252,29 @@ def _fit(model, base: dict, free: tuple, split, settings) -> tuple:
         return _residual(model, {**base, **dict(zip(free, x))}, split)
 
     t = time.perf_counter()
+    # A coarse scan of each candidate parameter alone (five points across its range) picks the start: a
+    # local fit from the baseline's value alone can stop on a slope that turns over further on.
+    scanned = 0
+    for i, k in enumerate(free):
+        if k in _POSE:
+            continue
+        best_x, best_c = x0[i], float(np.sum(fun(x0) ** 2))
+        for v in np.linspace(lo[i], hi[i], _SCAN + 2)[1:-1]:
+            x = x0.copy()
+            x[i] = v
+            c = float(np.sum(fun(x) ** 2))
+            scanned += 1
+            if c < best_c:
+                best_x, best_c = v, c
+        x0[i] = best_x
+    diff = h / np.maximum(1.0, np.abs(x0))
     # Tolerances far below what a held-out test can see: a 1e-5 relative change of the training sum of
     # squares is a thousandth of the floor's size.
     res = optimize.least_squares(fun, x0, bounds=(lo, hi), x_scale=span * 0.1, diff_step=diff,
                                  max_nfev=settings.max_evaluations * len(free), method="trf",
                                  ftol=1e-5, xtol=1e-4, gtol=1e-8)
     params = {**base, **dict(zip(free, (float(v) for v in res.x)))}
-    return params, {"nfev": int(res.nfev), "wall_s": time.perf_counter() - t, "jacobian": res.jac,
+    return params, {"nfev": int(res.nfev) + scanned, "wall_s": time.perf_counter() - t, "jacobian": res.jac,
                     "cost": float(2 * res.cost)}
 
 
