@@ -422,6 +422,36 @@ def _separable_sums(V, qs, A, B, C, d, a, b, n, nu, nv):
 SHEAR_WARP_PITCH_VOXELS = 0.25
 
 
+@njit(parallel=True, cache=True)
+def _warp_bilinear(inter, geo, nv, nu):  # pragma: no cover - compiled
+    """Each detector pixel's ray on the intermediate plane, the intermediate image interpolated there.
+
+    ``geo``: the pixel's index-space position is A + u B + v C; per axis (d, a, b) the entries
+    (A, B, C) in turn, then the source's (d, a, b), the plane's index c, the intermediate image's
+    origin (a, b) and pitch.
+    """
+    Ad, Bd, Cd, Aa, Ba, Ca, Ab, Bb, Cb, sd, sa, sb, c, lo_a, lo_b, pitch = (
+        geo[0], geo[1], geo[2], geo[3], geo[4], geo[5], geo[6], geo[7], geo[8], geo[9], geo[10], geo[11],
+        geo[12], geo[13], geo[14], geo[15])
+    nb, na = inter.shape
+    out = np.zeros((nv, nu))
+    for v in prange(nv):
+        for u in range(nu):
+            qd = Ad + u * Bd + v * Cd
+            t = (c - sd) / (qd - sd)
+            x = (sa + t * (Aa + u * Ba + v * Ca - sa) - lo_a) / pitch
+            y = (sb + t * (Ab + u * Bb + v * Cb - sb) - lo_b) / pitch
+            if x < 0.0 or y < 0.0 or x > na - 1.0 or y > nb - 1.0:
+                continue
+            i = min(int(x), na - 2)
+            j = min(int(y), nb - 2)
+            fx = x - i
+            fy = y - j
+            out[v, u] = ((inter[j, i] * (1.0 - fx) + inter[j, i + 1] * fx) * (1.0 - fy)
+                         + (inter[j + 1, i] * (1.0 - fx) + inter[j + 1, i + 1] * fx) * fy)
+    return out
+
+
 def shear_warp_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, du_mm, dv_mm, shape, *,
                               oversample: float | None = None, label_values=None) -> np.ndarray:
     """Plane-sum line integrals onto any detector: separable sums onto a plane of voxels, then a 2-D warp.
@@ -500,21 +530,20 @@ def shear_warp_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, d
     Av[d], Av[a], Av[b] = c, lo[0], lo[1]
     Bv, Cv = np.zeros(3), np.zeros(3)
     Bv[a], Cv[b] = pitch, pitch
-    # the line integral = the plane sum x the ray's length per unit index along d (world mm)
+    # the line integral = the plane sum x the ray's length per unit index along d (world mm):
+    # |r0 + i U + j W| expanded, with r0, U, W the world vectors of the intermediate grid
     Hw = grid.index_to_physical
-    ia = np.arange(na, dtype=float)[None, :]
-    ib = np.arange(nb, dtype=float)[:, None]
-    rel = ((Av - qs) @ Hw.T)[None, None, :] + ia[..., None] * (Bv @ Hw.T) + ib[..., None] * (Cv @ Hw.T)
-    scale = np.linalg.norm(rel, axis=-1) / abs(c - qs[d])
-    # the warp: each detector pixel's ray on the intermediate plane, bilinear
-    uu, vv = np.meshgrid(np.arange(nu, dtype=float), np.arange(nv, dtype=float))
-    Xq = on_plane(A[None, :] + uu.reshape(-1, 1) * B[None, :] + vv.reshape(-1, 1) * C[None, :])
-    coords = [(Xq[:, b] - lo[1]) / pitch, (Xq[:, a] - lo[0]) / pitch]
-    from scipy import ndimage  # noqa: PLC0415
+    r0, Uw, Ww = Hw @ (Av - qs), Hw @ Bv, Hw @ Cv
+    i = np.arange(na, dtype=float)[None, :]
+    j = np.arange(nb, dtype=float)[:, None]
+    scale = np.sqrt(r0 @ r0 + 2 * i * (r0 @ Uw) + 2 * j * (r0 @ Ww) + i * i * (Uw @ Uw) + j * j * (Ww @ Ww)
+                    + 2 * i * j * (Uw @ Ww)) / abs(c - qs[d])
+    geo = np.array([A[d], B[d], C[d], A[a], B[a], C[a], A[b], B[b], C[b], qs[d], qs[a], qs[b], c, lo[0], lo[1],
+                    pitch])
 
     def project(V):
         inter = _separable_sums(V, qs, Av, Bv, Cv, d, a, b, n, na, nb) * scale
-        return ndimage.map_coordinates(inter, coords, order=1, mode="constant", cval=0.0).reshape(nv, nu)
+        return _warp_bilinear(inter, geo, nv, nu)
 
     order = (2 - d, 2 - b, 2 - a)
     if label_values is None:

@@ -7,10 +7,11 @@ is rasterised onto a voxel grid of attenuation (FE point location,
 :func:`itkbiomech.mesh.locate.rasterize_nodal_field`) and ray cast with the
 voxel line-integral kernel (the sampler that matches ITK's ray caster),
 scatter is added by an FFT convolution, and pixel noise and a grey scale
-are applied. A hidden effect changes one X-ray parameter of the truth
+are applied. A hidden effect changes X-ray parameters of the truth
 (``scatter``: the scatter-to-primary ratio; ``attenuation``: the glandular /
-adipose ratio; ``presentation``: the processing); the diagnosis, which
-starts from the thesis' values, should find it.
+adipose ratio; ``presentation``: the processing; ``truth=`` sets any other
+parameter of :data:`~itkbiomech.mammogram.chain.BASELINE`); the diagnosis,
+which starts from the thesis' values, should find it.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 from scipy import signal
 
 from ..drr.raycast import line_integrals
+from ..drr.xray import for_presentation
 from ..errors import InputError
 from ..mesh import Mesh, box_mesh
 from ..mesh.generators import tetrahedralize
@@ -158,8 +160,10 @@ def synthetic_mammogram_case(effect: str | None = None, *, seed: int = 0, noise_
         num = signal.fftconvolve(np.where(body, Ip, 0.0), K, mode="same")
         den = signal.fftconvolve(body.astype(float), K, mode="same")
         Ip = np.where(body, Ip + params["spr"] * num / np.maximum(den, 1e-12), Ip)
-    from ..drr.xray import for_presentation
-
+    if params["thickness_eq"] > 0:
+        Ip = Ip * np.exp(params["thickness_eq"] * params["mu_adipose_per_m"] * 1e-3 * L)
+    if params["response"] != 0:
+        Ip = np.exp(-(1.0 - Ip ** params["response"]) / params["response"])
     y = for_presentation(Ip, (pixel_mm, pixel_mm), body=body, unsharp_sigma_mm=params["unsharp_sigma_mm"],
                          unsharp_amount=params["unsharp"], equalise_sigma_mm=params["equalise_sigma_mm"],
                          equalise_strength=params["equalise"])
