@@ -356,6 +356,16 @@ def _axis_positions(qs, A, step, n_plane, n_axis, d, a, count):
     return idx, c - idx, inside
 
 
+def _detector_index(grid, source_mm, pixel00_mm, du_mm, dv_mm):
+    """World source, pixel (0, 0) and steps, and the same in ``grid``'s continuous index space."""
+    src = np.asarray(source_mm, dtype=float)
+    P0, U, W = (np.asarray(v, dtype=float) for v in (pixel00_mm, du_mm, dv_mm))
+    M = np.linalg.inv(grid.index_to_physical)
+    qs = grid.physical_to_index(src[None, :])[0]
+    A = grid.physical_to_index(P0[None, :])[0]
+    return src, P0, U, W, qs, A, M @ U, M @ W              # the last two: index steps per column / row
+
+
 def detector_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, du_mm, dv_mm, shape, *,
                             tol: float = 1e-9):
     """Plane-sum line integrals onto a regular detector, separable when the geometry allows.
@@ -379,12 +389,7 @@ def detector_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, du_
     vol = np.asarray(volume)
     vol = vol.astype(np.float32 if vol.dtype == np.float32 else np.float64, copy=False)
     nv, nu = (int(v) for v in shape)
-    src = np.asarray(source_mm, dtype=float)
-    P0, U, W = (np.asarray(v, dtype=float) for v in (pixel00_mm, du_mm, dv_mm))
-    M = np.linalg.inv(grid.index_to_physical)
-    qs = grid.physical_to_index(src[None, :])[0]
-    A = grid.physical_to_index(P0[None, :])[0]
-    B, C = M @ U, M @ W                                   # index steps per column / row
+    src, P0, U, W, qs, A, B, C = _detector_index(grid, source_mm, pixel00_mm, du_mm, dv_mm)
     scale = np.abs(np.concatenate([B, C])).max()
     d = int(np.argmax(np.abs(A - qs)))
     a_axes = [k for k in range(3) if abs(B[k]) > tol * scale]
@@ -495,12 +500,7 @@ def shear_warp_line_integrals(volume: np.ndarray, grid, source_mm, pixel00_mm, d
     if oversample is not None and not (np.isfinite(oversample) and oversample > 0):
         raise InputError(f"oversample must be positive, got {oversample!r}")
     nv, nu = (int(v) for v in shape)
-    src = np.asarray(source_mm, dtype=float)
-    P0, U, W = (np.asarray(v, dtype=float) for v in (pixel00_mm, du_mm, dv_mm))
-    M = np.linalg.inv(grid.index_to_physical)
-    qs = grid.physical_to_index(src[None, :])[0]
-    A = grid.physical_to_index(P0[None, :])[0]
-    B, C = M @ U, M @ W
+    src, P0, U, W, qs, A, B, C = _detector_index(grid, source_mm, pixel00_mm, du_mm, dv_mm)
     n = np.asarray(grid.size)
     centre = A + 0.5 * (nu - 1) * B + 0.5 * (nv - 1) * C
     d = int(np.argmax(np.abs(centre - qs)))
