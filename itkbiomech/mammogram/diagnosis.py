@@ -415,6 +415,9 @@ def diagnose_mammogram(model: ChainModel, *, settings: XRaySettings | None = Non
                 f"{row['estimate']} [{row['verdict']}]")
         ok = [r for r in rows if r[0]["verdict"] == "claimed"]
         best = max(ok, key=lambda r: r[0]["gain"]) if ok else None
+        for r in ok:                    # one claim per round: the largest gain
+            if r is not best:
+                r[0]["verdict"] = f"passes, smaller gain than {best[0]['candidate']}"
         rounds.append({"round": rnd, "rows": [r[0] for r in rows],
                        "claimed": best[0]["candidate"] if best else None})
         # A claim's alternatives: candidates of its round that explain as much (within the floor) and, in

@@ -118,6 +118,13 @@ def measures_table(result: dict) -> str:
     return "\n".join(rows)
 
 
+def _verdict(row: dict, rnd: dict) -> str:
+    """The row's verdict; of the candidates that pass the rule, only the round's largest gain is claimed."""
+    if row["verdict"] == "claimed" and row["candidate"] != rnd["claimed"]:
+        return f"passes, smaller gain than {rnd['claimed']}"
+    return row["verdict"]
+
+
 def rounds_table(result: dict) -> str:
     """Markdown table of every candidate fit, round by round."""
     rows = ["| round | candidate | estimate | held-out RMS | gain | p (test) | verdict |",
@@ -126,7 +133,7 @@ def rounds_table(result: dict) -> str:
         for row in rnd["rows"]:
             est = ", ".join(f"{k} = {_fmt(v, PARAMETERS[k][1])}" for k, v in row["estimate"].items())
             rows.append(f"| {rnd['round']} | {row['candidate']} | {est} | {row['heldout_rms']:.1f} | "
-                        f"{row['gain']:+.1f} | {row['p']:.2g} ({row['test']}) | {row['verdict']} |")
+                        f"{row['gain']:+.1f} | {row['p']:.2g} ({row['test']}) | {_verdict(row, rnd)} |")
     return "\n".join(rows)
 
 
