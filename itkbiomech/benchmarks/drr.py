@@ -20,8 +20,6 @@ Medians over ``repeats`` (ITK: ``itk_repeats``, default 1); a first call of each
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 from scipy import ndimage
 
@@ -95,11 +93,9 @@ def run_drr_benchmark(*, size: int = 256, detector: int = 1024, quick: bool = Fa
     masks = [image_from_array((labels == v).astype(np.float32), grid) for v in names]
     itk_tis = {}
     for key, pz in (("aligned", aligned), ("rotated", rotated)):
-        t0, refs = time.perf_counter(), []
-        for mk in masks:
-            refs.append(itk_ray_cast_drr(mk, geom, pose=pz))
-        itk_tis[key] = (time.perf_counter() - t0, np.stack(refs, axis=-1))
-        progress(f"  itk RayCastInterpolateImageFunction, {len(masks)} tissue masks, {key}: {itk_tis[key][0]:.2f} s")
+        t_s, _, refs = median_time(lambda pz=pz: [itk_ray_cast_drr(mk, geom, pose=pz) for mk in masks], itk_repeats)
+        itk_tis[key] = (t_s, np.stack(refs, axis=-1))
+        progress(f"  itk RayCastInterpolateImageFunction, {len(masks)} tissue masks, {key}: {t_s:.2f} s")
 
     def rel_rms(a, b):
         m = b > 0.05 * b.max()

@@ -114,14 +114,13 @@ def project_labels(label_image, geometry: ProjectionGeometry, *, pose: VolumePos
             raise InputError("label_image has no non-zero label")
     nu, nv = geometry.detector_pixels
     if method == "planes":
-        _rays(grid, geometry, pose, targets=False)            # the geometry's checks
         aligned = pose is None or np.allclose(np.asarray(pose.rotation), np.eye(3))
         lab = np.rint(lab).astype(np.int64) if not np.issubdtype(lab.dtype, np.integer) else lab
+        src, p00, du, dv = _detector_in_volume(grid, geometry, pose)      # with the geometry's checks
         if aligned:
-            L = np.stack([_intensity((lab == v).astype(np.float32), grid, geometry, pose, None, "auto")
+            L = np.stack([detector_line_integrals((lab == v).astype(np.float32), grid, src, p00, du, dv, (nv, nu))
                           for v in labels], axis=-1)
         else:
-            src, p00, du, dv = _detector_in_volume(grid, geometry, pose)
             L = shear_warp_line_integrals(lab, grid, src, p00, du, dv, (nv, nu), oversample=oversample,
                                           label_values=labels)
         _check_hit(L.sum(axis=-1).ravel(), "labelled volume")

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage, optimize
 
+from ..drr.align import masked_ncc
 from ..errors import InputError
 from ..metrics.statistics import compare_models
 from .chain import BASELINE, PARAMETERS, ChainModel, compare_images, grey_map, outline_measures, thickness_measures
@@ -112,10 +113,13 @@ class XRaySettings:
             raise InputError("square_mm must be positive, alpha in (0, 1), max_rounds >= 1")
 
 
-def checkerboard(shape, spacing_mm, square_mm: float) -> np.ndarray:
-    """Square index map and parity: ``(squares (rows, cols) int, parity (rows, cols) bool)``."""
-    r = (np.arange(shape[0]) * spacing_mm[0] // square_mm).astype(int)
-    c = (np.arange(shape[1]) * spacing_mm[1] // square_mm).astype(int)
+def checkerboard(shape, spacing_mm, square_mm: float, offset_mm=(0.0, 0.0)) -> tuple:
+    """Square index map and parity: ``(squares (rows, cols) int, parity (rows, cols) bool)``.
+
+    ``offset_mm`` shifts the squares' phase (rows, columns).
+    """
+    r = ((np.arange(shape[0]) * spacing_mm[0] + offset_mm[0]) // square_mm).astype(int)
+    c = ((np.arange(shape[1]) * spacing_mm[1] + offset_mm[1]) // square_mm).astype(int)
     sq = r[:, None] * (c.max() + 1) + c[None, :]
     return sq, ((r[:, None] + c[None, :]) % 2 == 0)
 
@@ -165,11 +169,8 @@ def refine_pose(model: ChainModel, params: dict | None = None, *, progress=None)
     M = case.mammogram
 
     def cost(z):
-        q = {**p, **dict(zip(_POSE, z))}
-        y, _ = model.image(q)
-        a = y[region] - y[region].mean()
-        b = M[region] - M[region].mean()
-        return -float((a * b).sum() / math.sqrt((a * a).sum() * (b * b).sum() + 1e-300))
+        y, _ = model.image({**p, **dict(zip(_POSE, z))})
+        return -masked_ncc(y, M, region)
 
     z0 = np.array([p[k] for k in _POSE])
     c0 = cost(z0)
@@ -191,11 +192,8 @@ class _Split:
 
 
 def _split(case, settings, *, phase=(0.0, 0.0), swap=False) -> _Split:
-    shifted = (case.shape[0] + 64, case.shape[1] + 64)
-    sq, parity = checkerboard(shifted, case.pixel_spacing_mm, settings.square_mm)
-    o = (int(round(phase[0] / case.pixel_spacing_mm[0])), int(round(phase[1] / case.pixel_spacing_mm[1])))
-    sq = sq[o[0]:o[0] + case.shape[0], o[1]:o[1] + case.shape[1]]
-    parity = parity[o[0]:o[0] + case.shape[0], o[1]:o[1] + case.shape[1]] ^ bool(swap)
+    sq, parity = checkerboard(case.shape, case.pixel_spacing_mm, settings.square_mm, offset_mm=phase)
+    parity = parity ^ bool(swap)
     m = compared_pixels(case, settings.skin_band_mm)
     fit, held = m & parity, m & ~parity
     flat_sq, flat_held = sq.ravel(), held.ravel()
@@ -221,21 +219,25 @@ def compared_pixels(case, skin_band_mm: float) -> np.ndarray:
 
 def _split_floor(model, params, case, settings) -> dict:
     """The baseline's held-out RMS on four checkerboards (two phases, both parities): their spread."""
+    y, _ = model.image(params)
     vals = []
     for phase in ((0.0, 0.0), (0.5 * settings.square_mm, 0.5 * settings.square_mm)):
         for swap in (False, True):
             sp = _split(case, settings, phase=phase, swap=swap)
-            r = _residual(model, params, sp, which="all")
+            r = _grey_residual(y, case.mammogram, sp.fit)
             vals.append(float(np.sqrt(np.mean(r[sp.held] ** 2))))
     return {"split_rms": vals, "split_spread": float(max(vals) - min(vals))}
 
 
-def _residual(model, params, split, which="fit"):
-    y, _ = model.image(params)
-    M = model.case.mammogram
-    a, b = grey_map(y, M, split.fit)
-    r = M - (a + b * y)
-    return r[split.fit] if which == "fit" else r
+def _grey_residual(y, measured, fit):
+    """Measured minus model on every pixel, the affine grey map fitted on the ``fit`` pixels."""
+    a, b = grey_map(y, measured, fit)
+    return measured - (a + b * y)
+
+
+def _residual_map(model, params, split):
+    """The residual image of ``params`` (grey map from the split's training pixels)."""
+    return _grey_residual(model.image(params)[0], model.case.mammogram, split.fit)
 
 
 def _fit(model, base: dict, free: tuple, split, settings) -> tuple:
@@ -246,19 +248,19 @@ def _fit(model, base: dict, free: tuple, split, settings) -> tuple:
     span = hi - lo
     # Finite-difference steps of 0.2 % of each range (scipy scales diff_step by max(1, |x|)).
     h = np.array([_STEP.get(k, 2e-3) for k in free]) * span
-    diff = h / np.maximum(1.0, np.abs(x0))
 
     def fun(x):
-        return _residual(model, {**base, **dict(zip(free, x))}, split)
+        return _residual_map(model, {**base, **dict(zip(free, x))}, split)[split.fit]
 
     t = time.perf_counter()
     # A coarse scan of each candidate parameter alone (five points across its range) picks the start: a
     # local fit from the baseline's value alone can stop on a slope that turns over further on.
     scanned = 0
+    best_c = float(np.sum(fun(x0) ** 2))
     for i, k in enumerate(free):
         if k in _POSE:
             continue
-        best_x, best_c = x0[i], float(np.sum(fun(x0) ** 2))
+        best_x = x0[i]
         for v in np.linspace(lo[i], hi[i], _SCAN + 2)[1:-1]:
             x = x0.copy()
             x[i] = v
@@ -274,12 +276,12 @@ def _fit(model, base: dict, free: tuple, split, settings) -> tuple:
                                  max_nfev=settings.max_evaluations * len(free), method="trf",
                                  ftol=1e-5, xtol=1e-4, gtol=1e-8)
     params = {**base, **dict(zip(free, (float(v) for v in res.x)))}
-    return params, {"nfev": int(res.nfev) + scanned, "wall_s": time.perf_counter() - t, "jacobian": res.jac,
-                    "cost": float(2 * res.cost)}
+    return params, {"nfev": int(res.nfev) + scanned, "wall_s": time.perf_counter() - t}
 
 
-def _heldout(model, params, split) -> np.ndarray:
-    r = _residual(model, params, split, which="all").ravel()
+def _heldout(residual, split) -> np.ndarray:
+    """Mean square of a residual image on each held-out square."""
+    r = residual.ravel()
     return np.array([float(np.mean(r[u] ** 2)) for u in split.units])
 
 
@@ -293,13 +295,13 @@ def _identifiability(model, params: dict, split, candidates) -> dict:
     error and pairwise correlation from the Gauss-Newton covariance.
     """
     names = tuple(dict.fromkeys(_POSE + tuple(k for c in candidates for k in CANDIDATES[c][0])))
-    r0 = _residual(model, params, split)
+    r0 = _residual_map(model, params, split)[split.fit]
     cols, used, flat = [], [], []
     for k in names:
         lo, hi = PARAMETERS[k][2]
         h = _STEP.get(k, 2e-3) * (hi - lo)
         x = params[k] + h if params[k] + h <= hi else params[k] - h
-        col = (_residual(model, {**params, k: x}, split) - r0) / (x - params[k])
+        col = (_residual_map(model, {**params, k: x}, split)[split.fit] - r0) / (x - params[k])
         if np.linalg.norm(col) * abs(h) < 1e-6 * np.linalg.norm(r0):
             flat.append(k)
         else:
@@ -372,14 +374,14 @@ def diagnose_mammogram(model: ChainModel, *, settings: XRaySettings | None = Non
     base, info = _fit(model, base, _POSE, split, settings)
     say(f"pose on the breast's intensities: shift ({base['shift_row_mm']:.2f}, {base['shift_col_mm']:.2f}) mm, "
         f"yaw {base['yaw_deg']:.2f} deg ({info['nfev']} projections)")
-    base_units = _heldout(model, base, split)
+    r_all = _residual_map(model, base, split)
+    base_units = _heldout(r_all, split)
     sizes = np.array([len(x) for x in split.units], dtype=float)
 
     def rms(units):
         """Held-out RMS over the test squares (each square's mean square weighted by its pixels)."""
         return float(np.sqrt(np.sum(units * sizes) / sizes.sum()))
 
-    r_all = _residual(model, base, split, which="all")
     noise = noise_floor(case.mammogram, case.mask)
     # The floor: how much the baseline's held-out RMS moves with the choice of checkerboard alone.
     floor = {**_split_floor(model, base, case, settings), "noise_sd": noise,
@@ -388,6 +390,7 @@ def diagnose_mammogram(model: ChainModel, *, settings: XRaySettings | None = Non
     say(f"baseline: held-out residual RMS {rms(base_units):.2f} grey values (noise {noise:.2f}, "
         f"floor {floor['split_spread']:.2f})")
     current, current_units, claimed, rounds, claims = dict(base), base_units, [], [], []
+    r_final = r_all
     remaining = list(settings.candidates)
     for rnd in range(1, settings.max_rounds + 1):
         rows = []
@@ -396,7 +399,8 @@ def diagnose_mammogram(model: ChainModel, *, settings: XRaySettings | None = Non
             # put them), and the in-plane pose with every model, as the thesis' pose loop runs with each.
             free = tuple(dict.fromkeys(CANDIDATES[name][0] + _POSE))
             params, info = _fit(model, current, free, split, settings)
-            units = _heldout(model, params, split)
+            res_map = _residual_map(model, params, split)
+            units = _heldout(res_map, split)
             gain = rms(current_units) - rms(units)
             if np.allclose(units, current_units, rtol=1e-9, atol=0.0):
                 cmp = {"p": 1.0, "test": "none", "why": "the fit left the held-out residual unchanged"}
@@ -410,7 +414,7 @@ def diagnose_mammogram(model: ChainModel, *, settings: XRaySettings | None = Non
                    "fit_evaluations": info["nfev"], "fit_s": info["wall_s"],
                    "verdict": "claimed" if (p < settings.alpha and gain > floor["split_spread"]) else (
                        "below the floor" if p < settings.alpha else "not significant")}
-            rows.append((row, params, units, info))
+            rows.append((row, params, units, res_map))
             say(f"round {rnd}: {name}: held-out RMS {row['heldout_rms']:.2f} (gain {gain:+.2f}, p {p:.2g}) "
                 f"{row['estimate']} [{row['verdict']}]")
         ok = [r for r in rows if r[0]["verdict"] == "claimed"]
@@ -432,7 +436,7 @@ def diagnose_mammogram(model: ChainModel, *, settings: XRaySettings | None = Non
                        "_near": [r[0]["candidate"] for r in ok if r is not best
                                  and r[0]["gain"] >= best[0]["gain"] - floor["split_spread"]]})
         claimed.append(best[0]["candidate"])
-        current, current_units = best[1], best[2]
+        current, current_units, r_final = best[1], best[2], best[3]
         remaining.remove(best[0]["candidate"])
         if not remaining:
             break
@@ -441,7 +445,6 @@ def diagnose_mammogram(model: ChainModel, *, settings: XRaySettings | None = Non
             c["alternatives"] = [] if not c["_near"] else [f"{n} (untested after it)" for n in c.pop("_near")]
             c.pop("_near", None)
     ident = _identifiability(model, current, split, settings.candidates)
-    r_final = _residual(model, current, split, which="all")
     measures = {"baseline": evaluate(model, base), "final": evaluate(model, current)}
     for k, r, u in (("baseline", r_all, base_units), ("final", r_final, current_units)):
         measures[k]["heldout_rms"] = rms(u)

@@ -10,7 +10,7 @@ from ..results import strict_json
 from .chain import PARAMETERS, grey_map
 
 __all__ = ["FIGURES", "write_mammogram_report", "mammogram_figures", "report_markdown", "rounds_table",
-           "measures_table"]
+           "measures_table", "round_verdict"]
 
 #: The figures a report draws (file name -> what it shows).
 FIGURES = {
@@ -118,8 +118,11 @@ def measures_table(result: dict) -> str:
     return "\n".join(rows)
 
 
-def _verdict(row: dict, rnd: dict) -> str:
-    """The row's verdict; of the candidates that pass the rule, only the round's largest gain is claimed."""
+def round_verdict(row: dict, rnd: dict) -> str:
+    """The row's verdict; of the candidates that pass the rule, only the round's largest gain is claimed.
+
+    (Records written before the diagnosis marked the others say "claimed" for every passing row.)
+    """
     if row["verdict"] == "claimed" and row["candidate"] != rnd["claimed"]:
         return f"passes, smaller gain than {rnd['claimed']}"
     return row["verdict"]
@@ -133,7 +136,7 @@ def rounds_table(result: dict) -> str:
         for row in rnd["rows"]:
             est = ", ".join(f"{k} = {_fmt(v, PARAMETERS[k][1])}" for k, v in row["estimate"].items())
             rows.append(f"| {rnd['round']} | {row['candidate']} | {est} | {row['heldout_rms']:.1f} | "
-                        f"{row['gain']:+.1f} | {row['p']:.2g} ({row['test']}) | {_verdict(row, rnd)} |")
+                        f"{row['gain']:+.1f} | {row['p']:.2g} ({row['test']}) | {round_verdict(row, rnd)} |")
     return "\n".join(rows)
 
 

@@ -25,7 +25,7 @@ import numpy as np
 from ..mammogram.chain import ChainModel
 from ..mammogram.data import read_digibreast
 from ..mammogram.diagnosis import XRaySettings, compared_pixels, diagnose_mammogram
-from ..mammogram.report import _verdict
+from ..mammogram.report import round_verdict
 from ..mammogram.twin import voxel_projection
 from ..studies.data import shared_data_dir
 
@@ -126,7 +126,7 @@ def format_digibreast_validation(r: dict) -> str:
         for row in rnd["rows"]:
             est = ", ".join(f"{k} {v:.3g}" for k, v in row["estimate"].items())
             lines.append(f"round {rnd['round']}: {row['candidate']:<22} gain {row['gain']:+7.2f}  p {row['p']:.2g}  "
-                         f"({est})  {_verdict(row, rnd)}")
+                         f"({est})  {round_verdict(row, rnd)}")
     lines.append(f"claimed: {', '.join(r['claimed']) or 'nothing'}; held-out gain p = {r['gain_p']:.2g}; "
                  f"unexplained residual {m['unexplained']['heldout_rms']:.1f} grey values = "
                  f"{m['unexplained']['ratio_to_noise']:.1f} x the pixel noise")
