@@ -28,6 +28,7 @@ RANKS = {
     "studies": 8,
     "population": 8.5,           # above the studies (their folder format), below validation
     "mammogram": 8.5,            # above the ray caster, below validation
+    "ladder": 8.5,               # above the studies and the registration, below the report
     "validation": 9, "verification": 9, "report": 9,
     "diagnosis": 10,
     "benchmarks": 11,

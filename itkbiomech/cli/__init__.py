@@ -1,4 +1,4 @@
-"""Command line: ``itkbiomech {demo,phantom,diagnose,verify,validate,bench} ...`` (also ``python -m itkbiomech``).
+"""Command line: ``itkbiomech {demo,phantom,diagnose,register,verify,validate,bench} ...`` (also ``python -m itkbiomech``).
 
 One module per command, each with ``NAME``, ``HELP``, ``add_arguments(parser)``
 and ``run(args) -> int`` (the exit status); :data:`COMMANDS` is the registry
@@ -15,12 +15,12 @@ import argparse
 import logging
 import sys
 
-from . import bench, demo, diagnose, phantom, validate, verify
+from . import bench, demo, diagnose, phantom, register, validate, verify
 
 __all__ = ["COMMANDS", "build_parser", "main"]
 
 #: The commands, in the order ``--help`` lists them.
-COMMANDS = (demo, phantom, diagnose, verify, validate, bench)
+COMMANDS = (demo, phantom, diagnose, register, verify, validate, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -51,7 +51,7 @@ def run(args) -> int:
         if (study_dir / "study.toml").exists() or (out / "diagnosis" / "summary.json").exists():
             print(f"replacing the previous demo in {out}", flush=True)
         spec = PhantomSpec(kind=args.kind, effect=args.effect, seed=args.seed, size=args.size, anatomy=args.anatomy,
-                           level=args.level, data_dir=args.data)
+                           level=args.level, data_dir=args.data, texture=args.texture)
         # the demo owns its two sub-folders: a second demo replaces the first, never mixes with it
         generate_phantom(study_dir, spec, progress=progress, replace=True)
         d = diagnose(study_dir, out / "diagnosis", settings=diagnosis_settings(args),

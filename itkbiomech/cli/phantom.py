@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..studies.phantoms import ANATOMIES, EFFECTS, SIZES, PhantomSpec, generate_phantom
+from ..studies.phantoms import ANATOMIES, EFFECTS, SIZES, TEXTURE, PhantomSpec, generate_phantom
 from .common import count, output_folder, progress, report_errors
 
 NAME = "phantom"
@@ -20,6 +20,9 @@ def add_phantom_options(q) -> None:
                    help="compression kind: every target at the thesis' compression level 1-5 (AP 24, 29, 34, "
                         "37, 46 %%; CC 27, 32, 37, 39, 49 %%) instead of the size's default (small: AP 30 %%; "
                         "full: AP 37 %%, CC 49 %%)")
+    q.add_argument("--texture", type=float, default=TEXTURE,
+                   help=f"relative amplitude of the tissue texture (default {TEXTURE:g}; lower: a more homogeneous "
+                        "body, like the thesis' gel phantom)")
     q.add_argument("--data", help="the breast_ct_compression folder for --anatomy breast-ct (default "
                                   "../shared/data/breast_ct_compression beside the checkout, or "
                                   "$ITKBIOMECH_SHARED_DATA/breast_ct_compression)")
@@ -40,7 +43,7 @@ def add_arguments(ph) -> None:
 def run(args) -> int:
     def write():
         spec = PhantomSpec(kind=args.kind, effect=args.effect, seed=args.seed, size=args.size, wall=args.wall,
-                           anatomy=args.anatomy, level=args.level, data_dir=args.data)
+                           anatomy=args.anatomy, level=args.level, data_dir=args.data, texture=args.texture)
         out = output_folder(args.out, kind="study")
         generate_phantom(out, spec, progress=progress, replace=args.force)
         print(f"study folder written to {args.out} (truth in {args.out}/truth/truth.json)")

@@ -26,7 +26,7 @@ from scipy import ndimage, stats
 from ..errors import InputError
 from ..itk_adapters import image_from_array, image_grid
 from ..mesh.locate import PointLocator, interpolate_at
-from ..metrics.blockmatching import block_matching, sample_image
+from ..metrics.blockmatching import block_matching, independent_blocks, sample_image
 from ..metrics.statistics import describe
 from ..model import wall_signed_distance_mm
 from ..transform import fe_displacement_field, map_points
@@ -107,16 +107,6 @@ def block_errors(target: TargetData, warped, warped_mask, *, block_mm: float):
     fm = image_from_array(target.mask.astype(np.uint8), g)
     mm = image_from_array(warped_mask.astype(np.uint8), g)
     return block_matching(target.image, warped, fixed_mask=fm, moving_mask=mm, final_block_mm=block_mm)
-
-
-def independent_blocks(centres, block_mm) -> np.ndarray:
-    """Every second block of the half-overlapping lattice along each axis: no two share a voxel."""
-    c = np.asarray(centres, dtype=float)
-    if len(c) == 0:
-        return np.zeros(0, bool)
-    step = 0.5 * np.asarray(block_mm, dtype=float)
-    idx = np.rint((c - c.min(axis=0)) / step).astype(int)
-    return np.all(idx % 2 == 0, axis=1)
 
 
 def measure_correspondences(mesh, x_target_m, field, target: TargetData, *, source_labels=None,

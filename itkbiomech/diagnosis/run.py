@@ -46,12 +46,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage, stats
+from scipy import stats
 
 from ..errors import InputError, SolverError
 from ..itk_adapters import image_grid
 from ..mesh.locate import PointLocator
-from ..metrics.landmarks import mask_measures
+from ..metrics.landmarks import inclusion_measures
 from ..metrics.similarity import ncc
 from ..metrics.statistics import describe
 from ..model import baseline_spec, block_edge_mm, model_mesh, resolve_chest_wall, simulate, supports_beyond_plates
@@ -877,7 +877,7 @@ def _measure_model(step, mesh, study, source, src_labels, targets, block_mm):
         bm[td.name] = f
         if td.labels is not None:
             wl, _ = warp_source(mesh, step["positions"][td.name], src_labels, td.image, labels=True)
-            lm += _inclusion_measures(wl, td, study)
+            lm += _inclusion_measures(wl, td)
     mags = np.concatenate([f.magnitudes for f in bm.values()])
     d = describe(mags)
     out = {"name": step["name"], "adds": step["adds"], "parameters": step["parameters"],
@@ -887,40 +887,11 @@ def _measure_model(step, mesh, study, source, src_labels, targets, block_mm):
     return out
 
 
-def _inclusion_measures(warped_labels, td, study):
-    """CENT, SMAD, DICE of each landmarked inclusion: the label component nearest its landmark."""
-    import itk
-
+def _inclusion_measures(warped_labels, td):
+    """CENT, SMAD, DICE of each landmarked inclusion of a target (see :func:`~itkbiomech.metrics.landmarks.inclusion_measures`)."""
     if not td.landmarks:
         return []
-    a = itk.array_from_image(warped_labels)
-    b = itk.array_from_image(td.labels)
-    g = image_grid(td.labels)
-    out = []
-    for name, p in td.landmarks.items():
-        idx = np.rint(g.physical_to_index(np.asarray(p)[None])[0]).astype(int)[::-1]
-        if np.any(idx < 0) or np.any(idx >= np.array(b.shape)):
-            continue
-        L = int(b[tuple(idx)])
-        if L <= 1:
-            continue
-
-        def component(arr):
-            comp, n = ndimage.label(arr == L)
-            if n == 0:
-                return None
-            c = comp[tuple(idx)]
-            if c == 0:      # the model put the inclusion elsewhere: the nearest component
-                cm = ndimage.center_of_mass(np.ones_like(comp), comp, range(1, n + 1))
-                c = 1 + int(np.argmin([np.linalg.norm(np.asarray(q) - idx) for q in cm]))
-            return comp == c
-
-        mb, ma = component(b), component(a)
-        if ma is None or mb is None:
-            continue
-        m = mask_measures(ma, mb, g.spacing[::-1])
-        out.append({"target": td.name, "inclusion": name, "label": L, **{k: float(v) for k, v in m.items()}})
-    return out
+    return [{"target": td.name, **r} for r in inclusion_measures(warped_labels, td.labels, td.landmarks)]
 
 
 def _landmark_summary(lm):

@@ -50,7 +50,7 @@ from .similarity import as_array
 from .statistics import describe
 
 __all__ = ["BlockMatchingSettings", "block_matching", "global_translation", "BlockMatchingMetric",
-           "match_blocks", "sample_image"]
+           "match_blocks", "sample_image", "independent_blocks"]
 
 log = logging.getLogger(__name__)
 
@@ -279,6 +279,20 @@ def _show_slice(ax, image, normal, at_mm, axes2):
     lo = grid.origin
     hi = grid.origin + grid.spacing * (np.asarray(grid.size) - 1)
     ax.imshow(img, cmap="gray", origin="lower", extent=(lo[a], hi[a], lo[b], hi[b]), aspect="auto")
+
+
+def independent_blocks(centres, block_mm) -> np.ndarray:
+    """Every second block of the half-overlapping lattice along each axis: no two share a voxel.
+
+    Statistical tests on block errors need independent samples; the blocks
+    of :func:`block_matching` overlap by half a block.
+    """
+    c = np.asarray(centres, dtype=float)
+    if len(c) == 0:
+        return np.zeros(0, bool)
+    step = 0.5 * np.asarray(block_mm, dtype=float)
+    idx = np.rint((c - c.min(axis=0)) / step).astype(int)
+    return np.all(idx % 2 == 0, axis=1)
 
 
 def sample_image(image, points_mm, order: int = 0) -> np.ndarray:

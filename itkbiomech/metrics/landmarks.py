@@ -21,7 +21,7 @@ from ..itk_adapters import image_grid
 from .similarity import as_array
 
 __all__ = ["centroid_distance", "surface_distance", "dice", "landmark_measures", "mask_measures",
-           "mask_centroid_distance", "mask_surface_distance", "mask_dice"]
+           "mask_centroid_distance", "mask_surface_distance", "mask_dice", "inclusion_measures"]
 
 
 def _labels(a, b):
@@ -123,3 +123,55 @@ def landmark_measures(a, b, labels=None) -> dict:
             raise InputError("the label images share no non-zero label")
     return {int(L): {"cent_mm": centroid_distance(a, b, L), "smad_mm": surface_distance(a, b, L),
                      "dice": dice(a, b, L)} for L in labels}
+
+
+def inclusion_measures(warped_labels, target_labels, landmarks: dict) -> list:
+    """CENT, SMAD and DICE of each landmarked inclusion (the thesis' lesion measures, section 3.5.1).
+
+    An inclusion is the connected component of the target's label at its
+    landmark; it is compared with the component of the same label in the
+    warped (model) labels that holds the landmark, or, where the model put
+    the inclusion elsewhere, the component whose centroid lies nearest.
+
+    Parameters
+    ----------
+    warped_labels, target_labels : itk.Image
+        Label images on the target grid (the source labels warped by a
+        registration, and the target's own).
+    landmarks : dict of name -> (3,) mm
+        Inclusion landmarks in the target's physical space. Landmarks off
+        the grid, on the background or on the bulk label (1) are skipped.
+
+    Returns
+    -------
+    list of dict
+        ``inclusion``, ``label``, ``cent_mm``, ``smad_mm``, ``dice`` per
+        inclusion found in both images.
+    """
+    grid, a, b = _labels(warped_labels, target_labels)
+    out = []
+    for name, p in landmarks.items():
+        idx = np.rint(grid.physical_to_index(np.asarray(p, float)[None])[0]).astype(int)[::-1]
+        if np.any(idx < 0) or np.any(idx >= np.array(b.shape)):
+            continue
+        label = int(b[tuple(idx)])
+        if label <= 1:
+            continue
+        mb, ma = _component(b, label, idx), _component(a, label, idx)
+        if ma is None or mb is None:
+            continue
+        m = mask_measures(ma, mb, grid.spacing[::-1])
+        out.append({"inclusion": name, "label": label, **{k: float(v) for k, v in m.items()}})
+    return out
+
+
+def _component(arr, label, idx):
+    """The connected component of ``label`` at voxel ``idx`` (or the one nearest it), None if absent."""
+    comp, n = ndimage.label(arr == label)
+    if n == 0:
+        return None
+    c = comp[tuple(idx)]
+    if c == 0:
+        cm = ndimage.center_of_mass(np.ones_like(comp), comp, range(1, n + 1))
+        c = 1 + int(np.argmin([np.linalg.norm(np.asarray(q) - idx) for q in cm]))
+    return comp == c

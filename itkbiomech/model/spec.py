@@ -140,6 +140,54 @@ class ModelSpec:
                                        for t, p, r in self.plate_rotation]
         return d
 
+    @classmethod
+    def from_description(cls, d: dict) -> "ModelSpec":
+        """The model that :meth:`describe` wrote (as ``summary.json`` records each model of a diagnosis).
+
+        Raises
+        ------
+        InputError
+            A description that is not one: a missing C1 or density table,
+            an unknown key, a value of the wrong kind.
+        """
+        if not isinstance(d, dict):
+            raise InputError(f"a model description must be a dict (ModelSpec.describe()), got {type(d).__name__}")
+        known = {"c1_pa", "density", "chest_wall", "plate_law", "loaded", "fibre", "fibre_ratio",
+                 "chest_wall_ct_pa_per_m", "plate_mu", "plate_ct_pa_per_m", "laws", "material_law", "ogden_alpha",
+                 "plate_rotation_deg"}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise InputError(f"unknown key(s) {unknown} in the model description; expected some of {sorted(known)}")
+        try:
+            kw = {"c1": tuple(sorted((int(k), float(v)) for k, v in d["c1_pa"].items())),
+                  "density": tuple(sorted((int(k), float(v)) for k, v in d["density"].items())),
+                  "chest_wall": str(d.get("chest_wall", "fixed")), "plate_law": str(d.get("plate_law", "frictionless")),
+                  "loaded": bool(d.get("loaded", False))}
+            if d.get("fibre") is not None:
+                kw.update(fibre=tuple(float(x) for x in d["fibre"]), fibre_ratio=float(d.get("fibre_ratio", 0.0)))
+            if "chest_wall_ct_pa_per_m" in d:
+                kw["chest_wall_ct"] = float(d["chest_wall_ct_pa_per_m"])
+            if "plate_mu" in d:
+                kw["plate_mu"] = float(d["plate_mu"])
+            if "plate_ct_pa_per_m" in d:
+                kw["plate_ct"] = float(d["plate_ct_pa_per_m"])
+            if "laws" in d:
+                kw["laws"] = tuple(sorted((int(k), str(v["law"]), tuple(float(p) for p in v["parameters"]))
+                                          for k, v in d["laws"].items()))
+            if d.get("ogden_alpha") is not None:
+                kw["ogden_alpha"] = float(d["ogden_alpha"])
+            if "plate_rotation_deg" in d:
+                kw["plate_rotation"] = tuple((str(r["target"]), int(r["plate"]), tuple(float(x) for x in r["rotation"]))
+                                             for r in d["plate_rotation_deg"])
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise InputError(f"the model description is incomplete or malformed ({type(exc).__name__}: {exc}); "
+                             "expected what ModelSpec.describe() writes") from None
+        if kw["chest_wall"] not in ("fixed", "tied", "frictionless"):
+            raise InputError(f"chest_wall must be fixed, tied or frictionless, got {kw['chest_wall']!r}")
+        if kw["plate_law"] not in ("frictionless", "frictional"):
+            raise InputError(f"plate_law must be frictionless or frictional, got {kw['plate_law']!r}")
+        return cls(**kw)
+
 
 def baseline_spec(study) -> ModelSpec:
     """The model exactly as the study records it; tissues without a C1 start from the bulk value.

@@ -26,8 +26,10 @@ volume when averaged down), an MR-like texture, a smooth multiplicative
 bias per scan and Rician noise; the truth FE mesh is finer than any model
 mesh and is built from the fine labels. The hidden ``effect`` changes the
 truth physics only; the recorded set-up in ``study.toml`` is the nominal
-one. The truth itself goes to ``DIR/truth/truth.json``, which the
-diagnosis never reads (tests compare with it).
+one. The truth itself goes to ``DIR/truth/truth.json``, with each
+target's exact correspondence (``truth/field_<target>.nii.gz``, see
+:func:`truth_field_name`); the diagnosis never reads them (tests and
+``itkbiomech register --truth`` compare with them).
 
 Effects (the names of the diagnosis' causes):
 
@@ -77,13 +79,13 @@ from ..model import (
     simulate,
     solver_settings,
 )
-from ..transform import fe_displacement_field, map_points
+from ..transform import fe_displacement_field, map_points, write_displacement_field
 from ..warp import warp_image, warp_labels
 from .data import breast_ct_data_dir
 from .folder import ChestWall, Plate, Scan, Study, Tissue, read_study, write_landmarks, write_study
 
 __all__ = ["ANATOMIES", "EFFECTS", "KINDS", "SIZES", "PhantomSpec", "PhantomTruth", "breast_ct_file", "generate_phantom",
-           "parse_effects", "recorded_setup"]
+           "parse_effects", "recorded_setup", "truth_field_name", "TEXTURE"]
 
 log = logging.getLogger(__name__)
 
@@ -155,6 +157,16 @@ CT_CLASSES = {1: 1, 2: 4, 3: 1}
 #: behind the 8 mm muscle layer, 123 mm wide, 128 mm high) and its supine spread.
 FOV_CT_MM = ((-10.0, 150.0), (-110.0, 110.0), (-100.0, 100.0))
 NOISE_SIGMA = 0.03                      # Rician noise sigma relative to the bulk intensity
+
+
+def truth_field_name(target: str) -> str:
+    """File name (in ``truth/``) of a target's exact pull-back field: target point -> source point (mm).
+
+    Written by :func:`generate_phantom` with its body mask beside it
+    (:func:`~itkbiomech.transform.write_displacement_field`); ``itkbiomech
+    register --truth`` judges each registration against it.
+    """
+    return f"field_{target}.nii.gz"
 
 
 def parse_effects(effect: str) -> tuple:
@@ -379,14 +391,18 @@ def _place_lesions(rng, lab, grid, n_incl, r_range):
     return {"inclusions": incl, "anatomy": "breast-ct"}
 
 
-def _mr_intensity(lab, grid, rng):
-    """Tissue intensities plus a parenchyma-like texture (correlation 2 mm) inside the body."""
+#: Amplitude of the parenchyma-like texture relative to the tissue intensity (the default phantom's).
+TEXTURE = 0.22
+
+
+def _mr_intensity(lab, grid, rng, texture=TEXTURE):
+    """Tissue intensities plus a parenchyma-like texture (correlation 2 mm, relative amplitude ``texture``)."""
     tex = ndimage.gaussian_filter(rng.standard_normal(lab.shape), 2.0 / grid.spacing[::-1], mode="wrap")
     tex /= tex.std()
     base = np.zeros(lab.shape)
     for k, (_, v) in TISSUES.items():
         base[lab == k] = v
-    return np.where(lab > 0, base * (1.0 + 0.22 * tex), 0.0)
+    return np.where(lab > 0, base * (1.0 + texture * tex), 0.0)
 
 
 def _downsample(a, f):
@@ -628,6 +644,12 @@ class PhantomSpec:
         The ``breast_ct_compression`` folder for ``anatomy="breast-ct"``
         (default: ``$ITKBIOMECH_SHARED_DATA/breast_ct_compression`` or
         ``../shared/data/breast_ct_compression`` beside the checkout).
+    texture : float
+        Amplitude of the tissue texture relative to the tissue intensity
+        (default :data:`TEXTURE`, 0.22; the scanner noise is 0.03). Lower
+        values make the body more like the thesis' gel phantom, homogeneous
+        but for its inclusions: image-driven registration (the FFD, block
+        matching) then sees less of the interior's motion.
     """
 
     kind: str = "compression"
@@ -638,8 +660,12 @@ class PhantomSpec:
     anatomy: str = "parametric"
     level: int | None = None
     data_dir: str | Path | None = None
+    texture: float = TEXTURE
 
     def __post_init__(self):
+        if isinstance(self.texture, bool) or not isinstance(self.texture, (int, float)) or \
+                not 0.0 <= self.texture <= 1.0:
+            raise InputError(f"texture must be a relative amplitude from 0 to 1, got {self.texture!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise InputError(f"seed must be a whole number of at least 0, got {self.seed!r}")
         _check_kind_size(self.kind, self.size, self.wall, self.anatomy, self.level)
@@ -721,7 +747,7 @@ def generate_phantom(out, spec: PhantomSpec = PhantomSpec(), *, progress=None, r
     name = f"phantom-{'breast-ct-' if anatomy == 'breast-ct' else ''}{'+'.join(effects)}-{seed}"
     study, anat, lab_fine, fine = _recorded_setup(rng, size, out, name, kind, wall, anatomy, data_dir, level)
     source = study.source
-    intensity_fine = _mr_intensity(lab_fine, fine, rng).astype(np.float32)
+    intensity_fine = _mr_intensity(lab_fine, fine, rng, spec.texture).astype(np.float32)
     truth_model, params = _truth_spec(effects, rng, study, kind)
 
     # Truth physics on a fine mesh of the analytic anatomy (the truth reference).
@@ -762,6 +788,10 @@ def generate_phantom(out, spec: PhantomSpec = PhantomSpec(), *, progress=None, r
                 "that a real body would leave")
         scans[t.name] = (_warp_fine(mesh, x_t, ref_img, ref_lab, fine), map_points(mesh, x_t, centres,
                                                                                     outside="nearest"))
+        # the exact correspondence of this target with the source, for judging registrations (never read by
+        # the diagnosis): target voxel -> the source point the truth carried there
+        write_displacement_field(fe_displacement_field(mesh.with_nodes(x_source), x_t, grid),
+                                 out / "truth" / truth_field_name(t.name))
 
     # "Measure" every scan on the coarse grid.
     for s in (source,) + study.targets:
