@@ -17,13 +17,20 @@
         --command "itkbiomech validate digibreast --report db/ --json" --version $(git rev-parse --short HEAD) \
         --out docs/data/digibreast.json
 
+    # keep the record of an `itkbiomech register` folder, and of the X-ray pose example's --json
+    python docs/tables.py register demo/register --name "compression (demo)" \
+        --command "itkbiomech register ..." --version $(git rev-parse --short HEAD) --out docs/data/register-demo.json
+    python docs/tables.py pose pose.json --command "python examples/mri_to_mammogram.py --json pose.json" \
+        --version $(git rev-parse --short HEAD) --out docs/data/pose-estimation.json
+
     # print the table of some records, or rewrite the tables of a page in place
     python docs/tables.py render docs/data/demo-small.json
     python docs/tables.py update docs/diagnosis.md
 
 ``update`` rewrites every block of a page that lies between
 ``<!-- table: a.json b.json -->`` and ``<!-- /table -->`` (paths relative to
-``docs/data``) with the table of those records; ``tests/report/test_tables.py``
+``docs/data``; ``<!-- table: orders a.json b.json -->`` gives the registration
+ladders' orders instead of their measures) with the table of those records; ``tests/report/test_tables.py``
 checks that the committed pages are what ``update`` would write.
 """
 
@@ -40,6 +47,10 @@ from itkbiomech.report.tables import (
     diagnosis_table,
     digibreast_record,
     digibreast_table,
+    ladder_orders_table,
+    ladder_record,
+    ladder_table,
+    pose_table,
     prone_supine_record,
     prone_supine_table,
     silicone_record,
@@ -52,13 +63,18 @@ BLOCK = re.compile(r"(<!-- table: (?P<files>[^>]*?) -->\n)(?P<body>.*?)(<!-- /ta
 
 def render_block(files: str) -> str:
     """The table of the records named in a block's opening marker."""
-    records = [json.loads((DATA / f).read_text()) for f in files.split()]
+    records = [json.loads((DATA / f).read_text()) for f in files.split() if f != "orders"]
     if len(records) == 1 and records[0].get("kind") == "silicone":
         return silicone_table(records[0]) + "\n"
     if len(records) == 1 and records[0].get("kind") == "prone-supine":
         return prone_supine_table(records[0]) + "\n"
     if len(records) == 1 and records[0].get("kind") == "digibreast":
         return digibreast_table(records[0]) + "\n"
+    if len(records) == 1 and records[0].get("kind") == "pose-estimation":
+        return pose_table(records[0]) + "\n"
+    if records and all(r.get("kind") == "register" for r in records):
+        order = files.split()[0] == "orders"
+        return (ladder_orders_table(records) if order else ladder_table(records)) + "\n"
     return diagnosis_table(records) + "\n"
 
 
@@ -95,6 +111,17 @@ def main(argv=None) -> int:
     db.add_argument("--images", help="the run's images.npz (its --report folder): the figures are drawn from it")
     db.add_argument("--figures", help="draw the figures here (digibreast-*.png)")
     db.add_argument("--out", required=True)
+    reg = sub.add_parser("register", help="extract the record of an `itkbiomech register` folder (summary.json)")
+    reg.add_argument("ladder")
+    reg.add_argument("--name", required=True, help="the twin's name in the table")
+    reg.add_argument("--command", default="")
+    reg.add_argument("--version", default="")
+    reg.add_argument("--out", required=True)
+    pose = sub.add_parser("pose", help="keep the JSON of examples/mri_to_mammogram.py --json as a record")
+    pose.add_argument("result")
+    pose.add_argument("--command", default="")
+    pose.add_argument("--version", default="")
+    pose.add_argument("--out", required=True)
     ren = sub.add_parser("render", help="print the table of records")
     ren.add_argument("records", nargs="+")
     upd = sub.add_parser("update", help="regenerate the table blocks of pages in place")
@@ -137,6 +164,13 @@ def main(argv=None) -> int:
             with tempfile.TemporaryDirectory() as tmp:
                 for f in mammogram_figures(dict(np.load(args.images)), tmp, title=f"DigiBreast at {args.version}"):
                     shutil.copy(f, Path(args.figures) / f"digibreast-{Path(f).name}")
+    elif args.what == "register":
+        summary = json.loads((Path(args.ladder) / "summary.json").read_text())
+        record = ladder_record(summary, name=args.name, command=args.command, version=args.version)
+        Path(args.out).write_text(json.dumps(record, indent=1) + "\n")
+    elif args.what == "pose":
+        record = {**json.loads(Path(args.result).read_text()), "command": args.command, "version": args.version}
+        Path(args.out).write_text(json.dumps(record, indent=1) + "\n")
     elif args.what == "render":
         print(diagnosis_table([json.loads(Path(f).read_text()) for f in args.records]))
     else:

@@ -15,12 +15,13 @@ visual set-up (roll 0, yaw 0, nipples aligned), after the yaw, and after
 the roll (the thesis' 16.4 -> 8.4 -> 3.1 mm story). Written: the
 sensitivity curves (thesis figure 6.9) and the images as PNG.
 
-Run:  python examples/mri_to_mammogram.py --out out/mri_to_mammogram
+Run:  python examples/mri_to_mammogram.py --out out/mri_to_mammogram [--json result.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -83,12 +84,28 @@ def _figure(path, target, model):
     return Path(path)
 
 
+def record(r) -> dict:
+    """The numbers a docs table needs: the truth, the recovered pose, the tumour SMAD at each stage."""
+    res = r["result"]
+    return {"kind": "pose-estimation", "truth": {"roll_deg": TRUE_ROLL_DEG, "yaw_deg": TRUE_YAW_DEG,
+                                                 "c1_pa": TRUE_C1_PA},
+            "recovered": {"roll_deg": float(res["best"]["roll_deg"]), "yaw_deg": float(res["best"]["yaw_deg"])},
+            "smad_mm": {"visual set-up": float(res["initial"]["smad_mm"]),
+                        "after the yaw": float(r["after_yaw"]["smad_mm"]),
+                        "after the roll": float(res["best"]["smad_mm"])},
+            "c1_curve": [{"c1_pa": float(c["c1_pa"]), "ncc": float(c["ncc"]), "smad_mm": float(c["smad_mm"])}
+                         for c in res["c1_curve"]]}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out/mri_to_mammogram")
+    ap.add_argument("--json", help="also write the truth, the recovered pose and the tumour SMAD per stage here")
     args = ap.parse_args(argv)
     r = run(args.out)
     res = r["result"]
+    if args.json:
+        Path(args.json).write_text(json.dumps(record(r), indent=2) + "\n")
     print(f"truth: roll {TRUE_ROLL_DEG} deg, yaw {TRUE_YAW_DEG} deg, C1 {TRUE_C1_PA} Pa")
     print(f"recovered: roll {res['best']['roll_deg']:.0f} deg, yaw {res['best']['yaw_deg']:.2f} deg")
     print(f"tumour SMAD: visual set-up {res['initial']['smad_mm']:.2f} mm -> after yaw "

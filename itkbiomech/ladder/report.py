@@ -80,17 +80,19 @@ def _hybrid_section(t) -> list:
     for h in t["hybrid_vs_fem"]:
         truth = any("truth_diff_mm" in v for v in h["regions"].values())
         where = ", ".join(h["worse_in"]) if h["worse_in"] else "nowhere"
-        lines += [f"{h['hybrid']} against {h['fem']}: worse in **{where}** (one-sided paired t-test on the "
-                  "region's independent blocks, p < alpha).", "",
+        said = (f"; against the truth, worse in **{', '.join(h['truth_worse_in']) or 'nowhere'}** (mean truth "
+                "error up by more than 0.1 mm, more than half the voxels worse)") if truth else ""
+        lines += [f"{h['hybrid']} against {h['fem']}: by the images, worse in **{where}** (one-sided paired t-test "
+                  f"on the region's independent blocks, p < alpha){said}.", "",
                   "| region | blocks | block error change mm | p worse | p better | folded FEM / FEM+FFD |"
-                  + (" truth error change mm | voxels worse |" if truth else "") + " verdict |",
-                  "|---|---|---|---|---|---|" + ("---|---|" if truth else "") + "---|"]
+                  + (" truth error change mm | voxels worse | truth verdict |" if truth else "") + " verdict |",
+                  "|---|---|---|---|---|---|" + ("---|---|---|" if truth else "") + "---|"]
         for k, v in h["regions"].items():
             lines.append(f"| {k} | {v['blocks']} | {_f(v['block_diff_mm'], 3)} | {_p(v['p_worse'])} | "
                          f"{_p(v['p_better'])} | {v['folded_voxels_fem']} / {v['folded_voxels_hybrid']} |"
                          + (f" {_f(v.get('truth_diff_mm'), 3)} | "
-                            f"{_f(100 * v['truth_worse_fraction'] if v.get('truth_worse_fraction') is not None else None, 0)} % |"
-                            if truth else "") + f" {v['verdict']} |")
+                            f"{_f(100 * v['truth_worse_fraction'] if v.get('truth_worse_fraction') is not None else None, 0)} % | "
+                            f"{v.get('truth_verdict', '-')} |" if truth else "") + f" {v['verdict']} |")
         lines.append("")
     return lines
 

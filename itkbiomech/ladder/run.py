@@ -78,6 +78,8 @@ METHODS = ("fem", "ffd", "hybrid")
 MODELS = ("baseline", "diagnosed")
 #: The regions every measure is also reported in (a voxel or block belongs to the first that holds it).
 REGIONS = ("chest_wall", "skin", "interior")
+#: A change of the mean truth error (mm) that counts in a region's truth verdict (FEM+FFD against FEM).
+TRUTH_MATERIAL_MM = 0.1
 _ALIASES = {"fem+ffd": "hybrid", "fem": "fem", "ffd": "ffd", "hybrid": "hybrid"}
 
 
@@ -604,7 +606,11 @@ def _hybrid_vs_fem(rows, td: _Target, alpha) -> list:
     A region's verdict is ``"worse"`` where FEM+FFD's block errors are
     larger (one-sided paired t-test, p < alpha, on the region's independent
     blocks), ``"better"`` the other way, else ``"no difference"``; with a
-    truth, the mean change of the voxels' truth error is reported beside it.
+    truth, the mean change of the voxels' truth error is reported beside it
+    with its own verdict: ``"worse"`` where it exceeds
+    :data:`TRUTH_MATERIAL_MM` and more than half the region's voxels are
+    worse (``truth_worse_in``). Weakly textured tissue can hide from the
+    images what the truth shows.
     """
     out = []
     by = {(r["method"], r["model"]): r for r in rows}
@@ -639,9 +645,15 @@ def _hybrid_vs_fem(rows, td: _Target, alpha) -> list:
                 entry["verdict"] = "better"
             else:
                 entry["verdict"] = "no difference"
+            if entry.get("truth_diff_mm") is not None:
+                dm, fw = entry["truth_diff_mm"], entry["truth_worse_fraction"]
+                entry["truth_verdict"] = ("worse" if dm > TRUTH_MATERIAL_MM and fw > 0.5 else
+                                          "better" if dm < -TRUTH_MATERIAL_MM and fw < 0.5 else "no difference")
             regions[name] = entry
         out.append({"model": model, "fem": fem["name"], "hybrid": hyb["name"], "regions": regions,
                     "worse_in": [k for k, v in regions.items() if v["verdict"] == "worse"],
+                    "truth_worse_in": [k for k, v in regions.items() if v.get("truth_verdict") == "worse"]
+                    if td.truth is not None else None,
                     "_diff": diff, "_ok": ok})
     return out
 

@@ -258,3 +258,79 @@ def digibreast_table(record: dict) -> str:
     lines += ["", f"Made by `{record['command']}` at commit {record['version']} ({record['wall_s'] / 60:.1f} min "
                   "on 2 cores)."]
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ the registration ladder (docs/registration-ladder.md)
+def ladder_record(summary: dict, *, name: str, command: str = "", version: str = "") -> dict:
+    """The extract of an ``itkbiomech register`` summary.json that the docs page needs.
+
+    ``name`` says which twin it is (a table row label).
+    """
+    if "table" not in summary or "targets" not in summary:
+        raise ValueError("not the summary.json of `itkbiomech register`")
+    regions = {}
+    for t in summary["targets"]:
+        for r in t["rows"]:
+            regions.setdefault(r["name"], []).append(r["block_matching"]["regions"])
+    worse = {h["hybrid"]: h["worse_in"] for t in summary["targets"] for h in t["hybrid_vs_fem"]}
+    truth_worse = {h["hybrid"]: h.get("truth_worse_in") for t in summary["targets"] for h in t["hybrid_vs_fem"]}
+    return {"kind": "register", "name": name, "command": command, "version": version,
+            "seconds": summary["seconds"], "study": summary["study"],
+            "models": {k: v["spec"] for k, v in summary["models"].items()},
+            "rows": summary["table"],
+            "chest_wall_bm": {k: v[0]["chest_wall"] for k, v in regions.items()},
+            "hybrid_worse_in": worse, "hybrid_worse_in_truth": truth_worse}
+
+
+def _order(rows, key) -> str:
+    vals = [(r["name"], key(r)) for r in rows if key(r) is not None]
+    return " < ".join(n for n, _ in sorted(vals, key=lambda t: t[1]))
+
+
+def _ms_cell(d, scale=1.0, nd=2) -> str:
+    if not d or d.get("mean") is None:
+        return "-"
+    return f"{scale * d['mean']:.{nd}f}" + (f" +- {scale * d['se']:.{nd}f}" if d.get("se") is not None else "")
+
+
+def ladder_table(records) -> str:
+    """One row per twin and method: block matching, CENT, SMAD, DICE, the truth error, folding, time."""
+    lines = ["| twin | method | block matching mm | chest-wall layer mm | CENT mm | SMAD mm | DICE % | truth error mm "
+             "| folded voxels | time s (elastix s) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for rec in records:
+        for r in rec["rows"]:
+            t = f"{r['wall_s']:.0f}" + (f" ({r['elastix_s']:.0f})" if r.get("elastix_s") is not None else "")
+            lines.append(f"| {rec['name']} | {r['name']} | {_ms_cell(r['block_matching'])} | "
+                         f"{_ms_cell(rec['chest_wall_bm'].get(r['name']))} | {_ms_cell(r['cent_mm'])} | "
+                         f"{_ms_cell(r['smad_mm'])} | {_ms_cell(r['dice'], 100.0, 1)} | "
+                         f"{_mm(r.get('truth_mean_mm'))} | {r['folded_voxels']} | {t} |")
+    return "\n".join(lines)
+
+
+def ladder_orders_table(records) -> str:
+    """Each twin's methods ordered by block matching, by the lesions' CENT and by the truth error (smallest first)."""
+    lines = ["| twin | by block matching | by CENT | by the truth error | FEM+FFD worse than FEM in (images) "
+             "| (truth) |", "|---|---|---|---|---|---|"]
+
+    def regions(d):
+        return "; ".join(f"{k}: {', '.join(v) or 'no region'}" for k, v in d.items() if v is not None) or "-"
+
+    for rec in records:
+        rows = rec["rows"]
+        lines.append(f"| {rec['name']} | {_order(rows, lambda r: r['block_matching']['mean'])} | "
+                     f"{_order(rows, lambda r: r['cent_mm']['mean'])} | {_order(rows, lambda r: r.get('truth_mean_mm'))} "
+                     f"| {regions(rec['hybrid_worse_in'])} | {regions(rec.get('hybrid_worse_in_truth') or {})} |")
+    return "\n".join(lines)
+
+
+def pose_table(record: dict) -> str:
+    """The X-ray chain's pose estimation (examples/mri_to_mammogram.py --json): the tumour SMAD per stage."""
+    t, r = record["truth"], record["recovered"]
+    lines = [f"Truth: roll {t['roll_deg']:g} deg, yaw {t['yaw_deg']:g} deg, C1 {t['c1_pa']:g} Pa; recovered: roll "
+             f"{r['roll_deg']:g} deg, yaw {r['yaw_deg']:.2f} deg.", "",
+             "| stage | tumour SMAD mm |", "|---|---|"]
+    lines += [f"| {k} | {v:.2f} |" for k, v in record["smad_mm"].items()]
+    return "\n".join(lines)
+
+
+__all__ += ["ladder_record", "ladder_table", "ladder_orders_table", "pose_table"]

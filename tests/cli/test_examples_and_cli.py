@@ -176,3 +176,6 @@ def test_mri_to_mammogram_example(tmp_path):
     assert res["initial"]["smad_mm"] > r["after_yaw"]["smad_mm"] > res["best"]["smad_mm"]
     assert res["best"]["smad_mm"] < 1.0 < res["initial"]["smad_mm"]
     assert r["png"].stat().st_size > 20_000 and r["images_png"].stat().st_size > 20_000
+    rec = mod.record(r)                                  # what --json writes for the docs' table
+    assert list(rec["smad_mm"].values()) == [res["initial"]["smad_mm"], r["after_yaw"]["smad_mm"],
+                                             res["best"]["smad_mm"]]

@@ -172,7 +172,10 @@ def test_each_method_against_the_truth_field(ladder):
     assert len({c["block_matching"]["n"] for c in pairs}) == 1
     (h,) = s["targets"][0]["hybrid_vs_fem"]
     assert set(h["regions"]) == {"chest_wall", "skin", "interior"}
-    assert all(v["verdict"] in ("worse", "better", "no difference") for v in h["regions"].values())
+    for v in h["regions"].values():
+        assert v["verdict"] in ("worse", "better", "no difference")
+        assert v["truth_verdict"] in ("worse", "better", "no difference")
+    assert set(h["truth_worse_in"]) <= {"chest_wall", "skin", "interior"}
     assert (root / "reg" / "report.md").is_file() and (root / "reg" / "ap_images.png").is_file()
 
 

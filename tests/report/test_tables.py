@@ -84,3 +84,30 @@ def test_the_silicone_table_is_generated_from_the_validation_json():
     assert "| P | 38.1 | 4.920 | material_law:yeoh-3 | yeoh-3: c10 0.88, c20 0.056, c30 0.037 | 0.917 |" in table
     assert "Yeoh_o3, 0.066 | 0.98 - 0.98 | not identifiable (held-out +0%) |" in table
     assert "at commit abc1234" in table
+
+
+def test_the_ladder_tables_are_generated_from_the_register_summary():
+    from itkbiomech.report.tables import ladder_orders_table, ladder_record, ladder_table
+
+    def row(name, bm, cent, truth):
+        return {"name": name, "block_matching": {"mean": bm, "se": 0.01, "n": 900},
+                "cent_mm": {"mean": cent, "se": 0.1, "n": 4}, "smad_mm": {"mean": 0.5, "se": 0.05, "n": 4},
+                "dice": {"mean": 0.85, "se": 0.02, "n": 4}, "folded_voxels": 0, "wall_s": 12.4, "elastix_s": 11.9,
+                "truth_mean_mm": truth}
+
+    regions = {"chest_wall": {"mean": 0.3, "se": 0.01, "n": 80}}
+    summary = {"study": "s", "seconds": 50.0, "models": {"baseline": {"spec": {"chest_wall": "fixed"}}},
+               "table": [row("fem", 0.62, 0.9, 0.64), row("ffd", 0.29, 0.7, 0.41), row("fem+ffd", 0.28, 0.8, 0.30)],
+               "targets": [{"rows": [{"name": n, "block_matching": {"regions": regions}} for n in
+                                     ("fem", "ffd", "fem+ffd")],
+                            "hybrid_vs_fem": [{"hybrid": "fem+ffd", "worse_in": ["skin"],
+                                               "truth_worse_in": ["chest_wall", "skin"]}]}]}
+    rec = ladder_record(summary, name="twin", command="itkbiomech register", version="abc1234")
+    table = ladder_table([rec]).splitlines()
+    assert table[2] == ("| twin | fem | 0.62 +- 0.01 | 0.30 +- 0.01 | 0.90 +- 0.10 | 0.50 +- 0.05 | 85.0 +- 2.0 | "
+                        "0.64 | 0 | 12 (12) |")
+    orders = ladder_orders_table([rec]).splitlines()[2]
+    assert orders == ("| twin | fem+ffd < ffd < fem | ffd < fem+ffd < fem | fem+ffd < ffd < fem | "
+                      "fem+ffd: skin | fem+ffd: chest_wall, skin |")
+    with pytest.raises(ValueError, match="itkbiomech register"):
+        ladder_record({"study": "s"}, name="x")
