@@ -64,6 +64,11 @@ BLOCK = re.compile(r"(<!-- table: (?P<files>[^>]*?) -->\n)(?P<body>.*?)(<!-- /ta
 def render_block(files: str) -> str:
     """The table of the records named in a block's opening marker."""
     records = [json.loads((DATA / f).read_text()) for f in files.split() if f != "orders"]
+    return render_records(records, orders=files.split()[0] == "orders")
+
+
+def render_records(records: list, *, orders: bool = False) -> str:
+    """The table of some records, by their kind (``orders``: the registration ladders' orders)."""
     if len(records) == 1 and records[0].get("kind") == "silicone":
         return silicone_table(records[0]) + "\n"
     if len(records) == 1 and records[0].get("kind") == "prone-supine":
@@ -73,8 +78,7 @@ def render_block(files: str) -> str:
     if len(records) == 1 and records[0].get("kind") == "pose-estimation":
         return pose_table(records[0]) + "\n"
     if records and all(r.get("kind") == "register" for r in records):
-        order = files.split()[0] == "orders"
-        return (ladder_orders_table(records) if order else ladder_table(records)) + "\n"
+        return (ladder_orders_table(records) if orders else ladder_table(records)) + "\n"
     return diagnosis_table(records) + "\n"
 
 
@@ -172,7 +176,7 @@ def main(argv=None) -> int:
         record = {**json.loads(Path(args.result).read_text()), "command": args.command, "version": args.version}
         Path(args.out).write_text(json.dumps(record, indent=1) + "\n")
     elif args.what == "render":
-        print(diagnosis_table([json.loads(Path(f).read_text()) for f in args.records]))
+        print(render_records([json.loads(Path(f).read_text()) for f in args.records]), end="")
     else:
         for page in args.pages:
             p = Path(page)

@@ -8,7 +8,7 @@ import numpy as np
 
 from .run import REGIONS, _stem
 
-__all__ = ["write_ladder_report", "ladder_table", "FIGURES"]
+__all__ = ["write_ladder_report", "ladder_table", "lesions_table", "FIGURES"]
 
 #: The figures of each target (file name pattern -> what it shows).
 FIGURES = {
@@ -50,6 +50,17 @@ def ladder_table(summary: dict) -> str:
         lines.append(f"| {r['name']} | {_ms(bm)} ({bm['n']}) | {_ms(r['cent_mm'])} | {_ms(r['smad_mm'])} | "
                      f"{_ms(r['dice'], 1, 100.0)} | {r['folded_voxels']} |"
                      + (f" {_f(r.get('truth_mean_mm'))} |" if truth else "") + f" {t} |")
+    return "\n".join(lines)
+
+
+def lesions_table(summary: dict) -> str:
+    """CENT, SMAD and DICE per lesion label (tissue) and method, pooled over the targets."""
+    names = summary.get("tissues", {})
+    lines = ["| method | lesion label | n | CENT mm | SMAD mm | DICE % |", "|---|---|---|---|---|---|"]
+    for r in summary["table"]:
+        for lab, m in r.get("by_label", {}).items():
+            lines.append(f"| {r['name']} | {lab} ({names.get(lab, '?')}) | {m['cent_mm']['n']} | {_ms(m['cent_mm'])} | "
+                         f"{_ms(m['smad_mm'])} | {_ms(m['dice'], 1, 100.0)} |")
     return "\n".join(lines)
 
 
@@ -118,6 +129,8 @@ def _markdown(summary: dict, figures: dict) -> str:
               "source body. Time: wall-clock of the method, the FE solve included, elastix's own time (its "
               "resolutions and the saving of its results, from its log) in brackets.", "",
               ladder_table(s), ""]
+    if any(r.get("by_label") for r in s["table"]):
+        lines += ["Per lesion label:", "", lesions_table(s), ""]
     if s["warnings"]:
         lines += ["## Warnings", ""] + [f"- {w}" for w in s["warnings"]] + [""]
     for t in s["targets"]:

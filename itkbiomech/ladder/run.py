@@ -401,6 +401,7 @@ def register_study(study, out, *, settings: LadderSettings = LadderSettings(), d
                                                                                t["hybrid_vs_fem"]]}
                     for t in per_target],
         "table": _table(per_target, s.alpha),
+        "tissues": {str(t.label): t.name for t in study.tissues},
         "warnings": warnings,
     }
     (out / "summary.json").write_text(strict_json(summary, indent=2))
@@ -685,6 +686,9 @@ def _table(per_target, alpha) -> list:
                  "folded_voxels": int(sum(r["folding"]["voxels"] for r in rows)),
                  "wall_s": float(sum(r["wall_s"] + (r["model_solve_s"] or 0.0) for r in rows)),
                  "elastix_s": None if rows[0]["elastix_s"] is None else float(sum(r["elastix_s"] for r in rows))}
+        entry["by_label"] = {str(lab): {k: _mean_se([le[k] for le in lesions if le["label"] == lab])
+                                        for k in ("cent_mm", "smad_mm", "dice")}
+                             for lab in sorted({le["label"] for le in lesions})}
         if all(r.get("truth") for r in rows):
             w = np.array([r["truth"]["n_voxels"] for r in rows], float)
             entry["truth_mean_mm"] = float(np.sum(w * [r["truth"]["mean_mm"] for r in rows]) / w.sum())

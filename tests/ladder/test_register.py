@@ -138,45 +138,56 @@ def test_cli_bad_input_exits_2_with_the_message(small_study_folder, tmp_path, ca
 # ------------------------------------------------------------------ the ladder on a twin with a known truth
 @pytest.fixture(scope="module")
 def ladder(tmp_path_factory):
-    """The no-effect compression twin (its recorded model is right up to the mesh) and its ladder, with the truth."""
+    """The weakly textured compression twin and its ladder, with the truth.
+
+    No hidden effect (the recorded model is right up to its mesh); the tissue
+    texture at 0.03 of the intensity, the scanner noise's level: like the
+    thesis' gel phantom, homogeneous but for its inclusions.
+    """
     root = tmp_path_factory.mktemp("ladder")
-    study, _ = generate_phantom(root / "study", PhantomSpec(effect="none", seed=1))
+    study, _ = generate_phantom(root / "study", PhantomSpec(effect="none", seed=1, texture=0.03))
     summary = register_study(study, root / "reg", truth=root / "study" / "truth",
                              settings=LadderSettings(ffd_iterations=150))
     return study, root, summary
 
 
 @pytest.mark.heavy
-def test_each_method_against_the_truth_field(ladder):
-    """The truth is the phantom's own field (4 mm... 7 mm truth mesh, fine anatomy), not the 10 mm model's:
-    the FE model alone is within its discretisation of it; the FFD refinement brings FEM+FFD closer to
-    the truth than FEM alone, and the images (block matching) rank them the same way; no transform
-    folds the body; the lesions are found by every method."""
+def test_the_ladder_against_the_truth_field(ladder):
+    """The truth is the phantom's own field (7 mm truth mesh of the fine anatomy), not the 10 mm model's.
+    Where the images hold little structure, physics matters (the thesis' table 3): the FE model alone
+    stays within its discretisation of the truth, and FEM and FEM+FFD both beat the FFD alone,
+    against the truth and by block matching; the FFD refinement pulls the textureless chest-wall layer
+    away from the truth, and the report says so (the images cannot see it there). No FE transform
+    folds the body; every method finds the lesions; every pair is tested on the same blocks."""
     study, root, s = ladder
     assert s["status"] == "complete" and s["methods"] == ["fem", "ffd", "hybrid"]
     rows = {r["name"]: r for r in s["targets"][0]["rows"]}
     assert set(rows) == {"fem", "ffd", "fem+ffd"}
+    truth = {k: r["truth"]["mean_mm"] for k, r in rows.items()}
+    bm = {k: r["block_matching"]["mean_mm"] for k, r in rows.items()}
+    assert truth["fem"] < 1.0 and max(truth.values()) < 4.0, truth
+    assert truth["fem"] < truth["ffd"] and truth["fem+ffd"] < truth["ffd"], truth
+    assert bm["fem"] < bm["ffd"] and bm["fem+ffd"] < bm["ffd"], bm
+    assert rows["fem"]["folding"]["voxels"] == 0
     for r in rows.values():
-        assert r["truth"]["mean_mm"] < 1.5, r["truth"]
-        assert r["folding"]["voxels"] == 0
         assert r["landmarks"]["dice"]["mean"] > 0.5
         assert r["block_matching"]["n"] > 1000
-    assert rows["fem+ffd"]["truth"]["mean_mm"] < rows["fem"]["truth"]["mean_mm"]
-    assert rows["fem+ffd"]["block_matching"]["mean_mm"] < rows["fem"]["block_matching"]["mean_mm"]
     assert rows["ffd"]["elastix_s"] > 0 and rows["ffd"]["wall_s"] >= rows["ffd"]["elastix_s"]
     # every pair is tested on the same blocks, with the test and the reason for it
     pairs = s["targets"][0]["comparisons"]
     assert {(c["a"], c["b"]) for c in pairs} == {("fem", "ffd"), ("fem", "fem+ffd"), ("ffd", "fem+ffd")}
-    bm = pairs[0]["block_matching"]
-    assert bm["test"] in ("paired t-test", "Wilcoxon signed-rank") and "Shapiro-Wilk" in bm["why"]
+    first = pairs[0]["block_matching"]
+    assert first["test"] in ("paired t-test", "Wilcoxon signed-rank") and "Shapiro-Wilk" in first["why"]
     assert len({c["block_matching"]["n"] for c in pairs}) == 1
     (h,) = s["targets"][0]["hybrid_vs_fem"]
     assert set(h["regions"]) == {"chest_wall", "skin", "interior"}
     for v in h["regions"].values():
         assert v["verdict"] in ("worse", "better", "no difference")
         assert v["truth_verdict"] in ("worse", "better", "no difference")
-    assert set(h["truth_worse_in"]) <= {"chest_wall", "skin", "interior"}
-    assert (root / "reg" / "report.md").is_file() and (root / "reg" / "ap_images.png").is_file()
+    assert "chest_wall" in h["truth_worse_in"], h["regions"]["chest_wall"]
+    report = (root / "reg" / "report.md").read_text()
+    assert "against the truth, worse in **chest_wall" in report
+    assert (root / "reg" / "ap_images.png").is_file() and (root / "reg" / "ap_truth_error.png").is_file()
 
 
 @pytest.mark.heavy
