@@ -4,9 +4,9 @@ One module per command, each with ``NAME``, ``HELP``, ``add_arguments(parser)``
 and ``run(args) -> int`` (the exit status); :data:`COMMANDS` is the registry
 the parser is built from. Exit status: 0 done (for ``verify``, every case
 passed), 2 bad input (a study, option or file that cannot be used, with its
-message), 3 a simulation that failed (with the value or step), 1 a failed
-verification case or a defect of itkbiomech (its traceback, and a request to
-report it).
+message), 3 a simulation or registration that failed (with the value, step or
+the end of elastix's log), 1 a failed verification case or a defect of
+itkbiomech (its traceback, and a request to report it).
 """
 
 from __future__ import annotations

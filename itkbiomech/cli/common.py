@@ -9,7 +9,7 @@ import traceback
 from pathlib import Path
 
 from ..diagnosis import DiagnosisSettings
-from ..errors import InputError, SolverError
+from ..errors import InputError, RegistrationError, SolverError
 from ..results import strict_json
 
 __all__ = ["EXIT_OK", "EXIT_DEFECT", "EXIT_BAD_INPUT", "EXIT_SIMULATION_FAILED", "to_json", "progress",
@@ -22,7 +22,8 @@ EXIT_OK = 0
 EXIT_DEFECT = 1
 #: Exit status: bad input (a study, an option or a file that cannot be used), with its message.
 EXIT_BAD_INPUT = 2
-#: Exit status: a simulation that failed (a Newton solve that did not converge), with the value or step.
+#: Exit status: a simulation that failed (a Newton solve that did not converge), with the value or step, or an
+#: elastix registration that failed, with the end of its log.
 EXIT_SIMULATION_FAILED = 3
 
 
@@ -41,8 +42,8 @@ def report_errors(fn) -> int:
 
     Bad input (a study folder, option or file that cannot be used) ends with
     its message and :data:`EXIT_BAD_INPUT`; a simulation that fails (a
-    Newton solve that does not converge) with its message and
-    :data:`EXIT_SIMULATION_FAILED`; anything else is a defect: its
+    Newton solve that does not converge) or an elastix registration that
+    fails, with its message and :data:`EXIT_SIMULATION_FAILED`; anything else is a defect: its
     traceback and :data:`EXIT_DEFECT`.
     """
     try:
@@ -52,6 +53,9 @@ def report_errors(fn) -> int:
         return EXIT_BAD_INPUT
     except SolverError as exc:
         print(f"itkbiomech: simulation failed: {exc}", file=sys.stderr)
+        return EXIT_SIMULATION_FAILED
+    except RegistrationError as exc:
+        print(f"itkbiomech: registration failed: {exc}", file=sys.stderr)
         return EXIT_SIMULATION_FAILED
     except (KeyboardInterrupt, SystemExit):
         raise

@@ -343,47 +343,28 @@ def register_study(study, out, *, settings: LadderSettings = LadderSettings(), d
     src_body = image_from_array((itk.array_from_image(src_labels) > 0).astype(np.uint8), g)
     element_mm = element_mm or 5.0 * float(np.min(g.spacing))
     mesh = model_mesh(itk.array_from_image(src_labels), g, element_mm, study.chest_wall) if specs else None
-    if mesh is not None:
-        say(f"study {study.name!r}: model mesh {mesh.n_elements} hexahedra ({element_mm:g} mm, {3 * mesh.n_nodes} "
-            f"DOFs); models {', '.join(specs)}; methods {', '.join(s.methods)}")
+    say(f"study {study.name!r}: " + (f"model mesh {mesh.n_elements} hexahedra ({element_mm:g} mm, "
+                                      f"{3 * mesh.n_nodes} DOFs); models {', '.join(specs)}; " if mesh else "")
+        + f"methods {', '.join(s.methods)}")
     overrides = {"MaximumNumberOfIterations": s.ffd_iterations} if s.ffd_iterations else None
-    n_models = len(specs)
     targets, per_target = [], []
-    for scan in study.targets:
-        td = _target(study, scan, truth_paths.get(scan.name), s)
-        targets.append(td)
-        bmm = block_mm or 5.0 * float(np.min(image_grid(td.image).spacing))
-        folder = out / scan.name
-        folder.mkdir(exist_ok=True)
-        rows, fe = [], {}
-        for model, (spec, _) in specs.items():
-            t0 = time.perf_counter()
-            details = {}
-            x = simulate(mesh, spec, study, scan, details=details)
-            wall = time.perf_counter() - t0
-            warnings.extend(_solve_warnings(scan.name, model, details))
-            fe[model] = (fe_displacement_field(mesh, x, image_grid(td.image), outside="nearest"), wall)
-            say(f"target {scan.name!r}: {model} model solved in {wall:.1f} s")
-        for method in ("fem", "ffd", "hybrid"):
-            if method not in s.methods:
-                continue
-            for model in (specs if method != "ffd" else [None]):
-                name = method_name(method, model, n_models)
-                t0 = time.perf_counter()
-                row = _run_method(method, model, name, source, src_labels, src_body, td, fe, s, overrides)
-                row.update(target=scan.name, model=model,
-                           model_solve_s=None if model is None else round(fe[model][1], 2))
-                _measure(row, td, study, bmm, s, folder, source_grid=g)
-                rows.append(row)
-                bm = row["block_matching"]
-                say(f"target {scan.name!r}: {name}: block matching {bm['mean_mm']:.2f} +- {bm['se_mm']:.2f} mm "
-                    f"(n = {bm['n']}), {row['folding']['voxels']} folded voxels"
-                    + (f", {row['truth']['mean_mm']:.2f} mm from the truth" if row.get("truth") else "")
-                    + f" ({time.perf_counter() - t0:.1f} s)")
-                warnings.extend(row.pop("_warnings", []))
-        per_target.append({"target": scan.name, "block_mm": bmm, "rows": rows,
-                           "comparisons": _comparisons(rows, s.alpha),
-                           "hybrid_vs_fem": _hybrid_vs_fem(rows, td, s.alpha)})
+    done = []                   # the rows measured so far: a failure later writes them to summary.json
+    try:
+        for scan in study.targets:
+            td = _target(study, scan, truth_paths.get(scan.name), s)
+            targets.append(td)
+            per_target.append(_ladder_of_target(study, scan, td, block_mm, specs, mesh, s, overrides, source,
+                                                src_labels, src_body, out, warnings, done, say))
+    except BaseException as exc:
+        partial = {"study": study.name, "root": str(study.root), "status": "failed",
+                   "error": f"{type(exc).__name__}: {exc}", "seconds": round(time.perf_counter() - t_start, 1),
+                   "rows": [_public(r) for r in done], "warnings": warnings}
+        try:
+            (out / "summary.json").write_text(strict_json(partial, indent=2))
+            say(f"registration ladder failed ({type(exc).__name__}); what was measured is in {out / 'summary.json'}")
+        except Exception as write_exc:  # never mask the original error
+            log.error("could not write the partial summary: %s", write_exc)
+        raise
 
     summary = {
         "study": study.name, "root": str(study.root), "status": "complete",
@@ -411,6 +392,43 @@ def register_study(study, out, *, settings: LadderSettings = LadderSettings(), d
     (out / "summary.json").write_text(strict_json(summary, indent=2))
     say(f"registration ladder written to {out} in {summary['seconds']:.0f} s")
     return summary
+
+
+def _ladder_of_target(study, scan, td, block_mm, specs, mesh, s, overrides, source, src_labels, src_body, out,
+                      warnings, done, say) -> dict:
+    """Every method on one target: the FE solves, the registrations, their measures and comparisons."""
+    bmm = block_mm or 5.0 * float(np.min(image_grid(td.image).spacing))
+    folder = out / scan.name
+    folder.mkdir(exist_ok=True)
+    rows, fe = [], {}
+    for model, (spec, _) in specs.items():
+        t0 = time.perf_counter()
+        details = {}
+        x = simulate(mesh, spec, study, scan, details=details)
+        wall = time.perf_counter() - t0
+        warnings.extend(_solve_warnings(scan.name, model, details))
+        fe[model] = (fe_displacement_field(mesh, x, image_grid(td.image), outside="nearest"), wall)
+        say(f"target {scan.name!r}: {model} model solved in {wall:.1f} s")
+    for method in ("fem", "ffd", "hybrid"):
+        if method not in s.methods:
+            continue
+        for model in (specs if method != "ffd" else [None]):
+            name = method_name(method, model, len(specs))
+            t0 = time.perf_counter()
+            row = _run_method(method, model, name, source, src_labels, src_body, td, fe, s, overrides)
+            row.update(target=scan.name, model=model,
+                       model_solve_s=None if model is None else round(fe[model][1], 2))
+            _measure(row, td, bmm, folder)
+            rows.append(row)
+            done.append(row)
+            bm = row["block_matching"]
+            say(f"target {scan.name!r}: {name}: block matching {bm['mean_mm']:.2f} +- {bm['se_mm']:.2f} mm "
+                f"(n = {bm['n']}), {row['folding']['voxels']} folded voxels"
+                + (f", {row['truth']['mean_mm']:.2f} mm from the truth" if row.get("truth") else "")
+                + f" ({time.perf_counter() - t0:.1f} s)")
+            warnings.extend(row.pop("_warnings", []))
+    return {"target": scan.name, "block_mm": bmm, "rows": rows, "comparisons": _comparisons(rows, s.alpha),
+            "hybrid_vs_fem": _hybrid_vs_fem(rows, td, s.alpha)}
 
 
 def _float(image):
@@ -496,7 +514,7 @@ def _run_method(method, model, name, source, src_labels, src_body, td: _Target, 
     return row
 
 
-def _measure(row, td: _Target, study, block_mm, s: LadderSettings, folder: Path, *, source_grid) -> None:
+def _measure(row, td: _Target, block_mm, folder: Path) -> None:
     """Block matching, lesion measures, the Jacobian and folding, the truth error; the files of one row."""
     import itk
 

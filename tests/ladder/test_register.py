@@ -216,3 +216,27 @@ def test_written_transforms_are_what_was_measured(ladder):
         mask = itk.array_from_image(itk.imread(str(root / "reg" / f["field_mask"]))) > 0
         assert np.abs(warped - ours)[mask].max() < 1e-3 * np.abs(ours).max(), r["name"]
     assert (root / "study" / "truth" / truth_field_name("ap")).is_file()
+
+
+def test_a_failed_ladder_keeps_what_it_measured(small_study_folder, tmp_path, monkeypatch, capsys):
+    """An elastix failure after the FE rows were measured: summary.json keeps them with the error, and the
+    command exits 3 with elastix's message (not a traceback)."""
+    from itkbiomech.cli import main
+    from itkbiomech.errors import RegistrationError
+    from itkbiomech.ladder import run
+
+    def broken(*args, **kwargs):
+        raise RegistrationError("elastix failed in ffd registration: out of samples", log="")
+
+    monkeypatch.setattr(run, "ffd_registration", broken)
+    # the small study's FE "solution" is the identity (its chest wall is not on the body's back)
+    monkeypatch.setattr(run, "simulate", lambda mesh, spec, study, scan, details: mesh.nodes.copy())
+    out = tmp_path / "out"
+    assert main(["register", str(small_study_folder), "--out", str(out), "--element-mm", "4",
+                 "--block-mm", "4"]) == 3
+    assert "registration failed: elastix failed in ffd registration" in capsys.readouterr().err
+    partial = json.loads((out / "summary.json").read_text())
+    assert partial["status"] == "failed" and "out of samples" in partial["error"]
+    assert [r["name"] for r in partial["rows"]] == ["fem"]
+    assert partial["rows"][0]["block_matching"]["n"] >= 0
+    assert (out / "cc" / "fem_transform.h5").is_file()
