@@ -251,19 +251,7 @@ def _check_element_size(study, s: DiagnosisSettings) -> None:
 
 
 def _target_data(study, scan):
-    import itk
-
-    img = study.read_image(scan.image)
-    img = itk.cast_image_filter(img, ttype=(type(img), itk.Image[itk.F, 3]))
-    labels = None
-    if scan.labels:
-        labels = study.read_image(scan.labels)
-        mask = itk.array_from_image(labels) > 0
-    else:
-        a = itk.array_from_image(img)
-        mask = a > 0.3 * np.percentile(a, 99)
-    if not mask.any():
-        raise InputError(f"target {scan.name!r}: the body mask is empty")
+    img, labels, mask = study.read_scan(scan)
     return TargetData(scan.name, img, mask, labels, study.landmarks(scan))
 
 

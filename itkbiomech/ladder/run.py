@@ -440,17 +440,8 @@ def _float(image):
 def _target(study, scan, truth_path, s: LadderSettings) -> _Target:
     import itk
 
-    img = _float(study.read_image(scan.image))
+    img, labels, mask = study.read_scan(scan)
     grid = image_grid(img)
-    labels = None
-    if scan.labels:
-        labels = study.read_image(scan.labels)
-        mask = itk.array_from_image(labels) > 0
-    else:
-        a = itk.array_from_image(img)
-        mask = a > 0.3 * np.percentile(a, 99)
-    if not mask.any():
-        raise InputError(f"target {scan.name!r}: the body mask is empty")
     regions = _region_map(study, grid, mask, s)
     truth = truth_mask = None
     if truth_path is not None:

@@ -294,7 +294,7 @@ def _ms_cell(d, scale=1.0, nd=2) -> str:
 
 
 def ladder_table(records) -> str:
-    """One row per twin and method: block matching, CENT, SMAD, DICE, the truth error, folding, time."""
+    """One row per twin and method: block matching, CENT, SMAD, DICE, the truth error, folding, time; the commands."""
     lines = ["| twin | method | block matching mm | chest-wall layer mm | CENT mm | SMAD mm | DICE % | truth error mm "
              "| folded voxels | time s (elastix s) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for rec in records:
@@ -304,6 +304,8 @@ def ladder_table(records) -> str:
                          f"{_ms_cell(rec['chest_wall_bm'].get(r['name']))} | {_ms_cell(r['cent_mm'])} | "
                          f"{_ms_cell(r['smad_mm'])} | {_ms_cell(r['dice'], 100.0, 1)} | "
                          f"{_mm(r.get('truth_mean_mm'))} | {r['folded_voxels']} | {t} |")
+    lines.append("")
+    lines += [f"- {rec['name']}: `{rec['command']}` at {rec['version']} ({rec['seconds']:.0f} s)" for rec in records]
     return "\n".join(lines)
 
 
@@ -330,6 +332,12 @@ def pose_table(record: dict) -> str:
              f"{r['roll_deg']:g} deg, yaw {r['yaw_deg']:.2f} deg.", "",
              "| stage | tumour SMAD mm |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in record["smad_mm"].items()]
+    if record.get("c1_curve"):
+        lines += ["", "The stiffness sweep at the recovered pose:", "", "| C1 Pa | NCC | tumour SMAD mm |",
+                  "|---|---|---|"]
+        lines += [f"| {c['c1_pa']:g} | {c['ncc']:.4f} | {c['smad_mm']:.2f} |" for c in record["c1_curve"]]
+    lines.append("")
+    lines.append(f"`{record.get('command', '')}` at {record.get('version', '')}.")
     return "\n".join(lines)
 
 

@@ -361,6 +361,28 @@ class Study:
         except Exception as exc:            # ITK raises RuntimeError with its own text
             raise StudyError(f"cannot read {p}: {exc}") from None
 
+    def read_scan(self, scan: Scan) -> tuple:
+        """A scan's image (``itk.Image[F, 3]``), its labels (``itk.Image`` or None) and its body mask.
+
+        The mask (bool array, numpy order) is the labels' non-zero voxels;
+        without labels, the voxels above 30 % of the image's 99th
+        percentile. An empty mask is refused.
+        """
+        import itk
+
+        img = self.read_image(scan.image)
+        img = itk.cast_image_filter(img, ttype=(type(img), itk.Image[itk.F, 3]))
+        labels = None
+        if scan.labels:
+            labels = self.read_image(scan.labels)
+            mask = itk.array_from_image(labels) > 0
+        else:
+            a = itk.array_from_image(img)
+            mask = a > 0.3 * np.percentile(a, 99)
+        if not mask.any():
+            raise StudyError(f"scan {scan.name!r}: the body mask is empty ({scan.labels or scan.image})")
+        return img, labels, mask
+
     def landmarks(self, scan: Scan) -> dict:
         """The scan's landmarks, name -> (x, y, z) mm ({} when it has none)."""
         return read_landmarks(self.path(scan.landmarks)) if scan.landmarks else {}
