@@ -222,6 +222,7 @@ def _target_figures(t, td, out: Path) -> list:  # noqa: C901 (one block per figu
             ax.imshow(np.where(fold, 1.0, np.nan), origin="lower", extent=ext, cmap="gray_r", vmin=0, vmax=1)
         ax.set_title(f"{r['name']}: {r['folding']['voxels']} folded", fontsize=9)
     fig.colorbar(im, ax=axes[0], shrink=0.8, label="Jacobian determinant")
+    _label_axes(axes)
     save(fig, f"{td.name}_jacobian.png")
 
     # FEM+FFD against FEM
@@ -247,6 +248,7 @@ def _target_figures(t, td, out: Path) -> list:  # noqa: C901 (one block per figu
             im = axes[0, 1].imshow(d, origin="lower", extent=ext, cmap="RdBu_r", vmin=-v, vmax=v)
             fig.colorbar(im, ax=axes[0, 1], shrink=0.8, label="truth error change (mm)")
             axes[0, 1].set_title("the same, against the truth", fontsize=9)
+        _label_axes(axes)
         save(fig, f"{td.name}_hybrid_vs_fem{'' if len(t['hybrid_vs_fem']) == 1 else '_' + _stem(h['model'])}.png")
 
     # error vectors per method
@@ -264,8 +266,15 @@ def _target_figures(t, td, out: Path) -> list:  # noqa: C901 (one block per figu
             im = ax.imshow(r["_truth_error"][k], origin="lower", extent=ext, cmap="magma", vmin=0, vmax=vmax)
             ax.set_title(f"{r['name']}: {r['truth']['mean_mm']:.2f} mm mean", fontsize=9)
         fig.colorbar(im, ax=axes[0], shrink=0.8, label="distance from the true source point (mm)")
+        _label_axes(axes)
         save(fig, f"{td.name}_truth_error.png")
     return files
+
+
+def _label_axes(axes):
+    for ax in np.ravel(axes):
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
 
 
 def _extent(grid):
