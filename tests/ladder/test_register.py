@@ -240,3 +240,29 @@ def test_a_failed_ladder_keeps_what_it_measured(small_study_folder, tmp_path, mo
     assert [r["name"] for r in partial["rows"]] == ["fem"]
     assert partial["rows"][0]["block_matching"]["n"] >= 0
     assert (out / "cc" / "fem_transform.h5").is_file()
+
+
+def test_regions_are_the_chest_wall_layer_then_the_skin_layer_then_the_interior():
+    """A 40 x 40 x 40 mm box of 2 mm voxels on the wall x = 0: voxels within 8 mm of the wall are the
+    chest-wall layer (even at the box's side faces), the others within 5 mm of the box's surface (the
+    distance transform's depth) the skin layer, the rest the interior."""
+    from types import SimpleNamespace
+
+    from itkbiomech.ladder.run import REGIONS, _region_map
+    from itkbiomech.studies.folder import ChestWall
+
+    grid = ImageGrid((30, 30, 30), np.full(3, 2.0), np.array([-9.0, -29.0, -29.0]), np.eye(3))
+    x, y, z = np.moveaxis(grid.physical_points(), -1, 0)
+    mask = (x >= 0) & (x <= 40) & (np.abs(y) <= 20) & (np.abs(z) <= 20)
+    study = SimpleNamespace(chest_wall=ChestWall("fixed", (0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
+    reg = _region_map(study, grid, mask, LadderSettings())
+
+    def at(px, py, pz):
+        k = np.argmin((x - px) ** 2 + (y - py) ** 2 + (z - pz) ** 2)
+        return REGIONS[reg.ravel()[k]]
+
+    assert at(5, 1, 1) == "chest_wall" and at(5, 19, 1) == "chest_wall"
+    assert at(21, 19, 1) == "skin" and at(39, 1, 1) == "skin"
+    assert at(21, 1, 1) == "interior" and at(31, 9, -9) == "interior"
+    no_wall = _region_map(SimpleNamespace(chest_wall=None), grid, mask, LadderSettings())
+    assert set(np.unique(no_wall[mask])) == {1, 2}
