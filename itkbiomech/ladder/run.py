@@ -422,8 +422,9 @@ def _ladder_of_target(study, scan, td, block_mm, specs, mesh, s, overrides, sour
             rows.append(row)
             done.append(row)
             bm = row["block_matching"]
-            say(f"target {scan.name!r}: {name}: block matching {bm['mean_mm']:.2f} +- {bm['se_mm']:.2f} mm "
-                f"(n = {bm['n']}), {row['folding']['voxels']} folded voxels"
+            said = "no block matched" if not bm["n"] else \
+                f"block matching {bm['mean_mm']:.2f} +- {bm['se_mm']:.2f} mm (n = {bm['n']})"
+            say(f"target {scan.name!r}: {name}: {said}, {row['folding']['voxels']} folded voxels"
                 + (f", {row['truth']['mean_mm']:.2f} mm from the truth" if row.get("truth") else "")
                 + f" ({time.perf_counter() - t0:.1f} s)")
             warnings.extend(row.pop("_warnings", []))
@@ -450,6 +451,8 @@ def _target(study, scan, truth_path, s: LadderSettings) -> _Target:
             raise InputError(f"--truth field {truth_path} does not lie on target {scan.name!r}'s image grid")
         truth = vector_array(field)
         truth_mask = itk.array_from_image(itk.imread(str(mask_path(truth_path)))) > 0
+        if not (truth_mask & mask).any():
+            raise InputError(f"--truth field {truth_path}: its body mask does not overlap target {scan.name!r}'s body")
     return _Target(scan.name, img, mask, labels, study.landmarks(scan), regions, truth, truth_mask)
 
 
@@ -482,7 +485,7 @@ def _run_method(method, model, name, source, src_labels, src_body, td: _Target, 
     row = {"name": name, "method": {"hybrid": "fem+ffd"}.get(method, method), "_warnings": []}
     if method == "fem":
         field, _ = fe[model]
-        transform, wall, elastix = field.transform, 0.0, None
+        transform, elastix = field.transform, None
         t0 = time.perf_counter()
         warped = warp_image(source, transform, reference_image=ref)
         body = field.mask
@@ -514,7 +517,10 @@ def _measure(row, td: _Target, block_mm, folder: Path) -> None:
     f = block_matching(td.image, row["_warped"], fixed_mask=fixed_mask, moving_mask=row["_body"],
                        final_block_mm=block_mm)
     mags = f.magnitudes
-    d = describe(mags) if len(mags) else {"mean": float("nan"), "se": float("nan"), "n": 0}
+    d = describe(mags) if len(mags) else {"mean": None, "se": None, "n": 0}
+    if not len(mags):
+        row["_warnings"].append(f"target {td.name!r}, {row['name']}: no block matched (the warped source and the "
+                                "target share no textured block); its block-matching error is unknown")
     centres = f.centres[f.valid]
     idx = np.clip(np.rint(grid.physical_to_index(centres)).astype(int)[:, ::-1], 0, np.array(grid.shape) - 1)
     block_region = td.regions[tuple(idx.T)] if len(idx) else np.zeros(0, np.int8)
@@ -528,9 +534,10 @@ def _measure(row, td: _Target, block_mm, folder: Path) -> None:
     jac = jacobian_determinant_array(row["_disp"], grid)
     # inside the target body and the method's own (warped) body: outside the FE body the field is only the
     # nearest body voxel's, an extension, not the model's prediction
-    folded = (jac <= 0) & td.mask & (itk.array_from_image(row["_body"]) > 0)
+    inside = td.mask & (itk.array_from_image(row["_body"]) > 0)
+    folded = (jac <= 0) & inside
     row["folding"] = {"voxels": int(folded.sum()), "voxels_in_image": int((jac <= 0).sum()),
-                      "min_det": float(jac[td.mask].min()),
+                      "min_det": float(jac[inside].min()) if inside.any() else None,
                       "regions": {r: int(folded[td.regions == k].sum()) for k, r in enumerate(REGIONS)}}
     if row["folding"]["voxels"]:
         row["_warnings"].append(f"target {td.name!r}, {row['name']}: the transform folds {row['folding']['voxels']} "
