@@ -266,3 +266,20 @@ def test_regions_are_the_chest_wall_layer_then_the_skin_layer_then_the_interior(
     assert at(21, 1, 1) == "interior" and at(31, 9, -9) == "interior"
     no_wall = _region_map(SimpleNamespace(chest_wall=None), grid, mask, LadderSettings())
     assert set(np.unique(no_wall[mask])) == {1, 2}
+
+
+def test_the_ffd_alone_needs_no_model(small_study_folder, tmp_path):
+    """``--methods ffd``: elastix alone on the small study (no FE model is built or solved), its files and
+    timing; the table pools the one target."""
+    from itkbiomech.studies.folder import read_study
+
+    s = register_study(read_study(small_study_folder), tmp_path / "out",
+                       settings=LadderSettings(methods="ffd", models=(), ffd_iterations=5, block_mm=4.0))
+    assert s["models"] == {} and s["mesh"] is None
+    (row,) = s["targets"][0]["rows"]
+    assert row["name"] == "ffd" and row["model"] is None and row["elastix_s"] > 0
+    assert s["targets"][0]["comparisons"] == [] and s["targets"][0]["hybrid_vs_fem"] == []
+    assert [r["name"] for r in s["table"]] == ["ffd"]
+    assert s["table"][0]["block_matching"]["n"] == row["block_matching"]["n"]
+    for f in row["files"].values():
+        assert (tmp_path / "out" / f).is_file(), f
