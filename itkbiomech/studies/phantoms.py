@@ -807,6 +807,7 @@ def generate_phantom(out, spec: PhantomSpec = PhantomSpec(), *, progress=None, r
                          anatomy)
     (out / "truth" / "truth.json").write_text(json.dumps({**truth.to_json(), "truth_spec": truth_model.describe(),
                                                           "truth_mesh_elements": mesh.n_elements,
+                                                          "texture": spec.texture,
                                                           "truth_negative_eigenvalues": stability}, indent=2))
     say(f"wrote {out / 'study.toml'}")
 

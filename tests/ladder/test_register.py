@@ -216,6 +216,7 @@ def test_written_transforms_are_what_was_measured(ladder):
         mask = itk.array_from_image(itk.imread(str(root / "reg" / f["field_mask"]))) > 0
         assert np.abs(warped - ours)[mask].max() < 1e-3 * np.abs(ours).max(), r["name"]
     assert (root / "study" / "truth" / truth_field_name("ap")).is_file()
+    assert json.loads((root / "study" / "truth" / "truth.json").read_text())["texture"] == 0.03
 
 
 def test_a_failed_ladder_keeps_what_it_measured(small_study_folder, tmp_path, monkeypatch, capsys):
