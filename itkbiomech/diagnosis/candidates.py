@@ -268,10 +268,17 @@ class CandidateFit:
     seconds: float
     error: str | None = None
     uncertainty: dict = dataclasses.field(default_factory=dict)
+    #: Per target, where the model computes an unloaded state: its :data:`UNLOADED_KEYS` (as
+    #: :func:`~itkbiomech.model.simulate` reports them) at the fitted parameters.
+    unloaded: dict = dataclasses.field(default_factory=dict)
 
     @property
     def parameters(self) -> dict:
         return self.candidate.physical(self.theta)
+
+
+#: What :func:`~itkbiomech.model.simulate` reports of an unloaded state, kept per target with each fit.
+UNLOADED_KEYS = ("unloaded_converged", "unloaded_max_error_mm", "unloaded_rms_error_mm")
 
 
 def _objective_rows(corr, region):
@@ -340,14 +347,18 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
         if key in cache:
             return cache[key]
         s = candidate.apply(spec, theta)
-        pos, res = {}, {}
+        pos, res, unl = {}, {}, {}
         try:
             for c in corr:
+                det = {}
                 x = simulate(mesh, s, study, targets[c.target],
-                             warm=last["pos"].get(c.target) if candidate.warm else None)
+                             warm=last["pos"].get(c.target) if candidate.warm else None, details=det,
+                             check_stability=False)
                 n_solves[0] += 1
                 pos[c.target] = x
                 res[c.target] = c.residuals(mesh, x)
+                if "unloaded_converged" in det:
+                    unl[c.target] = {k: det[k] for k in UNLOADED_KEYS}
         except SolverError as exc:
             n_solves[0] += 1
             if "vec" not in worst:
@@ -359,13 +370,13 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
             log.info("candidate %s: no solution at %s (%s); step rejected", candidate.effect,
                      np.round(theta, 4).tolist(), exc)
             failed.add(key)
-            cache[key] = (2.0 * worst["vec"], None, None, s)
+            cache[key] = (2.0 * worst["vec"], None, None, s, {})
             return cache[key]
         last["pos"] = pos
         vec = np.concatenate([res[c.target][r].ravel() for c, r in zip(corr, rows)])
         if "vec" not in worst or vec @ vec > worst["vec"] @ worst["vec"]:
             worst["vec"] = vec
-        cache[key] = (vec, res, pos, s)
+        cache[key] = (vec, res, pos, s, unl)
         return cache[key]
 
     evaluations = []
@@ -426,9 +437,9 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
                 near = min(jacobians, key=lambda k: float(np.linalg.norm(np.asarray(k) - theta)))
                 sens = np.sqrt((jacobians[near] ** 2).sum(axis=0) / (jacobians[near].shape[0] / 3))
                 unc = candidate.uncertainty(theta, _standard_errors(r, corr, rows), sens, resolution_mm)
-        vec, res, pos, s = evaluate(theta)
+        vec, res, pos, s, unl = evaluate(theta)
         return CandidateFit(candidate.effect, candidate, np.asarray(theta), s, res, pos, evaluations, n_solves[0],
-                            time.perf_counter() - t0, uncertainty=unc)
+                            time.perf_counter() - t0, uncertainty=unc, unloaded=unl)
     except (SolverError, InputError) as exc:
         log.warning("candidate %s failed: %s", candidate.effect, exc)
         return CandidateFit(candidate.effect, candidate, start, None, {}, {}, evaluations,

@@ -54,7 +54,15 @@ from ..mesh.locate import PointLocator
 from ..metrics.landmarks import inclusion_measures
 from ..metrics.similarity import ncc
 from ..metrics.statistics import describe
-from ..model import baseline_spec, block_edge_mm, model_mesh, resolve_chest_wall, simulate, supports_beyond_plates
+from ..model import (
+    baseline_spec,
+    block_edge_mm,
+    model_mesh,
+    resolve_chest_wall,
+    simulate,
+    supports_beyond_plates,
+    unloaded_warning,
+)
 from ..report import write_report
 from ..studies.folder import Study, check_image_file, read_study
 from ..units import M_TO_MM
@@ -482,6 +490,10 @@ def _solve_baseline(study, setup: Setup, say, partial) -> Baseline:
         details = {}
         base_pos[t.name] = simulate(mesh, spec0, study, study.target(t.name), details=details)
         negative[t.name] = details["negative_eigenvalues"]
+        w = unloaded_warning(details, f"the baseline for target {t.name!r}")
+        if w:
+            warnings.append(w)
+            say(f"warning: {w}")
     say(f"baseline model solved in {time.perf_counter() - t0:.1f} s")
     partial["baseline_negative_eigenvalues"] = negative
     for name, n_neg in negative.items():
@@ -552,6 +564,11 @@ def _climb_ladder(study, s, setup: Setup, base: Baseline, executor, say, partial
             break
         _claim(s, base, ladder, ranked, rnd, say)
         fit = top["_fit"]
+        for name, u in fit.unloaded.items():
+            w = unloaded_warning(u, f"the model with {top['effect']} (round {rung + 1}) for target {name!r}")
+            if w:
+                setup.warnings.append(w)
+                say(f"warning: {w}")
         spec, pos, res = fit.spec, fit.positions, fit.residuals
         steps.append({"name": " + ".join(["baseline"] + ladder.adopted), "spec": spec, "positions": pos,
                       "residuals": res, "adds": top["effect"], "parameters": top["parameters"]})
@@ -593,7 +610,7 @@ def _score(f, landscapes, cur, ind, near, corr) -> dict:
     entry = {"effect": f.effect, "description": f.candidate.description, "parameters": f.parameters,
              "n_solves": f.n_solves, "seconds": round(f.seconds, 1),
              "landscape": landscapes.get(f.candidate, f.evaluations), "error": f.error,
-             "uncertainty": f.uncertainty}
+             "uncertainty": f.uncertainty, "unloaded": f.unloaded or None}
     if f.error is None:
         m = _mags(f.residuals, corr)
         entry.update(mean_mm=float(m.mean()), gain_mm=float(cur.mean() - m.mean()),

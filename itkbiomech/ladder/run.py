@@ -55,7 +55,15 @@ from ..itk_adapters import image_from_array, image_grid, vector_array, vector_im
 from ..metrics.blockmatching import block_matching, independent_blocks
 from ..metrics.landmarks import inclusion_measures
 from ..metrics.statistics import compare_models, describe
-from ..model import ModelSpec, baseline_spec, model_mesh, resolve_chest_wall, simulate, wall_signed_distance_mm
+from ..model import (
+    ModelSpec,
+    baseline_spec,
+    model_mesh,
+    resolve_chest_wall,
+    simulate,
+    unloaded_warning,
+    wall_signed_distance_mm,
+)
 from ..registration import ffd_registration, hybrid_registration
 from ..results import strict_json
 from ..studies.folder import Study, read_study
@@ -473,9 +481,9 @@ def _solve_warnings(target, model, details) -> list:
     if details.get("negative_eigenvalues"):
         out.append(f"target {target!r}, {model} model: the FE equilibrium is unstable (its tangent has "
                    f"{details['negative_eigenvalues']} negative eigenvalue(s)); its transform is as fragile")
-    if details.get("unloaded_converged") is False:
-        out.append(f"target {target!r}, {model} model: the unloaded state did not converge (best maximum error "
-                   f"{details['unloaded_max_error_mm']:.2f} mm); the FE transform starts from it")
+    w = unloaded_warning(details, f"the {model} model for target {target!r}")
+    if w:
+        out.append(w)
     return out
 
 

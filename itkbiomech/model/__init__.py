@@ -23,9 +23,9 @@ SI (m).
 from .chest_wall import chest_wall_faces, chest_wall_nodes, wall_master, wall_signed_distance_mm
 from .mesh import block_edge_mm, body_signed_distance, model_mesh
 from .problem import PLATE_CN, build_problem, supports_beyond_plates
-from .solve import simulate, solver_settings
+from .solve import simulate, solver_settings, unloaded_warning
 from .spec import SILICONE_OGDEN_ALPHA, ModelSpec, baseline_spec, resolve_chest_wall
 
 __all__ = ["SILICONE_OGDEN_ALPHA", "ModelSpec", "baseline_spec", "resolve_chest_wall", "wall_master", "wall_signed_distance_mm",
            "chest_wall_nodes", "chest_wall_faces", "model_mesh", "body_signed_distance", "block_edge_mm",
-           "PLATE_CN", "build_problem", "supports_beyond_plates", "simulate", "solver_settings"]
+           "PLATE_CN", "build_problem", "supports_beyond_plates", "simulate", "solver_settings", "unloaded_warning"]

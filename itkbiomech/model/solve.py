@@ -14,7 +14,7 @@ from ..units import M_TO_MM
 from .problem import build_problem
 from .spec import ModelSpec
 
-__all__ = ["solver_settings", "simulate"]
+__all__ = ["solver_settings", "simulate", "unloaded_warning"]
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +60,8 @@ def _solve(problem, *, n_steps, warm=None, check_stability=False):
 
 def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 6,
              details: dict | None = None, unloading_iterations: int = 30,
-             unloading_tolerance_mm: float = 0.02, unloading_stall: int | None = None) -> np.ndarray:
+             unloading_tolerance_mm: float = 0.02, unloading_stall: int | None = None,
+             check_stability: bool | None = None) -> np.ndarray:
     """Target positions (m) of the mesh nodes, shape (n_nodes, 3); ``mesh`` is the source (imaged) configuration.
 
     With ``spec.loaded`` the unloaded state under the source gravity comes
@@ -101,6 +102,9 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         Stop the unloaded state's iterations when its best error has not
         dropped by 2 % in this many (see
         :func:`~itkbiomech.mechanics.inverse.unloaded_reference`).
+    check_stability : bool, optional
+        Count the negative eigenvalues of the converged tangent (one more
+        factorisation); default: whenever ``details`` is given.
     """
     ref = mesh
     if spec.loaded:
@@ -128,8 +132,22 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         # frictional plates: the path matters (a tied wall does not: its
         # springs hold the reference, wherever Newton starts)
         warm = None
-    sol = _solve(prob, n_steps=n_steps, warm=warm, check_stability=details is not None)
-    if details is not None:
+    stability = details is not None if check_stability is None else bool(check_stability)
+    sol = _solve(prob, n_steps=n_steps, warm=warm, check_stability=stability)
+    if details is not None and stability:
         details["negative_eigenvalues"] = sol.negative_eigenvalues
     return np.asarray(sol.positions)
 
+
+
+def unloaded_warning(details: dict, what: str) -> str | None:
+    """The warning for an unloaded state that did not converge (``details`` of :func:`simulate`), or None.
+
+    ``what`` names the model and target (``"the baseline for target 'supine'"``).
+    """
+    if details.get("unloaded_converged") is not False:
+        return None
+    return (f"the unloaded state of {what} did not converge: reloading it misses the imaged shape by up to "
+            f"{details['unloaded_max_error_mm']:.2f} mm (RMS {details['unloaded_rms_error_mm']:.2f} mm); the "
+            "predictions start from the best state found, so errors of that size are the unloading's, not the "
+            "physics'")

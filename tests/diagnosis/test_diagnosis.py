@@ -39,8 +39,10 @@ from itkbiomech.model import (
     build_problem,
     chest_wall_nodes,
     model_mesh,
+    simulate,
     solver_settings,
     supports_beyond_plates,
+    unloaded_warning,
     wall_signed_distance_mm,
 )
 from itkbiomech.report import _floor_sentence
@@ -174,7 +176,7 @@ def test_standard_errors_match_ordinary_least_squares():
 
 def test_a_trial_point_without_solution_is_a_rejected_step(monkeypatch):
     """The fit survives FE solves that fail at trial points (too soft to solve here) and ends at the truth."""
-    def simulate(mesh, spec, study, target, *, warm=None, n_steps=6):
+    def simulate(mesh, spec, study, target, *, warm=None, n_steps=6, details=None, check_stability=None):
         c = spec.c1_of(1) / 1000.0
         if c < 0.45:
             raise SolverError(f"no equilibrium at C1 x{c:.3f}")
@@ -198,6 +200,7 @@ def test_a_trial_point_without_solution_is_a_rejected_step(monkeypatch):
     assert fit.error is None, fit.error
     assert any(e["failed"] for e in fit.evaluations), fit.evaluations       # it did step into the gap
     assert fit.parameters["c1_factor"] == pytest.approx(0.5, rel=0.02)
+    assert fit.unloaded == {}                     # no unloaded state in this model
     # a start without solution is still a failed fit, with its message
     bad = fit_candidate(c, spec, None, study, [Corr()], {}, x0=[np.log(0.3)])
     assert bad.error is not None and "no equilibrium" in bad.error
@@ -618,3 +621,43 @@ def test_model_mesh_on_a_curved_chest_wall_surface(tmp_path):
     meshio.write(flipped, meshio.Mesh(m.points, [("triangle", m.cells_dict["triangle"][:, ::-1])]))
     with pytest.raises(InputError, match="face away from the body"):
         model_mesh(lab, grid, 10.0, ChestWall("fixed", surface=str(flipped)))
+
+
+def test_an_unloaded_state_that_did_not_converge_is_reported():
+    """The prone chest-wall phantom's loaded source with one unloading iteration and a tolerance no
+    iteration can reach: ``simulate`` says so (and checks stability only when asked), the warning gives
+    the size of the miss, and a candidate fit keeps it per target."""
+    study, lab, grid = recorded_setup(PhantomSpec(kind="chest-wall", seed=1))
+    mesh = model_mesh(lab, grid, 20.0, study.chest_wall)
+    spec = baseline_spec(study)
+    assert spec.loaded
+    d = {}
+    simulate(mesh, spec, study, study.targets[0], details=d, unloading_iterations=1, unloading_tolerance_mm=1e-6,
+             check_stability=False)
+    assert d["unloaded_converged"] is False and d["unloaded_max_error_mm"] > 1e-6
+    assert "negative_eigenvalues" not in d
+    w = unloaded_warning(d, "the baseline for target 'supine'")
+    assert w.startswith("the unloaded state of the baseline for target 'supine' did not converge")
+    assert f"{d['unloaded_max_error_mm']:.2f} mm" in w
+    assert unloaded_warning({"unloaded_converged": True}, "x") is None and unloaded_warning({}, "x") is None
+
+
+@pytest.mark.heavy
+def test_an_unconverged_baseline_unloading_is_a_warning_in_the_summary(none_study, tmp_path, monkeypatch):
+    """A baseline whose unloaded state did not converge (simulate's report, faked here with the identity
+    as the solution) is a warning in summary.json and in the report, not only in the log."""
+    def fake(mesh, spec, study, target, *, details=None, **kw):
+        if details is not None:
+            details.update(negative_eigenvalues=0, unloaded_converged=False, unloaded_max_error_mm=3.3,
+                           unloaded_rms_error_mm=1.25)
+        return mesh.nodes.copy()
+
+    monkeypatch.setattr(run, "simulate", fake)
+    monkeypatch.setattr(run, "candidates_for", lambda *a, **k: [])
+    study, _ = none_study
+    diagnose(study, tmp_path / "diag", scheduler="sync",
+             settings=DiagnosisSettings(mesh_check=False, max_causes=1, element_mm=20.0))
+    summary = json.loads((tmp_path / "diag" / "summary.json").read_text())
+    said = [w for w in summary["warnings"] if "unloaded state of the baseline for target 'ap' did not converge" in w]
+    assert len(said) == 1 and "3.30 mm (RMS 1.25 mm)" in said[0]
+    assert said[0] in (tmp_path / "diag" / "report.md").read_text()
