@@ -389,7 +389,7 @@ def register_study(study, out, *, settings: LadderSettings = LadderSettings(), d
         "targets": [{**t, "rows": [_public(r) for r in t["rows"]], "hybrid_vs_fem": [_public(h) for h in
                                                                                t["hybrid_vs_fem"]]}
                     for t in per_target],
-        "table": _table(per_target, s.alpha),
+        "table": _table(per_target),
         "tissues": {str(t.label): t.name for t in study.tissues},
         "warnings": warnings,
     }
@@ -693,7 +693,7 @@ def _one_sided(d) -> float | None:
     return float(stats.ttest_1samp(d, 0.0, alternative="greater").pvalue)
 
 
-def _table(per_target, alpha) -> list:
+def _table(per_target) -> list:
     """The thesis-style table: one row per method, pooled over targets (block matching over all blocks)."""
     names = []
     for t in per_target:
