@@ -5,6 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..ladder import METHODS, MODELS, LadderSettings, register_study
+from ..ladder.report import ladder_table
+from ..studies.folder import read_study
 from .common import count, output_folder, positive_mm, progress, report_errors
 
 NAME = "register"
@@ -35,8 +37,6 @@ def add_arguments(q) -> None:
 
 def run(args) -> int:
     def register():
-        from ..studies.folder import read_study
-
         inputs = [args.study] + ([args.diagnosis] if args.diagnosis else [])
         out = output_folder(args.out, kind="registrations", inputs=inputs)
         models = args.model or ("baseline,diagnosed" if args.diagnosis else "baseline")
@@ -45,8 +45,6 @@ def run(args) -> int:
         study = read_study(args.study, allow_outside_paths=args.allow_outside_paths)
         s = register_study(study, out, settings=settings, diagnosis=args.diagnosis, truth=args.truth,
                            progress=progress, replace=args.force)
-        from ..ladder.report import ladder_table
-
         print(ladder_table(s))
         for t in s["targets"]:
             for h in t["hybrid_vs_fem"]:

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..itk_adapters import image_grid
 from .run import REGIONS, _stem
 
 __all__ = ["write_ladder_report", "ladder_table", "lesions_table", "FIGURES"]
@@ -177,8 +178,6 @@ def _target_figures(t, td, out: Path) -> list:  # noqa: C901 (one block per figu
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
-    from ..itk_adapters import image_grid
-
     rows = t["rows"]
     grid = image_grid(td.image)
     k = _slice_index(td.mask)
@@ -229,7 +228,8 @@ def _target_figures(t, td, out: Path) -> list:  # noqa: C901 (one block per figu
     by = {r["name"]: r for r in rows}
     for h in t["hybrid_vs_fem"]:
         fb = by[h["fem"]]["_bm"]
-        slab = np.abs(fb.centres[:, 2] - grid.physical_points()[k, 0, 0, 2]) <= 0.5 * float(fb.block_mm[2])
+        z = float(grid.origin[2]) + k * float(grid.spacing[2])       # the slice (axis-aligned, as _extent)
+        slab = np.abs(fb.centres[:, 2] - z) <= 0.5 * float(fb.block_mm[2])
         sel = h["_ok"] & slab
         truth = td.truth is not None
         fig, axes = plt.subplots(1, 2 if truth else 1, figsize=(10 if truth else 5.5, 4.6), layout="constrained",

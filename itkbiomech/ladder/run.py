@@ -67,6 +67,7 @@ from ..model import (
 from ..registration import ffd_registration, hybrid_registration
 from ..results import strict_json
 from ..studies.folder import Study, read_study
+from ..studies.phantoms import truth_field_name
 from ..transform import (
     fe_displacement_field,
     mask_path,
@@ -257,8 +258,6 @@ def _truth_files(study: Study, truth) -> dict:
     """``{target: field path}`` of a truth folder (a phantom's ``truth/``), every target's field present."""
     if truth is None:
         return {}
-    from ..studies.phantoms import truth_field_name
-
     folder = Path(truth)
     if not folder.is_dir():
         raise InputError(f"--truth {folder} is not a folder (a phantom's truth/ folder holds one field per target)")
@@ -298,6 +297,14 @@ class _Target:
     regions: np.ndarray
     truth: np.ndarray | None
     truth_mask: np.ndarray | None
+    mask_image: object = None
+
+    def regions_at(self, points_mm) -> np.ndarray:
+        """The region index (:data:`REGIONS`) of the voxel nearest each point (k, 3) mm."""
+        grid = image_grid(self.image)
+        idx = np.rint(grid.physical_to_index(np.asarray(points_mm, float).reshape(-1, 3))).astype(int)[:, ::-1]
+        idx = np.clip(idx, 0, np.array(grid.shape) - 1)
+        return self.regions[tuple(idx.T)]
 
 
 def register_study(study, out, *, settings: LadderSettings = LadderSettings(), diagnosis=None, truth=None,
@@ -343,14 +350,11 @@ def register_study(study, out, *, settings: LadderSettings = LadderSettings(), d
     truth_paths = _truth_files(study, truth)
     out = _prepare_out(out, replace)
 
-    import itk
 
-    source = _float(study.read_image(study.source.image))
-    src_labels = study.read_image(study.source.labels)
-    g = image_grid(src_labels)
-    src_body = image_from_array((itk.array_from_image(src_labels) > 0).astype(np.uint8), g)
+    source = _source(study)
+    g = image_grid(source.labels)
     element_mm = element_mm or 5.0 * float(np.min(g.spacing))
-    mesh = model_mesh(itk.array_from_image(src_labels), g, element_mm, study.chest_wall) if specs else None
+    mesh = model_mesh(source.label_array, g, element_mm, study.chest_wall) if specs else None
     say(f"study {study.name!r}: " + (f"model mesh {mesh.n_elements} hexahedra ({element_mm:g} mm, "
                                       f"{3 * mesh.n_nodes} DOFs); models {', '.join(specs)}; " if mesh else "")
         + f"methods {', '.join(s.methods)}")
@@ -362,7 +366,7 @@ def register_study(study, out, *, settings: LadderSettings = LadderSettings(), d
             td = _target(study, scan, truth_paths.get(scan.name), s)
             targets.append(td)
             per_target.append(_ladder_of_target(study, scan, td, block_mm, specs, mesh, s, overrides, source,
-                                                src_labels, src_body, out, warnings, done, say))
+                                                out, warnings, done, say))
     except BaseException as exc:
         partial = {"study": study.name, "root": str(study.root), "status": "failed",
                    "error": f"{type(exc).__name__}: {exc}", "seconds": round(time.perf_counter() - t_start, 1),
@@ -402,8 +406,8 @@ def register_study(study, out, *, settings: LadderSettings = LadderSettings(), d
     return summary
 
 
-def _ladder_of_target(study, scan, td, block_mm, specs, mesh, s, overrides, source, src_labels, src_body, out,
-                      warnings, done, say) -> dict:
+def _ladder_of_target(study, scan, td, block_mm, specs, mesh, s, overrides, source, out, warnings, done,
+                      say) -> dict:
     """Every method on one target: the FE solves, the registrations, their measures and comparisons."""
     bmm = block_mm or 5.0 * float(np.min(image_grid(td.image).spacing))
     folder = out / scan.name
@@ -423,7 +427,7 @@ def _ladder_of_target(study, scan, td, block_mm, specs, mesh, s, overrides, sour
         for model in (specs if method != "ffd" else [None]):
             name = method_name(method, model, len(specs))
             t0 = time.perf_counter()
-            row = _run_method(method, model, name, source, src_labels, src_body, td, fe, s, overrides)
+            row = _run_method(method, model, name, source, td, fe, s, overrides)
             row.update(target=scan.name, model=model,
                        model_solve_s=None if model is None else round(fe[model][1], 2))
             _measure(row, td, bmm, folder)
@@ -440,10 +444,24 @@ def _ladder_of_target(study, scan, td, block_mm, specs, mesh, s, overrides, sour
             "hybrid_vs_fem": _hybrid_vs_fem(rows, td, s.alpha)}
 
 
-def _float(image):
+@dataclasses.dataclass(frozen=True)
+class _Source:
+    """The source scan: its image (float), labels, their array and the body mask image."""
+
+    image: object
+    labels: object
+    label_array: np.ndarray
+    body: object
+
+
+def _source(study) -> _Source:
     import itk
 
-    return itk.cast_image_filter(image, ttype=(type(image), itk.Image[itk.F, 3]))
+    image = study.read_image(study.source.image)
+    image = itk.cast_image_filter(image, ttype=(type(image), itk.Image[itk.F, 3]))
+    labels = study.read_image(study.source.labels)
+    arr = itk.array_from_image(labels)
+    return _Source(image, labels, arr, image_from_array((arr > 0).astype(np.uint8), image_grid(labels)))
 
 
 def _target(study, scan, truth_path, s: LadderSettings) -> _Target:
@@ -461,7 +479,8 @@ def _target(study, scan, truth_path, s: LadderSettings) -> _Target:
         truth_mask = itk.array_from_image(itk.imread(str(mask_path(truth_path)))) > 0
         if not (truth_mask & mask).any():
             raise InputError(f"--truth field {truth_path}: its body mask does not overlap target {scan.name!r}'s body")
-    return _Target(scan.name, img, mask, labels, study.landmarks(scan), regions, truth, truth_mask)
+    return _Target(scan.name, img, mask, labels, study.landmarks(scan), regions, truth, truth_mask,
+                   image_from_array(mask.astype(np.uint8), grid))
 
 
 def _region_map(study, grid, mask, s: LadderSettings) -> np.ndarray:
@@ -487,7 +506,7 @@ def _solve_warnings(target, model, details) -> list:
     return out
 
 
-def _run_method(method, model, name, source, src_labels, src_body, td: _Target, fe, s, overrides) -> dict:
+def _run_method(method, model, name, source: "_Source", td: _Target, fe, s, overrides) -> dict:
     """One method on one target: its transform, warped source and labels, body mask and displacement."""
     ref = td.image
     row = {"name": name, "method": {"hybrid": "fem+ffd"}.get(method, method), "_warnings": []}
@@ -495,22 +514,23 @@ def _run_method(method, model, name, source, src_labels, src_body, td: _Target, 
         field, _ = fe[model]
         transform, elastix = field.transform, None
         t0 = time.perf_counter()
-        warped = warp_image(source, transform, reference_image=ref)
+        warped = warp_image(source.image, transform, reference_image=ref)
         body = field.mask
         wall = time.perf_counter() - t0
         disp = vector_array(field.field)
     else:
         if method == "ffd":
-            r = ffd_registration(ref, source, stages=s.ffd_stages, overrides=overrides)
+            r = ffd_registration(ref, source.image, stages=s.ffd_stages, overrides=overrides)
         else:
-            r = hybrid_registration(ref, source, fe[model][0].transform, stages=s.hybrid_stages, overrides=overrides)
+            r = hybrid_registration(ref, source.image, fe[model][0].transform, stages=s.hybrid_stages,
+                                    overrides=overrides)
         transform, warped, wall, elastix = r.transform, r.warped, r.wall_s, elastix_seconds(r.log)
-        body = warp_mask(src_body, transform, reference_image=ref)
+        body = warp_mask(source.body, transform, reference_image=ref)
         disp = transform_to_field(transform, ref)
         row["final_metric"] = r.final_metric
     labels = None
     if td.labels is not None:
-        labels = warp_labels(src_labels, transform, reference_image=ref, mask=body)
+        labels = warp_labels(source.labels, transform, reference_image=ref, mask=body)
     row.update(wall_s=round(wall, 2), elastix_s=None if elastix is None else round(elastix, 2),
                _transform=transform, _warped=warped, _body=body, _labels=labels, _disp=disp)
     return row
@@ -521,20 +541,18 @@ def _measure(row, td: _Target, block_mm, folder: Path) -> None:
     import itk
 
     grid = image_grid(td.image)
-    fixed_mask = image_from_array(td.mask.astype(np.uint8), grid)
-    f = block_matching(td.image, row["_warped"], fixed_mask=fixed_mask, moving_mask=row["_body"],
+    f = block_matching(td.image, row["_warped"], fixed_mask=td.mask_image, moving_mask=row["_body"],
                        final_block_mm=block_mm)
     mags = f.magnitudes
     d = describe(mags) if len(mags) else {"mean": None, "se": None, "n": 0}
     if not len(mags):
         row["_warnings"].append(f"target {td.name!r}, {row['name']}: no block matched (the warped source and the "
                                 "target share no textured block); its block-matching error is unknown")
-    centres = f.centres[f.valid]
-    idx = np.clip(np.rint(grid.physical_to_index(centres)).astype(int)[:, ::-1], 0, np.array(grid.shape) - 1)
-    block_region = td.regions[tuple(idx.T)] if len(idx) else np.zeros(0, np.int8)
+    block_region = td.regions_at(f.centres[f.valid])
     row["block_matching"] = {"mean_mm": d["mean"], "se_mm": d["se"], "n": d["n"],
                              "regions": {r: _mean_se(mags[block_region == k]) for k, r in enumerate(REGIONS)}}
     row["_bm"] = f
+    row["_block_region"] = block_region
     lm = inclusion_measures(row["_labels"], td.labels, td.landmarks) if (td.labels is not None and td.landmarks) \
         else []
     row["lesions"] = lm
@@ -646,9 +664,7 @@ def _hybrid_vs_fem(rows, td: _Target, alpha) -> list:
         fb, hb = fem["_bm"], hyb["_bm"]
         ok = fb.valid & hb.valid
         ind = independent_blocks(fb.centres, fb.block_mm)
-        grid = image_grid(td.image)
-        idx = np.clip(np.rint(grid.physical_to_index(fb.centres)).astype(int)[:, ::-1], 0, np.array(grid.shape) - 1)
-        reg = td.regions[tuple(idx.T)]
+        reg = td.regions_at(fb.centres)
         diff = np.linalg.norm(hb.vectors, axis=1) - np.linalg.norm(fb.vectors, axis=1)
         regions = {}
         for k, name in enumerate(REGIONS):
@@ -704,8 +720,10 @@ def _table(per_target) -> list:
     for name in names:
         rows = [r for t in per_target for r in t["rows"] if r["name"] == name]
         mags = np.concatenate([r["_bm"].magnitudes for r in rows])
+        where = np.concatenate([r["_block_region"] for r in rows])
         lesions = [le for r in rows for le in r["lesions"]]
         entry = {"name": name, "block_matching": _mean_se(mags),
+                 "block_matching_regions": {reg: _mean_se(mags[where == k]) for k, reg in enumerate(REGIONS)},
                  **{k: _mean_se([le[k] for le in lesions]) for k in ("cent_mm", "smad_mm", "dice")},
                  "folded_voxels": int(sum(r["folding"]["voxels"] for r in rows)),
                  "wall_s": float(sum(r["wall_s"] + (r["model_solve_s"] or 0.0) for r in rows)),

@@ -268,17 +268,13 @@ def ladder_record(summary: dict, *, name: str, command: str = "", version: str =
     """
     if "table" not in summary or "targets" not in summary:
         raise ValueError("not the summary.json of `itkbiomech register`")
-    regions = {}
-    for t in summary["targets"]:
-        for r in t["rows"]:
-            regions.setdefault(r["name"], []).append(r["block_matching"]["regions"])
     worse = {h["hybrid"]: h["worse_in"] for t in summary["targets"] for h in t["hybrid_vs_fem"]}
     truth_worse = {h["hybrid"]: h.get("truth_worse_in") for t in summary["targets"] for h in t["hybrid_vs_fem"]}
     return {"kind": "register", "name": name, "command": command, "version": version,
             "seconds": summary["seconds"], "study": summary["study"],
             "models": {k: v["spec"] for k, v in summary["models"].items()},
             "rows": summary["table"],
-            "chest_wall_bm": {k: v[0]["chest_wall"] for k, v in regions.items()},
+            "chest_wall_bm": {r["name"]: r["block_matching_regions"]["chest_wall"] for r in summary["table"]},
             "hybrid_worse_in": worse, "hybrid_worse_in_truth": truth_worse}
 
 

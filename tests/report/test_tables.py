@@ -93,14 +93,11 @@ def test_the_ladder_tables_are_generated_from_the_register_summary():
         return {"name": name, "block_matching": {"mean": bm, "se": 0.01, "n": 900},
                 "cent_mm": {"mean": cent, "se": 0.1, "n": 4}, "smad_mm": {"mean": 0.5, "se": 0.05, "n": 4},
                 "dice": {"mean": 0.85, "se": 0.02, "n": 4}, "folded_voxels": 0, "wall_s": 12.4, "elastix_s": 11.9,
-                "truth_mean_mm": truth}
+                "truth_mean_mm": truth, "block_matching_regions": {"chest_wall": {"mean": 0.3, "se": 0.01, "n": 80}}}
 
-    regions = {"chest_wall": {"mean": 0.3, "se": 0.01, "n": 80}}
     summary = {"study": "s", "seconds": 50.0, "models": {"baseline": {"spec": {"chest_wall": "fixed"}}},
                "table": [row("fem", 0.62, 0.9, 0.64), row("ffd", 0.29, 0.7, 0.41), row("fem+ffd", 0.28, 0.8, 0.30)],
-               "targets": [{"rows": [{"name": n, "block_matching": {"regions": regions}} for n in
-                                     ("fem", "ffd", "fem+ffd")],
-                            "hybrid_vs_fem": [{"hybrid": "fem+ffd", "worse_in": ["skin"],
+               "targets": [{"hybrid_vs_fem": [{"hybrid": "fem+ffd", "worse_in": ["skin"],
                                                "truth_worse_in": ["chest_wall", "skin"]}]}]}
     rec = ladder_record(summary, name="twin", command="itkbiomech register", version="abc1234")
     table = ladder_table([rec]).splitlines()
