@@ -14,6 +14,7 @@ HELP = "verification against analytic and published results"
 SUITES = {
     "mechanics": ("itkbiomech.verification.mechanics", "run_mechanics_verification"),
     "contact": ("itkbiomech.verification.contact", "run_contact_verification"),
+    "sensitivity": ("itkbiomech.verification.sensitivity", "run_sensitivity_verification"),
     "transforms": ("itkbiomech.verification.transforms", "run_transforms_verification"),
     "blockmatching": ("itkbiomech.verification.blockmatching", "run_blockmatching_verification"),
     "drr": ("itkbiomech.verification.drr", "run_drr_verification"),

@@ -22,6 +22,7 @@ Contact laws (``CN``, ``CT`` in Pa/m; penetration ``d = -gN >= 0``):
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -401,6 +402,43 @@ class ContactState:
         self.last = dict(gap=g, normal_force=fn, active=active, slipping=slipping, xs=xs.copy(),
                          closest=cp, normal=n, lam=lam)
         return out.ravel(), blocks
+
+    def snapshot(self) -> "ContactState":
+        """A copy of the history (anchors, multipliers, tied planes) that later commits do not move.
+
+        Its open/closed and stick/slip sets are frozen at those of the last
+        evaluation, so that a residual evaluated from it
+        (:meth:`with_contact`) differentiates the law on the converged
+        partition.
+        """
+        s = copy.copy(self)
+        for name in ("anchor", "gap0", "multiplier", "slip_total", "plane_point", "plane_normal"):
+            if hasattr(self, name):
+                setattr(s, name, getattr(self, name).copy())
+        if self.last is not None:
+            s.frozen = (self.last["active"].copy(), self.last["slipping"].copy())
+        return s
+
+    def with_contact(self, contact: "Contact") -> "ContactState":
+        """This state's slave nodes and history under another law or master of the same kind.
+
+        A perturbed parameter (a plate's pose, CT, mu) then changes the
+        residual at the same positions while the history stays that of the
+        converged state.
+        """
+        if type(contact.law) is not type(self.contact.law) or type(contact.master) is not type(self.contact.master):
+            raise InputError(f"contact {contact.name!r}: a {type(contact.law).__name__} law on a "
+                             f"{type(contact.master).__name__} cannot take the history of a "
+                             f"{type(self.contact.law).__name__} law on a {type(self.contact.master).__name__}")
+        s = copy.copy(self)
+        law = contact.law
+        s.contact = contact
+        s.cn = law.cn
+        s.ct = getattr(law, "ct", 0.0)
+        s.mu = getattr(law, "mu", None)
+        s.onset = getattr(law, "onset", 0.0)
+        s.last = None
+        return s
 
     def freeze(self):
         """Hold the open/closed and stick/slip sets of the last evaluation fixed.

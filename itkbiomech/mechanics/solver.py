@@ -163,6 +163,11 @@ class Solution:
         Negative eigenvalues of the tangent at the converged state (see
         ``NewtonSettings.check_stability``); 0 for a stable equilibrium,
         None where the linear solver cannot tell or the solve stopped short.
+    tangent : Tangent or None
+        With ``solve(keep_tangent=True)``: the factorised tangent at the
+        converged state, for parameter sensitivities
+        (:class:`~itkbiomech.mechanics.sensitivity.Tangent`); its owner
+        closes it.
     """
 
     problem: Problem
@@ -177,6 +182,7 @@ class Solution:
     contact_forces: np.ndarray | None = None
     contact_seconds: float = 0.0
     negative_eigenvalues: int | None = None
+    tangent: object | None = None
 
     @property
     def reference_positions(self) -> np.ndarray:
@@ -256,11 +262,21 @@ class _Reducer:
         return A
 
 
+def make_assembler(problem: Problem):
+    """The :class:`Assembler` of a problem's mesh and materials, and the density per Gauss point (kg/m^3)."""
+    c1, kappa, rho = problem.gauss_point_properties()
+    c2, fibre = problem.gauss_point_fibres()
+    asm = Assembler(problem.mesh, c1, kappa, formulation=problem.formulation,
+                    nodal_weight=problem.nodal_pressure_weight,
+                    c2=c2, fibre=fibre, law_terms=problem.gauss_point_laws())
+    return asm, rho
+
+
 # complexity: load stepping with cut-backs, warm starts and the stability check
 def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | None = None,  # noqa: C901
           linear_solver: str | LinearSolver = "auto", initial_positions: np.ndarray | None = None,
           progress: bool = False, check_supports: bool = True,
-          check_initial_contact: bool = True, on_step=None) -> Solution:
+          check_initial_contact: bool = True, on_step=None, keep_tangent: bool = False) -> Solution:
     """Solve a quasi-static problem by Newton's method with load stepping.
 
     Loads and prescribed displacements ramp linearly with the load factor
@@ -290,6 +306,12 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
         Called with the :class:`Solution` of every converged load step (its
         ``load_factor`` below 1 until the last): the load path, for example
         a force-displacement curve.
+    keep_tangent : bool
+        Factorise the tangent at the converged state and keep it, with the
+        contact history of the last load step, in ``Solution.tangent``
+        (:class:`~itkbiomech.mechanics.sensitivity.Tangent`): parameter
+        sensitivities then cost one back-substitution each. The caller
+        closes it (it holds the solver's factors).
 
     Returns
     -------
@@ -309,11 +331,8 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     if not 0.0 < settings.max_increment <= 1.0:
         raise InputError(f"NewtonSettings.max_increment must lie in (0, 1], got {settings.max_increment!r}")
     mesh = problem.mesh
-    c1, kappa, rho = problem.gauss_point_properties()
-    c2, fibre = problem.gauss_point_fibres()
-    asm = Assembler(mesh, c1, kappa, formulation=problem.formulation,
-                    nodal_weight=problem.nodal_pressure_weight,
-                    c2=c2, fibre=fibre, law_terms=problem.gauss_point_laws())
+    asm, rho = make_assembler(problem)
+    kappa = asm.kappa
     fext = problem.external_force_history(asm, rho)
     cdofs, cvals = problem.dirichlet_history()
     supported = True
@@ -364,7 +383,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     if bad.size:
         raise SolverError(f"initial configuration has {bad.size} inverted elements, e.g. {bad[:10].tolist()}")
 
-    def make_solution(xs, lam_s, r_s, W_s, negative=None):
+    def make_solution(xs, lam_s, r_s, W_s, negative=None, tangent=None):
         # r_s = f_int - f_contact; the supports carry what is left of f_ext
         react = np.zeros(asm.n_dof)
         react[cdofs] = (r_s - fext.at(lam_s))[cdofs]
@@ -372,7 +391,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
         return Solution(problem, xs.reshape(-1, 3).copy(), lam_s, (r_s + fc).reshape(-1, 3),
                         react.reshape(-1, 3), W_s, tuple(records), ls.name,
                         {st.contact.name: st.result_fields() for st in system.contacts},
-                        fc.reshape(-1, 3), system.contact_s, negative)
+                        fc.reshape(-1, 3), system.contact_s, negative, tangent)
 
     bar = None
     if progress:
@@ -380,7 +399,8 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     cutbacks = 0
     step = 0
     x_prev, lam_prev = None, None        # the converged state before x (secant predictor)
-    K_conv, negative = None, None
+    K_conv, negative, tangent = None, None, None
+    history = None                       # the contact history the last step converged with
     try:
         while lam < 1.0 - 1e-12:
             lam_new = min(1.0, lam + dlam)
@@ -412,6 +432,10 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
             if out is not None:
                 x_prev, lam_prev = x, lam
                 x, r_conv, W_conv, reducer, K_conv = out
+                if keep_tangent and lam_new >= 1.0 - 1e-12:
+                    # before the commit moves the stick anchors: the residual
+                    # this step converged to is the one to differentiate
+                    history = [st.snapshot() for st in system.contacts]
                 system.commit()
                 rec.converged = True
                 log.info("step %d: load %.4g converged in %d iterations (relative residuals %s)",
@@ -437,10 +461,17 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
                         f"Newton failed at load step {step} (load factor {lam_new:.4g}, last converged "
                         f"{lam:.4g}) after {cutbacks} cut-backs: {rec.reason}. The last converged state "
                         f"is kept in error.last_converged.", last_converged=last, failed_step=step)
-        if settings.check_stability and K_conv is not None and getattr(ls, "symmetric", False):
+        stability = settings.check_stability and getattr(ls, "symmetric", False)
+        if K_conv is not None and (stability or keep_tangent):
             # the last factorisation was of the iterate before x (and maybe shifted)
             ls.factorize(reducer(K_conv))
-            negative = ls.info().get("negative_eigenvalues")
+            if stability:
+                negative = ls.info().get("negative_eigenvalues")
+            if keep_tangent:
+                from .sensitivity import Tangent
+
+                tangent = Tangent(problem, x, K_conv, free, cdofs, ls, history,
+                                  own_solver=own_solver, assembler=asm)
             if negative:
                 log.warning("the converged state is unstable: its tangent has %d negative eigenvalue(s), a "
                             "saddle point of the potential energy (a perturbed problem may not converge near it)",
@@ -448,13 +479,13 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     finally:
         if bar is not None:
             bar.close()
-        if own_solver:
+        if own_solver and tangent is None:
             ls.close()      # the factors are not needed after the solve (and MKL would keep them)
     for st in system.contacts:
         if not st.ever_active:
             warnings.warn(f"contact {st.contact.name!r} never touched the body: its plate or "
                           f"surface stays clear of the slave surface over the whole load", stacklevel=2)
-    return make_solution(x, lam, r_conv, W_conv, negative)
+    return make_solution(x, lam, r_conv, W_conv, negative, tangent)
 
 
 class _System:

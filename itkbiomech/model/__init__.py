@@ -12,7 +12,9 @@ Layers, bottom up (each imports only those before it):
 - :mod:`~itkbiomech.model.problem`: :func:`build_problem`, one scan's FE
   problem, and :func:`supports_beyond_plates`, a check of the set-up;
 - :mod:`~itkbiomech.model.solve`: :func:`simulate`, the target positions
-  of the mesh nodes (unloaded state first where the source is loaded).
+  of the mesh nodes (unloaded state first where the source is loaded), and
+  with ``sensitivity=`` their derivatives with respect to model parameters
+  from the converged tangent.
 
 The diagnosis, the digital phantoms, the validations and the benchmarks all
 build their models here; this package imports the mechanics and mesh layers
@@ -23,9 +25,10 @@ SI (m).
 from .chest_wall import chest_wall_faces, chest_wall_nodes, wall_master, wall_signed_distance_mm
 from .mesh import block_edge_mm, body_signed_distance, model_mesh
 from .problem import PLATE_CN, build_problem, supports_beyond_plates
-from .solve import simulate, solver_settings, unloaded_warning
+from .solve import sensitivities_apply, simulate, solver_settings, unloaded_warning
 from .spec import SILICONE_OGDEN_ALPHA, ModelSpec, baseline_spec, resolve_chest_wall
 
 __all__ = ["SILICONE_OGDEN_ALPHA", "ModelSpec", "baseline_spec", "resolve_chest_wall", "wall_master", "wall_signed_distance_mm",
            "chest_wall_nodes", "chest_wall_faces", "model_mesh", "body_signed_distance", "block_edge_mm",
-           "PLATE_CN", "build_problem", "supports_beyond_plates", "simulate", "solver_settings", "unloaded_warning"]
+           "PLATE_CN", "build_problem", "supports_beyond_plates", "simulate", "sensitivities_apply", "solver_settings",
+           "unloaded_warning"]

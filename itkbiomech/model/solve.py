@@ -7,14 +7,14 @@ import logging
 
 import numpy as np
 
-from ..errors import SolverError
+from ..errors import InputError, SolverError
 from ..mechanics import NewtonSettings, solve
 from ..mechanics.inverse import unloaded_reference
 from ..units import M_TO_MM
 from .problem import build_problem
 from .spec import ModelSpec
 
-__all__ = ["solver_settings", "simulate", "unloaded_warning"]
+__all__ = ["solver_settings", "simulate", "sensitivities_apply", "unloaded_warning"]
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +37,7 @@ def solver_settings(*, check_stability: bool = False) -> NewtonSettings:
     return NewtonSettings(rtol=1e-5, check_stability=check_stability)
 
 
-def _solve(problem, *, n_steps, warm=None, check_stability=False):
+def _solve(problem, *, n_steps, warm=None, check_stability=False, keep_tangent=False):
     """Newton solve; from ``warm`` positions in one step when given, cold with load steps if that fails."""
     settings = solver_settings(check_stability=check_stability)
     if warm is not None:
@@ -47,21 +47,39 @@ def _solve(problem, *, n_steps, warm=None, check_stability=False):
             # On the full compression phantom ten such cut-backs cost 134 s
             # before every fall-back to load steps.
             return solve(problem, n_steps=1, initial_positions=warm,
-                         settings=dataclasses.replace(settings, max_cutbacks=0), check_initial_contact=False)
+                         settings=dataclasses.replace(settings, max_cutbacks=0), check_initial_contact=False,
+                         keep_tangent=keep_tangent)
         except SolverError:
             log.info("warm start failed; solving with load steps")
     try:
-        return solve(problem, n_steps=n_steps, settings=settings)
+        return solve(problem, n_steps=n_steps, settings=settings, keep_tangent=keep_tangent)
     except SolverError as exc:
         # Contact sets that cycle at a large increment settle at smaller ones.
         log.info("solve failed with %d load steps (%s); retrying with %d", n_steps, exc, 3 * n_steps)
-        return solve(problem, n_steps=3 * n_steps, settings=settings)
+        return solve(problem, n_steps=3 * n_steps, settings=settings, keep_tangent=keep_tangent)
+
+
+def sensitivities_apply(spec: ModelSpec) -> str | None:
+    """Why the tangent's sensitivities do not give the model's derivative (None: they do).
+
+    Two model states do not follow from the target solve's tangent alone:
+    the unloaded state (the reference itself moves with the parameters; its
+    derivative would need the inverse problem's tangent too) and frictional
+    plates (the equilibrium depends on the slip history; the tangent gives
+    the last load increment's derivative only, see
+    :mod:`itkbiomech.mechanics.sensitivity`).
+    """
+    if spec.loaded:
+        return "the model computes an unloaded state, which moves with the parameters"
+    if spec.plate_law == "frictional":
+        return "frictional plates: the equilibrium depends on the slip history"
+    return None
 
 
 def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 6,
              details: dict | None = None, unloading_iterations: int = 30,
              unloading_tolerance_mm: float = 0.02, unloading_stall: int | None = None,
-             check_stability: bool | None = None) -> np.ndarray:
+             check_stability: bool | None = None, sensitivity=None) -> np.ndarray:
     """Target positions (m) of the mesh nodes, shape (n_nodes, 3); ``mesh`` is the source (imaged) configuration.
 
     With ``spec.loaded`` the unloaded state under the source gravity comes
@@ -105,7 +123,21 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
     check_stability : bool, optional
         Count the negative eigenvalues of the converged tangent (one more
         factorisation); default: whenever ``details`` is given.
+    sensitivity : tuple, optional
+        ``(spec_of, theta, steps)``: ``spec_of(theta) -> ModelSpec`` is the
+        model at parameters ``theta`` (``spec_of(theta)`` is ``spec``), and
+        ``steps`` the residual's difference steps per parameter
+        (:meth:`~itkbiomech.mechanics.sensitivity.Tangent.sensitivities`).
+        ``details["sensitivities"]`` then receives ``d x / d theta``, shape
+        (n_params, n_nodes, 3), m per unit parameter, from the converged
+        tangent (one back-substitution per parameter, no re-solve), and
+        ``details["back_substitutions"]`` their number. Refused (InputError)
+        where :func:`sensitivities_apply` says why it does not apply.
     """
+    if sensitivity is not None:
+        why = sensitivities_apply(spec)
+        if why:
+            raise InputError(f"no sensitivities from the tangent for this model: {why}")
     ref = mesh
     if spec.loaded:
         src = build_problem(mesh, spec, study.source, study.chest_wall)
@@ -133,9 +165,17 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         # springs hold the reference, wherever Newton starts)
         warm = None
     stability = details is not None if check_stability is None else bool(check_stability)
-    sol = _solve(prob, n_steps=n_steps, warm=warm, check_stability=stability)
+    sol = _solve(prob, n_steps=n_steps, warm=warm, check_stability=stability, keep_tangent=sensitivity is not None)
     if details is not None and stability:
         details["negative_eigenvalues"] = sol.negative_eigenvalues
+    if sensitivity is not None:
+        spec_of, theta, steps = sensitivity
+        with sol.tangent as tangent:
+            sens = tangent.sensitivities(
+                lambda th: build_problem(ref, spec_of(th), target, study.chest_wall, wall_mesh=mesh), theta, steps)
+        if details is not None:
+            details["sensitivities"] = sens
+            details["back_substitutions"] = tangent.back_substitutions
     return np.asarray(sol.positions)
 
 
