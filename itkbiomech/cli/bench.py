@@ -30,6 +30,10 @@ def _quick(args) -> dict:
     return {"quick": args.quick}
 
 
+def _diagnosis(args) -> dict:
+    return {"quick": args.quick, "previous": not args.no_baseline}
+
+
 #: suite -> (module, runner, formatter, keyword arguments from the command line)
 SUITES = {
     "mechanics": ("itkbiomech.benchmarks.mechanics", "run_mechanics_benchmark", "format_mechanics_benchmark",
@@ -41,6 +45,8 @@ SUITES = {
                       "format_blockmatching_benchmark", _quick),
     "drr": ("itkbiomech.benchmarks.drr", "run_drr_benchmark", "format_drr_benchmark", _quick),
     "specimen": ("itkbiomech.benchmarks.specimen", "run_specimen_benchmark", "format_specimen_benchmark", _quick),
+    "diagnosis": ("itkbiomech.benchmarks.diagnosis", "run_diagnosis_benchmark", "format_diagnosis_benchmark",
+                  _diagnosis),
 }
 
 
@@ -48,7 +54,8 @@ def add_arguments(b) -> None:
     b.add_argument("suite", choices=tuple(SUITES))
     b.add_argument("--json", action="store_true", help="print only JSON")
     b.add_argument("--quick", action="store_true", help="small sizes only")
-    b.add_argument("--no-baseline", action="store_true", help="skip the slow scipy SuperLU baseline")
+    b.add_argument("--no-baseline", action="store_true",
+                   help="skip the baseline (mechanics: scipy's SuperLU; diagnosis: the finite-difference Jacobians)")
     b.add_argument("--out", help="also write the JSON to this file")
     b.add_argument("--case", action="append", choices=CONTACT_CASES,
                    help="contact suite only: run only this case (repeatable; default all). niftysim needs the "

@@ -135,6 +135,8 @@ def add_diagnosis_options(q) -> None:
     q.add_argument("--max-causes", type=count(1), help="rungs of the model ladder (default 3; the small demo 1)")
     q.add_argument("--fit-evaluations", type=count(1),
                    help="objective evaluations of each least-squares fit (default 6)")
+    q.add_argument("--jacobian", choices=("tangent", "finite-difference"), default="tangent",
+                   help="the fits' Jacobians: from the converged tangent (default) or by FE re-solves")
     q.add_argument("--force", action="store_true", help="replace a previous result in --out")
 
 
@@ -149,6 +151,8 @@ def diagnosis_settings(args):
         kw["max_causes"] = args.max_causes
     if getattr(args, "fit_evaluations", None) is not None:
         kw["fit_evaluations"] = args.fit_evaluations
+    if getattr(args, "jacobian", None):
+        kw["jacobian"] = args.jacobian
     return DiagnosisSettings(**kw)
 
 

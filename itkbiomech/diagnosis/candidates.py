@@ -8,8 +8,13 @@ the thesis' staged estimation that separates CT from C1, figure 4.7). The
 objective is the measured correspondences' residual ``phi(X) - c``
 (:mod:`.evidence`), with a soft-L1 loss that stops a few false block
 matches from steering the fit; :func:`scipy.optimize.least_squares` with
-bounds does the fitting, a forward-difference Jacobian from FE re-solves
-that start from the nearest solution already computed.
+bounds does the fitting. Its Jacobian comes from the converged tangent
+(``jacobian="tangent"``: :meth:`~itkbiomech.mechanics.sensitivity.Tangent.sensitivities`,
+one back-substitution per parameter with the factors of the solve that
+evaluated the residual) wherever the model's state follows from the target
+solve alone (:func:`~itkbiomech.model.sensitivities_apply`); otherwise, and
+with ``jacobian="finite-difference"``, from forward differences of FE
+re-solves that start from the nearest solution already computed.
 
 :func:`fit_candidate` is a plain function of picklable values, so a Dask
 worker can run it.
@@ -25,7 +30,9 @@ import numpy as np
 from scipy import optimize
 
 from ..errors import InputError, SolverError
-from ..model import SILICONE_OGDEN_ALPHA, simulate
+from ..mesh.locate import interpolate_at
+from ..model import SILICONE_OGDEN_ALPHA, sensitivities_apply, simulate
+from ..units import M_TO_MM
 
 __all__ = ["Candidate", "CandidateFit", "candidates_for", "fit_candidate", "screen_candidate", "WALL_LAYER_MM"]
 
@@ -268,6 +275,12 @@ class CandidateFit:
     seconds: float
     error: str | None = None
     uncertainty: dict = dataclasses.field(default_factory=dict)
+    #: Back-substitutions with a converged tangent (the Jacobian's columns, "tangent" Jacobians).
+    back_substitutions: int = 0
+    #: How the Jacobian was computed: "tangent", "finite-difference", or "" (no Jacobian needed).
+    jacobian: str = ""
+    #: Newton iterations of all the fit's target solves.
+    newton_iterations: int = 0
     #: Per target, where the model computes an unloaded state: its :data:`UNLOADED_KEYS` (as
     #: :func:`~itkbiomech.model.simulate` reports them) at the fitted parameters.
     unloaded: dict = dataclasses.field(default_factory=dict)
@@ -276,6 +289,9 @@ class CandidateFit:
     def parameters(self) -> dict:
         return self.candidate.physical(self.theta)
 
+
+#: How :func:`fit_candidate` may compute its Jacobian.
+JACOBIANS = ("tangent", "finite-difference")
 
 #: What :func:`~itkbiomech.model.simulate` reports of an unloaded state, kept per target with each fit.
 UNLOADED_KEYS = ("unloaded_converged", "unloaded_max_error_mm", "unloaded_rms_error_mm")
@@ -288,7 +304,7 @@ def _objective_rows(corr, region):
 
 
 def screen_candidate(task, spec, mesh, study, corr, warm: dict, *, f_scale: float = 1.0,
-                     max_nfev: int = 6, resolution_mm: float = 0.0) -> CandidateFit:
+                     max_nfev: int = 6, resolution_mm: float = 0.0, jacobian: str = "tangent") -> CandidateFit:
     """One screening task: ``(candidate, theta)`` evaluates one sweep point; ``(candidate, None)`` fits.
 
     Sweep points of the candidates whose re-solves cannot start from the
@@ -299,12 +315,13 @@ def screen_candidate(task, spec, mesh, study, corr, warm: dict, *, f_scale: floa
     candidate, theta = task
     if theta is None:
         return fit_candidate(candidate, spec, mesh, study, corr, warm, f_scale=f_scale, max_nfev=max_nfev,
-                             resolution_mm=resolution_mm)
+                             resolution_mm=resolution_mm, jacobian=jacobian)
     return fit_candidate(candidate, spec, mesh, study, corr, warm, f_scale=f_scale, x0=theta, max_nfev=0)
 
 
 def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, f_scale: float = 1.0,
-                  max_nfev: int = 6, x0=None, resolution_mm: float = 0.0) -> CandidateFit:
+                  max_nfev: int = 6, x0=None, resolution_mm: float = 0.0,
+                  jacobian: str = "tangent") -> CandidateFit:
     """Fit one candidate by bounded least squares; a failed FE solve is reported, not raised.
 
     Parameters
@@ -331,7 +348,14 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
         The model's discretisation error (mm): parameter changes that move
         the predictions by less are reported as unresolved
         (:meth:`Candidate.uncertainty`).
+    jacobian : {"tangent", "finite-difference"}
+        ``"tangent"``: the Jacobian from the tangent of each evaluation's
+        own solve, where :func:`~itkbiomech.model.sensitivities_apply`
+        allows it (else finite differences); ``"finite-difference"``:
+        forward differences of re-solves (one per parameter).
     """
+    if jacobian not in JACOBIANS:
+        raise InputError(f"jacobian must be one of {JACOBIANS}, got {jacobian!r}")
     t0 = time.perf_counter()
     targets = {t.name: t for t in study.targets}
     rows = _objective_rows(corr, candidate.region)
@@ -341,22 +365,38 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
 
     failed = set()
     worst = {}
+    start = np.asarray(candidate.x0 if x0 is None else x0, float)
+    analytic = bool(jacobian == "tangent" and candidate.names and max_nfev > 0
+                    and sensitivities_apply(candidate.apply(spec, start)) is None)
+    # the residual's difference steps: a thousandth of the re-solves' steps (no solver noise to beat)
+    res_steps = 1e-3 * np.asarray(candidate.step, float)
+    tangent_jac = {}
+    n_back, n_newton = [0], [0]
 
     def evaluate(theta):
         key = _key(theta)
         if key in cache:
             return cache[key]
         s = candidate.apply(spec, theta)
-        pos, res, unl = {}, {}, {}
+        pos, res, unl, cols = {}, {}, {}, []
         try:
-            for c in corr:
+            for c, r in zip(corr, rows):
                 det = {}
+                extra = {"sensitivity": (lambda th: candidate.apply(spec, th), np.asarray(theta, float),
+                                         res_steps)} if analytic else {}
                 x = simulate(mesh, s, study, targets[c.target],
                              warm=last["pos"].get(c.target) if candidate.warm else None, details=det,
-                             check_stability=False)
+                             check_stability=False, **extra)
                 n_solves[0] += 1
+                n_newton[0] += det.get("newton_iterations", 0)
                 pos[c.target] = x
                 res[c.target] = c.residuals(mesh, x)
+                if analytic:
+                    n_back[0] += det["back_substitutions"]
+                    # the residuals interpolate the nodal positions linearly: their derivative is the
+                    # interpolated nodal derivative
+                    cols.append(np.stack([interpolate_at(mesh, d * M_TO_MM, c.element, c.xi)[r].ravel()
+                                          for d in det["sensitivities"]], axis=1))
                 if "unloaded_converged" in det:
                     unl[c.target] = {k: det[k] for k in UNLOADED_KEYS}
         except SolverError as exc:
@@ -373,6 +413,8 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
             cache[key] = (2.0 * worst["vec"], None, None, s, {})
             return cache[key]
         last["pos"] = pos
+        if analytic:
+            tangent_jac[key] = np.concatenate(cols, axis=0)
         vec = np.concatenate([res[c.target][r].ravel() for c, r in zip(corr, rows)])
         if "vec" not in worst or vec @ vec > worst["vec"] @ worst["vec"]:
             worst["vec"] = vec
@@ -393,6 +435,10 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
 
     def jac(theta):
         f0 = evaluate(theta)[0]
+        if _key(theta) in tangent_jac:
+            J = tangent_jac[_key(theta)]
+            jacobians[_key(theta)] = J
+            return J
         J = np.empty((f0.size, len(theta)))
         for k, h in enumerate(candidate.step):
             # step inward at an upper bound so the probe stays feasible, and
@@ -412,7 +458,6 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
         jacobians[_key(theta)] = J
         return J
 
-    start = np.asarray(candidate.x0 if x0 is None else x0, float)
     try:
         unc = {}
         if not candidate.names or max_nfev == 0:
@@ -438,12 +483,15 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
                 sens = np.sqrt((jacobians[near] ** 2).sum(axis=0) / (jacobians[near].shape[0] / 3))
                 unc = candidate.uncertainty(theta, _standard_errors(r, corr, rows), sens, resolution_mm)
         vec, res, pos, s, unl = evaluate(theta)
+        how = "" if not jacobians else "tangent" if analytic else "finite-difference"
         return CandidateFit(candidate.effect, candidate, np.asarray(theta), s, res, pos, evaluations, n_solves[0],
-                            time.perf_counter() - t0, uncertainty=unc, unloaded=unl)
+                            time.perf_counter() - t0, uncertainty=unc, unloaded=unl, back_substitutions=n_back[0],
+                            jacobian=how, newton_iterations=n_newton[0])
     except (SolverError, InputError) as exc:
         log.warning("candidate %s failed: %s", candidate.effect, exc)
         return CandidateFit(candidate.effect, candidate, start, None, {}, {}, evaluations,
-                            n_solves[0], time.perf_counter() - t0, error=str(exc))
+                            n_solves[0], time.perf_counter() - t0, error=str(exc), back_substitutions=n_back[0],
+                            newton_iterations=n_newton[0])
 
 
 def _key(theta) -> tuple:

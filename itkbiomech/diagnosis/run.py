@@ -66,7 +66,7 @@ from ..model import (
 from ..report import write_report
 from ..studies.folder import Study, check_image_file, read_study
 from ..units import M_TO_MM
-from .candidates import WALL_LAYER_MM, candidates_for, fit_candidate, screen_candidate
+from .candidates import JACOBIANS, WALL_LAYER_MM, candidates_for, fit_candidate, screen_candidate
 from .evidence import (
     TargetData,
     block_errors,
@@ -116,6 +116,13 @@ class DiagnosisSettings:
     mesh_check : bool
         Run the NCC mesh convergence check of the final model (one solve on
         a 0.7x finer mesh).
+    jacobian : {"tangent", "finite-difference"}
+        The fits' Jacobians: from the tangent of each evaluation's own FE
+        solve (one back-substitution per parameter), where the model allows
+        it (:func:`~itkbiomech.model.sensitivities_apply`), or from
+        forward differences of FE re-solves (one per parameter; the method
+        before the tangent's, kept for comparison: ``itkbiomech bench
+        diagnosis``).
     """
 
     element_mm: float | None = None
@@ -127,6 +134,7 @@ class DiagnosisSettings:
     max_causes: int = 3
     fit_evaluations: int = 6
     mesh_check: bool = True
+    jacobian: str = "tangent"
 
     def __post_init__(self):
         for key in ("element_mm", "block_mm"):
@@ -143,6 +151,8 @@ class DiagnosisSettings:
         for key in ("min_gain_fraction", "separable_fraction"):
             if not 0 <= getattr(self, key) <= 1:
                 raise InputError(f"DiagnosisSettings.{key} must lie between 0 and 1, got {getattr(self, key)!r}")
+        if self.jacobian not in JACOBIANS:
+            raise InputError(f"DiagnosisSettings.jacobian must be one of {JACOBIANS}, got {self.jacobian!r}")
         if not self.min_gain_mm >= 0:
             raise InputError(f"DiagnosisSettings.min_gain_mm must be at least 0, got {self.min_gain_mm!r}")
 
@@ -608,7 +618,9 @@ def _rung_floor(study, setup: Setup, base: Baseline, ladder: Ladder, spec, res, 
 def _score(f, landscapes, cur, ind, near, corr) -> dict:
     """One candidate fit as a ranked entry: its gain over the current model, the paired test, its landscape."""
     entry = {"effect": f.effect, "description": f.candidate.description, "parameters": f.parameters,
-             "n_solves": f.n_solves, "seconds": round(f.seconds, 1),
+             "n_solves": f.n_solves, "back_substitutions": f.back_substitutions, "jacobian": f.jacobian,
+             "newton_iterations": f.newton_iterations,
+             "seconds": round(f.seconds, 1),
              "landscape": landscapes.get(f.candidate, f.evaluations), "error": f.error,
              "uncertainty": f.uncertainty, "unloaded": f.unloaded or None}
     if f.error is None:
@@ -634,47 +646,61 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
         [(c, th) for c in cands if c.sweep is not None for th in c.sweep]
     say(f"round {rung + 1}: screening {len(cands)} candidate extensions ({len(tasks)} tasks) on "
         f"{executor.description}")
-    t0 = time.perf_counter()
+    t0 = t_round = time.perf_counter()
     fits = executor.map(screen_candidate, tasks, spec, mesh, study, corr, pos, f_scale=f_scale,
-                        max_nfev=s.fit_evaluations, resolution_mm=disc_mm)
-    say(f"round {rung + 1}: {sum(f.n_solves for f in fits)} FE solves in {time.perf_counter() - t0:.1f} s")
+                        max_nfev=s.fit_evaluations, resolution_mm=disc_mm, jacobian=s.jacobian)
+    work = list(fits)                   # every fit of the round, the refinement's too
+    say(f"round {rung + 1}: {sum(f.n_solves for f in fits)} FE solves, {sum(f.back_substitutions for f in fits)} "
+        f"back-substitutions in {time.perf_counter() - t0:.1f} s")
     cur = _mags(res, corr)
     near = np.concatenate([c.wall_distance_mm for c in corr]) <= WALL_LAYER_MM
     landscapes = {}
     for f in fits:
         landscapes.setdefault(f.candidate, []).extend(f.evaluations)
-    scored, solves = {}, {}
+    scored, solves, backs, newton = {}, {}, {}, {}
     for f in fits:
         entry = _score(f, landscapes, cur, ind, near, corr)
         solves[f.effect] = solves.get(f.effect, 0) + f.n_solves
+        backs[f.effect] = backs.get(f.effect, 0) + f.back_substitutions
+        newton[f.effect] = newton.get(f.effect, 0) + f.newton_iterations
         # one entry per effect: the best of its sweep points and variants (the fibre axes)
         if f.effect not in scored or entry["gain_mm"] > scored[f.effect]["gain_mm"]:
             scored[f.effect] = entry
     for k, e in scored.items():
         e["n_solves"] = solves[k]
+        e["back_substitutions"] = backs[k]
+        e["newton_iterations"] = newton[k]
     # refine the best screened point of the leading candidate by bounded least squares
     lead = max(scored.values(), key=lambda e: e["gain_mm"])
     if lead["error"] is None and lead["_fit"].candidate.names:
         t0 = time.perf_counter()
         f0 = lead["_fit"]
         ref = fit_candidate(f0.candidate, spec, mesh, study, corr, f0.positions, f_scale=f_scale,
-                            x0=f0.theta, max_nfev=s.fit_evaluations, resolution_mm=disc_mm)
+                            x0=f0.theta, max_nfev=s.fit_evaluations, resolution_mm=disc_mm, jacobian=s.jacobian)
+        work.append(ref)
         if ref.error is None:
             e = _score(ref, landscapes, cur, ind, near, corr)
             e["landscape"] = lead["landscape"] + ref.evaluations
             e["n_solves"] = lead["n_solves"] + ref.n_solves
+            e["back_substitutions"] = lead["back_substitutions"] + ref.back_substitutions
+            e["newton_iterations"] = lead["newton_iterations"] + ref.newton_iterations
             if e["gain_mm"] >= lead["gain_mm"]:
                 scored[lead["effect"]] = e
             elif not lead["uncertainty"]:
                 # the screened point has no Jacobian; the refinement's, close by, is the estimate
                 lead["uncertainty"] = ref.uncertainty
         say(f"round {rung + 1}: refined {lead['effect']} by least squares ({ref.n_solves} solves, "
+            f"{ref.back_substitutions} back-substitutions, {ref.jacobian or 'no'} Jacobian, "
             f"{time.perf_counter() - t0:.1f} s)")
     ranked = sorted(scored.values(), key=lambda e: -e["gain_mm"])
     threshold = max(s.min_gain_mm, s.min_gain_fraction * float(cur.mean()), disc_mm)
     for e in ranked:
         e["claimable"] = bool(e["error"] is None and e["p_value"] < s.alpha and e["gain_mm"] >= threshold)
     rnd = {"round": rung + 1, "current_mean_mm": float(cur.mean()), "threshold_mm": threshold,
+           "fe_solves": int(sum(f.n_solves for f in work)),
+           "back_substitutions": int(sum(f.back_substitutions for f in work)),
+           "newton_iterations": int(sum(f.newton_iterations for f in work)),
+           "seconds": round(time.perf_counter() - t_round, 2),
            "candidates": [_public(e) for e in ranked]}
     return ranked, rnd
 

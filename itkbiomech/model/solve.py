@@ -109,7 +109,9 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         than 0 is an unstable equilibrium) and, with ``spec.loaded``,
         ``unloaded_converged``, ``unloaded_max_error_mm`` and
         ``unloaded_rms_error_mm`` (the distance between the reloaded
-        unloaded state and the imaged shape).
+        unloaded state and the imaged shape); always ``newton_iterations``
+        and ``factorizations`` of the target solve (every load step tried,
+        failed ones included).
     unloading_iterations : int
         Fixed-point iterations of the unloaded state (each one a forward solve).
     unloading_tolerance_mm : float
@@ -166,8 +168,11 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         warm = None
     stability = details is not None if check_stability is None else bool(check_stability)
     sol = _solve(prob, n_steps=n_steps, warm=warm, check_stability=stability, keep_tangent=sensitivity is not None)
-    if details is not None and stability:
-        details["negative_eigenvalues"] = sol.negative_eigenvalues
+    if details is not None:
+        details["newton_iterations"] = int(sum(st.iterations for st in sol.steps))
+        details["factorizations"] = int(sum(st.factorizations for st in sol.steps))
+        if stability:
+            details["negative_eigenvalues"] = sol.negative_eigenvalues
     if sensitivity is not None:
         spec_of, theta, steps = sensitivity
         with sol.tangent as tangent:

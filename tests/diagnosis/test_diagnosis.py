@@ -196,13 +196,13 @@ def test_a_trial_point_without_solution_is_a_rejected_step(monkeypatch):
     spec = ModelSpec(c1=((1, 1000.0),), density=((1, 1000.0),))
     c = Candidate("global_stiffness", ("log_c1_factor",), (0.0,), (np.log(0.2),), (np.log(5.0),), (0.1,))
     study = SimpleNamespace(targets=[SimpleNamespace(name="t")])
-    fit = fit_candidate(c, spec, None, study, [Corr()], {}, max_nfev=12)
+    fit = fit_candidate(c, spec, None, study, [Corr()], {}, max_nfev=12, jacobian="finite-difference")
     assert fit.error is None, fit.error
     assert any(e["failed"] for e in fit.evaluations), fit.evaluations       # it did step into the gap
     assert fit.parameters["c1_factor"] == pytest.approx(0.5, rel=0.02)
     assert fit.unloaded == {}                     # no unloaded state in this model
     # a start without solution is still a failed fit, with its message
-    bad = fit_candidate(c, spec, None, study, [Corr()], {}, x0=[np.log(0.3)])
+    bad = fit_candidate(c, spec, None, study, [Corr()], {}, x0=[np.log(0.3)], jacobian="finite-difference")
     assert bad.error is not None and "no equilibrium" in bad.error
 
 
