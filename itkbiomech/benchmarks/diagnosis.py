@@ -2,9 +2,11 @@
 
 Each case generates its digital phantom once, then diagnoses it twice in
 this process with the same settings: with the fits' Jacobians from the
-converged tangent (``DiagnosisSettings(jacobian="tangent")``, the default)
-and with forward differences of FE re-solves (``"finite-difference"``, the
-method before). Both run in process (``scheduler="sync"``), so that neither
+converged tangent and the linearised screening
+(``DiagnosisSettings(jacobian="tangent", screening="linearised")``, the
+defaults), and with forward differences of FE re-solves and a full fit of
+every fitted candidate (``jacobian="finite-difference", screening="fits"``,
+the method before). Both run in process (``scheduler="sync"``), so that neither
 pays a cluster's start-up and the two walls compare the loop's work. The
 counts (FE solves, back-substitutions, Newton iterations) are those of the
 screening and fitting rounds; the baseline, its floors and the final
@@ -13,6 +15,7 @@ measurement are the same in both.
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -58,12 +61,12 @@ def run_case(name: str, folder: Path, *, previous: bool = True, progress=None) -
     t0 = time.perf_counter()
     generate_phantom(study, PhantomSpec(**spec), replace=True)
     out = {"name": name, "what": what, "phantom_s": round(time.perf_counter() - t0, 1)}
-    runs = [("", "tangent")] + ([("previous_", "finite-difference")] if previous else [])
-    for prefix, jac in runs:
-        say(f"{name}: diagnosis with {jac} Jacobians")
+    runs = [("", "tangent", "linearised")] + ([("previous_", "finite-difference", "fits")] if previous else [])
+    for prefix, jac, screening in runs:
+        say(f"{name}: diagnosis with {jac} Jacobians, {screening} screening")
         t0 = time.perf_counter()
-        d = diagnose(study, folder / name / f"diagnosis-{jac}", settings=DiagnosisSettings(
-            **{**settings.__dict__, "jacobian": jac}), scheduler="sync", replace=True)
+        d = diagnose(study, folder / name / f"diagnosis-{jac}", settings=dataclasses.replace(
+            settings, jacobian=jac, screening=screening), scheduler="sync", replace=True)
         wall = time.perf_counter() - t0
         counts = _loop_counts(d.summary)
         out[prefix + "wall_s"] = round(wall, 1)

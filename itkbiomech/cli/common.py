@@ -137,6 +137,8 @@ def add_diagnosis_options(q) -> None:
                    help="objective evaluations of each least-squares fit (default 6)")
     q.add_argument("--jacobian", choices=("tangent", "finite-difference"), default="tangent",
                    help="the fits' Jacobians: from the converged tangent (default) or by FE re-solves")
+    q.add_argument("--screening", choices=("linearised", "fits"), default="linearised",
+                   help="fit only the candidates whose tangent predicts a material gain (default), or fit all")
     q.add_argument("--force", action="store_true", help="replace a previous result in --out")
 
 
@@ -153,6 +155,8 @@ def diagnosis_settings(args):
         kw["fit_evaluations"] = args.fit_evaluations
     if getattr(args, "jacobian", None):
         kw["jacobian"] = args.jacobian
+    if getattr(args, "screening", None):
+        kw["screening"] = args.screening
     return DiagnosisSettings(**kw)
 
 

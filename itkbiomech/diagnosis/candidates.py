@@ -281,6 +281,10 @@ class CandidateFit:
     jacobian: str = ""
     #: Newton iterations of all the fit's target solves.
     newton_iterations: int = 0
+    #: With ``linearise``: per target, the residuals (n, 3) mm that the linearised model predicts at
+    #: ``linearised_theta`` (the robust least-squares optimum of the linear model within the bounds).
+    linearised: dict | None = None
+    linearised_theta: np.ndarray | None = None
     #: Per target, where the model computes an unloaded state: its :data:`UNLOADED_KEYS` (as
     #: :func:`~itkbiomech.model.simulate` reports them) at the fitted parameters.
     unloaded: dict = dataclasses.field(default_factory=dict)
@@ -304,24 +308,28 @@ def _objective_rows(corr, region):
 
 
 def screen_candidate(task, spec, mesh, study, corr, warm: dict, *, f_scale: float = 1.0,
-                     max_nfev: int = 6, resolution_mm: float = 0.0, jacobian: str = "tangent") -> CandidateFit:
+                     max_nfev: int = 6, resolution_mm: float = 0.0, jacobian: str = "tangent",
+                     linearise: bool = False) -> CandidateFit:
     """One screening task: ``(candidate, theta)`` evaluates one sweep point; ``(candidate, None)`` fits.
 
     Sweep points of the candidates whose re-solves cannot start from the
     current solution (contact or boundary conditions change) each cost one
     FE solve with load steps; they run as separate tasks so that a cluster
-    spreads them.
+    spreads them. ``linearise``: each evaluated point also predicts, from
+    its tangent, the best the candidate can do near it
+    (:attr:`CandidateFit.linearised`).
     """
     candidate, theta = task
     if theta is None:
         return fit_candidate(candidate, spec, mesh, study, corr, warm, f_scale=f_scale, max_nfev=max_nfev,
                              resolution_mm=resolution_mm, jacobian=jacobian)
-    return fit_candidate(candidate, spec, mesh, study, corr, warm, f_scale=f_scale, x0=theta, max_nfev=0)
+    return fit_candidate(candidate, spec, mesh, study, corr, warm, f_scale=f_scale, x0=theta, max_nfev=0,
+                         jacobian=jacobian, linearise=linearise)
 
 
 def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, f_scale: float = 1.0,
                   max_nfev: int = 6, x0=None, resolution_mm: float = 0.0,
-                  jacobian: str = "tangent") -> CandidateFit:
+                  jacobian: str = "tangent", linearise: bool = False) -> CandidateFit:
     """Fit one candidate by bounded least squares; a failed FE solve is reported, not raised.
 
     Parameters
@@ -353,6 +361,13 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
         own solve, where :func:`~itkbiomech.model.sensitivities_apply`
         allows it (else finite differences); ``"finite-difference"``:
         forward differences of re-solves (one per parameter).
+    linearise : bool
+        With ``max_nfev=0`` and a tangent Jacobian: also predict, from the
+        tangent at ``x0``, the residuals at the robust (soft-L1) optimum of
+        the linearised model within the bounds, at the cost of one
+        back-substitution per parameter and no FE solve
+        (:attr:`CandidateFit.linearised`). The screening ranks the
+        candidates by it, so that only the promising ones pay for full fits.
     """
     if jacobian not in JACOBIANS:
         raise InputError(f"jacobian must be one of {JACOBIANS}, got {jacobian!r}")
@@ -366,11 +381,11 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
     failed = set()
     worst = {}
     start = np.asarray(candidate.x0 if x0 is None else x0, float)
-    analytic = bool(jacobian == "tangent" and candidate.names and max_nfev > 0
+    analytic = bool(jacobian == "tangent" and candidate.names and (max_nfev > 0 or linearise)
                     and sensitivities_apply(candidate.apply(spec, start)) is None)
     # the residual's difference steps: a thousandth of the re-solves' steps (no solver noise to beat)
     res_steps = 1e-3 * np.asarray(candidate.step, float)
-    tangent_jac = {}
+    tangent_jac, full_jac = {}, {}      # objective rows; every block of every target (n, 3, k)
     n_back, n_newton = [0], [0]
 
     def evaluate(theta):
@@ -380,7 +395,7 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
         s = candidate.apply(spec, theta)
         pos, res, unl, cols = {}, {}, {}, []
         try:
-            for c, r in zip(corr, rows):
+            for c in corr:
                 det = {}
                 extra = {"sensitivity": (lambda th: candidate.apply(spec, th), np.asarray(theta, float),
                                          res_steps)} if analytic else {}
@@ -395,8 +410,8 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
                     n_back[0] += det["back_substitutions"]
                     # the residuals interpolate the nodal positions linearly: their derivative is the
                     # interpolated nodal derivative
-                    cols.append(np.stack([interpolate_at(mesh, d * M_TO_MM, c.element, c.xi)[r].ravel()
-                                          for d in det["sensitivities"]], axis=1))
+                    cols.append(np.stack([interpolate_at(mesh, d * M_TO_MM, c.element, c.xi)
+                                          for d in det["sensitivities"]], axis=-1))        # (n, 3, k)
                 if "unloaded_converged" in det:
                     unl[c.target] = {k: det[k] for k in UNLOADED_KEYS}
         except SolverError as exc:
@@ -414,7 +429,8 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
             return cache[key]
         last["pos"] = pos
         if analytic:
-            tangent_jac[key] = np.concatenate(cols, axis=0)
+            full_jac[key] = cols
+            tangent_jac[key] = np.concatenate([j[r].reshape(-1, j.shape[-1]) for j, r in zip(cols, rows)], axis=0)
         vec = np.concatenate([res[c.target][r].ravel() for c, r in zip(corr, rows)])
         if "vec" not in worst or vec @ vec > worst["vec"] @ worst["vec"]:
             worst["vec"] = vec
@@ -483,15 +499,37 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
                 sens = np.sqrt((jacobians[near] ** 2).sum(axis=0) / (jacobians[near].shape[0] / 3))
                 unc = candidate.uncertainty(theta, _standard_errors(r, corr, rows), sens, resolution_mm)
         vec, res, pos, s, unl = evaluate(theta)
-        how = "" if not jacobians else "tangent" if analytic else "finite-difference"
+        lin, lin_theta = None, None
+        if linearise and _key(theta) in full_jac:
+            lin_theta, lin = _linearised_optimum(candidate, theta, vec, tangent_jac[_key(theta)], res,
+                                                 full_jac[_key(theta)], f_scale)
+        how = "" if not jacobians and lin is None else "tangent" if analytic else "finite-difference"
         return CandidateFit(candidate.effect, candidate, np.asarray(theta), s, res, pos, evaluations, n_solves[0],
                             time.perf_counter() - t0, uncertainty=unc, unloaded=unl, back_substitutions=n_back[0],
-                            jacobian=how, newton_iterations=n_newton[0])
+                            jacobian=how, newton_iterations=n_newton[0], linearised=lin, linearised_theta=lin_theta)
     except (SolverError, InputError) as exc:
         log.warning("candidate %s failed: %s", candidate.effect, exc)
         return CandidateFit(candidate.effect, candidate, start, None, {}, {}, evaluations,
                             n_solves[0], time.perf_counter() - t0, error=str(exc), back_substitutions=n_back[0],
                             newton_iterations=n_newton[0])
+
+
+def _linearised_optimum(candidate, theta, vec, J, res, full, f_scale):
+    """The linearised model's robust optimum within the bounds, and its predicted residuals per target.
+
+    ``vec`` and ``J`` are the objective's rows (the candidate's region),
+    ``res`` and ``full`` every block's residuals (n, 3) and derivatives
+    (n, 3, k) per target.
+    """
+    t = np.asarray(theta, float)
+    lo = np.asarray(candidate.lower, float) - t
+    hi = np.asarray(candidate.upper, float) - t
+    # soft-L1 like the fits, so that a few false matches do not steer the prediction either
+    r = optimize.least_squares(lambda d: vec + J @ d, np.clip(np.zeros_like(t), lo, hi), jac=lambda d: J,
+                               bounds=(lo, hi), loss="soft_l1", f_scale=float(f_scale),
+                               x_scale=np.asarray(candidate.step, float))
+    pred = {name: res[name] + full_j @ r.x for name, full_j in zip(res, full)}
+    return t + r.x, pred
 
 
 def _key(theta) -> tuple:

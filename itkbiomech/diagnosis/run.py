@@ -123,6 +123,16 @@ class DiagnosisSettings:
         forward differences of FE re-solves (one per parameter; the method
         before the tangent's, kept for comparison: ``itkbiomech bench
         diagnosis``).
+    screening : {"linearised", "fits"}
+        ``"linearised"`` (with tangent Jacobians): every candidate is first
+        evaluated once at its start (or sweep points) and its best gain
+        predicted from the tangent there (the linearised model's optimum
+        within the bounds, :attr:`~.candidates.CandidateFit.linearised`);
+        only the candidates whose evaluated or predicted gain reaches half
+        of the smaller of the claim threshold and the round's best are then
+        fitted by least squares (the others keep their screened point and
+        prediction in the record). ``"fits"``: every fitted candidate is
+        fitted (the method before).
     """
 
     element_mm: float | None = None
@@ -135,6 +145,7 @@ class DiagnosisSettings:
     fit_evaluations: int = 6
     mesh_check: bool = True
     jacobian: str = "tangent"
+    screening: str = "linearised"
 
     def __post_init__(self):
         for key in ("element_mm", "block_mm"):
@@ -151,6 +162,8 @@ class DiagnosisSettings:
         for key in ("min_gain_fraction", "separable_fraction"):
             if not 0 <= getattr(self, key) <= 1:
                 raise InputError(f"DiagnosisSettings.{key} must lie between 0 and 1, got {getattr(self, key)!r}")
+        if self.screening not in ("linearised", "fits"):
+            raise InputError(f"DiagnosisSettings.screening must be 'linearised' or 'fits', got {self.screening!r}")
         if self.jacobian not in JACOBIANS:
             raise InputError(f"DiagnosisSettings.jacobian must be one of {JACOBIANS}, got {self.jacobian!r}")
         if not self.min_gain_mm >= 0:
@@ -629,9 +642,22 @@ def _score(f, landscapes, cur, ind, near, corr) -> dict:
                      p_value=_one_sided_paired(cur[ind], m[ind]), n=int(ind.sum()), _fit=f, _mags=m)
         if f.candidate.region == "chest_wall" and near.any():
             entry["region_gain_mm"] = float(cur[near].mean() - m[near].mean())
+        if f.linearised is not None:
+            entry["linearised_gain_mm"] = float(cur.mean() - _mags(f.linearised, corr).mean())
+            entry["linearised_parameters"] = f.candidate.physical(f.linearised_theta)
     else:
         entry.update(mean_mm=None, gain_mm=float("-inf"), p_value=float("nan"), n=0)
     return entry
+
+
+def _gain_or_prediction(f, cur, corr) -> float:
+    """The larger of a screened point's gain (mm) and the gain its tangent predicts; 0 for a failed point."""
+    if f.error is not None:
+        return 0.0
+    g = float(cur.mean() - _mags(f.residuals, corr).mean())
+    if f.linearised is not None:
+        g = max(g, float(cur.mean() - _mags(f.linearised, corr).mean()))
+    return g
 
 
 def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec, pos, res, rung: int,
@@ -642,27 +668,52 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
     record for ``summary.json``.
     """
     mesh, corr, ind = setup.mesh, base.correspondences, base.independent
-    tasks = [(c, None) for c in cands if c.sweep is None] + \
+    cur = _mags(res, corr)
+    threshold = max(s.min_gain_mm, s.min_gain_fraction * float(cur.mean()), disc_mm)
+    near = np.concatenate([c.wall_distance_mm for c in corr]) <= WALL_LAYER_MM
+    linear = s.screening == "linearised" and s.jacobian == "tangent"
+    fitted = [c for c in cands if c.sweep is None]
+    # linearised screening: the fitted candidates first evaluated at their start only
+    tasks = [(c, tuple(c.x0) if linear else None) for c in fitted] + \
         [(c, th) for c in cands if c.sweep is not None for th in c.sweep]
     say(f"round {rung + 1}: screening {len(cands)} candidate extensions ({len(tasks)} tasks) on "
         f"{executor.description}")
     t0 = t_round = time.perf_counter()
-    fits = executor.map(screen_candidate, tasks, spec, mesh, study, corr, pos, f_scale=f_scale,
-                        max_nfev=s.fit_evaluations, resolution_mm=disc_mm, jacobian=s.jacobian)
-    work = list(fits)                   # every fit of the round, the refinement's too
+    kw = dict(f_scale=f_scale, max_nfev=s.fit_evaluations, resolution_mm=disc_mm, jacobian=s.jacobian)
+    fits = executor.map(screen_candidate, tasks, spec, mesh, study, corr, pos, linearise=linear, **kw)
     say(f"round {rung + 1}: {sum(f.n_solves for f in fits)} FE solves, {sum(f.back_substitutions for f in fits)} "
         f"back-substitutions in {time.perf_counter() - t0:.1f} s")
-    cur = _mags(res, corr)
-    near = np.concatenate([c.wall_distance_mm for c in corr]) <= WALL_LAYER_MM
+    if linear:
+        best = {}
+        for f in fits:
+            best[f.effect] = max(best.get(f.effect, 0.0), _gain_or_prediction(f, cur, corr))
+        top = max(best.values(), default=0.0)
+        cut = 0.5 * min(threshold, top)
+        # without a prediction (no tangent for this model) a candidate is always fitted
+        promising = [c for c in fitted if best.get(c.effect, 0.0) >= cut
+                     or any(f.candidate is c and f.linearised is None for f in fits)]
+        for c in fitted:
+            if c not in promising:
+                say(f"round {rung + 1}: {c.effect} not fitted: at most {best[c.effect]:.2f} mm by its tangent "
+                    f"(fits need {cut:.2f} mm)")
+        if promising:
+            t0 = time.perf_counter()
+            more = executor.map(screen_candidate, [(c, None) for c in promising], spec, mesh, study, corr, pos, **kw)
+            say(f"round {rung + 1}: fitted {', '.join(c.effect for c in promising)} ({sum(f.n_solves for f in more)} "
+                f"FE solves, {time.perf_counter() - t0:.1f} s)")
+            fits = list(fits) + list(more)
+    work = list(fits)                   # every fit of the round, the refinement's too
     landscapes = {}
     for f in fits:
         landscapes.setdefault(f.candidate, []).extend(f.evaluations)
-    scored, solves, backs, newton = {}, {}, {}, {}
+    scored, solves, backs, newton, predicted = {}, {}, {}, {}, {}
     for f in fits:
         entry = _score(f, landscapes, cur, ind, near, corr)
         solves[f.effect] = solves.get(f.effect, 0) + f.n_solves
         backs[f.effect] = backs.get(f.effect, 0) + f.back_substitutions
         newton[f.effect] = newton.get(f.effect, 0) + f.newton_iterations
+        if entry.get("linearised_gain_mm") is not None:
+            predicted[f.effect] = max(predicted.get(f.effect, -np.inf), entry["linearised_gain_mm"])
         # one entry per effect: the best of its sweep points and variants (the fibre axes)
         if f.effect not in scored or entry["gain_mm"] > scored[f.effect]["gain_mm"]:
             scored[f.effect] = entry
@@ -670,6 +721,7 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
         e["n_solves"] = solves[k]
         e["back_substitutions"] = backs[k]
         e["newton_iterations"] = newton[k]
+        e["linearised_gain_mm"] = predicted.get(k)
     # refine the best screened point of the leading candidate by bounded least squares
     lead = max(scored.values(), key=lambda e: e["gain_mm"])
     if lead["error"] is None and lead["_fit"].candidate.names:
@@ -680,6 +732,7 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
         work.append(ref)
         if ref.error is None:
             e = _score(ref, landscapes, cur, ind, near, corr)
+            e["linearised_gain_mm"] = lead.get("linearised_gain_mm")
             e["landscape"] = lead["landscape"] + ref.evaluations
             e["n_solves"] = lead["n_solves"] + ref.n_solves
             e["back_substitutions"] = lead["back_substitutions"] + ref.back_substitutions
@@ -693,7 +746,6 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
             f"{ref.back_substitutions} back-substitutions, {ref.jacobian or 'no'} Jacobian, "
             f"{time.perf_counter() - t0:.1f} s)")
     ranked = sorted(scored.values(), key=lambda e: -e["gain_mm"])
-    threshold = max(s.min_gain_mm, s.min_gain_fraction * float(cur.mean()), disc_mm)
     for e in ranked:
         e["claimable"] = bool(e["error"] is None and e["p_value"] < s.alpha and e["gain_mm"] >= threshold)
     rnd = {"round": rung + 1, "current_mean_mm": float(cur.mean()), "threshold_mm": threshold,

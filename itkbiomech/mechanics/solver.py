@@ -124,6 +124,7 @@ class StepRecord:
     contact_refreezes: int = 0
     shifted_iterations: int = 0
     factorizations: int = 0       # tangent factorisations, shifted ones included
+    corrections: int = 0          # Newton corrections solved for, a failed try's too
     extrapolated: bool = False
     rtol: float = 0.0             # the tolerance this step converged to (or tried)
     reason: str = ""
@@ -728,6 +729,7 @@ def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, r
         try:
             A = _factorize_descent(ls, A, st, rec, asm.shift_memory)
             duf = ls.solve(-Rf)
+            rec.corrections += 1
         except SingularSystemError as exc:
             rec.reason = f"singular tangent ({exc})"
             return None

@@ -38,8 +38,20 @@ def solver_settings(*, check_stability: bool = False) -> NewtonSettings:
 
 
 def _solve(problem, *, n_steps, warm=None, check_stability=False, keep_tangent=False):
-    """Newton solve; from ``warm`` positions in one step when given, cold with load steps if that fails."""
+    """Newton solve; from ``warm`` positions in one step when given, cold with load steps if that fails.
+
+    Returns the solution and the Newton iterations and factorisations of
+    the tries that failed before it.
+    """
     settings = solver_settings(check_stability=check_stability)
+    spent = [0, 0]
+
+    def count(exc):
+        last = getattr(exc, "last_converged", None)
+        for st in (last.steps if last is not None else ()):
+            spent[0] += st.corrections
+            spent[1] += st.factorizations
+
     if warm is not None:
         try:
             # No cut-backs: a smaller load factor from the full-load shape is
@@ -48,15 +60,17 @@ def _solve(problem, *, n_steps, warm=None, check_stability=False, keep_tangent=F
             # before every fall-back to load steps.
             return solve(problem, n_steps=1, initial_positions=warm,
                          settings=dataclasses.replace(settings, max_cutbacks=0), check_initial_contact=False,
-                         keep_tangent=keep_tangent)
-        except SolverError:
+                         keep_tangent=keep_tangent), spent
+        except SolverError as exc:
+            count(exc)
             log.info("warm start failed; solving with load steps")
     try:
-        return solve(problem, n_steps=n_steps, settings=settings, keep_tangent=keep_tangent)
+        return solve(problem, n_steps=n_steps, settings=settings, keep_tangent=keep_tangent), spent
     except SolverError as exc:
+        count(exc)
         # Contact sets that cycle at a large increment settle at smaller ones.
         log.info("solve failed with %d load steps (%s); retrying with %d", n_steps, exc, 3 * n_steps)
-        return solve(problem, n_steps=3 * n_steps, settings=settings, keep_tangent=keep_tangent)
+        return solve(problem, n_steps=3 * n_steps, settings=settings, keep_tangent=keep_tangent), spent
 
 
 def sensitivities_apply(spec: ModelSpec) -> str | None:
@@ -110,8 +124,8 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         ``unloaded_converged``, ``unloaded_max_error_mm`` and
         ``unloaded_rms_error_mm`` (the distance between the reloaded
         unloaded state and the imaged shape); always ``newton_iterations``
-        and ``factorizations`` of the target solve (every load step tried,
-        failed ones included).
+        (the Newton corrections solved for) and ``factorizations`` of the
+        target solve, over every try and load step, failed ones included.
     unloading_iterations : int
         Fixed-point iterations of the unloaded state (each one a forward solve).
     unloading_tolerance_mm : float
@@ -167,10 +181,11 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         # springs hold the reference, wherever Newton starts)
         warm = None
     stability = details is not None if check_stability is None else bool(check_stability)
-    sol = _solve(prob, n_steps=n_steps, warm=warm, check_stability=stability, keep_tangent=sensitivity is not None)
+    sol, spent = _solve(prob, n_steps=n_steps, warm=warm, check_stability=stability,
+                        keep_tangent=sensitivity is not None)
     if details is not None:
-        details["newton_iterations"] = int(sum(st.iterations for st in sol.steps))
-        details["factorizations"] = int(sum(st.factorizations for st in sol.steps))
+        details["newton_iterations"] = int(sum(st.corrections for st in sol.steps)) + spent[0]
+        details["factorizations"] = int(sum(st.factorizations for st in sol.steps)) + spent[1]
         if stability:
             details["negative_eigenvalues"] = sol.negative_eigenvalues
     if sensitivity is not None:

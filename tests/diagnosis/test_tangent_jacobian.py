@@ -1,0 +1,110 @@
+"""The diagnosis' fits with Jacobians from the tangent, against re-solves and the finite-difference fits."""
+
+import numpy as np
+import pytest
+
+from itkbiomech.diagnosis.candidates import Candidate, _linearised_optimum, fit_candidate
+from itkbiomech.diagnosis.evidence import Correspondences
+from itkbiomech.errors import InputError
+from itkbiomech.mesh.locate import PointLocator, interpolate_at
+from itkbiomech.model import baseline_spec, model_mesh, sensitivities_apply, simulate
+from itkbiomech.studies.phantoms import PhantomSpec, recorded_setup
+from itkbiomech.units import M_TO_MM
+
+GLOBAL = Candidate("global_stiffness", ("log_c1_factor",), (0.0,), (np.log(0.2),), (np.log(5.0),), (0.1,), warm=True)
+
+
+@pytest.fixture(scope="module")
+def twin():
+    """The small compression phantom's recorded set-up on a 20 mm model; "measured" pairs from C1 x0.7."""
+    study, lab, grid = recorded_setup(PhantomSpec(kind="compression", seed=3))
+    mesh = model_mesh(lab, grid, 20.0, study.chest_wall)
+    spec = baseline_spec(study)
+    target = study.targets[0]
+    x_true = simulate(mesh, spec.scaled_c1(0.7), study, target)
+    x_base = simulate(mesh, spec, study, target)
+    # one pair per element centre
+    centres = mesh.nodes[mesh.elements].mean(axis=1) * M_TO_MM
+    el, xi = PointLocator(mesh).locate(centres / M_TO_MM)
+    ok = el >= 0
+    el, xi, centres = el[ok], xi[ok], centres[ok]
+    n = len(el)
+    corr = Correspondences(target.name, centres, interpolate_at(mesh, x_true * M_TO_MM, el, xi), el, xi,
+                           np.ones(n, bool), np.full(n, np.inf), np.ones(n, int))
+    return study, mesh, spec, target, corr, x_base
+
+
+def test_the_tangent_sensitivities_of_simulate_match_central_re_solves(twin):
+    study, mesh, spec, target, corr, _ = twin
+
+    def spec_of(th):
+        return spec.scaled_c1(float(np.exp(th[0])))
+
+    d = {}
+    simulate(mesh, spec, study, target, details=d, check_stability=False,
+             sensitivity=(spec_of, np.zeros(1), np.array([1e-4])))
+    assert d["back_substitutions"] == 1
+    h = 0.02
+    fd = (simulate(mesh, spec_of([h]), study, target) - simulate(mesh, spec_of([-h]), study, target)) / (2 * h)
+    s = d["sensitivities"][0]
+    assert np.linalg.norm(s - fd) / np.linalg.norm(fd) < 1e-2
+    assert np.abs(fd).max() * M_TO_MM > 1.0        # the derivative is material: a check that can fail
+
+
+def test_a_model_whose_state_needs_more_than_the_target_solve_is_refused(twin):
+    study, mesh, spec, target, _, _ = twin
+    assert sensitivities_apply(spec) is None
+    assert "unloaded" in sensitivities_apply(spec.with_unloading())
+    assert "frictional" in sensitivities_apply(spec.with_friction(0.5, 1e5))
+    with pytest.raises(InputError, match="frictional"):
+        simulate(mesh, spec.with_friction(0.5, 1e5), study, target, sensitivity=(lambda th: spec, [0.0], [1e-3]))
+
+
+def test_tangent_and_finite_difference_fits_reach_the_same_stiffness(twin):
+    study, mesh, spec, target, corr, x_base = twin
+    warm = {target.name: x_base}
+    tan = fit_candidate(GLOBAL, spec, mesh, study, [corr], warm, max_nfev=6)
+    fd = fit_candidate(GLOBAL, spec, mesh, study, [corr], warm, max_nfev=6, jacobian="finite-difference")
+    assert tan.error is None and fd.error is None
+    assert tan.parameters["c1_factor"] == pytest.approx(0.7, rel=0.01)
+    assert fd.parameters["c1_factor"] == pytest.approx(0.7, rel=0.01)
+    assert tan.jacobian == "tangent" and tan.back_substitutions > 0
+    assert fd.jacobian == "finite-difference" and fd.back_substitutions == 0
+    assert tan.n_solves < fd.n_solves
+    # the same sensitivity enters the interval
+    assert tan.uncertainty["c1_factor"]["sensitivity_mm"] == pytest.approx(
+        fd.uncertainty["c1_factor"]["sensitivity_mm"], rel=0.1)
+
+
+def test_the_linearised_screening_predicts_the_fitted_gain(twin):
+    """One solve at the start and its tangent predict what a fit of C1 removes."""
+    study, mesh, spec, target, corr, x_base = twin
+    warm = {target.name: x_base}
+    pt = fit_candidate(GLOBAL, spec, mesh, study, [corr], warm, x0=[0.0], max_nfev=0, linearise=True)
+    assert pt.n_solves == 1 and pt.back_substitutions == 1
+    fit = fit_candidate(GLOBAL, spec, mesh, study, [corr], warm, max_nfev=6)
+
+    def mean(res):
+        return float(np.linalg.norm(res[target.name], axis=1).mean())
+
+    cur, pred, got = mean(pt.residuals), mean(pt.linearised), mean(fit.residuals)
+    assert cur - got > 1.0                                  # a material gain to predict
+    assert (cur - pred) == pytest.approx(cur - got, rel=0.2)
+    assert float(np.exp(pt.linearised_theta[0])) == pytest.approx(0.7, abs=0.1)
+
+
+def test_the_linearised_optimum_of_a_linear_model_is_exact():
+    """A linear residual r(t) = r0 + J t: the prediction is the least-squares optimum within the bounds."""
+    rng = np.random.default_rng(0)
+    J = rng.normal(size=(30, 2))
+    t_true = np.array([0.3, -0.2])
+    r0 = -J @ t_true
+    c = Candidate("x", ("a", "b"), (0.0, 0.0), (-1.0, -1.0), (1.0, 0.25), (0.1, 0.1))
+    res = {"t": r0.reshape(-1, 3)}
+    theta, pred = _linearised_optimum(c, np.zeros(2), r0, J, res, [J.reshape(-1, 3, 2)], f_scale=10.0)
+    np.testing.assert_allclose(theta, t_true, atol=1e-6)
+    assert np.abs(pred["t"]).max() < 1e-6
+    # an optimum outside the bounds stops at them
+    theta, _ = _linearised_optimum(c, np.zeros(2), -J @ np.array([0.3, 0.5]), J, res, [J.reshape(-1, 3, 2)],
+                                   f_scale=10.0)
+    assert theta[1] == pytest.approx(0.25)
