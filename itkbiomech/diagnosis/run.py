@@ -59,6 +59,7 @@ from ..model import (
     block_edge_mm,
     model_mesh,
     resolve_chest_wall,
+    sensitivities_apply,
     simulate,
     supports_beyond_plates,
     unloaded_warning,
@@ -673,8 +674,10 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
     near = np.concatenate([c.wall_distance_mm for c in corr]) <= WALL_LAYER_MM
     linear = s.screening == "linearised" and s.jacobian == "tangent"
     fitted = [c for c in cands if c.sweep is None]
-    # linearised screening: the fitted candidates first evaluated at their start only
-    tasks = [(c, tuple(c.x0) if linear else None) for c in fitted] + \
+    # linearised screening: the fitted candidates whose tangent applies first evaluated at their start only;
+    # without a tangent (an unloaded state, frictional plates) a prediction is not to be had: fitted at once
+    first = {c: linear and bool(c.names) and sensitivities_apply(c.apply(spec, c.x0)) is None for c in fitted}
+    tasks = [(c, tuple(c.x0) if first[c] else None) for c in fitted] + \
         [(c, th) for c in cands if c.sweep is not None for th in c.sweep]
     say(f"round {rung + 1}: screening {len(cands)} candidate extensions ({len(tasks)} tasks) on "
         f"{executor.description}")
@@ -689,11 +692,11 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
             best[f.effect] = max(best.get(f.effect, 0.0), _gain_or_prediction(f, cur, corr))
         top = max(best.values(), default=0.0)
         cut = 0.5 * min(threshold, top)
-        # without a prediction (no tangent for this model) a candidate is always fitted
-        promising = [c for c in fitted if best.get(c.effect, 0.0) >= cut
-                     or any(f.candidate is c and f.linearised is None for f in fits)]
+        # only the candidates screened at their start wait for a fit; one without a prediction is fitted
+        promising = [c for c in fitted if first[c] and (best.get(c.effect, 0.0) >= cut or any(
+            f.candidate == c and f.linearised is None for f in fits))]
         for c in fitted:
-            if c not in promising:
+            if first[c] and c not in promising:
                 say(f"round {rung + 1}: {c.effect} not fitted: at most {best[c.effect]:.2f} mm by its tangent "
                     f"(fits need {cut:.2f} mm)")
         if promising:
