@@ -108,3 +108,20 @@ def test_the_linearised_optimum_of_a_linear_model_is_exact():
     theta, _ = _linearised_optimum(c, np.zeros(2), -J @ np.array([0.3, 0.5]), J, res, [J.reshape(-1, 3, 2)],
                                    f_scale=10.0)
     assert theta[1] == pytest.approx(0.25)
+
+
+def test_the_diagnosis_benchmark_reads_the_rounds_it_compares():
+    from itkbiomech.benchmarks.diagnosis import _loop_counts, format_diagnosis_benchmark
+
+    summary = {"rounds": [{"fe_solves": 11, "back_substitutions": 13, "newton_iterations": 200, "seconds": 4.0},
+                          {"fe_solves": 5, "back_substitutions": 5, "newton_iterations": 50, "seconds": 1.5}],
+               "causes": [{"effect": "a", "claimed": True, "parameters": {"p": 1.0},
+                           "uncertainty": {"p": {"interval": [0.9, 1.1]}}},
+                          {"effect": "b", "claimed": False, "parameters": {}}]}
+    c = _loop_counts(summary)
+    assert (c["fe_solves"], c["back_substitutions"], c["newton_iterations"], c["loop_s"]) == (16, 18, 250, 5.5)
+    assert c["claimed"] == ["a"] and c["intervals"] == {"a": {"p": [0.9, 1.1]}}
+    row = {"name": "x", "wall_s": 10.0, "loop_s": 5.5, **{f"previous_{k}": v for k, v in c.items()},
+           "previous_wall_s": 20.0, "ratio_wall": 2.0, **c}
+    text = format_diagnosis_benchmark({"cases": [row], "skipped": [{"name": "y", "why": "no data"}]})
+    assert "x " in text and "2.00" in text and "y: skipped (no data)" in text
