@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
+import socket
 import time
 
 import numpy as np
@@ -34,7 +36,8 @@ from ..mesh.locate import interpolate_at
 from ..model import SILICONE_OGDEN_ALPHA, sensitivities_apply, simulate
 from ..units import M_TO_MM
 
-__all__ = ["Candidate", "CandidateFit", "candidates_for", "fit_candidate", "screen_candidate", "WALL_LAYER_MM"]
+__all__ = ["Candidate", "CandidateFit", "candidates_for", "fit_candidate", "screen_candidate", "task_record",
+           "WALL_LAYER_MM"]
 
 log = logging.getLogger(__name__)
 
@@ -285,6 +288,8 @@ class CandidateFit:
     #: ``linearised_theta`` (the robust least-squares optimum of the linear model within the bounds).
     linearised: dict | None = None
     linearised_theta: np.ndarray | None = None
+    #: Where the fit ran: ``host:pid`` of the (worker) process.
+    worker: str = ""
     #: Per target, where the model computes an unloaded state: its :data:`UNLOADED_KEYS` (as
     #: :func:`~itkbiomech.model.simulate` reports them) at the fitted parameters.
     unloaded: dict = dataclasses.field(default_factory=dict)
@@ -506,12 +511,13 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
         how = "" if not jacobians and lin is None else "tangent" if analytic else "finite-difference"
         return CandidateFit(candidate.effect, candidate, np.asarray(theta), s, res, pos, evaluations, n_solves[0],
                             time.perf_counter() - t0, uncertainty=unc, unloaded=unl, back_substitutions=n_back[0],
-                            jacobian=how, newton_iterations=n_newton[0], linearised=lin, linearised_theta=lin_theta)
+                            jacobian=how, newton_iterations=n_newton[0], linearised=lin, linearised_theta=lin_theta,
+                            worker=_worker())
     except (SolverError, InputError) as exc:
         log.warning("candidate %s failed: %s", candidate.effect, exc)
         return CandidateFit(candidate.effect, candidate, start, None, {}, {}, evaluations,
                             n_solves[0], time.perf_counter() - t0, error=str(exc), back_substitutions=n_back[0],
-                            newton_iterations=n_newton[0])
+                            newton_iterations=n_newton[0], worker=_worker())
 
 
 def _linearised_optimum(candidate, theta, vec, J, res, full, f_scale):
@@ -530,6 +536,18 @@ def _linearised_optimum(candidate, theta, vec, J, res, full, f_scale):
                                x_scale=np.asarray(candidate.step, float))
     pred = {name: res[name] + full_j @ r.x for name, full_j in zip(res, full)}
     return t + r.x, pred
+
+
+def _worker() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def task_record(fit: CandidateFit, kind: str) -> dict:
+    """One task of a screening round for ``summary.json``: what ran where, for how long."""
+    return {"effect": fit.effect, "kind": kind, "start": [float(v) for v in fit.evaluations[0]["theta"]]
+            if fit.evaluations else [], "seconds": round(fit.seconds, 2), "n_solves": fit.n_solves,
+            "back_substitutions": fit.back_substitutions, "newton_iterations": fit.newton_iterations,
+            "worker": fit.worker, "failed": fit.error is not None}
 
 
 def _key(theta) -> tuple:

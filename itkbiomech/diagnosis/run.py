@@ -67,7 +67,7 @@ from ..model import (
 from ..report import write_report
 from ..studies.folder import Study, check_image_file, read_study
 from ..units import M_TO_MM
-from .candidates import JACOBIANS, WALL_LAYER_MM, candidates_for, fit_candidate, screen_candidate
+from .candidates import JACOBIANS, WALL_LAYER_MM, candidates_for, fit_candidate, screen_candidate, task_record
 from .evidence import (
     TargetData,
     block_errors,
@@ -223,8 +223,10 @@ class Executor:
         return self._client.gather(futures)
 
     def close(self):
-        if self._cluster is not None:
+        # a Client passed in belongs to the caller; one made here (local or by address) is closed
+        if self._client is not None and self._client is not self.scheduler:
             self._client.close()
+        if self._cluster is not None:
             self._cluster.close()
         self._client = self._cluster = None
 
@@ -684,6 +686,7 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
     t0 = t_round = time.perf_counter()
     kw = dict(f_scale=f_scale, max_nfev=s.fit_evaluations, resolution_mm=disc_mm, jacobian=s.jacobian)
     fits = executor.map(screen_candidate, tasks, spec, mesh, study, corr, pos, linearise=linear, **kw)
+    records = [task_record(f, "fit" if th is None else "point") for f, (_, th) in zip(fits, tasks)]
     say(f"round {rung + 1}: {sum(f.n_solves for f in fits)} FE solves, {sum(f.back_substitutions for f in fits)} "
         f"back-substitutions in {time.perf_counter() - t0:.1f} s")
     if linear:
@@ -705,6 +708,7 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
             say(f"round {rung + 1}: fitted {', '.join(c.effect for c in promising)} ({sum(f.n_solves for f in more)} "
                 f"FE solves, {time.perf_counter() - t0:.1f} s)")
             fits = list(fits) + list(more)
+            records += [task_record(f, "fit") for f in more]
     work = list(fits)                   # every fit of the round, the refinement's too
     landscapes = {}
     for f in fits:
@@ -733,6 +737,7 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
         ref = fit_candidate(f0.candidate, spec, mesh, study, corr, f0.positions, f_scale=f_scale,
                             x0=f0.theta, max_nfev=s.fit_evaluations, resolution_mm=disc_mm, jacobian=s.jacobian)
         work.append(ref)
+        records.append(task_record(ref, "refinement"))
         if ref.error is None:
             e = _score(ref, landscapes, cur, ind, near, corr)
             e["linearised_gain_mm"] = lead.get("linearised_gain_mm")
@@ -755,8 +760,8 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
            "fe_solves": int(sum(f.n_solves for f in work)),
            "back_substitutions": int(sum(f.back_substitutions for f in work)),
            "newton_iterations": int(sum(f.newton_iterations for f in work)),
-           "seconds": round(time.perf_counter() - t_round, 2),
-           "candidates": [_public(e) for e in ranked]}
+           "seconds": round(time.perf_counter() - t_round, 2), "scheduler": executor.description,
+           "tasks": records, "candidates": [_public(e) for e in ranked]}
     return ranked, rnd
 
 

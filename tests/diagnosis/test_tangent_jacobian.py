@@ -125,3 +125,35 @@ def test_the_diagnosis_benchmark_reads_the_rounds_it_compares():
            "previous_wall_s": 20.0, "ratio_wall": 2.0, **c}
     text = format_diagnosis_benchmark({"cases": [row], "skipped": [{"name": "y", "why": "no data"}]})
     assert "x " in text and "2.00" in text and "y: skipped (no data)" in text
+
+
+def test_screening_tasks_run_on_a_cluster_through_its_address(twin):
+    """The screening's tasks on a separate Dask cluster (``--scheduler ADDRESS``): the same results as in
+    process, each task's worker and time recorded."""
+    import os
+
+    from distributed import LocalCluster
+
+    from itkbiomech.diagnosis.candidates import candidates_for, screen_candidate, task_record
+    from itkbiomech.diagnosis.run import Executor
+
+    study, mesh, spec, target, corr, x_base = twin
+    pose = next(c for c in candidates_for(study, spec, mesh) if c.effect == "plate_pose")
+    tasks = [(GLOBAL, (0.0,)), (pose, pose.sweep[0]), (pose, pose.sweep[1])]
+    warm = {target.name: x_base}
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        ex = Executor(cluster.scheduler_address)
+        try:
+            assert "(2 workers)" in ex.description
+            remote = ex.map(screen_candidate, tasks, spec, mesh, study, [corr], warm, linearise=True)
+        finally:
+            ex.close()
+    local = [screen_candidate(t, spec, mesh, study, [corr], warm, linearise=True) for t in tasks]
+    for a, b in zip(remote, local):
+        np.testing.assert_allclose(a.residuals[target.name], b.residuals[target.name], atol=1e-6)
+    here = f":{os.getpid()}"
+    assert all(f.worker and not f.worker.endswith(here) for f in remote)
+    assert all(f.worker.endswith(here) for f in local)
+    rec = task_record(remote[1], "point")
+    assert rec["effect"] == "plate_pose" and rec["start"] == list(pose.sweep[0]) and rec["n_solves"] == 1
+    assert rec["seconds"] > 0 and rec["worker"] == remote[1].worker
