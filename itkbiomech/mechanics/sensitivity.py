@@ -38,10 +38,11 @@ import copy
 import numpy as np
 
 from ..errors import InputError, SolverError
+from .contact import ContactState
 from .problem import Problem
 from .solver import _System, make_assembler
 
-__all__ = ["Tangent"]
+__all__ = ["Tangent", "unloaded_sensitivities"]
 
 
 class Tangent:
@@ -105,20 +106,34 @@ class Tangent:
         asm = self._assembler_for(problem)
         rho = problem.gauss_point_properties()[2]
         fext = problem.external_force_history(asm, rho).at(1.0)
-        states = [st.with_contact(c) for st, c in zip(self._contacts, problem.contacts)]
-        system = _System(asm, states, springs=problem.nodal_springs())
         x = self.positions.ravel()
+        if self._same_reference(problem):
+            states = [st.with_contact(c) for st, c in zip(self._contacts, problem.contacts)]
+        else:
+            # another reference: the slave areas and tied anchors are the new reference's; the
+            # converged multipliers and open/closed sets are kept (a frictional history is not)
+            states = []
+            for st, c in zip(self._contacts, problem.contacts):
+                if st.frictional:
+                    raise InputError(f"contact {c.name!r}: a derivative with respect to the reference "
+                                     f"coordinates needs a path-independent contact, not friction")
+                new = ContactState(c, problem.mesh, x)
+                new.multiplier = st.multiplier.copy()
+                new.frozen = st.frozen
+                states.append(new)
+        system = _System(asm, states, springs=problem.nodal_springs())
         r, _, _, bad = system.evaluate(x, 1.0, tangent=False)
         if bad.size:
             raise SolverError(f"the perturbed problem inverts {bad.size} elements at the converged positions")
         return r - fext
 
+    def _same_reference(self, problem) -> bool:
+        return problem.mesh is self.problem.mesh or np.array_equal(problem.mesh.nodes, self.problem.mesh.nodes)
+
     def _assembler_for(self, problem):
         """The assembler of ``problem``: the converged one's geometry and pattern with its materials."""
         if self._asm is None or problem.formulation != self.problem.formulation \
-                or problem.formulation == "average_nodal_pressure" \
-                or problem.mesh is not self.problem.mesh and not np.array_equal(problem.mesh.nodes,
-                                                                                 self.problem.mesh.nodes):
+                or problem.formulation == "average_nodal_pressure" or not self._same_reference(problem):
             return make_assembler(problem)[0]
         c1, kappa, _ = problem.gauss_point_properties()
         c2, fibre = problem.gauss_point_fibres()
@@ -146,6 +161,30 @@ class Tangent:
         if not np.all(np.isfinite(out)):
             raise SolverError("the back-substitution gave non-finite values (singular tangent)")
         return out.reshape(b.shape)
+
+    @property
+    def free(self) -> np.ndarray:
+        """Free DOFs (n_dof,) bool."""
+        return self._free
+
+    def reference_product(self, problem_at, v, *, step: float | None = None) -> np.ndarray:
+        """``dR/dX v``: the residual's change (N, shape (n_dof,)) when the reference moves along ``v``.
+
+        ``problem_at(nodes) -> Problem`` is this state's problem on the
+        reference ``nodes`` (n_nodes, 3), m; the residual is taken at the
+        converged positions, by central differences of two assemblies
+        (``step`` in m at the largest component of ``v``; default a
+        millionth of the mesh's bounding-box diagonal).
+        """
+        v = np.asarray(v, float).ravel()
+        vmax = float(np.abs(v).max())
+        if vmax == 0.0:
+            return np.zeros_like(v)
+        h = (1e-6 * self.problem.mesh.bounding_box_diagonal() if step is None else float(step)) / vmax
+        X = self.problem.mesh.nodes
+        r_plus = self.residual(problem_at(X + h * v.reshape(-1, 3)))
+        r_minus = self.residual(problem_at(X - h * v.reshape(-1, 3)))
+        return (r_plus - r_minus) / (2.0 * h)
 
     def sensitivities(self, problem_of, theta, steps) -> np.ndarray:
         """Derivatives of the nodal positions with respect to each parameter.
@@ -196,3 +235,96 @@ class Tangent:
             out[k] = du_c[k]
             out[k, free] = du_f[:, k]
         return out.reshape(theta.size, -1, 3)
+
+
+def unloaded_sensitivities(source: Tangent, target: Tangent, source_of, target_of, theta, steps, *,
+                           rtol: float = 1e-8, max_iterations: int = 200) -> dict:
+    """Sensitivities of a target state whose reference is an unloaded state that moves with the parameters.
+
+    The reference ``X(theta)`` is defined by the source solve reproducing
+    the imaged shape, ``phi(X, theta) = x_img``; the target state solves
+    ``R_t(x, X, theta) = 0``. Differentiating both,
+
+        phi_X dX/dtheta = -phi_theta,
+        K_t dx/dtheta = -(dR_t/dtheta + dR_t/dX dX/dtheta),
+
+    with ``phi_theta`` and ``phi_X v = -K_s^-1 dR_s/dX v`` from the source
+    solve's tangent ``K_s`` (a back-substitution each) and ``dR/dX v`` the
+    residual's change when the reference moves along ``v``
+    (:meth:`Tangent.reference_product`, two assemblies). ``phi_X`` is never
+    formed: GMRES solves with it matrix-free. For small strains ``phi_X``
+    is the identity (``R = K (x - X)``), so few iterations are needed.
+
+    Parameters
+    ----------
+    source : Tangent
+        Of the source (imaging) load solved on the unloaded reference; its
+        converged positions are (up to the unloading tolerance) the imaged
+        shape.
+    target : Tangent
+        Of the target load solved on the same reference.
+    source_of, target_of : callable
+        ``(theta, nodes) -> Problem``: the source and target problems at
+        parameters ``theta`` on the reference ``nodes`` (n_nodes, 3), m.
+    theta, steps
+        As for :meth:`Tangent.sensitivities`.
+    rtol : float
+        GMRES' relative residual.
+    max_iterations : int
+        GMRES iterations per parameter.
+
+    Returns
+    -------
+    dict
+        ``target``: ``dx/dtheta`` (n, n_nodes, 3), m per unit parameter;
+        ``reference``: ``dX/dtheta`` (n, n_nodes, 3); ``gmres_iterations``
+        per parameter; ``back_substitutions`` (both tangents).
+
+    Raises
+    ------
+    SolverError
+        GMRES did not reach ``rtol``.
+    """
+    from scipy.sparse.linalg import LinearOperator, gmres
+
+    theta = np.asarray(theta, float).ravel()
+    X = source.problem.mesh.nodes
+    if target.problem.mesh.n_nodes != source.problem.mesh.n_nodes or not np.allclose(
+            target.problem.mesh.nodes, X, rtol=0.0, atol=1e-12):
+        raise InputError("the source and target tangents must share one reference (the unloaded state)")
+    fs = source.free
+    n_dof = fs.size
+    phi = source.sensitivities(lambda th: source_of(th, X), theta, steps).reshape(theta.size, -1)
+
+    def phi_x(v_free):
+        v = np.zeros(n_dof)
+        v[fs] = v_free
+        r = source.reference_product(lambda nodes: source_of(theta, nodes), v)
+        return -source.back_substitute(r[fs])
+
+    op = LinearOperator((int(fs.sum()),) * 2, matvec=phi_x, dtype=float)
+    dX = np.zeros((theta.size, n_dof))
+    its = []
+    for k in range(theta.size):
+        count = [0]
+        sol, info = gmres(op, -phi[k, fs], rtol=rtol, atol=0.0, restart=min(50, max_iterations),
+                          maxiter=max_iterations, callback=lambda _: count.__setitem__(0, count[0] + 1),
+                          callback_type="pr_norm")
+        if info != 0:
+            raise SolverError(f"unloaded-state sensitivity of parameter {k}: GMRES did not reach a relative "
+                              f"residual of {rtol:g} in {count[0]} iterations")
+        dX[k, fs] = sol
+        its.append(count[0])
+    if np.any(dX[:, ~target.free] != 0.0):
+        raise InputError("the target holds DOFs that the source leaves free: the reference's change there "
+                         "would be a prescribed displacement of the target (not supported)")
+    dx_theta = target.sensitivities(lambda th: target_of(th, X), theta, steps).reshape(theta.size, -1)
+    ft = target.free
+    out = np.zeros((theta.size, n_dof))
+    for k in range(theta.size):
+        r = target.reference_product(lambda nodes: target_of(theta, nodes), dX[k])
+        out[k] = dx_theta[k]
+        out[k, ft] -= target.back_substitute(r[ft])
+        out[k, ~ft] += dX[k, ~ft]
+    return {"target": out.reshape(theta.size, -1, 3), "reference": dX.reshape(theta.size, -1, 3),
+            "gmres_iterations": its, "back_substitutions": source.back_substitutions + target.back_substitutions}

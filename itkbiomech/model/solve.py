@@ -10,6 +10,7 @@ import numpy as np
 from ..errors import InputError, SolverError
 from ..mechanics import NewtonSettings, solve
 from ..mechanics.inverse import unloaded_reference
+from ..mechanics.sensitivity import unloaded_sensitivities
 from ..units import M_TO_MM
 from .problem import build_problem
 from .spec import ModelSpec
@@ -76,15 +77,12 @@ def _solve(problem, *, n_steps, warm=None, check_stability=False, keep_tangent=F
 def sensitivities_apply(spec: ModelSpec) -> str | None:
     """Why the tangent's sensitivities do not give the model's derivative (None: they do).
 
-    Two model states do not follow from the target solve's tangent alone:
-    the unloaded state (the reference itself moves with the parameters; its
-    derivative would need the inverse problem's tangent too) and frictional
-    plates (the equilibrium depends on the slip history; the tangent gives
-    the last load increment's derivative only, see
-    :mod:`itkbiomech.mechanics.sensitivity`).
+    Frictional plates: the equilibrium depends on the slip history, and the
+    tangent gives the last load increment's derivative only (see
+    :mod:`itkbiomech.mechanics.sensitivity`). An unloaded state is no
+    obstacle: its change with the parameters comes from the source solve's
+    tangent (:func:`~itkbiomech.mechanics.sensitivity.unloaded_sensitivities`).
     """
-    if spec.loaded:
-        return "the model computes an unloaded state, which moves with the parameters"
     if spec.plate_law == "frictional":
         return "frictional plates: the equilibrium depends on the slip history"
     return None
@@ -148,7 +146,11 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         (n_params, n_nodes, 3), m per unit parameter, from the converged
         tangent (one back-substitution per parameter, no re-solve), and
         ``details["back_substitutions"]`` their number. Refused (InputError)
-        where :func:`sensitivities_apply` says why it does not apply.
+        where :func:`sensitivities_apply` says why it does not apply. With
+        ``spec.loaded`` the derivative includes the unloaded reference's
+        change (:func:`~itkbiomech.mechanics.sensitivity.unloaded_sensitivities`:
+        one more warm solve of the source load for its tangent, and GMRES
+        with it; ``details["gmres_iterations"]``).
     """
     if sensitivity is not None:
         why = sensitivities_apply(spec)
@@ -170,6 +172,9 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
             state = best
         ref = state.mesh
         warm = None
+        if sensitivity is not None:
+            # the source load's tangent on the unloaded reference: a warm solve from its forward state
+            src_sol, _ = _solve(src.with_mesh(ref), n_steps=3, warm=state.forward.positions, keep_tangent=True)
         if details is not None:
             last = state.history[-1] if state.history else {}
             details.update(unloaded_converged=bool(state.converged),
@@ -181,8 +186,13 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         # springs hold the reference, wherever Newton starts)
         warm = None
     stability = details is not None if check_stability is None else bool(check_stability)
-    sol, spent = _solve(prob, n_steps=n_steps, warm=warm, check_stability=stability,
-                        keep_tangent=sensitivity is not None)
+    try:
+        sol, spent = _solve(prob, n_steps=n_steps, warm=warm, check_stability=stability,
+                            keep_tangent=sensitivity is not None)
+    except BaseException:
+        if sensitivity is not None and spec.loaded:
+            src_sol.tangent.close()         # the source's factors are not needed any more
+        raise
     if details is not None:
         details["newton_iterations"] = int(sum(st.corrections for st in sol.steps)) + spent[0]
         details["factorizations"] = int(sum(st.factorizations for st in sol.steps)) + spent[1]
@@ -190,12 +200,27 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
             details["negative_eigenvalues"] = sol.negative_eigenvalues
     if sensitivity is not None:
         spec_of, theta, steps = sensitivity
-        with sol.tangent as tangent:
-            sens = tangent.sensitivities(
-                lambda th: build_problem(ref, spec_of(th), target, study.chest_wall, wall_mesh=mesh), theta, steps)
+        if spec.loaded:
+            def source_of(th, nodes):
+                return build_problem(mesh, spec_of(th), study.source, study.chest_wall).with_mesh(
+                    mesh.with_nodes(nodes))
+
+            def target_of(th, nodes):
+                return build_problem(mesh.with_nodes(nodes), spec_of(th), target, study.chest_wall, wall_mesh=mesh)
+
+            with src_sol.tangent as src_tangent, sol.tangent as tangent:
+                out = unloaded_sensitivities(src_tangent, tangent, source_of, target_of, theta, steps)
+            sens, n_back = out["target"], out["back_substitutions"]
+            if details is not None:
+                details["gmres_iterations"] = out["gmres_iterations"]
+        else:
+            with sol.tangent as tangent:
+                sens = tangent.sensitivities(
+                    lambda th: build_problem(ref, spec_of(th), target, study.chest_wall, wall_mesh=mesh), theta, steps)
+            n_back = tangent.back_substitutions
         if details is not None:
             details["sensitivities"] = sens
-            details["back_substitutions"] = tangent.back_substitutions
+            details["back_substitutions"] = n_back
     return np.asarray(sol.positions)
 
 

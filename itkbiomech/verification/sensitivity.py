@@ -36,6 +36,8 @@ from ..mechanics import (
     solve,
 )
 from ..mechanics.contact import Contact, Frictional, Frictionless, RigidPlate, Tied
+from ..mechanics.inverse import unloaded_reference
+from ..mechanics.sensitivity import unloaded_sensitivities
 from ..mesh.generators import box_mesh, hemisphere_mesh
 from ..units import M_TO_MM
 from .common import CaseResult, run_cases, timed
@@ -273,6 +275,61 @@ def friction_last_increment() -> CaseResult:
     return res
 
 
+def _hanging(load, theta, nodes):
+    """The hemisphere (radius 50 mm, C1 = 300 Pa x exp(theta)) hanging from its fixed base under ``load`` (m/s^2)."""
+    return Problem(_hemisphere("down").with_nodes(nodes), NeoHookean(c1=300.0 * math.exp(theta[0])), [fixed("base")],
+                   [Gravity(load)])
+
+
+_IMAGING, _TARGET_LOAD = (0.0, 0.0, -9.81), (0.0, 6.0, -7.0)
+
+
+def _unloaded_chain(theta, image):
+    """Unloaded state of ``image`` under the imaging load, its source tangent, the target solve with its tangent."""
+    st = unloaded_reference(_hanging(_IMAGING, theta, image), tolerance=1e-10, max_iterations=200, settings=TIGHT)
+    X = st.mesh.nodes
+    src = solve(_hanging(_IMAGING, theta, X), n_steps=1, initial_positions=st.forward.positions, settings=TIGHT,
+                check_initial_contact=False, keep_tangent=True)
+    tgt = solve(_hanging(_TARGET_LOAD, theta, X), n_steps=4, settings=TIGHT, keep_tangent=True)
+    return st, src, tgt
+
+
+@timed
+def unloaded_state_stiffness() -> CaseResult:
+    """A target state on an unloaded reference: d x / d log C1 with the reference's change, against re-solves.
+
+    A hemisphere imaged hanging from its base (the loaded shape: the forward
+    solve of a known reference), its unloaded state computed from that
+    shape, then a target with gravity turned 40 deg. Changing C1 changes the
+    unloaded state too: :func:`~itkbiomech.mechanics.sensitivity.unloaded_sensitivities`
+    (GMRES with the source tangent) against central differences of the whole
+    chain (unloaded state to 1e-7 mm, target solve). Tolerance 1e-3;
+    ``details`` also holds the error of the derivative with the reference
+    held fixed (what the target's tangent alone would give).
+    """
+    image = solve(_hanging(_IMAGING, [0.0], _hemisphere("down").nodes), n_steps=4, settings=TIGHT).positions
+    _, src, tgt = _unloaded_chain(np.zeros(1), image)
+    with src.tangent as ts, tgt.tangent as tt:
+        out = unloaded_sensitivities(ts, tt, lambda th, n: _hanging(_IMAGING, th, n),
+                                     lambda th, n: _hanging(_TARGET_LOAD, th, n), [0.0], [1e-5])
+        held = tt.sensitivities(lambda th: _hanging(_TARGET_LOAD, th, tt.problem.mesh.nodes), [0.0], [1e-5])
+    h, xs = 0.01, []
+    for sign in (1.0, -1.0):
+        _, a, b = _unloaded_chain(np.array([sign * h]), image)
+        a.tangent.close()
+        b.tangent.close()
+        xs.append(b.positions)
+    ref = (xs[0] - xs[1]) / (2 * h)
+    held_rel = float(np.linalg.norm(held[0] - ref) / np.linalg.norm(ref))
+    return _field_case("unloaded_state_stiffness", out["target"], ref[None], tolerance=1e-3,
+                       dofs=3 * tgt.problem.mesh.n_nodes,
+                       description="target on an unloaded reference: d x / d log C1 (the reference moving with it) "
+                                   "against re-solves of the chain",
+                       details={"gmres_iterations": out["gmres_iterations"][0],
+                                "back_substitutions": out["back_substitutions"],
+                                "reference_held_rel_error": held_rel})
+
+
 CASES = {
     "hanging_bar_stiffness": hanging_bar_stiffness,
     "stretched_cube_contraction": stretched_cube_contraction,
@@ -280,6 +337,7 @@ CASES = {
     "tied_wall_stiffness": tied_wall_stiffness,
     "material_law_exponents": material_law_exponents,
     "friction_last_increment": friction_last_increment,
+    "unloaded_state_stiffness": unloaded_state_stiffness,
 }
 
 

@@ -51,13 +51,36 @@ def test_the_tangent_sensitivities_of_simulate_match_central_re_solves(twin):
     assert np.abs(fd).max() * M_TO_MM > 1.0        # the derivative is material: a check that can fail
 
 
-def test_a_model_whose_state_needs_more_than_the_target_solve_is_refused(twin):
+def test_a_model_whose_state_depends_on_its_path_is_refused(twin):
     study, mesh, spec, target, _, _ = twin
     assert sensitivities_apply(spec) is None
-    assert "unloaded" in sensitivities_apply(spec.with_unloading())
+    assert sensitivities_apply(spec.with_unloading()) is None          # the unloaded state's tangent gives it
     assert "frictional" in sensitivities_apply(spec.with_friction(0.5, 1e5))
     with pytest.raises(InputError, match="frictional"):
         simulate(mesh, spec.with_friction(0.5, 1e5), study, target, sensitivity=(lambda th: spec, [0.0], [1e-3]))
+
+
+def test_sensitivities_through_an_unloaded_state_match_central_re_solves():
+    """The prone chest-wall phantom (its source loaded: every model computes an unloaded state first) on a
+    20 mm model: d x / d log C1 through the unloaded reference's change, against re-solves of the whole chain."""
+    study, lab, grid = recorded_setup(PhantomSpec(kind="chest-wall", seed=1))
+    mesh = model_mesh(lab, grid, 20.0, study.chest_wall)
+    spec = baseline_spec(study)
+    assert spec.loaded
+    target = study.targets[0]
+
+    def spec_of(th):
+        return spec.scaled_c1(float(np.exp(th[0])))
+
+    kw = dict(unloading_tolerance_mm=1e-4, unloading_iterations=100, check_stability=False)
+    d = {}
+    simulate(mesh, spec, study, target, details=d, sensitivity=(spec_of, np.zeros(1), np.array([1e-4])), **kw)
+    assert 0 < d["gmres_iterations"][0] < 30
+    h = 0.02
+    fd = (simulate(mesh, spec_of([h]), study, target, **kw) - simulate(mesh, spec_of([-h]), study, target, **kw)) / (2 * h)
+    s = d["sensitivities"][0]
+    assert np.linalg.norm(s - fd) / np.linalg.norm(fd) < 1e-3       # measured 4e-5
+    assert np.abs(fd).max() * M_TO_MM > 1.0
 
 
 def test_tangent_and_finite_difference_fits_reach_the_same_stiffness(twin):
