@@ -122,8 +122,10 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         ``unloaded_converged``, ``unloaded_max_error_mm`` and
         ``unloaded_rms_error_mm`` (the distance between the reloaded
         unloaded state and the imaged shape); always ``newton_iterations``
-        (the Newton corrections solved for) and ``factorizations`` of the
-        target solve, over every try and load step, failed ones included.
+        (the Newton corrections solved for, over every try and load step of
+        the target solve, failed ones included, and the converged iterations
+        of the unloaded state's forward solves) and ``factorizations`` of the
+        target solve.
     unloading_iterations : int
         Fixed-point iterations of the unloaded state (each one a forward solve).
     unloading_tolerance_mm : float
@@ -157,6 +159,7 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         if why:
             raise InputError(f"no sensitivities from the tangent for this model: {why}")
     ref = mesh
+    unloading_its = 0          # Newton iterations of the unloaded state's forward solves
     if spec.loaded:
         src = build_problem(mesh, spec, study.source, study.chest_wall)
         try:
@@ -172,6 +175,7 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
             state = best
         ref = state.mesh
         warm = None
+        unloading_its = int(sum(h.get("newton_iterations", 0) for h in state.history))
         if sensitivity is not None:
             # the source load's tangent on the unloaded reference: a warm solve from its forward state
             src_sol, _ = _solve(src.with_mesh(ref), n_steps=3, warm=state.forward.positions, keep_tangent=True)
@@ -194,7 +198,7 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
             src_sol.tangent.close()         # the source's factors are not needed any more
         raise
     if details is not None:
-        details["newton_iterations"] = int(sum(st.corrections for st in sol.steps)) + spent[0]
+        details["newton_iterations"] = int(sum(st.corrections for st in sol.steps)) + spent[0] + unloading_its
         details["factorizations"] = int(sum(st.factorizations for st in sol.steps)) + spent[1]
         if stability:
             details["negative_eigenvalues"] = sol.negative_eigenvalues
