@@ -11,10 +11,11 @@ matches from steering the fit; :func:`scipy.optimize.least_squares` with
 bounds does the fitting. Its Jacobian comes from the converged tangent
 (``jacobian="tangent"``: :meth:`~itkbiomech.mechanics.sensitivity.Tangent.sensitivities`,
 one back-substitution per parameter with the factors of the solve that
-evaluated the residual) wherever the model's state follows from the target
-solve alone (:func:`~itkbiomech.model.sensitivities_apply`); otherwise, and
-with ``jacobian="finite-difference"``, from forward differences of FE
-re-solves that start from the nearest solution already computed.
+evaluated the residual, through the unloaded state where the model has one)
+wherever no plate is frictional (:func:`~itkbiomech.model.sensitivities_apply`);
+otherwise, and with ``jacobian="finite-difference"``, from forward
+differences of FE re-solves that start from the nearest solution already
+computed.
 
 :func:`fit_candidate` is a plain function of picklable values, so a Dask
 worker can run it.

@@ -677,7 +677,7 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
     linear = s.screening == "linearised" and s.jacobian == "tangent"
     fitted = [c for c in cands if c.sweep is None]
     # linearised screening: the fitted candidates whose tangent applies first evaluated at their start only;
-    # without a tangent (an unloaded state, frictional plates) a prediction is not to be had: fitted at once
+    # without a tangent (frictional plates) a prediction is not to be had: fitted at once
     first = {c: linear and bool(c.names) and sensitivities_apply(c.apply(spec, c.x0)) is None for c in fitted}
     tasks = [(c, tuple(c.x0) if first[c] else None) for c in fitted] + \
         [(c, th) for c in cands if c.sweep is not None for th in c.sweep]
