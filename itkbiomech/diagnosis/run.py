@@ -218,7 +218,10 @@ class Executor:
         if self.scheduler == "sync":
             return [fn(it, *args, **kwargs) for it in items]
         self._ensure()
-        scattered = [self._client.scatter(a, broadcast=True) for a in args]
+        # hash=False: unique keys per call. With content-hashed keys a second map of the same arguments
+        # re-scattered a key the scheduler was releasing from the first (the futures went "lost
+        # dependencies" when the linearised screening followed its probe tasks with the fits).
+        scattered = [self._client.scatter(a, broadcast=True, hash=False) for a in args]
         futures = [self._client.submit(fn, it, *scattered, pure=False, **kwargs) for it in items]
         return self._client.gather(futures)
 
