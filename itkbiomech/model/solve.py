@@ -205,12 +205,20 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
     if sensitivity is not None:
         spec_of, theta, steps = sensitivity
         if spec.loaded:
+            # GMRES asks for the problems at one theta on many references: build each theta's once
+            built = {}
+
+            def on(scan, th, nodes):
+                key = (scan.name, tuple(np.asarray(th, float).ravel()))
+                if key not in built:
+                    built[key] = build_problem(mesh, spec_of(th), scan, study.chest_wall)
+                return built[key].with_mesh(mesh.with_nodes(nodes))
+
             def source_of(th, nodes):
-                return build_problem(mesh, spec_of(th), study.source, study.chest_wall).with_mesh(
-                    mesh.with_nodes(nodes))
+                return on(study.source, th, nodes)
 
             def target_of(th, nodes):
-                return build_problem(mesh.with_nodes(nodes), spec_of(th), target, study.chest_wall, wall_mesh=mesh)
+                return on(target, th, nodes)
 
             with src_sol.tangent as src_tangent, sol.tangent as tangent:
                 out = unloaded_sensitivities(src_tangent, tangent, source_of, target_of, theta, steps)
