@@ -22,7 +22,7 @@ from ..mechanics.explicit import ExplicitSettings, critical_time_step, solve_exp
 from ..mechanics.surface import RigidSurface
 from ..mesh.generators import box_mesh, hemisphere_mesh, tetrahedralize
 from ..mesh.io import read_niftysim_model
-from ..model import baseline_spec, build_problem, model_mesh, solver_settings
+from ..model import baseline_spec, build_problem, flat_planes, model_mesh, solver_settings
 from ..studies.data import breast_ct_data_dir
 from ..studies.phantoms import PhantomSpec, recorded_setup
 from ..units import M_TO_MM
@@ -89,7 +89,7 @@ def benchmark_phantom_compression(element_mm: float = 10.0, *, indefinite_shift:
     caches, is included).
     """
     study, labels, grid = recorded_setup(PhantomSpec(seed=0, size="small"))
-    mesh = model_mesh(labels, grid, element_mm, study.chest_wall)
+    mesh = model_mesh(labels, grid, element_mm, study.chest_wall, planes=flat_planes(study))
     prob = build_problem(mesh, baseline_spec(study), study.targets[0], study.chest_wall)
     settings = solver_settings()
     if indefinite_shift is not None:

@@ -28,7 +28,7 @@ from .common import machine_info, peak_memory_mb
 #: name -> (:class:`PhantomSpec` fields, diagnosis settings, what it stands for); the first is the
 #: default ``itkbiomech demo``. The specs are made when a case runs (the breast CT's checks the shared data).
 CASES = {
-    "demo": (dict(kind="compression", effect="chest_wall_sliding", seed=3),
+    "demo": (dict(kind="compression", effect="plate_pose", seed=3, truth="independent"),
              DiagnosisSettings(max_causes=1), "itkbiomech demo (compression phantom, small, one rung)"),
     "chest-wall-demo": (dict(kind="chest-wall", effect="chest_wall_sliding", seed=3),
                         DiagnosisSettings(max_causes=1), "itkbiomech demo --kind chest-wall"),

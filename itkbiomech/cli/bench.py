@@ -47,6 +47,8 @@ SUITES = {
     "specimen": ("itkbiomech.benchmarks.specimen", "run_specimen_benchmark", "format_specimen_benchmark", _quick),
     "diagnosis": ("itkbiomech.benchmarks.diagnosis", "run_diagnosis_benchmark", "format_diagnosis_benchmark",
                   _diagnosis),
+    "unloading": ("itkbiomech.benchmarks.unloading", "run_unloading_benchmark", "format_unloading_benchmark",
+                  _quick),
 }
 
 

@@ -25,10 +25,10 @@ HELP = "the main job: generate a phantom study with a hidden effect, diagnose it
 def add_arguments(d) -> None:
     d.add_argument("--out", default="itkbiomech-demo", help="output folder (default ./itkbiomech-demo)")
     d.add_argument("--size", choices=sorted(SIZES), default="small")
-    d.add_argument("--effect", default="chest_wall_sliding",
+    d.add_argument("--effect", default="plate_pose",
                    help=f"the hidden effect: one of {', '.join(EFFECTS)} or several joined by '+'")
     d.add_argument("--seed", type=count(0), default=3, help="picks the anatomy and the effect size (default 3)")
-    add_phantom_options(d)
+    add_phantom_options(d, truth=None)
     add_diagnosis_options(d)
 
 
@@ -50,8 +50,12 @@ def run(args) -> int:
         output_folder(out, kind="demo")
         if (study_dir / "study.toml").exists() or (out / "diagnosis" / "summary.json").exists():
             print(f"replacing the previous demo in {out}", flush=True)
+        # the compression twin's truth shares no set-up code with the model; the chest-wall kind's keeps
+        # the model's (its tied wall on the independent path is not yet measured)
+        truth = args.truth or ("independent" if args.kind == "compression" else "model")
         spec = PhantomSpec(kind=args.kind, effect=args.effect, seed=args.seed, size=args.size, anatomy=args.anatomy,
-                           level=args.level, data_dir=args.data, texture=args.texture)
+                           level=args.level, data_dir=args.data, texture=args.texture,
+                           plate_force=args.plate_force, truth=truth)
         # the demo owns its two sub-folders: a second demo replaces the first, never mixes with it
         generate_phantom(study_dir, spec, progress=progress, replace=True)
         d = diagnose(study_dir, out / "diagnosis", settings=diagnosis_settings(args),

@@ -34,7 +34,7 @@ from scipy import optimize
 
 from ..errors import InputError, SolverError
 from ..mesh.locate import interpolate_at
-from ..model import SILICONE_OGDEN_ALPHA, sensitivities_apply, simulate
+from ..model import SILICONE_OGDEN_ALPHA, plate_pose_axes, sensitivities_apply, simulate
 from ..units import M_TO_MM
 
 __all__ = ["Candidate", "CandidateFit", "candidates_for", "fit_candidate", "screen_candidate", "task_record",
@@ -219,11 +219,13 @@ def _candidates(study, spec, mesh) -> list:
             names += [f"{t.name}:rot_{'xyz'[a]}" for a in axes]
             plates.append((t.name, axes))
         n = len(names)
-        # screen by a yaw of the first plate both ways (the refinement fits every axis)
+        # screen by a yaw of the first target's first plate both ways, not about its hinge (the
+        # refinement fits every axis)
+        yaw = plates[0][1].index(plate_pose_axes(plated[0].plates[0])[0])
         pts = []
         for v in (-5.0, 5.0):
             th = [0.0] * n
-            th[1] = v
+            th[yaw] = v
             pts.append(tuple(th))
         out.append(Candidate("plate_pose", tuple(names), (0.0,) * n, (-12.0,) * n, (12.0,) * n, (1.0,) * n,
                              options=(("plates", tuple(plates)),),
@@ -294,6 +296,10 @@ class CandidateFit:
     #: Per target, where the model computes an unloaded state: its :data:`UNLOADED_KEYS` (as
     #: :func:`~itkbiomech.model.simulate` reports them) at the fitted parameters.
     unloaded: dict = dataclasses.field(default_factory=dict)
+    #: With a tangent at ``theta``: per parameter, ``(step, mm)``: the mean distance (over every block of
+    #: every target) that changing it by :func:`reach_step` moves the predicted correspondences,
+    #: linearised. Under the claim threshold, the images cannot show the parameter at that size.
+    reach: dict = dataclasses.field(default_factory=dict)
 
     @property
     def parameters(self) -> dict:
@@ -305,6 +311,38 @@ JACOBIANS = ("tangent", "finite-difference")
 
 #: What :func:`~itkbiomech.model.simulate` reports of an unloaded state, kept per target with each fit.
 UNLOADED_KEYS = ("unloaded_converged", "unloaded_max_error_mm", "unloaded_rms_error_mm")
+
+
+def reach_step(name: str) -> tuple:
+    """``(step, label)``: a change of parameter ``name`` that a study would call large, for the reach
+    (:attr:`CandidateFit.reach`): a stiffness factor x2, mu 0.5, a stick stiffness x10, 5 deg of plate
+    rotation, a fibre ratio x3, 2 on an Ogden exponent."""
+    if "c1_factor" in name or "c1_rescale" in name:
+        return float(np.log(2.0)), "C1 x2"
+    if name == "mu":
+        return 0.5, "mu +-0.5"
+    if name == "log10_ct":
+        return 1.0, "CT x10"
+    if ":rot_" in name:
+        return 5.0, f"{name.split(':')[0]} plate {name.split(':rot_')[1][0]}-rotation 5 deg"
+    if name == "log_fibre_ratio":
+        return float(np.log(3.0)), "fibre ratio x3"
+    if name == "ogden_alpha":
+        return 2.0, "Ogden alpha +-2"
+    raise InputError(f"no reach step for parameter {name!r}")
+
+
+def _reach(candidate, full) -> dict:
+    """:attr:`CandidateFit.reach` from every block's derivatives ``full`` (per target, (n, 3, k), mm)."""
+    J = np.concatenate([j for j in full], axis=0)                     # (n_blocks, 3, k)
+    if not len(J):
+        return {}
+    mm = np.linalg.norm(J, axis=1).mean(axis=0)                       # mean |d x / d theta_k| (mm per unit)
+    out = {}
+    for k, name in enumerate(candidate.names):
+        step, label = reach_step(name)
+        out[name] = (label, float(mm[k] * step))
+    return out
 
 
 def _objective_rows(corr, region):
@@ -388,7 +426,7 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
     worst = {}
     start = np.asarray(candidate.x0 if x0 is None else x0, float)
     analytic = bool(jacobian == "tangent" and candidate.names and (max_nfev > 0 or linearise)
-                    and sensitivities_apply(candidate.apply(spec, start)) is None)
+                    and sensitivities_apply(candidate.apply(spec, start), study.targets) is None)
     # the residual's difference steps: a thousandth of the re-solves' steps (no solver noise to beat)
     res_steps = 1e-3 * np.asarray(candidate.step, float)
     tangent_jac, full_jac = {}, {}      # objective rows; every block of every target (n, 3, k)
@@ -505,15 +543,17 @@ def fit_candidate(candidate: Candidate, spec, mesh, study, corr, warm: dict, *, 
                 sens = np.sqrt((jacobians[near] ** 2).sum(axis=0) / (jacobians[near].shape[0] / 3))
                 unc = candidate.uncertainty(theta, _standard_errors(r, corr, rows), sens, resolution_mm)
         vec, res, pos, s, unl = evaluate(theta)
-        lin, lin_theta = None, None
+        lin, lin_theta, reach = None, None, {}
         if linearise and _key(theta) in full_jac:
             lin_theta, lin = _linearised_optimum(candidate, theta, vec, tangent_jac[_key(theta)], res,
                                                  full_jac[_key(theta)], f_scale)
+        if _key(theta) in full_jac:
+            reach = _reach(candidate, full_jac[_key(theta)])
         how = "" if not jacobians and lin is None else "tangent" if analytic else "finite-difference"
         return CandidateFit(candidate.effect, candidate, np.asarray(theta), s, res, pos, evaluations, n_solves[0],
                             time.perf_counter() - t0, uncertainty=unc, unloaded=unl, back_substitutions=n_back[0],
                             jacobian=how, newton_iterations=n_newton[0], linearised=lin, linearised_theta=lin_theta,
-                            worker=_worker())
+                            worker=_worker(), reach=reach)
     except (SolverError, InputError) as exc:
         log.warning("candidate %s failed: %s", candidate.effect, exc)
         return CandidateFit(candidate.effect, candidate, start, None, {}, {}, evaluations,

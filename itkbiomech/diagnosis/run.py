@@ -39,6 +39,7 @@ join the partial summary as soon as it ends, so a failure later keeps them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -57,6 +58,7 @@ from ..metrics.statistics import describe
 from ..model import (
     baseline_spec,
     block_edge_mm,
+    flat_planes,
     model_mesh,
     resolve_chest_wall,
     sensitivities_apply,
@@ -197,11 +199,16 @@ class Executor:
             self._client = self.scheduler
         elif self.scheduler == "local":
             # One thread per worker process: the FE kernels and PARDISO are
-            # themselves threaded, and two solves per core only contend.
+            # themselves threaded, and two solves per core only contend. Numba's
+            # pool is limited in each task (_single_threaded), not by
+            # NUMBA_NUM_THREADS: the nanny sets that after the worker process
+            # has imported numba, and the first kernel compiled in a worker (a
+            # fresh install's empty cache) then failed with "Cannot set
+            # NUMBA_NUM_THREADS to a different value once the threads have been
+            # launched".
             self._cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1, processes=True,
                                          dashboard_address=None,
-                                         env={"NUMBA_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-                                              "OMP_NUM_THREADS": "1"})
+                                         env={"MKL_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"})
             self._client = Client(self._cluster)
         else:
             self._client = Client(str(self.scheduler))
@@ -222,7 +229,8 @@ class Executor:
         # re-scattered a key the scheduler was releasing from the first (the futures went "lost
         # dependencies" when the linearised screening followed its probe tasks with the fits).
         scattered = [self._client.scatter(a, broadcast=True, hash=False) for a in args]
-        futures = [self._client.submit(fn, it, *scattered, pure=False, **kwargs) for it in items]
+        task = functools.partial(_single_threaded, fn) if self.scheduler == "local" else fn
+        futures = [self._client.submit(task, it, *scattered, pure=False, **kwargs) for it in items]
         return self._client.gather(futures)
 
     def close(self):
@@ -232,6 +240,14 @@ class Executor:
         if self._cluster is not None:
             self._cluster.close()
         self._client = self._cluster = None
+
+
+def _single_threaded(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` with numba's parallel kernels on one thread (the mask is per thread)."""
+    import numba
+
+    numba.set_num_threads(1)
+    return fn(*args, **kwargs)
 
 
 @dataclasses.dataclass
@@ -397,11 +413,14 @@ class Baseline:
     checks: object
     discretisation: dict
     regional: dict
+    #: The recorded plate forces against the baseline's (:func:`plate_force_record`).
+    plate_forces: list = dataclasses.field(default_factory=list)
 
     def to_json(self) -> dict:
         return {"baseline_negative_eigenvalues": self.negative_eigenvalues, "noise_floor_mm": self.noise_floor_mm,
                 "noise": self.noise, "baseline_block_matching": {k: f.summary() for k, f in self.fields.items()},
-                "discretisation_floor": self.discretisation, "baseline_regional": self.regional}
+                "discretisation_floor": self.discretisation, "baseline_regional": self.regional,
+                "plate_forces": self.plate_forces}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -466,6 +485,8 @@ def _diagnose(study, out, s, scheduler, say, n_workers, partial, t_start):
         "gain": m["gain"], "rounds": lad["rounds"], "baseline_regional": b["baseline_regional"],
         "mesh_convergence": m["mesh_convergence"], "warnings": st["warnings"],
         "baseline_negative_eigenvalues": b["baseline_negative_eigenvalues"],
+        "plate_forces": b["plate_forces"],
+        "unexplained": _unexplained(s, base, ladder),
         "scheduler": str(scheduler) if not hasattr(scheduler, "scheduler") else "client",
     }
     (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
@@ -489,7 +510,8 @@ def _set_up(study, s, say, partial) -> Setup:
     src_labels = study.read_image(study.source.labels)
     g = image_grid(src_labels)
     element_mm = s.element_mm or 5.0 * float(np.min(g.spacing))
-    mesh = model_mesh(itk.array_from_image(src_labels), g, element_mm, study.chest_wall)
+    mesh = model_mesh(itk.array_from_image(src_labels), g, element_mm, study.chest_wall,
+                      planes=flat_planes(study))
     targets = [_target_data(study, t) for t in study.targets]
     block_mm = s.block_mm or 5.0 * float(np.min(image_grid(targets[0].image).spacing))
     spec0 = baseline_spec(study)
@@ -514,11 +536,17 @@ def _solve_baseline(study, setup: Setup, say, partial) -> Baseline:
 
     mesh, spec0, warnings = setup.mesh, setup.spec, setup.warnings
     t0 = time.perf_counter()
-    base_pos, negative = {}, {}
+    base_pos, negative, forces = {}, {}, []
     for t in setup.targets:
         details = {}
         base_pos[t.name] = simulate(mesh, spec0, study, study.target(t.name), details=details)
         negative[t.name] = details["negative_eigenvalues"]
+        target = study.target(t.name)
+        if any(getattr(p, "force_n", None) is not None for p in target.plates):
+            # the force's response to C1: one more solve, at C1 x2 (plate_force_record)
+            doubled = {}
+            simulate(mesh, spec0.scaled_c1(2.0), study, target, details=doubled, check_stability=False)
+            forces += plate_force_record(target, details.get("plate_forces_n") or [], doubled.get("plate_forces_n"))
         w = unloaded_warning(details, f"the baseline for target {t.name!r}")
         if w:
             warnings.append(w)
@@ -547,9 +575,21 @@ def _solve_baseline(study, setup: Setup, say, partial) -> Baseline:
                    baseline_block_matching={k: f.summary() for k, f in fields0.items()})
     t0 = time.perf_counter()
     checks = _ComparisonMeshes(itk.array_from_image(setup.source_labels), setup.grid, study.chest_wall,
-                               setup.element_mm)
+                               setup.element_mm, flat_planes(study))
     res = {c.target: c.residuals(mesh, base_pos[c.target]) for c in corr}
     discretisation = _discretisation_floor(spec0, study, corr, res, checks, setup.element_mm, warnings)
+    forces = _with_force_floor(forces, discretisation.pop("plate_forces_n", None))
+    for f in forces:
+        say(f"target {f['target']!r} plate {f['plate']}: measured force {f['measured_n']:.3g} N, the recorded model "
+            f"{f['model_n']:.3g} N ({f['z']:+.1f} sd, with the model's own {f['discretisation_n']:.2g} N "
+            "on the comparison mesh)")
+        if abs(f["z"]) > FORCE_MISFIT_SD:
+            warnings.append(f"the recorded model's force on plate {f['plate']} of target {f['target']!r} is "
+                            f"{f['model_n']:.3g} N against {f['measured_n']:.3g} +- {f['sd_n']:.2g} N measured "
+                            f"({f['z']:+.1f} sd, the model's discretisation {f['discretisation_n']:.2g} N included): "
+                            f"the force alone asks for C1 x{f['c1_factor']:.3g}. Where plates prescribe the "
+                            "deformation the images barely show the tissue's stiffness; the claims rest on the images")
+    partial["plate_forces"] = forces
     if discretisation["mean_mm"] is None:
         say(f"discretisation floor: not measured, no comparison mesh converged ({time.perf_counter() - t0:.1f} s)")
     else:
@@ -559,7 +599,7 @@ def _solve_baseline(study, setup: Setup, say, partial) -> Baseline:
     regional = regional_statistics(corr, res, {c.target: np.linalg.norm(
         res[c.target] + c.target_mm - c.source_mm, axis=1) for c in corr})
     return Baseline(base_pos, negative, fields0, corr, floors, floor_mm, _indep(corr), res, checks,
-                    discretisation, regional)
+                    discretisation, regional, forces)
 
 
 def _climb_ladder(study, s, setup: Setup, base: Baseline, executor, say, partial) -> Ladder:
@@ -607,11 +647,14 @@ def _climb_ladder(study, s, setup: Setup, base: Baseline, executor, say, partial
         for e in last["candidates"]:
             if e["effect"] not in ladder.adopted:
                 absorbed, evidence = _absorbed(e, ladder.rounds, ladder.causes)
-                ladder.causes.append({"effect": e["effect"], "evidence": evidence or _unclaimed_evidence(e),
+                ladder.causes.append({"effect": e["effect"],
+                                      "evidence": evidence or _unclaimed_evidence(e, last["threshold_mm"], study,
+                                                                                  base.plate_forces),
                                       "p_value": e["p_value"], "gain_mm": e["gain_mm"],
                                       "parameters": e["parameters"], "uncertainty": e["uncertainty"],
                                       "round": last["round"], "claimed": False, "not_separable_from": [],
-                                      "absorbed_by": absorbed})
+                                      "absorbed_by": absorbed, "reach": e.get("reach"),
+                                      "visible": e.get("visible")})
                 if absorbed:
                     say(f"{e['effect']}: {evidence}")
     return ladder
@@ -656,6 +699,101 @@ def _score(f, landscapes, cur, ind, near, corr) -> dict:
     return entry
 
 
+def _unexplained(s, base: Baseline, ladder: Ladder) -> dict:
+    """What the final model of the ladder leaves unexplained: its mean correspondence error against the
+    noise and discretisation floors combined (in quadrature), and where the rest lies.
+
+    The discretisation floor is how far a finer (or coarser) mesh moves the predictions, not the model
+    mesh's whole error, which is larger: ``mesh_error_mm`` extrapolates it for an error that falls with
+    the square of the element edge (the floor's move over 1 - (h'/h)^2). ``verdict``: "explained" (the
+    error exceeds the floors by at most ``min_gain_mm``), "mesh" (by more, but not more than the
+    extrapolated mesh error: a finer model would tell) or "unexplained" (a model error that no
+    candidate removed: a study made by another solver, with its own mesh, contact and unloading, left
+    1.3-1.6 mm against floors of 0.4-0.9 mm). ``regional`` says where the error lies (by tissue label,
+    near the chest wall, against the displacement).
+    """
+    final = ladder.steps[-1]
+    res, corr = final["residuals"], base.correspondences
+    mean = float(_mags(res, corr).mean())
+    d = base.discretisation
+    disc = d.get("mean_mm") or 0.0
+    h, h2 = d.get("element_mm"), d.get("compared_element_mm")
+    ratio = abs(1.0 - (h2 / h) ** 2) if h and h2 else 0.0
+    mesh_error = disc / ratio if ratio > 0 else disc
+    floor = float(np.hypot(base.noise_floor_mm, disc))
+    verdict = ("explained" if mean - floor <= s.min_gain_mm else
+               "mesh" if mean - float(np.hypot(base.noise_floor_mm, mesh_error)) <= s.min_gain_mm else "unexplained")
+    regional = regional_statistics(corr, res, {c.target: np.linalg.norm(res[c.target] + c.target_mm - c.source_mm,
+                                                                        axis=1) for c in corr})
+    return {"model": final["name"], "mean_mm": mean, "floor_mm": floor, "excess_mm": mean - floor,
+            "mesh_error_mm": float(mesh_error), "verdict": verdict, "explained": verdict == "explained",
+            "regional": regional}
+
+
+def plate_force_record(target, model_forces_n, doubled_forces_n=None) -> list:
+    """The recorded plate forces of a target against a model's (``simulate``'s ``plate_forces_n``), N.
+
+    One entry per plate with a measured ``force_n``: ``target``, ``plate``, ``measured_n``, ``sd_n``
+    (the record's, or 5 % of it), ``model_n``, ``z`` (the misfit in standard deviations) and
+    ``c1_factor``: the factor on every C1 that the force alone asks for. With ``doubled_forces_n``
+    (the same model with every C1 doubled) the force is taken affine in the factor f,
+    F(f) = F(1) + (f - 1) (F(2) - F(1)): exact in linear elasticity, where the plates' share of the
+    force scales with C1 and gravity's does not (on the small compression twin, seed 3, the 10 mm model's
+    top plate carries 7.76 N at the prior C1 and 18.03 N at twice it: gravity takes 2.5 N off, as the
+    body sags away from the plate); without, the ratio of the forces.
+    """
+    out = []
+    for i, (p, f) in enumerate(zip(target.plates, model_forces_n)):
+        if getattr(p, "force_n", None) is None:
+            continue
+        sd = p.force_sd_n if p.force_sd_n is not None else 0.05 * p.force_n
+        factor = float(p.force_n / f) if f > 0 else None
+        if doubled_forces_n and doubled_forces_n[i] > f:
+            factor = float(1.0 + (p.force_n - f) / (doubled_forces_n[i] - f))
+        out.append({"target": target.name, "plate": i, "measured_n": float(p.force_n), "sd_n": float(sd),
+                    "model_n": float(f), "z": float((f - p.force_n) / sd),
+                    "doubled_c1_n": float(doubled_forces_n[i]) if doubled_forces_n else None,
+                    "c1_factor": factor})
+    return out
+
+
+def _with_force_floor(forces, compared) -> list:
+    """The plate-force records with the model's own discretisation error: ``discretisation_n``, how far the
+    comparison mesh's force lies from the model's (``compared``: per target, ``simulate``'s
+    ``plate_forces_n`` on that mesh; None where no comparison mesh solved), in quadrature with the
+    record's ``sd_n`` in ``z``: a misfit that size is the mesh's, not the tissue's (on the small compression
+    twin, seed 3, the 8 mm mesh's top-plate force lies 0.47 N, 6 %, from the 10 mm model's)."""
+    out = []
+    for f in forces:
+        other = (compared or {}).get(f["target"])
+        disc = abs(other[f["plate"]] - f["model_n"]) if other else 0.0
+        sd = float(np.hypot(f["sd_n"], disc))
+        out.append({**f, "discretisation_n": float(disc), "z": float((f["model_n"] - f["measured_n"]) / sd)})
+    return out
+
+
+def _reaches(fits, res) -> dict:
+    """Per effect, how far its screened changes move the predicted correspondences (mm, mean over every block):
+    each parameter's :attr:`~.candidates.CandidateFit.reach` (the largest over the effect's variants) and, for a
+    probe point, the move it made from the current model (``res``: its residuals per target)."""
+    out = {}
+    for f in fits:
+        if f.error is not None:
+            continue
+        r = out.setdefault(f.effect, {})
+        for name, (label, mm) in f.reach.items():
+            if name not in r or mm > r[name]["mm"]:
+                r[name] = {"change": label, "mm": round(mm, 4)}
+        if f.candidate.sweep is not None and f.residuals:
+            moved = np.concatenate([np.linalg.norm(f.residuals[t] - res[t], axis=1) for t in res if t in f.residuals])
+            params = f.parameters
+            label = (", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in params.items())
+                     if params else f.candidate.description)
+            if "probe" not in r or moved.mean() > r["probe"]["mm"]:
+                r["probe"] = {"change": label, "mm": round(float(moved.mean()), 4)}
+    return out
+
+
 def _gain_or_prediction(f, cur, corr) -> float:
     """The larger of a screened point's gain (mm) and the gain its tangent predicts; 0 for a failed point."""
     if f.error is not None:
@@ -681,7 +819,7 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
     fitted = [c for c in cands if c.sweep is None]
     # linearised screening: the fitted candidates whose tangent applies first evaluated at their start only;
     # without a tangent (frictional plates) a prediction is not to be had: fitted at once
-    first = {c: linear and bool(c.names) and sensitivities_apply(c.apply(spec, c.x0)) is None for c in fitted}
+    first = {c: linear and bool(c.names) and sensitivities_apply(c.apply(spec, c.x0), study.targets) is None for c in fitted}
     tasks = [(c, tuple(c.x0) if first[c] else None) for c in fitted] + \
         [(c, th) for c in cands if c.sweep is not None for th in c.sweep]
     say(f"round {rung + 1}: screening {len(cands)} candidate extensions ({len(tasks)} tasks) on "
@@ -727,11 +865,13 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
         # one entry per effect: the best of its sweep points and variants (the fibre axes)
         if f.effect not in scored or entry["gain_mm"] > scored[f.effect]["gain_mm"]:
             scored[f.effect] = entry
+    reaches = _reaches(fits, res)
     for k, e in scored.items():
         e["n_solves"] = solves[k]
         e["back_substitutions"] = backs[k]
         e["newton_iterations"] = newton[k]
         e["linearised_gain_mm"] = predicted.get(k)
+        e["reach"] = reaches.get(k) or None
     # refine the best screened point of the leading candidate by bounded least squares
     lead = max(scored.values(), key=lambda e: e["gain_mm"])
     if lead["error"] is None and lead["_fit"].candidate.names:
@@ -744,6 +884,7 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
         if ref.error is None:
             e = _score(ref, landscapes, cur, ind, near, corr)
             e["linearised_gain_mm"] = lead.get("linearised_gain_mm")
+            e["reach"] = lead.get("reach")
             e["landscape"] = lead["landscape"] + ref.evaluations
             e["n_solves"] = lead["n_solves"] + ref.n_solves
             e["back_substitutions"] = lead["back_substitutions"] + ref.back_substitutions
@@ -759,6 +900,7 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
     ranked = sorted(scored.values(), key=lambda e: -e["gain_mm"])
     for e in ranked:
         e["claimable"] = bool(e["error"] is None and e["p_value"] < s.alpha and e["gain_mm"] >= threshold)
+        e["visible"] = None if not e.get("reach") else bool(max(r["mm"] for r in e["reach"].values()) >= threshold)
     rnd = {"round": rung + 1, "current_mean_mm": float(cur.mean()), "threshold_mm": threshold,
            "fe_solves": int(sum(f.n_solves for f in work)),
            "back_substitutions": int(sum(f.back_substitutions for f in work)),
@@ -835,8 +977,8 @@ class _ComparisonMeshes:
     measured on it errs on the side of claiming less.
     """
 
-    def __init__(self, labels, grid, chest_wall, element_mm):
-        self._make = lambda mm: model_mesh(labels, grid, mm, chest_wall)
+    def __init__(self, labels, grid, chest_wall, element_mm, planes=()):
+        self._make = lambda mm: model_mesh(labels, grid, mm, chest_wall, planes=planes)
         h = float(np.min(grid.spacing))
         self._edges = {"refined": block_edge_mm(max(h, FINE_FACTOR * element_mm), grid),
                        "coarsened": block_edge_mm(element_mm / FINE_FACTOR, grid)}
@@ -873,11 +1015,16 @@ def _discretisation_floor(spec, study, corr, residuals, checks, element_mm, warn
     comparison mesh converges, ``mean_mm`` is None (the floor is not known)
     and the diagnosis goes on without it.
     """
+    forces = {}
+
     def moved(kind, mm, other):
         loc = PointLocator(other, other.nodes * M_TO_MM)
         out = []
         for c in corr:
-            x = simulate(other, spec, study, study.target(c.target))
+            details = {}
+            x = simulate(other, spec, study, study.target(c.target), details=details, check_stability=False)
+            if "plate_forces_n" in details:
+                forces[c.target] = details["plate_forces_n"]
             elem, xi = loc.locate(c.source_mm)
             ok = elem >= 0
             pf = loc.interpolate(x * M_TO_MM, elem, xi)
@@ -885,7 +1032,7 @@ def _discretisation_floor(spec, study, corr, residuals, checks, element_mm, warn
             out.append(np.linalg.norm(pf[ok] - pc[ok], axis=1))
         m = np.concatenate(out)
         return {"comparison": kind, "compared_element_mm": mm, "compared_dofs": int(3 * other.n_nodes),
-                "mean_mm": float(m.mean()), "n": int(m.size)}
+                "mean_mm": float(m.mean()), "n": int(m.size), "plate_forces_n": dict(forces)}
 
     found, failed = _first_that_works(checks, "discretisation floor", warnings, moved)
     found = found or {"comparison": None, "compared_element_mm": None, "compared_dofs": None, "mean_mm": None,
@@ -935,11 +1082,50 @@ def _absorbed(e, rounds, causes):
     return later, text
 
 
-def _unclaimed_evidence(e):
+def _unclaimed_evidence(e, threshold_mm=None, study=None, forces=()):
     if e.get("error"):
         return f"the fit failed: {e['error']}"
-    return (f"removes {e['gain_mm']:.2f} mm (p = {e['p_value']:.2g}): below the claim rule "
+    text = (f"removes {e['gain_mm']:.2f} mm (p = {e['p_value']:.2g}): below the claim rule "
             f"(p < alpha and a material gain)")
+    if e.get("visible") is False and threshold_mm is not None:
+        text += "; " + cannot_be_seen(e["effect"], e["reach"], threshold_mm, study, forces)
+    misfit = [f for f in forces if abs(f["z"]) > FORCE_MISFIT_SD]
+    if e["effect"] in STIFFNESS_EFFECTS and misfit:
+        f = max(misfit, key=lambda r: abs(r["z"]))
+        text += (f"; the plate force disagrees with the model: target {f['target']!r} plate {f['plate']} measured "
+                 f"{f['measured_n']:.3g} +- {f['sd_n']:.2g} N, the model {f['model_n']:.3g} N ({f['z']:+.1f} sd), "
+                 f"which asks for C1 x{f['c1_factor']:.3g}")
+    return text
+
+
+#: A recorded plate force that the model misses by more than this many standard deviations is reported.
+FORCE_MISFIT_SD = 3.0
+
+
+#: Effects that change how stiff the body is: where plates prescribe the deformation, they act through gravity.
+STIFFNESS_EFFECTS = ("global_stiffness", "inclusion_stiffness", "material_law", "anisotropy")
+
+
+def cannot_be_seen(effect: str, reach: dict, threshold_mm: float, study=None, forces=()) -> str:
+    """Why the images cannot show a candidate here: its largest reach (:func:`_reaches`) is under the claim
+    threshold, and, where the set-up says why, the physics of it; with recorded plate forces
+    (:func:`plate_force_record`), what they say of the stiffness."""
+    name, r = max(reach.items(), key=lambda kv: kv[1]["mm"])
+    text = (f"it cannot be seen here: {r['change']} moves the predicted correspondences by {r['mm']:.2f} mm on "
+            f"average, under the {threshold_mm:.2f} mm claim threshold")
+    if study is None:
+        return text
+    plated = all(t.plates for t in study.targets)
+    if effect in STIFFNESS_EFFECTS and plated:
+        text += (" (the plates prescribe the deformation, so the tissue's stiffness acts through gravity alone"
+                 + (")" if forces else "; a measured plate force would show it)"))
+    g_src = np.asarray(study.source.gravity, float)
+    if effect == "unloaded_reference" and np.linalg.norm(g_src) > 0 and all(
+            np.allclose(np.cross(g_src, t.gravity), 0.0) and g_src @ np.asarray(t.gravity, float) > 0
+            for t in study.targets):
+        text += (" (the source's gravity acts along the targets' own: the sag the unloaded state removes is in "
+                 "every scan)")
+    return text
 
 
 def _public(d):

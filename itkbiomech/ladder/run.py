@@ -58,6 +58,7 @@ from ..metrics.statistics import compare_models, describe
 from ..model import (
     ModelSpec,
     baseline_spec,
+    flat_planes,
     model_mesh,
     resolve_chest_wall,
     simulate,
@@ -354,7 +355,8 @@ def register_study(study, out, *, settings: LadderSettings = LadderSettings(), d
     source = _source(study)
     g = image_grid(source.labels)
     element_mm = element_mm or 5.0 * float(np.min(g.spacing))
-    mesh = model_mesh(source.label_array, g, element_mm, study.chest_wall) if specs else None
+    mesh = model_mesh(source.label_array, g, element_mm, study.chest_wall,
+                      planes=flat_planes(study)) if specs else None
     say(f"study {study.name!r}: " + (f"model mesh {mesh.n_elements} hexahedra ({element_mm:g} mm, "
                                       f"{3 * mesh.n_nodes} DOFs); models {', '.join(specs)}; " if mesh else "")
         + f"methods {', '.join(s.methods)}")
@@ -646,7 +648,8 @@ def _comparisons(rows, alpha) -> list:
 def _hybrid_vs_fem(rows, td: _Target, alpha) -> list:
     """Where FEM+FFD is worse than FEM: per region, the paired block errors, the folding, the truth error.
 
-    A region's verdict is ``"worse"`` where FEM+FFD's block errors are
+    A region's verdict is ``"no blocks"`` where it has none (the chest-wall
+    layer of a study without a chest wall), ``"worse"`` where FEM+FFD's block errors are
     larger (one-sided paired t-test, p < alpha, on the region's independent
     blocks), ``"better"`` the other way, else ``"no difference"``; with a
     truth, the mean change of the voxels' truth error is reported beside it
@@ -680,13 +683,17 @@ def _hybrid_vs_fem(rows, td: _Target, alpha) -> list:
                 entry.update(truth_diff_mm=float(dt.mean()) if dt.size else None,
                              truth_worse_fraction=float((dt > 0).mean()) if dt.size else None)
             # the verdict is the images' (independent blocks); the truth, where given, is reported beside it
-            if entry["p_worse"] is not None and entry["p_worse"] < alpha:
+            if entry["blocks"] == 0:
+                entry["verdict"] = "no blocks"          # an empty region (a study with no chest wall)
+            elif entry["p_worse"] is not None and entry["p_worse"] < alpha:
                 entry["verdict"] = "worse"
             elif entry["p_better"] is not None and entry["p_better"] < alpha:
                 entry["verdict"] = "better"
             else:
                 entry["verdict"] = "no difference"
-            if entry.get("truth_diff_mm") is not None:
+            if td.truth is not None and entry["truth_diff_mm"] is None:
+                entry["truth_verdict"] = "no voxels"
+            elif entry.get("truth_diff_mm") is not None:
                 dm, fw = entry["truth_diff_mm"], entry["truth_worse_fraction"]
                 entry["truth_verdict"] = ("worse" if dm > TRUTH_MATERIAL_MM and fw > 0.5 else
                                           "better" if dm < -TRUTH_MATERIAL_MM and fw < 0.5 else "no difference")

@@ -7,8 +7,10 @@ forward solve reproduces the loaded coordinates ``x_img``:
 
     X_{k+1} = X_k - w_k (x(X_k) - x_img)
 
-(the backward-displacement fixed point), with Aitken's dynamic relaxation of
-``w_k``. Any forward boundary condition is allowed, contact included (the
+(the backward-displacement fixed point), accelerated by Anderson mixing
+(the default: the update that best cancels the last few residuals, a secant
+approximation of the inverse Jacobian d x / d X; Walker & Ni 2011) or by
+Aitken's dynamic relaxation of ``w_k``. Any forward boundary condition is allowed, contact included (the
 thesis could only fix the contact nodes; THESIS_NOTES "Open problems" 2).
 """
 
@@ -64,10 +66,16 @@ class UnloadedState:
         return self.history[-1]["max_error"] if self.history else float("nan")
 
 
+#: Accelerations of the unloaded state's fixed point (:func:`unloaded_reference`).
+ACCELERATIONS = ("anderson", "aitken")
+#: Residuals that Anderson mixing combines.
+ANDERSON_MEMORY = 5
+
+
 def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iterations: int = 40,
                        relaxation: float = 1.0, n_steps: int = 4,
                        settings: NewtonSettings | None = None, progress: bool = False,
-                       stall_iterations: int | None = None) -> UnloadedState:
+                       stall_iterations: int | None = None, acceleration: str = "anderson") -> UnloadedState:
     """Compute the unloaded reference state of an imaged, loaded shape.
 
     Parameters
@@ -89,6 +97,11 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
         this many iterations (a stalled iteration: soft tissue hanging far
         from a fixed wall stalls at millimetres and each further iteration
         is a full forward solve). None: run to ``max_iterations``.
+    acceleration : {"anderson", "aitken"}
+        Anderson mixing of the last :data:`ANDERSON_MEMORY` residuals
+        (restarted from the best state, with the plain relaxed step, when a
+        mixed step raises the maximum error), or Aitken's dynamic
+        relaxation of one scalar ``w``.
 
     Returns
     -------
@@ -102,6 +115,8 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
     """
     if not (tolerance > 0 and max_iterations >= 1 and 0 < relaxation <= 2):
         raise InputError("unloaded_reference needs tolerance > 0, max_iterations >= 1 and 0 < relaxation <= 2")
+    if acceleration not in ACCELERATIONS:
+        raise InputError(f"unloaded_reference: acceleration must be one of {ACCELERATIONS}, got {acceleration!r}")
     if stall_iterations is not None and stall_iterations < 1:
         raise InputError(f"unloaded_reference: stall_iterations must be >= 1 or None, got {stall_iterations!r}")
     x_img = loaded.mesh.nodes.copy()
@@ -111,6 +126,8 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
     history = []
     best = None
     best_r = None            # the residual of the best state (set with it)
+    dX_hist, dR_hist = [], []   # Anderson: differences of the iterates and of their residuals
+    X_prev = None
     bar = None
     if progress:
         bar = tqdm(total=max_iterations, desc="unloaded state")
@@ -132,6 +149,8 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
                                 "relaxation": w, "seconds": time.perf_counter() - t0,
                                 "newton_iterations": 0, "note": "forward solve failed; step halved"})
                 r_prev = None
+                dX_hist.clear()
+                dR_hist.clear()
                 continue
             r = sol.positions - x_img
             err = np.linalg.norm(r, axis=1)
@@ -153,15 +172,38 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
                 log.info("unloaded state: the best max error has not dropped by 2 %% in %d iterations; stopping",
                          stall_iterations)
                 break
-            # Aitken's dynamic relaxation on the fixed point X = X - r(X)
-            if r_prev is not None:
-                dr = (r - r_prev).ravel()
-                denom = float(dr @ dr)
-                if denom > 0:
-                    w = -w * float(r_prev.ravel() @ dr) / denom
-                    w = float(np.clip(w, 0.05, 2.0))
-            r_prev = r
-            X, rec["damped_nodes"] = _update_without_inversion(loaded.mesh, X, w * r)
+            if acceleration == "anderson":
+                if best.problem is not prob:
+                    # the mixed step made it worse: restart the memory from the best state
+                    dX_hist.clear()
+                    dR_hist.clear()
+                    X_prev = r_prev = None
+                    X_base, r_base = best.problem.mesh.nodes, best_r
+                    rec["note"] = "Anderson restarted from the best state"
+                else:
+                    X_base, r_base = X, r
+                    if r_prev is not None:
+                        dX_hist.append((X - X_prev).ravel())
+                        dR_hist.append((r - r_prev).ravel())
+                        del dX_hist[:-ANDERSON_MEMORY], dR_hist[:-ANDERSON_MEMORY]
+                step = w * r_base
+                if dR_hist:
+                    # X_new = X - w r - (dX - w dR) gamma, gamma minimising |r - dR gamma|
+                    dRm, dXm = np.stack(dR_hist, axis=1), np.stack(dX_hist, axis=1)
+                    gamma = np.linalg.lstsq(dRm, r_base.ravel(), rcond=1e-10)[0]
+                    step = (step.ravel() + (dXm - w * dRm) @ gamma).reshape(r_base.shape)
+                X_prev, r_prev = X_base, r_base
+                X, rec["damped_nodes"] = _update_without_inversion(loaded.mesh, X_base, step)
+            else:
+                # Aitken's dynamic relaxation on the fixed point X = X - r(X)
+                if r_prev is not None:
+                    dr = (r - r_prev).ravel()
+                    denom = float(dr @ dr)
+                    if denom > 0:
+                        w = -w * float(r_prev.ravel() @ dr) / denom
+                        w = float(np.clip(w, 0.05, 2.0))
+                r_prev = r
+                X, rec["damped_nodes"] = _update_without_inversion(loaded.mesh, X, w * r)
             X = _settle_on_supports(loaded, X)
     finally:
         if bar is not None:

@@ -23,12 +23,12 @@ SI (m).
 """
 
 from .chest_wall import chest_wall_faces, chest_wall_nodes, wall_master, wall_signed_distance_mm
-from .mesh import block_edge_mm, body_signed_distance, model_mesh
-from .problem import PLATE_CN, build_problem, supports_beyond_plates
+from .mesh import block_edge_mm, body_signed_distance, flat_planes, model_mesh
+from .problem import PLATE_CN, build_problem, plate_law, plate_pose_axes, support_nodes, supports_beyond_plates
 from .solve import sensitivities_apply, simulate, solver_settings, unloaded_warning
 from .spec import SILICONE_OGDEN_ALPHA, ModelSpec, baseline_spec, resolve_chest_wall
 
 __all__ = ["SILICONE_OGDEN_ALPHA", "ModelSpec", "baseline_spec", "resolve_chest_wall", "wall_master", "wall_signed_distance_mm",
-           "chest_wall_nodes", "chest_wall_faces", "model_mesh", "body_signed_distance", "block_edge_mm",
-           "PLATE_CN", "build_problem", "supports_beyond_plates", "simulate", "sensitivities_apply", "solver_settings",
+           "chest_wall_nodes", "chest_wall_faces", "model_mesh", "flat_planes", "body_signed_distance", "block_edge_mm",
+           "PLATE_CN", "build_problem", "plate_law", "plate_pose_axes", "support_nodes", "supports_beyond_plates", "simulate", "sensitivities_apply", "solver_settings",
            "unloaded_warning"]

@@ -17,7 +17,7 @@ from ..mesh.smoothing import smooth_surface, snap_to_surface
 from ..units import M_TO_MM, MM
 from .chest_wall import wall_master, wall_signed_distance_mm
 
-__all__ = ["model_mesh", "body_signed_distance", "block_edge_mm"]
+__all__ = ["model_mesh", "flat_planes", "body_signed_distance", "block_edge_mm"]
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +68,7 @@ def block_edge_mm(element_mm, grid) -> float:
     return _block_voxels(element_mm, grid.spacing) * float(np.min(grid.spacing))
 
 
-def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, smoothing_iterations: int = 5,
+def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, planes=(), smoothing_iterations: int = 5,
                snap: bool = True) -> Mesh:
     """Hexahedral FE mesh (m) of a label array on ``grid`` with element edge about ``element_mm``.
 
@@ -76,47 +76,58 @@ def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, smoothing_it
     at the plane, so that the body's back face is flat and lies on it; with
     a chest-wall surface file the back nodes move onto the surface. Taubin
     smoothing of the outer surface and the snapping onto the labels' signed
-    distance keep the wall nodes in place.
+    distance keep the wall nodes in place. ``planes`` are kept flat the same
+    way: the plates a body rests on (:func:`flat_planes`).
 
     Parameters
     ----------
     labels : ndarray (nz, ny, nx)
     grid : ImageGrid
         The labels' grid (mm); its direction must be the identity when a
-        chest wall is given.
+        chest wall or a plane is given.
     element_mm : float
     chest_wall : ChestWall, optional
+    planes : sequence of (point_mm, normal)
+        More planes to keep flat, each normal to a different image axis
+        (and to another than the chest wall's), the normal along +axis into the body.
     """
     lab = np.asarray(labels)
     h = np.asarray(grid.spacing, float)
     block = _block_voxels(element_mm, h)
     origin = np.asarray(grid.origin, float).copy()
-    wall = None
-    if chest_wall is not None and chest_wall.point_mm is not None:
-        n = np.asarray(chest_wall.normal, float)
+    flat = [(tuple(chest_wall.point_mm), tuple(chest_wall.normal), "the chest-wall plane")] \
+        if chest_wall is not None and chest_wall.point_mm is not None else []
+    flat += [(tuple(p), tuple(n), "the resting plane") for p, n in planes]
+    walls = []
+    for point, normal, what in flat:
+        n = np.asarray(normal, float)
         n = n / np.linalg.norm(n)
         ax = int(np.argmax(np.abs(n)))
         if np.count_nonzero(np.abs(n) > 1e-9) != 1 or not np.allclose(grid.direction, np.eye(3)):
-            raise InputError("the chest-wall plane must be normal to an image axis of an image with identity "
-                             f"direction (normal {chest_wall.normal})")
+            raise InputError(f"{what} must be normal to an image axis of an image with identity "
+                             f"direction (normal {normal})")
         if n[ax] < 0:
-            raise InputError("the chest-wall normal must point along +axis into the body (flip the image axis)")
+            raise InputError(f"{what}'s normal must point along +axis into the body (flip the image axis)")
+        if any(a == ax for a, _ in walls):
+            raise InputError(f"two planes to keep flat are normal to image axis {'xyz'[ax]}")
         npax = 2 - ax                                           # numpy axis of image axis ax
         edge = origin[ax] - 0.5 * h[ax]
-        i0 = int(round((chest_wall.point_mm[ax] - edge) / h[ax]))
+        i0 = int(round((point[ax] - edge) / h[ax]))
         if i0 < 0 or i0 > lab.shape[npax]:
-            raise InputError(f"the chest-wall plane at {chest_wall.point_mm} lies outside the label image")
+            raise InputError(f"{what} at {point} lies outside the label image")
         behind = np.take(lab, np.arange(0, i0), axis=npax)
         if np.any(behind > 0):
-            raise InputError(f"the label image has {int(np.count_nonzero(behind))} tissue voxels behind the "
-                             "chest-wall plane")
+            raise InputError(f"the label image has {int(np.count_nonzero(behind))} tissue voxels behind {what} "
+                             f"at {point} mm")
         lab = np.ascontiguousarray(np.take(lab, np.arange(i0, lab.shape[npax]), axis=npax))
         origin[ax] += i0 * h[ax]
-        wall = (ax, float(chest_wall.point_mm[ax]) * MM)
+        walls.append((ax, float(point[ax]) * MM))
     tissue = tuple(int(v) for v in np.unique(lab) if v != 0)
-    mesh = hex_mesh_from_labels(lab, h, origin, np.eye(3) if wall else grid.direction, block=block,
+    mesh = hex_mesh_from_labels(lab, h, origin, np.eye(3) if walls else grid.direction, block=block,
                                 tissue_labels=tissue)
-    fixed_nodes = np.flatnonzero(np.abs(mesh.nodes[:, wall[0]] - wall[1]) < 1e-9) if wall else None
+    fixed_nodes = None
+    if walls:
+        fixed_nodes = np.flatnonzero(np.any([np.abs(mesh.nodes[:, a] - c) < 1e-9 for a, c in walls], axis=0))
     if chest_wall is not None and chest_wall.surface is not None:
         mesh, fixed_nodes = _onto_wall_surface(mesh, chest_wall, block * float(h.min()))
     if smoothing_iterations:
@@ -126,6 +137,19 @@ def model_mesh(labels, grid, element_mm: float, chest_wall=None, *, smoothing_it
     if chest_wall is not None and chest_wall.surface is not None:
         mesh = _close_to_wall_onto_it(mesh, chest_wall, fixed_nodes, block * float(h.min()))
     return mesh
+
+
+def flat_planes(study) -> tuple:
+    """The planes (point mm, normal) that a study's model mesh keeps flat (:func:`model_mesh`), one per
+    normal: those of the plates the body rests on (:attr:`~itkbiomech.studies.folder.Plate.rests`) and
+    of the planar supports (:class:`~itkbiomech.studies.folder.Support` with a normal), in any scan."""
+    out = {}
+    for s in (study.source,) + tuple(study.targets):
+        planes = [(p.point_mm, p.normal) for p in s.plates if p.rests]
+        planes += [(p.point_mm, p.normal) for p in getattr(s, "supports", ()) if p.normal is not None]
+        for point, normal in planes:
+            out.setdefault(tuple(np.round(np.asarray(normal, float), 12)), (tuple(point), tuple(normal)))
+    return tuple(out.values())
 
 
 def _close_to_wall_onto_it(mesh, chest_wall, wall_nodes, block_mm, fraction=0.3):

@@ -8,11 +8,11 @@ import logging
 import numpy as np
 
 from ..errors import InputError, SolverError
-from ..mechanics import NewtonSettings, solve
+from ..mechanics import Frictional, NewtonSettings, solve
 from ..mechanics.inverse import unloaded_reference
 from ..mechanics.sensitivity import unloaded_sensitivities
 from ..units import M_TO_MM
-from .problem import build_problem
+from .problem import build_problem, plate_law
 from .spec import ModelSpec
 
 __all__ = ["solver_settings", "simulate", "sensitivities_apply", "unloaded_warning"]
@@ -74,8 +74,18 @@ def _solve(problem, *, n_steps, warm=None, check_stability=False, keep_tangent=F
         return solve(problem, n_steps=3 * n_steps, settings=settings, keep_tangent=keep_tangent), spent
 
 
-def sensitivities_apply(spec: ModelSpec) -> str | None:
+def _frictional(spec: ModelSpec, scans=()) -> bool:
+    """Whether any of ``scans`` presses frictional plates on the body (the model's law or the scan's own)."""
+    return spec.plate_law == "frictional" or any(
+        s.plates and isinstance(plate_law(spec, s), Frictional) for s in scans)
+
+
+def sensitivities_apply(spec: ModelSpec, scans=()) -> str | None:
     """Why the tangent's sensitivities do not give the model's derivative (None: they do).
+
+    ``scans`` are the targets concerned: a scan that records frictional
+    plates of its own (``contact = "frictional"`` with a measured ``mu``) is
+    frictional whatever the model's plate law.
 
     Frictional plates: the equilibrium depends on the slip history, and the
     tangent gives the last load increment's derivative only (see
@@ -83,14 +93,14 @@ def sensitivities_apply(spec: ModelSpec) -> str | None:
     obstacle: its change with the parameters comes from the source solve's
     tangent (:func:`~itkbiomech.mechanics.sensitivity.unloaded_sensitivities`).
     """
-    if spec.plate_law == "frictional":
+    if _frictional(spec, scans):
         return "frictional plates: the equilibrium depends on the slip history"
     return None
 
 
 def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 6,
              details: dict | None = None, unloading_iterations: int = 30,
-             unloading_tolerance_mm: float = 0.02, unloading_stall: int | None = None,
+             unloading_tolerance_mm: float = 0.02, unloading_stall: int | None = 4,
              check_stability: bool | None = None, sensitivity=None) -> np.ndarray:
     """Target positions (m) of the mesh nodes, shape (n_nodes, 3); ``mesh`` is the source (imaged) configuration.
 
@@ -124,8 +134,9 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         unloaded state and the imaged shape); always ``newton_iterations``
         (the Newton corrections solved for, over every try and load step of
         the target solve, failed ones included, and the converged iterations
-        of the unloaded state's forward solves) and ``factorizations`` of the
-        target solve.
+        of the unloaded state's forward solves), ``factorizations`` of the
+        target solve and ``plate_forces_n``: each target plate's normal force
+        on the body at full load (N, the sum of its nodal contact forces).
     unloading_iterations : int
         Fixed-point iterations of the unloaded state (each one a forward solve).
     unloading_tolerance_mm : float
@@ -135,7 +146,12 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
     unloading_stall : int, optional
         Stop the unloaded state's iterations when its best error has not
         dropped by 2 % in this many (see
-        :func:`~itkbiomech.mechanics.inverse.unloaded_reference`).
+        :func:`~itkbiomech.mechanics.inverse.unloaded_reference`; None: run
+        all ``unloading_iterations``). Default 4: on the compression twin's
+        resting source the misfit stops at 0.21-0.25 mm after three
+        iterations (the resting plate's 0.1 mm onset keeps the forward shape
+        off the imaged one); stopping there took its baseline solve from
+        49 s to 32 s.
     check_stability : bool, optional
         Count the negative eigenvalues of the converged tangent (one more
         factorisation); default: whenever ``details`` is given.
@@ -155,7 +171,7 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         with it; ``details["gmres_iterations"]``).
     """
     if sensitivity is not None:
-        why = sensitivities_apply(spec)
+        why = sensitivities_apply(spec, (target,))
         if why:
             raise InputError(f"no sensitivities from the tangent for this model: {why}")
     ref = mesh
@@ -185,7 +201,7 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
                            unloaded_max_error_mm=float(state.max_error * M_TO_MM),
                            unloaded_rms_error_mm=float(last.get("rms_error", np.nan) * M_TO_MM))
     prob = build_problem(ref, spec, target, study.chest_wall, wall_mesh=mesh)
-    if spec.plate_law == "frictional":
+    if _frictional(spec, (target,)):
         # frictional plates: the path matters (a tied wall does not: its
         # springs hold the reference, wherever Newton starts)
         warm = None
@@ -198,6 +214,8 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
             src_sol.tangent.close()         # the source's factors are not needed any more
         raise
     if details is not None:
+        details["plate_forces_n"] = [float(np.sum(sol.contact.get(f"{target.name} plate {i}", {}).get(
+            "normal_force", 0.0))) for i in range(len(target.plates))]
         details["newton_iterations"] = int(sum(st.corrections for st in sol.steps)) + spent[0] + unloading_its
         details["factorizations"] = int(sum(st.factorizations for st in sol.steps)) + spent[1]
         if stability:

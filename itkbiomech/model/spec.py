@@ -202,7 +202,8 @@ def baseline_spec(study) -> ModelSpec:
     c1 = tuple(sorted((t.label, t.c1_pa if t.c1_pa is not None else bulk) for t in study.tissues))
     dens = tuple(sorted((t.label, t.density if t.density is not None else 1000.0) for t in study.tissues))
     cw = study.chest_wall
-    contact = {t.contact for t in study.targets if t.plates}
+    # a target with a measured mu keeps its own law (model.problem.plate_law); the model's law is the others'
+    contact = {t.contact for t in study.targets if t.plates and getattr(t, "mu", None) is None}
     law = "frictionless" if not contact or contact == {None} or contact == {"frictionless"} else contact.pop()
     if law not in ("frictionless", "frictional"):
         raise InputError(f"plate contact {law!r} is not supported by the diagnosis (frictionless or frictional)")

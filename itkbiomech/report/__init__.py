@@ -155,6 +155,28 @@ def _floor_sentence(d) -> str:
             "than both.")
 
 
+def _unexplained_sentence(un) -> str:
+    """The report's account of an unexplained residual (``summary["unexplained"]``)."""
+    r = un["regional"]
+    labels = sorted(((k, v) for k, v in r.get("by_label", {}).items() if v["n"] >= 10), key=lambda kv: -kv[1]["mean_mm"])
+    where = ", ".join(f"label {k} {v['mean_mm']:.2f} mm (n = {v['n']})" for k, v in labels[:3])
+    text = (f"**Unexplained residual**: the {un['model']} model misses the data by {un['mean_mm']:.2f} mm on average, "
+            f"{un['excess_mm']:.2f} mm above the noise and discretisation floors ({un['floor_mm']:.2f} mm combined)")
+    if un["verdict"] == "mesh":
+        text += (f", but within the model mesh's own error extrapolated to a fine mesh ({un['mesh_error_mm']:.2f} mm, "
+                 "for an error that falls with the square of the element edge): a finer model would tell.")
+    else:
+        text += (f", more than the model mesh's own error extrapolated to a fine mesh "
+                 f"({un['mesh_error_mm']:.2f} mm): a model error that none of the candidates removes.")
+    if where:
+        text += f" By tissue: {where}."
+    ed = r.get("error_vs_displacement")
+    if ed and ed.get("spearman_r") is not None:
+        text += f" It grows with the model's displacement (Spearman r = {ed['spearman_r']:.2f}, p = {_p(ed['p'])})." \
+            if ed["spearman_r"] > 0 and ed["p"] < 0.01 else ""
+    return text
+
+
 def _markdown(diag, figs) -> str:  # noqa: C901 (one branch per report section)
     s = diag.summary
     L = [f"# Diagnosis of study `{s['study']}`", ""]
@@ -166,9 +188,20 @@ def _markdown(diag, figs) -> str:  # noqa: C901 (one branch per report section)
         L += ["## Warnings", ""] + [f"- {w}" for w in s["warnings"]] + [""]
     claimed = [c for c in s["causes"] if c["claimed"]]
     L += ["## Causes", ""]
+    un = s.get("unexplained")
     if not claimed:
-        L += ["**No cause is claimed**: no candidate extension removes a significant and material part of the "
-              "error; the recorded model explains the data up to the noise and discretisation floor.", ""]
+        if un is None or un["explained"]:
+            L += ["**No cause is claimed**: no candidate extension removes a significant and material part of the "
+                  "error; the recorded model explains the data up to the noise and discretisation floor.", ""]
+        elif un["verdict"] == "mesh":
+            L += ["**No cause is claimed**: no candidate extension removes a significant and material part of the "
+                  "error; what is left may be the model mesh's own error (below).", ""]
+        else:
+            L += ["**No cause is claimed**, but the recorded model does not explain the data: no candidate "
+                  "extension removes a significant and material part of the error, and the error left is above "
+                  "the noise and discretisation floors (below).", ""]
+    if un is not None and not un["explained"]:
+        L += [_unexplained_sentence(un), ""]
     if any(c.get("uncertainty") for c in claimed):
         L += ["Intervals in brackets: the wider of the 95 % statistical interval and the parameter change that "
               "moves the predictions by the discretisation floor.", ""]
@@ -184,20 +217,40 @@ def _markdown(diag, figs) -> str:  # noqa: C901 (one branch per report section)
     for c in s["causes"]:
         if not c["claimed"] and c.get("absorbed_by"):
             L.append(f"- *Explained by a claimed cause*: **{c['effect']}** {c['evidence']}.")
+    for c in s["causes"]:
+        if not c["claimed"] and not c.get("absorbed_by") and c.get("visible") is False:
+            L.append(f"- *Cannot be seen here*: **{c['effect']}** {c['evidence']}.")
     L.append("")
+    if s.get("plate_forces"):
+        L += ["## Plate forces", "",
+              "The recorded (measured) normal force of each plate on the body at full load against the recorded "
+              "model's, with how far the comparison mesh's force lies from the model's (in the misfit's standard "
+              "deviation with the measurement's); the C1 factor is the one the force alone asks for, from the "
+              "model's force at its C1 and at twice it (affine in C1: exact in linear elasticity, where the plates' "
+              "share scales with C1 and gravity's does not).", "",
+              "| target | plate | measured (N) | recorded model (N) | its mesh's share (N) | misfit (sd) | C1 factor |",
+              "|---|---|---|---|---|---|---|"]
+        for f in s["plate_forces"]:
+            L.append(f"| {f['target']} | {f['plate']} | {f['measured_n']:.3g} +- {f['sd_n']:.2g} | {f['model_n']:.3g} | "
+                     f"{f.get('discretisation_n', 0.0):.2g} | {f['z']:+.1f} | {_fmt(f['c1_factor'], 3)} |")
+        L.append("")
     L += ["## Candidate extensions, round by round", ""]
     for rnd in s["rounds"]:
         L += [f"Round {rnd['round']}: current mean correspondence error {rnd['current_mean_mm']:.2f} mm, "
-              f"claim threshold {rnd['threshold_mm']:.2f} mm.", "",
-              "| candidate | parameters | mean (mm) | gain (mm) | p | n | FE solves | claimable |",
-              "|---|---|---|---|---|---|---|---|"]
+              f"claim threshold {rnd['threshold_mm']:.2f} mm. Reach: how far the candidate's screening point, or "
+              "a large change of a parameter (C1 x2, 5 deg of plate rotation, mu 0.5, CT x10, a fibre ratio x3, "
+              "Ogden alpha 2; from the tangent), moves the predicted correspondences (mean over the blocks); under "
+              "the threshold the images cannot show it.", "",
+              "| candidate | parameters | mean (mm) | gain (mm) | p | n | FE solves | reach (mm) | claimable |",
+              "|---|---|---|---|---|---|---|---|---|"]
         for e in rnd["candidates"]:
             par = ", ".join(f"{k} = {_fmt(v, 3)}" for k, v in e["parameters"].items()) or "-"
             if e.get("error"):
-                L.append(f"| {e['effect']} | fit failed: {e['error'][:80]} | - | - | - | - | {e['n_solves']} | no |")
+                L.append(f"| {e['effect']} | fit failed: {e['error'][:80]} | - | - | - | - | {e['n_solves']} | - | no |")
                 continue
+            reach = max((r["mm"] for r in (e.get("reach") or {}).values()), default=None)
             L.append(f"| {e['effect']} | {par} | {_fmt(e['mean_mm'])} | {_fmt(e['gain_mm'])} | {_p(e['p_value'])} | "
-                     f"{e['n']} | {e['n_solves']} | {'yes' if e['claimable'] else 'no'} |")
+                     f"{e['n']} | {e['n_solves']} | {_fmt(reach)} | {'yes' if e['claimable'] else 'no'} |")
         L.append("")
     if "candidate_gains" in figs:
         L += [f"![candidate gains]({figs['candidate_gains']})", ""]

@@ -37,7 +37,7 @@ from ..mechanics.contact import RigidPlate
 from ..mechanics.materials import LAWS, Hyperelastic
 from ..metrics.similarity import as_array
 
-__all__ = ["StudyError", "check_image_file", "Tissue", "Plate", "ChestWall", "Scan", "Study", "read_study", "write_study",
+__all__ = ["StudyError", "check_image_file", "Tissue", "Plate", "Support", "ChestWall", "Scan", "Study", "read_study", "write_study",
            "read_landmarks", "write_landmarks"]
 
 CONTACT_LAWS = ("frictionless", "frictional", "tied")
@@ -293,6 +293,35 @@ class Plate:
     pivot_mm: tuple | None = None
     axis: tuple | None = None
     rotation_deg: float = 0.0
+    #: The body lies on this plate (it stays in place): the model moves it along
+    #: its normal to touch the mesh, whose faces a voxel mesh places to half an
+    #: element only, so that the body is supported from the first iteration.
+    rests: bool = False
+    #: The measured normal force (N) of the plate on the body at full load (a load cell) and its
+    #: standard deviation (N; default 5 % of it): with plates that prescribe the deformation the
+    #: images barely show how stiff the tissue is, the force does.
+    force_n: float | None = None
+    force_sd_n: float | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Support:
+    """Surface nodes of the mesh held against rigid motion in one scan.
+
+    Supports of a body on frictionless plates (the thesis' oiled
+    craniocaudal compressions: "a few nodes fixed to stop the phantom
+    sliding off"). Without a ``normal``: the surface nodes within
+    ``radius_mm`` of ``point_mm`` (0: the node nearest it). With a
+    ``normal``: a flat face of the body, the surface nodes on the plane
+    through the point (the model mesh keeps that plane flat), within
+    ``radius_mm`` of the point (None: the whole face).
+    ``components`` names the held displacement components ("x", "yz", "xyz").
+    """
+
+    point_mm: tuple
+    components: str = "xyz"
+    radius_mm: float | None = 0.0
+    normal: tuple | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -319,6 +348,11 @@ class Scan:
     xray: str | None = None
     landmarks: str | None = None
     loaded: bool = True
+    supports: tuple = ()
+    #: A frictional scan's measured Coulomb coefficient and stick stiffness
+    #: (Pa/m; default the model's prior, :attr:`~itkbiomech.model.ModelSpec.plate_ct`).
+    mu: float | None = None
+    ct_pa_per_m: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -444,7 +478,7 @@ class Study:
 
 def _plate(p, pw: str) -> Plate:
     p = _table(p, pw)
-    _keys(p, {"point", "normal", "travel", "pivot", "axis", "rotation_deg"}, pw)
+    _keys(p, {"point", "normal", "travel", "pivot", "axis", "rotation_deg", "rests", "force", "force_sd"}, pw)
     for k in ("point", "normal"):
         if k not in p:
             raise StudyError(f"{pw} needs {k!r}")
@@ -459,8 +493,41 @@ def _plate(p, pw: str) -> Plate:
     axis = _vec(p["axis"], f"{pw}.axis") if "axis" in p else None
     if axis is not None and np.linalg.norm(axis) == 0:
         raise StudyError(f"{pw}.axis must not be zero")
-    return Plate(_vec(p["point"], f"{pw}.point"), normal, _vec(p.get("travel", [0, 0, 0]), f"{pw}.travel"),
-                 _vec(p["pivot"], f"{pw}.pivot") if "pivot" in p else None, axis, rot)
+    travel = _vec(p.get("travel", [0, 0, 0]), f"{pw}.travel")
+    rests = _bool(p.get("rests", False), f"{pw}.rests")
+    if rests and (rot or np.any(np.asarray(travel) != 0)):
+        raise StudyError(f"{pw}: a plate the body rests on (rests = true) stays in place; it cannot have a travel "
+                         f"or a rotation (got travel {list(travel)}, rotation_deg {rot:g})")
+    force = _positive(p.get("force"), f"{pw}.force (N)")
+    force_sd = _positive(p.get("force_sd"), f"{pw}.force_sd (N)")
+    if force_sd is not None and force is None:
+        raise StudyError(f"{pw}: force_sd needs the measured force (force, N)")
+    if force is not None and force > 1e4:
+        raise StudyError(f"{pw}.force = {force:g} N is not a plate force on soft tissue (at most 10 kN)")
+    return Plate(_vec(p["point"], f"{pw}.point"), normal, travel,
+                 _vec(p["pivot"], f"{pw}.pivot") if "pivot" in p else None, axis, rot, rests, force, force_sd)
+
+
+def _support(p, pw: str) -> Support:
+    p = _table(p, pw)
+    _keys(p, {"point", "components", "radius", "normal"}, pw)
+    if "point" not in p:
+        raise StudyError(f"{pw} needs 'point' (mm)")
+    comp = p.get("components", "xyz")
+    if not isinstance(comp, str) or not comp or set(comp) - set("xyz") or len(set(comp)) != len(comp):
+        raise StudyError(f"{pw}.components must name displacement components once each, like \"x\", \"yz\" or "
+                         f"\"xyz\"; got {comp!r}")
+    normal = _vec(p["normal"], f"{pw}.normal") if "normal" in p else None
+    if normal is not None and np.count_nonzero(np.abs(normal) > 0) != 1:
+        raise StudyError(f"{pw}.normal must be along an image axis (the face is kept flat in the mesh), got "
+                         f"{list(normal)}")
+    if normal is None and "radius" not in p:
+        radius = 0.0
+    else:
+        radius = _number(p["radius"], f"{pw}.radius") if "radius" in p else None
+    if radius is not None and radius < 0:
+        raise StudyError(f"{pw}.radius must be at least 0 mm, got {radius:g}")
+    return Support(_vec(p["point"], f"{pw}.point"), "".join(sorted(comp)), radius, normal)
 
 
 def plate_at_full_load(plate: Plate) -> tuple:
@@ -498,6 +565,8 @@ def _check_plates_reach(scan: Scan, body_mm: np.ndarray) -> None:
     if not len(body_mm):
         return
     for i, p in enumerate(scan.plates):
+        if p.rests:
+            continue            # the model places it on the body
         x, n = plate_at_full_load(p)
         depth = body_mm @ n
         gap = float(depth.min() - x @ n)
@@ -513,7 +582,8 @@ def _check_plates_reach(scan: Scan, body_mm: np.ndarray) -> None:
 
 def _scan(table, where: str, *, source: bool, root: Path, allow_outside: bool = False) -> Scan:
     table = _table(table, where)
-    allowed = {"name", "image", "gravity", "labels", "plates", "contact", "xray", "landmarks", "loaded"}
+    allowed = {"name", "image", "gravity", "labels", "plates", "contact", "xray", "landmarks", "loaded", "supports",
+               "mu", "ct"}
     _keys(table, allowed, where)
     if "image" not in table:
         raise StudyError(f"{where} needs an image")
@@ -531,6 +601,19 @@ def _scan(table, where: str, *, source: bool, root: Path, allow_outside: bool = 
     contact = table.get("contact")
     if contact is not None and contact not in CONTACT_LAWS:
         raise StudyError(f"{where}.contact must be one of {CONTACT_LAWS}, got {contact!r}")
+    mu = _number(table["mu"], f"{where}.mu") if "mu" in table else None
+    ct = _positive(table.get("ct"), f"{where}.ct (Pa/m)")
+    if (mu is not None or ct is not None) and contact != "frictional":
+        raise StudyError(f"{where}: mu and ct describe frictional plates; set contact = \"frictional\" (got "
+                         f"contact {contact!r})")
+    if mu is not None and not 0.0 <= mu <= 5.0:
+        raise StudyError(f"{where}.mu must be a Coulomb coefficient from 0 to 5, got {mu:g}")
+    _plausible(ct, "ct", f"{where}.ct")
+    supports = table.get("supports", [])
+    if not isinstance(supports, list):
+        raise StudyError(f"{where}.supports must be an array of tables ([[targets.supports]], two brackets), got "
+                         f"{_toml_type(supports)}")
+    supports = tuple(_support(p, f"{where}.supports[{i}]") for i, p in enumerate(supports))
     gravity = _vec(table.get("gravity", [0, 0, 0]), f"{where}.gravity")
     _plausible(float(np.linalg.norm(gravity)), "gravity", f"|{where}.gravity|")
 
@@ -538,7 +621,7 @@ def _scan(table, where: str, *, source: bool, root: Path, allow_outside: bool = 
         return _file(table[key], f"{where}.{key}", root, allow_outside) if key in table else None
 
     return Scan(name, file("image"), gravity, file("labels"), tuple(plates), contact, file("xray"),
-                file("landmarks"), _bool(table.get("loaded", True), f"{where}.loaded"))
+                file("landmarks"), _bool(table.get("loaded", True), f"{where}.loaded"), supports, mu, ct)
 
 
 def read_study(folder, *, allow_outside_paths: bool = False) -> Study:
@@ -689,14 +772,18 @@ def _toml_value(v) -> str:
 
 def _scan_table(s: Scan) -> dict:
     t = {"name": s.name, "image": s.image, "gravity": list(s.gravity), "labels": s.labels, "xray": s.xray,
-         "landmarks": s.landmarks, "contact": s.contact}
+         "landmarks": s.landmarks, "contact": s.contact, "mu": s.mu, "ct": s.ct_pa_per_m}
     if not s.loaded:
         t["loaded"] = False
     if s.plates:
         t["plates"] = [{"point": list(p.point_mm), "normal": list(p.normal), "travel": list(p.travel_mm),
                         "pivot": list(p.pivot_mm) if p.pivot_mm else None,
                         "axis": list(p.axis) if p.axis else None,
-                        "rotation_deg": p.rotation_deg or None} for p in s.plates]
+                        "rotation_deg": p.rotation_deg or None, "rests": p.rests or None, "force": p.force_n,
+                        "force_sd": p.force_sd_n} for p in s.plates]
+    if s.supports:
+        t["supports"] = [{"point": list(p.point_mm), "components": p.components, "radius": p.radius_mm,
+                          "normal": None if p.normal is None else list(p.normal)} for p in s.supports]
     return {k: v for k, v in t.items() if v is not None}
 
 

@@ -2,14 +2,21 @@
 
 :func:`generate_phantom` writes a study folder (``study.toml``, images,
 labels, landmarks; see :mod:`.folder`) for the breast phantom in the
-compression device of the thesis (chapter 3): a half-ellipsoid 100 mm deep
-(x, away from the chest wall at x = 0), 120 mm wide (y) and 90 mm high (z),
-its flat back fixed to the wall, with stiff and soft inclusions and a dense
-(fibroglandular-like) region. The source scan shows it with gravity along
-+x (lying prone, pulling away from the wall); the targets are plate
-compressions under gravity along -z: antero-posterior plates normal to y
-("ap"), and in the full size also craniocaudal plates normal to z ("cc").
-The chest-wall kind (prone to supine) is the same breast with an 8 mm
+compression device of the thesis (chapter 3, "Phantom experiment" in
+THESIS_NOTES): a half-ellipsoid 100 mm deep (x, from its flat back at
+x = 0), 120 mm wide (y) and 90 mm high (z), cut flat 7 mm above its lower
+rim (z = -38 mm), with stiff and soft inclusions and a dense
+(fibroglandular-like) region. No wall holds it: in each scan it rests on
+the device's lower plate, gravity towards that plate, and the top plate
+pivots down about a hinge 280 mm from the body's centre line. Craniocaudal
+("cc", the small size's one target, plates normal to z): the body on its
+flat side, oiled frictionless plates, its flat back held along x and the
+back's central disc along y against rigid motion. Antero-posterior ("ap",
+full size too, plates normal to x): the body on its flat back, the
+unlubricated plates' measured friction (mu 0.95, stick stiffness
+29 kPa/m), no supports. The source scan is the body on its flat side
+(the CC lower plate, no top plate), recorded unloaded.
+The chest-wall kind (prone to supine) is the same breast, uncut, with an 8 mm
 pectoral muscle layer on the wall (label 5, C1 three times the bulk's,
 recorded in study.toml); its one target is supine, rolled 20 deg to one
 side (a wedge, as in surgery): gravity towards the wall and along -y, no
@@ -38,11 +45,12 @@ Effects (the names of the diagnosis' causes):
 ``global_stiffness``        bulk C1 differs from the recorded prior by a factor 1.6-2.2
                             (chest-wall kind, softer: 1/1.4-1/1.6, see ``_truth_spec``)
 ``inclusion_stiffness``     stiff inclusions x4-8, soft x0.15-0.3, dense region x3-6
-``plate_friction``          frictional plates, mu 0.6-1.0, stick stiffness CT 100 kPa/m - 1 MPa/m
-                            (recorded frictionless)
-``plate_pose``              the first plate of each target is yawed 6-10 deg (and tilted)
-``chest_wall_sliding``      the back slides on the wall: tied, CT 20-100 kPa/m (chest-wall kind:
-                            15-50 kPa/m, around the 27 kPa/m measured in volunteers)
+``plate_friction``          the plates recorded frictionless (the oiled CC plates) are frictional,
+                            mu 0.6-1.0, stick stiffness CT 100 kPa/m - 1 MPa/m
+``plate_pose``              the first (top) plate of each target is yawed 6-10 deg about the axis that
+                            is not its hinge (and tilted 0-2 deg about the hinge)
+``chest_wall_sliding``      the back slides on the wall: tied, CT 15-50 kPa/m, around the 27 kPa/m
+                            measured in volunteers (chest-wall kind only: the compression phantom has no wall)
 ``unloaded_reference``      the source shape is loaded by its gravity (recorded unloaded)
 ``anisotropy``              transversely isotropic, stiffer along x (AP), c2/C1 = 2-5
 ``material_law``            every tissue a one-term Ogden law, exponent 0.9-1.1 x that of the
@@ -74,7 +82,9 @@ from ..model import (
     SILICONE_OGDEN_ALPHA,
     baseline_spec,
     build_problem,
+    flat_planes,
     model_mesh,
+    plate_pose_axes,
     resolve_chest_wall,
     simulate,
     solver_settings,
@@ -82,7 +92,8 @@ from ..model import (
 from ..transform import fe_displacement_field, map_points, write_displacement_field
 from ..warp import warp_image, warp_labels
 from .data import breast_ct_data_dir
-from .folder import ChestWall, Plate, Scan, Study, Tissue, read_study, write_landmarks, write_study
+from .folder import ChestWall, Plate, Scan, Study, Support, Tissue, read_study, write_landmarks, write_study
+from .truth import TRUTH_METHODS, body_tetrahedra, flat_faces, solve_truth
 
 __all__ = ["ANATOMIES", "EFFECTS", "KINDS", "SIZES", "PhantomSpec", "PhantomTruth", "breast_ct_file", "generate_phantom",
            "parse_effects", "recorded_setup", "truth_field_name", "TEXTURE"]
@@ -92,20 +103,18 @@ log = logging.getLogger(__name__)
 EFFECTS = ("none", "global_stiffness", "inclusion_stiffness", "plate_friction", "plate_pose",
            "chest_wall_sliding", "unloaded_reference", "anisotropy", "material_law")
 
-#: Size presets: image voxel (mm), fine render voxel, truth element edge (mm),
+#: Size presets: image voxel (mm), fine render voxel, truth element edge (mm; the
+#: independent truth's tetrahedral lattice edge, ``truth_tet_mm``),
 #: inclusions per kind and their radius range (mm), targets and their
-#: compression (fraction of the body's width along the plate normal).
-#: Full size: the thesis' top CC level (49 %) and its fourth AP level (37 %).
-#: At its top AP level, 46 %, this phantom's equilibrium is unstable: the
-#: held back is 120 mm wide and the plates close to 65 mm, and the 5 mm
-#: model's AP baseline converged to a saddle point (2 negative eigenvalues,
-#: modes in the node layer in front of the held rim), its 4 mm truth mesh
-#: stalled at 41 %, and the tied-wall truth had 1 negative eigenvalue. At
-#: 37 % both meshes converge to stable states (docs/compression-phantom.md).
+#: compression (fraction of the body's width along the plate normal, above
+#: its centre line). Small: the thesis' second CC level (32 %). Full: its top
+#: CC level (49 %) and its fourth AP level (37 %), the levels of the earlier,
+#: wall-held set-up, whose AP equilibrium at 46 % was unstable because of the
+#: held back (docs/compression-phantom.md).
 SIZES = {
-    "small": {"voxel_mm": 2.0, "render_factor": 2, "truth_element_mm": 7.0, "inclusions": 2,
-              "inclusion_radius_mm": (5.0, 7.0), "targets": ("ap",), "compression": {"ap": 0.30}},
-    "full": {"voxel_mm": 1.0, "render_factor": 2, "truth_element_mm": 4.0, "inclusions": 6,
+    "small": {"voxel_mm": 2.0, "render_factor": 2, "truth_element_mm": 7.0, "truth_tet_mm": 10.0, "inclusions": 2,
+              "inclusion_radius_mm": (5.0, 7.0), "targets": ("cc",), "compression": {"cc": 0.32}},
+    "full": {"voxel_mm": 1.0, "render_factor": 2, "truth_element_mm": 4.0, "truth_tet_mm": 7.0, "inclusions": 6,
              "inclusion_radius_mm": (1.5, 5.0), "targets": ("ap", "cc"), "compression": {"ap": 0.37, "cc": 0.49}},
 }
 
@@ -115,6 +124,8 @@ THESIS_LEVELS = {"ap": (0.24, 0.29, 0.34, 0.37, 0.46), "cc": (0.27, 0.32, 0.37, 
 
 SEMI_AXES_MM = (100.0, 60.0, 45.0)      # depth from the wall (x), half width (y), half height (z)
 FOV_MM = ((-10.0, 150.0), (-100.0, 100.0), (-90.0, 70.0))
+#: Compression kind: room behind the back, which bulges out round the supports (11.6 mm at CC 49 %).
+FOV_DEVICE_MM = ((-20.0, 150.0), (-100.0, 100.0), (-90.0, 70.0))
 #: Chest-wall kind: the rib surface x = -(y^2 / 2 Ry + z^2 / 2 Rz) (mm), convex towards
 #: the breast, and the field of view that holds the tissue behind x = 0.
 RIB_RADII_MM = (150.0, 400.0)
@@ -130,18 +141,42 @@ MUSCLE_C1_FACTOR = 3.0                   # its C1 (recorded, known) relative to 
 BULK_C1_PA = 1000.0                     # Zerdine-like, thesis C1 = 1.07-1.21 kPa
 BREAST_C1_PA = 300.0                    # chest-wall kind: adipose-dominated breast tissue
 DENSITY = 1000.0
+#: The chest-wall kind's prone source: gravity pulls the breast away from the wall.
 SOURCE_GRAVITY = (9.81, 0.0, 0.0)
-TARGET_GRAVITY = (0.0, 0.0, -9.81)
 #: Chest-wall kind: supine, rolled 20 deg about the body axis z (a wedge under
 #: one side, as in surgery and ultrasound): towards the wall and to one side.
 SUPINE_ROLL_DEG = 20.0
 SUPINE_GRAVITY = (-9.81 * float(np.cos(np.deg2rad(SUPINE_ROLL_DEG))),
                   -9.81 * float(np.sin(np.deg2rad(SUPINE_ROLL_DEG))), 0.0)
 PLATE_CLEARANCE_MM = 8.0
+#: The compression device of the thesis (THESIS_NOTES, "Phantom experiment"): the
+#: plates' normal axis per compression (AP along the depth x, the body on its flat
+#: back; CC along the height z, the body on its side), gravity towards the lower
+#: plate, the top plate pivoting about a hinge 280 mm from the body's centre line
+#: (on the back's side in CC, below the body in AP; axis y), AP plates unlubricated
+#: (mu 0.95 by the incline test, the stick stiffness the thesis' fitted 29 kPa/m),
+#: CC plates oiled (frictionless) with supports against rigid motion: the flat
+#: back held along x, its central disc (SUPPORT_RADIUS_MM) along y.
+DEVICE_AXIS = {"ap": 0, "cc": 2}
+PIVOT_SIDE = {"ap": 2, "cc": 0}
+PIVOT_MM = 280.0
+DEVICE_CONTACT = {"ap": "frictional", "cc": "frictionless"}
+DEVICE_MU = 0.95
+DEVICE_CT_PA_PER_M = 2.9e4
+SUPPORT_RADIUS_MM = 15.0
+#: The compression phantom's flat side (z, mm), the one it lies on in CC: the half-ellipsoid cut 7 mm
+#: above its rim, a 54 x 64 mm facet under its centre of mass, as a cast gel phantom stands. On the
+#: round side a 7 mm truth mesh rests on one node (Newton found no equilibrium above 1.6e-4 of the load).
+#: Why the whole back and not a few nodes: the top plate's normal tilts 7 deg at CC 32 %, and its push
+#: along x, held at a 10 mm disc of the flat side, moved the 10, 8 and 6 mm models' predictions apart
+#: by 4-8 mm (mean); held at the back's central 25 mm patch, the back bulged 15 mm round it and stiff
+#: fibres along z stopped at 93 % of the load; the y position held at one node moved them apart by
+#: 1.2-2.2 mm, a disc of it by 0.6-1.0 mm.
+DEVICE_SIDE_Z_MM = -38.0
 #: The chest-wall kind's sliding wall (Pa/m, log-uniform range of its CT): around the tied-wall stiffness
 #: that ``itkbiomech validate prone-supine`` claims on the volunteers' measured prone-to-supine motion
 #: (26.7 kPa/m, docs/prone-supine.md; the thesis' two volunteers gave 10-25 kPa/m), a factor of about 1.8
-#: either way. The compression kind keeps 20-100 kPa/m.
+#: either way.
 BREAST_WALL_CT_PA_PER_M = (1.5e4, 5.0e4)
 #: Where the breast comes from: the analytic half-ellipsoid, or the real
 #: prone breast CT of ``shared/data/breast_ct_compression`` (chest-wall kind).
@@ -157,6 +192,8 @@ CT_CLASSES = {1: 1, 2: 4, 3: 1}
 #: behind the 8 mm muscle layer, 123 mm wide, 128 mm high) and its supine spread.
 FOV_CT_MM = ((-10.0, 150.0), (-110.0, 110.0), (-100.0, 100.0))
 NOISE_SIGMA = 0.03                      # Rician noise sigma relative to the bulk intensity
+#: Relative standard deviation of a recorded plate force (a load cell's error).
+LOAD_CELL_SD = 0.02
 
 
 def truth_field_name(target: str) -> str:
@@ -222,8 +259,9 @@ def _place_spheres(rng, n, r_range, centre, what, max_tries):
     return incl
 
 
-def _draw_anatomy(rng, n_incl, r_range):
-    """Inclusion spheres and the dense ellipsoid, inside the body, not overlapping, away from the wall."""
+def _draw_anatomy(rng, n_incl, r_range, side_z=None):
+    """Inclusion spheres and the dense ellipsoid, inside the body, not overlapping, away from the wall
+    (and 6 mm above a flat side at ``side_z``)."""
     a = np.array(SEMI_AXES_MM)
     dense_c = np.array([rng.uniform(30, 50), rng.uniform(-15, 15), rng.uniform(-10, 10)])
     dense_r = np.array([rng.uniform(22, 30), rng.uniform(18, 25), rng.uniform(13, 18)])
@@ -233,6 +271,8 @@ def _draw_anatomy(rng, n_incl, r_range):
         c[0] = abs(c[0])
         if c[0] < 15 + r or np.sum((c / (a - r - 6)) ** 2) > 1:
             return None
+        if side_z is not None and c[2] - r < side_z + 6:
+            return None
         if np.sum(((c - dense_c) / (dense_r + r + 2)) ** 2) <= 1:     # keep inclusions out of the dense region
             return None
         return c
@@ -241,8 +281,9 @@ def _draw_anatomy(rng, n_incl, r_range):
     return {"dense_centre_mm": dense_c, "dense_semi_axes_mm": dense_r, "inclusions": incl}
 
 
-def _grid(voxel_mm, wall="plane", anatomy="parametric"):
-    fov = FOV_CT_MM if anatomy == "breast-ct" else FOV_RIBS_MM if wall == "ribs" else FOV_MM
+def _grid(voxel_mm, wall="plane", anatomy="parametric", kind="chest-wall"):
+    fov = (FOV_CT_MM if anatomy == "breast-ct" else FOV_RIBS_MM if wall == "ribs" else
+           FOV_DEVICE_MM if kind == "compression" else FOV_MM)
     lo = np.array([f[0] for f in fov])
     hi = np.array([f[1] for f in fov])
     n = np.round((hi - lo) / voxel_mm).astype(int)
@@ -273,12 +314,16 @@ def _write_rib_surface(path):
     meshio.write(str(path), meshio.Mesh(pts, [("triangle", tris)]))
 
 
-def _render_labels(anat, grid, muscle_mm=0.0, curved_wall=False):
+def _render_labels(anat, grid, muscle_mm=0.0, curved_wall=False, side_z=None):
+    """Labels of the analytic anatomy on ``grid``; ``side_z`` (mm) cuts the body flat below that height."""
     a = np.array(SEMI_AXES_MM)
     X, Y, Z = _coords(grid)
     wall = _rib_x(Y, Z) if curved_wall else 0.0
     lab = np.zeros(X.shape, np.uint8)
-    lab[((X / a[0]) ** 2 + (Y / a[1]) ** 2 + (Z / a[2]) ** 2 <= 1) & (X >= wall)] = 1
+    inside = ((X / a[0]) ** 2 + (Y / a[1]) ** 2 + (Z / a[2]) ** 2 <= 1) & (X >= wall)
+    if side_z is not None:
+        inside &= Z >= side_z
+    lab[inside] = 1
     dc, dr = anat["dense_centre_mm"], anat["dense_semi_axes_mm"]
     lab[(((X - dc[0]) / dr[0]) ** 2 + ((Y - dc[1]) / dr[1]) ** 2 + ((Z - dc[2]) / dr[2]) ** 2 <= 1) & (lab > 0)] = 4
     if muscle_mm > 0:
@@ -439,34 +484,80 @@ def _compression(size, name, level):
     return THESIS_LEVELS[name][int(level) - 1]
 
 
-def _targets(size, body_extent_mm, kind="compression", level=None):
-    """Target scans (mm): plates clear of the body, closing symmetrically to the compression.
+def _device_plates(name, comp, lo, hi):
+    """A thesis-device compression's plates (mm): the lower plate the body rests on, and the top plate
+    that pivots down onto it (the pivot :data:`PIVOT_MM` from the body's centre line, on the back's
+    side for CC, below the body for AP), so that above the centre line the gap closes by ``comp`` of
+    the body's width along the plate normal."""
+    ax = DEVICE_AXIS[name]
+    e = np.eye(3)[ax]
+    width = hi[ax] - lo[ax]
+    centre = 0.5 * (lo + hi)
+    lower = centre.copy()
+    lower[ax] = lo[ax]
+    top = centre.copy()
+    top[ax] = hi[ax] + PLATE_CLEARANCE_MM
+    # the pivot lies in the top plate's plane, PIVOT_MM from the centre line along the direction
+    # away from the hinge; the hinge axis is y in both orientations
+    along = np.eye(3)[PIVOT_SIDE[name]]
+    pivot = top - PIVOT_MM * along
+    drop = comp * width + PLATE_CLEARANCE_MM
+    angle = float(np.rad2deg(np.arctan2(drop, PIVOT_MM)))
+    axis = np.cross(along, -e)          # right hand: turns the plate's far side down onto the body
+    def vec(v):
+        return tuple(float(c) + 0.0 for c in v)
 
-    The plates start ``PLATE_CLEARANCE_MM`` outside the analytic body so
-    that no voxel mesh of it (whose blocks may stand out by half an
-    element) starts in contact, and travel that much further. The
-    chest-wall kind has one target: supine, gravity towards the wall, no plates.
+    plates = (Plate(vec(top), vec(-e), (0.0, 0.0, 0.0), vec(pivot), vec(axis), angle),
+              Plate(vec(lower), vec(e), rests=True))
+    return plates
+
+
+def _device_supports(name, lo, hi):
+    """Supports against rigid motion on frictionless plates (CC): the flat back held along its normal
+    (x; free to slide in y and z, so no plate closes past it) and its central disc along y; frictional
+    plates (AP) need none."""
+    if DEVICE_CONTACT[name] == "frictional":
+        return ()
+    back = (float(lo[0]), 0.0, float(0.5 * (lo[2] + hi[2])))
+    return (Support(back, "x", None, (1.0, 0.0, 0.0)), Support(back, "y", SUPPORT_RADIUS_MM, (1.0, 0.0, 0.0)))
+
+
+def _targets(size, body_extent_mm, kind="compression", level=None):
+    """Target scans (mm): the thesis' compression device, or the chest-wall kind's supine scan.
+
+    Compression: the body rests on the lower plate (gravity towards it)
+    and the top plate starts ``PLATE_CLEARANCE_MM`` clear of the analytic
+    body (no voxel mesh of it, whose blocks may stand out by half an
+    element, starts in contact), then pivots down (see
+    :func:`_device_plates`). AP: the body on its flat back, frictional
+    plates (the thesis' unlubricated plates, mu = 0.95 by its incline test;
+    the stick stiffness its fitted 29 kPa/m); CC: the body on its side, oiled
+    frictionless plates and the minimal supports (:func:`_device_supports`).
+    The chest-wall kind has one target: supine, gravity towards the wall, no plates.
     """
     if kind == "chest-wall":
         return (Scan("supine", "supine.nii.gz", SUPINE_GRAVITY, "supine_labels.nii.gz",
                      landmarks="landmarks_supine.csv"),)
-    lo, hi = body_extent_mm
+    lo, hi = (np.asarray(v, float) for v in body_extent_mm)
     out = []
     for name in SIZES[size]["targets"]:
         comp = _compression(size, name, level)
-        ax = 1 if name == "ap" else 2
-        e = np.eye(3)[ax]
-        width = hi[ax] - lo[ax]
-        travel = 0.5 * comp * width + PLATE_CLEARANCE_MM
-        mid = np.zeros(3)
-        mid[0] = 0.5 * SEMI_AXES_MM[0]
-        p_hi, p_lo = mid.copy(), mid.copy()
-        p_hi[ax], p_lo[ax] = hi[ax] + PLATE_CLEARANCE_MM, lo[ax] - PLATE_CLEARANCE_MM
-        plates = (Plate(tuple(p_hi), tuple(-e), tuple(-travel * e)),
-                  Plate(tuple(p_lo), tuple(e), tuple(travel * e)))
-        out.append(Scan(name, f"{name}.nii.gz", TARGET_GRAVITY, f"{name}_labels.nii.gz", plates, "frictionless",
-                        landmarks=f"landmarks_{name}.csv"))
+        gravity = tuple(float(v) + 0.0 for v in -9.81 * np.eye(3)[DEVICE_AXIS[name]])
+        law = DEVICE_CONTACT[name]
+        friction = {"mu": DEVICE_MU, "ct_pa_per_m": DEVICE_CT_PA_PER_M} if law == "frictional" else {}
+        out.append(Scan(name, f"{name}.nii.gz", gravity, f"{name}_labels.nii.gz", _device_plates(name, comp, lo, hi),
+                        law, landmarks=f"landmarks_{name}.csv", supports=_device_supports(name, lo, hi), **friction))
     return tuple(out)
+
+
+def _device_source(body_extent_mm):
+    """The compression phantom's uncompressed scan: on its side on the CC lower plate (gravity -z), held
+    by the CC supports; recorded unloaded (the ``unloaded_reference`` effect loads it)."""
+    lo, hi = (np.asarray(v, float) for v in body_extent_mm)
+    lower = _device_plates("cc", 0.0, lo, hi)[1]
+    return Scan("source", "source.nii.gz", tuple(float(v) + 0.0 for v in -9.81 * np.eye(3)[DEVICE_AXIS["cc"]]), "source_labels.nii.gz",
+                (lower,), "frictionless", landmarks="landmarks_source.csv", loaded=False,
+                supports=_device_supports("cc", lo, hi))
 
 
 def _truth_spec(effects, rng, study, kind="compression"):
@@ -506,20 +597,18 @@ def _truth_spec(effects, rng, study, kind="compression"):
             params["plate_ct_pa_per_m"] = ct
         elif e == "plate_pose":
             for t in study.targets:
-                # 6-10 deg: on the small phantom a 4.5 deg yaw (seed 2 of the
-                # old 4-8 deg range) removes 0.26 mm when fitted, under the
-                # 0.29 mm discretisation floor of the 10 mm model
+                # 6-10 deg: on the old wall-held phantom a 4.5 deg yaw removed
+                # 0.26 mm when fitted, under the 10 mm model's discretisation floor
                 yaw = float(rng.choice([-1.0, 1.0]) * rng.uniform(6, 10))
                 tilt = float(rng.uniform(-2, 2))
-                ax = int(np.argmax(np.abs(t.plates[0].normal)))
-                # yaw about the axis that is neither the plate normal nor x
+                yaw_axis, tilt_axis = plate_pose_axes(t.plates[0])
                 rot = np.zeros(3)
-                rot[3 - ax] = yaw          # ap (normal y): about z; cc (normal z): about y
-                rot[0] = tilt
+                rot[yaw_axis] = yaw
+                rot[tilt_axis] = tilt
                 spec = spec.with_plate_rotation(t.name, 0, rot)
                 params.setdefault("plate_rotation_deg", {})[t.name] = rot.tolist()
         elif e == "chest_wall_sliding":
-            lo, hi = BREAST_WALL_CT_PA_PER_M if kind == "chest-wall" else (2e4, 1e5)
+            lo, hi = BREAST_WALL_CT_PA_PER_M           # the chest-wall kind only (PhantomSpec refuses the other)
             ct = float(10 ** rng.uniform(np.log10(lo), np.log10(hi)))
             spec = spec.with_tied_chest_wall(ct)
             params["chest_wall_ct_pa_per_m"] = ct
@@ -544,15 +633,16 @@ def _recorded_setup(rng, size, out, name, kind="compression", wall="plane", anat
     (what study.toml says, independent of any hidden effect)."""
     cfg = SIZES[size]
     h, f = cfg["voxel_mm"], cfg["render_factor"]
-    fine = _grid(h / f, wall, anatomy)
+    fine = _grid(h / f, wall, anatomy, kind)
     cw = kind == "chest-wall"
     ribs = cw and wall == "ribs"
     if anatomy == "breast-ct":
         lab_fine = _render_breast_ct(breast_ct_file(data_dir), fine, MUSCLE_MM)
         anat = _place_lesions(rng, lab_fine, fine, cfg["inclusions"], cfg["inclusion_radius_mm"])
     else:
-        anat = _draw_anatomy(rng, cfg["inclusions"], cfg["inclusion_radius_mm"])
-        lab_fine = _render_labels(anat, fine, MUSCLE_MM if cw else 0.0, curved_wall=ribs)
+        anat = _draw_anatomy(rng, cfg["inclusions"], cfg["inclusion_radius_mm"], None if cw else DEVICE_SIDE_Z_MM)
+        lab_fine = _render_labels(anat, fine, MUSCLE_MM if cw else 0.0, curved_wall=ribs,
+                                  side_z=None if cw else DEVICE_SIDE_Z_MM)
     body = lab_fine > 0
     X, Y, Z = _coords(fine)
     ext = (np.array([X[body].min(), Y[body].min(), Z[body].min()]) - 0.5 * h / f,
@@ -561,13 +651,16 @@ def _recorded_setup(rng, size, out, name, kind="compression", wall="plane", anat
     known = {1: bulk, 5: MUSCLE_C1_FACTOR * bulk}
     tissues = tuple(Tissue(TISSUES[k][0], k, known.get(k), DENSITY) for k in TISSUES
                     if k != 5 or kind == "chest-wall")
-    # The compression phantom's source is recorded unloaded (the phantom in
-    # the device's frame); a prone breast is loaded by its own weight, and
-    # the chest-wall kind records that, so its baseline unloads it.
-    source = Scan("source", "source.nii.gz", SOURCE_GRAVITY, "source_labels.nii.gz", landmarks="landmarks_source.csv",
-                  loaded=kind == "chest-wall")
-    recorded = (ChestWall("fixed", surface=RIB_SURFACE_FILE) if ribs
-                else ChestWall("fixed", (0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
+    # The compression phantom lies in the device with no wall behind it, its
+    # uncompressed scan recorded unloaded; a prone breast is loaded by its own
+    # weight, and the chest-wall kind records that, so its baseline unloads it.
+    if cw:
+        source = Scan("source", "source.nii.gz", SOURCE_GRAVITY, "source_labels.nii.gz",
+                      landmarks="landmarks_source.csv", loaded=True)
+        recorded = (ChestWall("fixed", surface=RIB_SURFACE_FILE) if ribs
+                    else ChestWall("fixed", (0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
+    else:
+        source, recorded = _device_source(ext), None
     study = Study(Path(out), name, KINDS[kind], source, _targets(size, ext, kind, level), tissues, recorded)
     if ribs:
         Path(out).mkdir(parents=True, exist_ok=True)
@@ -650,6 +743,22 @@ class PhantomSpec:
         values make the body more like the thesis' gel phantom, homogeneous
         but for its inclusions: image-driven registration (the FFD, block
         matching) then sees less of the interior's motion.
+    plate_force : bool
+        Compression kind: record each target's top plate force, the truth's
+        normal force at full load with a load cell's error
+        (:data:`LOAD_CELL_SD`), in ``study.toml`` (``force``, ``force_sd``).
+        Where plates prescribe the deformation the images barely show the
+        tissue's stiffness; the force does.
+    truth : {"model", "independent"}
+        How the truth is computed (:data:`~itkbiomech.studies.truth.TRUTH_METHODS`):
+        ``"model"`` (default) solves it with the model's own mesh generator,
+        problem builder and contact on a finer hexahedral mesh (the size's
+        ``truth_element_mm``); ``"independent"`` with
+        :mod:`itkbiomech.studies.truth`: quadratic tetrahedra on a
+        conforming mesh of the rendered body (``truth_tet_mm``), hard plates
+        closed to 0.01 mm by augmented-Lagrangian updates, the set-up read
+        from the study's records. A set-up bug of the model then shows in
+        the diagnosis instead of cancelling out. Plane chest walls only.
     """
 
     kind: str = "compression"
@@ -661,8 +770,14 @@ class PhantomSpec:
     level: int | None = None
     data_dir: str | Path | None = None
     texture: float = TEXTURE
+    plate_force: bool = True
+    truth: str = "model"
 
     def __post_init__(self):
+        if self.truth not in TRUTH_METHODS:
+            raise InputError(f"truth must be one of {TRUTH_METHODS}, got {self.truth!r}")
+        if self.truth == "independent" and self.wall != "plane":
+            raise InputError("the independent truth takes a plane chest wall; --wall ribs needs --truth model")
         if isinstance(self.texture, bool) or not isinstance(self.texture, (int, float)) or \
                 not 0.0 <= self.texture <= 1.0:
             raise InputError(f"texture must be a relative amplitude from 0 to 1, got {self.texture!r}")
@@ -675,6 +790,9 @@ class PhantomSpec:
         if self.kind == "chest-wall" and set(effects) & set(PLATE_EFFECTS):
             raise InputError(f"effect {'+'.join(sorted(set(effects) & set(PLATE_EFFECTS)))!r} needs plates; the "
                              "chest-wall phantom (prone to supine) has none. Use --kind compression")
+        if self.kind == "compression" and "chest_wall_sliding" in effects:
+            raise InputError("effect 'chest_wall_sliding' needs a chest wall; the compression phantom lies in the "
+                             "device with no wall behind it (as the thesis' phantom did). Use --kind chest-wall")
         if self.kind == "chest-wall" and "unloaded_reference" in effects:
             raise InputError("effect 'unloaded_reference' cannot be hidden in the chest-wall phantom: its prone "
                              "source is recorded as loaded, so the baseline already computes the unloaded state")
@@ -741,7 +859,7 @@ def generate_phantom(out, spec: PhantomSpec = PhantomSpec(), *, progress=None, r
 
     h = cfg["voxel_mm"]
     f = cfg["render_factor"]
-    grid = _grid(h, wall, anatomy)
+    grid = _grid(h, wall, anatomy, kind)
     say(f"phantom: {size} {anatomy} ({grid.size[0]}x{grid.size[1]}x{grid.size[2]} voxels of {h} mm), effect "
         f"{'+'.join(effects)}, seed {seed}")
     name = f"phantom-{'breast-ct-' if anatomy == 'breast-ct' else ''}{'+'.join(effects)}-{seed}"
@@ -753,35 +871,51 @@ def generate_phantom(out, spec: PhantomSpec = PhantomSpec(), *, progress=None, r
     # Truth physics on a fine mesh of the analytic anatomy (the truth reference).
 
     rstudy = resolve_chest_wall(study)          # the surface file's full path, for the model functions
-    mesh = model_mesh(lab_fine, fine, cfg["truth_element_mm"], rstudy.chest_wall)
-    say(f"truth mesh: {mesh.n_elements} hexahedra ({cfg['truth_element_mm']} mm), {3 * mesh.n_nodes} DOFs")
+    independent = spec.truth == "independent"
+    if independent:
+        edge = cfg["truth_tet_mm"]
+        mesh = body_tetrahedra(lab_fine, fine, edge, planes=flat_faces(study))
+        say(f"truth mesh (independent): {mesh.n_elements} quadratic tetrahedra ({edge} mm lattice), "
+            f"{3 * mesh.n_nodes} DOFs")
+    else:
+        edge = cfg["truth_element_mm"]
+        mesh = model_mesh(lab_fine, fine, edge, rstudy.chest_wall, planes=flat_planes(study))
+        say(f"truth mesh: {mesh.n_elements} hexahedra ({edge} mm), {3 * mesh.n_nodes} DOFs")
     ref_img = image_from_array(intensity_fine, fine)
     ref_lab = image_from_array(lab_fine, fine)
     centres = np.array([q["centre_mm"] for q in anat["inclusions"]])
     if "unloaded_reference" in effects or study.source.loaded:
         say("truth: the source shape carries the source gravity")
-        sol = solve(build_problem(mesh, truth_model, source, rstudy.chest_wall), n_steps=4, settings=solver_settings())
-        x_source = sol.positions
+        if independent:
+            x_source = solve_truth(mesh, truth_model, rstudy, source)
+        else:
+            sol = solve(build_problem(mesh, truth_model, source, rstudy.chest_wall), n_steps=4,
+                        settings=solver_settings())
+            x_source = sol.positions
     else:
         x_source = mesh.nodes
     fine_src = _warp_fine(mesh, x_source, ref_img, ref_lab, fine)
     src_centres = map_points(mesh, x_source, centres, outside="nearest")
     scans = {"source": (fine_src, src_centres)}
-    stability = {}
+    stability, forces = {}, {}
     for t in study.targets:
         say(f"truth: target {t.name!r} ({len(t.plates)} plates, gravity {t.gravity})")
         details = {}
         try:
-            x_t = simulate(mesh, dataclasses.replace(truth_model, loaded=False), rstudy, t, details=details)
+            if independent:
+                x_t = solve_truth(mesh, dataclasses.replace(truth_model, loaded=False), rstudy, t, details=details)
+            else:
+                x_t = simulate(mesh, dataclasses.replace(truth_model, loaded=False), rstudy, t, details=details)
         except SolverError as exc:
             # a truth without equilibrium is the generator's failure, not the
             # study's (compression/anisotropy seed 2 stalled at 97.6 % of the load
             # until the fibre term was made strongly elliptic in compression)
             raise SolverError(f"phantom {kind} {'+'.join(effects)} seed {seed}: the truth has no solution for "
-                              f"target {t.name!r} on the {cfg['truth_element_mm']} mm truth mesh ({exc}); "
+                              f"target {t.name!r} on the {edge} mm truth mesh ({exc}); "
                               f"no study was written: choose another seed",
                               last_converged=exc.last_converged, failed_step=exc.failed_step) from exc
         stability[t.name] = details["negative_eigenvalues"]
+        forces[t.name] = details["plate_forces_n"]
         if stability[t.name]:
             say(f"warning: the truth's equilibrium for target {t.name!r} is unstable: its tangent has "
                 f"{stability[t.name]} negative eigenvalue(s) (a saddle point), so the 'measured' shape is one "
@@ -801,14 +935,25 @@ def generate_phantom(out, spec: PhantomSpec = PhantomSpec(), *, progress=None, r
         itk.imwrite(image_from_array(img, grid), str(out / s.image), compression=True)
         itk.imwrite(image_from_array(lab, grid), str(out / s.labels), compression=True)
         write_landmarks(out / s.landmarks, {q["name"]: p for q, p in zip(anat["inclusions"], pts)})
+    if spec.plate_force and kind == "compression":
+        # the load cell of each moving plate: the truth's force with its error (drawn after the images)
+        study = dataclasses.replace(study, targets=tuple(dataclasses.replace(t, plates=tuple(
+            p if p.rests else dataclasses.replace(p, force_n=float(f * (1.0 + LOAD_CELL_SD * rng.standard_normal())),
+                                                  force_sd_n=float(LOAD_CELL_SD * f))
+            for p, f in zip(t.plates, forces[t.name]))) for t in study.targets))
     write_study(study)
     truth = PhantomTruth(kind, effects, int(seed), size, params,
                          [{**q, "centre_mm": list(map(float, q["centre_mm"]))} for q in anat["inclusions"]],
                          anatomy)
     (out / "truth" / "truth.json").write_text(json.dumps({**truth.to_json(), "truth_spec": truth_model.describe(),
+                                                          "truth_method": spec.truth,
+                                                          "truth_mesh": {"cell": mesh.cell, "edge_mm": edge,
+                                                                         "elements": mesh.n_elements,
+                                                                         "nodes": mesh.n_nodes},
                                                           "truth_mesh_elements": mesh.n_elements,
                                                           "texture": spec.texture,
-                                                          "truth_negative_eigenvalues": stability}, indent=2))
+                                                          "truth_negative_eigenvalues": stability,
+                                                          "truth_plate_forces_n": forces}, indent=2))
     say(f"wrote {out / 'study.toml'}")
 
     return read_study(out).validate(), truth

@@ -12,6 +12,7 @@ prone-to-supine phantom at the small size; ``ITKBIOMECH_HEAVY=full`` runs
 every effect of both phantom kinds over two seeds and a combined case each.
 """
 
+import dataclasses
 import json
 import os
 from types import SimpleNamespace
@@ -28,7 +29,15 @@ from itkbiomech.cli import main
 from itkbiomech.diagnosis import DiagnosisSettings, diagnose
 from itkbiomech.diagnosis.candidates import Candidate, _standard_errors, fit_candidate, with_joint_c1
 from itkbiomech.diagnosis.evidence import independent_blocks
-from itkbiomech.diagnosis.run import _absorbed, _ComparisonMeshes, _discretisation_floor
+from itkbiomech.diagnosis.run import (
+    _absorbed,
+    _ComparisonMeshes,
+    _discretisation_floor,
+    _unclaimed_evidence,
+    _with_force_floor,
+    cannot_be_seen,
+    plate_force_record,
+)
 from itkbiomech.errors import InputError, SolverError
 from itkbiomech.itk_adapters import ImageGrid, image_from_array, read_image_array
 from itkbiomech.mechanics import solve
@@ -38,6 +47,7 @@ from itkbiomech.model import (
     baseline_spec,
     build_problem,
     chest_wall_nodes,
+    flat_planes,
     model_mesh,
     simulate,
     solver_settings,
@@ -45,8 +55,8 @@ from itkbiomech.model import (
     unloaded_warning,
     wall_signed_distance_mm,
 )
-from itkbiomech.report import _floor_sentence
-from itkbiomech.studies.folder import ChestWall
+from itkbiomech.report import _floor_sentence, _unexplained_sentence
+from itkbiomech.studies.folder import ChestWall, Plate, plate_at_full_load
 from itkbiomech.studies.phantoms import (
     BREAST_CT_FILE,
     EFFECTS,
@@ -60,6 +70,7 @@ from itkbiomech.studies.phantoms import (
     parse_effects,
     recorded_setup,
 )
+from itkbiomech.transform import map_points
 
 FULL = os.environ.get("ITKBIOMECH_HEAVY", "") == "full"
 
@@ -90,27 +101,94 @@ def test_generator_rejects_bad_requests(tmp_path):
         generate_phantom(tmp_path, PhantomSpec(kind="chest-wall", level=2))
 
 
-def test_compression_levels_are_the_thesis_ones():
-    """The plates close the body's width w to w (1 - c), with c the thesis' AP
-    levels 24, 29, 34, 37, 46 % and CC levels 27, 32, 37, 39, 49 % (or the
-    size's default: small AP 30 %, full AP 37 % and CC 49 %)."""
-    def final_gap(plates):
-        ends = [np.asarray(p.point_mm) + np.asarray(p.travel_mm) for p in plates]
-        return float(np.abs(ends[0] - ends[1]).max())
+def _centre_gap(scan):
+    """Gap (mm) between a device target's plates at full load, on the line through the lower plate's point
+    along its normal (the body's centre line)."""
+    (xt, nt), (xl, nl) = (plate_at_full_load(p) for p in scan.plates)
+    return float((xt - xl) @ nt / (nl @ nt))
 
-    lo, hi = np.array([0.0, -60.0, -45.0]), np.array([100.0, 60.0, 45.0])
+
+def test_compression_levels_are_the_thesis_ones():
+    """Above the body's centre line the top plate closes the body's width w
+    to w (1 - c), with c the thesis' AP levels 24, 29, 34, 37, 46 % and CC
+    levels 27, 32, 37, 39, 49 % (or the size's default: small CC 32 %, full
+    AP 37 % and CC 49 %), pivoting about a hinge 280 mm from that line."""
+    lo, hi = np.array([0.0, -60.0, -38.0]), np.array([100.0, 60.0, 45.0])
     thesis = {"ap": (24, 29, 34, 37, 46), "cc": (27, 32, 37, 39, 49)}
-    width = {"ap": 120.0, "cc": 90.0}
+    width = {"ap": 100.0, "cc": 83.0}
     for level in range(1, 6):
         for t in _targets("full", (lo, hi), level=level):
-            assert final_gap(t.plates) == pytest.approx(width[t.name] * (1 - thesis[t.name][level - 1] / 100))
-    defaults = {t.name: 1 - final_gap(t.plates) / width[t.name] for t in _targets("full", (lo, hi))}
+            assert _centre_gap(t) == pytest.approx(width[t.name] * (1 - thesis[t.name][level - 1] / 100))
+            top = t.plates[0]
+            centre = 0.5 * (lo + hi)
+            arm = np.asarray(top.point_mm) - np.asarray(top.pivot_mm)
+            assert np.linalg.norm(arm) == pytest.approx(280.0) and abs(arm @ top.normal) < 1e-9
+            assert np.allclose(np.cross(np.asarray(top.point_mm) - centre, top.normal), 0.0)
+    defaults = {t.name: 1 - _centre_gap(t) / width[t.name] for t in _targets("full", (lo, hi))}
     assert defaults == pytest.approx({"ap": 0.37, "cc": 0.49})
-    # on the small phantom's own body (its rendered labels)
+    # on the small phantom's own body (its rendered labels, cut flat at z = -38 mm)
     study, labels, grid = recorded_setup(PhantomSpec(size="small", level=2))
-    ys = np.flatnonzero((labels > 0).any(axis=(0, 2)))          # labels are (z, y, x)
-    body_w = (ys.max() - ys.min() + 1) * grid.spacing[1]
-    assert final_gap(study.target("ap").plates) == pytest.approx(body_w * (1 - 0.29), abs=0.5)
+    zs = np.flatnonzero((labels > 0).any(axis=(1, 2)))          # labels are (z, y, x)
+    body_h = (zs.max() - zs.min() + 1) * grid.spacing[2]
+    assert body_h == pytest.approx(83.0, abs=1.0)
+    assert _centre_gap(study.target("cc")) == pytest.approx(body_h * (1 - 0.32), abs=0.5)
+
+
+def test_the_compression_twin_is_the_thesis_device():
+    """No wall behind the body; each target's gravity towards the lower plate
+    it rests on; AP (full size) on the flat back with the thesis' measured
+    friction (mu 0.95) and no supports, CC on the flat side with oiled plates,
+    the back held along x only and its central disc along y. The CC baseline
+    on a 10 mm model: a stable equilibrium, nothing held beyond a plate, no
+    node through a plate, the resting face on its plate, and supports that
+    carry nothing along y (no load acts along y: plates tilt about y, gravity
+    is along z) while the resting plate carries the weight and the top
+    plate's push; the predictions move by under 0.7 mm (mean) when the mesh
+    is refined to 8 mm (measured: 0.45 mm; with one node held along y
+    instead of the disc, 1.2-2.2 mm between 10, 8 and 6 mm meshes)."""
+    study = recorded_setup(PhantomSpec(size="full"))[0]
+    assert study.chest_wall is None
+    ap, cc = study.target("ap"), study.target("cc")
+    assert ap.gravity == (-9.81, 0.0, 0.0) and cc.gravity == (0.0, 0.0, -9.81)
+    assert study.source.gravity == cc.gravity and not study.source.loaded
+    assert [p.rests for p in ap.plates] == [False, True] and [p.rests for p in cc.plates] == [False, True]
+    assert (ap.contact, ap.mu, ap.ct_pa_per_m, ap.supports) == ("frictional", 0.95, 2.9e4, ())
+    assert cc.contact == "frictionless" and cc.mu is None
+    assert [(s.components, s.normal) for s in cc.supports] == [("x", (1.0, 0.0, 0.0)), ("y", (1.0, 0.0, 0.0))]
+    assert baseline_spec(study).plate_law == "frictionless"          # the AP law is the scan's own
+    with pytest.raises(InputError, match="needs a chest wall"):
+        PhantomSpec(effect="chest_wall_sliding")
+
+    study, lab, grid = recorded_setup(PhantomSpec(size="small", seed=1))
+    mesh = model_mesh(lab, grid, 10.0, None, planes=flat_planes(study))
+    spec = baseline_spec(study)
+    assert supports_beyond_plates(mesh, spec, study) == []
+    prob = build_problem(mesh, spec, study.target("cc"), None)
+    sol = solve(prob, n_steps=6, settings=solver_settings(check_stability=True))
+    assert sol.negative_eigenvalues == 0
+    x = sol.positions
+    for plate in (c.master for c in prob.contacts):
+        _, _, gap, _ = plate.project(x, 1.0)
+        assert gap.min() > -0.5e-3                                    # penalty: less than 0.5 mm through
+    held_x = prob.constraints[0].nodes
+    assert np.all(np.abs(x[held_x, 0]) < 1e-12) and len(held_x) > 20
+    lower = prob.contacts[1].master
+    assert lower.project(x, 1.0)[2].min() < 0.3e-3                    # the flat side still on its plate
+    weight = sum(float(np.sum(mesh.element_volumes()[mesh.element_labels == lab_]) * 1000.0 * 9.81)
+                 for lab_ in np.unique(mesh.element_labels))
+    f_plate = sol.contact_forces.sum(axis=0)
+    f_support = sol.reaction_forces.sum(axis=0)
+    assert abs(f_support[1]) < 1e-3 * np.linalg.norm(f_plate)
+    assert f_plate[2] + f_support[2] == pytest.approx(weight, rel=0.02)
+    # mesh convergence of the predictions inside the body
+    a = np.array(SEMI_AXES_MM)
+    pts = np.mgrid[5:95:6, -50:50:6, -32:40:6].reshape(3, -1).T.astype(float)
+    pts = pts[np.sum((pts / a) ** 2, axis=1) < 0.85]
+    fine = model_mesh(lab, grid, 8.0, None, planes=flat_planes(study))
+    x8 = simulate(fine, spec, study, study.target("cc"))
+    moved = np.linalg.norm(map_points(fine, x8, pts, outside="nearest") - map_points(mesh, x, pts, outside="nearest"),
+                           axis=1)
+    assert moved.mean() < 0.7, moved.mean()
 
 
 def test_a_truth_without_solution_is_the_generators_error(tmp_path, monkeypatch):
@@ -120,7 +198,7 @@ def test_a_truth_without_solution_is_the_generators_error(tmp_path, monkeypatch)
 
     monkeypatch.setattr(phantoms, "simulate", no_equilibrium)
     with pytest.raises(SolverError, match=r"compression anisotropy seed 2: the truth has no solution for target "
-                                          r"'ap' on the 7.0 mm truth mesh \(Newton failed"):
+                                          r"'cc' on the 7.0 mm truth mesh \(Newton failed"):
         generate_phantom(tmp_path / "s", PhantomSpec(effect="anisotropy", seed=2))
     assert not (tmp_path / "s" / "study.toml").exists()
 
@@ -302,23 +380,116 @@ def test_model_mesh_puts_the_back_face_on_the_chest_wall():
         model_mesh(lab, grid, 4.0, wall)
 
 
+def test_the_plate_force_shows_the_stiffness_that_the_images_cannot(tmp_path):
+    """A C1 x1.96 (seed 3) in the CC compression: the plates prescribe the
+    deformation, so C1 acts through gravity alone and the images barely show
+    it (at C1 x2 the 10 mm model's predictions move by about the claim
+    threshold; measured: 0.55 against 0.46 mm, nothing claimed). The recorded
+    top-plate force (the truth's, with a 2 % load cell) is more than twice the
+    recorded model's. Taken affine in C1 (the model solved at C1 and at 2 C1:
+    gravity takes a part off the top plate's force that does not scale with
+    C1), it asks for C1 within 10 % of the truth's factor; the plain ratio
+    of the forces errs high. The forces balance: the lower plate carries the
+    weight and the top plate's vertical push (the supports hold x and y
+    only). The evidence says why a cause cannot be seen, and what the force
+    says."""
+    study, truth = generate_phantom(tmp_path / "s", PhantomSpec(effect="global_stiffness", seed=3))
+    cc = study.target("cc")
+    top, lower = cc.plates
+    exact = json.loads((tmp_path / "s" / "truth" / "truth.json").read_text())["truth_plate_forces_n"]["cc"]
+    assert lower.force_n is None and top.force_sd_n == pytest.approx(0.02 * exact[0])
+    assert abs(top.force_n / exact[0] - 1) < 0.08                               # within 4 sd of the load cell
+    mesh = model_mesh(*recorded_setup(PhantomSpec(seed=3))[1:], 10.0, None, planes=flat_planes(study))
+    d, d2 = {}, {}
+    simulate(mesh, baseline_spec(study), study, cc, details=d)
+    simulate(mesh, baseline_spec(study).scaled_c1(2.0), study, cc, details=d2)
+    weight = float(mesh.element_volumes().sum() * 1000.0 * 9.81)
+    n_top = plate_at_full_load(top)[1]
+    assert d["plate_forces_n"][1] == pytest.approx(weight + d["plate_forces_n"][0] * abs(n_top[2]), rel=0.01)
+    rec = plate_force_record(cc, d["plate_forces_n"], d2["plate_forces_n"])
+    assert [(r["target"], r["plate"]) for r in rec] == [("cc", 0)]
+    assert rec[0]["c1_factor"] == pytest.approx(truth.parameters["c1_factor"], rel=0.1)
+    ratio = plate_force_record(cc, d["plate_forces_n"])[0]["c1_factor"]
+    assert ratio == pytest.approx(top.force_n / d["plate_forces_n"][0])
+    assert ratio > 1.1 * truth.parameters["c1_factor"]              # gravity's share: the ratio errs high
+    forces = _with_force_floor(rec, {"cc": [1.05 * rec[0]["model_n"], 0.0]})
+    assert forces[0]["discretisation_n"] == pytest.approx(0.05 * rec[0]["model_n"])
+    assert forces[0]["z"] < -10
+    reach = {"log_c1_factor": {"change": "C1 x2", "mm": 0.3}}
+    entry = {"effect": "global_stiffness", "gain_mm": 0.0, "p_value": 0.5, "visible": False, "reach": reach}
+    text = _unclaimed_evidence(entry, 0.46, study, forces)
+    assert ("it cannot be seen here: C1 x2 moves the predicted correspondences by 0.30 mm on average, under the "
+            "0.46 mm claim threshold (the plates prescribe the deformation, so the tissue's stiffness acts through "
+            "gravity alone)") in text
+    assert f"which asks for C1 x{forces[0]['c1_factor']:.3g}" in text
+    no_force = dataclasses.replace(study, targets=(dataclasses.replace(
+        cc, plates=tuple(dataclasses.replace(p, force_n=None, force_sd_n=None) for p in cc.plates)),))
+    assert "a measured plate force would show it" in _unclaimed_evidence(entry, 0.46, no_force, [])
+    assert "plate force" not in _unclaimed_evidence({**entry, "visible": True}, 0.46, study, [])
+    probe = {"probe": {"change": "unloaded state", "mm": 0.06}}
+    assert "the sag the unloaded state removes is in every scan" in cannot_be_seen("unloaded_reference", probe, 0.46,
+                                                                                    study)
+
+
+def test_an_unexplained_residual_is_said_so():
+    """The final model's error against the floors: within min_gain_mm of them the data are explained;
+    within the model mesh's own error (the floor's move extrapolated for an error falling with h^2:
+    0.4 mm from 10 to 8 mm is 1.11 mm) a finer model would tell; beyond it (another solver's study left
+    1.3-1.6 mm against 0.4-0.9 mm floors) it is an unexplained residual, with where it lies."""
+    rng = np.random.default_rng(0)
+    n = 400
+    src = rng.uniform(0, 50, (n, 3))
+    corr = [SimpleNamespace(target="cc", source_mm=src, target_mm=src + 1.0, wall_distance_mm=np.full(n, np.inf),
+                            label=np.where(np.arange(n) < 300, 1, 4), independent=np.ones(n, bool))]
+    err = np.zeros((n, 3))
+    err[:, 0] = np.where(np.arange(n) < 300, 1.4, 2.2)                  # 1.6 mm mean, larger in label 4
+    base = SimpleNamespace(correspondences=corr, noise_floor_mm=0.1,
+                           discretisation={"mean_mm": 0.4, "element_mm": 10.0, "compared_element_mm": 8.0})
+    settings = DiagnosisSettings()
+
+    def unexplained(scale):
+        return run._unexplained(settings, base, SimpleNamespace(steps=[{"name": "baseline",
+                                                                         "residuals": {"cc": scale * err}}]))
+
+    un = unexplained(1.0)
+    assert un["mean_mm"] == pytest.approx(1.6) and un["floor_mm"] == pytest.approx(np.hypot(0.1, 0.4))
+    assert un["mesh_error_mm"] == pytest.approx(0.4 / 0.36)
+    assert un["verdict"] == "unexplained" and not un["explained"]
+    assert un["regional"]["by_label"]["4"]["mean_mm"] == pytest.approx(2.2)
+    text = _unexplained_sentence(un)
+    assert text.startswith("**Unexplained residual**: the baseline model misses the data by 1.60 mm on average, "
+                           "1.19 mm above the noise and discretisation floors (0.41 mm combined), more than the "
+                           "model mesh's own error extrapolated to a fine mesh (1.11 mm)")
+    assert "label 4 2.20 mm (n = 100), label 1 1.40 mm (n = 300)" in text
+    assert unexplained(1.0 / 1.6)["verdict"] == "mesh"                  # 1.0 mm: within 1.12 + 0.15
+    assert "a finer model would tell" in _unexplained_sentence(unexplained(1.0 / 1.6))
+    assert unexplained(0.5 / 1.6)["verdict"] == "explained"
+
+
 def test_plates_that_pass_held_chest_wall_nodes_are_reported():
-    """The compression phantom's recorded set-up holds its whole back face on
-    the wall, and its AP plates end inside the back face's rim: the rim is
-    60 mm from the midline (the half-ellipsoid's half width) and the plates
-    stop at 60 + 8 - 26 = 42 mm (30 % of 120 mm plus the 8 mm clearance), so
-    held nodes lie up to 18 mm beyond each plate. A tied wall holds nothing."""
+    """The old compression set-up, built by hand: the whole back held on a
+    wall at x = 0 and plates normal to y closing to 42 mm from the midline
+    (30 % of 120 mm plus the 8 mm clearance) while the back's rim reaches
+    60 mm: held nodes lie up to 18 mm beyond each plate. A tied wall holds
+    nothing; the rebuilt twin (no wall) nothing either."""
     study, lab, grid = recorded_setup(PhantomSpec(kind="compression", seed=3))
-    mesh = model_mesh(lab, grid, 10.0, study.chest_wall)
-    spec = baseline_spec(study)
-    found = supports_beyond_plates(mesh, spec, study)
-    assert [(b["target"], b["plate"]) for b in found] == [("ap", 0), ("ap", 1)]
+    wall = ChestWall("fixed", (0.0, 0.0, 0.0), (1.0, 0.0, 0.0))
     stop_mm = SEMI_AXES_MM[1] + 8.0 - (0.5 * 0.30 * 2 * SEMI_AXES_MM[1] + 8.0)
-    y = mesh.nodes[chest_wall_nodes(mesh, study.chest_wall), 1] * 1e3
+    travel = 0.5 * 0.30 * 2 * SEMI_AXES_MM[1] + 8.0
+    plates = (Plate((50.0, 68.0, 0.0), (0.0, -1.0, 0.0), (0.0, -travel, 0.0)),
+              Plate((50.0, -68.0, 0.0), (0.0, 1.0, 0.0), (0.0, travel, 0.0)))
+    old = dataclasses.replace(study, chest_wall=wall,
+                              targets=(dataclasses.replace(study.targets[0], name="ap", plates=plates, supports=()),))
+    mesh = model_mesh(lab, grid, 10.0, wall)
+    spec = baseline_spec(old)
+    found = supports_beyond_plates(mesh, spec, old)
+    assert [(b["target"], b["plate"]) for b in found] == [("ap", 0), ("ap", 1)]
+    y = mesh.nodes[chest_wall_nodes(mesh, wall), 1] * 1e3
     for b, side in zip(found, (1.0, -1.0)):
         assert b["max_depth_mm"] == pytest.approx(SEMI_AXES_MM[1] - stop_mm, abs=0.5)
         assert b["nodes"] == int(np.count_nonzero(side * y > stop_mm + 1.0))
-    assert supports_beyond_plates(mesh, spec.with_tied_chest_wall(30e3), study) == []
+    assert supports_beyond_plates(mesh, spec.with_tied_chest_wall(30e3), old) == []
+    assert supports_beyond_plates(mesh, baseline_spec(study), study) == []
 
 
 def test_discretisation_floor_falls_back_to_a_coarser_mesh(monkeypatch):
@@ -389,7 +560,8 @@ def test_diagnose_refuses_a_broken_study(tmp_path, capsys):
     assert not (tmp_path / "p").exists()
 
 
-FULL_CASES = ([("compression", e, s) for e in EFFECTS if e != "material_law" for s in (1, 2)]
+FULL_CASES = ([("compression", e, s) for e in EFFECTS if e not in ("material_law", "chest_wall_sliding")
+               for s in (1, 2)]
               + [("compression", "material_law", 1)]
               + [("compression", "global_stiffness+plate_friction", 4),
                  ("compression", "global_stiffness+inclusion_stiffness", 4)]
@@ -431,8 +603,12 @@ def _near_truth(effect, params, truth, uncertainty=None):
             mu_ok = abs(params["mu"] - truth["plate_mu"]) < 0.3
         return mu_ok and abs(np.log10(params["ct_pa_per_m"] / truth["plate_ct_pa_per_m"])) < 0.5
     if effect == "plate_pose":
-        yaw = [v for k, v in params.items() if "rot_z" in k][0]
-        return abs(yaw - truth["plate_rotation_deg"]["ap"][2]) < 2.5
+        # the drawn yaw: the truth's largest rotation component, of each target's first plate
+        for target, rot in truth["plate_rotation_deg"].items():
+            axis = int(np.argmax(np.abs(rot)))
+            if abs(params[f"{target}:rot_{'xyz'[axis]} (deg)"] - rot[axis]) >= 2.5:
+                return False
+        return True
     if effect == "inclusion_stiffness":
         return abs(np.log(params["c1_factor_4"] / truth["c1_factor_per_label"]["4"])) < np.log(2.0)
     if effect == "anisotropy":
@@ -459,44 +635,53 @@ def _check(summary, truth_params, hidden):
 
 
 @pytest.mark.heavy
-def test_demo_finds_the_hidden_chest_wall_sliding(tmp_path, capsys):
+def test_demo_finds_the_hidden_plate_pose(tmp_path, capsys):
     """The README's main job, as CI runs it: the hidden effect must be named, fitted and shown to help."""
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--effect", "chest_wall_sliding", "--seed", "3",
-                 "--no-mesh-check"]) == 0
+    assert main(["demo", "--out", str(out), "--no-mesh-check"]) == 0
     summary = json.loads((out / "diagnosis" / "summary.json").read_text())
     truth = json.loads((out / "study" / "truth" / "truth.json").read_text())
     for f in ("report.md", "report.html", "candidate_gains.png"):
         assert (out / "diagnosis" / f).is_file(), f
     assert summary["noise_floor_mm"] > 0
     # stable equilibria, of the truth and of the baseline (PARDISO's inertia at convergence)
-    assert truth["truth_negative_eigenvalues"] == {"ap": 0}
-    assert summary["baseline_negative_eigenvalues"] == {"ap": 0}
-    _check(summary, truth["parameters"], ("chest_wall_sliding",))
+    assert truth["effects"] == ["plate_pose"] and truth["seed"] == 3
+    # the demo's truth shares no set-up code with the model (tet10, augmented-Lagrangian plates)
+    assert truth["truth_method"] == "independent" and truth["truth_mesh"]["cell"] == "tetra10"
+    assert truth["truth_negative_eigenvalues"] == {"cc": 0}
+    assert summary["baseline_negative_eigenvalues"] == {"cc": 0}
+    assert not any("beyond" in w for w in summary["warnings"])          # the twin holds nothing past a plate
+    _check(summary, truth["parameters"], ("plate_pose",))
     lm = summary["gain"]["landmarks"]
     assert lm["cent_mm"]["final"] < lm["cent_mm"]["baseline"]
-    assert "cause: chest_wall_sliding" in capsys.readouterr().out
+    # the 10 mm model's own error no longer cancels against a truth made the same way: the rest is not
+    # called explained (measured: 1.34 mm against 0.58 mm floors, within the extrapolated mesh error)
+    left = summary["unexplained"]
+    assert not left["explained"] and left["excess_mm"] > 0.3, left
+    assert "**Unexplained residual**" in (out / "diagnosis" / "report.md").read_text()
+    assert "cause: plate_pose" in capsys.readouterr().out
 
 
 @pytest.fixture(scope="module")
 def none_study(tmp_path_factory):
-    """The no-effect phantom (seed 1), generated once for the tests that share it."""
-    return generate_phantom(tmp_path_factory.mktemp("none") / "study", PhantomSpec(effect="none", seed=1))
+    """The no-effect phantom (seed 3) on the independent truth, generated once for the tests that share it."""
+    return generate_phantom(tmp_path_factory.mktemp("none") / "study",
+                            PhantomSpec(effect="none", seed=3, truth="independent"))
 
 
-CI_CASES = [("compression", "none", 1), ("chest-wall", "chest_wall_sliding", 1),
+CI_CASES = [("compression", "none", 3), ("chest-wall", "chest_wall_sliding", 1),
             ("chest-wall/breast-ct", "chest_wall_sliding", 1)]
 
 
 @pytest.mark.heavy
 @pytest.mark.parametrize("kind,effect,seed", FULL_CASES if FULL else CI_CASES)
 def test_hidden_effect_is_found(tmp_path, kind, effect, seed, request):
-    """CI: the no-effect case (nothing may be claimed) and prone-to-supine sliding on the chest wall,
+    """CI: the no-effect case on the independent truth (nothing may be claimed, the rest is not called explained) and prone-to-supine sliding on the chest wall,
     of the parametric breast and of the real breast CT (where shared/data has it);
     ITKBIOMECH_HEAVY=full: every effect of both phantom kinds, two seeds, and a pair each;
     the chest-wall phantom on its rib surface, without an effect and with sliding; and the
     breast-CT chest-wall phantom's effects."""
-    if (kind, effect, seed) == ("compression", "none", 1):
+    if (kind, effect, seed) == ("compression", "none", 3):
         study, truth = request.getfixturevalue("none_study")
     else:
         phantom, _, variant = kind.partition("/")
@@ -519,6 +704,11 @@ def test_hidden_effect_is_found(tmp_path, kind, effect, seed, request):
         assert f"Explained by a claimed cause*: **{hidden_too}**" in (tmp_path / "diag" / "report.md").read_text()
         return
     _check(summary, truth.parameters, parse_effects(effect))
+    if (kind, effect, seed) == ("compression", "none", 3):
+        # on a truth that shares no set-up code with it, the 10 mm model misses by more than its floors
+        # (measured 1.37 mm against 0.57 mm) and the summary does not call that explained
+        left = summary["unexplained"]
+        assert left["verdict"] in ("mesh", "unexplained") and left["excess_mm"] > 0.3, left
 
 
 @pytest.mark.heavy
@@ -538,10 +728,10 @@ def test_a_failed_diagnosis_keeps_what_it_computed(none_study, tmp_path, monkeyp
     assert partial["status"] == "failed" and "candidate generation broke" in partial["error"]
     assert partial["mesh"]["element_mm"] == 20.0
     assert partial["noise_floor_mm"] > 0
-    bm = partial["baseline_block_matching"]["ap"]
+    bm = partial["baseline_block_matching"]["cc"]
     assert bm["n"] > 100 and bm["mean"] > partial["noise_floor_mm"]
     assert partial["discretisation_floor"]["mean_mm"] > 0
-    assert partial["baseline_negative_eigenvalues"] == {"ap": 0}
+    assert partial["baseline_negative_eigenvalues"] == {"cc": 0}
     assert partial["rounds"] == [] and partial["causes"] == []
 
 
@@ -658,6 +848,6 @@ def test_an_unconverged_baseline_unloading_is_a_warning_in_the_summary(none_stud
     diagnose(study, tmp_path / "diag", scheduler="sync",
              settings=DiagnosisSettings(mesh_check=False, max_causes=1, element_mm=20.0))
     summary = json.loads((tmp_path / "diag" / "summary.json").read_text())
-    said = [w for w in summary["warnings"] if "unloaded state of the baseline for target 'ap' did not converge" in w]
+    said = [w for w in summary["warnings"] if "unloaded state of the baseline for target 'cc' did not converge" in w]
     assert len(said) == 1 and "3.30 mm (RMS 1.25 mm)" in said[0]
     assert said[0] in (tmp_path / "diag" / "report.md").read_text()

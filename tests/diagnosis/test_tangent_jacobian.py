@@ -1,5 +1,7 @@
 """The diagnosis' fits with Jacobians from the tangent, against re-solves and the finite-difference fits."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -7,7 +9,7 @@ from itkbiomech.diagnosis.candidates import Candidate, _linearised_optimum, fit_
 from itkbiomech.diagnosis.evidence import Correspondences
 from itkbiomech.errors import InputError
 from itkbiomech.mesh.locate import PointLocator, interpolate_at
-from itkbiomech.model import baseline_spec, model_mesh, sensitivities_apply, simulate
+from itkbiomech.model import baseline_spec, flat_planes, model_mesh, sensitivities_apply, simulate
 from itkbiomech.studies.phantoms import PhantomSpec, recorded_setup
 from itkbiomech.units import M_TO_MM
 
@@ -18,7 +20,7 @@ GLOBAL = Candidate("global_stiffness", ("log_c1_factor",), (0.0,), (np.log(0.2),
 def twin():
     """The small compression phantom's recorded set-up on a 20 mm model; "measured" pairs from C1 x0.7."""
     study, lab, grid = recorded_setup(PhantomSpec(kind="compression", seed=3))
-    mesh = model_mesh(lab, grid, 20.0, study.chest_wall)
+    mesh = model_mesh(lab, grid, 20.0, study.chest_wall, planes=flat_planes(study))
     spec = baseline_spec(study)
     target = study.targets[0]
     x_true = simulate(mesh, spec.scaled_c1(0.7), study, target)
@@ -56,6 +58,8 @@ def test_a_model_whose_state_depends_on_its_path_is_refused(twin):
     assert sensitivities_apply(spec) is None
     assert sensitivities_apply(spec.with_unloading()) is None          # the unloaded state's tangent gives it
     assert "frictional" in sensitivities_apply(spec.with_friction(0.5, 1e5))
+    # a scan that records its own friction (the twin's AP plates, mu 0.95) is frictional whatever the model's law
+    assert "frictional" in sensitivities_apply(spec, (dataclasses.replace(target, contact="frictional", mu=0.95),))
     with pytest.raises(InputError, match="frictional"):
         simulate(mesh, spec.with_friction(0.5, 1e5), study, target, sensitivity=(lambda th: spec, [0.0], [1e-3]))
 
@@ -94,9 +98,11 @@ def test_tangent_and_finite_difference_fits_reach_the_same_stiffness(twin):
     assert tan.jacobian == "tangent" and tan.back_substitutions > 0
     assert fd.jacobian == "finite-difference" and fd.back_substitutions == 0
     assert tan.n_solves < fd.n_solves
-    # the same sensitivity enters the interval
+    # about the same sensitivity enters the interval: the finite difference is a forward secant over 0.1
+    # in log C1, which on the device twin (the body squeezed against its resting plate) differs from the
+    # derivative by 16 % (0.75 against 0.87 mm), the tangent's the one checked against central re-solves
     assert tan.uncertainty["c1_factor"]["sensitivity_mm"] == pytest.approx(
-        fd.uncertainty["c1_factor"]["sensitivity_mm"], rel=0.1)
+        fd.uncertainty["c1_factor"]["sensitivity_mm"], rel=0.2)
 
 
 def test_the_linearised_screening_predicts_the_fitted_gain(twin):
@@ -111,7 +117,9 @@ def test_the_linearised_screening_predicts_the_fitted_gain(twin):
         return float(np.linalg.norm(res[target.name], axis=1).mean())
 
     cur, pred, got = mean(pt.residuals), mean(pt.linearised), mean(fit.residuals)
-    assert cur - got > 1.0                                  # a material gain to predict
+    # a gain to predict: 0.22 mm on the device twin, where the plates prescribe the compression and C1
+    # acts through gravity alone; the pairs are exact, so it is far above their resolution
+    assert cur - got > 0.15 and got < 1e-3
     assert (cur - pred) == pytest.approx(cur - got, rel=0.2)
     assert float(np.exp(pt.linearised_theta[0])) == pytest.approx(0.7, abs=0.1)
 

@@ -156,8 +156,8 @@ def test_the_ladder_against_the_truth_field(ladder):
     """The truth is the phantom's own field (7 mm truth mesh of the fine anatomy), not the 10 mm model's.
     Where the images hold little structure, physics matters (the thesis' table 3): the FE model alone
     stays within its discretisation of the truth, and FEM and FEM+FFD both beat the FFD alone,
-    against the truth and by block matching; the FFD refinement pulls the textureless chest-wall layer
-    away from the truth, and the report says so (the images cannot see it there). No FE transform
+    against the truth and by block matching; the FFD refinement pulls the weakly textured interior
+    away from the truth, and the report says so. No FE transform
     folds the body; every method finds the lesions; every pair is tested on the same blocks."""
     study, root, s = ladder
     assert s["status"] == "complete" and s["methods"] == ["fem", "ffd", "hybrid"]
@@ -181,13 +181,18 @@ def test_the_ladder_against_the_truth_field(ladder):
     assert len({c["block_matching"]["n"] for c in pairs}) == 1
     (h,) = s["targets"][0]["hybrid_vs_fem"]
     assert set(h["regions"]) == {"chest_wall", "skin", "interior"}
-    for v in h["regions"].values():
-        assert v["verdict"] in ("worse", "better", "no difference")
-        assert v["truth_verdict"] in ("worse", "better", "no difference")
-    assert "chest_wall" in h["truth_worse_in"], h["regions"]["chest_wall"]
+    # the device twin has no chest wall: its layer is empty and says so
+    wall = h["regions"]["chest_wall"]
+    assert (wall["blocks"], wall["verdict"], wall["truth_verdict"]) == (0, "no blocks", "no voxels")
+    for k in ("skin", "interior"):
+        assert h["regions"][k]["verdict"] in ("worse", "better", "no difference")
+        assert h["regions"][k]["truth_verdict"] in ("worse", "better", "no difference")
+    # the weakly textured interior: the FFD pulls it 0.54 mm further from the truth (62 % of its voxels)
+    assert "interior" in h["truth_worse_in"], h["regions"]["interior"]
     report = (root / "reg" / "report.md").read_text()
-    assert "against the truth, worse in **chest_wall" in report
-    assert (root / "reg" / "ap_images.png").is_file() and (root / "reg" / "ap_truth_error.png").is_file()
+    assert "against the truth, worse in **" in report and "interior**" in report.split("against the truth")[1]
+    name = study.targets[0].name                    # the small device twin's one target, "cc"
+    assert (root / "reg" / f"{name}_images.png").is_file() and (root / "reg" / f"{name}_truth_error.png").is_file()
 
 
 @pytest.mark.heavy
@@ -215,7 +220,7 @@ def test_written_transforms_are_what_was_measured(ladder):
         ours = itk.array_from_image(itk.imread(str(root / "reg" / f["warped"])))
         mask = itk.array_from_image(itk.imread(str(root / "reg" / f["field_mask"]))) > 0
         assert np.abs(warped - ours)[mask].max() < 1e-3 * np.abs(ours).max(), r["name"]
-    assert (root / "study" / "truth" / truth_field_name("ap")).is_file()
+    assert (root / "study" / "truth" / truth_field_name("cc")).is_file()
     assert json.loads((root / "study" / "truth" / "truth.json").read_text())["texture"] == 0.03
 
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from itkbiomech import Contact, Frictionless, Gravity, RigidPlate, SolverError, solve
+from itkbiomech.errors import InputError
 from itkbiomech.mechanics.inverse import (
     _update_without_inversion,
     prone_to_supine,
@@ -84,3 +85,20 @@ def test_fixed_point_update_is_damped_only_where_it_would_fold_elements():
     assert 0 < damped < len(X) // 4
     untouched = np.linalg.norm(Xn - (X - step), axis=1) == 0
     assert untouched.sum() == len(X) - damped
+
+
+def test_anderson_mixing_recovers_the_reference_in_fewer_forward_solves():
+    """Both accelerations recover a soft block's reference from its own sagged shape; Anderson mixing
+    (the default) in no more forward solves than Aitken's relaxation. An unknown one is refused."""
+    truth = vc._gravity_sag_problem(c1=150.0, n=6)
+    fwd = solve(truth, n_steps=6)
+    assert np.abs(fwd.positions - truth.mesh.nodes).max() > 5e-3          # millimetres of sag
+    imaged = truth.with_mesh(truth.mesh.with_nodes(fwd.positions))
+    its = {}
+    for acc in ("anderson", "aitken"):
+        state = unloaded_reference(imaged, tolerance=1e-7, max_iterations=40, acceleration=acc)
+        assert np.abs(state.mesh.nodes - truth.mesh.nodes).max() < 1e-6, acc
+        its[acc] = len(state.history)
+    assert its["anderson"] <= its["aitken"], its
+    with pytest.raises(InputError, match="acceleration must be one of"):
+        unloaded_reference(imaged, acceleration="newton")

@@ -162,6 +162,22 @@ BAD_STUDIES = [
     ("gravity-absurd", _set(["source", "gravity"], [0.0, 0.0, 1e9]), r"gravity\| = 1e\+09 is not a physical"),
     ("rotation-absurd", _set(["targets", 0, "plates", 1, "rotation_deg"], 120.0), "between -90 and 90"),
     ("plates-cross", _set(["targets", 0, "plates", 1, "travel"], [0.0, 0.0, -40.0]), "cross at full load"),
+    # resting plates, supports, measured friction
+    ("rests-moving", _set(["targets", 0, "plates", 1, "rests"], True), r"plates\[1\]: a plate the body rests on"),
+    ("rests-string", _set(["targets", 0, "plates", 0, "rests"], "yes"), r"plates\[0\]\.rests must be true or false"),
+    ("support-components", _set(["targets", 0, "supports"], [{"point": [0.0, 0.0, 0.0], "components": "xw"}]),
+     r"supports\[0\]\.components must name displacement components"),
+    ("support-table", _set(["targets", 0, "supports"], {"point": [0.0, 0.0, 0.0]}), r"supports must be an array"),
+    ("support-no-point", _set(["targets", 0, "supports"], [{"components": "x"}]), r"supports\[0\] needs 'point'"),
+    ("support-oblique", _set(["targets", 0, "supports"], [{"point": [0.0, 0.0, 0.0], "normal": [1.0, 1.0, 0.0]}]),
+     r"supports\[0\]\.normal must be along an image axis"),
+    ("support-radius", _set(["targets", 0, "supports"], [{"point": [0.0, 0.0, 0.0], "radius": -1.0}]),
+     r"supports\[0\]\.radius must be at least 0"),
+    ("mu-frictionless", _set(["targets", 0, "mu"], 0.9), r"mu and ct describe frictional plates"),
+    ("force-negative", _set(["targets", 0, "plates", 1, "force"], -2.0), r"plates\[1\]\.force \(N\) must be a positive"),
+    ("force-absurd", _set(["targets", 0, "plates", 1, "force"], 5e5), r"is not a plate force on soft tissue"),
+    ("force-sd-alone", _set(["targets", 0, "plates", 1, "force_sd"], 0.2), r"force_sd needs the measured force"),
+    ("mu-absurd", lambda d: d["targets"][0].update(contact="frictional", mu=9.0), r"mu must be a Coulomb"),
     # material laws
     ("law-unknown", _set(["tissues", "solid", "law"], "hooke"), r"\[tissues.solid\]\.law must be one of"),
     ("law-no-parameters", _set(["tissues", "solid", "law"], "yeoh"), r"parameters must be a list of numbers"),
@@ -179,6 +195,48 @@ def test_bad_study_is_refused_by_name(tmp_path, name, change, match, study_image
     root = _mutated(tmp_path / "s", change, study_images, small_study)
     with pytest.raises(StudyError, match=match):
         read_study(root).validate()
+
+
+def test_resting_plates_supports_and_measured_friction_round_trip(tmp_path, study_images, small_study):
+    """The compression device's keys: a plate the body rests on, supports (a point's nearest node, a disc,
+    a whole flat face) and a scan's measured mu and ct; written, read back equal, and modelled: the
+    frictional scan's own law, the resting plate moved onto the mesh, the supports' nodes held."""
+    from itkbiomech.mechanics import Frictional, Frictionless
+    from itkbiomech.mesh import box_mesh
+    from itkbiomech.model import baseline_spec, build_problem, flat_planes, plate_law, support_nodes
+    from itkbiomech.studies.folder import Support
+
+    study_images(tmp_path)
+    base = small_study(tmp_path)
+    cc = base.targets[0]
+    supports = (Support((0.0, 0.0, 0.0), "y"), Support((0.0, 2.5, 5.5), "xz", 4.0),
+                Support((0.0, 0.0, 0.0), "x", None, (1.0, 0.0, 0.0)))
+    rested = (dataclasses.replace(cc.plates[0], rests=True), dataclasses.replace(cc.plates[1], force_n=6.5,
+                                                                                  force_sd_n=0.13))
+    cc = dataclasses.replace(cc, plates=rested, supports=supports, contact="frictional", mu=0.95, ct_pa_per_m=2.9e4)
+    study = dataclasses.replace(base, targets=(cc,))
+    write_study(study)
+    back = read_study(tmp_path).validate()
+    assert back == study
+    assert flat_planes(back) == (((0.0, 0.0, 0.0), (0.0, 0.0, 1.0)), ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
+    spec = baseline_spec(back)
+    law = plate_law(spec, back.target("cc"))
+    assert isinstance(law, Frictional) and (law.mu, law.ct) == (0.95, 2.9e4)
+    assert spec.plate_law == "frictionless" and isinstance(plate_law(spec, back.source), Frictionless)
+    # a 20 mm cube, 5 mm elements, lifted 3 mm above the resting plate z = 0
+    mesh = box_mesh((4, 4, 4), (0.02, 0.02, 0.02), origin=(0.0, -0.01, 0.003))
+    prob = build_problem(mesh, spec, back.target("cc"), None)
+    lower = prob.contacts[0].master
+    assert lower.pose(0.0)[0][2] == pytest.approx(0.003) and lower.pose(1.0)[0][2] == pytest.approx(0.003)
+    assert prob.contacts[0].law.onset == 1e-4 and prob.contacts[1].law.onset == 1e-6
+    nodes = [support_nodes(mesh, s) for s in supports]
+    assert len(nodes[0]) == 1 and np.allclose(mesh.nodes[nodes[0][0]], [0.0, 0.0, 0.003])
+    near = mesh.nodes[nodes[1]] * 1e3
+    assert len(near) == 4 and np.all(np.linalg.norm(near - [0.0, 2.5, 5.5], axis=1) <= 4.0 + 1e-9)
+    assert len(nodes[2]) == 25 and np.all(mesh.nodes[nodes[2], 0] == 0.0)
+    assert [(d.components, len(d.nodes)) for d in prob.constraints] == [("y", 1), ("xz", 4), ("x", 25)]
+    with pytest.raises(Exception, match="lies 15.0 mm from the nearest mesh node"):
+        support_nodes(mesh, Support((-15.0, 0.0, 3.0), "x"))
 
 
 def test_a_tissue_law_is_read_written_and_modelled(tmp_path, study_images, small_study):
