@@ -160,13 +160,27 @@ def diagnosis_settings(args):
     return DiagnosisSettings(**kw)
 
 
+def unexplained_line(un) -> str:
+    """One line for ``summary["unexplained"]``: the error left, the floors, and whether a finer mesh could tell."""
+    why = ("within the model mesh's extrapolated error, a finer model would tell" if un["verdict"] == "mesh"
+           else "a model error that no candidate removes")
+    return (f"the {un['model']} model misses by {un['mean_mm']:.2f} mm against {un['floor_mm']:.2f} mm of noise and "
+            f"discretisation floors ({why}; extrapolated mesh error {un['mesh_error_mm']:.2f} mm); see the report")
+
+
 def print_outcome(d) -> None:
     """The lines a diagnosis ends with: where the report is, the claimed causes, the gain."""
     s = d.summary
     print(f"report: {d.out / 'report.html'} (summary.json, report.md beside it)")
+    un = s.get("unexplained")
     if not d.claimed:
-        print("no cause claimed: the recorded model explains the data up to the noise floor "
-              f"({s['noise_floor_mm']:.2f} mm)")
+        if un is None or un["explained"]:
+            print("no cause claimed: the recorded model explains the data up to the noise and discretisation "
+                  f"floors ({un['floor_mm'] if un else s['noise_floor_mm']:.2f} mm)")
+        else:
+            print("no cause claimed, but the data are not explained: " + unexplained_line(un))
+    elif un is not None and not un["explained"]:
+        print("left unexplained: " + unexplained_line(un))
     for c in s["causes"]:
         if c["claimed"]:
             print(f"cause: {c['effect']} ({c['parameters']}): {c['evidence']}")

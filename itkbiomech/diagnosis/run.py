@@ -14,7 +14,9 @@
    a cause is claimed only if p < ``alpha`` and the gain is material (at
    least ``min_gain_fraction`` of the current error, ``min_gain_mm``, and
    the discretisation floor: how far the current model's predictions move
-   when the mesh is refined, re-measured for each rung);
+   when the mesh is refined, re-measured for each rung, and the model-error
+   floor: the error that the data show beyond every direction the round's
+   candidates move the predictions in, :func:`model_error_floor`);
    a runner-up that removes nearly as much (and is not significantly worse)
    is reported as not separable from the top cause;
 4. the top cause is added to the model and the remaining candidates are
@@ -107,6 +109,12 @@ class DiagnosisSettings:
         is partly absorbed by any free parameter: with 1500 blocks a 2 %
         change of C1 removing 0.15 mm of it is "significant" at p = 1e-170,
         so significance alone cannot be the rule.
+    model_error_fraction : float
+        A claimed cause must also remove at least this fraction of the
+        model-error floor (:func:`model_error_floor`: the current error beyond
+        every direction the round's candidates can move the predictions in,
+        less the noise and discretisation floors); 0 leaves it out of the rule
+        (it is still measured and reported).
     separable_fraction : float
         A runner-up removing at least this fraction of the top cause's gain,
         and not significantly worse, makes the pair "not separable".
@@ -143,6 +151,7 @@ class DiagnosisSettings:
     alpha: float = 0.01
     min_gain_fraction: float = 0.20
     min_gain_mm: float = 0.15
+    model_error_fraction: float = 1.0
     separable_fraction: float = 0.8
     max_causes: int = 3
     fit_evaluations: int = 6
@@ -162,7 +171,7 @@ class DiagnosisSettings:
                 raise InputError(f"DiagnosisSettings.{key} must be a whole number of at least 1, got {v!r}")
         if not 0 < self.alpha < 1:
             raise InputError(f"DiagnosisSettings.alpha must lie between 0 and 1, got {self.alpha!r}")
-        for key in ("min_gain_fraction", "separable_fraction"):
+        for key in ("min_gain_fraction", "separable_fraction", "model_error_fraction"):
             if not 0 <= getattr(self, key) <= 1:
                 raise InputError(f"DiagnosisSettings.{key} must lie between 0 and 1, got {getattr(self, key)!r}")
         if self.screening not in ("linearised", "fits"):
@@ -649,7 +658,8 @@ def _climb_ladder(study, s, setup: Setup, base: Baseline, executor, say, partial
                 absorbed, evidence = _absorbed(e, ladder.rounds, ladder.causes)
                 ladder.causes.append({"effect": e["effect"],
                                       "evidence": evidence or _unclaimed_evidence(e, last["threshold_mm"], study,
-                                                                                  base.plate_forces),
+                                                                                  base.plate_forces,
+                                                                                  last.get("model_error_floor")),
                                       "p_value": e["p_value"], "gain_mm": e["gain_mm"],
                                       "parameters": e["parameters"], "uncertainty": e["uncertainty"],
                                       "round": last["round"], "claimed": False, "not_separable_from": [],
@@ -727,7 +737,9 @@ def _unexplained(s, base: Baseline, ladder: Ladder) -> dict:
                                                                         axis=1) for c in corr})
     return {"model": final["name"], "mean_mm": mean, "floor_mm": floor, "excess_mm": mean - floor,
             "mesh_error_mm": float(mesh_error), "verdict": verdict, "explained": verdict == "explained",
-            "regional": regional}
+            "regional": regional,
+            # measured on the last round's current model: the final model when no cause was claimed there
+            "model_error_floor": ladder.rounds[-1].get("model_error_floor") if ladder.rounds else None}
 
 
 def plate_force_record(target, model_forces_n, doubled_forces_n=None) -> list:
@@ -898,16 +910,78 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
             f"{ref.back_substitutions} back-substitutions, {ref.jacobian or 'no'} Jacobian, "
             f"{time.perf_counter() - t0:.1f} s)")
     ranked = sorted(scored.values(), key=lambda e: -e["gain_mm"])
+    model_error = model_error_floor(res, work, corr, ind, base.noise_floor_mm, disc_mm)
+    if model_error["mm"] is not None and s.model_error_fraction * model_error["mm"] > threshold:
+        threshold = s.model_error_fraction * model_error["mm"]
+        model_error["sets_threshold"] = True
+    say(f"round {rung + 1}: model-error floor " + (
+        f"{model_error['mm']:.2f} mm ({model_error['beyond_candidates_mm']:.2f} mm of the "
+        f"{model_error['current_mm']:.2f} mm error lies beyond the {model_error['directions']} directions the "
+        f"candidates move the predictions in); claim threshold {threshold:.2f} mm"
+        if model_error["mm"] is not None else f"not measured ({model_error['why']})"))
     for e in ranked:
         e["claimable"] = bool(e["error"] is None and e["p_value"] < s.alpha and e["gain_mm"] >= threshold)
         e["visible"] = None if not e.get("reach") else bool(max(r["mm"] for r in e["reach"].values()) >= threshold)
     rnd = {"round": rung + 1, "current_mean_mm": float(cur.mean()), "threshold_mm": threshold,
+           "model_error_floor": model_error,
            "fe_solves": int(sum(f.n_solves for f in work)),
            "back_substitutions": int(sum(f.back_substitutions for f in work)),
            "newton_iterations": int(sum(f.newton_iterations for f in work)),
            "seconds": round(time.perf_counter() - t_round, 2), "scheduler": executor.description,
            "tasks": records, "candidates": [_public(e) for e in ranked]}
     return ranked, rnd
+
+
+def model_error_floor(res: dict, fits, corr, independent: np.ndarray, noise_mm: float, disc_mm: float) -> dict:
+    """The model error that the data show beyond every candidate (mm): a floor of the claim rule.
+
+    Each screened point and fit of a round moves the predicted correspondences
+    by a field (its residuals less the current model's, ``res``); together
+    they span the directions in which the round's candidates can change the
+    predictions. The current residual on the independent blocks is split by
+    least squares into its part in that span and the rest, which no candidate
+    (nor any combination of them, to first order) can remove: error of the
+    model that the candidates do not describe. ``mm`` is the rest's mean block
+    length beyond the noise and discretisation floors (in quadrature, as for
+    :func:`_unexplained`). A fitted parameter absorbs part of such an error
+    wherever the error's pattern resembles its own (the reason for
+    ``min_gain_fraction``); a gain under the error that no candidate explains
+    is therefore not claimed as a cause. With a truth that shares no code with
+    the model (the compression twin's quadratic-tetrahedron truth, seed 3, no
+    hidden effect) the 10 mm model leaves 1.37 mm, of which about 1.3 mm lies
+    outside the candidates' span.
+
+    Returns a dict: ``mm`` (None where not measured, with ``why``),
+    ``current_mm`` (mean block error on the independent blocks),
+    ``beyond_candidates_mm`` (the mean block length of the rest),
+    ``directions`` (the independent move fields used), ``blocks``.
+    """
+    ind = np.asarray(independent, bool)
+    r = np.concatenate([res[c.target] for c in corr])[ind]
+    cols = []
+    for f in fits:
+        if f.error is not None or not f.residuals or any(c.target not in f.residuals for c in corr):
+            continue
+        d = (np.concatenate([f.residuals[c.target] for c in corr])[ind] - r).ravel()
+        n = np.linalg.norm(d)
+        if np.isfinite(n) and n > 1e-9 * max(1.0, np.linalg.norm(r)):
+            cols.append(d / n)
+    out = {"mm": None, "current_mm": float(np.linalg.norm(r, axis=1).mean()) if len(r) else None,
+           "beyond_candidates_mm": None, "directions": 0, "blocks": int(len(r)),
+           "noise_mm": float(noise_mm), "discretisation_mm": float(disc_mm), "sets_threshold": False}
+    if len(r) < 10:
+        return {**out, "why": f"{len(r)} independent blocks"}
+    if not cols:
+        return {**out, "why": "no candidate was evaluated"}
+    D = np.stack(cols, axis=1)
+    # an orthonormal basis of the span (rank-revealing: sweep points of one candidate are nearly parallel)
+    u, sv, _ = np.linalg.svd(D, full_matrices=False)
+    basis = u[:, sv > 1e-6 * sv[0]]
+    flat = r.ravel()
+    rest = (flat - basis @ (basis.T @ flat)).reshape(-1, 3)
+    beyond = float(np.linalg.norm(rest, axis=1).mean())
+    excess = float(np.sqrt(max(0.0, beyond ** 2 - noise_mm ** 2 - disc_mm ** 2)))
+    return {**out, "mm": excess, "beyond_candidates_mm": beyond, "directions": int(basis.shape[1])}
 
 
 def _claim(s, base: Baseline, ladder: Ladder, ranked: list, rnd: dict, say) -> None:
@@ -1082,11 +1156,16 @@ def _absorbed(e, rounds, causes):
     return later, text
 
 
-def _unclaimed_evidence(e, threshold_mm=None, study=None, forces=()):
+def _unclaimed_evidence(e, threshold_mm=None, study=None, forces=(), model_error=None):
     if e.get("error"):
         return f"the fit failed: {e['error']}"
     text = (f"removes {e['gain_mm']:.2f} mm (p = {e['p_value']:.2g}): below the claim rule "
             f"(p < alpha and a material gain)")
+    if model_error and model_error.get("sets_threshold") and threshold_mm is not None and e["gain_mm"] < threshold_mm:
+        text += (f"; the claim threshold {threshold_mm:.2f} mm is the model-error floor: "
+                 f"{model_error['beyond_candidates_mm']:.2f} mm of the {model_error['current_mm']:.2f} mm error lies "
+                 "beyond every direction the candidates move the predictions in, and a smaller gain may be a part "
+                 "of that error absorbed by the fit")
     if e.get("visible") is False and threshold_mm is not None:
         text += "; " + cannot_be_seen(e["effect"], e["reach"], threshold_mm, study, forces)
     misfit = [f for f in forces if abs(f["z"]) > FORCE_MISFIT_SD]

@@ -170,6 +170,11 @@ def _unexplained_sentence(un) -> str:
                  f"({un['mesh_error_mm']:.2f} mm): a model error that none of the candidates removes.")
     if where:
         text += f" By tissue: {where}."
+    me = un.get("model_error_floor") or {}
+    if me.get("beyond_candidates_mm") is not None:
+        text += (f" In the last round, {me['beyond_candidates_mm']:.2f} mm of the {me['current_mm']:.2f} mm lay beyond "
+                 f"every direction ({me['directions']}) in which the candidates move the predictions.")
+    text += " Its map: the final model's block-matching error vectors (section Models)."
     ed = r.get("error_vs_displacement")
     if ed and ed.get("spearman_r") is not None:
         text += f" It grows with the model's displacement (Spearman r = {ed['spearman_r']:.2f}, p = {_p(ed['p'])})." \
@@ -236,8 +241,13 @@ def _markdown(diag, figs) -> str:  # noqa: C901 (one branch per report section)
         L.append("")
     L += ["## Candidate extensions, round by round", ""]
     for rnd in s["rounds"]:
+        me = rnd.get("model_error_floor") or {}
+        floor = (f" (the model-error floor {me['mm']:.2f} mm: {me['beyond_candidates_mm']:.2f} mm of the error "
+                 f"lies beyond the {me['directions']} directions the candidates move the predictions in"
+                 + ("; it sets the threshold)" if me.get("sets_threshold") else ")")
+                 if me.get("mm") is not None else "")
         L += [f"Round {rnd['round']}: current mean correspondence error {rnd['current_mean_mm']:.2f} mm, "
-              f"claim threshold {rnd['threshold_mm']:.2f} mm. Reach: how far the candidate's screening point, or "
+              f"claim threshold {rnd['threshold_mm']:.2f} mm{floor}. Reach: how far the candidate's screening point, or "
               "a large change of a parameter (C1 x2, 5 deg of plate rotation, mu 0.5, CT x10, a fibre ratio x3, "
               "Ogden alpha 2; from the tangent), moves the predicted correspondences (mean over the blocks); under "
               "the threshold the images cannot show it.", "",

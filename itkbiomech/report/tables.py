@@ -16,7 +16,7 @@ __all__ = ["diagnosis_record", "diagnosis_table", "TABLE_COLUMNS", "prone_supine
 
 #: The columns of :func:`diagnosis_table`.
 TABLE_COLUMNS = ("study", "hidden effect (truth)", "claimed, estimate", "block matching, baseline -> final",
-                 "noise / discretisation floor / threshold", "time", "command, commit")
+                 "floors: noise / discretisation / model error; threshold", "time", "command, commit")
 
 
 #: How a parameter of a cause or a truth is named in a table.
@@ -72,6 +72,10 @@ def diagnosis_record(summary: dict, truth: dict | None = None, *, command: str =
         "noise_floor_mm": summary["noise_floor_mm"],
         "discretisation_floor_mm": summary["discretisation_floor"]["mean_mm"],
         "threshold_mm": rounds[0]["threshold_mm"] if rounds else None,
+        # round 1's model-error floor (diagnoses since the floor joined the claim rule)
+        "model_error_floor_mm": ((rounds[0].get("model_error_floor") or {}).get("mm") if rounds else None),
+        "unexplained": ({k: summary["unexplained"][k] for k in ("verdict", "mean_mm", "excess_mm")}
+                        if summary.get("unexplained") else None),
         "seconds": summary["seconds"],
     }
 
@@ -93,7 +97,8 @@ def diagnosis_table(records) -> str:
         gain = f"{b['baseline_mm']:.2f} -> {b['final_mm']:.2f} mm"
         if b["p"] is not None:
             gain += f" (p = {b['p']:.2g}, n = {b['n']})"
-        floors = f"{_mm(r['noise_floor_mm'])} / {_mm(r['discretisation_floor_mm'])} / {_mm(r['threshold_mm'])} mm"
+        floors = (f"{_mm(r['noise_floor_mm'])} / {_mm(r['discretisation_floor_mm'])} / "
+                  f"{_mm(r.get('model_error_floor_mm'))}; {_mm(r['threshold_mm'])} mm")
         run = f"`{r['command']}`" if r.get("command") else "-"
         if r.get("version"):
             run += f" at {r['version']}"

@@ -709,6 +709,11 @@ def test_hidden_effect_is_found(tmp_path, kind, effect, seed, request):
         # (measured 1.37 mm against 0.57 mm) and the summary does not call that explained
         left = summary["unexplained"]
         assert left["verdict"] in ("mesh", "unexplained") and left["excess_mm"] > 0.3, left
+        # half of it lies beyond every candidate's direction (measured 0.68 of 1.39 mm, a floor of
+        # 0.37 mm beyond the 0.57 mm discretisation floor, which stays the threshold)
+        floor = left["model_error_floor"]
+        assert 0.3 * floor["current_mm"] < floor["beyond_candidates_mm"] < floor["current_mm"], floor
+        assert summary["rounds"][0]["threshold_mm"] >= floor["mm"] > 0
 
 
 @pytest.mark.heavy
@@ -851,3 +856,32 @@ def test_an_unconverged_baseline_unloading_is_a_warning_in_the_summary(none_stud
     said = [w for w in summary["warnings"] if "unloaded state of the baseline for target 'cc' did not converge" in w]
     assert len(said) == 1 and "3.30 mm (RMS 1.25 mm)" in said[0]
     assert said[0] in (tmp_path / "diag" / "report.md").read_text()
+
+
+@pytest.mark.heavy
+def test_the_model_error_floor_keeps_an_absorbed_error_out(none_study, tmp_path, monkeypatch):
+    """No hidden effect, a truth that shares no code with the model (20 mm model), the discretisation
+    floor taken out of the claim rule and its other material-gain parts relaxed (no fraction of the
+    error, 0.05 mm): the best candidate is significant and above them, but it removes less than the
+    error that the data show beyond every candidate's direction, and is not claimed."""
+    screen = run._screen_round
+
+    def without_discretisation_floor(*args, **kwargs):
+        return screen(*args[:10], 0.0, *args[11:], **kwargs)
+
+    monkeypatch.setattr(run, "_screen_round", without_discretisation_floor)
+    study, _ = none_study
+    s = DiagnosisSettings(mesh_check=False, max_causes=1, element_mm=20.0, min_gain_fraction=0.0, min_gain_mm=0.05)
+    diagnose(study, tmp_path / "diag", scheduler="sync", settings=s)
+    summary = json.loads((tmp_path / "diag" / "summary.json").read_text())
+    rnd = summary["rounds"][0]
+    floor = rnd["model_error_floor"]
+    assert floor["sets_threshold"] and rnd["threshold_mm"] == pytest.approx(floor["mm"])
+    assert 0 < floor["beyond_candidates_mm"] < floor["current_mm"] and floor["directions"] >= 3
+    top = rnd["candidates"][0]
+    rest_of_rule = max(s.min_gain_mm, s.min_gain_fraction * rnd["current_mean_mm"])
+    assert top["p_value"] < s.alpha and top["gain_mm"] >= rest_of_rule, top
+    assert not any(c["claimed"] for c in summary["causes"])
+    said = next(c for c in summary["causes"] if c["effect"] == top["effect"])["evidence"]
+    assert "model-error floor" in said
+    assert summary["unexplained"]["model_error_floor"] == floor

@@ -38,7 +38,7 @@ def test_a_record_keeps_the_claim_the_gain_and_the_floors():
     table = diagnosis_table([r]).splitlines()
     assert table[0] == "| " + " | ".join(TABLE_COLUMNS) + " |"
     assert table[2] == ("| phantom-x-1 | chest_wall_sliding (CT 45.0 kPa/m) | chest_wall_sliding, CT "
-                        "45.8 kPa/m | 15.19 -> 0.48 mm (p = 0, n = 1658) | 0.18 / 0.28 / 3.03 mm | 61 s | "
+                        "45.8 kPa/m | 15.19 -> 0.48 mm (p = 0, n = 1658) | 0.18 / 0.28 / -; 3.03 mm | 61 s | "
                         "`itkbiomech demo` at abc1234 |")
 
 
