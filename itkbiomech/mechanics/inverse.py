@@ -75,7 +75,8 @@ ANDERSON_MEMORY = 5
 def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iterations: int = 40,
                        relaxation: float = 1.0, n_steps: int = 4,
                        settings: NewtonSettings | None = None, progress: bool = False,
-                       stall_iterations: int | None = None, acceleration: str = "anderson") -> UnloadedState:
+                       stall_iterations: int | None = None, acceleration: str = "anderson",
+                       walls=()) -> UnloadedState:
     """Compute the unloaded reference state of an imaged, loaded shape.
 
     Parameters
@@ -102,6 +103,15 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
         (restarted from the best state, with the plain relaxed step, when a
         mixed step raises the maximum error), or Aitken's dynamic
         relaxation of one scalar ``w``.
+    walls : sequence of (point, normal)
+        Planes that the reference must not cross (m; ``normal`` towards the
+        body): the supports that no tissue lies behind, such as a chest wall.
+        The backward-displacement update moves every node against its misfit,
+        and next to a fixed wall, where the forward solve shears the tissue
+        hardest, that can carry the first layer of nodes onto or behind the
+        wall's plane, a reference that no forward solve can bring back. After
+        each update the nodes that crossed a plane are put back onto it
+        (``history``'s ``wall_nodes``).
 
     Returns
     -------
@@ -119,6 +129,7 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
         raise InputError(f"unloaded_reference: acceleration must be one of {ACCELERATIONS}, got {acceleration!r}")
     if stall_iterations is not None and stall_iterations < 1:
         raise InputError(f"unloaded_reference: stall_iterations must be >= 1 or None, got {stall_iterations!r}")
+    planes = _wall_planes(walls, loaded.mesh.nodes)
     x_img = loaded.mesh.nodes.copy()
     X = x_img.copy()
     w = float(relaxation)
@@ -144,6 +155,7 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
                 # the last update overshot: halve it from the best state
                 w *= 0.5
                 X, _ = _update_without_inversion(loaded.mesh, best.problem.mesh.nodes, w * best_r)
+                X, _ = _keep_off_walls(X, planes)
                 X = _settle_on_supports(loaded, X)
                 history.append({"iteration": k, "max_error": float("nan"), "rms_error": float("nan"),
                                 "relaxation": w, "seconds": time.perf_counter() - t0,
@@ -204,6 +216,7 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
                         w = float(np.clip(w, 0.05, 2.0))
                 r_prev = r
                 X, rec["damped_nodes"] = _update_without_inversion(loaded.mesh, X, w * r)
+            X, rec["wall_nodes"] = _keep_off_walls(X, planes)
             X = _settle_on_supports(loaded, X)
     finally:
         if bar is not None:
@@ -212,6 +225,45 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
         f"unloaded_reference did not reach {tolerance * M_TO_MM:.3g} mm in {len(history)} iterations "
         f"(best max error {best.max_error * M_TO_MM:.3g} mm); the best state is kept in error.last_converged",
         last_converged=best, failed_step=max_iterations)
+
+
+def _wall_planes(walls, nodes: np.ndarray) -> list:
+    """The ``walls`` as (point, unit normal) pairs, checked against the imaged shape (m)."""
+    out = []
+    for i, wall in enumerate(walls):
+        try:
+            point, normal = (np.asarray(v, float).reshape(3) for v in wall)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"unloaded_reference: walls[{i}] must be a (point, normal) pair of 3-vectors (m), "
+                             f"got {wall!r}") from exc
+        length = np.linalg.norm(normal)
+        if not (np.all(np.isfinite(point)) and np.isfinite(length) and length > 0):
+            raise InputError(f"unloaded_reference: walls[{i}] needs a finite point and a non-zero normal, got {wall!r}")
+        normal = normal / length
+        depth = float(((nodes - point) @ normal).min())
+        # the imaged shape itself lies on the body's side (its wall nodes on the plane, up to the mesher's
+        # and the penalty's fraction of a millimetre)
+        if depth < -1e-3:
+            raise InputError(f"unloaded_reference: the imaged shape reaches {-depth * M_TO_MM:.3g} mm behind "
+                             f"walls[{i}] (point {point}, normal {normal} towards the body); check the normal's sign")
+        out.append((point, normal, min(depth, 0.0)))
+    return out
+
+
+def _keep_off_walls(X: np.ndarray, planes: list):
+    """The reference with every node that crossed a wall's plane put back onto it; and their number.
+
+    A node is put back to the depth the imaged shape itself reaches (0, or the
+    fraction of a millimetre a penalty wall lets it in)."""
+    moved = np.zeros(len(X), bool)
+    for point, normal, depth in planes:
+        d = (X - point) @ normal
+        behind = d < depth
+        if behind.any():
+            X = X.copy()
+            X[behind] += (depth - d[behind])[:, None] * normal[None, :]
+            moved |= behind
+    return X, int(np.count_nonzero(moved))
 
 
 def _stalled(history: list, n: int) -> bool:

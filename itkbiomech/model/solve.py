@@ -98,6 +98,19 @@ def sensitivities_apply(spec: ModelSpec, scans=()) -> str | None:
     return None
 
 
+def wall_planes(chest_wall, mesh) -> tuple:
+    """A plane chest wall as the (point, normal towards the body) pair (m) that the unloaded reference must
+    not cross (:func:`~itkbiomech.mechanics.inverse.unloaded_reference`'s ``walls``); none for a surface."""
+    if chest_wall is None or chest_wall.surface is not None or chest_wall.point_mm is None \
+            or chest_wall.normal is None:
+        return ()
+    point = np.asarray(chest_wall.point_mm, float) / M_TO_MM
+    normal = np.asarray(chest_wall.normal, float)
+    if float(np.mean((mesh.nodes - point) @ normal)) < 0:
+        normal = -normal
+    return ((point, normal),)
+
+
 def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 6,
              details: dict | None = None, unloading_iterations: int = 30,
              unloading_tolerance_mm: float = 0.02, unloading_stall: int | None = 4,
@@ -181,7 +194,7 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         try:
             state = unloaded_reference(src, tolerance=unloading_tolerance_mm / M_TO_MM,
                                        max_iterations=unloading_iterations, n_steps=3, settings=solver_settings(),
-                                       stall_iterations=unloading_stall)
+                                       stall_iterations=unloading_stall, walls=wall_planes(study.chest_wall, mesh))
         except SolverError as exc:
             best = exc.last_converged
             if best is None:

@@ -9,7 +9,9 @@ import pytest
 from itkbiomech import Contact, Frictionless, Gravity, RigidPlate, SolverError, solve
 from itkbiomech.errors import InputError
 from itkbiomech.mechanics.inverse import (
+    _keep_off_walls,
     _update_without_inversion,
+    _wall_planes,
     prone_to_supine,
     unload_and_compress,
     unloaded_reference,
@@ -102,3 +104,29 @@ def test_anderson_mixing_recovers_the_reference_in_fewer_forward_solves():
     assert its["anderson"] <= its["aitken"], its
     with pytest.raises(InputError, match="acceleration must be one of"):
         unloaded_reference(imaged, acceleration="newton")
+
+
+def test_the_reference_stays_off_its_wall():
+    """A soft hemisphere hanging from its fixed base (the wall z = 0, the body below it): given the
+    wall, its unloaded state recovers the true reference as closely as without it, with no node behind
+    the wall; a node that an update carries behind the wall is put back onto its plane and the others
+    are left alone; a wall that the imaged shape lies behind is refused."""
+    truth = vc._gravity_sag_problem(c1=150.0, n=6)
+    fwd = solve(truth, n_steps=6)
+    imaged = truth.with_mesh(truth.mesh.with_nodes(fwd.positions))
+    wall = ((0.0, 0.0, 0.0), (0.0, 0.0, -1.0))
+    state = unloaded_reference(imaged, tolerance=1e-7, max_iterations=40, walls=(wall,))
+    assert np.abs(state.mesh.nodes - truth.mesh.nodes).max() < 1e-6
+    assert state.mesh.nodes[:, 2].max() <= 1e-12
+    assert all("wall_nodes" in h for h in state.history[:-1])
+    planes = _wall_planes((wall,), imaged.mesh.nodes)
+    X = truth.mesh.nodes.copy()
+    lowest = int(np.argmin(X[:, 2]))
+    X[lowest, 2] = 0.003                        # 3 mm behind the wall
+    Xn, moved = _keep_off_walls(X, planes)
+    assert moved == 1 and Xn[lowest, 2] == pytest.approx(0.0, abs=1e-15)
+    assert np.array_equal(np.delete(Xn, lowest, axis=0), np.delete(X, lowest, axis=0))
+    with pytest.raises(InputError, match="behind walls"):
+        unloaded_reference(imaged, walls=(((0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),))
+    with pytest.raises(InputError, match="non-zero normal"):
+        unloaded_reference(imaged, walls=(((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),))
