@@ -76,7 +76,7 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
                        relaxation: float = 1.0, n_steps: int = 4,
                        settings: NewtonSettings | None = None, progress: bool = False,
                        stall_iterations: int | None = None, acceleration: str = "anderson",
-                       walls=()) -> UnloadedState:
+                       walls=(), gravity_continuation: int = 2, start: np.ndarray | None = None) -> UnloadedState:
     """Compute the unloaded reference state of an imaged, loaded shape.
 
     Parameters
@@ -112,6 +112,15 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
         wall's plane, a reference that no forward solve can bring back. After
         each update the nodes that crossed a plane are put back onto it
         (``history``'s ``wall_nodes``).
+    gravity_continuation : int
+        When the first forward solve fails (soft tissue loaded again from its
+        imaged, already sagged shape sags about twice as far), the unloaded
+        state under half the gravity is computed first, to ten times the
+        tolerance (it is only a start), and the iteration starts from it; up
+        to this many halvings.
+        0 raises at once, as before.
+    start : (n_nodes, 3) array, optional
+        The first reference to try (m); default the imaged shape.
 
     Returns
     -------
@@ -129,9 +138,19 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
         raise InputError(f"unloaded_reference: acceleration must be one of {ACCELERATIONS}, got {acceleration!r}")
     if stall_iterations is not None and stall_iterations < 1:
         raise InputError(f"unloaded_reference: stall_iterations must be >= 1 or None, got {stall_iterations!r}")
+    if isinstance(gravity_continuation, bool) or not isinstance(gravity_continuation, int) or gravity_continuation < 0:
+        raise InputError(f"unloaded_reference: gravity_continuation must be a whole number >= 0, "
+                         f"got {gravity_continuation!r}")
+    if start is not None:
+        start = np.asarray(start, float)
+        if start.shape != loaded.mesh.nodes.shape or not np.all(np.isfinite(start)):
+            raise InputError(f"unloaded_reference: start must be a finite array of shape {loaded.mesh.nodes.shape} "
+                             f"(m), got shape {start.shape}")
     planes = _wall_planes(walls, loaded.mesh.nodes)
     x_img = loaded.mesh.nodes.copy()
-    X = x_img.copy()
+    X = x_img.copy() if start is None else start.copy()
+    continued = False
+    restarted = False        # Anderson: the last step was the plain one from the best state
     w = float(relaxation)
     r_prev = None
     history = []
@@ -149,6 +168,24 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
             try:
                 sol = solve(prob, n_steps=n_steps, settings=settings, check_initial_contact=False)
             except (SolverError, MeshError) as exc:   # a too-long update can invert elements
+                if best is None and not continued and gravity_continuation > 0 and _gravity(loaded):
+                    # from the imaged shape the tissue sags twice: start from half the gravity's unloaded state
+                    continued = True
+                    log.info("unloaded state: the forward solve from the imaged shape failed (%s); computing the "
+                             "unloaded state under half the gravity first", exc)
+                    half = _half_gravity_start(loaded, exc, tolerance=10 * tolerance, max_iterations=max_iterations,
+                                               relaxation=relaxation, n_steps=n_steps, settings=settings,
+                                               stall_iterations=stall_iterations, acceleration=acceleration,
+                                               walls=walls, gravity_continuation=gravity_continuation - 1)
+                    X = half.problem.mesh.nodes.copy()
+                    history.append({"iteration": k, "max_error": float("nan"), "rms_error": float("nan"),
+                                    "relaxation": w, "seconds": time.perf_counter() - t0,
+                                    "newton_iterations": int(sum(h.get("newton_iterations", 0)
+                                                                 for h in half.history)),
+                                    "note": f"forward solve failed; restarted from the unloaded state under half "
+                                            f"the gravity ({len(half.history)} iterations, max error "
+                                            f"{half.max_error * M_TO_MM:.3g} mm)"})
+                    continue
                 if best is None:
                     raise SolverError(f"unloaded_reference: the forward solve failed at iteration {k}: {exc}",
                                       last_converged=None, failed_step=k) from exc
@@ -186,13 +223,18 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
                 break
             if acceleration == "anderson":
                 if best.problem is not prob:
-                    # the mixed step made it worse: restart the memory from the best state
+                    # the mixed step made it worse: restart the memory from the best state; when the plain
+                    # step from there made it worse too, shorten it (else the same step repeats for ever)
+                    if restarted:
+                        w = max(0.5 * w, 0.05)
                     dX_hist.clear()
                     dR_hist.clear()
                     X_prev = r_prev = None
                     X_base, r_base = best.problem.mesh.nodes, best_r
                     rec["note"] = "Anderson restarted from the best state"
+                    restarted = True
                 else:
+                    restarted = False
                     X_base, r_base = X, r
                     if r_prev is not None:
                         dX_hist.append((X - X_prev).ravel())
@@ -225,6 +267,25 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
         f"unloaded_reference did not reach {tolerance * M_TO_MM:.3g} mm in {len(history)} iterations "
         f"(best max error {best.max_error * M_TO_MM:.3g} mm); the best state is kept in error.last_converged",
         last_converged=best, failed_step=max_iterations)
+
+
+def _gravity(problem: Problem) -> bool:
+    return any(isinstance(ld, Gravity) for ld in problem.loads)
+
+
+def _half_gravity_start(loaded: Problem, failure: Exception, **kw) -> UnloadedState:
+    """The unloaded state of ``loaded`` with every gravity load halved (its best state where it stops short)."""
+    half = dataclasses.replace(loaded, loads=tuple(
+        dataclasses.replace(ld, acceleration=tuple(0.5 * float(a) for a in ld.acceleration))
+        if isinstance(ld, Gravity) else ld for ld in loaded.loads))
+    try:
+        return unloaded_reference(half, **kw)
+    except SolverError as exc:
+        if exc.last_converged is None:
+            raise SolverError(f"unloaded_reference: the forward solve from the imaged shape failed ({failure}), "
+                              f"and so did the unloaded state under half the gravity: {exc}",
+                              last_converged=None, failed_step=0) from exc
+        return exc.last_converged
 
 
 def _wall_planes(walls, nodes: np.ndarray) -> list:

@@ -130,3 +130,22 @@ def test_the_reference_stays_off_its_wall():
         unloaded_reference(imaged, walls=(((0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),))
     with pytest.raises(InputError, match="non-zero normal"):
         unloaded_reference(imaged, walls=(((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),))
+
+
+def test_a_soft_body_that_fails_to_sag_twice_is_unloaded_from_half_its_gravity():
+    """A hemisphere so soft that it hangs 67 mm from its 50 mm base (C1 30 Pa): loaded again from its
+    imaged shape, its first forward solve fails, and without the continuation so does the unloaded
+    state. From the unloaded state under half the gravity it converges to the true reference."""
+    truth = vc._gravity_sag_problem(c1=30.0, n=6)
+    fwd = solve(truth, n_steps=10)
+    assert np.abs(fwd.positions - truth.mesh.nodes).max() > 0.06
+    imaged = truth.with_mesh(truth.mesh.with_nodes(fwd.positions))
+    with pytest.raises(SolverError, match="forward solve failed at iteration 0"):
+        unloaded_reference(imaged, tolerance=1e-6, max_iterations=40, gravity_continuation=0)
+    state = unloaded_reference(imaged, tolerance=1e-6, max_iterations=40)
+    assert state.converged and "half the gravity" in state.history[0]["note"]
+    assert np.abs(state.mesh.nodes - truth.mesh.nodes).max() < 1e-5
+    with pytest.raises(InputError, match="gravity_continuation"):
+        unloaded_reference(imaged, gravity_continuation=-1)
+    with pytest.raises(InputError, match="start must be"):
+        unloaded_reference(imaged, start=np.zeros((2, 3)))
