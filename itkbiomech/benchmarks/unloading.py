@@ -28,8 +28,9 @@ from .common import machine_info
 
 __all__ = ["run_unloading_benchmark", "format_unloading_benchmark"]
 
-#: C1 factors of the cases (x 300 Pa): the phantom's breast, and a softer one whose prone sag doubles.
-C1_FACTORS = (1.0, 0.55)
+#: C1 factors of the cases (x 300 Pa): the phantom's breast, a softer one whose prone sag doubles, and one at 100 Pa
+#: (66 mm of sag) whose first forward solve from the imaged shape fails (the gravity continuation starts it).
+C1_FACTORS = (1.0, 0.55, 1.0 / 3.0)
 ELEMENT_MM = 10.0
 TOLERANCE_MM = 0.02
 MAX_ITERATIONS = 30
@@ -58,7 +59,9 @@ def _case(factor: float, progress) -> dict:
                 continue
         err = np.linalg.norm(state.mesh.nodes - mesh.nodes, axis=1) * M_TO_MM
         out["methods"][acc] = {
-            "converged": bool(state.converged), "iterations": len(state.history),
+            # forward solves, those of a gravity continuation's first stage included
+            "converged": bool(state.converged),
+            "iterations": int(sum(h.get("forward_solves", 1) for h in state.history)),
             "newton_iterations": int(sum(h.get("newton_iterations", 0) for h in state.history)),
             "seconds": time.perf_counter() - t0, "max_misfit_mm": float(state.max_error * M_TO_MM),
             "reference_error_max_mm": float(err.max()), "reference_error_mean_mm": float(err.mean())}

@@ -47,7 +47,9 @@ class UnloadedState:
     history : list of dict
         Per iteration: ``iteration``, ``max_error`` and ``rms_error`` (m, the
         distance between the forward result and the imaged shape),
-        ``relaxation``, ``seconds``, ``newton_iterations``.
+        ``relaxation``, ``seconds``, ``newton_iterations``; the entry of a
+        gravity continuation also ``forward_solves`` (the failed one and
+        those of its unloaded state under half the gravity) and a ``note``.
     converged : bool
     """
 
@@ -182,6 +184,7 @@ def unloaded_reference(loaded: Problem, *, tolerance: float = 1e-5, max_iteratio
                                     "relaxation": w, "seconds": time.perf_counter() - t0,
                                     "newton_iterations": int(sum(h.get("newton_iterations", 0)
                                                                  for h in half.history)),
+                                    "forward_solves": 1 + int(sum(h.get("forward_solves", 1) for h in half.history)),
                                     "note": f"forward solve failed; restarted from the unloaded state under half "
                                             f"the gravity ({len(half.history)} iterations, max error "
                                             f"{half.max_error * M_TO_MM:.3g} mm)"})

@@ -449,7 +449,8 @@ def test_an_unexplained_residual_is_said_so():
 
     def unexplained(scale):
         return run._unexplained(settings, base, SimpleNamespace(steps=[{"name": "baseline",
-                                                                         "residuals": {"cc": scale * err}}]))
+                                                                         "residuals": {"cc": scale * err}}],
+                                                                  rounds=[]))
 
     un = unexplained(1.0)
     assert un["mean_mm"] == pytest.approx(1.6) and un["floor_mm"] == pytest.approx(np.hypot(0.1, 0.4))
