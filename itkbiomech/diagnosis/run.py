@@ -948,8 +948,9 @@ def model_error_floor(res: dict, fits, corr, independent: np.ndarray, noise_mm: 
     ``min_gain_fraction``); a gain under the error that no candidate explains
     is therefore not claimed as a cause. With a truth that shares no code with
     the model (the compression twin's quadratic-tetrahedron truth, seed 3, no
-    hidden effect) the 10 mm model leaves 1.37 mm, of which about 1.3 mm lies
-    outside the candidates' span.
+    hidden effect) the 10 mm model's blocks miss by 1.39 mm, of which 0.68 mm
+    lies beyond the span of the round's 9 directions: a floor of 0.37 mm,
+    under that case's 0.57 mm discretisation floor.
 
     Returns a dict: ``mm`` (None where not measured, with ``why``),
     ``current_mm`` (mean block error on the independent blocks),
