@@ -912,6 +912,7 @@ def _screen_round(study, s, setup: Setup, base: Baseline, executor, cands, spec,
     ranked = sorted(scored.values(), key=lambda e: -e["gain_mm"])
     model_error = model_error_floor(res, work, corr, ind, base.noise_floor_mm, disc_mm)
     if model_error["mm"] is not None and s.model_error_fraction * model_error["mm"] > threshold:
+        model_error["threshold_without_mm"] = threshold
         threshold = s.model_error_fraction * model_error["mm"]
         model_error["sets_threshold"] = True
     say(f"round {rung + 1}: model-error floor " + (
@@ -955,7 +956,8 @@ def model_error_floor(res: dict, fits, corr, independent: np.ndarray, noise_mm: 
     Returns a dict: ``mm`` (None where not measured, with ``why``),
     ``current_mm`` (mean block error on the independent blocks),
     ``beyond_candidates_mm`` (the mean block length of the rest),
-    ``directions`` (the independent move fields used), ``blocks``.
+    ``directions`` (the independent move fields used), ``blocks``; the round
+    adds ``sets_threshold`` and, where it does, ``threshold_without_mm``.
     """
     ind = np.asarray(independent, bool)
     r = np.concatenate([res[c.target] for c in corr])[ind]
@@ -1162,7 +1164,9 @@ def _unclaimed_evidence(e, threshold_mm=None, study=None, forces=(), model_error
         return f"the fit failed: {e['error']}"
     text = (f"removes {e['gain_mm']:.2f} mm (p = {e['p_value']:.2g}): below the claim rule "
             f"(p < alpha and a material gain)")
-    if model_error and model_error.get("sets_threshold") and threshold_mm is not None and e["gain_mm"] < threshold_mm:
+    # said only of the gains that the rest of the rule would have let through
+    if model_error and model_error.get("sets_threshold") and threshold_mm is not None and \
+            model_error.get("threshold_without_mm", 0.0) <= e["gain_mm"] < threshold_mm:
         text += (f"; the claim threshold {threshold_mm:.2f} mm is the model-error floor: "
                  f"{model_error['beyond_candidates_mm']:.2f} mm of the {model_error['current_mm']:.2f} mm error lies "
                  "beyond every direction the candidates move the predictions in, and a smaller gain may be a part "
