@@ -12,6 +12,7 @@ from ..mechanics import Frictional, NewtonSettings, solve
 from ..mechanics.inverse import unloaded_reference
 from ..mechanics.sensitivity import unloaded_sensitivities
 from ..units import M_TO_MM
+from .chest_wall import wall_master
 from .problem import build_problem, plate_law
 from .spec import ModelSpec
 
@@ -98,17 +99,13 @@ def sensitivities_apply(spec: ModelSpec, scans=()) -> str | None:
     return None
 
 
-def wall_planes(chest_wall, mesh) -> tuple:
+def wall_planes(chest_wall) -> tuple:
     """A plane chest wall as the (point, normal towards the body) pair (m) that the unloaded reference must
     not cross (:func:`~itkbiomech.mechanics.inverse.unloaded_reference`'s ``walls``); none for a surface."""
-    if chest_wall is None or chest_wall.surface is not None or chest_wall.point_mm is None \
-            or chest_wall.normal is None:
+    if chest_wall is None or chest_wall.surface is not None:
         return ()
-    point = np.asarray(chest_wall.point_mm, float) / M_TO_MM
-    normal = np.asarray(chest_wall.normal, float)
-    if float(np.mean((mesh.nodes - point) @ normal)) < 0:
-        normal = -normal
-    return ((point, normal),)
+    wall = wall_master(chest_wall)          # the study's normal points to the body's side
+    return ((np.asarray(wall.point, float), np.asarray(wall.normal, float)),)
 
 
 def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 6,
@@ -194,7 +191,7 @@ def simulate(mesh, spec: ModelSpec, study, target, *, warm=None, n_steps: int = 
         try:
             state = unloaded_reference(src, tolerance=unloading_tolerance_mm / M_TO_MM,
                                        max_iterations=unloading_iterations, n_steps=3, settings=solver_settings(),
-                                       stall_iterations=unloading_stall, walls=wall_planes(study.chest_wall, mesh))
+                                       stall_iterations=unloading_stall, walls=wall_planes(study.chest_wall))
         except SolverError as exc:
             best = exc.last_converged
             if best is None:
