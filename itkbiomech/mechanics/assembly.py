@@ -135,6 +135,10 @@ class Assembler:
         self.indices = indices
         self.n_dof = 3 * mesh.n_nodes
         self.nnz = int(indptr[-1])
+        # one pressure per element: mean dilatation, or a one-point element
+        # in the standard formulation (the linear tetrahedron), where
+        # kappa (J - 1) is the element's pressure
+        self.element_pressure = (self.mean_dilatation or ct.n_gauss == 1) and not self.nodal_pressure
         self._diag = None
 
     def _setup_nodal_pressure(self, ring: sp.csr_matrix) -> sp.csr_matrix:
@@ -231,9 +235,47 @@ class Assembler:
         np.add.at(out, self.mesh.elements.ravel(), m.ravel())
         return out
 
+    def linearised_pressure(self, x: np.ndarray, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Element pressures at ``x`` and linearised along ``dx`` (``element_pressure`` only).
+
+        Returns ``(p, p_lin)`` (n_elements,), Pa: ``p = kappa_e (v_e / V_e - 1)``
+        and ``p_lin = p + kappa_e G_e . dx / V_e`` with ``G_e = dv_e/dx``, the
+        pressure a mixed (u, p) Newton iteration (element pressure an unknown,
+        condensed per element) assigns to ``x + dx``. Its tangent equals mean
+        dilatation's except for the initial-stress terms, where ``p_lin``
+        replaces the pressure of the new geometry: that one carries the volume
+        error quadratic in ``dx`` times the bulk modulus, which away from
+        equilibrium makes a compressed, nearly incompressible body's tangent
+        indefinite. Both iterations have the same residual, so the same
+        equilibria.
+        """
+        if not self.element_pressure:
+            raise InputError("linearised_pressure needs one pressure per element (mean dilatation, or a "
+                             "one-point element such as the linear tetrahedron)")
+        conn = self.mesh.elements
+        ne, ng, nn = conn.shape[0], self.dNdX.shape[1], self.dNdX.shape[2]
+        if getattr(self, "_vol_buffers", None) is None:
+            self._vol_buffers = (np.empty(ne), np.empty((ne, nn, 3)), np.empty((ne, ng, nn, 3)), np.empty((ne, ng)))
+            V = self.w0.sum(axis=1)
+            self._bulk_e = (self.kappa * self.w0).sum(axis=1) / V
+            self._vol0 = V
+        vol, Gv, g, jw = self._vol_buffers
+        xs = np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3)
+        kernels.element_volumes(xs, conn, self.dNdX, self.w0, vol, Gv, g, jw)
+        d = np.asarray(dx, dtype=np.float64).reshape(-1, 3)[conn]
+        rate = np.einsum("eai,eai->e", Gv, d)
+        p = self._bulk_e * (vol / self._vol0 - 1.0)
+        return p, p + self._bulk_e * rate / self._vol0
+
     # ------------------------------------------------------------- assembly
-    def assemble(self, x: np.ndarray, *, tangent: bool = True):
+    def assemble(self, x: np.ndarray, *, tangent: bool = True, pressure: np.ndarray | None = None):
         """Internal forces, tangent and strain energy at current coordinates ``x``.
+
+        ``pressure`` (n_elements,), Pa, optional (``element_pressure`` only): the
+        element pressures the tangent's pressure terms use instead of
+        ``kappa (v_e / V_e - 1)``, the tangent of a mixed (u, p) Newton
+        iteration (:meth:`linearised_pressure`); forces and energy are
+        unchanged.
 
         Returns
         -------
@@ -254,16 +296,22 @@ class Assembler:
         # ANP: the element kernel gives the isochoric (and fibre) part, and
         # the elements' share 1 - nodal_weight of the volumetric energy
         kappa = self._kappa_elements if self.nodal_pressure else self.kappa
+        if pressure is None or not self.element_pressure:
+            p_tangent = np.zeros(0)
+        else:
+            p_tangent = np.ascontiguousarray(pressure, dtype=np.float64)
+            if p_tangent.shape != (self.mesh.n_elements,):
+                raise ValueError(f"pressure must have shape ({self.mesh.n_elements},), got {p_tangent.shape}")
         if self.law_terms is None:
             kernels.assemble_neo_hookean(
                 x, self.mesh.elements, self.dNdX, self.w0, self.c1, kappa, self.c2, self.fibre,
                 self.mean_dilatation, self.order, self.color_ptr, self.blk, self.node_rowptr,
-                tangent, rint, kdata, energy, inverted)
+                tangent, rint, kdata, energy, inverted, p_tangent)
         else:
             kernels.assemble_hyperelastic(
                 x, self.mesh.elements, self.dNdX, self.w0, *self.law_terms, kappa,
                 self.mean_dilatation, self.order, self.color_ptr, self.blk, self.node_rowptr,
-                tangent, rint, kdata, energy, inverted)
+                tangent, rint, kdata, energy, inverted, p_tangent)
         bad = np.flatnonzero(inverted)
         if self.nodal_pressure and bad.size == 0:
             energy[0] += self._assemble_nodal_pressure(x, tangent, rint, kdata)

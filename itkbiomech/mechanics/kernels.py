@@ -137,7 +137,7 @@ def _finish_and_scatter(Ke, Gv, kv, mean_dilatation, conn, e, blk, node_rowptr, 
 @njit(cache=True, parallel=True)
 def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatation,
                          order, color_ptr, blk, node_rowptr,
-                         want_tangent, rint, kdata, energy, inverted):
+                         want_tangent, rint, kdata, energy, inverted, p_tangent):
     """Internal forces, tangent and strain energy of all elements.
 
     Parameters
@@ -160,6 +160,12 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
     kdata : (9 nnz_nodes,) out, CSR values of the tangent (zeroed), N/m.
     energy : (n_el,) out, strain energy per element, J.
     inverted : (n_el,) out, 1 where det F <= 0 at a Gauss point.
+    p_tangent : (n_el,) or (0,) element pressures, Pa, that the tangent's
+        pressure terms use instead of ``kappa (theta - 1)`` (one pressure per
+        element: mean dilatation, or a one-point element; empty: none). The residual and energy keep the displacement
+        pressure. This is the tangent of the mixed (u, p) Newton iteration
+        whose element pressure is an unknown updated by the linearised
+        volume change (see ``Assembler.linearised_pressure``).
     """
     ng = dNdX.shape[1]
     nn = dNdX.shape[2]
@@ -263,6 +269,10 @@ def assemble_neo_hookean(x, conn, dNdX, w0, c1, kappa, c2, fibre, mean_dilatatio
                         Gv[a, i] += g[gp, a, i] * dv
                 if not want_tangent:
                     continue
+                if p_tangent.shape[0] > 0:
+                    for i in range(3):
+                        sig[i, i] += p_tangent[e] - p
+                    p = p_tangent[e]
                 s4 = 2.0 * mu
                 cA = s4 * I1 / 9.0 + p
                 if not mean_dilatation:
@@ -712,7 +722,8 @@ def isochoric_principal(s, poly, og_mu, og_al, ex_c, ex_k, psi, dpsi):
 
 @njit(cache=True, parallel=True)
 def assemble_hyperelastic(x, conn, dNdX, w0, poly, og_mu, og_al, ex_c, ex_k, kappa, mean_dilatation,  # noqa: C901
-                          order, color_ptr, blk, node_rowptr, want_tangent, rint, kdata, energy, inverted):
+                          order, color_ptr, blk, node_rowptr, want_tangent, rint, kdata, energy, inverted,
+                          p_tangent):
     """Internal forces, tangent and strain energy for the laws of ``materials.LAWS``.
 
     As :func:`assemble_neo_hookean` (same arguments and outputs), with the
@@ -790,6 +801,10 @@ def assemble_hyperelastic(x, conn, dNdX, w0, poly, og_mu, og_al, ex_c, ex_k, kap
                         Gv[a, i] += g[gp, a, i] * dv
                 if not want_tangent:
                     continue
+                if p_tangent.shape[0] > 0:
+                    for i in range(3):
+                        sig[i, i] += p_tangent[e] - p
+                    p = p_tangent[e]
                 # D = P dpsi P
                 for a in range(3):
                     rm[a] = (dpsi[a, 0] + dpsi[a, 1] + dpsi[a, 2]) / 3.0

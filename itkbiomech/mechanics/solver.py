@@ -89,6 +89,22 @@ class NewtonSettings:
         Largest load-factor increment the step control grows to (1: no
         limit); a smaller value samples a load curve densely (with
         ``solve(on_step=...)``).
+    mixed_pressure : bool
+        For elements with one pressure each (mean dilatation; the linear
+        tetrahedron; not average nodal pressure): iterate as the mixed
+        (u, p) element does, its pressure an unknown that each correction
+        updates by the linearised volume change
+        (``Assembler.linearised_pressure``), and use that pressure in the
+        tangent's initial-stress terms. The residual is the element's own,
+        so the equilibria are unchanged; only the Newton path differs. The
+        pressure of the displaced geometry, ``kappa (v_e / V_e - 1)``,
+        carries the volume error that is quadratic in the correction, times
+        the bulk modulus: after a large correction of a compressed, nearly
+        incompressible body it is many times the shear stress, the tangent
+        turns indefinite and the corrections have to be shifted
+        (``indefinite_shift``). At a converged state the two pressures
+        agree; the tangent ``solve`` keeps there (stability check,
+        ``keep_tangent``) is assembled with the geometric one.
     """
 
     rtol: float = 1e-8
@@ -105,6 +121,7 @@ class NewtonSettings:
     intermediate_rtol: float | None = None
     check_stability: bool = True
     max_increment: float = 1.0
+    mixed_pressure: bool = True
 
 
 @dataclass
@@ -520,8 +537,8 @@ class _System:
                     f"at the start (load factor 0); move the plate or the body apart (or, for a "
                     f"RigidSurface, check that its normals face the body: flip=True)")
 
-    def evaluate(self, x, lam, *, tangent=True):
-        r, K, W, bad = self.asm.assemble(x, tangent=tangent)
+    def evaluate(self, x, lam, *, tangent=True, pressure=None):
+        r, K, W, bad = self.asm.assemble(x, tangent=tangent, pressure=pressure if tangent else None)
         self.contact_norm = 0.0
         if bad.size:
             return r, K, W, bad
@@ -576,6 +593,11 @@ class _System:
     def freeze(self):
         for st in self.contacts:
             st.freeze()
+
+    def freezable(self):
+        """Whether some contact has an open/closed or stick/slip set to hold (a
+        smooth frictionless law and tied contact have none)."""
+        return any(st.freezable for st in self.contacts)
 
     def frozen(self):
         return any(st.frozen is not None for st in self.contacts)
@@ -675,6 +697,11 @@ def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, r
     du_c = np.zeros_like(x)
     du_c[cdofs] = (u_c0 + cvals.at(lam)) - (x[cdofs] - X[cdofs])
     R = r - fl + K @ du_c
+    prescribed = bool(np.any(du_c))
+    # mixed (u, p) iteration: the element pressures of the tangent; None is
+    # the geometric pressure (the step's start, a converged state)
+    mixed = st.mixed_pressure and asm.asm.element_pressure
+    p_cur = None
     if reducer is None:
         reducer = _Reducer(K, free)
     scale0 = max(_force_scale(asm, fl, r, free), np.linalg.norm(R[free]))
@@ -704,18 +731,22 @@ def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, r
                     # The frozen contact sets differ from the true ones here. Nodes
                     # sitting on the open/closed or stick/slip boundary flip at no
                     # cost in force, so judge by the true residual.
-                    r, K, W, bad = asm.evaluate(x, lam)
+                    r, K, W, bad = asm.evaluate(x, lam, pressure=p_cur)
                     R = r - fl
                     scale = _force_scale(asm, fl, r, free)
                     if np.linalg.norm(R[free]) > max(st.rtol * scale, asm.force_floor):
                         rec.contact_refreezes += 1
                         continue
                 rec.iterations += it          # summed over augmented-Lagrangian passes
+                if p_cur is not None and lam >= 1.0 - 1e-12:
+                    # the tangent solve() keeps at the end (stability check,
+                    # sensitivities) is mean dilatation's own
+                    _, K, _, _ = asm.evaluate(x, lam)
                 return x, r, W, reducer, K
             if asm.contacts and it >= st.freeze_contact_after and not asm.frozen() \
-                    and rec.contact_refreezes < 5:
+                    and rec.contact_refreezes < 5 and asm.freezable():
                 asm.freeze()
-                r, K, W, bad = asm.evaluate(x, lam)
+                r, K, W, bad = asm.evaluate(x, lam, pressure=p_cur)
                 R = r - fl
                 continue
             if rn > st.divergence_factor * max(scale0, 1e-300):
@@ -745,13 +776,21 @@ def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, r
             return None
         du = du_c.copy() if first else np.zeros_like(x)
         du[free] = duf
+        p_t = None
+        if mixed:
+            t0 = time.perf_counter()
+            p_geo, p_lin = asm.asm.linearised_pressure(x, du)
+            p_base = p_geo if p_cur is None else p_cur
+            rec.assembly_s += time.perf_counter() - t0
         # line search
         s = 1.0
         r0 = float(du[free] @ Rf)
         for _ in range(12):
             xt = x + s * du
             t0 = time.perf_counter()
-            rt, Kt, Wt, bad = asm.evaluate(xt, lam)
+            if mixed:
+                p_t = p_base + s * (p_lin - p_base)
+            rt, Kt, Wt, bad = asm.evaluate(xt, lam, pressure=p_t)
             rec.assembly_s += time.perf_counter() - t0
             if bad.size == 0 or not st.line_search:
                 break
@@ -768,7 +807,9 @@ def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, r
                 s = min(max(s_new, 0.1 * s), 0.9 * s)
                 xt = x + s * du
                 t0 = time.perf_counter()
-                rt, Kt, Wt, bad = asm.evaluate(xt, lam)
+                if mixed:
+                    p_t = p_base + s * (p_lin - p_base)
+                rt, Kt, Wt, bad = asm.evaluate(xt, lam, pressure=p_t)
                 rec.assembly_s += time.perf_counter() - t0
                 if bad.size:
                     rec.reason = "inverted elements during line search"
@@ -776,10 +817,14 @@ def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, r
                 r1 = float(du[free] @ (rt - fl)[free])
                 tries += 1
         rec.line_search_factors.append(s)
-        if first and s < 1.0:
+        if first and s < 1.0 and prescribed:
+            # the prescribed DOFs must reach their values in this first step
+            # (later corrections leave them alone); a step driven by loads or
+            # moving contacts alone may backtrack like any other
             rec.reason = "prescribed-displacement increment inverts elements"
             return None
         x, r, K, W = xt, rt, Kt, Wt
+        p_cur = p_t
         R = r - fl
         first = False
     rec.reason = "iteration limit"

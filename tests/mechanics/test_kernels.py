@@ -133,3 +133,83 @@ def test_average_nodal_pressure_is_refused_for_hexahedra():
     mesh = box_mesh((1, 1, 1), (1.0, 1.0, 1.0))
     with pytest.raises(InputError, match="linear tetrahedra"):
         Assembler(mesh, np.ones((1, 8)), np.ones((1, 8)), formulation="average_nodal_pressure")
+
+
+def _element_pressure_assemblers():
+    """One pressure per element: Q1/P0 hexahedra (neo-Hookean, with fibres,
+    and the general-law kernel with an Ogden law) and the standard linear
+    tetrahedron."""
+    from itkbiomech import Hyperelastic, Problem
+
+    hexm, tet = _meshes()["hexahedron"], _meshes()["tetra"]
+    rng = np.random.default_rng(3)
+    out = {}
+    for name, mesh, md in (("hexahedron", hexm, True), ("tetra", tet, False)):
+        shape = (mesh.n_elements, mesh.cell_type.n_gauss)
+        out[name] = Assembler(mesh, rng.uniform(0.5, 2.0, shape), rng.uniform(20.0, 60.0, shape),
+                              mean_dilatation=md)
+    shape = (hexm.n_elements, hexm.cell_type.n_gauss)
+    fib = rng.standard_normal(shape + (3,))
+    out["hexahedron-fibres"] = Assembler(hexm, np.ones(shape), np.full(shape, 40.0), c2=np.full(shape, 2.0),
+                                         fibre=fib / np.linalg.norm(fib, axis=2, keepdims=True))
+    prob = Problem(hexm, Hyperelastic(law="ogden", parameters=(1.0, 4.0, -0.1, -3.0), kappa=40.0))
+    c1, kappa, _ = prob.gauss_point_properties()
+    out["hexahedron-ogden"] = Assembler(hexm, c1, kappa, law_terms=prob.gauss_point_laws())
+    return out
+
+
+@pytest.mark.parametrize("name", ["hexahedron", "tetra", "hexahedron-fibres", "hexahedron-ogden"])
+def test_mixed_pressure_tangent_against_the_volume_hessian(name):
+    """The tangent of the mixed (u, p) iteration: with the element pressures
+    given (``pressure=``) forces and energy are those of the element's own
+    formulation, the geometric pressure gives back its tangent, and another
+    pressure changes the tangent by (p' - p) d2v_e/dx2, here against central
+    differences of dv_e/dx from ``element_volumes`` (another kernel).
+    ``linearised_pressure``'s change along dx is the derivative of the
+    geometric pressure kappa_e (v_e / V_e - 1) along dx."""
+    from itkbiomech.mechanics import kernels
+
+    asm = _element_pressure_assemblers()[name]
+    mesh = asm.mesh
+    rng = np.random.default_rng(4)
+    F = np.array([[1.2, 0.1, 0.0], [-0.1, 0.85, 0.1], [0.05, 0.0, 1.05]])
+    x = (mesh.nodes @ F.T + 0.02 * rng.standard_normal(mesh.nodes.shape)).ravel()
+    dx = 0.05 * rng.standard_normal(x.size)
+    p, p_lin = asm.linearised_pressure(x, dx)
+    h = 1e-6
+    pp, _ = asm.linearised_pressure(x + h * dx, dx)
+    pm, _ = asm.linearised_pressure(x - h * dx, dx)
+    np.testing.assert_allclose(p_lin - p, (pp - pm) / (2 * h), rtol=1e-6, atol=1e-9 * np.abs(p).max())
+    r0, K0, W0, _ = asm.assemble(x)
+    rg, Kg, Wg, _ = asm.assemble(x, pressure=p)
+    assert np.abs((Kg - K0).toarray()).max() < 1e-12 * np.abs(K0.toarray()).max()
+    q = p + rng.uniform(-5.0, 5.0, p.shape)
+    r1, K1, W1, _ = asm.assemble(x, pressure=q)
+    np.testing.assert_array_equal(r1, r0)
+    assert W1 == W0
+    # (K(q) - K(p)) w = sum_e (q_e - p_e) d/dx (dv_e/dx) w
+    w = rng.standard_normal(x.size)
+    conn = mesh.elements
+    ne, ng, nn = conn.shape[0], asm.dNdX.shape[1], asm.dNdX.shape[2]
+
+    def gv(y):
+        out = (np.empty(ne), np.empty((ne, nn, 3)), np.empty((ne, ng, nn, 3)), np.empty((ne, ng)))
+        kernels.element_volumes(y.reshape(-1, 3), conn, asm.dNdX, asm.w0, *out)
+        return out[1]
+
+    dG = (gv(x + h * w) - gv(x - h * w)) / (2 * h)
+    expect = np.zeros_like(mesh.nodes)
+    np.add.at(expect, conn.ravel(), ((q - p)[:, None, None] * dG).reshape(-1, 3))
+    got = (K1 - K0) @ w
+    assert np.abs(got - expect.ravel()).max() < 1e-6 * np.abs(expect).max()
+    with pytest.raises(ValueError, match="pressure must have shape"):
+        asm.assemble(x, pressure=q[:-1])
+
+
+def test_linearised_pressure_is_refused_without_one_pressure_per_element():
+    hexm = _meshes()["hexahedron"]
+    shape = (hexm.n_elements, hexm.cell_type.n_gauss)
+    asm = Assembler(hexm, np.ones(shape), np.full(shape, 40.0), mean_dilatation=False)
+    assert not asm.element_pressure
+    with pytest.raises(InputError, match="one pressure per element"):
+        asm.linearised_pressure(hexm.nodes.ravel(), np.zeros(3 * hexm.n_nodes))

@@ -103,22 +103,28 @@ def test_newton_converges_quadratically():
     prob = Problem(mesh, NeoHookean(c1=500.0), [fixed("base")], [Gravity((0.0, 0.0, -9.81))])
     sol = solve(prob, n_steps=2, settings=NewtonSettings(rtol=1e-11))
     rel = sol.steps[-1].relative_residuals
-    # in the asymptotic range (e_k < 1e-4, above round-off) e_{k+1} <= 10 e_k^2
-    pairs = [(a, b) for a, b in zip(rel[:-1], rel[1:]) if 1e-9 < a < 1e-4]
+    # in the asymptotic range (e_k < 1e-3, above round-off) e_{k+1} <= 10 e_k^2
+    pairs = [(a, b) for a, b in zip(rel[:-1], rel[1:]) if 1e-9 < a < 1e-3]
     assert pairs and all(b <= 10 * a * a for a, b in pairs), rel
     assert len(rel) <= 6
 
 
 def test_cut_back_recovers_from_a_too_large_step():
-    """Soft tissue (C1 = 50 Pa) under gravity in one step inverts elements or
-    diverges; the solver halves the increment and still reaches load 1."""
+    """Soft tissue (C1 = 50 Pa) under gravity in one step: with the
+    geometric pressure in the tangent, Newton inverts elements or diverges,
+    and the solver halves the increment and still reaches load 1. The mixed
+    pressure iteration (the default) takes the same step at once and finds
+    the same equilibrium."""
     mesh = hemisphere_mesh(0.05, 6)
     prob = Problem(mesh, NeoHookean(c1=50.0), [fixed("base")], [Gravity((0.0, 0.0, -9.81))])
-    sol = solve(prob, n_steps=1, settings=NewtonSettings(max_iterations=8))
+    sol = solve(prob, n_steps=1, settings=NewtonSettings(max_iterations=8, mixed_pressure=False))
     assert sol.converged
     assert any(not s.converged for s in sol.steps)
     sag = -sol.displacement[:, 2].max(), -sol.displacement[:, 2].min()
     assert sag[1] > 0.01                                 # more than 10 mm of sag: a large deformation
+    mixed = solve(prob, n_steps=1, settings=NewtonSettings(max_iterations=8))
+    assert [s.converged for s in mixed.steps] == [True]
+    assert np.abs(mixed.positions - sol.positions).max() < 1e-6 * sag[1]
 
 
 def test_failure_keeps_last_converged_state():
@@ -302,12 +308,19 @@ def test_indefinite_tangent_shift_changes_the_path_not_the_equilibrium():
                              Contact(RigidPlate((0, 0, 0), (0, 0, 1)), law, slave="base", name="bottom")])
     runs = {}
     for shift in (1e-3, 0.0):
-        sol = solve(prob, n_steps=4, settings=NewtonSettings(max_iterations=30, indefinite_shift=shift))
+        st = NewtonSettings(max_iterations=30, indefinite_shift=shift, mixed_pressure=False)
+        sol = solve(prob, n_steps=4, settings=st)
         assert sol.converged
         runs[shift] = sol
     assert sum(s.shifted_iterations for s in runs[1e-3].steps) > 0          # the shift did act
     assert sum(s.shifted_iterations for s in runs[0.0].steps) == 0
     assert np.abs(runs[1e-3].positions - runs[0.0].positions).max() < 1e-6 * R
+    # the mixed-pressure iteration's tangent stays positive definite on this
+    # path: no shift, fewer factorisations, the same equilibrium
+    mixed = solve(prob, n_steps=4, settings=NewtonSettings(max_iterations=30))
+    assert sum(s.shifted_iterations for s in mixed.steps) == 0
+    assert sum(s.factorizations for s in mixed.steps) < sum(s.factorizations for s in runs[1e-3].steps)
+    assert np.abs(mixed.positions - runs[0.0].positions).max() < 1e-6 * R
     sol = runs[1e-3]
     top = sol.contact_forces[sol.contact["top"]["nodes"], 2].sum()
     fz = sol.contact_forces[:, 2].sum()
