@@ -41,8 +41,18 @@ def _plate_as_surface(z, normal_z, half, translation):
     return RigidSurface(v, t, translation=translation)
 
 
-def benchmark_plate_compression(n: int, *, master: str = "plate", progress=print) -> dict:
-    """50 % compression of a quarter hemisphere (R = 50 mm) between frictionless plates."""
+#: The Newton iteration before the mixed-pressure tangent and the step control
+#: (issue 28): the geometric pressure in the tangent, increments grown by 1.5
+#: only after at most 4 iterations.
+PREVIOUS_NEWTON = dict(mixed_pressure=False, optimal_iterations=None)
+
+
+def benchmark_plate_compression(n: int, *, master: str = "plate", previous: bool = False,
+                                progress=print) -> dict:
+    """50 % compression of a quarter hemisphere (R = 50 mm) between frictionless plates.
+
+    ``previous``: with the Newton iteration of :data:`PREVIOUS_NEWTON` (the baseline).
+    """
     R = 0.05
     travel = 0.5 * R
     mesh = hemisphere_mesh(R, n, dome="up", quadrant=True)
@@ -58,16 +68,23 @@ def benchmark_plate_compression(n: int, *, master: str = "plate", progress=print
     prob = Problem(mesh, NeoHookean(c1=1e3), [fixed("x0", "x"), fixed("y0", "y")],
                    contacts=[Contact(top_m, law, slave="dome", name="top"),
                              Contact(bot_m, law, slave="base", name="bottom")])
-    progress(f"contact: 50% plate compression, {3 * mesh.n_nodes} DOF, master = {master} ...")
+    label = master + (" (previous Newton)" if previous else "")
+    progress(f"contact: 50% plate compression, {3 * mesh.n_nodes} DOF, master = {label} ...")
+    st = NewtonSettings(max_iterations=30, **(PREVIOUS_NEWTON if previous else {}))
     t0 = time.perf_counter()
-    sol = solve(prob, n_steps=10, settings=NewtonSettings(max_iterations=30))
+    sol = solve(prob, n_steps=10, settings=st)
     wall = time.perf_counter() - t0
     steps = [s for s in sol.steps if s.converged]
     return {
-        "case": "hemisphere_plate_compression_50", "master": master, "dofs": 3 * mesh.n_nodes,
+        "case": "hemisphere_plate_compression_50", "master": master, "previous_newton": bool(previous),
+        "dofs": 3 * mesh.n_nodes,
         "elements": mesh.n_elements, "wall_s": wall, "load_steps": len(steps),
         "failed_steps": int(sum(not s.converged for s in sol.steps)),
         "newton_iterations": int(sum(s.iterations for s in sol.steps)),
+        "corrections": int(sum(s.corrections for s in sol.steps)),
+        "factorizations": int(sum(s.factorizations for s in sol.steps)),
+        "shifted_factorizations": int(sum(s.shifted_iterations for s in sol.steps)),
+        "positions": sol.positions,
         "augmentations": int(sum(s.augmentations for s in sol.steps)),
         "assembly_s": float(sum(s.assembly_s for s in sol.steps)),
         "linear_solve_s": float(sum(s.solve_s for s in sol.steps)),
@@ -239,9 +256,16 @@ def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int =
         raise InputError(f"cases must be a non-empty selection of {CONTACT_CASES}, got {list(cases)}")
     out = {"machine": machine_info(), "cases": [], "niftysim": None, "explicit": None, "phantom": None}
     if "plates" in cases:
+        prev = benchmark_plate_compression(n, master="plate", previous=True, progress=progress)
         plate = benchmark_plate_compression(n, master="plate", progress=progress)
         surf = benchmark_plate_compression(n, master="surface", progress=progress)
-        out.update(cases=[plate, surf], ratio_surface_over_plate_wall=surf["wall_s"] / plate["wall_s"],
+        out.update(ratio_previous_over_plate_wall=prev["wall_s"] / plate["wall_s"],
+                   ratio_previous_over_plate_factorizations=prev["factorizations"] / plate["factorizations"],
+                   max_position_difference_previous_mm=float(np.abs(prev["positions"] - plate["positions"]).max()
+                                                            * M_TO_MM))
+        for c in (prev, plate, surf):
+            c.pop("positions")
+        out.update(cases=[plate, surf, prev], ratio_surface_over_plate_wall=surf["wall_s"] / plate["wall_s"],
                    ratio_surface_over_plate_contact_s=(surf["contact_search_s"]
                                                        / max(plate["contact_search_s"], 1e-12)))
     if "phantom" in cases:
@@ -280,15 +304,22 @@ def run_contact_benchmark(n: int = 32, *, progress=print, phantom_repeats: int =
 def format_contact_benchmark(result: dict) -> str:
     lines = []
     if result["cases"]:
-        lines.append(f"{'master':<8} {'dofs':>7} {'wall s':>8} {'steps':>5} {'newton':>6} {'assembly s':>10} "
-                     f"{'solve s':>8} {'contact s':>9} {'pen/travel':>10}")
+        lines.append(f"{'master':<17} {'dofs':>7} {'wall s':>8} {'steps':>5} {'newton':>6} {'factor.':>7} "
+                     f"{'shifted':>7} {'assembly s':>10} {'solve s':>8} {'contact s':>9} {'pen/travel':>10}")
     for c in result["cases"]:
-        lines.append(f"{c['master']:<8} {c['dofs']:>7} {c['wall_s']:>8.1f} {c['load_steps']:>5} "
-                     f"{c['newton_iterations']:>6} {c['assembly_s']:>10.1f} {c['linear_solve_s']:>8.1f} "
+        name = c["master"] + (" (previous)" if c.get("previous_newton") else "")
+        lines.append(f"{name:<17} {c['dofs']:>7} {c['wall_s']:>8.1f} {c['load_steps']:>5} "
+                     f"{c['newton_iterations']:>6} {c.get('factorizations', -1):>7} "
+                     f"{c.get('shifted_factorizations', -1):>7} {c['assembly_s']:>10.1f} "
+                     f"{c['linear_solve_s']:>8.1f} "
                      f"{c['contact_search_s']:>9.2f} {c['max_penetration_over_travel']:>10.2e}")
     if result["cases"]:
         lines.append(f"surface / plate: wall x{result['ratio_surface_over_plate_wall']:.2f}, "
                      f"contact time x{result['ratio_surface_over_plate_contact_s']:.1f}")
+    if result.get("ratio_previous_over_plate_wall") is not None:
+        lines.append(f"previous Newton / plate: wall x{result['ratio_previous_over_plate_wall']:.2f}, "
+                     f"factorisations x{result['ratio_previous_over_plate_factorizations']:.2f}; equilibria "
+                     f"{result['max_position_difference_previous_mm']:.1e} mm apart")
     ph = result.get("phantom")
     if ph:
         for key in ("baseline_no_shift", "shifted"):

@@ -105,6 +105,18 @@ class NewtonSettings:
         (``indefinite_shift``). At a converged state the two pressures
         agree; the tangent ``solve`` keeps there (stability check,
         ``keep_tangent``) is assembled with the geometric one.
+    optimal_iterations : int, optional
+        Step control (FEBio's automatic stepper is the model): the next
+        increment doubles after a load step that converged in at most this
+        many Newton corrections without a shifted (indefinite) tangent,
+        stays after a harder one and halves after a failed try; increments
+        end at every ramp's start and end (must-points, so that no step
+        straddles a kink of the load curve). A contact-driven step costs
+        about as many corrections whatever its size (the contact zone's
+        edge is sorted out first), so growing is what saves them. Ignored
+        where a contact is frictional: there the increments are part of
+        the answer (the slip history), and steps grow by 1.5 only after at
+        most 4 corrections, as they do everywhere with None.
     """
 
     rtol: float = 1e-8
@@ -122,6 +134,7 @@ class NewtonSettings:
     check_stability: bool = True
     max_increment: float = 1.0
     mixed_pressure: bool = True
+    optimal_iterations: int | None = 10
 
 
 @dataclass
@@ -397,6 +410,8 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     records = []
     lam = 0.0
     dlam = min(1.0 / int(n_steps), settings.max_increment)
+    must = _must_points(problem)
+    grow_easy = settings.optimal_iterations is not None and not unsymmetric
     r_conv, _, W_conv, bad = system.evaluate(x, 0.0, tangent=False)
     if bad.size:
         raise SolverError(f"initial configuration has {bad.size} inverted elements, e.g. {bad[:10].tolist()}")
@@ -422,6 +437,9 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     try:
         while lam < 1.0 - 1e-12:
             lam_new = min(1.0, lam + dlam)
+            ahead = must[(must > lam + 1e-12) & (must < lam_new - 1e-12)]
+            if ahead.size:
+                lam_new = float(ahead[0])
             rec = StepRecord(step=step, load_factor=lam_new, converged=False)
             records.append(rec)
             saved = system.save()
@@ -464,7 +482,10 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
                 if bar is not None:
                     bar.update(lam - bar.n)
                 cutbacks = 0
-                if rec.iterations <= 4 and dlam < settings.max_increment:
+                if grow_easy:
+                    if rec.corrections <= settings.optimal_iterations and rec.shifted_iterations == 0:
+                        dlam = min(settings.max_increment, dlam * 2.0)
+                elif rec.iterations <= 4 and dlam < settings.max_increment:
                     dlam = min(settings.max_increment, dlam * 1.5)
                 if on_step is not None:
                     on_step(make_solution(x, lam, r_conv, W_conv))
@@ -504,6 +525,15 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
             warnings.warn(f"contact {st.contact.name!r} never touched the body: its plate or "
                           f"surface stays clear of the slave surface over the whole load", stacklevel=2)
     return make_solution(x, lam, r_conv, W_conv, negative, tangent)
+
+
+def _must_points(problem: Problem) -> np.ndarray:
+    """Load factors in (0, 1) where a ramp of the problem starts or ends, sorted."""
+    ramps = [getattr(c, "ramp", (0.0, 1.0)) for c in problem.constraints]
+    ramps += [getattr(ld, "ramp", (0.0, 1.0)) for ld in problem.loads]
+    ramps += [getattr(c.master, "ramp", (0.0, 1.0)) for c in problem.contacts]
+    pts = {float(v) for r in ramps for v in r}
+    return np.array(sorted(v for v in pts if 1e-12 < v < 1.0 - 1e-12))
 
 
 class _System:

@@ -282,6 +282,38 @@ def test_staged_loading_with_ramps():
     assert np.allclose(hist.at(0.75)[np.isin(dofs, top_z)], 0.005)
 
 
+def test_step_control_grows_after_easy_steps_and_stops_at_ramp_ends():
+    """The automatic step control: a load step converged in at most
+    ``optimal_iterations`` corrections (without a shifted tangent) doubles
+    the next increment; increments end at the ramps' starts and ends
+    (must-points) and the staged solve still reaches the one-stage
+    equilibrium. None keeps the earlier rule (x1.5 after at most 4
+    iterations), and so does a frictional contact, whose increments are part
+    of its answer."""
+    mesh = box_mesh((2, 2, 4), (0.02, 0.02, 0.04))
+    mat = NeoHookean(c1=500.0)
+    staged = Problem(mesh, mat, [fixed("zmin"), Displacement("zmax", "z", 0.01, ramp=(0.3, 1.0))],
+                     [Gravity((0.0, -9.81, 0.0), ramp=(0.0, 0.3))])
+    sol = solve(staged, n_steps=8)
+    lams = [s.load_factor for s in sol.steps if s.converged]
+    assert all(s.converged for s in sol.steps)
+    # 0.125, then doubled to 0.25 and stopped at the must-point 0.3; 0.3 + 0.5; the rest
+    np.testing.assert_allclose(lams, [0.125, 0.3, 0.8, 1.0])
+    simple = Problem(mesh, mat, [fixed("zmin"), prescribed("zmax", 0.01, "z")], [Gravity((0.0, -9.81, 0.0))])
+    assert np.abs(sol.positions - solve(simple, n_steps=3).positions).max() < 1e-9
+    old = solve(staged, n_steps=8, settings=NewtonSettings(optimal_iterations=None))
+    np.testing.assert_allclose([s.load_factor for s in old.steps],
+                               [0.125, 0.3, 0.58125, 1.0])   # x1.5 to the must-point, x1.5 twice
+    # friction: the same increments with and without optimal_iterations
+    box = box_mesh((2, 2, 1), (0.02, 0.02, 0.01))
+    law = Frictional(cn=1e8, ct=1e8, mu=0.5)
+    fric = Problem(box, mat, [fixed("zmax", "z"), prescribed("zmax", 0.002, "x")], [],
+                   contacts=[Contact(RigidPlate((0, 0, 0), (0, 0, 1)), law, slave="zmin")])
+    a = solve(fric, n_steps=8, check_supports=False)
+    b = solve(fric, n_steps=8, check_supports=False, settings=NewtonSettings(optimal_iterations=None))
+    assert [s.load_factor for s in a.steps] == [s.load_factor for s in b.steps]
+
+
 def test_step_with_no_load_yet_converges():
     """Before a ramp starts nothing acts: such steps converge at once instead of
     chasing a relative residual of round-off."""
