@@ -5,8 +5,10 @@ this process with the same settings: with the fits' Jacobians from the
 converged tangent and the linearised screening
 (``DiagnosisSettings(jacobian="tangent", screening="linearised")``, the
 defaults), and with forward differences of FE re-solves and a full fit of
-every fitted candidate (``jacobian="finite-difference", screening="fits"``,
-the method before). Both run in process (``scheduler="sync"``), so that neither
+every fitted candidate (``jacobian="finite-difference", screening="fits"``)
+and the previous Newton iteration of every FE solve (``PREVIOUS_NEWTON``: the
+geometric pressure in the tangent, the earlier step growth), the method
+before. Both run in process (``scheduler="sync"``), so that neither
 pays a cluster's start-up and the two walls compare the loop's work. The
 counts (FE solves, back-substitutions, Newton iterations) are those of the
 screening and fitting rounds; the baseline, its floors and the final
@@ -22,8 +24,10 @@ from pathlib import Path
 
 from ..diagnosis import DiagnosisSettings, diagnose
 from ..errors import InputError
+from ..model.solve import newton_overrides
 from ..studies.phantoms import PhantomSpec, breast_ct_file, generate_phantom
 from .common import machine_info, peak_memory_mb
+from .contact import PREVIOUS_NEWTON
 
 #: name -> (:class:`PhantomSpec` fields, diagnosis settings, what it stands for); the first is the
 #: default ``itkbiomech demo``. The specs are made when a case runs (the breast CT's checks the shared data).
@@ -61,12 +65,16 @@ def run_case(name: str, folder: Path, *, previous: bool = True, progress=None) -
     t0 = time.perf_counter()
     generate_phantom(study, PhantomSpec(**spec), replace=True)
     out = {"name": name, "what": what, "phantom_s": round(time.perf_counter() - t0, 1)}
-    runs = [("", "tangent", "linearised")] + ([("previous_", "finite-difference", "fits")] if previous else [])
-    for prefix, jac, screening in runs:
-        say(f"{name}: diagnosis with {jac} Jacobians, {screening} screening")
+    runs = [("", "tangent", "linearised", {})]
+    if previous:
+        runs.append(("previous_", "finite-difference", "fits", PREVIOUS_NEWTON))
+    for prefix, jac, screening, newton in runs:
+        say(f"{name}: diagnosis with {jac} Jacobians, {screening} screening"
+            + (", the previous Newton iteration" if newton else ""))
         t0 = time.perf_counter()
-        d = diagnose(study, folder / name / f"diagnosis-{jac}", settings=dataclasses.replace(
-            settings, jacobian=jac, screening=screening), scheduler="sync", replace=True)
+        with newton_overrides(**newton):
+            d = diagnose(study, folder / name / f"diagnosis-{jac}", settings=dataclasses.replace(
+                settings, jacobian=jac, screening=screening), scheduler="sync", replace=True)
         wall = time.perf_counter() - t0
         counts = _loop_counts(d.summary)
         out[prefix + "wall_s"] = round(wall, 1)

@@ -58,16 +58,21 @@ class NewtonSettings:
         follows the most negative eigenvalue down instead of staying
         orders of magnitude above it. 0 turns it off; solvers that report
         no inertia (SuperLU, unsymmetric PARDISO for friction) never shift.
-    extrapolate : bool
+    extrapolate : bool, optional
         Start each load step from the secant extrapolation of the last two
         converged states (``x + dlam / dlam_prev (x - x_prev)``) instead of
-        the last converged state, when that start inverts no element. Nodes
+        the last converged state, when that start inverts no element; the
+        mixed iteration's element pressures are extrapolated alike. Nodes
         carried by a moving plate then start on the plate instead of
         ``travel / n_steps`` inside it. After a failed try the next try
         starts from the converged state. Changes the Newton path only: the
-        equilibria are the same. Off by default: it saved a quarter of the
-        Newton iterations of NiftySim's breast compression (a large plate
-        travel), but cost a third more on the compression phantom.
+        equilibria are the same. None (default): on unless a contact is
+        frictional (where the start could pick another stick/slip state).
+        With the mixed pressure it took the compression phantom's cold plate
+        solve from 26 to 20 Newton iterations and the hemisphere's 50 %
+        compression from 38 to 32; with the geometric pressure the
+        extrapolated shape's volume error had made the phantom's tangents
+        indefinite (a third more iterations).
     check_stability : bool
         After the last load step, factorise the tangent at the converged
         state once more and count its negative eigenvalues (the inertia
@@ -129,7 +134,7 @@ class NewtonSettings:
     freeze_contact_after: int = 6
     support_regularization: float = 1e-8
     indefinite_shift: float = 1e-3
-    extrapolate: bool = False
+    extrapolate: bool | None = None
     intermediate_rtol: float | None = None
     check_stability: bool = True
     max_increment: float = 1.0
@@ -411,6 +416,7 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     lam = 0.0
     dlam = min(1.0 / int(n_steps), settings.max_increment)
     must = _must_points(problem)
+    extrapolate = settings.extrapolate if settings.extrapolate is not None else not unsymmetric
     grow_easy = settings.optimal_iterations is not None and not unsymmetric
     r_conv, _, W_conv, bad = system.evaluate(x, 0.0, tangent=False)
     if bad.size:
@@ -443,16 +449,23 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
             rec = StepRecord(step=step, load_factor=lam_new, converged=False)
             records.append(rec)
             saved = system.save()
-            x_start = x
-            if settings.extrapolate and x_prev is not None and cutbacks == 0:
-                x_try = x + (lam_new - lam) / (lam - lam_prev) * (x - x_prev)
+            x_start, p_start = x, None
+            if extrapolate and x_prev is not None and cutbacks == 0:
+                ratio = (lam_new - lam) / (lam - lam_prev)
+                x_try = x + ratio * (x - x_prev)
                 if mesh.inverted_elements(x_try.reshape(-1, 3)).size == 0:
                     x_start = x_try
                     rec.extrapolated = True
+                    if settings.mixed_pressure and asm.element_pressure:
+                        # the pressure extrapolated like the positions: the
+                        # extrapolated geometry's own carries its volume error
+                        zero = np.zeros_like(x)
+                        p_now = asm.linearised_pressure(x, zero)[0]
+                        p_start = p_now + ratio * (p_now - asm.linearised_pressure(x_prev, zero)[0])
             st_step = settings if lam_new >= 1.0 else step_settings
             rec.rtol = st_step.rtol
             out = _newton_step(system, ls, x_start, lam_new, fext, cdofs, cvals, u_c0, X, free,
-                               st_step, rec, reducer)
+                               st_step, rec, reducer, p_start)
             for _aug in range(settings.max_augmentations):
                 if out is None or not system.needs_augmentation():
                     break
@@ -708,9 +721,16 @@ def _factorize_descent(ls, A, st, rec, memory):
     return As
 
 
-def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, reducer):  # noqa: C901 (Newton with line search, shifts and contact updates)
+def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, reducer,  # noqa: C901 (Newton with line search, shifts and contact updates)
+                 p_start=None):
     # ``asm`` is the _System (elasticity + contact) evaluated at load factor ``lam``
-    """One load increment; returns (x, r, W, reducer, K) or None on failure (K: the tangent at x)."""
+    """One load increment; returns (x, r, W, reducer, K) or None on failure (K: the tangent at x).
+
+    ``p_start``: the mixed iteration's element pressures at ``x0`` (None:
+    the geometric ones, right at a converged state).
+    """
+    mixed = st.mixed_pressure and asm.asm.element_pressure
+    p_cur = p_start if mixed else None
     x = x0.copy()
     fl = fext.at(lam)
     for cs in asm.contacts:
@@ -719,7 +739,7 @@ def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, r
     # Predictor: move the prescribed DOFs and correct the free ones with the
     # tangent at the converged state (consistent with the Dirichlet increment).
     t0 = time.perf_counter()
-    r, K, W, bad = asm.evaluate(x, lam)
+    r, K, W, bad = asm.evaluate(x, lam, pressure=p_cur)
     rec.assembly_s += time.perf_counter() - t0
     if bad.size:
         rec.reason = "inverted elements at the start of the step"
@@ -728,10 +748,6 @@ def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, r
     du_c[cdofs] = (u_c0 + cvals.at(lam)) - (x[cdofs] - X[cdofs])
     R = r - fl + K @ du_c
     prescribed = bool(np.any(du_c))
-    # mixed (u, p) iteration: the element pressures of the tangent; None is
-    # the geometric pressure (the step's start, a converged state)
-    mixed = st.mixed_pressure and asm.asm.element_pressure
-    p_cur = None
     if reducer is None:
         reducer = _Reducer(K, free)
     scale0 = max(_force_scale(asm, fl, r, free), np.linalg.norm(R[free]))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 
@@ -16,9 +17,33 @@ from .chest_wall import wall_master
 from .problem import build_problem, plate_law
 from .spec import ModelSpec
 
-__all__ = ["solver_settings", "simulate", "sensitivities_apply", "unloaded_warning"]
+__all__ = ["solver_settings", "newton_overrides", "simulate", "sensitivities_apply", "unloaded_warning"]
 
 log = logging.getLogger(__name__)
+
+#: NewtonSettings fields that :func:`solver_settings` replaces (see :func:`newton_overrides`).
+_OVERRIDES: dict = {}
+
+
+@contextlib.contextmanager
+def newton_overrides(**fields):
+    """Run the model solves of this process with some :class:`NewtonSettings` fields replaced.
+
+    For benchmarks that compare Newton iterations side by side in one
+    process (``bench diagnosis`` runs the previous method with the previous
+    iteration, ``benchmarks.contact.PREVIOUS_NEWTON``); worker processes of
+    a distributed scheduler do not see it.
+    """
+    bad = set(fields) - {f.name for f in dataclasses.fields(NewtonSettings)}
+    if bad:
+        raise InputError(f"newton_overrides: {sorted(bad)} are not NewtonSettings fields")
+    saved = dict(_OVERRIDES)
+    _OVERRIDES.update(fields)
+    try:
+        yield
+    finally:
+        _OVERRIDES.clear()
+        _OVERRIDES.update(saved)
 
 
 def solver_settings(*, check_stability: bool = False) -> NewtonSettings:
@@ -36,7 +61,7 @@ def solver_settings(*, check_stability: bool = False) -> NewtonSettings:
     # The stability check costs a factorisation per solve: only the solves
     # whose caller reads it (the baseline, the truth) ask for it, not the
     # many re-solves of the candidate fits.
-    return NewtonSettings(rtol=1e-5, check_stability=check_stability)
+    return dataclasses.replace(NewtonSettings(rtol=1e-5, check_stability=check_stability), **_OVERRIDES)
 
 
 def _solve(problem, *, n_steps, warm=None, check_stability=False, keep_tangent=False):

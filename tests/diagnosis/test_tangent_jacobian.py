@@ -188,3 +188,23 @@ def test_screening_tasks_run_on_a_cluster_through_its_address(twin):
     rec = task_record(remote[1], "point")
     assert rec["effect"] == "plate_pose" and rec["start"] == list(pose.sweep[0]) and rec["n_solves"] == 1
     assert rec["seconds"] > 0 and rec["worker"] == remote[1].worker
+
+
+def test_the_previous_newton_iteration_reaches_the_model_solves_only_inside_its_context():
+    """``bench diagnosis`` runs the previous method with the previous Newton
+    iteration through ``newton_overrides``: inside it every model solve's
+    settings carry it, outside them the defaults; a field NewtonSettings
+    does not have is refused."""
+    from itkbiomech.benchmarks.contact import PREVIOUS_NEWTON
+    from itkbiomech.errors import InputError
+    from itkbiomech.model.solve import newton_overrides, solver_settings
+
+    assert solver_settings().mixed_pressure and solver_settings().optimal_iterations == 10
+    with newton_overrides(**PREVIOUS_NEWTON):
+        st = solver_settings(check_stability=True)
+        assert not st.mixed_pressure and st.optimal_iterations is None and st.check_stability
+        assert st.rtol == 1e-5
+    assert solver_settings().mixed_pressure
+    with pytest.raises(InputError, match="not NewtonSettings fields"):
+        with newton_overrides(line_serch=False):
+            pass
