@@ -101,7 +101,9 @@ def test_tetrahedral_families_uniaxial(family):
 def test_newton_converges_quadratically():
     mesh = hemisphere_mesh(0.05, 6)
     prob = Problem(mesh, NeoHookean(c1=500.0), [fixed("base")], [Gravity((0.0, 0.0, -9.81))])
-    sol = solve(prob, n_steps=2, settings=NewtonSettings(rtol=1e-11))
+    # from the last converged state (the secant start is closer and its step
+    # converges within round-off in two corrections)
+    sol = solve(prob, n_steps=2, settings=NewtonSettings(rtol=1e-11, extrapolate=False))
     rel = sol.steps[-1].relative_residuals
     # in the asymptotic range (e_k < 1e-3, above round-off) e_{k+1} <= 10 e_k^2
     pairs = [(a, b) for a, b in zip(rel[:-1], rel[1:]) if 1e-9 < a < 1e-3]
@@ -301,7 +303,7 @@ def test_step_control_grows_after_easy_steps_and_stops_at_ramp_ends():
     np.testing.assert_allclose(lams, [0.125, 0.3, 0.8, 1.0])
     simple = Problem(mesh, mat, [fixed("zmin"), prescribed("zmax", 0.01, "z")], [Gravity((0.0, -9.81, 0.0))])
     assert np.abs(sol.positions - solve(simple, n_steps=3).positions).max() < 1e-9
-    old = solve(staged, n_steps=8, settings=NewtonSettings(optimal_iterations=None))
+    old = solve(staged, n_steps=8, settings=NewtonSettings(optimal_iterations=None, extrapolate=False))
     np.testing.assert_allclose([s.load_factor for s in old.steps],
                                [0.125, 0.3, 0.58125, 1.0])   # x1.5 to the must-point, x1.5 twice
     # friction: the same increments with and without optimal_iterations
