@@ -786,7 +786,7 @@ def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, r
                 rec.iterations += it          # summed over augmented-Lagrangian passes
                 if p_cur is not None and lam >= 1.0 - 1e-12:
                     # the tangent solve() keeps at the end (stability check,
-                    # sensitivities) is mean dilatation's own
+                    # sensitivities) is the element's own, geometric pressure
                     _, K, _, _ = asm.evaluate(x, lam)
                 return x, r, W, reducer, K
             if asm.contacts and it >= st.freeze_contact_after and not asm.frozen() \
