@@ -43,8 +43,9 @@ def _plate_as_surface(z, normal_z, half, translation):
 
 #: The Newton iteration before the mixed-pressure tangent and the step control
 #: (issue 28): the geometric pressure in the tangent, increments grown by 1.5
-#: only after at most 4 iterations, each step started from the last converged state.
-PREVIOUS_NEWTON = dict(mixed_pressure=False, optimal_iterations=None, extrapolate=False)
+#: only after at most 4 iterations, each step started from the last converged state,
+#: increments down to 1e-6 of the load.
+PREVIOUS_NEWTON = dict(mixed_pressure=False, optimal_iterations=None, extrapolate=False, min_increment=1e-6)
 
 
 def benchmark_plate_compression(n: int, *, master: str = "plate", previous: bool = False,

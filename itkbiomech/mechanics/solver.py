@@ -112,9 +112,10 @@ class NewtonSettings:
         ``keep_tangent``) is assembled with the geometric one.
     optimal_iterations : int, optional
         Step control (FEBio's automatic stepper is the model): the next
-        increment doubles after a load step that converged in at most this
-        many Newton corrections without a shifted (indefinite) tangent,
-        stays after a harder one and halves after a failed try; increments
+        increment doubles after a load step that converged at its first try
+        in at most this many Newton corrections without a shifted
+        (indefinite) tangent, stays after a harder one (or one that needed a
+        cut-back) and halves after a failed try; increments
         end at every ramp's start and end (must-points, so that no step
         straddles a kink of the load curve). A contact-driven step costs
         about as many corrections whatever its size (the contact zone's
@@ -494,9 +495,12 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
                 step += 1
                 if bar is not None:
                     bar.update(lam - bar.n)
-                cutbacks = 0
+                after_cutback, cutbacks = cutbacks > 0, 0
                 if grow_easy:
-                    if rec.corrections <= settings.optimal_iterations and rec.shifted_iterations == 0:
+                    # easy: at the first try, in few corrections, no shifted tangent
+                    # (doubling right after a cut-back retries what just failed)
+                    if not after_cutback and rec.corrections <= settings.optimal_iterations \
+                            and rec.shifted_iterations == 0:
                         dlam = min(settings.max_increment, dlam * 2.0)
                 elif rec.iterations <= 4 and dlam < settings.max_increment:
                     dlam = min(settings.max_increment, dlam * 1.5)

@@ -61,7 +61,13 @@ def solver_settings(*, check_stability: bool = False) -> NewtonSettings:
     # The stability check costs a factorisation per solve: only the solves
     # whose caller reads it (the baseline, the truth) ask for it, not the
     # many re-solves of the candidate fits.
-    return dataclasses.replace(NewtonSettings(rtol=1e-5, check_stability=check_stability), **_OVERRIDES)
+    # A solve whose increments fall below 1e-3 of the load gives up: the
+    # retry with three times the load steps takes another path (a fibre
+    # probe of the demo crawled at load 0.8666 through 1040 Newton
+    # iterations of tiny steps, each failing near 7e-5 against the 1e-5
+    # tolerance, before its retry passed; 464 with this limit).
+    return dataclasses.replace(NewtonSettings(rtol=1e-5, check_stability=check_stability, min_increment=1e-3),
+                               **_OVERRIDES)
 
 
 def _solve(problem, *, n_steps, warm=None, check_stability=False, keep_tangent=False):
