@@ -139,6 +139,7 @@ class Assembler:
         # in the standard formulation (the linear tetrahedron), where
         # kappa (J - 1) is the element's pressure
         self.element_pressure = (self.mean_dilatation or ct.n_gauss == 1) and not self.nodal_pressure
+        self._vol_buffers = None      # element_volumes' outputs, made at the first linearised_pressure
         self._diag = None
 
     def _setup_nodal_pressure(self, ring: sp.csr_matrix) -> sp.csr_matrix:
@@ -249,23 +250,28 @@ class Assembler:
         indefinite. Both iterations have the same residual, so the same
         equilibria.
         """
+        p, Gv = self._element_pressure(x)
+        rate = np.einsum("eai,eai->e", Gv, np.asarray(dx, dtype=np.float64).reshape(-1, 3)[self.mesh.elements])
+        return p, p + self._bulk_e * rate / self._vol0
+
+    def element_pressures(self, x: np.ndarray) -> np.ndarray:
+        """The geometric element pressures ``kappa_e (v_e / V_e - 1)`` at ``x`` (n_elements,), Pa."""
+        return self._element_pressure(x)[0]
+
+    def _element_pressure(self, x):
         if not self.element_pressure:
             raise InputError("linearised_pressure needs one pressure per element (mean dilatation, or a "
                              "one-point element such as the linear tetrahedron)")
         conn = self.mesh.elements
-        ne, ng, nn = conn.shape[0], self.dNdX.shape[1], self.dNdX.shape[2]
-        if getattr(self, "_vol_buffers", None) is None:
+        if self._vol_buffers is None:
+            ne, ng, nn = conn.shape[0], self.dNdX.shape[1], self.dNdX.shape[2]
             self._vol_buffers = (np.empty(ne), np.empty((ne, nn, 3)), np.empty((ne, ng, nn, 3)), np.empty((ne, ng)))
-            V = self.w0.sum(axis=1)
-            self._bulk_e = (self.kappa * self.w0).sum(axis=1) / V
-            self._vol0 = V
+            self._vol0 = self.w0.sum(axis=1)
+            self._bulk_e = (self.kappa * self.w0).sum(axis=1) / self._vol0
         vol, Gv, g, jw = self._vol_buffers
-        xs = np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3)
-        kernels.element_volumes(xs, conn, self.dNdX, self.w0, vol, Gv, g, jw)
-        d = np.asarray(dx, dtype=np.float64).reshape(-1, 3)[conn]
-        rate = np.einsum("eai,eai->e", Gv, d)
-        p = self._bulk_e * (vol / self._vol0 - 1.0)
-        return p, p + self._bulk_e * rate / self._vol0
+        kernels.element_volumes(np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3), conn, self.dNdX,
+                                self.w0, vol, Gv, g, jw)
+        return self._bulk_e * (vol / self._vol0 - 1.0), Gv
 
     # ------------------------------------------------------------- assembly
     def assemble(self, x: np.ndarray, *, tangent: bool = True, pressure: np.ndarray | None = None):

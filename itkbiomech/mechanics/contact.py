@@ -317,9 +317,6 @@ class ContactState:
         self.fields = {}
         self.last = None
         self.frozen = None        # (active, slipping) held fixed during Newton iterations
-        # what freezing holds: the sharp law's open/closed set, friction's
-        # stick/slip set (the smooth law and tied contact switch nothing)
-        self.freezable = self.frictional or (not self.tied and not self.onset > 0)
 
     def _local(self, xs, lam):
         """Closest points on the master, unit normals (n, 3), gaps (m) and an inside mask."""
@@ -440,9 +437,14 @@ class ContactState:
         s.ct = getattr(law, "ct", 0.0)
         s.mu = getattr(law, "mu", None)
         s.onset = getattr(law, "onset", 0.0)
-        s.freezable = s.frictional or (not s.tied and not s.onset > 0)
         s.last = None
         return s
+
+    @property
+    def freezable(self) -> bool:
+        """Whether :meth:`freeze` holds anything: the sharp law's open/closed set,
+        friction's stick/slip set (the smooth law and tied contact switch nothing)."""
+        return self.frictional or (not self.tied and not self.onset > 0)
 
     def freeze(self):
         """Hold the open/closed and stick/slip sets of the last evaluation fixed.

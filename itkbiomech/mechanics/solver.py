@@ -418,6 +418,8 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
     dlam = min(1.0 / int(n_steps), settings.max_increment)
     must = _must_points(problem)
     extrapolate = settings.extrapolate if settings.extrapolate is not None else not unsymmetric
+    mixed = settings.mixed_pressure and asm.element_pressure
+    stability = settings.check_stability and getattr(ls, "symmetric", False)
     grow_easy = settings.optimal_iterations is not None and not unsymmetric
     r_conv, _, W_conv, bad = system.evaluate(x, 0.0, tangent=False)
     if bad.size:
@@ -457,12 +459,11 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
                 if mesh.inverted_elements(x_try.reshape(-1, 3)).size == 0:
                     x_start = x_try
                     rec.extrapolated = True
-                    if settings.mixed_pressure and asm.element_pressure:
+                    if mixed:
                         # the pressure extrapolated like the positions: the
                         # extrapolated geometry's own carries its volume error
-                        zero = np.zeros_like(x)
-                        p_now = asm.linearised_pressure(x, zero)[0]
-                        p_start = p_now + ratio * (p_now - asm.linearised_pressure(x_prev, zero)[0])
+                        p_now = asm.element_pressures(x)
+                        p_start = p_now + ratio * (p_now - asm.element_pressures(x_prev))
             st_step = settings if lam_new >= 1.0 else step_settings
             rec.rtol = st_step.rtol
             out = _newton_step(system, ls, x_start, lam_new, fext, cdofs, cvals, u_c0, X, free,
@@ -482,6 +483,11 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
             if out is not None:
                 x_prev, lam_prev = x, lam
                 x, r_conv, W_conv, reducer, K_conv = out
+                if mixed and lam_new >= 1.0 - 1e-12 and (stability or keep_tangent):
+                    # the tangent kept at the end (stability check, sensitivities)
+                    # is the element's own, with the geometric pressure; before
+                    # the commit moves the contact history
+                    K_conv = system.evaluate(x, lam_new)[1]
                 if keep_tangent and lam_new >= 1.0 - 1e-12:
                     # before the commit moves the stick anchors: the residual
                     # this step converged to is the one to differentiate
@@ -517,7 +523,6 @@ def solve(problem: Problem, *, n_steps: int = 10, settings: NewtonSettings | Non
                         f"Newton failed at load step {step} (load factor {lam_new:.4g}, last converged "
                         f"{lam:.4g}) after {cutbacks} cut-backs: {rec.reason}. The last converged state "
                         f"is kept in error.last_converged.", last_converged=last, failed_step=step)
-        stability = settings.check_stability and getattr(ls, "symmetric", False)
         if K_conv is not None and (stability or keep_tangent):
             # the last factorisation was of the iterate before x (and maybe shifted)
             ls.factorize(reducer(K_conv))
@@ -728,7 +733,8 @@ def _factorize_descent(ls, A, st, rec, memory):
 def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, reducer,  # noqa: C901 (Newton with line search, shifts and contact updates)
                  p_start=None):
     # ``asm`` is the _System (elasticity + contact) evaluated at load factor ``lam``
-    """One load increment; returns (x, r, W, reducer, K) or None on failure (K: the tangent at x).
+    """One load increment; returns (x, r, W, reducer, K) or None on failure (K: the tangent at x,
+    with the mixed iteration's pressures where it is on).
 
     ``p_start``: the mixed iteration's element pressures at ``x0`` (None:
     the geometric ones, right at a converged state).
@@ -788,10 +794,6 @@ def _newton_step(asm, ls, x0, lam, fext, cdofs, cvals, u_c0, X, free, st, rec, r
                         rec.contact_refreezes += 1
                         continue
                 rec.iterations += it          # summed over augmented-Lagrangian passes
-                if p_cur is not None and lam >= 1.0 - 1e-12:
-                    # the tangent solve() keeps at the end (stability check,
-                    # sensitivities) is the element's own, geometric pressure
-                    _, K, _, _ = asm.evaluate(x, lam)
                 return x, r, W, reducer, K
             if asm.contacts and it >= st.freeze_contact_after and not asm.frozen() \
                     and rec.contact_refreezes < 5 and asm.freezable():
