@@ -68,11 +68,11 @@ class NewtonSettings:
         starts from the converged state. Changes the Newton path only: the
         equilibria are the same. None (default): on unless a contact is
         frictional (where the start could pick another stick/slip state).
-        With the mixed pressure it took the compression phantom's cold plate
-        solve from 26 to 20 Newton iterations and the hemisphere's 50 %
-        compression from 38 to 32; with the geometric pressure the
-        extrapolated shape's volume error had made the phantom's tangents
-        indefinite (a third more iterations).
+        With the mixed pressure it took the hemisphere's 50 % compression
+        (``bench contact --case plates``) from 38 to 32 Newton iterations;
+        with the geometric pressure the extrapolated shape's volume error
+        had made the compression phantom's tangents indefinite (a third
+        more iterations).
     check_stability : bool
         After the last load step, factorise the tangent at the converged
         state once more and count its negative eigenvalues (the inertia

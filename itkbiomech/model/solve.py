@@ -63,9 +63,9 @@ def solver_settings(*, check_stability: bool = False) -> NewtonSettings:
     # many re-solves of the candidate fits.
     # A solve whose increments fall below 1e-3 of the load gives up: the
     # retry with three times the load steps takes another path (a fibre
-    # probe of the demo crawled at load 0.8666 through 1040 Newton
-    # iterations of tiny steps, each failing near 7e-5 against the 1e-5
-    # tolerance, before its retry passed; 464 with this limit).
+    # probe of the demo crawled near load 0.87 through 1040 Newton
+    # iterations of ever smaller steps, their tries stalling near 7e-5
+    # against the 1e-5 tolerance, before its retry passed).
     return dataclasses.replace(NewtonSettings(rtol=1e-5, check_stability=check_stability, min_increment=1e-3),
                                **_OVERRIDES)
 
